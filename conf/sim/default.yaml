@@ -1,0 +1,24 @@
+# Simulation fidelity "default": the fidelity that passes every physics and calibration test.
+# Frames (see README): env-local world frame = base frame at zero tilt: origin at the swing pin,
+# x to the REAR of the machine (work area at negative x), z up, y by the right-hand rule.
+device: auto            # auto | cpu | cuda | cuda:N
+num_envs: null          # null = auto (cpu: 4, cuda: 4096); the entry points resolve it
+control_hz: 60.0        # policy rate (paper: 60 Hz)
+substeps: auto          # DEM substeps per control step; auto = ceil(control_dt / material stable dt)
+dt_fraction: 0.1        # DEM dt as a fraction of the binary contact duration t_c (stable, accurate)
+bed:                    # the work area in front of the machine (soil bed), metres, base frame
+  x_min: -13.5
+  x_max: -5.0
+  y_half_width: 1.6
+  depth: 0.40           # soil depth above the rigid bottom
+  surface_z: -1.30      # soil surface height: swing pin ~1.3 m above ground (CAT 365 class)
+particle:
+  radius: 0.08          # mean soil sphere radius, m
+  polydispersity: 0.10  # radii uniform in radius*(1 +- polydispersity)
+neighbor:
+  skin: 0.5             # Verlet skin as a fraction of the mean radius
+  max_neighbors: 24
+bed_bank:
+  size: 4               # distinct pre-settled beds per material; resets copy one into the env slot
+  settle_time: 2.0      # s of simulated settling when a bed is generated
+  cache_dir: outputs/cache/beds
