@@ -1,0 +1,30 @@
+# Cohesive dirt, the training soil (paper appendix A). `macro` is the paper's table verbatim;
+# `particle` holds the DEM particle-level parameters. rockrl/sim/materials.py derives the rest in code:
+#   particle density = density / solid_fraction          (1474 / 0.60 = 2457 kg/m^3)
+#   k_n = E 5 pi r (4 + a) / (solid_fraction Z (2 + 3 a)), a = k_t/k_n  (random packing has modulus E)
+#   cohesion force F = cohesion_scale * c pi d^2 / (solid_fraction * coordination_number * tan(phi_int))
+#                                                        (Rumpf tensile strength + Mohr-Coulomb cut-off)
+#   damping ratio from restitution (exact relation of the clamped dashpot), dt = dt_fraction * t_c
+# Particle friction / rolling friction are initial values, to be calibrated (issue 7: direct shear).
+name: dirt
+macro:
+  cohesion_pa: 2100.0            # bulk cohesion, Pa
+  density_kg_m3: 1474.0          # bulk density, kg/m^3
+  max_density_kg_m3: 2000.0      # fully compacted density, kg/m^3 (continuum-model parameter, not mapped)
+  youngs_modulus_pa: 1.0e6       # Pa
+  internal_friction_rad: 0.70    # rad
+  dilatancy_rad: 0.23            # rad (continuum-model parameter, not mapped)
+  swell_factor: 1.10             # - (continuum-model parameter, not mapped)
+  repose_compaction_rate: 24.0   # - (continuum-model parameter, not mapped)
+particle:
+  solid_fraction: 0.60           # of a settled random packing of slightly polydisperse spheres
+  coordination_number: 6.0       # mean contacts per particle at that packing (Rumpf's Z)
+  friction: 0.60                 # inter-particle Coulomb mu (spheres need mu~0.5 + rolling resistance for 0.7 rad)
+  rolling_friction: 0.10         # mu_r, type-C rolling resistance (stands in for grain angularity)
+  restitution: 0.30              # moist soil grains are strongly dissipative
+  tangential_stiffness_ratio: 0.2857   # k_t / k_n = 2/7: tangential mode as fast as the normal one
+  cohesion_scale: 1.0            # multiplier on the Rumpf cohesion force (calibration knob)
+  cohesion_gap_fraction: 0.05    # cohesion acts up to this gap, as a fraction of the mean radius
+  ground_friction: 0.80          # rigid bed bottom: rough (it stands for more soil)
+  ground_cohesion_scale: 1.0     # bottom holds soil like soil does
+  wall_friction: 0.30            # side walls of the bed box

@@ -1,0 +1,24 @@
+# Dry sand, the unseen material (paper appendix B). Same mapping as dirt.yaml (see its header and
+# rockrl/sim/materials.py); cohesion 0 Pa gives no cohesion force.
+name: sand
+macro:
+  cohesion_pa: 0.0               # Pa
+  density_kg_m3: 1474.0          # kg/m^3
+  max_density_kg_m3: 1800.0      # kg/m^3 (continuum-model parameter, not mapped)
+  youngs_modulus_pa: 4.5e6       # Pa
+  internal_friction_rad: 0.68    # rad
+  dilatancy_rad: 0.16            # rad (continuum-model parameter, not mapped)
+  swell_factor: 1.0              # - (continuum-model parameter, not mapped)
+  repose_compaction_rate: 1.0    # - (continuum-model parameter, not mapped)
+particle:
+  solid_fraction: 0.60
+  coordination_number: 6.0
+  friction: 0.55                 # initial value, to be calibrated (issue 7)
+  rolling_friction: 0.10
+  restitution: 0.50              # dry grains rebound more than moist dirt
+  tangential_stiffness_ratio: 0.2857
+  cohesion_scale: 1.0            # no effect: cohesion_pa = 0
+  cohesion_gap_fraction: 0.0
+  ground_friction: 0.80
+  ground_cohesion_scale: 0.0
+  wall_friction: 0.30

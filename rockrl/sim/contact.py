@@ -1,0 +1,254 @@
+"""The one contact law of the project (Warp ``wp.func``), used by every pair type.
+
+Model (all SI units):
+
+* Normal: linear spring-dashpot, ``F_n = max(k_n * overlap - c_n * v_n, 0) - F_coh`` with
+  ``c_n = 2 * zeta * sqrt(k_n * m_eff)``. The repulsive part is clamped at zero, so the dashpot never
+  pulls; the only attraction is the cohesion force ``F_coh`` (constant while ``overlap > -cohesion_gap``).
+  Because of the clamp the restitution coefficient of this law is *not* ``exp(-zeta*pi/sqrt(1-zeta^2))``;
+  :func:`restitution_of_damping_ratio` gives the exact value and :func:`damping_ratio_for_restitution`
+  inverts it (materials use it, so the restitution set in a YAML is the one measured).
+* Tangential (Cundall-Strack): spring ``k_t = k_tangential_ratio * k_n`` on the accumulated tangential
+  displacement ``xi`` (per-contact history), plus a dashpot of the same damping ratio; the force is capped
+  by Coulomb, ``|F_t| <= mu * F_rep`` with ``F_rep`` the repulsive normal part (which includes the
+  cohesion preload), and on sliding the spring is reset to the capped force, so a contact sticks exactly
+  (static friction) below the cap.
+* Rolling resistance: elastic-plastic spring-dashpot "type C" (Ai, Chen, Rotter & Ooi 2011, Powder
+  Technol. 206:269), history ``theta_r`` (rad, vec3) of relative rolling, torque ``-k_r * theta_r`` with
+  ``k_r = 2.25 * k_n * mu_r^2 * r_eff^2`` capped at ``mu_r * r_eff * F_rep``. Unlike a constant-torque
+  model it holds a sphere exactly at rest below the threshold (no creep, no chatter); a sphere on a plane
+  rests for ``tan(theta) < mu_r``.
+
+Sign conventions: ``normal`` is the unit vector pushing "self" away from "other"; ``overlap > 0`` is
+penetration; ``rel_vel``/``rel_omega`` are self minus other (at the contact point for ``rel_vel``); the
+returned force/torque act on self.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+
+@wp.struct
+class ContactMaterial:
+    """Parameters of one pair type. Build with :func:`make_contact_material` (validates, derives zeta)."""
+
+    k_normal: float  # N/m, linear normal spring
+    damping_ratio: float  # zeta (-), normal and tangential dashpots c = 2 zeta sqrt(k m_eff)
+    k_tangential_ratio: float  # k_t / k_n (-)
+    friction: float  # Coulomb mu (-)
+    rolling_friction: float  # mu_r (-): |rolling torque| <= mu_r * r_eff * F_n
+    cohesion_force: float  # N, constant attraction while overlap > -cohesion_gap
+    cohesion_gap: float  # m, range of cohesion beyond touching
+
+
+@wp.struct
+class ContactResult:
+    force: wp.vec3  # N, on self
+    tangential_spring: wp.vec3  # m, updated history xi
+    normal_force: float  # N, repulsive normal part F_rep >= 0 (used for friction/rolling caps)
+
+
+@wp.struct
+class RollingResult:
+    torque: wp.vec3  # N m, on self
+    rolling_spring: wp.vec3  # rad, updated history theta_r
+
+
+@wp.func
+def contact_force(
+    mat: ContactMaterial,
+    normal: wp.vec3,
+    overlap: float,
+    rel_vel: wp.vec3,
+    m_eff: float,
+    tangential_spring: wp.vec3,
+    dt: float,
+):
+    """Force on self (N) and updated tangential history for one contact; zero outside range."""
+    res = ContactResult()
+    res.force = wp.vec3(0.0)
+    res.tangential_spring = wp.vec3(0.0)
+    res.normal_force = 0.0
+    if overlap <= -mat.cohesion_gap or (overlap <= 0.0 and mat.cohesion_force <= 0.0):
+        return res
+    fn_rep = float(0.0)
+    ft = wp.vec3(0.0)
+    xi = wp.vec3(0.0)
+    if overlap > 0.0:
+        vn = wp.dot(rel_vel, normal)
+        c_n = 2.0 * mat.damping_ratio * wp.sqrt(mat.k_normal * m_eff)
+        fn_rep = wp.max(mat.k_normal * overlap - c_n * vn, 0.0)
+        vt = rel_vel - vn * normal
+        k_t = mat.k_tangential_ratio * mat.k_normal
+        if k_t > 0.0 and mat.friction > 0.0:
+            # keep the history in the current tangent plane (contact frame rotates with the pair)
+            xi = tangential_spring - wp.dot(tangential_spring, normal) * normal
+            xi = xi + vt * dt
+            c_t = 2.0 * mat.damping_ratio * wp.sqrt(k_t * m_eff)
+            ft = -k_t * xi - c_t * vt
+            ft_max = mat.friction * fn_rep
+            ft_mag = wp.length(ft)
+            if ft_mag > ft_max:
+                # sliding: force on the Coulomb cone, spring holds exactly that force
+                if ft_mag > 0.0:
+                    ft = ft * (ft_max / ft_mag)
+                xi = -ft / k_t
+    res.force = (fn_rep - mat.cohesion_force) * normal + ft
+    res.tangential_spring = xi
+    res.normal_force = fn_rep
+    return res
+
+
+@wp.func
+def rolling_resistance_torque(
+    mat: ContactMaterial,
+    rel_omega: wp.vec3,
+    normal: wp.vec3,
+    normal_force_mag: float,
+    r_eff: float,
+    rolling_spring: wp.vec3,
+    dt: float,
+):
+    """Type-C rolling torque on self (N m) and updated rolling history (rad).
+
+    ``rel_omega`` = omega_self - omega_other (rad/s); only its tangential (rolling) part is resisted,
+    twisting about the normal is free. ``r_eff`` = r_i r_j / (r_i + r_j) for a pair, the radius for a wall.
+    """
+    res = RollingResult()
+    res.torque = wp.vec3(0.0)
+    res.rolling_spring = wp.vec3(0.0)
+    if mat.rolling_friction <= 0.0 or normal_force_mag <= 0.0:
+        return res
+    w_roll = rel_omega - wp.dot(rel_omega, normal) * normal
+    theta = rolling_spring - wp.dot(rolling_spring, normal) * normal
+    theta = theta + w_roll * dt
+    k_r = 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
+    m = -k_r * theta
+    m_max = mat.rolling_friction * r_eff * normal_force_mag
+    m_mag = wp.length(m)
+    if m_mag > m_max:
+        m = m * (m_max / m_mag)
+        theta = -m / k_r
+    res.torque = m
+    res.rolling_spring = theta
+    return res
+
+
+@wp.func
+def contact_duration(k: float, m_eff: float, zeta: float):
+    """Binary contact time t_c = pi / omega_d (s) of the *unclamped* linear dashpot, zeta < 1."""
+    omega0 = wp.sqrt(k / m_eff)
+    return wp.pi / (omega0 * wp.sqrt(1.0 - zeta * zeta))
+
+
+def contact_duration_host(k: float, m_eff: float, zeta: float = 0.0) -> float:
+    """Host version of :func:`contact_duration` (s)."""
+    return math.pi / (math.sqrt(k / m_eff) * math.sqrt(1.0 - zeta * zeta))
+
+
+def restitution_of_damping_ratio(zeta: float) -> float:
+    """Exact restitution of the clamped linear spring-dashpot (normal force never negative).
+
+    The overlap is x(t) = v0/w_d e^{-z w t} sin(w_d t); the contact ends when k x + c x' = 0, i.e. at
+    w_d t_e = pi - atan2(2 z sqrt(1-z^2), 1 - 2 z^2) (Schwager & Poeschel 2007), and e = |x'(t_e)| / v0.
+    Valid for 0 <= zeta < 1.
+    """
+    if zeta <= 0.0:
+        return 1.0
+    s = math.sqrt(1.0 - zeta * zeta)
+    phase = math.pi - math.atan2(2.0 * zeta * s, 1.0 - 2.0 * zeta * zeta)
+    t = phase / s  # in units of 1/omega0
+    # x'(t) / v0 = e^{-z t}(cos(s t) - z/s sin(s t))
+    return abs(math.exp(-zeta * t) * (math.cos(phase) - zeta / s * math.sin(phase)))
+
+
+def damping_ratio_for_restitution(e: float) -> float:
+    """Damping ratio zeta giving restitution ``e`` (0 < e <= 1) for the clamped law (bisection)."""
+    if e >= 1.0:
+        return 0.0
+    lo, hi = 0.0, 0.999
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if restitution_of_damping_ratio(mid) > e:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def damping_ratio_unclamped(e: float) -> float:
+    """zeta = -ln e / sqrt(pi^2 + ln^2 e): the textbook relation for the unclamped dashpot (reference)."""
+    le = math.log(e)
+    return -le / math.sqrt(math.pi**2 + le * le)
+
+
+def make_contact_material(
+    k_normal: float,
+    restitution: float,
+    k_tangential_ratio: float,
+    friction: float,
+    rolling_friction: float = 0.0,
+    cohesion_force: float = 0.0,
+    cohesion_gap: float = 0.0,
+) -> ContactMaterial:
+    """Build a :class:`ContactMaterial`; zeta from ``restitution`` (1.0 = undamped)."""
+    mat = ContactMaterial()
+    mat.k_normal = float(k_normal)
+    mat.damping_ratio = float(damping_ratio_for_restitution(float(restitution)))
+    mat.k_tangential_ratio = float(k_tangential_ratio)
+    mat.friction = float(friction)
+    mat.rolling_friction = float(rolling_friction)
+    mat.cohesion_force = float(cohesion_force)
+    mat.cohesion_gap = float(cohesion_gap)
+    return mat
+
+
+def contact_material_dict(mat: ContactMaterial) -> dict:
+    """Plain-Python view of a ContactMaterial (for hashing, logging)."""
+    keys = ("k_normal", "damping_ratio", "k_tangential_ratio", "friction", "rolling_friction",
+            "cohesion_force", "cohesion_gap")
+    return {k: float(np.float32(getattr(mat, k))) for k in keys}
+
+
+@wp.struct
+class ContactWrench:
+    force: wp.vec3  # N, on self, at its centre of mass
+    torque: wp.vec3  # N m, on self, about its centre of mass
+    tangential_spring: wp.vec3  # m, updated history
+    rolling_spring: wp.vec3  # rad, updated history
+    normal_force: float  # N, repulsive normal part
+
+
+@wp.func
+def sphere_contact_wrench(
+    mat: ContactMaterial,
+    normal: wp.vec3,
+    overlap: float,
+    arm: float,
+    rel_vel_contact: wp.vec3,
+    rel_omega: wp.vec3,
+    r_eff: float,
+    m_eff: float,
+    tangential_spring: wp.vec3,
+    rolling_spring: wp.vec3,
+    dt: float,
+):
+    """Full wrench on a sphere ("self") from one contact: contact_force + its moment + rolling torque.
+
+    ``arm`` (m) is the distance from self's centre to the contact point, which lies at
+    ``centre - arm * normal``; ``rel_vel_contact`` is the relative velocity of the contact points.
+    """
+    c = contact_force(mat, normal, overlap, rel_vel_contact, m_eff, tangential_spring, dt)
+    roll = rolling_resistance_torque(mat, rel_omega, normal, c.normal_force, r_eff, rolling_spring, dt)
+    w = ContactWrench()
+    w.force = c.force
+    # moment of the force about the centre; the normal part has no moment (lever parallel to normal)
+    w.torque = wp.cross(-arm * normal, c.force) + roll.torque
+    w.tangential_spring = c.tangential_spring
+    w.rolling_spring = roll.rolling_spring
+    w.normal_force = c.normal_force
+    return w

@@ -1,0 +1,684 @@
+"""Batched DEM soil: state of N envs in flat Warp arrays, per-env neighbour grid, Verlet lists, substep.
+
+Layout: particle ``i`` belongs to env ``i // particles_per_env``; positions are env-local (base frame of
+that env). Every kernel of the soil engine lives in this module (one Warp module = one compilation);
+the contact law itself is in :mod:`rockrl.sim.contact`.
+
+Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed launches, no host sync):
+
+1. every ``rebuild_interval`` substeps: cell keys ``env * cells_per_env + cell`` -> radix sort -> cell
+   ranges -> Verlet lists (cut-off r_i + r_j + cohesion_gap + skin, at most ``max_neighbors`` slots,
+   sorted by neighbour index, tangential/rolling history carried over by neighbour index);
+2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
+   deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``;
+3. ``integrate``: v += F/m dt, w += T/I dt, x += v dt; particles that tunnel out of the bed are put back
+   and counted; displacement since the last rebuild > skin/2 is counted (the list may have missed a pair).
+
+Grid: cell edge = 2 r_max + cohesion_gap + skin; z cells are clamped to [0, nz) (and x, y to the bed).
+Clamping is monotone and 1-Lipschitz on cell indices, so two particles closer than a cell edge stay in
+adjacent (or equal) clamped cells: no neighbour is lost, the top layer just holds more particles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from rockrl.errors import require
+from rockrl.sim.contact import ContactMaterial, sphere_contact_wrench
+from rockrl.sim.warp_utils import init_warp
+
+# per-env health bits (``SoilDEM.health()``)
+HEALTH_NONFINITE = wp.constant(1)  # a NaN/inf in pos, vel or omega
+HEALTH_RUNAWAY = wp.constant(2)  # a particle faster than RUNAWAY_SPEED
+HEALTH_OUT_OF_BED = wp.constant(4)  # a particle tunnelled through a wall/bottom (was put back) since the last reset
+HEALTH_NEIGHBOR_OVERFLOW = wp.constant(8)  # a Verlet list was full (contacts dropped) since the last reset
+HEALTH_SKIN_VIOLATION = wp.constant(16)  # a particle moved > skin/2 between rebuilds (a contact may be missed)
+
+# Soil grains pushed by a bucket move at ~1-3 m/s, free fall over the scene gives < 7 m/s: 50 m/s is
+# only reached by a numerical explosion.
+RUNAWAY_SPEED = 50.0  # m/s
+
+NUM_WALLS = 5  # 0 bottom (z), 1 x_min, 2 x_max, 3 y_min, 4 y_max
+
+
+# --------------------------------------------------------------------------------------------------
+# neighbour grid
+# --------------------------------------------------------------------------------------------------
+@wp.func
+def grid_cell(p: wp.vec3, origin: wp.vec3, inv_cell: float, nx: int, ny: int, nz: int):
+    ix = wp.clamp(int(wp.floor((p[0] - origin[0]) * inv_cell)), 0, nx - 1)
+    iy = wp.clamp(int(wp.floor((p[1] - origin[1]) * inv_cell)), 0, ny - 1)
+    iz = wp.clamp(int(wp.floor((p[2] - origin[2]) * inv_cell)), 0, nz - 1)
+    return wp.vec3i(ix, iy, iz)
+
+
+@wp.kernel
+def clear_cell_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
+                             cell_end: wp.array(dtype=wp.int32)):
+    """Unmark the cells occupied at the previous rebuild (O(particles), not O(cells))."""
+    i = wp.tid()
+    k = sorted_keys[i]
+    cell_start[k] = -1
+    cell_end[k] = -1
+
+
+@wp.kernel
+def cell_keys_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
+                     nx: int, ny: int, nz: int, keys: wp.array(dtype=wp.int32),
+                     values: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    env = i // particles_per_env
+    c = grid_cell(pos[i], origin, inv_cell, nx, ny, nz)
+    keys[i] = env * (nx * ny * nz) + (c[2] * ny + c[1]) * nx + c[0]
+    values[i] = i
+
+
+@wp.kernel
+def cell_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), num: int, cell_start: wp.array(dtype=wp.int32),
+                       cell_end: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    k = sorted_keys[i]
+    if i == 0 or sorted_keys[i - 1] != k:
+        cell_start[k] = i
+    if i == num - 1 or sorted_keys[i + 1] != k:
+        cell_end[k] = i + 1
+
+
+@wp.kernel
+def build_neighbors_kernel(
+    pos: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    particles_per_env: int,
+    origin: wp.vec3,
+    inv_cell: float,
+    nx: int,
+    ny: int,
+    nz: int,
+    cell_start: wp.array(dtype=wp.int32),
+    cell_end: wp.array(dtype=wp.int32),
+    sorted_index: wp.array(dtype=wp.int32),
+    cutoff_extra: float,
+    max_neighbors: int,
+    old_index: wp.array2d(dtype=wp.int32),
+    old_count: wp.array(dtype=wp.int32),
+    old_tspring: wp.array2d(dtype=wp.vec3),
+    old_rspring: wp.array2d(dtype=wp.vec3),
+    new_index: wp.array2d(dtype=wp.int32),
+    new_count: wp.array(dtype=wp.int32),
+    new_tspring: wp.array2d(dtype=wp.vec3),
+    new_rspring: wp.array2d(dtype=wp.vec3),
+    pos_at_rebuild: wp.array(dtype=wp.vec3),
+    overflow_count: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    env = i // particles_per_env
+    cells_per_env = nx * ny * nz
+    xi = pos[i]
+    ri = radius[i]
+    c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
+    count = int(0)
+    for dz in range(-1, 2):
+        z = c[2] + dz
+        if z < 0 or z >= nz:
+            continue
+        for dy in range(-1, 2):
+            y = c[1] + dy
+            if y < 0 or y >= ny:
+                continue
+            for dx in range(-1, 2):
+                x = c[0] + dx
+                if x < 0 or x >= nx:
+                    continue
+                key = env * cells_per_env + (z * ny + y) * nx + x
+                start = cell_start[key]
+                if start < 0:
+                    continue
+                end = cell_end[key]
+                for s in range(start, end):
+                    j = sorted_index[s]
+                    if j == i:
+                        continue
+                    if wp.length(xi - pos[j]) < ri + radius[j] + cutoff_extra:
+                        if count < max_neighbors:
+                            # insertion by neighbour index: list order independent of the sort
+                            k = count
+                            while k > 0 and new_index[i, k - 1] > j:
+                                new_index[i, k] = new_index[i, k - 1]
+                                k -= 1
+                            new_index[i, k] = j
+                            count += 1
+                        else:
+                            wp.atomic_add(overflow_count, env, 1)
+    new_count[i] = count
+    n_old = old_count[i]
+    for s in range(count):
+        j = new_index[i, s]
+        t_spring = wp.vec3(0.0)
+        r_spring = wp.vec3(0.0)
+        for k in range(n_old):
+            if old_index[i, k] == j:
+                t_spring = old_tspring[i, k]
+                r_spring = old_rspring[i, k]
+        new_tspring[i, s] = t_spring
+        new_rspring[i, s] = r_spring
+    pos_at_rebuild[i] = xi
+
+
+# --------------------------------------------------------------------------------------------------
+# forces
+# --------------------------------------------------------------------------------------------------
+@wp.func
+def plane_contact_wrench(mat: ContactMaterial, normal: wp.vec3, centre_distance: float, r: float,
+                         v: wp.vec3, w: wp.vec3, m: float, t_spring: wp.vec3, r_spring: wp.vec3, dt: float):
+    """Sphere (radius r, centre at ``centre_distance`` from a fixed plane of inward ``normal``)."""
+    overlap = r - centre_distance
+    arm = centre_distance
+    v_contact = v + wp.cross(w, -arm * normal)
+    return sphere_contact_wrench(mat, normal, overlap, arm, v_contact, w, r, m, t_spring, r_spring, dt)
+
+
+@wp.kernel
+def soil_forces_kernel(
+    pos: wp.array(dtype=wp.vec3),
+    vel: wp.array(dtype=wp.vec3),
+    omega: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    nbr_index: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
+    nbr_tspring: wp.array2d(dtype=wp.vec3),
+    nbr_rspring: wp.array2d(dtype=wp.vec3),
+    wall_tspring: wp.array2d(dtype=wp.vec3),
+    wall_rspring: wp.array2d(dtype=wp.vec3),
+    soil_soil: ContactMaterial,
+    soil_ground: ContactMaterial,
+    soil_wall: ContactMaterial,
+    x_min: float,
+    x_max: float,
+    y_half: float,
+    z_bottom: float,
+    gravity: wp.vec3,
+    drag: float,
+    dt: float,
+    force: wp.array(dtype=wp.vec3),
+    torque: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    xi = pos[i]
+    vi = vel[i]
+    wi = omega[i]
+    ri = radius[i]
+    inv_mi = inv_mass[i]
+    mi = 1.0 / inv_mi
+    f = mi * gravity - (drag * mi) * vi  # drag: optional settling aid, 0 in normal use
+    t = wp.vec3(0.0)
+
+    for s in range(nbr_count[i]):
+        j = nbr_index[i, s]
+        d = xi - pos[j]
+        dist = wp.length(d)
+        rj = radius[j]
+        overlap = ri + rj - dist
+        if dist <= 0.0 or overlap <= -soil_soil.cohesion_gap:
+            nbr_tspring[i, s] = wp.vec3(0.0)
+            nbr_rspring[i, s] = wp.vec3(0.0)
+            continue
+        n = d / dist  # pushes i away from j
+        arm_i = ri - 0.5 * overlap
+        arm_j = rj - 0.5 * overlap
+        wj = omega[j]
+        v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(wj, arm_j * n))
+        m_eff = 1.0 / (inv_mi + inv_mass[j])
+        r_eff = ri * rj / (ri + rj)
+        cw = sphere_contact_wrench(soil_soil, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
+                                   nbr_tspring[i, s], nbr_rspring[i, s], dt)
+        f += cw.force
+        t += cw.torque
+        nbr_tspring[i, s] = cw.tangential_spring
+        nbr_rspring[i, s] = cw.rolling_spring
+
+    # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i)
+    for k in range(5):
+        n = wp.vec3(0.0, 0.0, 1.0)
+        dist = xi[2] - z_bottom
+        mat = soil_ground
+        if k == 1:
+            n = wp.vec3(1.0, 0.0, 0.0)
+            dist = xi[0] - x_min
+            mat = soil_wall
+        elif k == 2:
+            n = wp.vec3(-1.0, 0.0, 0.0)
+            dist = x_max - xi[0]
+            mat = soil_wall
+        elif k == 3:
+            n = wp.vec3(0.0, 1.0, 0.0)
+            dist = xi[1] + y_half
+            mat = soil_wall
+        elif k == 4:
+            n = wp.vec3(0.0, -1.0, 0.0)
+            dist = y_half - xi[1]
+            mat = soil_wall
+        if ri - dist <= -mat.cohesion_gap:
+            wall_tspring[i, k] = wp.vec3(0.0)
+            wall_rspring[i, k] = wp.vec3(0.0)
+            continue
+        cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, wall_tspring[i, k], wall_rspring[i, k], dt)
+        f += cw.force
+        t += cw.torque
+        wall_tspring[i, k] = cw.tangential_spring
+        wall_rspring[i, k] = cw.rolling_spring
+
+    force[i] = f
+    torque[i] = t
+
+
+@wp.kernel
+def integrate_kernel(
+    pos: wp.array(dtype=wp.vec3),
+    vel: wp.array(dtype=wp.vec3),
+    omega: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    inv_inertia: wp.array(dtype=float),
+    force: wp.array(dtype=wp.vec3),
+    torque: wp.array(dtype=wp.vec3),
+    pos_at_rebuild: wp.array(dtype=wp.vec3),
+    particles_per_env: int,
+    half_skin: float,
+    x_min: float,
+    x_max: float,
+    y_half: float,
+    z_bottom: float,
+    dt: float,
+    out_of_bed_count: wp.array(dtype=wp.int32),
+    skin_violation_count: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    env = i // particles_per_env
+    v = vel[i] + force[i] * (inv_mass[i] * dt)
+    w = omega[i] + torque[i] * (inv_inertia[i] * dt)  # spheres: isotropic inertia, no gyroscopic term
+    x = pos[i] + v * dt
+    # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
+    r = radius[i]
+    out = int(0)
+    if x[0] < x_min:
+        x = wp.vec3(x_min + r, x[1], x[2])
+        v = wp.vec3(wp.max(v[0], 0.0), v[1], v[2])
+        out = 1
+    if x[0] > x_max:
+        x = wp.vec3(x_max - r, x[1], x[2])
+        v = wp.vec3(wp.min(v[0], 0.0), v[1], v[2])
+        out = 1
+    if x[1] < -y_half:
+        x = wp.vec3(x[0], -y_half + r, x[2])
+        v = wp.vec3(v[0], wp.max(v[1], 0.0), v[2])
+        out = 1
+    if x[1] > y_half:
+        x = wp.vec3(x[0], y_half - r, x[2])
+        v = wp.vec3(v[0], wp.min(v[1], 0.0), v[2])
+        out = 1
+    if x[2] < z_bottom:
+        x = wp.vec3(x[0], x[1], z_bottom + r)
+        v = wp.vec3(v[0], v[1], wp.max(v[2], 0.0))
+        out = 1
+    if out != 0:
+        wp.atomic_add(out_of_bed_count, env, 1)
+    if wp.length(x - pos_at_rebuild[i]) > half_skin:
+        wp.atomic_add(skin_violation_count, env, 1)
+    vel[i] = v
+    omega[i] = w
+    pos[i] = x
+
+
+# --------------------------------------------------------------------------------------------------
+# guards, resets
+# --------------------------------------------------------------------------------------------------
+@wp.kernel
+def particle_health_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3),
+                           omega: wp.array(dtype=wp.vec3), particles_per_env: int, runaway_speed: float,
+                           flags: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    env = i // particles_per_env
+    p = pos[i]
+    v = vel[i]
+    w = omega[i]
+    if not (wp.isfinite(p) and wp.isfinite(v) and wp.isfinite(w)):
+        wp.atomic_or(flags, env, HEALTH_NONFINITE)
+    elif wp.length(v) > runaway_speed:
+        wp.atomic_or(flags, env, HEALTH_RUNAWAY)
+
+
+@wp.kernel
+def env_health_kernel(out_of_bed_count: wp.array(dtype=wp.int32), overflow_count: wp.array(dtype=wp.int32),
+                      skin_violation_count: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+    e = wp.tid()
+    f = flags[e]
+    if out_of_bed_count[e] > 0:
+        f = f | HEALTH_OUT_OF_BED
+    if overflow_count[e] > 0:
+        f = f | HEALTH_NEIGHBOR_OVERFLOW
+    if skin_violation_count[e] > 0:
+        f = f | HEALTH_SKIN_VIOLATION
+    flags[e] = f
+
+
+@wp.kernel
+def bool_to_int_kernel(src: wp.array(dtype=wp.bool), dst: wp.array(dtype=wp.int32)):
+    e = wp.tid()
+    dst[e] = wp.where(src[e], 1, 0)
+
+
+@wp.kernel
+def restore_particles_kernel(
+    env_mask: wp.array(dtype=wp.int32),
+    bank_index: wp.array(dtype=wp.int32),
+    bank_size: int,
+    bank_pos: wp.array(dtype=wp.vec3),
+    bank_vel: wp.array(dtype=wp.vec3),
+    bank_omega: wp.array(dtype=wp.vec3),
+    bank_radius: wp.array(dtype=float),
+    particles_per_env: int,
+    particle_density: float,
+    pos: wp.array(dtype=wp.vec3),
+    vel: wp.array(dtype=wp.vec3),
+    omega: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    inv_inertia: wp.array(dtype=float),
+    nbr_count: wp.array(dtype=wp.int32),
+    wall_tspring: wp.array2d(dtype=wp.vec3),
+    wall_rspring: wp.array2d(dtype=wp.vec3),
+):
+    i = wp.tid()
+    env = i // particles_per_env
+    if env_mask[env] == 0:
+        return
+    b = wp.clamp(bank_index[env], 0, bank_size - 1)
+    src = b * particles_per_env + i % particles_per_env
+    r = bank_radius[src]
+    pos[i] = bank_pos[src]
+    vel[i] = bank_vel[src]
+    omega[i] = bank_omega[src]
+    radius[i] = r
+    m = particle_density * 4.0 / 3.0 * wp.pi * r * r * r
+    inv_mass[i] = 1.0 / m
+    inv_inertia[i] = 1.0 / (0.4 * m * r * r)
+    nbr_count[i] = 0  # no history survives a reset
+    for k in range(5):
+        wall_tspring[i, k] = wp.vec3(0.0)
+        wall_rspring[i, k] = wp.vec3(0.0)
+
+
+@wp.kernel
+def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_count: wp.array(dtype=wp.int32),
+                              overflow_count: wp.array(dtype=wp.int32),
+                              skin_violation_count: wp.array(dtype=wp.int32)):
+    e = wp.tid()
+    if env_mask[e] != 0:
+        out_of_bed_count[e] = 0
+        overflow_count[e] = 0
+        skin_violation_count[e] = 0
+
+
+# --------------------------------------------------------------------------------------------------
+# host class
+# --------------------------------------------------------------------------------------------------
+def _cfg_get(cfg, key, default=None):
+    if cfg is None:
+        return default
+    val = cfg.get(key, default) if hasattr(cfg, "get") else getattr(cfg, key, default)
+    return default if val is None else val
+
+
+class SoilDEM:
+    """Soil particles of ``num_envs`` envs, ``particles_per_env`` each (see module docstring).
+
+    Args:
+        num_envs, particles_per_env: batch layout.
+        material: :class:`rockrl.sim.materials.SoilMaterial` (radius, density, contact materials, dt).
+        bed_cfg: ``x_min, x_max, y_half_width, depth, surface_z`` (m); bottom at surface_z - depth.
+        sim_cfg: optional, reads ``neighbor.skin`` (fraction of mean radius, 0.5),
+            ``neighbor.max_neighbors`` (24), ``neighbor.rebuild_interval`` (auto),
+            ``neighbor.max_speed`` (m/s the auto interval is safe for, 2.0),
+            ``neighbor.grid_height`` (m of grid above the bottom before z cells clamp, depth + 1.0).
+        device: Warp device string.
+        dt: substep (s); default ``material.stable_dt``.
+        gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
+    """
+
+    def __init__(self, num_envs: int, particles_per_env: int, material, bed_cfg, sim_cfg=None,
+                 device: str = "cpu", dt: float | None = None, gravity=(0.0, 0.0, -9.81)):
+        init_warp()
+        require(int(num_envs) >= 1, "sim.num_envs", "must be >= 1", num_envs)
+        require(int(particles_per_env) >= 1, "particles_per_env", "must be >= 1", particles_per_env)
+        self.device = device
+        self.num_envs = int(num_envs)
+        self.particles_per_env = int(particles_per_env)
+        self.num_particles = self.num_envs * self.particles_per_env
+        self.material = material
+        self.dt = float(dt) if dt is not None else float(material.stable_dt)
+        require(self.dt > 0, "sim.dt", "must be > 0", self.dt)
+        self.gravity = wp.vec3(*[float(g) for g in gravity])
+        self.drag = 0.0  # 1/s, extra viscous drag (settling only)
+
+        # bed geometry
+        self.x_min = float(_cfg_get(bed_cfg, "x_min"))
+        self.x_max = float(_cfg_get(bed_cfg, "x_max"))
+        self.y_half = float(_cfg_get(bed_cfg, "y_half_width"))
+        self.depth = float(_cfg_get(bed_cfg, "depth"))
+        self.surface_z = float(_cfg_get(bed_cfg, "surface_z"))
+        require(self.x_max > self.x_min, "sim.bed.x_max", "must be > x_min", self.x_max)
+        require(self.y_half > 0, "sim.bed.y_half_width", "must be > 0", self.y_half)
+        require(self.depth > 0, "sim.bed.depth", "must be > 0", self.depth)
+        self.z_bottom = self.surface_z - self.depth
+
+        # contact materials (attributes so tests/calibration may replace them)
+        self.soil_soil = material.soil_soil
+        self.soil_ground = material.soil_ground
+        self.soil_wall = material.soil_wall
+
+        # neighbour search parameters
+        nb = _cfg_get(sim_cfg, "neighbor", {})
+        self.skin = float(_cfg_get(nb, "skin", 0.5)) * material.particle_radius
+        self.max_neighbors = int(_cfg_get(nb, "max_neighbors", 24))
+        require(self.skin > 0, "sim.neighbor.skin", "must be > 0", self.skin)
+        require(self.max_neighbors >= 1, "sim.neighbor.max_neighbors", "must be >= 1", self.max_neighbors)
+        max_speed = float(_cfg_get(nb, "max_speed", 2.0))
+        interval = _cfg_get(nb, "rebuild_interval", "auto")
+        if interval in ("auto", None):
+            interval = max(1, int(math.floor(0.5 * self.skin / (max_speed * self.dt))))
+        self.rebuild_interval = int(interval)
+        require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
+        self.cell_size = 2.0 * material.max_radius + material.cohesion_gap + self.skin
+        self.cutoff_extra = material.cohesion_gap + self.skin
+        grid_height = float(_cfg_get(nb, "grid_height", self.depth + 1.0))
+        self.grid_origin = wp.vec3(self.x_min, -self.y_half, self.z_bottom)
+        self.nx = max(1, int(math.ceil((self.x_max - self.x_min) / self.cell_size)))
+        self.ny = max(1, int(math.ceil(2.0 * self.y_half / self.cell_size)))
+        self.nz = max(1, int(math.ceil(grid_height / self.cell_size)))
+        self.cells_per_env = self.nx * self.ny * self.nz
+        require(self.num_envs * self.cells_per_env < 2**31 - 1, "sim.num_envs", "grid too large for int32 keys",
+                self.num_envs)
+
+        n, s, d = self.num_particles, self.max_neighbors, device
+        z3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
+        self.pos, self.vel, self.omega = z3(), z3(), z3()
+        self.force, self.torque = z3(), z3()
+        self.pos_at_rebuild = z3()
+        self.radius = wp.full(n, material.particle_radius, dtype=float, device=d)
+        m0 = material.mass_of(material.particle_radius)
+        self.inv_mass = wp.full(n, 1.0 / m0, dtype=float, device=d)
+        self.inv_inertia = wp.full(n, 1.0 / (0.4 * m0 * material.particle_radius**2), dtype=float, device=d)
+        self.nbr_index = wp.zeros((n, s), dtype=wp.int32, device=d)
+        self.nbr_count = wp.zeros(n, dtype=wp.int32, device=d)
+        self.nbr_tspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
+        self.nbr_rspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
+        self._new_index = wp.zeros((n, s), dtype=wp.int32, device=d)
+        self._new_count = wp.zeros(n, dtype=wp.int32, device=d)
+        self._new_tspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
+        self._new_rspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
+        self.wall_tspring = wp.zeros((n, NUM_WALLS), dtype=wp.vec3, device=d)
+        self.wall_rspring = wp.zeros((n, NUM_WALLS), dtype=wp.vec3, device=d)
+        self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
+        self._values = wp.zeros(2 * n, dtype=wp.int32, device=d)
+        self._cell_start = wp.full(self.num_envs * self.cells_per_env, -1, dtype=wp.int32, device=d)
+        self._cell_end = wp.full(self.num_envs * self.cells_per_env, -1, dtype=wp.int32, device=d)
+        e = self.num_envs
+        self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
+        self.overflow_count = wp.zeros(e, dtype=wp.int32, device=d)
+        self.skin_violation_count = wp.zeros(e, dtype=wp.int32, device=d)
+        self._health = wp.zeros(e, dtype=wp.int32, device=d)
+        self._mask_int = wp.zeros(e, dtype=wp.int32, device=d)
+        self._all_envs = wp.ones(e, dtype=wp.int32, device=d)
+        self._substep_count = 0
+
+    # ---------------------------------------------------------------------------------------------
+    def rebuild_neighbors(self) -> None:
+        """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index)."""
+        n, d = self.num_particles, self.device
+        inv_cell = 1.0 / self.cell_size
+        wp.launch(clear_cell_ranges_kernel, n, inputs=[self._keys, self._cell_start, self._cell_end], device=d)
+        wp.launch(cell_keys_kernel, n, inputs=[self.pos, self.particles_per_env, self.grid_origin, inv_cell,
+                                               self.nx, self.ny, self.nz, self._keys, self._values], device=d)
+        wp.utils.radix_sort_pairs(self._keys, self._values, n)
+        wp.launch(cell_ranges_kernel, n, inputs=[self._keys, n, self._cell_start, self._cell_end], device=d)
+        wp.launch(build_neighbors_kernel, n, inputs=[
+            self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
+            self._cell_start, self._cell_end, self._values, self.cutoff_extra, self.max_neighbors,
+            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring,
+            self._new_index, self._new_count, self._new_tspring, self._new_rspring,
+            self.pos_at_rebuild, self.overflow_count], device=d)
+        wp.copy(self.nbr_index, self._new_index)
+        wp.copy(self.nbr_count, self._new_count)
+        wp.copy(self.nbr_tspring, self._new_tspring)
+        wp.copy(self.nbr_rspring, self._new_rspring)
+
+    def compute_forces(self) -> None:
+        """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed)."""
+        wp.launch(soil_forces_kernel, self.num_particles, inputs=[
+            self.pos, self.vel, self.omega, self.radius, self.inv_mass,
+            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring,
+            self.wall_tspring, self.wall_rspring, self.soil_soil, self.soil_ground, self.soil_wall,
+            self.x_min, self.x_max, self.y_half, self.z_bottom, self.gravity, float(self.drag), self.dt,
+            self.force, self.torque], device=self.device)
+
+    def integrate(self) -> None:
+        """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""
+        wp.launch(integrate_kernel, self.num_particles, inputs=[
+            self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
+            self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
+            self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
+            self.out_of_bed_count, self.skin_violation_count], device=self.device)
+
+    def substep(self) -> None:
+        """Soil-only substep: rebuild when due (every ``rebuild_interval``), forces, integrate.
+
+        The rebuild schedule is a host counter, so a captured sequence of k * rebuild_interval substeps
+        replays exactly; a world that captures a control step may call ``rebuild_neighbors`` itself.
+        """
+        if self._substep_count % self.rebuild_interval == 0:
+            self.rebuild_neighbors()
+        self.compute_forces()
+        self.integrate()
+        self._substep_count += 1
+
+    def simulate(self, num_substeps: int) -> None:
+        for _ in range(int(num_substeps)):
+            self.substep()
+
+    # ---------------------------------------------------------------------------------------------
+    def set_state(self, pos, vel=None, omega=None, radius=None) -> None:
+        """Set every particle from numpy, shape (num_envs*P, 3) or (num_envs, P, 3); clears history."""
+        n = self.num_particles
+        pos = np.asarray(pos, dtype=np.float32).reshape(n, 3)
+        vel = np.zeros((n, 3), np.float32) if vel is None else np.asarray(vel, np.float32).reshape(n, 3)
+        omega = np.zeros((n, 3), np.float32) if omega is None else np.asarray(omega, np.float32).reshape(n, 3)
+        if radius is None:
+            radius = np.full(n, self.material.particle_radius, np.float32)
+        radius = np.asarray(radius, dtype=np.float64).reshape(n)
+        require(bool(np.all(radius > 0)), "soil.radius", "must be > 0")
+        mass = self.material.particle_density * 4.0 / 3.0 * np.pi * radius**3
+        self.pos.assign(pos)
+        self.vel.assign(vel)
+        self.omega.assign(omega)
+        self.radius.assign(radius.astype(np.float32))
+        self.inv_mass.assign((1.0 / mass).astype(np.float32))
+        self.inv_inertia.assign((1.0 / (0.4 * mass * radius**2)).astype(np.float32))
+        self.clear_history()
+        self.rebuild_neighbors()
+        self._substep_count = 1  # the list is fresh
+
+    def clear_history(self) -> None:
+        """Forget all contact history and health counters."""
+        for a in (self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.wall_tspring, self.wall_rspring,
+                  self.out_of_bed_count, self.overflow_count, self.skin_violation_count):
+            a.zero_()
+
+    def state_numpy(self) -> dict:
+        """Copy of pos, vel, omega (num_envs, P, 3) and radius (num_envs, P) on the host."""
+        e, p = self.num_envs, self.particles_per_env
+        return {
+            "pos": self.pos.numpy().reshape(e, p, 3),
+            "vel": self.vel.numpy().reshape(e, p, 3),
+            "omega": self.omega.numpy().reshape(e, p, 3),
+            "radius": self.radius.numpy().reshape(e, p),
+        }
+
+    def _as_int_mask(self, env_mask) -> wp.array:
+        if env_mask.dtype == wp.bool:
+            wp.launch(bool_to_int_kernel, self.num_envs, inputs=[env_mask, self._mask_int], device=self.device)
+            return self._mask_int
+        require(env_mask.dtype == wp.int32, "env_mask", "must be a wp.array of int32 or bool", env_mask.dtype)
+        return env_mask
+
+    def restore_envs(self, env_mask: wp.array, bank, bank_index: wp.array) -> None:
+        """Copy bed ``bank_index[e]`` of ``bank`` into every env ``e`` with ``env_mask[e]`` set.
+
+        History and health counters of those envs are cleared, then the lists are rebuilt (globally; the
+        other envs keep their history). Device-side only: capturable.
+        """
+        require(bank.particles_per_env == self.particles_per_env, "bed_bank", "particles_per_env differs "
+                f"from the soil's ({self.particles_per_env})", bank.particles_per_env)
+        mask = self._as_int_mask(env_mask)
+        wp.launch(restore_particles_kernel, self.num_particles, inputs=[
+            mask, bank_index, bank.size, bank.pos_wp, bank.vel_wp, bank.omega_wp, bank.radius_wp,
+            self.particles_per_env, float(self.material.particle_density),
+            self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
+            self.nbr_count, self.wall_tspring, self.wall_rspring], device=self.device)
+        wp.launch(clear_env_counters_kernel, self.num_envs, inputs=[
+            mask, self.out_of_bed_count, self.overflow_count, self.skin_violation_count], device=self.device)
+        self.rebuild_neighbors()
+
+    def health(self) -> wp.array:
+        """Per-env int32 bit flags (HEALTH_*), evaluated now; counters accumulate since the last reset."""
+        self._health.zero_()
+        wp.launch(particle_health_kernel, self.num_particles, inputs=[
+            self.pos, self.vel, self.omega, self.particles_per_env, RUNAWAY_SPEED, self._health],
+            device=self.device)
+        wp.launch(env_health_kernel, self.num_envs, inputs=[
+            self.out_of_bed_count, self.overflow_count, self.skin_violation_count, self._health],
+            device=self.device)
+        return self._health
+
+    # diagnostics (host side, not for the hot path) ------------------------------------------------
+    def max_overlap(self) -> np.ndarray:
+        """Per-env largest soil-soil or soil-bottom/wall overlap (m), from the current lists."""
+        st = self.state_numpy()
+        idx = self.nbr_index.numpy()
+        cnt = self.nbr_count.numpy()
+        pos = st["pos"].reshape(-1, 3)
+        rad = st["radius"].reshape(-1)
+        out = np.zeros(self.num_envs)
+        for i in range(self.num_particles):
+            e = i // self.particles_per_env
+            js = idx[i, : cnt[i]]
+            if len(js):
+                ov = rad[i] + rad[js] - np.linalg.norm(pos[i] - pos[js], axis=1)
+                out[e] = max(out[e], ov.max())
+        walls = np.stack([pos[:, 2] - self.z_bottom, pos[:, 0] - self.x_min, self.x_max - pos[:, 0],
+                          pos[:, 1] + self.y_half, self.y_half - pos[:, 1]], axis=1)
+        wall_ov = (rad[:, None] - walls).max(axis=1).reshape(self.num_envs, -1).max(axis=1)
+        return np.maximum(out, wall_ov)

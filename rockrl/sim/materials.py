@@ -1,0 +1,293 @@
+"""Soil materials: the paper's macroscopic tables mapped to DEM particle parameters (documented here).
+
+Mapping (``SoilMaterial.from_cfg``), SI units throughout:
+
+* particle density  rho_p = rho_bulk / phi, phi = ``particle.solid_fraction`` of the settled packing,
+  so a bed packed at phi has the table's bulk density (checked by calibration, issue 7).
+* normal stiffness: linear, chosen so that the *packing* has the table's bulk Young's modulus. The
+  affine (Voigt) micromechanical estimate for a random packing of spheres of radius R with linear contacts
+  (normal k_n, tangential alpha k_n, solid fraction phi, coordination Z; Walton 1987, Cambou et al.) is
+  E = phi Z k_n / (5 pi R) * (2 + 3 alpha) / (4 + alpha), hence
+  k_n = E * 5 pi R (4 + alpha) / (phi Z (2 + 3 alpha))   (~3.3 E d for phi 0.6, Z 6, alpha 2/7).
+  A simple-cubic spring lattice (E = k/d) would be 3.3x softer than the table and let overlaps under the
+  bed's self-weight reach ~5 % of the radius; with this mapping they stay <= ~2 %. Hertz with the grain
+  modulus (quartz ~70 GPa) would be ~1e4 x stiffer (dt ~ 1e-6 s, unusable); Hertz with the bulk E makes
+  the bed modulus depend on overlap (too soft near the free surface).
+* cohesion force (Rumpf 1962): the tensile strength of a packing of bonded spheres is
+  sigma_t = phi * Z * F / (pi d^2) (Z = ``particle.coordination_number``). Mohr-Coulomb with tension cut-off
+  at sigma_t gives c = sigma_t * tan(phi_int), hence F = c * pi d^2 / (phi * Z * tan(phi_int)), times
+  ``particle.cohesion_scale`` (calibration knob, 1.0 = raw mapping). Dirt: ~56 N at r = 0.08 m, about one
+  particle weight (Bond number ~1, a moist cohesive soil); sand: 0.
+* friction, rolling friction, restitution, wall/ground friction: particle-level values stored in the YAML
+  (initial values, calibrated against the internal friction angle by issue 7's virtual shear test).
+* damping ratio zeta from restitution e with the exact relation of the clamped dashpot
+  (:func:`rockrl.sim.contact.damping_ratio_for_restitution`).
+* stable time step dt = dt_fraction * t_c with t_c = pi sqrt(m_eff / k) for the lightest pair
+  (two smallest particles, m_eff = m_min / 2, undamped: the shortest contact), divided by
+  sqrt(3.5 k_t/k_n) when the tangential mode (effective mass 2/7 m_eff for spheres) is faster.
+
+Macroscopic entries not mapped to particles (max density, dilatancy, swell factor, repose compaction
+rate) are parameters of the paper's continuum soil model; they are carried for calibration/reference.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+
+from rockrl.errors import require
+from rockrl.sim.contact import (
+    ContactMaterial,
+    contact_duration_host,
+    contact_material_dict,
+    make_contact_material,
+)
+
+_MACRO_KEYS = (
+    "cohesion_pa",
+    "density_kg_m3",
+    "max_density_kg_m3",
+    "youngs_modulus_pa",
+    "internal_friction_rad",
+    "dilatancy_rad",
+    "swell_factor",
+    "repose_compaction_rate",
+)
+_PARTICLE_KEYS = (
+    "solid_fraction",
+    "coordination_number",
+    "friction",
+    "rolling_friction",
+    "restitution",
+    "tangential_stiffness_ratio",
+    "cohesion_scale",
+    "cohesion_gap_fraction",
+    "ground_friction",
+    "ground_cohesion_scale",
+    "wall_friction",
+)
+
+
+def _get(cfg, key):
+    if cfg is None:
+        return None
+    if hasattr(cfg, "get"):
+        return cfg.get(key)
+    return getattr(cfg, key, None)
+
+
+def _num(section, name: str, key: str) -> float:
+    val = _get(section, key)
+    require(val is not None, f"material.{name}.{key}", "missing")
+    try:
+        return float(val)
+    except (TypeError, ValueError):
+        require(False, f"material.{name}.{key}", "must be a number", val)
+
+
+@dataclass(frozen=True)
+class SoilMaterial:
+    """Particle-level soil parameters derived from a macroscopic table (see module docstring)."""
+
+    name: str
+    # macroscopic table (paper appendix A/B)
+    bulk_cohesion_pa: float
+    bulk_density: float  # kg/m^3
+    max_density: float  # kg/m^3
+    youngs_modulus: float  # Pa
+    internal_friction_angle: float  # rad
+    dilatancy_angle: float  # rad
+    swell_factor: float
+    repose_compaction_rate: float
+    # particle level
+    particle_radius: float  # m, mean
+    polydispersity: float  # radii uniform in r (1 +- p)
+    solid_fraction: float
+    coordination_number: float
+    friction: float
+    rolling_friction: float
+    restitution: float
+    tangential_stiffness_ratio: float
+    cohesion_scale: float
+    cohesion_gap: float  # m
+    ground_friction: float
+    ground_cohesion_scale: float
+    wall_friction: float
+    dt_fraction: float
+    # derived
+    particle_density: float  # kg/m^3
+    k_normal: float  # N/m
+    cohesion_force: float  # N
+
+    @classmethod
+    def from_cfg(cls, material_cfg, particle_radius: float, polydispersity: float = 0.0,
+                 dt_fraction: float = 0.1) -> "SoilMaterial":
+        """Build from ``conf/material/<name>.yaml`` (``macro:`` and ``particle:`` sections)."""
+        require(material_cfg is not None, "material", "missing")
+        name = str(_get(material_cfg, "name") or "soil")
+        macro = _get(material_cfg, "macro")
+        part = _get(material_cfg, "particle")
+        require(macro is not None, "material.macro", "missing section")
+        require(part is not None, "material.particle", "missing section")
+        m = {k: _num(macro, "macro", k) for k in _MACRO_KEYS}
+        p = {k: _num(part, "particle", k) for k in _PARTICLE_KEYS}
+        r = float(particle_radius)
+        require(r > 0.0, "sim.particle.radius", "must be > 0", particle_radius)
+        require(0.0 <= polydispersity < 0.5, "sim.particle.polydispersity", "must be in [0, 0.5)",
+                polydispersity)
+        require(0.0 < dt_fraction <= 0.3, "sim.dt_fraction", "must be in (0, 0.3] for stability",
+                dt_fraction)
+
+        require(m["cohesion_pa"] >= 0, "material.macro.cohesion_pa", "must be >= 0", m["cohesion_pa"])
+        require(m["density_kg_m3"] > 0, "material.macro.density_kg_m3", "must be > 0", m["density_kg_m3"])
+        require(m["youngs_modulus_pa"] > 0, "material.macro.youngs_modulus_pa", "must be > 0",
+                m["youngs_modulus_pa"])
+        require(0.0 < m["internal_friction_rad"] < math.pi / 2, "material.macro.internal_friction_rad",
+                "must be in (0, pi/2)", m["internal_friction_rad"])
+        require(0.0 < p["solid_fraction"] < 0.75, "material.particle.solid_fraction",
+                "must be in (0, 0.75) (random sphere packings: 0.55-0.64)", p["solid_fraction"])
+        require(p["coordination_number"] > 0, "material.particle.coordination_number", "must be > 0",
+                p["coordination_number"])
+        for key in ("friction", "rolling_friction", "ground_friction", "wall_friction", "cohesion_scale",
+                    "ground_cohesion_scale", "cohesion_gap_fraction"):
+            require(p[key] >= 0.0, f"material.particle.{key}", "must be >= 0", p[key])
+        require(p["rolling_friction"] <= 0.5, "material.particle.rolling_friction",
+                "must be <= 0.5 (type-C spring stability)", p["rolling_friction"])
+        require(p["cohesion_gap_fraction"] <= 0.2, "material.particle.cohesion_gap_fraction",
+                "must be <= 0.2 (fraction of the radius)", p["cohesion_gap_fraction"])
+        require(0.0 < p["restitution"] <= 1.0, "material.particle.restitution", "must be in (0, 1]",
+                p["restitution"])
+        require(0.0 < p["tangential_stiffness_ratio"] <= 1.0, "material.particle.tangential_stiffness_ratio",
+                "must be in (0, 1]", p["tangential_stiffness_ratio"])
+
+        phi = p["solid_fraction"]
+        d = 2.0 * r
+        particle_density = m["density_kg_m3"] / phi
+        alpha = p["tangential_stiffness_ratio"]
+        k_normal = (m["youngs_modulus_pa"] * 5.0 * math.pi * r * (4.0 + alpha)
+                    / (phi * p["coordination_number"] * (2.0 + 3.0 * alpha)))
+        tan_phi = math.tan(m["internal_friction_rad"])
+        cohesion_force = (p["cohesion_scale"] * m["cohesion_pa"] * math.pi * d * d
+                          / (phi * p["coordination_number"] * tan_phi))
+        return cls(
+            name=name,
+            bulk_cohesion_pa=m["cohesion_pa"],
+            bulk_density=m["density_kg_m3"],
+            max_density=m["max_density_kg_m3"],
+            youngs_modulus=m["youngs_modulus_pa"],
+            internal_friction_angle=m["internal_friction_rad"],
+            dilatancy_angle=m["dilatancy_rad"],
+            swell_factor=m["swell_factor"],
+            repose_compaction_rate=m["repose_compaction_rate"],
+            particle_radius=r,
+            polydispersity=float(polydispersity),
+            solid_fraction=phi,
+            coordination_number=p["coordination_number"],
+            friction=p["friction"],
+            rolling_friction=p["rolling_friction"],
+            restitution=p["restitution"],
+            tangential_stiffness_ratio=p["tangential_stiffness_ratio"],
+            cohesion_scale=p["cohesion_scale"],
+            cohesion_gap=p["cohesion_gap_fraction"] * r,
+            ground_friction=p["ground_friction"],
+            ground_cohesion_scale=p["ground_cohesion_scale"],
+            wall_friction=p["wall_friction"],
+            dt_fraction=float(dt_fraction),
+            particle_density=particle_density,
+            k_normal=k_normal,
+            cohesion_force=cohesion_force,
+        )
+
+    # --- masses and time step -------------------------------------------------------------------
+    def mass_of(self, radius: float) -> float:
+        """Mass (kg) of a soil sphere of ``radius`` (m)."""
+        return self.particle_density * 4.0 / 3.0 * math.pi * radius**3
+
+    @property
+    def min_radius(self) -> float:
+        return self.particle_radius * (1.0 - self.polydispersity)
+
+    @property
+    def max_radius(self) -> float:
+        return self.particle_radius * (1.0 + self.polydispersity)
+
+    @property
+    def contact_time(self) -> float:
+        """Shortest binary contact time (s): two smallest particles, undamped."""
+        m_eff = 0.5 * self.mass_of(self.min_radius)
+        return contact_duration_host(self.k_normal, m_eff, 0.0)
+
+    @property
+    def stable_dt(self) -> float:
+        """DEM time step (s) = dt_fraction * t_c, shortened if the tangential mode is faster."""
+        tangential_speedup = max(1.0, math.sqrt(3.5 * self.tangential_stiffness_ratio))
+        return self.dt_fraction * self.contact_time / tangential_speedup
+
+    # --- contact materials ----------------------------------------------------------------------
+    def _contact(self, friction, restitution, rolling, cohesion_force) -> ContactMaterial:
+        return make_contact_material(
+            k_normal=self.k_normal,
+            restitution=restitution,
+            k_tangential_ratio=self.tangential_stiffness_ratio,
+            friction=friction,
+            rolling_friction=rolling,
+            cohesion_force=cohesion_force,
+            cohesion_gap=self.cohesion_gap if cohesion_force > 0 else 0.0,
+        )
+
+    @property
+    def soil_soil(self) -> ContactMaterial:
+        return self._contact(self.friction, self.restitution, self.rolling_friction, self.cohesion_force)
+
+    @property
+    def soil_ground(self) -> ContactMaterial:
+        """Rigid bed bottom: rough, cohesive like the soil it stands for (scaled)."""
+        return self._contact(self.ground_friction, self.restitution, self.rolling_friction,
+                             self.ground_cohesion_scale * self.cohesion_force)
+
+    @property
+    def soil_wall(self) -> ContactMaterial:
+        """Side walls of the bed: own friction, no cohesion, no rolling resistance."""
+        return self._contact(self.wall_friction, self.restitution, 0.0, 0.0)
+
+    def contact_with(self, body_friction: float, restitution: float | None = None,
+                     rolling_friction: float | None = None, adhesion_scale: float = 0.0) -> ContactMaterial:
+        """ContactMaterial for soil vs another body (rock, steel bucket) of Coulomb ``body_friction``.
+
+        The soil grain is the compliant partner, so k_n is the soil's; restitution defaults to the
+        soil's; ``adhesion_scale`` scales the soil cohesion force (0 = no adhesion to the body).
+        """
+        require(body_friction >= 0.0, "contact.body_friction", "must be >= 0", body_friction)
+        e = self.restitution if restitution is None else float(restitution)
+        require(0.0 < e <= 1.0, "contact.restitution", "must be in (0, 1]", e)
+        mu_r = self.rolling_friction if rolling_friction is None else float(rolling_friction)
+        return self._contact(float(body_friction), e, mu_r, adhesion_scale * self.cohesion_force)
+
+    # --- identity -------------------------------------------------------------------------------
+    def describe(self) -> dict:
+        d = asdict(self)
+        d["stable_dt"] = self.stable_dt
+        d["contact_time"] = self.contact_time
+        d["soil_soil"] = contact_material_dict(self.soil_soil)
+        return d
+
+    def fingerprint(self) -> str:
+        """Hash of every parameter (for bed caches)."""
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def load_material_cfg(name: str, conf_dir: str | None = None):
+    """Load ``conf/material/<name>.yaml`` without Hydra (benchmarks, tests)."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    root = Path(conf_dir) if conf_dir else Path(__file__).resolve().parents[2] / "conf"
+    path = root / "material" / f"{name}.yaml"
+    if not path.exists():
+        from rockrl.errors import ConfigError
+
+        raise ConfigError(f"material: unknown material {name!r} (no file {path})")
+    return OmegaConf.load(path)
