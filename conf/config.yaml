@@ -1,0 +1,27 @@
+# rockrl top-level config (Hydra 1.3). Compose with `python -m rockrl.train [overrides]` or
+# rockrl.config.compose([...]). Evaluation scenarios are global overlays appended with
+# `+scenario=training|unseen_rocks|sand|human` (evaluate also accepts `scenario=all`).
+defaults:
+  - machine: cat365          # CAT 365-class excavator: linkage, strokes, speed/force limits, start table
+  - material: dirt           # soil preset (paper appendix A); sand = appendix B
+  - rocks: train             # rock geometries sampled uniformly (train = I/II, unseen = III/IV)
+  - randomization: paper     # per-episode randomisation (paper table "Randomized parameters")
+  - task: paper              # reward weights, goal/tilt thresholds, truncation, horizon
+  - sim: default             # DEM fidelity (ci = small, for tests and smoke runs)
+  - ppo: paper               # the paper's PPO table (gpu = tuned for thousands of envs)
+  - logger: default          # csv + tensorboard, checkpoint interval
+  - _self_
+
+seed: 0                # seeds torch/numpy/python RNGs and the env
+device: auto           # auto | cpu | cuda | cuda:N ; wins over sim.device when not auto
+resume: null           # train: a previous run dir; continues from <dir>/checkpoints/last.pt
+checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
+episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
+baseline: false        # evaluate: also run rockrl.env.ScriptedCapturePolicy for comparison
+video: false           # evaluate: record videos (rendering feature, not yet implemented)
+
+# The training condition is the base config; overlays in conf/scenario/ replace this block.
+scenario:
+  name: training
+  mode: policy         # policy | human (human: a later teleop feature drives the env)
+  members: []          # only for scenario=all: the scenarios evaluated one after another

@@ -1,0 +1,17 @@
+# PPO for thousands of envs on one GPU (e.g. 4096). Same networks and loss as the paper, batched the
+# way massively parallel PPO is run (Rudin et al. 2021, Isaac Lab rsl_rl defaults): short rollouts per
+# env (32 steps = 0.53 s at 60 Hz; GAE with lambda 0.95 bootstraps the rest), a few large minibatches,
+# 5 epochs, linear lr annealing. The env already normalises observations to [-1,1], so there is no
+# observation normaliser. Rewards are scaled by 0.1: returns with gamma 0.99 reach ~500 (5 per step at
+# the goal), and a value head regressing O(50) targets trains more stably than O(500) with lr 3e-4.
+# These are starting values from those references, not tuned on this env yet: measure and update.
+defaults:
+  - paper
+  - _self_
+name: gpu
+lr_schedule: linear
+epochs: 5
+minibatch_size: null
+num_minibatches: 4
+steps_per_env: 32
+reward_scale: 0.1

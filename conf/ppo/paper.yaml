@@ -1,0 +1,28 @@
+# PPO exactly as in the paper's table (Stable-Baselines3 PPO). Keys not in the table take SB3's
+# defaults, which the paper used implicitly: n_steps=2048 per env, state-independent log-std
+# initialised at 0, orthogonal init (gains sqrt2 / 0.01 policy / 1 value), advantage normalisation
+# per minibatch, MSE value loss, no value clipping, Gaussian policy with actions clipped to [-1,1]
+# by the env side (the unclipped sample is what PPO's ratio uses, as in SB3), constant lr.
+name: paper
+hidden_sizes: [128, 128]      # separate policy and value MLPs, each 128x128
+activation: tanh
+gamma: 0.99
+gae_lambda: 0.95
+lr: 3.0e-4
+lr_schedule: constant         # constant | linear (anneal to 0 over total_steps)
+entropy_coef: 3.0e-4
+value_coef: 0.5
+max_grad_norm: 0.5
+clip_epsilon: 0.2
+epochs: 4
+# The table's "Mini-batches: 128" is SB3's `batch_size` (SB3 has no "number of minibatches" knob):
+# 128 samples per minibatch. Set num_minibatches instead (and minibatch_size=null) to fix the count.
+minibatch_size: 128
+num_minibatches: null
+total_steps: 15000000         # env steps (frames) over all envs
+steps_per_env: 2048           # rollout length per env per iteration (SB3 n_steps default)
+frames_per_batch: null        # null = steps_per_env * num_envs (capped at total_steps)
+normalize_advantage: true
+reward_scale: 1.0             # rewards multiplied by this before GAE (1 = the paper)
+log_std_init: 0.0             # initial log std of the Gaussian policy (SB3 default)
+ortho_init: true
