@@ -1,0 +1,402 @@
+"""Composing, validating and resolving the Hydra config (conf/ at the repository root).
+
+- ``compose(overrides)``: the same composition as ``python -m rockrl.train overrides...``, for tests,
+  notebooks and tools; errors become one-line ``ConfigError`` s.
+- ``validate(cfg)``: typed schema for the groups this module owns (ppo, task, randomization, logger,
+  scenario and the top-level keys) plus range checks; unknown keys are rejected. Every failure raises
+  ``ConfigError("<key>: <what>, got <value>")``.
+- ``resolve_runtime(cfg)``: fills run-time choices in place: device (auto -> cuda:0 | cpu),
+  sim.num_envs (null -> 4096 on cuda, 4 on cpu), episodes (null -> 100 on cuda, 10 on cpu) and
+  ppo.frames_per_batch (null -> steps_per_env * num_envs, capped at total_steps).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf.errors import OmegaConfBaseException
+
+from rockrl.errors import ConfigError, require
+
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+"""The repository's conf/ directory (requires a source checkout or an editable install)."""
+
+CPU_NUM_ENVS = 4
+CUDA_NUM_ENVS = 4096
+CPU_EPISODES = 10
+CUDA_EPISODES = 100
+
+
+# --- typed schema of the groups owned by the pipeline -------------------------------------------
+
+
+@dataclass
+class PPOConfig:
+    name: str = "paper"
+    hidden_sizes: list[int] = field(default_factory=lambda: [128, 128])
+    activation: str = "tanh"
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    lr: float = 3e-4
+    lr_schedule: str = "constant"
+    entropy_coef: float = 3e-4
+    value_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    clip_epsilon: float = 0.2
+    epochs: int = 4
+    minibatch_size: Optional[int] = 128
+    num_minibatches: Optional[int] = None
+    total_steps: int = 15_000_000
+    steps_per_env: int = 2048
+    frames_per_batch: Optional[int] = None
+    normalize_advantage: bool = True
+    reward_scale: float = 1.0
+    log_std_init: float = 0.0
+    ortho_init: bool = True
+
+
+@dataclass
+class TaskConfig:
+    name: str = "paper"
+    horizon: int = 500
+    w1: float = 13.0
+    w2: float = 8.0
+    w3: float = 120000.0
+    w4: float = 12.0
+    w5: float = 1.0
+    goal_reward: float = 5.0
+    delta_prox: float = 0.2
+    delta_tilt: float = 0.1
+    x_truncate: float = -13.0
+    y_truncate: float = 1.0
+    rock_thrown_speed: float = 4.0
+    action_scale: list[float] = field(default_factory=lambda: [0.3, 0.3, 0.2])
+
+
+@dataclass
+class RandomizationConfig:
+    name: str = "paper"
+    goal_mean: list[float] = field(default_factory=lambda: [-7.0, 1.5])
+    goal_std: float = 0.1
+    goal_disc_radius: float = 0.3
+    rock_density_mean: float = 2000.0
+    rock_density_std: float = 85.0
+    rock_x_range: list[float] = field(default_factory=lambda: [-11.5, -8.0])
+    rock_y: float = 0.0
+    drop_height: float = 0.5
+    geometry: str = "uniform"
+
+
+@dataclass
+class LoggerConfig:
+    name: str = "default"
+    csv: bool = True
+    tensorboard: bool = True
+    log_interval: int = 1
+    checkpoint_interval: int = 10
+    episode_window: int = 100
+    progress_bar: bool = True
+    plots: bool = True
+
+
+@dataclass
+class ScenarioConfig:
+    name: str = "training"
+    mode: str = "policy"
+    members: list[str] = field(default_factory=list)
+
+
+@dataclass
+class TopLevelConfig:
+    seed: int = 0
+    device: str = "auto"
+    resume: Optional[str] = None
+    checkpoint: Optional[str] = None
+    episodes: Optional[int] = None
+    baseline: bool = False
+    video: bool = False
+
+
+SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,
+           "logger": LoggerConfig, "scenario": ScenarioConfig}
+SCENARIOS = ("training", "unseen_rocks", "sand", "human")
+
+
+def _group_names() -> set[str]:
+    """Config groups present in conf/ (owned here or by other modules: sim, material, machine, ...)."""
+    return {p.name for p in CONF_DIR.iterdir() if p.is_dir() and p.name != "hydra"}
+
+
+def _typed(schema, node, key: str):
+    """Merge ``node`` into the dataclass schema: unknown keys and wrong types raise ConfigError."""
+    base = OmegaConf.structured(schema)
+    try:
+        merged = OmegaConf.merge(base, node)
+    except OmegaConfBaseException as exc:
+        full_key = getattr(exc, "full_key", None) or ""
+        bad = f"{key}.{full_key}" if full_key else key
+        msg = str(exc).splitlines()[0]
+        if "not in struct" in msg or "Key '" in msg and "not" in msg:
+            raise ConfigError(f"{bad}: unknown key (allowed: {', '.join(f.name for f in dataclasses.fields(schema))})") from None
+        raise ConfigError(f"{bad}: {msg}") from None
+    return merged
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """Check the composed config; raise ConfigError naming the first bad key. Returns ``cfg``."""
+    require(isinstance(cfg, DictConfig), "config", "must be a mapping")
+    allowed_top = {f.name for f in dataclasses.fields(TopLevelConfig)} | set(SCHEMAS) | _group_names()
+    for key in cfg.keys():
+        require(key in allowed_top, str(key), f"unknown top-level key (allowed: {', '.join(sorted(allowed_top))})")
+    for key in ("sim", "ppo", "task", "randomization", "logger", "material", "machine", "rocks"):
+        require(key in cfg and isinstance(cfg[key], DictConfig), key, "missing config group")
+    top = {k: cfg[k] for k in (f.name for f in dataclasses.fields(TopLevelConfig)) if k in cfg}
+    _typed(TopLevelConfig, OmegaConf.create(top), "config")
+    typed = {name: _typed(schema, cfg[name], name) for name, schema in SCHEMAS.items() if name in cfg}
+
+    p = typed["ppo"]
+    require(len(p.hidden_sizes) >= 1 and all(h >= 1 for h in p.hidden_sizes), "ppo.hidden_sizes",
+            "must be a non-empty list of positive widths", list(p.hidden_sizes))
+    require(p.activation in ACTIVATIONS, "ppo.activation", f"must be one of {sorted(ACTIVATIONS)}", p.activation)
+    require(0.0 < p.gamma <= 1.0, "ppo.gamma", "must be in (0, 1]", p.gamma)
+    require(0.0 <= p.gae_lambda <= 1.0, "ppo.gae_lambda", "must be in [0, 1]", p.gae_lambda)
+    require(p.lr > 0 and math.isfinite(p.lr), "ppo.lr", "must be > 0", p.lr)
+    require(p.lr_schedule in ("constant", "linear"), "ppo.lr_schedule", "must be constant or linear", p.lr_schedule)
+    require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
+    require(p.value_coef > 0, "ppo.value_coef", "must be > 0", p.value_coef)
+    require(p.max_grad_norm > 0, "ppo.max_grad_norm", "must be > 0", p.max_grad_norm)
+    require(0.0 < p.clip_epsilon < 1.0, "ppo.clip_epsilon", "must be in (0, 1)", p.clip_epsilon)
+    require(p.epochs >= 1, "ppo.epochs", "must be >= 1", p.epochs)
+    require((p.minibatch_size is None) != (p.num_minibatches is None), "ppo.minibatch_size",
+            "set exactly one of ppo.minibatch_size and ppo.num_minibatches",
+            (p.minibatch_size, p.num_minibatches))
+    require(p.minibatch_size is None or p.minibatch_size >= 1, "ppo.minibatch_size", "must be >= 1", p.minibatch_size)
+    require(p.num_minibatches is None or p.num_minibatches >= 1, "ppo.num_minibatches", "must be >= 1", p.num_minibatches)
+    require(p.total_steps >= 1, "ppo.total_steps", "must be >= 1", p.total_steps)
+    require(p.steps_per_env >= 1, "ppo.steps_per_env", "must be >= 1", p.steps_per_env)
+    require(p.frames_per_batch is None or p.frames_per_batch >= 1, "ppo.frames_per_batch", "must be >= 1", p.frames_per_batch)
+    require(p.reward_scale > 0, "ppo.reward_scale", "must be > 0", p.reward_scale)
+
+    t = typed["task"]
+    require(t.horizon >= 1, "task.horizon", "must be >= 1", t.horizon)
+    for w in ("w1", "w2", "w3", "w4", "w5"):
+        require(getattr(t, w) > 0, f"task.{w}", "must be > 0 (it divides a penalty)", getattr(t, w))
+    require(t.delta_prox > 0, "task.delta_prox", "must be > 0 m", t.delta_prox)
+    require(t.delta_tilt > 0, "task.delta_tilt", "must be > 0 rad", t.delta_tilt)
+    require(t.y_truncate > 0, "task.y_truncate", "must be > 0 m", t.y_truncate)
+    require(t.rock_thrown_speed > 0, "task.rock_thrown_speed", "must be > 0 m/s", t.rock_thrown_speed)
+    require(len(t.action_scale) == 3 and all(s > 0 for s in t.action_scale), "task.action_scale",
+            "must be 3 positive speeds (boom, arm, bucket), m/s", list(t.action_scale))
+
+    r = typed["randomization"]
+    require(len(r.goal_mean) == 2, "randomization.goal_mean", "must be (x, z)", list(r.goal_mean))
+    require(r.goal_std >= 0, "randomization.goal_std", "must be >= 0", r.goal_std)
+    require(r.goal_disc_radius >= 0, "randomization.goal_disc_radius", "must be >= 0", r.goal_disc_radius)
+    require(r.rock_density_mean > 0, "randomization.rock_density_mean", "must be > 0", r.rock_density_mean)
+    require(r.rock_density_std >= 0, "randomization.rock_density_std", "must be >= 0", r.rock_density_std)
+    require(len(r.rock_x_range) == 2 and r.rock_x_range[0] <= r.rock_x_range[1], "randomization.rock_x_range",
+            "must be [low, high] with low <= high", list(r.rock_x_range))
+    require(r.drop_height >= 0, "randomization.drop_height", "must be >= 0 m", r.drop_height)
+    require(r.geometry == "uniform", "randomization.geometry", "must be uniform", r.geometry)
+
+    lg = typed["logger"]
+    for k in ("log_interval", "checkpoint_interval", "episode_window"):
+        require(getattr(lg, k) >= 1, f"logger.{k}", "must be >= 1", getattr(lg, k))
+
+    if "scenario" in typed:
+        s = typed["scenario"]
+        require(s.name in SCENARIOS + ("all",), "scenario.name", f"must be one of {SCENARIOS + ('all',)}", s.name)
+        require(s.mode in ("policy", "human"), "scenario.mode", "must be policy or human", s.mode)
+        for m in s.members:
+            require(m in SCENARIOS, "scenario.members", f"entries must be among {SCENARIOS}", m)
+
+    sim = cfg.sim
+    n = sim.get("num_envs", None)
+    require(n is None or (isinstance(n, int) and not isinstance(n, bool) and n >= 1), "sim.num_envs",
+            "must be an integer >= 1 (or null = auto)", n)
+    require(isinstance(cfg.seed, int), "seed", "must be an integer", cfg.seed)
+    ep = cfg.get("episodes", None)
+    require(ep is None or ep >= 1, "episodes", "must be >= 1 (or null = auto)", ep)
+    return cfg
+
+
+ACTIVATIONS = {"tanh", "relu", "elu"}
+
+
+# --- composition ------------------------------------------------------------------------------
+
+
+def _one_line_hydra_error(exc: Exception) -> str:
+    """Hydra's composition errors are multi-line; keep the cause and the available options."""
+    text = str(exc).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    first = lines[0] if lines else type(exc).__name__
+    first = re.sub(r"^In '[^']*': ", "", first)
+    options = []
+    if "Available options" in text:
+        block = text.split("Available options", 1)[1].splitlines()[1:]
+        for ln in block:
+            if not ln.startswith(("\t", "  ")) or not ln.strip():
+                break
+            options.append(ln.strip())
+    if options:
+        first += f" (available: {', '.join(options)})"
+    cause = str(getattr(exc, "__cause__", None) or "")
+    m = re.match(r"^Could not override '([^']+)'", first)
+    if m and "not in struct" in cause:
+        first = f"{m.group(1)}: unknown key (to add a new key use +{m.group(1)}=...)"
+    return first
+
+
+def normalise_overrides(overrides: list[str]) -> list[str]:
+    """Accept ``scenario=x`` as well as ``+scenario=x`` (scenarios are appended overlays)."""
+    return ["+" + o if re.match(r"^scenario=", o) else o for o in overrides]
+
+
+def compose(overrides: list[str] | None = None, config_dir: str | os.PathLike | None = None,
+            config_name: str = "config", check: bool = True) -> DictConfig:
+    """Compose conf/<config_name>.yaml with Hydra overrides (as on the command line) and validate it.
+
+    ``config_dir`` replaces the repo conf/ (tests). Raises ConfigError with one line on any
+    composition error (unknown group option, unknown key, bad override syntax).
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+
+    overrides = normalise_overrides(list(overrides or []))
+    directory = str(Path(config_dir or CONF_DIR).resolve())
+    was_initialised = GlobalHydra.instance().is_initialized()
+    try:
+        if was_initialised:  # inside a Hydra app: reuse its search path
+            cfg = hydra_compose(config_name=config_name, overrides=overrides)
+        else:
+            with initialize_config_dir(config_dir=directory, version_base="1.3"):
+                cfg = hydra_compose(config_name=config_name, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(_one_line_hydra_error(exc)) from None
+    if check:
+        validate(cfg)
+    return cfg
+
+
+# --- run-time resolution ----------------------------------------------------------------------
+
+
+def resolve_runtime(cfg: DictConfig) -> DictConfig:
+    """Fill run-time choices in place (device, num_envs, episodes, frames_per_batch); returns cfg."""
+    from rockrl.sim.warp_utils import resolve_device
+
+    wanted = cfg.device if cfg.device not in (None, "", "auto") else cfg.sim.get("device", "auto")
+    try:
+        device = resolve_device(wanted)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("sim.device", "device", 1)) from None
+    on_cuda = device.startswith("cuda")
+    with open_dict(cfg):
+        cfg.device = device
+        cfg.sim.device = device
+        if cfg.sim.get("num_envs", None) is None:
+            cfg.sim.num_envs = CUDA_NUM_ENVS if on_cuda else CPU_NUM_ENVS
+        if cfg.get("episodes", None) is None:
+            cfg.episodes = CUDA_EPISODES if on_cuda else CPU_EPISODES
+        p = cfg.ppo
+        if p.frames_per_batch is None:
+            n = int(cfg.sim.num_envs)
+            steps = min(int(p.steps_per_env), math.ceil(int(p.total_steps) / n))
+            p.frames_per_batch = steps * n
+    n = int(cfg.sim.num_envs)
+    require(cfg.ppo.frames_per_batch % n == 0, "ppo.frames_per_batch",
+            f"must be a multiple of sim.num_envs={n}", cfg.ppo.frames_per_batch)
+    mb = minibatch_size(cfg.ppo)
+    require(mb <= cfg.ppo.frames_per_batch, "ppo.minibatch_size",
+            f"must be <= frames_per_batch={cfg.ppo.frames_per_batch}", mb)
+    return cfg
+
+
+def minibatch_size(ppo: DictConfig) -> int:
+    """Samples per minibatch from either ppo.minibatch_size or ppo.num_minibatches."""
+    if ppo.get("minibatch_size", None) is not None:
+        return int(ppo.minibatch_size)
+    fpb = ppo.frames_per_batch
+    require(fpb is not None, "ppo.frames_per_batch", "unresolved; call resolve_runtime first")
+    return max(1, int(fpb) // int(ppo.num_minibatches))
+
+
+def to_container(cfg: DictConfig) -> dict:
+    """Plain resolved dict (for checkpoints and config.yaml in the run dir)."""
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def from_container(data: dict) -> DictConfig:
+    return OmegaConf.create(data)
+
+
+__all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "user_errors_exit",
+           "to_container", "from_container", "PPOConfig", "TaskConfig", "RandomizationConfig",
+           "LoggerConfig", "ScenarioConfig"]
+
+
+# --- command-line entry points ------------------------------------------------------------------
+
+
+def run_cli(hydra_app, argv: list[str] | None = None) -> None:
+    """Run a ``@hydra.main`` app with rockrl's error contract: user errors (bad overrides, unknown
+    group options, ConfigError/AssetError/CheckpointError) print one line ``error: ...`` and exit 2.
+
+    ``scenario=x`` is accepted for ``+scenario=x``. Other exceptions keep their traceback (bugs).
+    """
+    import sys
+
+    args = normalise_overrides(list(sys.argv[1:] if argv is None else argv))
+    saved_argv, saved_env = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
+    sys.argv = [saved_argv[0] if saved_argv else "rockrl"] + args
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # let Hydra raise instead of printing its multi-line report
+    try:
+        with user_errors_exit():
+            hydra_app()
+    finally:
+        sys.argv = saved_argv
+        if saved_env is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = saved_env
+
+
+@contextlib.contextmanager
+def user_errors_exit():
+    """Turn user errors into one line ``error: ...`` on stderr and exit status 2 (no traceback).
+
+    Used around Hydra apps and inside their task functions (Hydra would otherwise add its own
+    "Error executing job" line): RockRLError, Hydra composition/override errors, OmegaConf errors,
+    and a missing ``rockrl.env``.
+    """
+    import sys
+
+    from hydra.errors import HydraException
+
+    from rockrl.errors import RockRLError
+
+    try:
+        yield
+    except RockRLError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except (HydraException, OmegaConfBaseException) as exc:
+        print(f"error: {_one_line_hydra_error(exc)}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except ModuleNotFoundError as exc:
+        if exc.name != "rockrl.env":
+            raise
+        print("error: rockrl.env (RockCaptureEnv) is not available in this checkout; "
+              "the pipeline needs rockrl.env.make_env(cfg)", file=sys.stderr)
+        raise SystemExit(2) from None

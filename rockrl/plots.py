@@ -1,0 +1,111 @@
+"""The paper's figures (matplotlib, Agg backend: works headless).
+
+- ``plot_episode(trajectory, path)``: one successful episode in three panels, as the paper's
+  figures: rock and bucket x-z trajectories with the goal square (side 2*delta_prox), joint speed
+  commands vs time, cabin pitch/roll vs time with the +-delta_tilt band.
+- ``plot_training_curves(csv_path, path)``: mean episode return and success rate vs env steps,
+  smoothed as the paper (w_s = 0.9) over the faint raw values.
+
+A trajectory is a dict of numpy arrays, T control steps:
+  t (T,) s; rock_xz, bucket_xz (T, 2) m; goal_xz (2,) m; speed_command (T, 3) m/s (boom, arm,
+  bucket); pitch, roll (T,) rad; delta_prox (m) and delta_tilt (rad) floats; optional title str.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rockrl.stats import ema_smooth  # noqa: E402
+
+JOINTS = ("boom", "arm", "bucket")
+
+
+def plot_episode(trajectory: dict, path: str | os.PathLike) -> Path:
+    tr = {k: (np.asarray(v) if not isinstance(v, (str, float, int)) else v) for k, v in trajectory.items()}
+    t = tr["t"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+
+    ax = axes[0]
+    ax.plot(tr["rock_xz"][:, 0], tr["rock_xz"][:, 1], label="rock CoM", color="tab:brown")
+    ax.plot(tr["bucket_xz"][:, 0], tr["bucket_xz"][:, 1], label="bucket centre", color="tab:blue")
+    ax.plot(*tr["rock_xz"][0], "o", color="tab:brown", ms=4)
+    ax.plot(*tr["bucket_xz"][0], "o", color="tab:blue", ms=4)
+    gx, gz = tr["goal_xz"]
+    d = float(tr["delta_prox"])
+    ax.add_patch(plt.Rectangle((gx - d, gz - d), 2 * d, 2 * d, fill=False, ec="green", lw=1.5,
+                               label=f"goal +-{d:g} m"))
+    ax.set_xlabel("x [m] (base frame, rear = +x)")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8)
+    ax.set_title("trajectories in the x-z plane")
+
+    ax = axes[1]
+    for j, name in enumerate(JOINTS):
+        ax.plot(t, tr["speed_command"][:, j], label=name)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("speed command [m/s]")
+    ax.legend(fontsize=8)
+    ax.set_title("joint speed commands")
+
+    ax = axes[2]
+    ax.plot(t, tr["pitch"], label="pitch $\\theta$")
+    ax.plot(t, tr["roll"], label="roll $\\phi$")
+    b = float(tr["delta_tilt"])
+    for s in (-b, b):
+        ax.axhline(s, color="green", ls="--", lw=1)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("angle [rad]")
+    ax.legend(fontsize=8)
+    ax.set_title("cabin tilt (band: $\\pm\\delta_{tilt}$)")
+
+    if "title" in tr:
+        fig.suptitle(str(tr["title"]))
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def read_metrics(csv_path: str | os.PathLike) -> dict[str, np.ndarray]:
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    cols: dict[str, list[float]] = {}
+    for row in rows:
+        for k, v in row.items():
+            try:
+                cols.setdefault(k, []).append(float(v))
+            except (TypeError, ValueError):
+                cols.setdefault(k, []).append(math.nan)
+    return {k: np.asarray(v) for k, v in cols.items()}
+
+
+def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, weight: float = 0.9) -> Path:
+    m = read_metrics(csv_path)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, key, label in ((axes[0], "return_mean", "mean episode return"),
+                           (axes[1], "success_rate", "success rate")):
+        x, y = m.get("frames", np.zeros(0)), m.get(key, np.zeros(0))
+        ax.plot(x, y, alpha=0.3, color="tab:blue")
+        ax.plot(x, ema_smooth(y, weight), color="tab:blue", label=f"smoothed (w_s={weight:g})")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[1].set_ylim(-0.02, 1.02)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

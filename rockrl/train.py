@@ -1,0 +1,261 @@
+"""Train the rock-capturing PPO controller: ``python -m rockrl.train [overrides]``.
+
+Examples::
+
+    python -m rockrl.train +scenario=sand sim=ci ppo.total_steps=4096 hydra.run.dir=outputs/smoke
+    python -m rockrl.train ppo=gpu                       # thousands of envs on one GPU
+    python -m rockrl.train resume=outputs/smoke ppo.total_steps=8192   # continue / extend a run
+    python -m rockrl.train -m seed=0,1,2 +scenario=training,sand sim=ci ppo.total_steps=4096
+
+The run dir (Hydra's outputs/<date>/<time>, or hydra.run.dir=...) receives config.yaml (resolved),
+metrics.csv, tb/ (TensorBoard), checkpoints/last.pt and training_curves.png. ``resume=<run dir>``
+writes into that run dir: the saved config is reused, single-key overrides on the command line are
+applied on top (e.g. a larger ppo.total_steps), group overrides must match the saved choices.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from rockrl import ppo as P
+from rockrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from rockrl.config import (_group_names, from_container, resolve_runtime, run_cli, to_container,
+                           user_errors_exit, validate)
+from rockrl.errors import CheckpointError, ConfigError
+from rockrl.stats import EpisodeWindow
+
+EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy")
+CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
+               "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
+               "loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
+               "explained_variance", "grad_norm", "lr", "action_std")
+
+
+def load_make_env() -> Callable:
+    """The real env factory; ModuleNotFoundError('rockrl.env') until RockCaptureEnv lands."""
+    from rockrl.env import make_env
+
+    return make_env
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def merge_resumed_config(saved: dict, composed: DictConfig, overrides: list[str], saved_choices: dict) -> DictConfig:
+    """The saved run config with the command line's single-key overrides applied on top."""
+    cfg = from_container(saved)
+    groups = _group_names() | {"scenario"}
+    device_overridden = False
+    for raw in overrides:
+        key, _, value = raw.lstrip("+~").partition("=")
+        if key == "resume" or key.startswith("hydra"):
+            continue
+        if key in groups:
+            if saved_choices.get(key) != value:
+                raise ConfigError(f"{key}: cannot change a config group when resuming (the run used "
+                                  f"{key}={saved_choices.get(key)}); override single keys instead")
+            continue
+        device_overridden |= key in ("device", "sim.device")
+        OmegaConf.update(cfg, key, OmegaConf.select(composed, key), force_add=True)
+    with open_dict(cfg):
+        if not device_overridden:  # the machine may differ from the one that wrote the checkpoint
+            cfg.device = "auto"
+            cfg.sim.device = "auto"
+        cfg.resume = composed.resume
+    return validate(cfg)
+
+
+class MetricsCSV:
+    """metrics.csv in the run dir; on resume, rows logged after the checkpoint are dropped first."""
+
+    def __init__(self, path: Path, keep_until_iteration: int | None):
+        self.path = path
+        rows = []
+        if keep_until_iteration is not None and path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(float(r["iteration"])) <= keep_until_iteration]
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+
+    def write(self, row: dict) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore").writerow(
+                {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def episodes_in(data) -> dict[str, np.ndarray]:
+    """Per-episode info of the episodes that ended in this rollout (("next","episode",...) at done)."""
+    done = data.get(("next", "done")).reshape(data.shape)
+    if not bool(done.any()) or ("next", "episode") not in data.keys(include_nested=True):
+        return {}
+    ep = data.get(("next", "episode"))[done]
+    return {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS if k in ep.keys()}
+
+
+def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None,
+          overrides: list[str] | None = None, choices: dict | None = None) -> dict:
+    """Train PPO with ``cfg``; returns a summary dict (run_dir, frames, iteration, checkpoint, ...).
+
+    ``make_env(cfg) -> EnvBase`` defaults to ``rockrl.env.make_env``. ``overrides``/``choices`` are the
+    command line's (Hydra) overrides and group choices, used to resume (``cfg.resume``).
+    """
+    validate(cfg)
+    run_dir = Path(run_dir)
+    ckpt = None
+    if cfg.get("resume"):
+        resume = Path(str(cfg.resume))
+        ckpt = load_checkpoint(resume)
+        run_dir = resume.parent.parent if resume.suffix == ".pt" else resume
+        cfg = merge_resumed_config(ckpt["config"], cfg, list(overrides or []), ckpt.get("choices") or {})
+    cfg = resolve_runtime(cfg)
+    make_env = make_env or load_make_env()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    ppo, log = cfg.ppo, cfg.logger
+    device = torch.device(cfg.device)
+    fpb = int(ppo.frames_per_batch)
+    total_iterations = math.ceil(int(ppo.total_steps) / fpb)
+
+    iteration, frames = 0, 0
+    window = EpisodeWindow(int(log.episode_window))
+    if ckpt is not None:
+        iteration, frames = int(ckpt["iteration"]), int(ckpt["frames"])
+        if "episode_window" in ckpt:
+            window.load_state_dict(ckpt["episode_window"])
+        set_rng_state(ckpt["rng"])
+    else:
+        seed_everything(int(cfg.seed))
+
+    env = P.clip_env_actions(make_env(cfg))
+    env.set_seed(int(cfg.seed) + 1_000_003 * iteration)  # fresh episodes after a resume
+    obs_dim = int(env.observation_spec["observation"].shape[-1])
+    action_dim = int(env.action_spec.shape[-1])
+    actor = P.make_actor(obs_dim, action_dim, ppo, device)
+    critic = P.make_critic(obs_dim, ppo, device)
+    loss, advantage = P.make_loss(actor, critic, ppo)
+    optimizer = P.make_optimizer(loss, ppo)
+    if ckpt is not None:
+        try:
+            actor.load_state_dict(ckpt["policy"])
+            critic.load_state_dict(ckpt["value"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise CheckpointError(f"{cfg.resume}: networks do not match the config ({str(exc).splitlines()[0][:120]})") from None
+
+    def checkpoint() -> Path:
+        return save_checkpoint(run_dir / "checkpoints" / "last.pt", {
+            "policy": actor.state_dict(), "value": critic.state_dict(), "optimizer": optimizer.state_dict(),
+            "frames": frames, "iteration": iteration, "rng": rng_state(), "episode_window": window.state_dict(),
+            "config": to_container(cfg), "choices": dict(choices or (ckpt or {}).get("choices") or {}),
+            "obs_dim": obs_dim, "action_dim": action_dim, "wall_s": wall0 + time.perf_counter() - start})
+
+    metrics_csv = MetricsCSV(run_dir / "metrics.csv", iteration if ckpt is not None else None) if log.csv else None
+    writer = None
+    if log.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"), purge_step=iteration + 1 if ckpt is not None else None)
+
+    remaining = total_iterations - iteration
+    print(f"rockrl.train: run dir {run_dir} | device {cfg.device} | {cfg.sim.num_envs} envs | "
+          f"{fpb} frames/iteration | iteration {iteration}/{total_iterations} | scenario {cfg.scenario.name}",
+          file=sys.stderr)
+    buffer = P.make_minibatch_buffer(fpb, ppo, device)
+    collector = P.make_collector(env, actor, fpb, max(remaining, 1) * fpb, device) if remaining > 0 else None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_iterations * fpb, initial=frames, unit="step", dynamic_ncols=True,
+               disable=not log.progress_bar, file=sys.stderr)
+    start = time.perf_counter()
+    wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else 0.0
+    interrupted = False
+    try:
+        t_iter = time.perf_counter()
+        for data in collector or ():
+            batch_frames = int(data.numel())
+            frames += batch_frames
+            iteration += 1
+            eps = episodes_in(data)
+            if eps:
+                window.add(**eps)
+            stats = P.ppo_update(data, loss, advantage, optimizer, buffer, ppo, P.lr_at(ppo, frames - batch_frames))
+            collector.update_policy_weights_()
+            now = time.perf_counter()
+            sps = batch_frames / max(now - t_iter, 1e-9)
+            t_iter = now
+            row = {"iteration": iteration, "frames": frames, "wall_s": wall0 + now - start, "env_steps_per_s": sps,
+                   "episodes": window.total, "success_rate": window.mean("success"),
+                   "ever_success_rate": window.mean("ever_success"), "return_mean": window.mean("return"),
+                   "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
+                   "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
+                   "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
+                   "action_std": P.action_std(actor), **stats}
+            if iteration % int(log.log_interval) == 0 or iteration == total_iterations:
+                if metrics_csv:
+                    metrics_csv.write(row)
+                if writer:
+                    for k, v in row.items():
+                        if k not in ("iteration", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
+                            writer.add_scalar(f"train/{k}", v, frames)
+            bar.update(batch_frames)
+            bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}")
+            if iteration % int(log.checkpoint_interval) == 0:
+                checkpoint()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        if collector is not None:
+            collector.shutdown()
+        if writer:
+            writer.close()
+    path = checkpoint()
+    if interrupted:
+        print(f"interrupted at iteration {iteration}: checkpoint {path} (continue with resume={run_dir})", file=sys.stderr)
+        env.close()
+        raise SystemExit(130)
+    env.close()
+    if log.plots and metrics_csv and (run_dir / "metrics.csv").is_file():
+        from rockrl.plots import plot_training_curves
+
+        plot_training_curves(run_dir / "metrics.csv", run_dir / "training_curves.png")
+    summary = {"run_dir": str(run_dir), "frames": frames, "iteration": iteration, "checkpoint": str(path),
+               "success_rate": window.mean("success"), "return_mean": window.mean("return"),
+               "episodes": window.total}
+    print(f"done: {frames} frames, {iteration} iterations, success {summary['success_rate']:.3f} "
+          f"(last {window.size} episodes), checkpoint {path}", file=sys.stderr)
+    return summary
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def _hydra_main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    hc = HydraConfig.get()
+    with user_errors_exit():
+        train(cfg, Path(hc.runtime.output_dir), overrides=list(hc.overrides.task),
+              choices={k: v for k, v in hc.runtime.choices.items() if not k.startswith("hydra")})
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_cli(_hydra_main, argv)
+
+
+if __name__ == "__main__":
+    main()
