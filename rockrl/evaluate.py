@@ -1,0 +1,256 @@
+"""Evaluate a trained policy per scenario: ``python -m rockrl.evaluate checkpoint=... +scenario=...``.
+
+Examples::
+
+    python -m rockrl.evaluate checkpoint=outputs/smoke/checkpoints/last.pt +scenario=unseen_rocks sim=ci episodes=4
+    python -m rockrl.evaluate checkpoint=outputs/run/checkpoints/last.pt scenario=all baseline=true
+
+The deterministic policy (the Gaussian's mean, clipped to [-1, 1]) runs ``episodes`` episodes per
+scenario; every env contributes the same number of episodes, ceil(episodes / num_envs), so early-ending
+(truncated) episodes are not over-represented. Written to the run dir (Hydra's, or hydra.run.dir=...):
+
+- ``eval.json``: per scenario (and per baseline scenario when baseline=true) episodes, success_rate,
+  success_ci95 [low, high] (Wilson), reward_mean, reward_std (sample std, ddof=1), ever_success_rate,
+  time_to_goal_mean/std (s, over episodes that reached C_goal), max_tilt_mean/max (rad),
+  rock_thrown_rate, energy_mean, length_mean, figure.
+- ``eval_table.md``: the paper-style table (also printed).
+- ``episode_<scenario>.png``: the paper's three figures for one randomly sampled successful episode
+  among the recorded envs (the first ``RECORD_ENVS``); if none succeeded, the highest-return one, titled so.
+
+Success is ("episode","success") from the env: C_goal holds at the episode's last step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Callable
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from rockrl import ppo as P
+from rockrl.checkpoint import load_checkpoint
+from rockrl.config import compose, from_container, resolve_runtime, run_cli, user_errors_exit, validate
+from rockrl.errors import CheckpointError, ConfigError, require
+from rockrl.plots import plot_episode
+from rockrl.stats import mean_std, wilson_interval
+
+RECORD_ENVS = 4  # envs whose per-step trajectories are recorded for the figures
+
+
+def load_policy(checkpoint: str | Path, obs_dim: int, action_dim: int, device) -> P.ProbabilisticActor:
+    """The checkpoint's actor, built from the checkpoint's own ppo config (network shape)."""
+    ckpt = load_checkpoint(checkpoint, map_location=device)
+    ppo = from_container(ckpt["config"]["ppo"])
+    saved = (ckpt.get("obs_dim"), ckpt.get("action_dim"))
+    if saved != (None, None) and saved != (obs_dim, action_dim):
+        raise CheckpointError(f"{checkpoint}: trained for obs/action dims {saved}, env has {(obs_dim, action_dim)}")
+    actor = P.make_actor(obs_dim, action_dim, ppo, device)
+    try:
+        actor.load_state_dict(ckpt["policy"])
+    except (RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"{checkpoint}: policy weights do not fit ({str(exc).splitlines()[0][:120]})") from None
+    return actor.eval()
+
+
+def _xz(v: torch.Tensor) -> np.ndarray:
+    """(x, z) from a raw position: (..., 2) as is, (..., 3) as (x, z) of (x, y, z)."""
+    v = v.detach().cpu().float()
+    return (v[..., [0, 2]] if v.shape[-1] == 3 else v[..., :2]).numpy()
+
+
+def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: float,
+                 record_envs: int = RECORD_ENVS) -> tuple[list[dict], list[dict]]:
+    """Roll ``policy`` deterministically until every env finished ceil(episodes/N) episodes.
+
+    Returns (per-episode info rows, recorded trajectories of the first ``record_envs`` envs).
+    """
+    n = int(env.batch_size[0])
+    per_env = math.ceil(episodes / n)
+    horizon = int(task.horizon)
+    scale = torch.tensor(list(task.action_scale), dtype=torch.float32)
+    counts = np.zeros(n, dtype=int)
+    rows: list[dict] = []
+    trajectories: list[dict] = []
+    rec = list(range(min(record_envs, n)))
+    buf = {i: [] for i in rec}
+    td = env.reset()
+    max_steps = (per_env + 1) * horizon + 10
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(max_steps):
+            if (counts >= per_env).all():
+                break
+            td = policy(td)
+            td, td_next_root = env.step_and_maybe_reset(td)
+            nxt = td.get("next")
+            raw = nxt.get("raw", None)
+            action = td.get("action").clamp(-1, 1).cpu()
+            for i in rec:
+                if counts[i] < per_env and raw is not None:
+                    buf[i].append({"rock": _xz(raw["rock_pos"][i]), "bucket": _xz(raw["bucket_pos"][i]),
+                                   "goal": _xz(raw["goal"][i]), "cmd": (action[i] * scale).numpy(),
+                                   "pitch": float(raw["pitch"][i].reshape(-1)[0]),
+                                   "roll": float(raw["roll"][i].reshape(-1)[0])})
+            done = nxt.get("done").reshape(n)
+            for i in torch.nonzero(done).reshape(-1).tolist():
+                if counts[i] >= per_env:
+                    continue
+                ep = nxt.get("episode")[i]
+                row = {k: float(ep.get(k).float().reshape(-1)[0]) for k in ep.keys()}
+                row["env"], row["index"] = i, int(counts[i])
+                rows.append(row)
+                if i in buf and buf[i]:
+                    steps = buf[i]
+                    trajectories.append({
+                        "t": dt * np.arange(1, len(steps) + 1), "rock_xz": np.stack([s["rock"] for s in steps]),
+                        "bucket_xz": np.stack([s["bucket"] for s in steps]), "goal_xz": steps[-1]["goal"],
+                        "speed_command": np.stack([s["cmd"] for s in steps]),
+                        "pitch": np.array([s["pitch"] for s in steps]), "roll": np.array([s["roll"] for s in steps]),
+                        "delta_prox": float(task.delta_prox), "delta_tilt": float(task.delta_tilt),
+                        "success": bool(row.get("success", 0.0) > 0.5), "return": row.get("return", math.nan)})
+                    buf[i] = []
+                counts[i] += 1
+            td = td_next_root
+        else:
+            raise RuntimeError(f"evaluation: envs did not finish {per_env} episodes within {max_steps} steps "
+                               f"(task.horizon={horizon}); the env must end episodes at the horizon")
+    return rows, trajectories
+
+
+def summarise(rows: list[dict]) -> dict:
+    """The paper's table entries plus diagnostics, from per-episode rows."""
+    col = lambda k: np.array([r.get(k, math.nan) for r in rows], dtype=float)  # noqa: E731
+    n = len(rows)
+    k = int(np.nansum(col("success") > 0.5))
+    low, high = wilson_interval(k, n)
+    rmean, rstd = mean_std(col("return"))
+    ttg = col("time_to_goal")
+    tmean, tstd = mean_std(ttg[np.isfinite(ttg) & (ttg > 0)])
+    tilt = col("max_tilt")
+    nanmean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else math.nan  # noqa: E731
+    return {"episodes": n, "successes": k, "success_rate": k / n if n else math.nan, "success_ci95": [low, high],
+            "reward_mean": rmean, "reward_std": rstd, "ever_success_rate": nanmean(col("ever_success") > 0.5),
+            "time_to_goal_mean": tmean, "time_to_goal_std": tstd, "max_tilt_mean": nanmean(tilt),
+            "max_tilt_max": float(np.nanmax(tilt)) if np.isfinite(tilt).any() else math.nan,
+            "rock_thrown_rate": nanmean(col("rock_thrown") > 0.5), "energy_mean": nanmean(col("energy")),
+            "length_mean": nanmean(col("length"))}
+
+
+def format_table(results: dict[str, dict[str, dict]]) -> str:
+    """Markdown table, one row per (scenario, controller)."""
+    f = lambda x, d=2: "n/a" if x is None or not math.isfinite(x) else f"{x:.{d}f}"  # noqa: E731
+    lines = ["| scenario | controller | episodes | success rate [95 % CI] | cumulative reward | "
+             "time to goal [s] | max tilt [rad] |", "|---|---|---|---|---|---|---|"]
+    for scenario, by_ctrl in results.items():
+        for ctrl, s in by_ctrl.items():
+            lo, hi = s["success_ci95"]
+            lines.append(f"| {scenario} | {ctrl} | {s['episodes']} | {f(s['success_rate'])} [{f(lo)}, {f(hi)}] | "
+                         f"{f(s['reward_mean'])} ± {f(s['reward_std'])} | {f(s['time_to_goal_mean'])} ± "
+                         f"{f(s['time_to_goal_std'])} | {f(s['max_tilt_mean'], 3)} (max {f(s['max_tilt_max'], 3)}) |")
+    return "\n".join(lines)
+
+
+def pick_episode(trajectories: list[dict], rng: np.random.Generator) -> dict | None:
+    """A random successful recorded episode (as the paper); else the highest-return one."""
+    if not trajectories:
+        return None
+    wins = [t for t in trajectories if t["success"]]
+    if wins:
+        chosen = dict(wins[int(rng.integers(len(wins)))])
+        chosen["title"] = "sampled successful episode"
+    else:
+        chosen = dict(max(trajectories, key=lambda t: -math.inf if not math.isfinite(t["return"]) else t["return"]))
+        chosen["title"] = "no recorded episode succeeded: highest-return episode shown"
+    return chosen
+
+
+def _make_baseline(env):
+    from rockrl.env import ScriptedCapturePolicy
+
+    return ScriptedCapturePolicy(env)
+
+
+def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_env: Callable | None = None,
+             make_baseline: Callable | None = None) -> dict:
+    """Evaluate cfg.checkpoint on each (name, cfg) scenario; writes eval.json, eval_table.md, figures.
+
+    ``make_env(cfg)`` defaults to rockrl.env.make_env; ``make_baseline(env)`` (used when
+    cfg.baseline) to rockrl.env.ScriptedCapturePolicy(env). Returns the eval.json content.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if make_env is None:
+        from rockrl.env import make_env
+    results: dict[str, dict[str, dict]] = {}
+    report = {"checkpoint": None, "scenarios": {}, "baseline": {}}
+    for name, cfg in scenarios:
+        validate(cfg)
+        require(cfg.get("checkpoint") is not None, "checkpoint", "required: checkpoint=<run dir>/checkpoints/last.pt")
+        if cfg.scenario.mode == "human":
+            raise ConfigError("scenario.mode: human episodes are driven by the teleop feature, not rockrl.evaluate")
+        cfg = resolve_runtime(cfg)
+        if cfg.video:
+            print("note: video=true is not implemented yet (rendering comes later); continuing without", file=sys.stderr)
+        device = torch.device(cfg.device)
+        torch.manual_seed(int(cfg.seed))
+        env = P.clip_env_actions(make_env(cfg))
+        env.set_seed(int(cfg.seed))
+        obs_dim = int(env.observation_spec["observation"].shape[-1])
+        action_dim = int(env.action_spec.shape[-1])
+        actor = load_policy(cfg.checkpoint, obs_dim, action_dim, device)
+        report["checkpoint"] = str(cfg.checkpoint)
+        dt = 1.0 / float(cfg.sim.control_hz)
+        controllers = [("ppo", actor)]
+        if cfg.baseline:
+            controllers.append(("scripted", (make_baseline or _make_baseline)(env.base_env)))
+        results[name] = {}
+        for ctrl, policy in controllers:
+            env.set_seed(int(cfg.seed))  # same episode randomisation for every controller
+            rows, trajs = run_episodes(env, policy, int(cfg.episodes), cfg.task, dt)
+            summary = summarise(rows)
+            chosen = pick_episode(trajs, np.random.default_rng(int(cfg.seed)))
+            if chosen is not None:
+                suffix = "" if ctrl == "ppo" else f"_{ctrl}"
+                chosen["title"] = f"{name} / {ctrl}: {chosen['title']}"
+                summary["figure"] = str(plot_episode(chosen, run_dir / f"episode_{name}{suffix}.png"))
+            results[name][ctrl] = summary
+            (report["scenarios"] if ctrl == "ppo" else report["baseline"])[name] = summary
+        env.close()
+        report.setdefault("config", {})[name] = OmegaConf.to_container(cfg, resolve=True)
+    table = format_table(results)
+    (run_dir / "eval_table.md").write_text(table + "\n")
+    (run_dir / "eval.json").write_text(json.dumps(report, indent=2, allow_nan=True))
+    print(table)
+    print(f"wrote {run_dir / 'eval.json'}", file=sys.stderr)
+    return report
+
+
+def scenario_configs(cfg: DictConfig, overrides: list[str]) -> list[tuple[str, DictConfig]]:
+    """``scenario=all`` expands into one composed config per member; otherwise the config itself."""
+    if cfg.scenario.name != "all":
+        return [(str(cfg.scenario.name), cfg)]
+    rest = [o for o in overrides if not o.lstrip("+~").startswith("scenario=")]
+    return [(m, compose(rest + [f"+scenario={m}"])) for m in cfg.scenario.members]
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def _hydra_main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    hc = HydraConfig.get()
+    with user_errors_exit():
+        evaluate(scenario_configs(cfg, list(hc.overrides.task)), Path(hc.runtime.output_dir))
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_cli(_hydra_main, argv)
+
+
+if __name__ == "__main__":
+    main()
