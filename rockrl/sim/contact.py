@@ -15,7 +15,8 @@ Model (all SI units):
   (static friction) below the cap.
 * Rolling resistance: elastic-plastic spring-dashpot "type C" (Ai, Chen, Rotter & Ooi 2011, Powder
   Technol. 206:269), history ``theta_r`` (rad, vec3) of relative rolling, torque ``-k_r * theta_r`` with
-  ``k_r = 2.25 * k_n * mu_r^2 * r_eff^2`` capped at ``mu_r * r_eff * F_rep``. Unlike a constant-torque
+  ``k_r = 2.25 * k_n * mu_r^2 * r_eff^2`` plus a dashpot of the same damping ratio, capped at
+  ``mu_r * r_eff * F_rep`` (then the spring holds the capped torque). Unlike a constant-torque
   model it holds a sphere exactly at rest below the threshold (no creep, no chatter); a sphere on a plane
   rests for ``tan(theta) < mu_r``.
 
@@ -110,6 +111,7 @@ def rolling_resistance_torque(
     normal: wp.vec3,
     normal_force_mag: float,
     r_eff: float,
+    rolling_inertia: float,
     rolling_spring: wp.vec3,
     dt: float,
 ):
@@ -117,6 +119,9 @@ def rolling_resistance_torque(
 
     ``rel_omega`` = omega_self - omega_other (rad/s); only its tangential (rolling) part is resisted,
     twisting about the normal is free. ``r_eff`` = r_i r_j / (r_i + r_j) for a pair, the radius for a wall.
+    ``rolling_inertia`` (kg m^2): inertia of the rolling mode about the contact, for spheres
+    1 / (1/(1.4 m_i r_i^2) + 1/(1.4 m_j r_j^2)) (Ai et al.); it sets the viscous part
+    C_r = 2 zeta sqrt(k_r I_r), which makes the rolling spring settle instead of ringing.
     """
     res = RollingResult()
     res.torque = wp.vec3(0.0)
@@ -127,7 +132,8 @@ def rolling_resistance_torque(
     theta = rolling_spring - wp.dot(rolling_spring, normal) * normal
     theta = theta + w_roll * dt
     k_r = 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
-    m = -k_r * theta
+    c_r = 2.0 * mat.damping_ratio * wp.sqrt(k_r * rolling_inertia)
+    m = -k_r * theta - c_r * w_roll
     m_max = mat.rolling_friction * r_eff * normal_force_mag
     m_mag = wp.length(m)
     if m_mag > m_max:
@@ -166,10 +172,19 @@ def restitution_of_damping_ratio(zeta: float) -> float:
     return abs(math.exp(-zeta * t) * (math.cos(phase) - zeta / s * math.sin(phase)))
 
 
+MIN_RESTITUTION = 0.1354  # restitution_of_damping_ratio(0.999), ~e^-2
+
+
 def damping_ratio_for_restitution(e: float) -> float:
-    """Damping ratio zeta giving restitution ``e`` (0 < e <= 1) for the clamped law (bisection)."""
+    """Damping ratio zeta giving restitution ``e`` for the clamped law (bisection).
+
+    The clamped underdamped dashpot cannot dissipate more than e -> e^-2 ~ 0.135 (zeta -> 1), so
+    ``MIN_RESTITUTION <= e <= 1`` is required.
+    """
     if e >= 1.0:
         return 0.0
+    if not e >= MIN_RESTITUTION:
+        raise ValueError(f"restitution {e} below {MIN_RESTITUTION:.3f}, the minimum of the clamped dashpot")
     lo, hi = 0.0, 0.999
     for _ in range(80):
         mid = 0.5 * (lo + hi)
@@ -233,6 +248,7 @@ def sphere_contact_wrench(
     rel_omega: wp.vec3,
     r_eff: float,
     m_eff: float,
+    rolling_inertia: float,
     tangential_spring: wp.vec3,
     rolling_spring: wp.vec3,
     dt: float,
@@ -243,7 +259,8 @@ def sphere_contact_wrench(
     ``centre - arm * normal``; ``rel_vel_contact`` is the relative velocity of the contact points.
     """
     c = contact_force(mat, normal, overlap, rel_vel_contact, m_eff, tangential_spring, dt)
-    roll = rolling_resistance_torque(mat, rel_omega, normal, c.normal_force, r_eff, rolling_spring, dt)
+    roll = rolling_resistance_torque(mat, rel_omega, normal, c.normal_force, r_eff, rolling_inertia, rolling_spring,
+                                     dt)
     w = ContactWrench()
     w.force = c.force
     # moment of the force about the centre; the normal part has no moment (lever parallel to normal)

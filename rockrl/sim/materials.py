@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 from rockrl.errors import require
 from rockrl.sim.contact import (
+    MIN_RESTITUTION,
     ContactMaterial,
     contact_duration_host,
     contact_material_dict,
@@ -157,8 +158,8 @@ class SoilMaterial:
                 "must be <= 0.5 (type-C spring stability)", p["rolling_friction"])
         require(p["cohesion_gap_fraction"] <= 0.2, "material.particle.cohesion_gap_fraction",
                 "must be <= 0.2 (fraction of the radius)", p["cohesion_gap_fraction"])
-        require(0.0 < p["restitution"] <= 1.0, "material.particle.restitution", "must be in (0, 1]",
-                p["restitution"])
+        require(MIN_RESTITUTION <= p["restitution"] <= 1.0, "material.particle.restitution",
+                f"must be in [{MIN_RESTITUTION}, 1] (range of the clamped dashpot)", p["restitution"])
         require(0.0 < p["tangential_stiffness_ratio"] <= 1.0, "material.particle.tangential_stiffness_ratio",
                 "must be in (0, 1]", p["tangential_stiffness_ratio"])
 
@@ -261,7 +262,7 @@ class SoilMaterial:
         """
         require(body_friction >= 0.0, "contact.body_friction", "must be >= 0", body_friction)
         e = self.restitution if restitution is None else float(restitution)
-        require(0.0 < e <= 1.0, "contact.restitution", "must be in (0, 1]", e)
+        require(MIN_RESTITUTION <= e <= 1.0, "contact.restitution", f"must be in [{MIN_RESTITUTION}, 1]", e)
         mu_r = self.rolling_friction if rolling_friction is None else float(rolling_friction)
         return self._contact(float(body_friction), e, mu_r, adhesion_scale * self.cohesion_force)
 
