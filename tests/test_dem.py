@@ -1,0 +1,249 @@
+"""SoilDEM engine tests: energy conservation, neighbour search, env isolation, guards, masked restore."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from rockrl.sim.bed import BedBank
+from rockrl.sim.contact import make_contact_material
+from rockrl.sim.dem import (
+    HEALTH_NONFINITE,
+    HEALTH_OUT_OF_BED,
+    HEALTH_RUNAWAY,
+    SoilDEM,
+)
+from rockrl.sim.materials import SoilMaterial, load_material_cfg
+from rockrl.sim.warp_utils import cuda_available
+
+R = 0.1
+BOX = dict(x_min=-0.5, x_max=0.5, y_half_width=0.5, depth=1.0, surface_z=0.0)  # bottom z = -1
+
+
+def dirt(radius=R, polydispersity=0.0):
+    return SoilMaterial.from_cfg(load_material_cfg("dirt"), radius, polydispersity)
+
+
+def random_spheres(n_envs, n, rng, box=BOX, r=R, z_range=(-0.85, 0.3)):
+    """Non-overlapping random centres (rejection sampling) per env, shape (n_envs, n, 3)."""
+    out = np.zeros((n_envs, n, 3))
+    for e in range(n_envs):
+        pts = []
+        while len(pts) < n:
+            p = np.array([rng.uniform(box["x_min"] + r, box["x_max"] - r),
+                          rng.uniform(-box["y_half_width"] + r, box["y_half_width"] - r),
+                          rng.uniform(*z_range)])
+            if all(np.linalg.norm(p - q) > 2.02 * r for q in pts):
+                pts.append(p)
+        out[e] = pts
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+def elastic_energy(pos, radius, k, box):
+    """Sum of 1/2 k overlap^2 over pairs and over the bottom/side walls (J)."""
+    e = 0.0
+    n = len(pos)
+    for i in range(n):
+        for j in range(i + 1, n):
+            ov = radius[i] + radius[j] - np.linalg.norm(pos[i] - pos[j])
+            if ov > 0:
+                e += 0.5 * k * ov * ov
+    z_bottom = box["surface_z"] - box["depth"]
+    walls = np.stack([pos[:, 2] - z_bottom, pos[:, 0] - box["x_min"], box["x_max"] - pos[:, 0],
+                      pos[:, 1] + box["y_half_width"], box["y_half_width"] - pos[:, 1]], axis=1)
+    ov = np.maximum(radius[:, None] - walls, 0.0)
+    return e + 0.5 * k * float((ov * ov).sum())
+
+
+def total_energy(dem, k, g=9.81):
+    st = dem.state_numpy()
+    pos, vel, rad = st["pos"][0].astype(np.float64), st["vel"][0].astype(np.float64), st["radius"][0]
+    m = 1.0 / dem.inv_mass.numpy().astype(np.float64)
+    kinetic = 0.5 * float((m * (vel**2).sum(axis=1)).sum())
+    potential = float((m * g * pos[:, 2]).sum())
+    return kinetic + potential + elastic_energy(pos, rad.astype(np.float64), k, BOX)
+
+
+def test_undamped_frictionless_energy_conservation():
+    mat = dirt()
+    m_eff = 0.5 * mat.mass_of(R)
+    t_c = math.pi * math.sqrt(m_eff / mat.k_normal)
+    # speeds reach ~7 m/s (1.5 m/s per axis + 1.2 m of fall): the rebuild interval must be set for that (else skin violations, missed contacts)
+    dem = SoilDEM(1, 12, mat, BOX, {"neighbor": {"max_speed": 10.0}}, dt=t_c / 50)
+    elastic = make_contact_material(mat.k_normal, 1.0, 2 / 7, 0.0)  # zeta = 0, mu = 0, no cohesion
+    dem.soil_soil = dem.soil_ground = dem.soil_wall = elastic
+    rng = np.random.default_rng(3)
+    pos = random_spheres(1, 12, rng)
+    vel = rng.normal(0.0, 1.5, size=(1, 12, 3))
+    dem.set_state(pos, vel)
+    e0 = total_energy(dem, mat.k_normal)
+    energies, contacts = [], 0
+    for _ in range(40):
+        dem.simulate(300)
+        energies.append(total_energy(dem, mat.k_normal))
+        contacts += int(dem.nbr_count.numpy().sum())
+    # scale: energy relative to the bottom (kinetic + potential above the floor) ~ several hundred J
+    e_scale = e0 - float((1.0 / dem.inv_mass.numpy() * 9.81 * (-1.0 + R)).sum())
+    drift = np.abs(np.array(energies) - e0).max() / e_scale
+    assert drift < 0.005, drift
+    assert dem.health().numpy()[0] == 0  # no skin violation, no overflow: the lists saw every contact
+    # the particles did collide a lot: mean speed stays of order 1 m/s and pairs kept meeting
+    assert contacts > 0
+
+
+def test_neighbor_lists_match_brute_force_with_clamped_grid():
+    mat = dirt(polydispersity=0.1)
+    sim_cfg = {"neighbor": {"skin": 0.5, "max_neighbors": 24, "grid_height": 0.3}}  # particles above: clamped
+    rng = np.random.default_rng(0)
+    n_envs, n = 3, 40
+    pos = random_spheres(n_envs, n, rng, z_range=(-0.89, 0.8))
+    rad = R * (1 + rng.uniform(-0.1, 0.1, size=(n_envs, n)))
+    dem = SoilDEM(n_envs, n, mat, BOX, sim_cfg)
+    dem.set_state(pos, radius=rad)
+    assert dem.nz * dem.cell_size < 0.9 + 0.8  # the grid really is clamped below the top particles
+    idx, cnt = dem.nbr_index.numpy(), dem.nbr_count.numpy()
+    p, r = dem.pos.numpy(), dem.radius.numpy()
+    for i in range(n_envs * n):
+        env = i // n
+        lst = idx[i, : cnt[i]]
+        assert np.all(np.diff(lst) > 0)  # sorted, no duplicates
+        assert np.all(lst // n == env) and i not in lst  # never another env, never itself
+        others = np.arange(env * n, (env + 1) * n)
+        others = others[others != i]
+        d = np.linalg.norm(p[others] - p[i], axis=1) - r[others] - r[i]
+        must = set(others[d < dem.cutoff_extra - 1e-5])
+        may = set(others[d < dem.cutoff_extra + 1e-5])
+        assert must <= set(lst) <= may
+    assert int(dem.overflow_count.numpy().sum()) == 0
+
+
+def frictional_square(sim_cfg):
+    """Four touching frictional, cohesive spheres on the floor under slightly tilted gravity."""
+    mat = dirt()
+    g = 9.81
+    dem = SoilDEM(1, 4, mat, BOX, sim_cfg, gravity=(0.2 * g, 0.1 * g, -g))
+    z = -1.0 + R
+    d = 2 * R - 1e-3
+    dem.set_state(np.array([[0, 0, z], [d, 0, z], [0, d, z], [0.5 * d, 0.5 * d, z + 0.8 * d]]))
+    return dem
+
+
+def test_rebuilds_carry_contact_history():
+    """Rebuilding every substep gives the bitwise trajectory of never rebuilding (history is carried)."""
+    a = frictional_square({"neighbor": {"rebuild_interval": 1}})
+    b = frictional_square({"neighbor": {"rebuild_interval": 100000}})
+    a.simulate(400)
+    b.simulate(400)
+    assert np.abs(a.nbr_tspring.numpy()).max() > 1e-7  # history is in use
+    assert np.array_equal(a.pos.numpy(), b.pos.numpy())
+    assert np.array_equal(a.omega.numpy(), b.omega.numpy())
+    assert a.health().numpy()[0] == 0
+
+
+def test_envs_do_not_influence_each_other():
+    """Env 1's trajectory is bitwise the same whether env 0 is a dense pile in the same place or empty-ish."""
+    mat = dirt()
+    rng = np.random.default_rng(1)
+    n = 24
+    env1 = random_spheres(1, n, rng)[0]
+    vel1 = rng.normal(0, 0.5, size=(n, 3))
+    full = env1 + np.array([0.03, -0.02, 0.05])  # overlaps env 1's particles in env-local coordinates
+    xs = np.linspace(-0.4, 0.4, 6)
+    parked = np.array([[x, y, -1.0 + R] for x in xs for y in (-0.4, -0.1, 0.2, 0.4)])[:n]  # resting on the floor
+    runs = []
+    for env0 in (full, parked):
+        dem = SoilDEM(2, n, mat, BOX)
+        dem.set_state(np.stack([env0, env1]), np.stack([np.zeros((n, 3)), vel1]))
+        dem.simulate(300)
+        runs.append(dem.state_numpy())
+    for key in ("pos", "vel", "omega"):
+        assert np.array_equal(runs[0][key][1], runs[1][key][1])
+    assert not np.array_equal(runs[0]["pos"][0], runs[1]["pos"][0])
+
+
+def test_health_flags_catch_nan_and_runaway_in_one_env_only():
+    mat = dirt()
+    rng = np.random.default_rng(2)
+    n = 10
+    dem = SoilDEM(3, n, mat, BOX)
+    dem.set_state(random_spheres(3, n, rng))
+    dem.simulate(10)
+    assert list(dem.health().numpy()) == [0, 0, 0]
+    vel = dem.vel.numpy()
+    vel[n + 3] = [np.nan, 0, 0]  # env 1
+    vel[2 * n + 5] = [0, 80.0, 0]  # env 2: faster than RUNAWAY_SPEED
+    dem.vel.assign(vel)
+    assert list(dem.health().numpy()) == [0, HEALTH_NONFINITE, HEALTH_RUNAWAY]
+    dem.simulate(5)
+    flags = dem.health().numpy()
+    assert flags[0] == 0 and flags[1] & HEALTH_NONFINITE  # the NaN did not leak into env 0
+    assert np.isfinite(dem.state_numpy()["pos"][0]).all()
+
+
+def test_particles_cannot_leave_the_bed_and_are_counted():
+    mat = dirt()
+    dem = SoilDEM(2, 2, mat, BOX)
+    pos = np.array([[[0.0, 0.0, -0.5], [0.2, 0.0, -0.5]], [[0.0, 0.0, -0.5], [0.2, 0.0, -0.5]]])
+    vel = np.zeros_like(pos)
+    vel[1, 1] = [40.0, 0.0, 0.0]  # env 1 particle 1 tunnels through x_max within one substep
+    dem.dt = 0.02
+    dem.set_state(pos, vel)
+    dem.substep()
+    st = dem.state_numpy()
+    assert st["pos"][1, 1, 0] <= BOX["x_max"] - R + 1e-6
+    assert st["vel"][1, 1, 0] <= 0.0
+    flags = dem.health().numpy()
+    assert flags[0] == 0 and flags[1] & HEALTH_OUT_OF_BED
+
+
+@pytest.mark.parametrize("mask_dtype", [wp.int32, wp.bool])
+def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype):
+    mat = dirt()
+    rng = np.random.default_rng(4)
+    n = 8
+    beds = random_spheres(2, n, rng, z_range=(-0.85, -0.5))
+    bank = BedBank(beds, np.zeros_like(beds), np.zeros_like(beds), np.full((2, n), R))
+    dem = SoilDEM(3, n, mat, BOX)
+    dem.set_state(random_spheres(3, n, rng), rng.normal(0, 0.3, size=(3, n, 3)))
+    dem.simulate(20)
+    before = dem.state_numpy()
+    dem.out_of_bed_count.assign(np.array([1, 1, 1], np.int32))
+    mask = wp.array(np.array([0, 1, 1]).astype(np.bool_ if mask_dtype == wp.bool else np.int32), dtype=mask_dtype)
+    dem.restore_envs(mask, bank, wp.array(np.array([0, 1, 0], np.int32), dtype=wp.int32))
+    after = dem.state_numpy()
+    assert np.array_equal(after["pos"][0], before["pos"][0]) and np.array_equal(after["vel"][0], before["vel"][0])
+    assert np.allclose(after["pos"][1], beds[1]) and np.allclose(after["pos"][2], beds[0])
+    assert np.all(after["vel"][1:] == 0)
+    assert list(dem.out_of_bed_count.numpy()) == [1, 0, 0]
+    # restored rows got fresh lists (history cleared), then run on normally
+    assert np.all(dem.nbr_tspring.numpy()[n:] == 0)
+    dem.simulate(10)
+    assert dem.health().numpy()[1] == 0
+
+
+# --------------------------------------------------------------------------------------------------
+@pytest.mark.gpu
+@pytest.mark.skipif(not cuda_available(), reason="needs CUDA")
+def test_cuda_graph_capture_matches_cpu():
+    mat = dirt()
+    rng = np.random.default_rng(5)
+    n = 30
+    pos = random_spheres(2, n, rng)
+    vel = rng.normal(0, 0.5, size=(2, n, 3))
+    cpu = SoilDEM(2, n, mat, BOX, device="cpu")
+    cpu.set_state(pos, vel)
+    gpu = SoilDEM(2, n, mat, BOX, device="cuda:0")
+    gpu.set_state(pos, vel)
+    k = gpu.rebuild_interval
+    gpu.simulate(k)  # warm-up: compiles and loads the module before capture
+    cpu.simulate(k)
+    with wp.ScopedCapture(device="cuda:0") as cap:
+        gpu.simulate(k)
+    for _ in range(5):
+        wp.capture_launch(cap.graph)
+    cpu.simulate(5 * k)
+    wp.synchronize_device("cuda:0")
+    assert np.allclose(gpu.pos.numpy(), cpu.pos.numpy(), atol=1e-4)
+    assert gpu.health().numpy().tolist() == [0, 0]
