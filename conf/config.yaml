@@ -19,6 +19,8 @@ checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.
 episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
 baseline: false        # evaluate: also run rockrl.env.ScriptedCapturePolicy for comparison
 video: false           # evaluate: record videos (rendering feature, not yet implemented)
+env_factory: rockrl.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
+baseline_policy: rockrl.env:ScriptedCapturePolicy      # "module:callable", called as f(env) -> policy
 
 # The training condition is the base config; overlays in conf/scenario/ replace this block.
 scenario:

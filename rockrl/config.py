@@ -123,6 +123,8 @@ class TopLevelConfig:
     episodes: Optional[int] = None
     baseline: bool = False
     video: bool = False
+    env_factory: str = "rockrl.env:make_env"
+    baseline_policy: str = "rockrl.env:ScriptedCapturePolicy"
 
 
 SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,
@@ -223,6 +225,9 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(n is None or (isinstance(n, int) and not isinstance(n, bool) and n >= 1), "sim.num_envs",
             "must be an integer >= 1 (or null = auto)", n)
     require(isinstance(cfg.seed, int), "seed", "must be an integer", cfg.seed)
+    for key in ("env_factory", "baseline_policy"):
+        require(re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", str(cfg.get(key, ""))) is not None, key,
+                'must be "module:callable"', cfg.get(key))
     ep = cfg.get("episodes", None)
     require(ep is None or ep >= 1, "episodes", "must be >= 1 (or null = auto)", ep)
     return cfg
@@ -317,18 +322,34 @@ def resolve_runtime(cfg: DictConfig) -> DictConfig:
     n = int(cfg.sim.num_envs)
     require(cfg.ppo.frames_per_batch % n == 0, "ppo.frames_per_batch",
             f"must be a multiple of sim.num_envs={n}", cfg.ppo.frames_per_batch)
-    mb = minibatch_size(cfg.ppo)
-    require(mb <= cfg.ppo.frames_per_batch, "ppo.minibatch_size",
-            f"must be <= frames_per_batch={cfg.ppo.frames_per_batch}", mb)
     return cfg
 
 
+def load_callable(spec: str, key: str):
+    """Import ``"module:callable"``; a missing module or attribute is a ConfigError naming ``key``."""
+    import importlib
+
+    module_name, _, attr = str(spec).partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and module_name.startswith(exc.name):
+            hint = " (RockCaptureEnv has not landed in this checkout)" if module_name == "rockrl.env" else ""
+            raise ConfigError(f"{key}: module {module_name!r} not found{hint}, got {spec!r}") from None
+        raise
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise ConfigError(f"{key}: {module_name} has no {attr!r}, got {spec!r}") from None
+
+
 def minibatch_size(ppo: DictConfig) -> int:
-    """Samples per minibatch from either ppo.minibatch_size or ppo.num_minibatches."""
-    if ppo.get("minibatch_size", None) is not None:
-        return int(ppo.minibatch_size)
+    """Samples per minibatch from ppo.minibatch_size (capped at the rollout size, for tiny runs) or
+    from ppo.num_minibatches (rollout size // count)."""
     fpb = ppo.frames_per_batch
     require(fpb is not None, "ppo.frames_per_batch", "unresolved; call resolve_runtime first")
+    if ppo.get("minibatch_size", None) is not None:
+        return min(int(ppo.minibatch_size), int(fpb))
     return max(1, int(fpb) // int(ppo.num_minibatches))
 
 
@@ -341,7 +362,7 @@ def from_container(data: dict) -> DictConfig:
     return OmegaConf.create(data)
 
 
-__all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "user_errors_exit",
+__all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "user_errors_exit", "load_callable",
            "to_container", "from_container", "PPOConfig", "TaskConfig", "RandomizationConfig",
            "LoggerConfig", "ScenarioConfig"]
 
@@ -393,10 +414,4 @@ def user_errors_exit():
         raise SystemExit(2) from None
     except (HydraException, OmegaConfBaseException) as exc:
         print(f"error: {_one_line_hydra_error(exc)}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except ModuleNotFoundError as exc:
-        if exc.name != "rockrl.env":
-            raise
-        print("error: rockrl.env (RockCaptureEnv) is not available in this checkout; "
-              "the pipeline needs rockrl.env.make_env(cfg)", file=sys.stderr)
         raise SystemExit(2) from None

@@ -36,7 +36,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint
-from rockrl.config import compose, from_container, resolve_runtime, run_cli, user_errors_exit, validate
+from rockrl.config import CONF_DIR, compose, from_container, load_callable, resolve_runtime, run_cli, user_errors_exit, validate
 from rockrl.errors import CheckpointError, ConfigError, require
 from rockrl.plots import plot_episode
 from rockrl.stats import mean_std, wilson_interval
@@ -170,23 +170,15 @@ def pick_episode(trajectories: list[dict], rng: np.random.Generator) -> dict | N
     return chosen
 
 
-def _make_baseline(env):
-    from rockrl.env import ScriptedCapturePolicy
-
-    return ScriptedCapturePolicy(env)
-
-
 def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_env: Callable | None = None,
              make_baseline: Callable | None = None) -> dict:
     """Evaluate cfg.checkpoint on each (name, cfg) scenario; writes eval.json, eval_table.md, figures.
 
-    ``make_env(cfg)`` defaults to rockrl.env.make_env; ``make_baseline(env)`` (used when
-    cfg.baseline) to rockrl.env.ScriptedCapturePolicy(env). Returns the eval.json content.
+    ``make_env(cfg)`` defaults to cfg.env_factory (rockrl.env:make_env); ``make_baseline(env)`` (used
+    when cfg.baseline) to cfg.baseline_policy (rockrl.env:ScriptedCapturePolicy), called with the env. Returns the eval.json content.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if make_env is None:
-        from rockrl.env import make_env
     results: dict[str, dict[str, dict]] = {}
     report = {"checkpoint": None, "scenarios": {}, "baseline": {}}
     for name, cfg in scenarios:
@@ -199,7 +191,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
             print("note: video=true is not implemented yet (rendering comes later); continuing without", file=sys.stderr)
         device = torch.device(cfg.device)
         torch.manual_seed(int(cfg.seed))
-        env = P.clip_env_actions(make_env(cfg))
+        env = P.clip_env_actions((make_env or load_callable(cfg.env_factory, "env_factory"))(cfg))
         env.set_seed(int(cfg.seed))
         obs_dim = int(env.observation_spec["observation"].shape[-1])
         action_dim = int(env.action_spec.shape[-1])
@@ -208,7 +200,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         dt = 1.0 / float(cfg.sim.control_hz)
         controllers = [("ppo", actor)]
         if cfg.baseline:
-            controllers.append(("scripted", (make_baseline or _make_baseline)(env.base_env)))
+            controllers.append(("scripted", (make_baseline or load_callable(cfg.baseline_policy, "baseline_policy"))(env.base_env)))
         results[name] = {}
         for ctrl, policy in controllers:
             env.set_seed(int(cfg.seed))  # same episode randomisation for every controller
@@ -239,7 +231,7 @@ def scenario_configs(cfg: DictConfig, overrides: list[str]) -> list[tuple[str, D
     return [(m, compose(rest + [f"+scenario={m}"])) for m in cfg.scenario.members]
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from rockrl.config import (_group_names, from_container, resolve_runtime, run_cli, to_container,
+from rockrl.config import (CONF_DIR, _group_names, from_container, load_callable, resolve_runtime, run_cli, to_container,
                            user_errors_exit, validate)
 from rockrl.errors import CheckpointError, ConfigError
 from rockrl.stats import EpisodeWindow
@@ -40,13 +40,6 @@ CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
                "explained_variance", "grad_norm", "lr", "action_std")
-
-
-def load_make_env() -> Callable:
-    """The real env factory; ModuleNotFoundError('rockrl.env') until RockCaptureEnv lands."""
-    from rockrl.env import make_env
-
-    return make_env
 
 
 def seed_everything(seed: int) -> None:
@@ -112,7 +105,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
           overrides: list[str] | None = None, choices: dict | None = None) -> dict:
     """Train PPO with ``cfg``; returns a summary dict (run_dir, frames, iteration, checkpoint, ...).
 
-    ``make_env(cfg) -> EnvBase`` defaults to ``rockrl.env.make_env``. ``overrides``/``choices`` are the
+    ``make_env(cfg) -> EnvBase`` defaults to cfg.env_factory (``rockrl.env:make_env``). ``overrides``/``choices`` are the
     command line's (Hydra) overrides and group choices, used to resume (``cfg.resume``).
     """
     validate(cfg)
@@ -124,7 +117,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         run_dir = resume.parent.parent if resume.suffix == ".pt" else resume
         cfg = merge_resumed_config(ckpt["config"], cfg, list(overrides or []), ckpt.get("choices") or {})
     cfg = resolve_runtime(cfg)
-    make_env = make_env or load_make_env()
+    make_env = make_env or load_callable(cfg.env_factory, "env_factory")
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
     ppo, log = cfg.ppo, cfg.logger
@@ -243,7 +236,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     return summary
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
