@@ -1,0 +1,249 @@
+"""Benchmarks. ``python -m rockrl.bench key=value ...`` (sim part: soil DEM throughput).
+
+Soil part: particle-updates/s (particles x substeps / s) of :class:`rockrl.sim.dem.SoilDEM` on a settled
+bed (bed bank, cached) of ``num_envs`` envs, median of ``repeats`` timed runs after a warm-up, with device
+synchronisation; on CUDA the substep loop is captured once in a CUDA graph and graph launches are timed.
+Baseline measured in the same run: a naive all-pairs kernel (each particle tests every particle of its env
+with the same contact law, no history, no grid) + the same integrator.
+
+Args (all optional): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50  sim=default|ci
+material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from rockrl.errors import ConfigError, RockRLError
+from rockrl.sim.contact import ContactMaterial, contact_force
+from rockrl.sim.dem import SoilDEM, integrate_kernel, plane_contact_wrench
+from rockrl.sim.warp_utils import resolve_device
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+@wp.kernel
+def naive_soil_forces_kernel(
+    pos: wp.array(dtype=wp.vec3),
+    vel: wp.array(dtype=wp.vec3),
+    omega: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    particles_per_env: int,
+    soil_soil: ContactMaterial,
+    soil_ground: ContactMaterial,
+    soil_wall: ContactMaterial,
+    x_min: float,
+    x_max: float,
+    y_half: float,
+    z_bottom: float,
+    gravity: wp.vec3,
+    dt: float,
+    force: wp.array(dtype=wp.vec3),
+    torque: wp.array(dtype=wp.vec3),
+):
+    """All pairs within contact range inside the env (O(P^2) per env), no contact history."""
+    i = wp.tid()
+    first = (i // particles_per_env) * particles_per_env
+    xi = pos[i]
+    vi = vel[i]
+    wi = omega[i]
+    ri = radius[i]
+    mi = 1.0 / inv_mass[i]
+    f = mi * gravity
+    t = wp.vec3(0.0)
+    for j in range(first, first + particles_per_env):
+        if j == i:
+            continue
+        d = xi - pos[j]
+        dist = wp.length(d)
+        overlap = ri + radius[j] - dist
+        if overlap > -soil_soil.cohesion_gap and dist > 0.0:
+            n = d / dist
+            arm_i = ri - 0.5 * overlap
+            v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(omega[j], (radius[j] - 0.5 * overlap) * n))
+            c = contact_force(soil_soil, n, overlap, v_rel, 1.0 / (inv_mass[i] + inv_mass[j]), wp.vec3(0.0), dt)
+            f += c.force
+            t += wp.cross(-arm_i * n, c.force)
+    zero = wp.vec3(0.0)
+    cw = plane_contact_wrench(soil_ground, wp.vec3(0.0, 0.0, 1.0), xi[2] - z_bottom, ri, vi, wi, mi, zero, zero, dt)
+    f += cw.force
+    t += cw.torque
+    cw = plane_contact_wrench(soil_wall, wp.vec3(1.0, 0.0, 0.0), xi[0] - x_min, ri, vi, wi, mi, zero, zero, dt)
+    f += cw.force
+    cw = plane_contact_wrench(soil_wall, wp.vec3(-1.0, 0.0, 0.0), x_max - xi[0], ri, vi, wi, mi, zero, zero, dt)
+    f += cw.force
+    cw = plane_contact_wrench(soil_wall, wp.vec3(0.0, 1.0, 0.0), xi[1] + y_half, ri, vi, wi, mi, zero, zero, dt)
+    f += cw.force
+    cw = plane_contact_wrench(soil_wall, wp.vec3(0.0, -1.0, 0.0), y_half - xi[1], ri, vi, wi, mi, zero, zero, dt)
+    f += cw.force
+    force[i] = f
+    torque[i] = t
+
+
+def naive_substep(dem: SoilDEM) -> None:
+    wp.launch(naive_soil_forces_kernel, dem.num_particles, inputs=[
+        dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.particles_per_env,
+        dem.soil_soil, dem.soil_ground, dem.soil_wall, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
+        dem.gravity, dem.dt, dem.force, dem.torque], device=dem.device)
+    wp.launch(integrate_kernel, dem.num_particles, inputs=[
+        dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.inv_inertia, dem.force, dem.torque,
+        dem.pos_at_rebuild, dem.particles_per_env, 1e30, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
+        dem.dt, dem.out_of_bed_count, dem.skin_violation_count], device=dem.device)
+
+
+def load_sim_cfg(name: str = "default"):
+    """conf/sim/default.yaml overlaid with conf/sim/<name>.yaml (no Hydra)."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(CONF / "sim" / "default.yaml")
+    if name != "default":
+        path = CONF / "sim" / f"{name}.yaml"
+        if not path.exists():
+            raise ConfigError(f"sim: unknown sim config {name!r} (no file {path})")
+        cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
+    cfg.pop("defaults", None)
+    return cfg
+
+
+def _time_runs(run, device: str, repeats: int) -> float:
+    """Median seconds of ``run()`` over ``repeats`` synchronised runs (after one warm-up run)."""
+    run()
+    wp.synchronize_device(device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _settled_soil(material, sim_cfg, num_envs: int, device: str):
+    from rockrl.sim.bed import BedBank
+
+    bank = BedBank.get_or_build(material, sim_cfg, device)
+    dem = SoilDEM(num_envs, bank.particles_per_env, material, sim_cfg.bed, sim_cfg, device=device)
+    dem.set_state(np.take(bank.pos, np.arange(num_envs) % bank.size, axis=0),
+                  np.take(bank.vel, np.arange(num_envs) % bank.size, axis=0),
+                  np.take(bank.omega, np.arange(num_envs) % bank.size, axis=0),
+                  np.take(bank.radius, np.arange(num_envs) % bank.size, axis=0))
+    return dem
+
+
+def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int = 50, sim: str = "default",
+               material: str = "dirt", repeats: int = 5, naive: bool = True, sim_cfg=None) -> dict:
+    """Particle-updates/s of the soil substep on a settled bed, and of the naive baseline (same run)."""
+    from rockrl.sim.materials import SoilMaterial, load_material_cfg
+
+    device = resolve_device(device)
+    cfg = sim_cfg if sim_cfg is not None else load_sim_cfg(sim)
+    if num_envs is None:
+        num_envs = 2 if device == "cpu" else 4096
+    mat = SoilMaterial.from_cfg(load_material_cfg(material), cfg.particle.radius, cfg.particle.polydispersity,
+                                cfg.dt_fraction)
+    dem = _settled_soil(mat, cfg, int(num_envs), device)
+    substeps = int(substeps)
+    n = dem.num_particles
+
+    def soil_run():
+        dem.simulate(substeps)
+
+    graph = None
+    if wp.get_device(device).is_cuda:
+        dem.simulate(dem.rebuild_interval)  # load modules before capture
+        with wp.ScopedCapture(device=device) as cap:
+            dem.simulate(substeps)
+        graph = cap.graph
+
+        def soil_run():  # noqa: F811
+            wp.capture_launch(graph)
+
+    seconds = _time_runs(soil_run, device, repeats)
+    health = dem.health().numpy()
+    result = {
+        "device": str(wp.get_device(device)), "device_name": wp.get_device(device).name,
+        "num_envs": int(num_envs), "particles_per_env": dem.particles_per_env, "num_particles": n,
+        "substeps": substeps, "dt": dem.dt, "rebuild_interval": dem.rebuild_interval,
+        "material": material, "sim": sim, "cuda_graph": graph is not None,
+        "seconds_per_substep": seconds / substeps,
+        "particle_updates_per_s": n * substeps / seconds,
+        "unhealthy_envs": int(np.count_nonzero(health)),
+        "mean_speed": float(np.linalg.norm(dem.vel.numpy(), axis=1).mean()),
+    }
+    if naive:
+        base = _settled_soil(mat, cfg, int(num_envs), device)
+        naive_steps = max(1, min(substeps, 10))
+
+        def naive_run():
+            for _ in range(naive_steps):
+                naive_substep(base)
+
+        if graph is not None:
+            naive_substep(base)
+            with wp.ScopedCapture(device=device) as cap2:
+                naive_run()
+            g2 = cap2.graph
+
+            def naive_run():  # noqa: F811
+                wp.capture_launch(g2)
+
+        naive_seconds = _time_runs(naive_run, device, max(1, min(repeats, 3)))
+        result["naive_substeps"] = naive_steps
+        result["naive_particle_updates_per_s"] = n * naive_steps / naive_seconds
+        result["ratio"] = result["particle_updates_per_s"] / result["naive_particle_updates_per_s"]
+    return result
+
+
+def parse_args(argv) -> dict:
+    out = {}
+    for a in argv:
+        if "=" not in a:
+            raise ConfigError(f"bench: arguments are key=value, got {a!r}")
+        k, v = a.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out"}
+    unknown = set(args) - known
+    try:
+        if unknown:
+            raise ConfigError(f"bench: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
+        res = bench_soil(
+            device=args.get("device", "auto"),
+            num_envs=int(args["num_envs"]) if "num_envs" in args else None,
+            substeps=int(args.get("substeps", 50)),
+            sim=args.get("sim", "default"),
+            material=args.get("material", "dirt"),
+            repeats=int(args.get("repeats", 5)),
+            naive=args.get("naive", "1") not in ("0", "false", "False"),
+        )
+    except RockRLError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"soil DEM on {res['device']} ({res['device_name']}): {res['num_envs']} envs x "
+          f"{res['particles_per_env']} particles, {res['substeps']} substeps (dt {res['dt']:.3e} s, "
+          f"rebuild every {res['rebuild_interval']}, cuda graph {res['cuda_graph']})")
+    print(f"  particle-updates/s        {res['particle_updates_per_s']:.3e}")
+    if "naive_particle_updates_per_s" in res:
+        print(f"  naive all-pairs updates/s {res['naive_particle_updates_per_s']:.3e}")
+        print(f"  ratio                     {res['ratio']:.1f}x")
+    if "out" in args:
+        Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
+        Path(args["out"]).write_text(json.dumps(res, indent=2))
+        print(f"  wrote {args['out']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
