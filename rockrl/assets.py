@@ -142,6 +142,11 @@ def load_rock_mesh(path: str | os.PathLike, repo_root: str | os.PathLike | None 
     p = resolve_asset_path(path, repo_root)
     if not p.is_file():
         raise AssetError(f"{p}: rock mesh file not found")
+    if p.suffix.lower() in (".obj", ".off"):  # text formats: reject binary junk before trimesh guesses codecs
+        try:
+            p.read_bytes().decode("utf-8")
+        except UnicodeDecodeError:
+            raise AssetError(f"{p}: not a valid {p.suffix} file (binary / non-UTF-8 content)") from None
     try:
         mesh = trimesh.load(str(p), force="mesh", process=False)
     except Exception as e:  # trimesh raises many types for broken files
@@ -181,6 +186,9 @@ class ClumpSettings:
     sample counts as represented when it lies within this distance of a sphere (a collision error the
     soil, with particles of radius ~0.08 m, cannot resolve). grid_cells: interior candidate grid
     resolution along the largest extent. surface_samples: surface points used to score coverage.
+    surface_weight: share of the greedy score given to surface (vs volume) coverage. min_gain: stop adding
+    spheres once the best one adds less than this (fraction of the total score). corner_fraction: share
+    of max_spheres reserved for the corner pass (worst-represented surface points first).
     """
 
     max_spheres: int = 48
@@ -191,6 +199,8 @@ class ClumpSettings:
     grid_cells: int = 22
     surface_samples: int = 1500
     surface_weight: float = 0.5
+    min_gain: float = 1e-3
+    corner_fraction: float = 0.2
 
     @classmethod
     def from_cfg(cls, cfg, key: str = "rocks.clump") -> "ClumpSettings":
@@ -203,6 +213,8 @@ class ClumpSettings:
         require(s.max_radius >= s.min_radius, f"{key}.max_radius", "must be >= min_radius", s.max_radius)
         require(s.protrusion >= 0, f"{key}.protrusion", "must be >= 0", s.protrusion)
         require(s.surface_tolerance >= 0, f"{key}.surface_tolerance", "must be >= 0", s.surface_tolerance)
+        require(0.0 <= s.corner_fraction <= 1.0, f"{key}.corner_fraction", "must be in [0, 1]", s.corner_fraction)
+        require(0.0 <= s.min_gain < 1.0, f"{key}.min_gain", "must be in [0, 1)", s.min_gain)
         require(0.0 <= s.surface_weight <= 1.0, f"{key}.surface_weight", "must be in [0, 1]", s.surface_weight)
         require(isinstance(s.grid_cells, int) and s.grid_cells >= 6, f"{key}.grid_cells", "must be an int >= 6", s.grid_cells)
         require(isinstance(s.surface_samples, int) and s.surface_samples >= 100, f"{key}.surface_samples", "must be an int >= 100", s.surface_samples)
@@ -223,14 +235,19 @@ def sphere_clump(mesh: trimesh.Trimesh, settings: ClumpSettings = ClumpSettings(
     """Greedy sphere clump for a closed mesh. Returns (centres (S,3) in mesh coords, radii (S,), quality).
 
     Candidates are interior grid points with radius = min(distance to surface + protrusion, max_radius)
-    (so a sphere sticks out by at most ``protrusion``), dropped if below min_radius. Each greedy step adds
-    the candidate that newly covers the largest (surface fraction + volume fraction) of still-uncovered
-    surface samples and interior grid points, until max_spheres or nothing is gained. Deterministic.
+    (so a sphere sticks out by at most ``protrusion``), dropped if below min_radius. Coverage pass (the
+    first (1 - corner_fraction) of the budget): each greedy step adds
+    the candidate that newly covers the largest weighted (surface fraction, volume fraction) of still-
+    uncovered surface samples and interior grid points, until max_spheres or the gain drops below
+    min_gain. Corner pass (the rest): repeatedly add the candidate that comes closest to the surface
+    sample lying farthest outside the clump, until all are within surface_tolerance. Deterministic.
     """
     v, f = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
     lo, hi = v.min(0), v.max(0)
     h = (hi - lo).max() / settings.grid_cells
-    axes = [np.arange(lo[i] + 0.5 * h, hi[i], h) for i in range(3)]
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    # grid through the box centre (a symmetric shape gets its central candidate)
+    axes = [mid[i] + h * np.arange(-np.floor(half[i] / h), np.floor(half[i] / h) + 1) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     grid = grid[points_inside(grid, mesh)]
     if len(grid) == 0:
@@ -255,14 +272,28 @@ def sphere_clump(mesh: trimesh.Trimesh, settings: ClumpSettings = ClumpSettings(
     w_s = np.full(len(surf), settings.surface_weight / len(surf), np.float32)
     w_v = np.full(len(grid), (1.0 - settings.surface_weight) / len(grid), np.float32)
     chosen = []
-    for _ in range(settings.max_spheres):
+    n_coverage = settings.max_spheres - int(round(settings.corner_fraction * settings.max_spheres))
+    for _ in range(n_coverage):
         gain = cover_s @ w_s + cover_v @ w_v
         i = int(np.argmax(gain))
-        if gain[i] <= 1e-9:
+        if gain[i] < settings.min_gain:
             break
         chosen.append(i)
         w_s[cover_s[i] > 0] = 0.0
         w_v[cover_v[i] > 0] = 0.0
+    # corner pass: the remaining budget goes to the surface sample farthest outside the clump (area
+    # sampling under-weights corners and edges, where a rolling rock touches the ground first)
+    surf_gap = (d_s[chosen] - cand_r[chosen, None]).min(0) if chosen else np.full(len(surf), np.inf)
+    while len(chosen) < settings.max_spheres:
+        j = int(np.argmax(surf_gap))
+        if surf_gap[j] <= settings.surface_tolerance:
+            break
+        reach = d_s[:, j] - cand_r  # how far sample j stays outside each candidate
+        i = int(np.argmin(reach - 1e-3 * cand_r))  # closest reach; prefer the larger sphere on near-ties
+        if reach[i] >= surf_gap[j]:
+            break  # no candidate gets closer to this corner
+        chosen.append(i)
+        surf_gap = np.minimum(surf_gap, d_s[i] - cand_r[i])
     idx = np.array(chosen)
     centres, radii = cand_c[idx], cand_r[idx]
     cmin = (centres - radii[:, None]).min(0)
@@ -553,11 +584,11 @@ def _strip(inner: np.ndarray, outer: np.ndarray, y0: float, y1: float) -> trimes
 class BucketGeometry:
     """The bucket in frame B (see module docstring): closed steel-plate slabs, one mesh for all envs.
 
-    Collision contract: the plates are modelled as closed slabs with their real thickness, wound outward
-    (face normals point out of the steel). A soil particle or rock sphere of radius r touches the bucket
-    when its centre is within r of the mesh surface; no extra thickness is to be added (plate_thickness is
-    reported for information and for SDF/penetration-depth guards: a centre deeper than ~plate_thickness/2
-    inside a plate has tunnelled).
+    Collision contract: the plates are modelled as closed slabs with their real thickness (plate_thickness,
+    lip_thickness), wound outward (face normals point out of the steel). A soil particle or rock sphere of
+    radius r touches the bucket when its centre is within r + thickness/2 of the mesh surface, where
+    ``thickness`` (the extra collision thickness around the surfaces) is 0.0 because the steel is already
+    in the mesh. The struck cavity (point_in_cavity) is bounded exactly by the plates' inner faces.
     """
 
     vertices: np.ndarray        # (V,3) m, frame B
@@ -567,15 +598,16 @@ class BucketGeometry:
     width: float                # internal width between side plates, m
     tip_radius: float           # pin to cutting-edge tip, m
     tip: np.ndarray             # (3,) cutting-edge tip (mid-width), m
-    plate_thickness: float      # shell and side plate thickness, m
+    thickness: float            # extra collision thickness around the mesh surfaces, m (0: closed slabs)
+    plate_thickness: float      # shell and side plate thickness, m (modelled in the mesh)
     lip_thickness: float        # cutting edge (lip) thickness, m
     struck_volume: float        # m^3, SAE J296 struck capacity (inner section area x width)
     heaped_volume: float        # m^3, SAE J296 heaped (struck + 1:1 heap on the strike plane)
     cavity_centre: np.ndarray   # (3,) centroid of the struck volume, m: the "bucket centre" observation
     mouth_normal: np.ndarray    # (3,) unit normal of the strike plane pointing out of the cavity (opening)
     mass: float                 # kg, steel plates (STEEL_DENSITY x enclosed slab volume)
-    bounding_centre: np.ndarray  # (3,) m
-    bounding_radius: float       # m, every vertex within it (conservative for broad-phase culling)
+    bounding_sphere_centre: np.ndarray  # (3,) m, frame B
+    bounding_sphere_radius: float       # m, every vertex within it (conservative for broad-phase culling)
     profile: BucketProfile
 
     def point_in_cavity(self, points_B: np.ndarray, heaped: bool = False) -> np.ndarray:
@@ -643,11 +675,11 @@ def make_bucket_mesh(width: float = 2.0, tip_radius: float = 2.0, plate_thicknes
     return BucketGeometry(
         vertices=v.copy(), faces=np.asarray(mesh.faces, np.int32), face_normals=np.asarray(mesh.face_normals).copy(),
         body_ids=body_ids, width=float(width), tip_radius=float(tip_radius),
-        tip=np.array([prof.tip[0], 0.0, prof.tip[1]]), plate_thickness=float(plate_thickness),
+        tip=np.array([prof.tip[0], 0.0, prof.tip[1]]), thickness=0.0, plate_thickness=float(plate_thickness),
         lip_thickness=float(lip_thickness), struck_volume=area * width,
         heaped_volume=area * width + heap_volume_1to1(length, width),
         cavity_centre=np.array([centroid[0], 0.0, centroid[1]]),
         mouth_normal=np.array([mouth_n2[0], 0.0, mouth_n2[1]]),
-        mass=STEEL_DENSITY * steel_volume, bounding_centre=centre,
-        bounding_radius=float(np.linalg.norm(v - centre, axis=1).max()), profile=prof,
+        mass=STEEL_DENSITY * steel_volume, bounding_sphere_centre=centre,
+        bounding_sphere_radius=float(np.linalg.norm(v - centre, axis=1).max()), profile=prof,
     )

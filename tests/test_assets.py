@@ -124,7 +124,19 @@ def test_clump_inside_covering_and_spanning(name):
     surf = np.concatenate([surf, mesh.vertices])
     gap = (np.linalg.norm(surf[:, None] - c_mesh[None], axis=-1) - r).min(1)
     print(f"{name}: surface-to-clump gap max {gap.max():.3f} m, 95th pct {np.percentile(gap, 95):.3f} m")
-    assert gap.max() < 0.08 and np.percentile(gap, 95) < 0.03  # 0.08 m = one soil particle radius
+    assert gap.max() < 0.065 and np.percentile(gap, 95) < 0.035  # soil particle radius is 0.08 m
+
+
+def test_clump_of_a_ball_is_one_central_sphere(tmp_path):
+    r = 0.4
+    settings = ClumpSettings(max_spheres=8, max_radius=0.5, protrusion=0.0)
+    shape = rock_shape_from_mesh(_write(trimesh.creation.icosphere(2, radius=r), tmp_path / "ball.obj"), settings=settings)
+    h = 2 * r / settings.grid_cells  # candidate grid spacing
+    big = np.argmax(shape.sphere_radii)
+    assert np.linalg.norm(shape.sphere_centres[big]) <= h
+    assert r - h <= shape.sphere_radii[big] <= r
+    assert len(shape.sphere_radii) == 1  # it alone covers the surface; more spheres would add < min_gain
+    assert shape.quality.surface_coverage == 1.0 and shape.quality.volume_coverage > 0.94  # ~(0.393/0.4)^3
 
 
 def test_rockset_padded_arrays_from_cfg():
@@ -163,7 +175,10 @@ def test_bad_meshes_raise_one_line_asset_errors(tmp_path):
     assert "not found" in err(tmp_path / "nope.obj")
     garbage = tmp_path / "garbage.obj"
     garbage.write_bytes(np.random.default_rng(0).bytes(3000))
-    err(garbage)
+    assert "not a valid .obj" in err(garbage)
+    bad_ply = tmp_path / "junk.ply"
+    bad_ply.write_bytes(np.random.default_rng(1).bytes(3000))
+    assert "cannot read" in err(bad_ply)
     text = tmp_path / "words.stl"
     text.write_text("this is not a mesh\n")
     err(text)
@@ -217,7 +232,8 @@ def test_bucket_capacity_width_tip_and_frame():
     side = edge[:, 0] * -ear[:, 1] - edge[:, 1] * -ear[:, 0]  # 2-D cross(edge, origin - start)
     assert (side > 0).all() or (side < 0).all()
     # conservative bounding sphere
-    assert (np.linalg.norm(b.vertices - b.bounding_centre, axis=1) <= b.bounding_radius + 1e-12).all()
+    assert (np.linalg.norm(b.vertices - b.bounding_sphere_centre, axis=1) <= b.bounding_sphere_radius + 1e-12).all()
+    assert b.thickness == 0.0  # closed slabs: the collision adds no thickness
 
 
 def test_bucket_mesh_closed_plates_agree_with_cavity():

@@ -11,3 +11,6 @@ clump:                    # collision sphere clump (rockrl.assets.ClumpSettings)
   surface_tolerance: 0.02 # m; surface sample counts as represented within this distance of a sphere
   grid_cells: 22          # interior candidate grid cells along the largest extent
   surface_samples: 1500   # surface points scoring the coverage
+  surface_weight: 0.5     # greedy score share of surface (vs volume) coverage
+  min_gain: 0.001         # stop when the best next sphere adds < 0.1 % coverage
+  corner_fraction: 0.2    # share of max_spheres reserved for the worst-represented corners
