@@ -1,0 +1,338 @@
+"""End to end: rockrl.train / rockrl.evaluate (CLI in-process), resume, interrupts, PPO wiring.
+
+The real RockCaptureEnv is slow on CPU, so these tests drive the pipeline through its env_factory
+hook with a stand-in (PointMassCaptureEnv, defined here and nowhere in rockrl/) that has the same
+keys, shapes and per-episode info as the env contract. ``test_real_env_smoke`` runs the real env
+with sim=ci once rockrl.env and its configs are present.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+from rockrl import evaluate as E
+from rockrl import ppo as P
+from rockrl import train as T
+from rockrl.checkpoint import load_checkpoint, save_checkpoint
+from rockrl.config import compose, resolve_runtime
+from rockrl.errors import CheckpointError, ConfigError
+
+from test_config import make_conf_copy  # noqa: E402  (tests/ is on sys.path under pytest)
+
+FACTORY = "tests.test_train_pipeline:make_standin_env"
+SMALL = ["sim=ci", "device=cpu", "task.horizon=10", "ppo.steps_per_env=20", "ppo.minibatch_size=20",
+         "ppo.total_steps=120", "logger.progress_bar=false", "logger.checkpoint_interval=2", f"env_factory={FACTORY}"]
+# 2 envs x 20 steps = 40 frames per iteration, 3 iterations, 4 epochs x 2 minibatches each
+
+
+# ---- stand-in env (test-only): same keys/shapes as the RockCaptureEnv contract ------------------
+
+
+class PointMassCaptureEnv(EnvBase):
+    """Batched point-mass goal reaching with RockCaptureEnv's keys, shapes and episode info.
+
+    The "rock" moves in x-z with velocity = action[:2] * speed; it starts within 0.6 m of the goal, so
+    short episodes (task.horizon ~ 20) can succeed. Reward = -(dx^2)/w1 - (dz^2)/w2 + goal_reward*C_goal.
+    """
+
+    SPEED = 3.0  # m/s per unit action, so a 20-step (1/3 s) episode covers ~1 m
+
+    def __init__(self, cfg):
+        n = int(cfg.sim.num_envs)
+        super().__init__(device=torch.device("cpu"), batch_size=[n])
+        self.cfg = cfg
+        self.n = n
+        self.dt = 1.0 / float(cfg.sim.control_hz)
+        self.horizon = int(cfg.task.horizon)
+        self.goal_mean = torch.tensor(list(cfg.randomization.goal_mean))
+        self.rng = torch.Generator().manual_seed(0)
+        self.pos = torch.zeros(n, 2)
+        self.goal = torch.zeros(n, 2)
+        self.t = torch.zeros(n, dtype=torch.long)
+        self.ret = torch.zeros(n)
+        self.ever = torch.zeros(n, dtype=torch.bool)
+        self.first_goal_t = torch.full((n,), float("nan"))
+        self.prev_action = torch.zeros(n, 3)
+        ep = Composite(
+            success=Binary(n=1, shape=(n, 1), dtype=torch.bool), ever_success=Binary(n=1, shape=(n, 1), dtype=torch.bool),
+            rock_thrown=Binary(n=1, shape=(n, 1), dtype=torch.bool),
+            **{k: Unbounded(shape=(n, 1)) for k in ("return", "length", "time_to_goal", "max_tilt", "energy")},
+            shape=(n,))
+        raw = Composite(rock_pos=Unbounded(shape=(n, 2)), bucket_pos=Unbounded(shape=(n, 2)), goal=Unbounded(shape=(n, 2)),
+                        q_speed=Unbounded(shape=(n, 3)), pitch=Unbounded(shape=(n, 1)), roll=Unbounded(shape=(n, 1)),
+                        shape=(n,))
+        self.observation_spec = Composite(observation=Bounded(-1.0, 1.0, shape=(n, 17)), episode=ep, raw=raw, shape=(n,))
+        self.action_spec = Bounded(-1.0, 1.0, shape=(n, 3))
+        self.reward_spec = Unbounded(shape=(n, 1))
+        self.done_spec = Composite(done=Binary(n=1, shape=(n, 1), dtype=torch.bool),
+                                   terminated=Binary(n=1, shape=(n, 1), dtype=torch.bool),
+                                   truncated=Binary(n=1, shape=(n, 1), dtype=torch.bool), shape=(n,))
+
+    def _set_seed(self, seed):
+        self.rng.manual_seed(int(seed))
+
+    def _obs(self, episode=None):
+        obs = torch.zeros(self.n, 17)
+        obs[:, 0:2] = ((self.pos - self.goal_mean) / 2.0).clamp(-1, 1)
+        obs[:, 2:4] = ((self.goal - self.goal_mean) / 2.0).clamp(-1, 1)
+        obs[:, 4:7] = self.prev_action
+        z1 = torch.zeros(self.n, 1)
+        td = TensorDict({
+            "observation": obs,
+            "raw": {"rock_pos": self.pos.clone(), "bucket_pos": self.pos.clone() + torch.tensor([0.3, 0.2]),
+                    "goal": self.goal.clone(), "q_speed": self.prev_action * torch.tensor(list(self.cfg.task.action_scale)),
+                    "pitch": z1.clone(), "roll": z1.clone()},
+            "episode": episode if episode is not None else {
+                "success": z1.bool(), "ever_success": z1.bool(), "rock_thrown": z1.bool(), "return": z1.clone(),
+                "length": z1.clone(), "time_to_goal": z1.clone(), "max_tilt": z1.clone(), "energy": z1.clone()},
+        }, batch_size=[self.n])
+        return td
+
+    def _reset(self, tensordict):
+        mask = torch.ones(self.n, dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(self.n)
+        k = int(mask.sum())
+        self.goal[mask] = self.goal_mean + 0.1 * torch.randn(k, 2, generator=self.rng)
+        self.pos[mask] = self.goal[mask] + (torch.rand(k, 2, generator=self.rng) - 0.5) * 1.2
+        self.t[mask] = 0
+        self.ret[mask] = 0
+        self.ever[mask] = False
+        self.first_goal_t[mask] = float("nan")
+        self.prev_action[mask] = 0
+        td = self._obs()
+        td.update({"done": torch.zeros(self.n, 1, dtype=torch.bool), "terminated": torch.zeros(self.n, 1, dtype=torch.bool),
+                   "truncated": torch.zeros(self.n, 1, dtype=torch.bool)})
+        return td
+
+    def _step(self, tensordict):
+        a = tensordict["action"].clamp(-1, 1)
+        assert torch.all(tensordict["action"].abs() <= 1.0), "actions must arrive clipped to [-1,1]"
+        self.pos = self.pos + a[:, :2] * self.SPEED * self.dt
+        self.t += 1
+        d = self.pos - self.goal
+        task = self.cfg.task
+        c_goal = (d.abs() < task.delta_prox).all(-1)
+        reward = -(d[:, 0] ** 2) / task.w1 - d[:, 1] ** 2 / task.w2 + task.goal_reward * c_goal.float()
+        reward = reward - ((a - self.prev_action) ** 2).sum(-1) / task.w4
+        self.prev_action = a.clone()
+        self.ret += reward
+        newly = c_goal & ~self.ever
+        self.first_goal_t[newly] = self.t[newly].float() * self.dt
+        self.ever |= c_goal
+        truncated = (self.t >= self.horizon) | (self.pos[:, 0] < task.x_truncate)
+        episode = {"success": (c_goal & truncated)[:, None], "ever_success": self.ever[:, None].clone(),
+                   "rock_thrown": torch.zeros(self.n, 1, dtype=torch.bool), "return": self.ret[:, None].clone(),
+                   "length": self.t[:, None].float(), "time_to_goal": self.first_goal_t[:, None].clone(),
+                   "max_tilt": torch.zeros(self.n, 1), "energy": torch.zeros(self.n, 1)}
+        td = self._obs(episode)
+        td.update({"reward": reward[:, None], "done": truncated[:, None].clone(),
+                   "terminated": torch.zeros(self.n, 1, dtype=torch.bool), "truncated": truncated[:, None].clone()})
+        return td
+
+
+def make_standin_env(cfg):
+    return PointMassCaptureEnv(cfg)
+
+
+class GoalSeekingPolicy:
+    """Scripted stand-in baseline: drive the point straight at the goal (uses the raw keys)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def __call__(self, td):
+        d = td["raw", "goal"] - td["raw", "rock_pos"]
+        action = torch.zeros(td.shape[0], 3)
+        action[:, :2] = (20.0 * d).clamp(-1, 1)
+        td["action"] = action
+        return td
+
+
+class InterruptingEnv(PointMassCaptureEnv):
+    """Raises KeyboardInterrupt on its 50th step (Ctrl-C mid-collection)."""
+
+    def _step(self, tensordict):
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps == 50:
+            raise KeyboardInterrupt
+        return super()._step(tensordict)
+
+
+# ---- fixtures --------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def conf_dir(tmp_path_factory):
+    return make_conf_copy(tmp_path_factory.mktemp("conf") / "conf")
+
+
+@pytest.fixture(scope="module")
+def trained_run(conf_dir, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "smoke"
+    T.main(["--config-dir", str(conf_dir), *SMALL, "+scenario=sand", f"hydra.run.dir={run}"])
+    return run
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ---- tests -----------------------------------------------------------------------------------
+
+
+def test_standin_env_matches_contract(conf_dir):
+    env = make_standin_env(resolve_runtime(compose(SMALL, conf_dir)))
+    check_env_specs(env)
+    assert env.observation_spec["observation"].shape == (2, 17) and env.action_spec.shape == (2, 3)
+
+
+def test_train_writes_checkpoint_metrics_config_and_plots(trained_run):
+    for name in ("checkpoints/last.pt", "metrics.csv", "config.yaml", "training_curves.png"):
+        assert (trained_run / name).is_file(), name
+    assert any((trained_run / "tb").iterdir())
+    rows = read_csv(trained_run / "metrics.csv")
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert [int(r["frames"]) for r in rows] == [40, 80, 120]
+    assert int(rows[-1]["episodes"]) == 12  # 2 envs x 60 steps / horizon 10
+    ck = load_checkpoint(trained_run / "checkpoints" / "last.pt")
+    assert (ck["iteration"], ck["frames"]) == (3, 120)
+    assert ck["config"]["scenario"]["name"] == "sand" and ck["choices"]["material"] == "sand"
+    assert ck["config"]["ppo"]["frames_per_batch"] == 40 and ck["config"]["device"] == "cpu"
+    assert set(ck["policy"]) and set(ck["value"]) and ck["optimizer"]["state"]
+    assert not list((trained_run / "checkpoints").glob(".*tmp*"))  # atomic write leaves no temp file
+
+
+def test_resume_continues_from_the_checkpoint(trained_run, conf_dir, tmp_path):
+    run = tmp_path / "run"
+    T.main(["--config-dir", str(conf_dir), *SMALL, "+scenario=sand", f"hydra.run.dir={run}"])
+    before = load_checkpoint(run)
+    # resume from a different cwd-relative Hydra dir: outputs go to the resumed run dir
+    T.main(["--config-dir", str(conf_dir), f"resume={run}", "ppo.total_steps=200", "+scenario=sand",
+            f"hydra.run.dir={tmp_path / 'other'}"])
+    after = load_checkpoint(run)
+    assert (before["iteration"], before["frames"]) == (3, 120)
+    assert (after["iteration"], after["frames"]) == (5, 200)
+    assert after["config"]["ppo"]["total_steps"] == 200 and after["config"]["scenario"]["name"] == "sand"
+    assert not torch.equal(after["policy"]["module.0.module.0.0.weight"], before["policy"]["module.0.module.0.0.weight"])
+    rows = read_csv(run / "metrics.csv")
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
+    assert not (tmp_path / "other" / "metrics.csv").exists()
+    with pytest.raises(SystemExit) as exc:  # changing a config group of a resumed run is refused
+        T.main(["--config-dir", str(conf_dir), f"resume={run}", "+scenario=training", f"hydra.run.dir={tmp_path / 'x'}"])
+    assert exc.value.code == 2
+
+
+def test_evaluate_all_scenarios_writes_table_json_and_figures(trained_run, conf_dir, tmp_path, capsys):
+    out = tmp_path / "eval"
+    E.main(["--config-dir", str(conf_dir), f"checkpoint={trained_run / 'checkpoints' / 'last.pt'}", "scenario=all",
+            "sim=ci", "device=cpu", "task.horizon=10", "episodes=4", "baseline=true", f"env_factory={FACTORY}",
+            "baseline_policy=tests.test_train_pipeline:GoalSeekingPolicy", f"hydra.run.dir={out}"])
+    report = json.loads((out / "eval.json").read_text())
+    assert set(report["scenarios"]) == {"training", "unseen_rocks", "sand"} == set(report["baseline"])
+    for name, s in report["scenarios"].items():
+        assert s["episodes"] == 4 and 0.0 <= s["success_rate"] <= 1.0
+        lo, hi = s["success_ci95"]
+        assert lo <= s["success_rate"] <= hi
+        assert math.isfinite(s["reward_mean"]) and s["reward_std"] >= 0
+        assert Path(s["figure"]).is_file() and report["config"][name]["scenario"]["name"] == name
+    assert report["config"]["sand"]["material"]["name"] == "sand"
+    # the goal-seeking baseline succeeds nearly always on the stand-in: the table discriminates
+    assert min(b["success_rate"] for b in report["baseline"].values()) >= 0.75
+    table = (out / "eval_table.md").read_text()
+    assert table.count("| scripted |") == 3 and table.count("| ppo |") == 3 and "±" in table
+    assert "success rate [95 % CI]" in capsys.readouterr().out
+
+
+def test_multirun_sweeps_seeds_and_scenarios(conf_dir, tmp_path):
+    sweep = tmp_path / "sweep"
+    T.main(["--config-dir", str(conf_dir), "-m", "seed=0,1", "+scenario=training,sand", *SMALL,
+            "ppo.total_steps=40", f"hydra.sweep.dir={sweep}"])
+    runs = sorted(p.parent.parent for p in sweep.glob("*/checkpoints/last.pt"))
+    assert len(runs) == 4
+    seen = {(load_checkpoint(r)["config"]["seed"], load_checkpoint(r)["config"]["scenario"]["name"]) for r in runs}
+    assert seen == {(0, "training"), (0, "sand"), (1, "training"), (1, "sand")}
+
+
+def test_keyboard_interrupt_saves_a_resumable_checkpoint(conf_dir, tmp_path):
+    cfg = compose(SMALL, conf_dir)
+    with pytest.raises(SystemExit) as exc:
+        T.train(cfg, tmp_path / "run", make_env=InterruptingEnv)
+    assert exc.value.code == 130
+    ck = load_checkpoint(tmp_path / "run")
+    assert (ck["iteration"], ck["frames"]) == (2, 80)  # step 50 falls in the third 20-step rollout
+
+
+def test_missing_env_module_is_a_clear_config_error(conf_dir, tmp_path):
+    cfg = compose([*SMALL, "env_factory=rockrl.no_such_env:make_env"], conf_dir)
+    with pytest.raises(ConfigError, match="env_factory: module 'rockrl.no_such_env' not found"):
+        T.train(cfg, tmp_path / "run")
+
+
+def test_checkpoint_errors_name_the_file(tmp_path):
+    with pytest.raises(CheckpointError, match="missing.pt: checkpoint not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="bad.pt: unreadable"):
+        load_checkpoint(bad)
+    save_checkpoint(tmp_path / "x.pt", {"policy": {}})
+    with pytest.raises(CheckpointError, match="not a rockrl checkpoint"):
+        load_checkpoint(tmp_path / "x.pt")
+
+
+def test_rollout_keeps_unclipped_action_and_env_gets_clipped(conf_dir):
+    cfg = resolve_runtime(compose([*SMALL, "ppo.log_std_init=1.0"], conf_dir))
+    env = P.clip_env_actions(make_standin_env(cfg))  # the stand-in asserts |action| <= 1 in _step
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    with set_exploration_type(ExplorationType.RANDOM):  # as the collector does
+        data = env.rollout(20, actor)
+    assert data["action"].abs().max() > 1.0  # std e^1: the stored sample is the unclipped one
+    logp = actor.get_dist(data.select("observation")).log_prob(data["action"])
+    assert torch.allclose(logp, data["action_log_prob"], atol=1e-5)  # PPO's ratio uses that sample
+
+
+def test_ppo_update_raises_probability_of_advantaged_actions(conf_dir):
+    """One-step bandit: reward +1 when action[0] > 0, else -1; one update must move the mean up."""
+    torch.manual_seed(0)
+    cfg = resolve_runtime(compose([*SMALL, "ppo.total_steps=512", "ppo.steps_per_env=1", "sim.num_envs=512",
+                                   "ppo.minibatch_size=128", "ppo.entropy_coef=0"], conf_dir))
+    actor, critic = P.make_actor(17, 3, cfg.ppo, "cpu"), P.make_critic(17, cfg.ppo, "cpu")
+    loss, adv = P.make_loss(actor, critic, cfg.ppo)
+    opt = P.make_optimizer(loss, cfg.ppo)
+    obs = torch.zeros(512, 1, 17)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = actor(TensorDict({"observation": obs}, [512, 1]))
+    reward = torch.where(td["action"][..., :1] > 0, 1.0, -1.0)
+    ones = torch.ones(512, 1, 1, dtype=torch.bool)
+    td["next"] = TensorDict({"observation": obs, "reward": reward, "done": ones, "terminated": ones,
+                             "truncated": ~ones}, [512, 1])
+    mean_before = float(td["loc"][0, 0, 0])
+    stats = P.ppo_update(td, loss, adv, opt, P.make_minibatch_buffer(512, cfg.ppo, "cpu"), cfg.ppo, 3e-3)
+    with torch.no_grad():
+        mean_after = float(actor(TensorDict({"observation": obs[:1]}, [1, 1]))["loc"][0, 0, 0])
+    assert stats["minibatch_updates"] == 4 * 4
+    assert mean_after > mean_before + 0.01, (mean_before, mean_after)
+    assert 0.0 <= stats["clip_fraction"] <= 1.0 and math.isfinite(stats["loss_critic"])
+
+
+def test_wilson_interval_in_eval_summary():
+    rows = [{"success": 1.0, "return": 10.0, "time_to_goal": 1.0, "max_tilt": 0.01}] * 8 + \
+           [{"success": 0.0, "return": 0.0, "time_to_goal": float("nan"), "max_tilt": 0.03}] * 2
+    s = E.summarise(rows)
+    assert s["episodes"] == 10 and s["success_rate"] == 0.8
+    assert s["success_ci95"] == pytest.approx([0.490162, 0.943318], abs=2e-6)
+    assert s["reward_mean"] == 8.0 and s["reward_std"] == pytest.approx(np.std([10.0] * 8 + [0.0] * 2, ddof=1))
+    assert s["time_to_goal_mean"] == 1.0 and s["max_tilt_max"] == 0.03
