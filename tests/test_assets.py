@@ -39,7 +39,8 @@ def test_generator_reproduces_shipped_rocks(tmp_path):
         assert p.read_bytes() == shipped.read_bytes(), f"{p.name} differs from the shipped file: rerun the script"
 
 
-def test_shipped_rocks_closed_sized_and_distinct():
+def test_shipped_rocks_closed_sized_and_distinct(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # relative asset paths must resolve against the repo root from anywhere
     ext = {}
     for name in ROCKS:
         path = REPO / "assets" / "rocks" / f"{name}.obj"
@@ -181,7 +182,7 @@ def test_bad_meshes_raise_one_line_asset_errors(tmp_path):
     assert "cannot read" in err(bad_ply)
     text = tmp_path / "words.stl"
     text.write_text("this is not a mesh\n")
-    err(text)
+    assert "no triangles" in err(text)
     tri = tmp_path / "triangle.obj"
     tri.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     assert "watertight" in err(tri)
