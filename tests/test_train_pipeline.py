@@ -28,7 +28,10 @@ from rockrl.checkpoint import load_checkpoint, save_checkpoint
 from rockrl.config import compose, resolve_runtime
 from rockrl.errors import CheckpointError, ConfigError
 
-from test_config import make_conf_copy  # noqa: E402  (tests/ is on sys.path under pytest)
+try:  # tests/ is on sys.path under pytest; imported as tests.test_train_pipeline by env_factory otherwise
+    from test_config import make_conf_copy
+except ImportError:
+    from tests.test_config import make_conf_copy
 
 FACTORY = "tests.test_train_pipeline:make_standin_env"
 SMALL = ["sim=ci", "device=cpu", "task.horizon=10", "ppo.steps_per_env=20", "ppo.minibatch_size=20",

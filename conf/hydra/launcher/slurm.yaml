@@ -3,6 +3,8 @@
 # Use:      python -m rockrl.train -m hydra/launcher=slurm seed=0,1,2 +scenario=training,sand \
 #               hydra.launcher.partition=gpu hydra.launcher.timeout_min=120
 # Each sweep job is one SLURM job with one GPU; logs land in the sweep dir under .submitit/.
+# Check a sweep locally first with the same plugin: hydra/launcher=submitit_local (jobs run as local
+# subprocesses through submitit; verified with hydra-submitit-launcher 1.2.0 / submitit 1.5.4).
 # Every key below is a field of the plugin's `submitit_slurm` config and can be overridden on the
 # command line as hydra.launcher.<key>=...
 defaults:
