@@ -111,7 +111,7 @@ def rolling_resistance_torque(
     normal: wp.vec3,
     normal_force_mag: float,
     r_eff: float,
-    rolling_inertia: float,
+    m_eff: float,
     rolling_spring: wp.vec3,
     dt: float,
 ):
@@ -119,9 +119,10 @@ def rolling_resistance_torque(
 
     ``rel_omega`` = omega_self - omega_other (rad/s); only its tangential (rolling) part is resisted,
     twisting about the normal is free. ``r_eff`` = r_i r_j / (r_i + r_j) for a pair, the radius for a wall.
-    ``rolling_inertia`` (kg m^2): inertia of the rolling mode about the contact, for spheres
-    1 / (1/(1.4 m_i r_i^2) + 1/(1.4 m_j r_j^2)) (Ai et al.); it sets the viscous part
-    C_r = 2 zeta sqrt(k_r I_r), which makes the rolling spring settle instead of ringing.
+    A viscous part C_r = 2 zeta sqrt(k_r I_r) makes the rolling spring settle instead of ringing, with
+    the rolling inertia I_r = 1.4 m_eff r_eff^2 (kg m^2): exactly Ai et al.'s I + m r^2 for a sphere on a
+    fixed surface; for two equal spheres it is 1/4 of theirs (rolling dashpot at zeta/2, within the range
+    of their free damping parameter) -- chosen so the function needs only the pair's m_eff and r_eff.
     """
     res = RollingResult()
     res.torque = wp.vec3(0.0)
@@ -132,7 +133,7 @@ def rolling_resistance_torque(
     theta = rolling_spring - wp.dot(rolling_spring, normal) * normal
     theta = theta + w_roll * dt
     k_r = 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
-    c_r = 2.0 * mat.damping_ratio * wp.sqrt(k_r * rolling_inertia)
+    c_r = 2.0 * mat.damping_ratio * wp.sqrt(k_r * 1.4 * m_eff * r_eff * r_eff)
     m = -k_r * theta - c_r * w_roll
     m_max = mat.rolling_friction * r_eff * normal_force_mag
     m_mag = wp.length(m)
@@ -248,7 +249,6 @@ def sphere_contact_wrench(
     rel_omega: wp.vec3,
     r_eff: float,
     m_eff: float,
-    rolling_inertia: float,
     tangential_spring: wp.vec3,
     rolling_spring: wp.vec3,
     dt: float,
@@ -259,8 +259,7 @@ def sphere_contact_wrench(
     ``centre - arm * normal``; ``rel_vel_contact`` is the relative velocity of the contact points.
     """
     c = contact_force(mat, normal, overlap, rel_vel_contact, m_eff, tangential_spring, dt)
-    roll = rolling_resistance_torque(mat, rel_omega, normal, c.normal_force, r_eff, rolling_inertia, rolling_spring,
-                                     dt)
+    roll = rolling_resistance_torque(mat, rel_omega, normal, c.normal_force, r_eff, m_eff, rolling_spring, dt)
     w = ContactWrench()
     w.force = c.force
     # moment of the force about the centre; the normal part has no moment (lever parallel to normal)

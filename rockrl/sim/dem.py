@@ -177,8 +177,7 @@ def plane_contact_wrench(mat: ContactMaterial, normal: wp.vec3, centre_distance:
     overlap = r - centre_distance
     arm = centre_distance
     v_contact = v + wp.cross(w, -arm * normal)
-    return sphere_contact_wrench(mat, normal, overlap, arm, v_contact, w, r, m, 1.4 * m * r * r, t_spring, r_spring,
-                                 dt)
+    return sphere_contact_wrench(mat, normal, overlap, arm, v_contact, w, r, m, t_spring, r_spring, dt)
 
 
 @wp.kernel
@@ -234,9 +233,7 @@ def soil_forces_kernel(
         v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(wj, arm_j * n))
         m_eff = 1.0 / (inv_mi + inv_mass[j])
         r_eff = ri * rj / (ri + rj)
-        # rolling inertia about the contact of two solid spheres (1.4 m r^2 each, in series)
-        inertia_roll = 1.0 / (inv_mi / (1.4 * ri * ri) + inv_mass[j] / (1.4 * rj * rj))
-        cw = sphere_contact_wrench(soil_soil, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff, inertia_roll,
+        cw = sphere_contact_wrench(soil_soil, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
                                    nbr_tspring[i, s], nbr_rspring[i, s], dt)
         f += cw.force
         t += cw.torque
