@@ -44,9 +44,9 @@ from rockrl.stats import mean_std, wilson_interval
 RECORD_ENVS = 4  # envs whose per-step trajectories are recorded for the figures
 
 
-def load_policy(checkpoint: str | Path, obs_dim: int, action_dim: int, device) -> P.ProbabilisticActor:
+def load_policy(checkpoint: str | Path, obs_dim: int, action_dim: int, device, ckpt: dict | None = None) -> P.ProbabilisticActor:
     """The checkpoint's actor, built from the checkpoint's own ppo config (network shape)."""
-    ckpt = load_checkpoint(checkpoint, map_location=device)
+    ckpt = ckpt if ckpt is not None else load_checkpoint(checkpoint, map_location="cpu")
     ppo = from_container(ckpt["config"]["ppo"])
     saved = (ckpt.get("obs_dim"), ckpt.get("action_dim"))
     if saved != (None, None) and saved != (obs_dim, action_dim):
@@ -187,6 +187,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         if cfg.scenario.mode == "human":
             raise ConfigError("scenario.mode: human episodes are driven by the teleop feature, not rockrl.evaluate")
         cfg = resolve_runtime(cfg)
+        ckpt = load_checkpoint(cfg.checkpoint, map_location="cpu")  # fail fast, before building the env
         if cfg.video:
             print("note: video=true is not implemented yet (rendering comes later); continuing without", file=sys.stderr)
         device = torch.device(cfg.device)
@@ -195,7 +196,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         env.set_seed(int(cfg.seed))
         obs_dim = int(env.observation_spec["observation"].shape[-1])
         action_dim = int(env.action_spec.shape[-1])
-        actor = load_policy(cfg.checkpoint, obs_dim, action_dim, device)
+        actor = load_policy(cfg.checkpoint, obs_dim, action_dim, device, ckpt)
         report["checkpoint"] = str(cfg.checkpoint)
         dt = 1.0 / float(cfg.sim.control_hz)
         controllers = [("ppo", actor)]

@@ -339,3 +339,43 @@ def test_wilson_interval_in_eval_summary():
     assert s["success_ci95"] == pytest.approx([0.490162, 0.943318], abs=2e-6)
     assert s["reward_mean"] == 8.0 and s["reward_std"] == pytest.approx(np.std([10.0] * 8 + [0.0] * 2, ddof=1))
     assert s["time_to_goal_mean"] == 1.0 and s["max_tilt_max"] == 0.03
+
+
+def test_evaluate_cli_errors_are_one_line(conf_dir, tmp_path, capsys):
+    base = ["--config-dir", str(conf_dir), "sim=ci", "device=cpu", f"env_factory={FACTORY}", f"hydra.run.dir={tmp_path}"]
+    for extra, expected in ((["checkpoint=nowhere/last.pt"], "error: nowhere/last.pt: checkpoint not found"),
+                            ([], "error: checkpoint: required"), (["+scenario=human", "checkpoint=x.pt"], "error: scenario.mode")):
+        with pytest.raises(SystemExit) as exc:
+            E.main(base + extra)
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+        assert exc.value.code == 2 and len(err) == 1 and err[0].startswith(expected), err
+
+
+def _real_env_ready() -> bool:
+    from rockrl.config import CONF_DIR
+    from test_config import OTHER_GROUP_FILES
+
+    if not all((CONF_DIR / f).is_file() for f in OTHER_GROUP_FILES):
+        return False
+    try:
+        from rockrl.env import make_env  # noqa: F401
+    except Exception:  # noqa: BLE001 - absent or mid-integration
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _real_env_ready(), reason="rockrl.env or its configs are not in this checkout yet")
+def test_real_env_train_resume_evaluate_smoke(tmp_path):
+    """The README's two commands, shortened: the real RockCaptureEnv with sim=ci on CPU."""
+    run = tmp_path / "smoke"
+    short = ["sim=ci", "device=cpu", "task.horizon=6", "ppo.steps_per_env=6", "logger.progress_bar=false"]
+    T.main([*short, "+scenario=sand", "ppo.total_steps=12", f"hydra.run.dir={run}"])
+    assert load_checkpoint(run)["frames"] == 12
+    T.main([*short, "+scenario=sand", f"resume={run}", "ppo.total_steps=24", f"hydra.run.dir={tmp_path / 'r2'}"])
+    assert load_checkpoint(run)["frames"] == 24
+    out = tmp_path / "eval"
+    E.main([f"checkpoint={run / 'checkpoints' / 'last.pt'}", "+scenario=unseen_rocks", *short[:3], "episodes=2",
+            f"hydra.run.dir={out}"])
+    s = json.loads((out / "eval.json").read_text())["scenarios"]["unseen_rocks"]
+    assert s["episodes"] == 2 and len(s["success_ci95"]) == 2 and math.isfinite(s["reward_mean"])
+    assert Path(s["figure"]).is_file()
