@@ -1,0 +1,94 @@
+# CAT 365-class excavator (66 t, 3.8 m^3 bucket): linkage geometry, masses, cylinders, tracks, start table.
+#
+# Frames: base frame = origin at the swing pin, x to the REAR of the machine (work area at -x), z up; the
+# manipulator moves in the x-z plane. Ground / soil surface at z = -1.30 (swing pin ~1.3 m above ground).
+# Link-local points are written [along, height]: the link laid horizontal, pointing at the work area (-x),
+# "along" measured from the link's proximal pin toward its distal pin, "height" upward. For the bucket this is
+# frame B with x_B = along, z_B = -height (pin at the origin, tip at [tip_radius, 0]; the mouth faces +z_B, i.e.
+# down when the bucket is laid tip-forward, and the shell bulges to -z_B, see rockrl/assets.py).
+#
+# Where the numbers come from: spec-sheet class figures of CAT 365/374-class machines (operating weight
+# 65,960 kg from the paper; boom 7.0-7.8 m, stick 3.3-3.9 m, 3.8 m^3 bucket with ~2.0 m tip radius, reach at
+# ground ~13 m, digging depth 8-9.6 m, 35 MPa main relief), and, for the pin positions the spec sheets do not
+# give, a documented design fit (scripts are not needed at run time): the free pins, the arm-cylinder lever
+# and the three reference lengths were fitted (differential evolution, then rounded to cm) so that
+#   * reach at ground level ~13 m and max digging depth ~8.5 m result from the strokes below,
+#   * every row of the paper's appendix-A start table puts the bucket above the soil and above and beyond the
+#     rock (tests/test_excavator.py::test_initial_table_rows_clear_the_rock),
+#   * cylinder lengths stay within realistic retracted/extended ratios (extended/retracted <= 1.7) and the
+#     four-bar keeps transmission angles > 29 deg (sin > 0.49) over the whole bucket stroke.
+# The bucket four-bar (rocker + link, lengths below) was fitted the same way for ~170 deg of bucket rotation.
+
+gravity: 9.81                     # m/s^2
+
+speed_limits: [0.3, 0.3, 0.2]     # m/s, boom, arm, bucket cylinder (paper sec. 3.5)
+relief_pressure: 35.0e6           # Pa, main relief class figure (CAT 365: 35 MPa; heavy lift 37 MPa not used)
+
+# Pin-to-pin cylinder lengths (m). q = length - reference_length (+ = extension); stroke limits follow as
+# [retracted - reference, extended - reference]. Bores/rods: class figures for 60-70 t machines
+# (two boom cylinders ~190 mm, one arm cylinder ~215 mm, one bucket cylinder ~190 mm).
+cylinders:
+  boom:   {retracted_length: 2.55, extended_length: 4.20, reference_length: 3.68, bore: 0.190, rod: 0.130, count: 2}
+  arm:    {retracted_length: 2.54, extended_length: 4.26, reference_length: 3.46, bore: 0.215, rod: 0.150, count: 1}
+  bucket: {retracted_length: 2.24, extended_length: 3.69, reference_length: 3.30, bore: 0.190, rod: 0.130, count: 1}
+
+geometry:
+  boom_foot: [-0.70, 0.85]          # base (x, z): 0.7 m ahead of the swing centre, ~2.15 m above ground
+  boom_cylinder_base: [-0.76, -0.30]  # base (x, z): on the upper frame, 1.15 m below the boom foot
+  boom:
+    length: 7.39                    # boom foot -> arm pin, m (class: 7.0-7.8)
+    cylinder_rod_pin: [3.25, 0.17]  # boom-cylinder rod eye on the boom belly
+    arm_cylinder_base_pin: [4.05, 0.97]  # arm-cylinder base on the boom top, near the knee
+  arm:
+    length: 3.52                    # arm pin -> bucket pin, m (class: 3.3-3.9)
+    cylinder_rod_pin: [-0.57, 0.95]  # arm-cylinder rod eye on the arm's rear lever (1.11 m lever)
+    bucket_cylinder_base_pin: [0.38, 0.88]  # bucket-cylinder base on the arm top
+    rocker_pivot: [3.14, 0.11]      # rocker (guide link) pivot on the arm, 0.38 m behind the bucket pin
+  bucket_linkage:
+    rocker_length: 0.89             # rocker pivot -> rocker/link/rod joint
+    link_length: 0.83               # rocker/link joint -> bucket link pin
+  bucket:
+    tip_radius: 2.0                 # pin -> cutting-edge tip (3.8 m^3 heaped with the assets.py bucket shape)
+    width: 2.0                      # internal width, m
+    link_pin: [-0.04, 0.47]         # bucket link pin (behind and above the hinge pin), frame B (-0.04, -0.47)
+  # Circle-intersection branches (+1/-1) that select the assembled closure of each triangle / the four-bar.
+  branches: {boom: 1, arm: -1, rocker: -1, link: -1}
+
+masses:                             # kg; cylinders and linkage parts lumped into the link that carries them
+  operating_weight: 65960           # paper sec. 3.1
+  boom: 6900                        # boom ~6.2 t + arm cylinder ~0.7 t (class figure ~6-7 t)
+  arm: 3600                         # stick ~3.0 t + bucket cylinder, rocker and link ~0.6 t
+  bucket: 3300                      # 3.8 m^3 HD bucket with teeth (assets.py steel estimate ~3.2 t)
+cog:                                # centres of mass, link-local [along, height]
+  boom: [3.30, 0.55]                # ~45 % along, above the chord (banana boom)
+  arm: [1.20, 0.15]                 # heavy end near the arm pin (lever, cylinders)
+  bucket: [0.90, 0.20]              # frame B (0.90, -0.20): steel CoG of assets.make_bucket_mesh(2.0, 2.0)
+
+base:                               # the rest of the machine standing on its tracks
+  rest_cog_x: 1.30                  # m, CoG of everything but boom/arm/bucket (upper frame + 11.5 t counterweight
+                                    # behind, undercarriage at 0): puts the machine CoG near the swing centre
+  ground_z: -1.30                   # track contact plane = soil surface (sim.bed.surface_z)
+  track_length: 5.30                # m on the ground per track (class: 5.0-5.5)
+  track_gauge: 2.75                 # m between track centrelines (class: 2.75-2.9)
+  shoe_width: 0.65                  # m  -> 2 x 5.30 x 0.65 = 6.89 m^2, 94 kPa at 66 t
+  subgrade_modulus: 3.0e7           # N/m^3, ground + undercarriage: medium-dense soil (Bowles: 24-80 MN/m^3
+                                    # for medium sands/clays): 3 mm rest sinkage, 0.12 deg pitch per 100 kN
+                                    # lifting the bucket at 10 m reach
+  springs_along: 10                 # springs per track row along the length (2 rows per track across the shoe)
+  tilt_limit: 0.30                  # rad, reported tilt saturates here; beyond the support polygon = tipping
+  reference_q: [0.0, 0.0, 0.0]      # manipulator pose of the unloaded machine that defines pitch = roll = 0
+
+# Paper appendix A: manipulator start by rock x. Row k applies for lower_edges[k] <= x < lower_edges[k-1];
+# x >= lower_edges[0] takes row 0, x < lower_edges[-1] the last row. q = (boom, arm, bucket), m.
+initial_configuration:
+  lower_edges: [-8.0, -8.5, -9.0, -9.5, -10.0, -10.5, -11.0, -11.5]
+  q:
+    - [0.13, 0.24, -0.88]
+    - [0.08, 0.11, -0.80]
+    - [0.06, -0.03, -0.74]
+    - [0.03, -0.15, -0.74]
+    - [-0.01, -0.33, -0.70]
+    - [-0.03, -0.39, -0.70]
+    - [-0.10, -0.57, -0.70]
+    - [-0.10, -0.70, -0.70]
+    - [-0.16, -0.80, -0.78]

@@ -1,0 +1,889 @@
+"""CAT 365-class excavator: closed-chain linkage kinematics, cylinder forces, actuation, base tilt.
+
+Frames (see conf/machine/cat365.yaml): base frame at the swing pin, x to the rear (work area at -x), z up; the
+manipulator is planar in x-z. Planar points are ``(x, z)`` pairs (``wp.vec2`` / numpy (2,)). A planar angle
+``beta`` is a rotation about +y: a link at angle beta points along ``(cos beta, -sin beta)``, so beta = pi
+points at the work area and increasing beta raises a forward-pointing link. Link-local points (x_l, z_l)
+map to ``pivot + R_y(beta) (x_l, z_l)``; the YAML writes them as [along, height] = (x_l, -z_l).
+
+Mechanism (all pins revolute, all links rigid):
+    boom   about the boom foot F, driven by the boom cylinder(s) upper-frame pin -> boom pin (triangle);
+    arm    about the arm pin A on the boom, driven by the arm cylinder boom pin -> arm lever (triangle);
+    bucket about the bucket pin P on the arm, driven by the bucket cylinder (arm pin -> rocker joint K)
+           through a four-bar: rocker R-K on the arm, link K-J, bucket crank P-J.
+    q_i = cylinder length - reference length (m, + = extension). Boom extension raises the boom, arm and
+    bucket extension curl in (toward the machine).
+
+Each closure is one circle intersection (``triangle_apex``), with an analytic derivative of the apex angle
+w.r.t. the cylinder length; the four-bar ratio comes from the rigid-link velocity constraint
+(v_J - v_K).(J - K) = 0. So the Jacobian d(pin_x, pin_z, alpha)/dq is exact, no finite differences.
+
+Statics (quasi-static): cylinder force F_i = -tau_i * dtheta_i/dq_i by virtual work, with tau_i the
+y-moment about joint i of every load distal to it (link weights incl. lumped cylinders, bucket contact
+wrench). Inertia is left out on purpose: at the cylinder speed limits the link rates are < 0.3 rad/s, so
+centripetal terms are < 1 % of the link weights, and the only large accelerations are the instantaneous
+speed steps the paper's actuator model itself idealises (a 0.3 m/s step in one 1/60 s step would put a
+~1000 kN inertial spike on the boom cylinder, an artefact of the idealisation, not a load).
+
+Base tilt: the manipulator's link weights and the bucket contact wrench act on the upper structure; with
+the rest of the machine they stand on one-sided vertical springs over both track footprints (2 rows per
+shoe x ``springs_along``). Quasi-static equilibrium of heave, pitch and roll is solved by Newton's method
+on the convex spring potential with backtracking (a few iterations; an active set of springs handles
+lift-off). Pitch theta > 0 = front (-x side) up; roll phi > 0 = +y side up (rotation about +x). The
+reported tilt is relative to the unloaded machine with the manipulator at ``base.reference_q``; when the
+centre of pressure leaves the support polygon (tipping) the tilt saturates at ``base.tilt_limit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import warp as wp
+
+from rockrl.errors import ConfigError, require
+
+CYLINDERS = ("boom", "arm", "bucket")
+
+
+# ------------------------------------------------------------------------------------------------------
+# parameters (host)
+# ------------------------------------------------------------------------------------------------------
+
+
+def _local(p) -> np.ndarray:
+    """YAML [along, height] -> link-local (x_l, z_l)."""
+    return np.array([float(p[0]), -float(p[1])])
+
+
+def _get(d: Mapping, key: str):
+    cur: Any = d
+    for part in key.split("."):
+        if not isinstance(cur, Mapping) or part not in cur:
+            raise ConfigError(f"machine.{key}: missing")
+        cur = cur[part]
+    return cur
+
+
+def _vec(d: Mapping, key: str, n: int) -> np.ndarray:
+    v = _get(d, key)
+    try:
+        a = np.asarray(list(v), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"machine.{key}: must be a list of {n} numbers, got {v!r}") from None
+    require(a.shape == (n,) and np.all(np.isfinite(a)), f"machine.{key}", f"must be {n} finite numbers", v)
+    return a
+
+
+def _num(d: Mapping, key: str, positive: bool = True) -> float:
+    v = _get(d, key)
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"machine.{key}: must be a number, got {v!r}") from None
+    require(np.isfinite(x) and (x > 0 or not positive), f"machine.{key}", "must be a positive number" if positive
+            else "must be finite", v)
+    return x
+
+
+@dataclass(frozen=True, eq=False)
+class ExcavatorParams:
+    """Every number of the machine (SI units; forces in kN where the name says so). Planar points are (x, z)
+    in the base frame or link-local (x_l, z_l), see the module docstring. Build with ``from_cfg``."""
+
+    gravity: float
+    speed_limits: np.ndarray          # (3,) m/s
+    reference_length: np.ndarray      # (3,) m, cylinder length at q = 0
+    stroke_min: np.ndarray            # (3,) m, q at full retraction
+    stroke_max: np.ndarray            # (3,) m, q at full extension
+    force_limits_kN: np.ndarray       # (3,) kN, push (extension) capacity: relief pressure x bore area x count
+    pull_force_limits_kN: np.ndarray  # (3,) kN, pull capacity: relief pressure x annulus area x count
+    boom_foot: np.ndarray             # (2,) base
+    boom_cylinder_base: np.ndarray    # (2,) base
+    boom_cylinder_rod: np.ndarray     # (2,) boom-local
+    boom_arm_pin: np.ndarray          # (2,) boom-local
+    boom_arm_cylinder_base: np.ndarray  # (2,) boom-local
+    arm_cylinder_rod: np.ndarray      # (2,) arm-local
+    arm_bucket_pin: np.ndarray        # (2,) arm-local
+    arm_bucket_cylinder_base: np.ndarray  # (2,) arm-local
+    arm_rocker_pivot: np.ndarray      # (2,) arm-local
+    rocker_length: float
+    link_length: float
+    bucket_link_pin: np.ndarray       # (2,) frame B (x_B, z_B)
+    tip_radius: float
+    bucket_width: float
+    branches: np.ndarray              # (4,) +-1: boom, arm, rocker, link closures
+    link_mass: np.ndarray             # (3,) kg: boom, arm, bucket (lumped)
+    link_cog: np.ndarray              # (3, 2) link-local CoGs
+    operating_weight: float           # kg
+    rest_cog_x: float                 # m, base x of the CoG of the machine without boom/arm/bucket
+    ground_z: float
+    track_length: float
+    track_gauge: float
+    shoe_width: float
+    subgrade_modulus: float           # N/m^3
+    springs_along: int
+    tilt_limit: float                 # rad
+    reference_q: np.ndarray           # (3,)
+    tilt_reference: np.ndarray        # (2,) rad, raw (pitch, roll) of the unloaded machine at reference_q
+    table_lower_edges: np.ndarray     # (K-1,) descending
+    table_q: np.ndarray               # (K, 3)
+
+    @property
+    def rest_mass(self) -> float:
+        return self.operating_weight - float(self.link_mass.sum())
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_cfg(cls, cfg) -> "ExcavatorParams":
+        """From the ``machine`` config group (DictConfig or mapping); ConfigError names the bad key."""
+        try:
+            from omegaconf import DictConfig, OmegaConf
+
+            if isinstance(cfg, DictConfig):
+                cfg = OmegaConf.to_container(cfg, resolve=True)
+        except ImportError:  # pragma: no cover - omegaconf is a dependency
+            pass
+        require(isinstance(cfg, Mapping), "machine", "must be a mapping (conf/machine/*.yaml)", type(cfg).__name__)
+        d = cfg
+        speed = _vec(d, "speed_limits", 3)
+        require(np.all(speed > 0), "machine.speed_limits", "must be > 0 m/s", speed.tolist())
+        p_relief = _num(d, "relief_pressure")
+        ref, smin, smax, push, pull = (np.zeros(3) for _ in range(5))
+        for i, name in enumerate(CYLINDERS):
+            k = f"cylinders.{name}"
+            lr, le, l0 = (_num(d, f"{k}.{f}") for f in ("retracted_length", "extended_length", "reference_length"))
+            require(lr < le <= 2.0 * lr, f"machine.{k}", "needs retracted < extended <= 2 x retracted (the stroke "
+                    "must fit inside the cylinder)", (lr, le))
+            bore, rod, count = _num(d, f"{k}.bore"), _num(d, f"{k}.rod"), _num(d, f"{k}.count")
+            require(rod < bore, f"machine.{k}.rod", "must be smaller than the bore", rod)
+            require(float(count).is_integer(), f"machine.{k}.count", "must be a whole number", count)
+            ref[i], smin[i], smax[i] = l0, lr - l0, le - l0
+            push[i] = p_relief * np.pi / 4 * bore**2 * count / 1e3
+            pull[i] = p_relief * np.pi / 4 * (bore**2 - rod**2) * count / 1e3
+        g = "geometry"
+        lb, la = _num(d, f"{g}.boom.length"), _num(d, f"{g}.arm.length")
+        branches = np.array([_num(d, f"{g}.branches.{b}", positive=False) for b in ("boom", "arm", "rocker", "link")])
+        require(np.all(np.abs(branches) == 1), f"machine.{g}.branches", "must each be +1 or -1", branches.tolist())
+        masses = np.array([_num(d, f"masses.{n}") for n in CYLINDERS])
+        w = _num(d, "masses.operating_weight")
+        require(masses.sum() < w, "machine.masses", "boom + arm + bucket must be lighter than operating_weight",
+                masses.sum())
+        edges = _vec(d, "initial_configuration.lower_edges", len(_get(d, "initial_configuration.lower_edges")))
+        rows = np.asarray(_get(d, "initial_configuration.q"), dtype=np.float64)
+        require(rows.ndim == 2 and rows.shape == (len(edges) + 1, 3), "machine.initial_configuration.q",
+                f"must be {len(edges) + 1} rows of 3 (one more than lower_edges)", rows.shape)
+        require(np.all(np.diff(edges) < 0), "machine.initial_configuration.lower_edges", "must strictly decrease",
+                edges.tolist())
+        for r, row in enumerate(rows):
+            require(np.all(row >= smin) and np.all(row <= smax), f"machine.initial_configuration.q[{r}]",
+                    f"outside the stroke limits [{np.round(smin, 3).tolist()}, {np.round(smax, 3).tolist()}]",
+                    row.tolist())
+        n_along = _num(d, "base.springs_along")
+        require(float(n_along).is_integer() and n_along >= 2, "machine.base.springs_along", "must be an integer >= 2",
+                n_along)
+        tilt_limit = _num(d, "base.tilt_limit")
+        require(tilt_limit < 1.0, "machine.base.tilt_limit", "must be < 1 rad", tilt_limit)
+        ref_q = _vec(d, "base.reference_q", 3)
+        require(np.all(ref_q >= smin) and np.all(ref_q <= smax), "machine.base.reference_q",
+                "must lie inside the stroke limits", ref_q.tolist())
+        params = cls(
+            gravity=_num(d, "gravity"), speed_limits=speed, reference_length=ref, stroke_min=smin, stroke_max=smax,
+            force_limits_kN=push, pull_force_limits_kN=pull,
+            boom_foot=_vec(d, f"{g}.boom_foot", 2), boom_cylinder_base=_vec(d, f"{g}.boom_cylinder_base", 2),
+            boom_cylinder_rod=_local(_vec(d, f"{g}.boom.cylinder_rod_pin", 2)), boom_arm_pin=np.array([lb, 0.0]),
+            boom_arm_cylinder_base=_local(_vec(d, f"{g}.boom.arm_cylinder_base_pin", 2)),
+            arm_cylinder_rod=_local(_vec(d, f"{g}.arm.cylinder_rod_pin", 2)), arm_bucket_pin=np.array([la, 0.0]),
+            arm_bucket_cylinder_base=_local(_vec(d, f"{g}.arm.bucket_cylinder_base_pin", 2)),
+            arm_rocker_pivot=_local(_vec(d, f"{g}.arm.rocker_pivot", 2)),
+            rocker_length=_num(d, f"{g}.bucket_linkage.rocker_length"),
+            link_length=_num(d, f"{g}.bucket_linkage.link_length"),
+            bucket_link_pin=_local(_vec(d, f"{g}.bucket.link_pin", 2)),
+            tip_radius=_num(d, f"{g}.bucket.tip_radius"), bucket_width=_num(d, f"{g}.bucket.width"),
+            branches=branches, link_mass=masses,
+            link_cog=np.stack([_local(_vec(d, f"cog.{n}", 2)) for n in CYLINDERS]),
+            operating_weight=w, rest_cog_x=_num(d, "base.rest_cog_x", positive=False),
+            ground_z=_num(d, "base.ground_z", positive=False), track_length=_num(d, "base.track_length"),
+            track_gauge=_num(d, "base.track_gauge"), shoe_width=_num(d, "base.shoe_width"),
+            subgrade_modulus=_num(d, "base.subgrade_modulus"), springs_along=int(n_along), tilt_limit=tilt_limit,
+            reference_q=ref_q, tilt_reference=np.zeros(2), table_lower_edges=edges, table_q=rows)
+        require(params.shoe_width < params.track_gauge, "machine.base.shoe_width", "must be < track_gauge",
+                params.shoe_width)
+        exc = Excavator(params)
+        # the linkage must assemble (every triangle closes) over the whole stroke box
+        for q in np.stack(np.meshgrid(*[np.linspace(smin[i], smax[i], 5) for i in range(3)]), -1).reshape(-1, 3):
+            if not exc.forward_kinematics(q)["valid"]:
+                raise ConfigError(f"machine.geometry: the linkage does not assemble at q={np.round(q, 3).tolist()} "
+                                  "(a cylinder is too short/long for its triangle)")
+        raw = exc.support_tilt_raw(*exc.support_loads(ref_q, np.zeros(3), np.zeros(3)))
+        require(not raw[2], "machine.base", "the unloaded machine tips over at reference_q (check rest_cog_x)")
+        return dataclasses.replace(params, tilt_reference=np.array(raw[:2]))
+
+    # ---------------------------------------------------------------- table and helpers
+    def initial_q_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower_edges (K-1,) descending, q rows (K, 3)) of the appendix-A start table."""
+        return self.table_lower_edges.copy(), self.table_q.copy()
+
+    def initial_q_for_rock_x(self, rock_x: np.ndarray) -> np.ndarray:
+        """Appendix-A start configuration (n, 3) for rock x positions (n,): row k for edges[k] <= x < edges[k-1]."""
+        x = np.asarray(rock_x, dtype=np.float64).reshape(-1)
+        idx = (x[:, None] < self.table_lower_edges[None, :]).sum(-1)
+        return self.table_q[idx].copy()
+
+    def bucket_mesh_kwargs(self) -> dict:
+        """Arguments for ``rockrl.assets.make_bucket_mesh`` so the mesh matches this machine's bucket."""
+        return {"width": self.bucket_width, "tip_radius": self.tip_radius}
+
+    def to_warp(self) -> "ExcavatorModel":
+        m = ExcavatorModel()
+        v2 = lambda a: wp.vec2(float(a[0]), float(a[1]))  # noqa: E731
+        v3 = lambda a: wp.vec3(float(a[0]), float(a[1]), float(a[2]))  # noqa: E731
+        m.gravity = float(self.gravity)
+        m.speed_limit = v3(self.speed_limits)
+        m.reference_length = v3(self.reference_length)
+        m.stroke_min, m.stroke_max = v3(self.stroke_min), v3(self.stroke_max)
+        m.push_limit_kN, m.pull_limit_kN = v3(self.force_limits_kN), v3(self.pull_force_limits_kN)
+        m.boom_foot, m.boom_cylinder_base = v2(self.boom_foot), v2(self.boom_cylinder_base)
+        m.boom_cylinder_rod, m.boom_arm_pin = v2(self.boom_cylinder_rod), v2(self.boom_arm_pin)
+        m.boom_arm_cylinder_base = v2(self.boom_arm_cylinder_base)
+        m.arm_cylinder_rod, m.arm_bucket_pin = v2(self.arm_cylinder_rod), v2(self.arm_bucket_pin)
+        m.arm_bucket_cylinder_base, m.arm_rocker_pivot = v2(self.arm_bucket_cylinder_base), v2(self.arm_rocker_pivot)
+        m.rocker_length, m.link_length = float(self.rocker_length), float(self.link_length)
+        m.bucket_link_pin, m.tip_radius = v2(self.bucket_link_pin), float(self.tip_radius)
+        m.branches = wp.vec4(*[float(b) for b in self.branches])
+        m.link_mass = v3(self.link_mass)
+        m.boom_cog, m.arm_cog, m.bucket_cog = (v2(c) for c in self.link_cog)
+        m.rest_mass, m.rest_cog_x, m.ground_z = float(self.rest_mass), float(self.rest_cog_x), float(self.ground_z)
+        m.track_length, m.track_gauge, m.shoe_width = float(self.track_length), float(self.track_gauge), float(
+            self.shoe_width)
+        m.subgrade_modulus, m.springs_along = float(self.subgrade_modulus), int(self.springs_along)
+        m.tilt_limit, m.tilt_reference = float(self.tilt_limit), v2(self.tilt_reference)
+        return m
+
+
+# ------------------------------------------------------------------------------------------------------
+# numpy reference implementation (float64): tests, rendering, host-side checks
+# ------------------------------------------------------------------------------------------------------
+
+
+def _rot(beta: float, v: np.ndarray) -> np.ndarray:
+    c, s = np.cos(beta), np.sin(beta)
+    return np.array([v[0] * c + v[1] * s, -v[0] * s + v[1] * c])
+
+
+def _swirl(r: np.ndarray) -> np.ndarray:
+    """Velocity of point r (relative to the axis) for a unit rotation rate about +y."""
+    return np.array([r[1], -r[0]])
+
+
+def _angle(v: np.ndarray) -> float:
+    return float(np.arctan2(-v[1], v[0]))
+
+
+def _moment_y(r: np.ndarray, f: np.ndarray) -> float:
+    """y-moment (N m) of planar force f (x, z) applied at r (x, z) relative to the axis."""
+    return float(r[1] * f[0] - r[0] * f[1])
+
+
+def _apex(pivot, anchor, r_pivot, r_anchor, branch):
+    """Point X with |X - pivot| = r_pivot, |X - anchor| = r_anchor, on side ``branch`` of pivot->anchor.
+    Returns X, d(angle of X - pivot)/d r_anchor, closes (bool)."""
+    d = anchor - pivot
+    dl = np.linalg.norm(d)
+    dh = d / dl
+    c = (r_pivot**2 + dl**2 - r_anchor**2) / (2 * r_pivot * dl)
+    ok = abs(c) < 1.0
+    c = float(np.clip(c, -1.0, 1.0))
+    s = np.sqrt(max(1.0 - c * c, 1e-12))
+    x = pivot + r_pivot * (c * dh + branch * s * _swirl(dh))
+    return x, branch * r_anchor / (r_pivot * dl * s), ok
+
+
+class Excavator:
+    """Numpy (float64) reference of the Warp functions below; also gives link polylines for rendering."""
+
+    def __init__(self, params: ExcavatorParams):
+        self.p = params
+
+    def forward_kinematics(self, q) -> dict:
+        """q (3,) -> dict of base-frame points (x, z), absolute link angles (rad, about +y), dtheta/dq (3,)
+        (rad/m, each link relative to its parent), cylinder lengths and ``valid`` (every closure assembles)."""
+        p = self.p
+        q = np.asarray(q, dtype=np.float64)
+        length = p.reference_length + q
+        br = p.branches
+        foot = p.boom_foot
+        rod1, k1, ok1 = _apex(foot, p.boom_cylinder_base, np.linalg.norm(p.boom_cylinder_rod), length[0], br[0])
+        boom = _angle(rod1 - foot) - _angle(p.boom_cylinder_rod)
+        arm_pin = foot + _rot(boom, p.boom_arm_pin)
+        arm_cyl_base = foot + _rot(boom, p.boom_arm_cylinder_base)
+        rod2, k2, ok2 = _apex(arm_pin, arm_cyl_base, np.linalg.norm(p.arm_cylinder_rod), length[1], br[1])
+        arm = _angle(rod2 - arm_pin) - _angle(p.arm_cylinder_rod)
+        bucket_pin = arm_pin + _rot(arm, p.arm_bucket_pin)
+        rocker_pivot = arm_pin + _rot(arm, p.arm_rocker_pivot)
+        bk_cyl_base = arm_pin + _rot(arm, p.arm_bucket_cylinder_base)
+        rocker_joint, kr, ok3 = _apex(rocker_pivot, bk_cyl_base, p.rocker_length, length[2], br[2])
+        link_pin, _, ok4 = _apex(bucket_pin, rocker_joint, np.linalg.norm(p.bucket_link_pin), p.link_length, br[3])
+        alpha = _angle(link_pin - bucket_pin) - _angle(p.bucket_link_pin)
+        link = link_pin - rocker_joint
+        ratio = (_swirl(rocker_joint - rocker_pivot) @ link) / (_swirl(link_pin - bucket_pin) @ link)
+        return dict(
+            boom_foot=foot.copy(), boom_cylinder_base=p.boom_cylinder_base.copy(), boom_cylinder_rod=rod1,
+            arm_pin=arm_pin, arm_cylinder_base=arm_cyl_base, arm_cylinder_rod=rod2, bucket_pin=bucket_pin,
+            rocker_pivot=rocker_pivot, bucket_cylinder_base=bk_cyl_base, rocker_joint=rocker_joint,
+            bucket_link_pin=link_pin, bucket_tip=bucket_pin + _rot(alpha, np.array([p.tip_radius, 0.0])),
+            boom_cog=foot + _rot(boom, p.link_cog[0]), arm_cog=arm_pin + _rot(arm, p.link_cog[1]),
+            bucket_cog=bucket_pin + _rot(alpha, p.link_cog[2]),
+            boom_angle=boom, arm_angle=arm, bucket_angle=alpha, dtheta_dq=np.array([k1, k2, kr * ratio]),
+            cylinder_length=length, valid=bool(ok1 and ok2 and ok3 and ok4))
+
+    def bucket_pose(self, q) -> tuple[np.ndarray, float]:
+        """(bucket pin (x, 0, z), alpha): frame B = translation(pin) * R_y(alpha)."""
+        k = self.forward_kinematics(q)
+        return np.array([k["bucket_pin"][0], 0.0, k["bucket_pin"][1]]), k["bucket_angle"]
+
+    def jacobian(self, q) -> np.ndarray:
+        """d(pin_x, pin_z, alpha)/dq (3, 3), analytic."""
+        k = self.forward_kinematics(q)
+        k1, k2, k3 = k["dtheta_dq"]
+        j = np.zeros((3, 3))
+        j[:2, 0] = k1 * _swirl(k["bucket_pin"] - k["boom_foot"])
+        j[:2, 1] = k2 * _swirl(k["bucket_pin"] - k["arm_pin"])
+        j[2] = [k1, k2, k3]
+        return j
+
+    def bucket_velocity(self, q, q_speed) -> tuple[np.ndarray, np.ndarray]:
+        """(pin linear velocity (3,), angular velocity (3,)) in the base frame for cylinder speeds q_speed."""
+        v = self.jacobian(q) @ np.asarray(q_speed, dtype=np.float64)
+        return np.array([v[0], 0.0, v[1]]), np.array([0.0, v[2], 0.0])
+
+    def cylinder_forces_kN(self, q, bucket_force, bucket_moment_about_pin) -> np.ndarray:
+        """Static cylinder forces (kN, + = pushing) holding link gravity + the bucket contact wrench (base frame,
+        force (3,) N at the pin, moment (3,) N m about the pin; only f_x, f_z, m_y act on the planar chain)."""
+        k = self.forward_kinematics(q)
+        f = np.asarray(bucket_force, dtype=np.float64)[[0, 2]]
+        my = float(np.asarray(bucket_moment_about_pin, dtype=np.float64)[1])
+        w = -self.p.gravity * self.p.link_mass
+        grav = [np.array([0.0, wi]) for wi in w]
+        p_pin, a_pin = k["bucket_pin"], k["arm_pin"]
+        tau3 = _moment_y(k["bucket_cog"] - p_pin, grav[2]) + my
+        tau2 = (_moment_y(k["arm_cog"] - a_pin, grav[1]) + _moment_y(k["bucket_cog"] - a_pin, grav[2])
+                + _moment_y(p_pin - a_pin, f) + my)
+        foot = k["boom_foot"]
+        tau1 = (_moment_y(k["boom_cog"] - foot, grav[0]) + _moment_y(k["arm_cog"] - foot, grav[1])
+                + _moment_y(k["bucket_cog"] - foot, grav[2]) + _moment_y(p_pin - foot, f) + my)
+        return -np.array([tau1, tau2, tau3]) * k["dtheta_dq"] / 1e3
+
+    def actuate(self, q, q_speed_cmd, prev_force_kN, dt) -> tuple[np.ndarray, np.ndarray]:
+        """(q_new, actual speed): speed-limited, stalled where the last loads exceed the force capacity in the
+        direction of motion, stopped at the stroke ends."""
+        p = self.p
+        q = np.asarray(q, dtype=np.float64)
+        v = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
+        f = np.asarray(prev_force_kN, dtype=np.float64)
+        v = np.where((v > 0) & (f > p.force_limits_kN), 0.0, v)
+        v = np.where((v < 0) & (f < -p.pull_force_limits_kN), 0.0, v)
+        q_new = np.clip(q + v * dt, p.stroke_min, p.stroke_max)
+        return q_new, (q_new - q) / dt
+
+    # ---------------------------------------------------------------- base
+    def track_springs(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Spring positions x (n,), y (n,) on the ground plane and the stiffness of each (N/m)."""
+        p = self.p
+        n = p.springs_along
+        xs = -0.5 * p.track_length + (np.arange(n) + 0.5) * p.track_length / n
+        ys = np.array([s * 0.5 * p.track_gauge + c * 0.25 * p.shoe_width for s in (-1, 1) for c in (-1, 1)])
+        x, y = np.meshgrid(xs, ys, indexing="ij")
+        return x.ravel(), y.ravel(), p.subgrade_modulus * (p.track_length / n) * (0.5 * p.shoe_width)
+
+    def support_loads(self, q, bucket_force, bucket_moment_about_pin) -> tuple[float, float, float]:
+        """(F_z N, M_y N m, M_x N m) of everything the tracks carry, about the ground point under the swing pin."""
+        p = self.p
+        k = self.forward_kinematics(q)
+        g = p.gravity
+        o = np.array([0.0, 0.0, p.ground_z])
+        to3 = lambda v: np.array([v[0], 0.0, v[1]])  # noqa: E731
+        pts = [np.array([p.rest_cog_x, 0.0, 0.0]), to3(k["boom_cog"]), to3(k["arm_cog"]), to3(k["bucket_cog"])]
+        masses = [p.rest_mass, *p.link_mass]
+        force = np.asarray(bucket_force, dtype=np.float64)
+        fz = force[2] - g * sum(masses)
+        mom = np.asarray(bucket_moment_about_pin, dtype=np.float64) + np.cross(to3(k["bucket_pin"]) - o, force)
+        for r, m in zip(pts, masses):
+            mom = mom + np.cross(r - o, np.array([0.0, 0.0, -g * m]))
+        return float(fz), float(mom[1]), float(mom[0])
+
+    def support_tilt_raw(self, fz, my, mx, iterations: int = 30) -> tuple[float, float, bool, float]:
+        """Absolute (pitch, roll, tipped, heave) of the machine on its one-sided track springs under loads
+        (F_z, M_y, M_x); heave (m, + = up) is the vertical displacement of the ground point under the swing pin."""
+        p = self.p
+        x, y, k = self.track_springs()
+        weight = -fz
+        lim = p.tilt_limit
+        if weight <= 0:
+            return float(np.sign(my) * lim), float(np.sign(mx) * lim), True, np.nan
+        # no equilibrium when the centre of pressure leaves the support polygon: the machine tips
+        x_cop, y_cop = my / weight, -mx / weight
+        out_x, out_y = abs(x_cop) >= x.max(), abs(y_cop) >= y.max()
+        if out_x or out_y:
+            return float(np.sign(my) * lim * out_x), float(np.sign(mx) * lim * out_y), True, np.nan
+        jac = np.stack([-np.ones_like(x), x, -y], 1)  # d(compression)/d(heave, pitch, roll)
+
+        def potential(u):
+            d = np.maximum(jac @ u, 0.0)
+            return 0.5 * k * np.sum(d * d) - (fz * u[0] + my * u[1] + mx * u[2])
+
+        u = np.zeros(3)
+        for _ in range(iterations):
+            d = jac @ u
+            act = d >= 0.0
+            grad = k * (jac[act].T @ d[act]) - np.array([fz, my, mx])
+            hess = k * (jac[act].T @ jac[act]) + 1e-9 * k * len(x) * np.eye(3)
+            step = -np.linalg.solve(hess, grad)
+            t, e0 = 1.0, potential(u)
+            while potential(u + t * step) > e0 + 1e-12 * abs(e0) and t > 1e-3:
+                t *= 0.5
+            u = u + t * step
+            if np.abs(t * step).max() < 1e-12:
+                break
+        return float(u[1]), float(u[2]), False, float(u[0])
+
+    def base_tilt(self, q, bucket_force, bucket_moment_about_pin) -> np.ndarray:
+        """(pitch, roll) rad relative to the unloaded machine at reference_q; saturates at tilt_limit."""
+        th, ph, tipped, _ = self.support_tilt_raw(*self.support_loads(q, bucket_force, bucket_moment_about_pin))
+        if not tipped:
+            th, ph = th - self.p.tilt_reference[0], ph - self.p.tilt_reference[1]
+        return np.clip(np.array([th, ph]), -self.p.tilt_limit, self.p.tilt_limit)
+
+    def reach_at_ground(self, ground_z: float | None = None) -> float:
+        """Max horizontal distance (m) from the swing axis to the bucket tip on the ground plane over the stroke
+        box (spec-sheet "reach at ground level"): bisection on the boom stroke for each arm/bucket stroke pair."""
+        p = self.p
+        zg = p.ground_z if ground_z is None else ground_z
+        best = 0.0
+        tip_z = lambda q: self.forward_kinematics(q)["bucket_tip"][1] - zg  # noqa: E731
+        for q2 in np.linspace(p.stroke_min[1], p.stroke_max[1], 8):
+            for q3 in np.linspace(p.stroke_min[2], p.stroke_max[2], 16):
+                lo, hi = p.stroke_min[0], p.stroke_max[0]
+                z_lo = tip_z(np.array([lo, q2, q3]))
+                if z_lo * tip_z(np.array([hi, q2, q3])) > 0:
+                    continue
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    z_mid = tip_z(np.array([mid, q2, q3]))
+                    if z_mid * z_lo > 0:
+                        lo, z_lo = mid, z_mid
+                    else:
+                        hi = mid
+                best = max(best, -self.forward_kinematics(np.array([lo, q2, q3]))["bucket_tip"][0])
+        return best
+
+    def max_digging_depth(self, ground_z: float | None = None) -> float:
+        """Deepest bucket-tip position below the ground plane (m) over the stroke box (boom fully down)."""
+        p = self.p
+        zg = p.ground_z if ground_z is None else ground_z
+        lowest = min(self.forward_kinematics(np.array([p.stroke_min[0], q2, q3]))["bucket_tip"][1]
+                     for q2 in np.linspace(p.stroke_min[1], p.stroke_max[1], 24)
+                     for q3 in np.linspace(p.stroke_min[2], p.stroke_max[2], 24))
+        return zg - lowest
+
+    def link_polylines(self, q) -> dict[str, np.ndarray]:
+        """Side-view polylines (n, 2) of (x, z) per part, for rendering."""
+        k = self.forward_kinematics(q)
+        return {
+            "boom": np.stack([k["boom_foot"], k["boom_cylinder_rod"], k["arm_cylinder_base"], k["arm_pin"]]),
+            "arm": np.stack([k["arm_cylinder_rod"], k["arm_pin"], k["bucket_cylinder_base"], k["arm_pin"],
+                             k["rocker_pivot"], k["bucket_pin"]]),
+            "bucket": np.stack([k["bucket_link_pin"], k["bucket_pin"], k["bucket_tip"]]),
+            "boom_cylinder": np.stack([k["boom_cylinder_base"], k["boom_cylinder_rod"]]),
+            "arm_cylinder": np.stack([k["arm_cylinder_base"], k["arm_cylinder_rod"]]),
+            "bucket_cylinder": np.stack([k["bucket_cylinder_base"], k["rocker_joint"]]),
+            "bucket_linkage": np.stack([k["rocker_pivot"], k["rocker_joint"], k["bucket_link_pin"]]),
+        }
+
+
+# ------------------------------------------------------------------------------------------------------
+# Warp (float32; same algorithms as the numpy reference, no allocation, graph-capturable)
+# ------------------------------------------------------------------------------------------------------
+
+
+@wp.struct
+class ExcavatorModel:
+    gravity: float
+    speed_limit: wp.vec3
+    reference_length: wp.vec3
+    stroke_min: wp.vec3
+    stroke_max: wp.vec3
+    push_limit_kN: wp.vec3
+    pull_limit_kN: wp.vec3
+    boom_foot: wp.vec2
+    boom_cylinder_base: wp.vec2
+    boom_cylinder_rod: wp.vec2
+    boom_arm_pin: wp.vec2
+    boom_arm_cylinder_base: wp.vec2
+    arm_cylinder_rod: wp.vec2
+    arm_bucket_pin: wp.vec2
+    arm_bucket_cylinder_base: wp.vec2
+    arm_rocker_pivot: wp.vec2
+    rocker_length: float
+    link_length: float
+    bucket_link_pin: wp.vec2
+    tip_radius: float
+    branches: wp.vec4
+    link_mass: wp.vec3
+    boom_cog: wp.vec2
+    arm_cog: wp.vec2
+    bucket_cog: wp.vec2
+    rest_mass: float
+    rest_cog_x: float
+    ground_z: float
+    track_length: float
+    track_gauge: float
+    shoe_width: float
+    subgrade_modulus: float
+    springs_along: int
+    tilt_limit: float
+    tilt_reference: wp.vec2
+
+
+@wp.struct
+class ManipulatorPose:
+    """Planar pose of the manipulator (base frame): absolute link angles, pins, dtheta/dq (rad/m)."""
+
+    boom_angle: float
+    arm_angle: float
+    bucket_angle: float
+    arm_pin: wp.vec2
+    bucket_pin: wp.vec2
+    dtheta_dq: wp.vec3
+    valid: float
+
+
+@wp.struct
+class ActuatorResult:
+    q: wp.vec3        # m, after one step
+    q_speed: wp.vec3  # m/s, actually executed
+
+
+@wp.func
+def planar_rotate(beta: float, v: wp.vec2):
+    c = wp.cos(beta)
+    s = wp.sin(beta)
+    return wp.vec2(v[0] * c + v[1] * s, -v[0] * s + v[1] * c)
+
+
+@wp.func
+def planar_swirl(r: wp.vec2):
+    """Velocity of r for a unit rotation rate about +y."""
+    return wp.vec2(r[1], -r[0])
+
+
+@wp.func
+def planar_angle(v: wp.vec2):
+    return wp.atan2(-v[1], v[0])
+
+
+@wp.func
+def moment_y(r: wp.vec2, f: wp.vec2):
+    return r[1] * f[0] - r[0] * f[1]
+
+
+@wp.func
+def triangle_apex(pivot: wp.vec2, anchor: wp.vec2, r_pivot: float, r_anchor: float, branch: float):
+    """Apex X of the triangle (pivot, anchor, X); returns X, d(angle(X - pivot))/d r_anchor, closes (1/0)."""
+    d = anchor - pivot
+    dl = wp.length(d)
+    dh = d / dl
+    c = (r_pivot * r_pivot + dl * dl - r_anchor * r_anchor) / (2.0 * r_pivot * dl)
+    ok = float(1.0)
+    if wp.abs(c) >= 1.0:
+        ok = 0.0
+    c = wp.clamp(c, -1.0, 1.0)
+    s = wp.sqrt(wp.max(1.0 - c * c, 1.0e-12))
+    x = pivot + r_pivot * (c * dh + branch * s * planar_swirl(dh))
+    return x, branch * r_anchor / (r_pivot * dl * s), ok
+
+
+@wp.func
+def forward_kinematics(m: ExcavatorModel, q: wp.vec3):
+    length = m.reference_length + q
+    foot = m.boom_foot
+    rod1, k1, ok1 = triangle_apex(foot, m.boom_cylinder_base, wp.length(m.boom_cylinder_rod), length[0],
+                                  m.branches[0])
+    boom = planar_angle(rod1 - foot) - planar_angle(m.boom_cylinder_rod)
+    arm_pin = foot + planar_rotate(boom, m.boom_arm_pin)
+    arm_cyl_base = foot + planar_rotate(boom, m.boom_arm_cylinder_base)
+    rod2, k2, ok2 = triangle_apex(arm_pin, arm_cyl_base, wp.length(m.arm_cylinder_rod), length[1], m.branches[1])
+    arm = planar_angle(rod2 - arm_pin) - planar_angle(m.arm_cylinder_rod)
+    bucket_pin = arm_pin + planar_rotate(arm, m.arm_bucket_pin)
+    rocker_pivot = arm_pin + planar_rotate(arm, m.arm_rocker_pivot)
+    bk_cyl_base = arm_pin + planar_rotate(arm, m.arm_bucket_cylinder_base)
+    joint, kr, ok3 = triangle_apex(rocker_pivot, bk_cyl_base, m.rocker_length, length[2], m.branches[2])
+    link_pin, kl, ok4 = triangle_apex(bucket_pin, joint, wp.length(m.bucket_link_pin), m.link_length, m.branches[3])
+    link = link_pin - joint
+    ratio = wp.dot(planar_swirl(joint - rocker_pivot), link) / wp.dot(planar_swirl(link_pin - bucket_pin), link)
+    pose = ManipulatorPose()
+    pose.boom_angle = boom
+    pose.arm_angle = arm
+    pose.bucket_angle = planar_angle(link_pin - bucket_pin) - planar_angle(m.bucket_link_pin)
+    pose.arm_pin = arm_pin
+    pose.bucket_pin = bucket_pin
+    pose.dtheta_dq = wp.vec3(k1, k2, kr * ratio)
+    pose.valid = ok1 * ok2 * ok3 * ok4
+    return pose
+
+
+@wp.func
+def bucket_pose(m: ExcavatorModel, q: wp.vec3):
+    """Frame B in the base frame: translation to the bucket pin, rotation alpha about +y."""
+    pose = forward_kinematics(m, q)
+    return wp.transform(wp.vec3(pose.bucket_pin[0], 0.0, pose.bucket_pin[1]),
+                        wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), pose.bucket_angle))
+
+
+@wp.func
+def bucket_jacobian(m: ExcavatorModel, q: wp.vec3):
+    """d(pin_x, pin_z, alpha)/dq as rows of a mat33."""
+    pose = forward_kinematics(m, q)
+    k = pose.dtheta_dq
+    c1 = k[0] * planar_swirl(pose.bucket_pin - m.boom_foot)
+    c2 = k[1] * planar_swirl(pose.bucket_pin - pose.arm_pin)
+    return wp.mat33(c1[0], c2[0], 0.0, c1[1], c2[1], 0.0, k[0], k[1], k[2])
+
+
+@wp.func
+def bucket_velocity(m: ExcavatorModel, q: wp.vec3, q_speed: wp.vec3):
+    """Bucket twist in the base frame: spatial_vector(angular (0, w_y, 0), linear pin velocity)."""
+    v = bucket_jacobian(m, q) * q_speed
+    return wp.spatial_vector(wp.vec3(0.0, v[2], 0.0), wp.vec3(v[0], 0.0, v[1]))
+
+
+@wp.func
+def cylinder_forces_kN(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, bucket_moment_about_pin: wp.vec3):
+    """Static cylinder forces (kN, + = pushing) for link gravity + the bucket contact wrench (base frame)."""
+    pose = forward_kinematics(m, q)
+    f = wp.vec2(bucket_force[0], bucket_force[2])
+    my = bucket_moment_about_pin[1]
+    w_boom = wp.vec2(0.0, -m.gravity * m.link_mass[0])
+    w_arm = wp.vec2(0.0, -m.gravity * m.link_mass[1])
+    w_bucket = wp.vec2(0.0, -m.gravity * m.link_mass[2])
+    p = pose.bucket_pin
+    a = pose.arm_pin
+    foot = m.boom_foot
+    boom_cog = foot + planar_rotate(pose.boom_angle, m.boom_cog)
+    arm_cog = a + planar_rotate(pose.arm_angle, m.arm_cog)
+    bucket_cog = p + planar_rotate(pose.bucket_angle, m.bucket_cog)
+    tau3 = moment_y(bucket_cog - p, w_bucket) + my
+    tau2 = moment_y(arm_cog - a, w_arm) + moment_y(bucket_cog - a, w_bucket) + moment_y(p - a, f) + my
+    tau1 = (moment_y(boom_cog - foot, w_boom) + moment_y(arm_cog - foot, w_arm) + moment_y(bucket_cog - foot, w_bucket)
+            + moment_y(p - foot, f) + my)
+    k = pose.dtheta_dq
+    return wp.vec3(-tau1 * k[0], -tau2 * k[1], -tau3 * k[2]) * 1.0e-3
+
+
+@wp.func
+def actuate(m: ExcavatorModel, q: wp.vec3, q_speed_cmd: wp.vec3, prev_force_kN: wp.vec3, dt: float):
+    """One control step of the cylinders: speed limits, stall (last step's force beyond the capacity in the
+    direction of motion: push limit when extending, pull limit when retracting), stroke ends."""
+    q_new = wp.vec3(0.0)
+    for i in range(3):
+        v = wp.clamp(q_speed_cmd[i], -m.speed_limit[i], m.speed_limit[i])
+        if v > 0.0 and prev_force_kN[i] > m.push_limit_kN[i]:
+            v = 0.0
+        if v < 0.0 and prev_force_kN[i] < -m.pull_limit_kN[i]:
+            v = 0.0
+        q_new[i] = wp.clamp(q[i] + v * dt, m.stroke_min[i], m.stroke_max[i])
+    res = ActuatorResult()
+    res.q = q_new
+    res.q_speed = (q_new - q) / dt
+    return res
+
+
+@wp.func
+def support_loads(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, bucket_moment_about_pin: wp.vec3):
+    """(F_z, M_y, M_x) the tracks carry (N, N m), about the ground point under the swing pin."""
+    pose = forward_kinematics(m, q)
+    g = m.gravity
+    o = wp.vec3(0.0, 0.0, m.ground_z)
+    boom_cog = m.boom_foot + planar_rotate(pose.boom_angle, m.boom_cog)
+    arm_cog = pose.arm_pin + planar_rotate(pose.arm_angle, m.arm_cog)
+    bucket_cog = pose.bucket_pin + planar_rotate(pose.bucket_angle, m.bucket_cog)
+    mom = bucket_moment_about_pin + wp.cross(wp.vec3(pose.bucket_pin[0], 0.0, pose.bucket_pin[1]) - o, bucket_force)
+    mom += wp.cross(wp.vec3(m.rest_cog_x, 0.0, 0.0) - o, wp.vec3(0.0, 0.0, -g * m.rest_mass))
+    mom += wp.cross(wp.vec3(boom_cog[0], 0.0, boom_cog[1]) - o, wp.vec3(0.0, 0.0, -g * m.link_mass[0]))
+    mom += wp.cross(wp.vec3(arm_cog[0], 0.0, arm_cog[1]) - o, wp.vec3(0.0, 0.0, -g * m.link_mass[1]))
+    mom += wp.cross(wp.vec3(bucket_cog[0], 0.0, bucket_cog[1]) - o, wp.vec3(0.0, 0.0, -g * m.link_mass[2]))
+    total_mass = m.rest_mass + m.link_mass[0] + m.link_mass[1] + m.link_mass[2]
+    return wp.vec3(bucket_force[2] - g * total_mass, mom[1], mom[0])
+
+
+@wp.func
+def _spring_point(m: ExcavatorModel, j: int):
+    """Ground position (x, y) of track spring j: 4 rows (2 per shoe) x springs_along."""
+    n = m.springs_along
+    i = j % n
+    row = j // n
+    side = float(row / 2) * 2.0 - 1.0
+    col = float(row % 2) * 2.0 - 1.0
+    x = -0.5 * m.track_length + (float(i) + 0.5) * m.track_length / float(n)
+    return wp.vec2(x, side * 0.5 * m.track_gauge + col * 0.25 * m.shoe_width)
+
+
+@wp.func
+def _support_potential(m: ExcavatorModel, u: wp.vec3, load: wp.vec3, k: float):
+    e = float(0.0)
+    for j in range(4 * m.springs_along):
+        s = _spring_point(m, j)
+        d = wp.max(-u[0] + s[0] * u[1] - s[1] * u[2], 0.0)
+        e += 0.5 * k * d * d
+    return e - wp.dot(load, u)
+
+
+@wp.func
+def support_tilt_raw(m: ExcavatorModel, load: wp.vec3):
+    """Absolute (pitch, roll, tipped) on the one-sided track springs for load = (F_z, M_y, M_x)."""
+    lim = m.tilt_limit
+    n_springs = 4 * m.springs_along
+    x_edge = 0.5 * m.track_length - 0.5 * m.track_length / float(m.springs_along)
+    y_edge = 0.5 * m.track_gauge + 0.25 * m.shoe_width
+    weight = -load[0]
+    if weight <= 0.0:
+        return wp.vec3(wp.sign(load[1]) * lim, wp.sign(load[2]) * lim, 1.0)
+    x_cop = load[1] / weight
+    y_cop = -load[2] / weight
+    if wp.abs(x_cop) >= x_edge or wp.abs(y_cop) >= y_edge:
+        tx = float(0.0)
+        ty = float(0.0)
+        if wp.abs(x_cop) >= x_edge:
+            tx = wp.sign(load[1]) * lim
+        if wp.abs(y_cop) >= y_edge:
+            ty = wp.sign(load[2]) * lim
+        return wp.vec3(tx, ty, 1.0)
+    k = m.subgrade_modulus * (m.track_length / float(m.springs_along)) * (0.5 * m.shoe_width)
+    u = wp.vec3(0.0)
+    done = int(0)
+    for _it in range(30):
+        if done == 1:
+            continue
+        grad = -load
+        hess = wp.mat33(0.0)
+        for j in range(n_springs):
+            s = _spring_point(m, j)
+            jac = wp.vec3(-1.0, s[0], -s[1])
+            d = wp.dot(jac, u)
+            if d >= 0.0:
+                grad += k * d * jac
+                hess += k * wp.outer(jac, jac)
+        hess += wp.identity(3, dtype=float) * (1.0e-9 * k * float(n_springs))
+        step = -(wp.inverse(hess) * grad)
+        # backtracking on the convex spring potential: a full Newton step can overshoot an active-set change
+        e0 = _support_potential(m, u, load, k)
+        t = float(1.0)
+        accepted = int(0)
+        for _ls in range(10):
+            if accepted == 0:
+                if _support_potential(m, u + t * step, load, k) > e0 + 1.0e-6 * wp.abs(e0):
+                    t *= 0.5
+                else:
+                    accepted = 1
+        u = u + t * step
+        if wp.abs(t * step[1]) < 1.0e-9 and wp.abs(t * step[2]) < 1.0e-9 and wp.abs(t * step[0]) < 1.0e-9:
+            done = 1
+    return wp.vec3(u[1], u[2], 0.0)
+
+
+@wp.func
+def base_tilt(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, bucket_moment_about_pin: wp.vec3):
+    """(pitch, roll) rad relative to the unloaded machine at reference_q (pitch > 0: front up; roll > 0: +y
+    side up); saturates at tilt_limit (tipping)."""
+    raw = support_tilt_raw(m, support_loads(m, q, bucket_force, bucket_moment_about_pin))
+    t = wp.vec2(raw[0], raw[1])
+    if raw[2] == 0.0:
+        t = t - m.tilt_reference
+    lim = m.tilt_limit
+    return wp.vec2(wp.clamp(t[0], -lim, lim), wp.clamp(t[1], -lim, lim))
+
+
+# ------------------------------------------------------------------------------------------------------
+# kernels
+# ------------------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def excavator_control_step(
+    model: ExcavatorModel,
+    q_speed_cmd: wp.array(dtype=wp.vec3),      # m/s, commanded cylinder speeds
+    cylinder_force_kN: wp.array(dtype=wp.vec3),  # kN, required forces of the previous step (stall check)
+    control_dt: float,
+    q: wp.array(dtype=wp.vec3),                # in: q at step start; out: q at step end
+    q_speed: wp.array(dtype=wp.vec3),          # out: executed speeds
+    bucket_pose_start: wp.array(dtype=wp.transform),
+    bucket_pose_end: wp.array(dtype=wp.transform),
+    bucket_twist: wp.array(dtype=wp.spatial_vector),  # out: (angular, linear) at step start, base frame
+):
+    """Per env: actuate one control step and give the bucket motion the contact substeps need."""
+    e = wp.tid()
+    q0 = q[e]
+    res = actuate(model, q0, q_speed_cmd[e], cylinder_force_kN[e], control_dt)
+    q[e] = res.q
+    q_speed[e] = res.q_speed
+    bucket_pose_start[e] = bucket_pose(model, q0)
+    bucket_pose_end[e] = bucket_pose(model, res.q)
+    bucket_twist[e] = bucket_velocity(model, q0, res.q_speed)
+
+
+@wp.kernel
+def excavator_loads_step(
+    model: ExcavatorModel,
+    q: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),     # N, mean contact force on the bucket, base frame
+    bucket_moment: wp.array(dtype=wp.vec3),    # N m, mean contact moment about the bucket pin
+    cylinder_force_kN: wp.array(dtype=wp.vec3),  # out
+    pitch_roll: wp.array(dtype=wp.vec2),       # out, rad
+):
+    """Per env, after the contact substeps: cylinder forces and base tilt from the bucket wrench."""
+    e = wp.tid()
+    cylinder_force_kN[e] = cylinder_forces_kN(model, q[e], bucket_force[e], bucket_moment[e])
+    pitch_roll[e] = base_tilt(model, q[e], bucket_force[e], bucket_moment[e])
+
+
+@wp.kernel
+def excavator_evaluate(
+    model: ExcavatorModel,
+    q: wp.array(dtype=wp.vec3),
+    q_speed: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+    pose_out: wp.array(dtype=wp.transform),
+    jacobian_out: wp.array(dtype=wp.mat33),
+    twist_out: wp.array(dtype=wp.spatial_vector),
+    force_out: wp.array(dtype=wp.vec3),
+    tilt_out: wp.array(dtype=wp.vec2),
+    valid_out: wp.array(dtype=float),
+):
+    """Test/inspection wrapper: every Warp function of this module for a batch of inputs."""
+    i = wp.tid()
+    pose_out[i] = bucket_pose(model, q[i])
+    jacobian_out[i] = bucket_jacobian(model, q[i])
+    twist_out[i] = bucket_velocity(model, q[i], q_speed[i])
+    force_out[i] = cylinder_forces_kN(model, q[i], bucket_force[i], bucket_moment[i])
+    tilt_out[i] = base_tilt(model, q[i], bucket_force[i], bucket_moment[i])
+    valid_out[i] = forward_kinematics(model, q[i]).valid
+
+
+def evaluate_warp(model: ExcavatorModel, q, q_speed=None, bucket_force=None, bucket_moment=None,
+                  device: str = "cpu") -> dict[str, np.ndarray]:
+    """Run ``excavator_evaluate`` on numpy inputs (n, 3); returns numpy outputs (tests, host checks)."""
+    q = np.asarray(q, dtype=np.float32).reshape(-1, 3)
+    n = len(q)
+    z = np.zeros((n, 3), np.float32)
+    arr = lambda a: wp.array(np.asarray(a if a is not None else z, np.float32).reshape(n, 3),  # noqa: E731
+                             dtype=wp.vec3, device=device)
+    out = dict(pose=wp.zeros(n, wp.transform, device=device), jacobian=wp.zeros(n, wp.mat33, device=device),
+               twist=wp.zeros(n, wp.spatial_vector, device=device), force_kN=wp.zeros(n, wp.vec3, device=device),
+               tilt=wp.zeros(n, wp.vec2, device=device), valid=wp.zeros(n, float, device=device))
+    wp.launch(excavator_evaluate, n, device=device,
+              inputs=[model, arr(q), arr(q_speed), arr(bucket_force), arr(bucket_moment)],
+              outputs=list(out.values()))
+    return {k: v.numpy() for k, v in out.items()}

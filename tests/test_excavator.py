@@ -1,0 +1,365 @@
+"""CAT 365-class excavator: kinematics, start table, reach, actuation limits, statics, base tilt.
+
+Hand calculations use the YAML numbers directly (link laid horizontal toward the work area: a local point
+[along, height] sits at pivot + (-along, +height) in base (x, z)), not the module's own code paths.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import warp as wp
+from omegaconf import OmegaConf
+
+from rockrl.errors import ConfigError
+from rockrl.sim import excavator as exc
+from rockrl.sim.warp_utils import init_warp
+
+CFG_PATH = Path(__file__).resolve().parents[1] / "conf" / "machine" / "cat365.yaml"
+SURFACE_Z = -1.30
+G = 9.81
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return OmegaConf.to_container(OmegaConf.load(CFG_PATH), resolve=True)
+
+
+@pytest.fixture(scope="module")
+def params(cfg):
+    init_warp()
+    return exc.ExcavatorParams.from_cfg(cfg)
+
+
+@pytest.fixture(scope="module")
+def machine(params):
+    return exc.Excavator(params)
+
+
+def _laid_forward(pivot, along_height):
+    return np.asarray(pivot, float) + np.array([-along_height[0], along_height[1]])
+
+
+def _circle_intersections(c1, r1, c2, r2):
+    d = np.linalg.norm(c2 - c1)
+    a = (r1**2 - r2**2 + d**2) / (2 * d)
+    h = np.sqrt(r1**2 - a**2)
+    e = (c2 - c1) / d
+    base = c1 + a * e
+    n = np.array([-e[1], e[0]])
+    return base + h * n, base - h * n
+
+
+def test_forward_kinematics_matches_hand_pose_with_links_aligned(cfg, params, machine):
+    """Boom chord horizontal, arm and bucket continuing it straight toward the work area: the cylinder lengths
+    that produce this pose are computed by hand from the YAML pins, then FK must return the straight chain."""
+    g = cfg["geometry"]
+    cyl = cfg["cylinders"]
+    foot = np.array(g["boom_foot"])
+    rod1 = _laid_forward(foot, g["boom"]["cylinder_rod_pin"])
+    q1 = np.linalg.norm(rod1 - np.array(g["boom_cylinder_base"])) - cyl["boom"]["reference_length"]
+    arm_pin = foot + np.array([-g["boom"]["length"], 0.0])
+    arm_cyl_base = _laid_forward(foot, g["boom"]["arm_cylinder_base_pin"])
+    rod2 = _laid_forward(arm_pin, g["arm"]["cylinder_rod_pin"])
+    q2 = np.linalg.norm(rod2 - arm_cyl_base) - cyl["arm"]["reference_length"]
+    bucket_pin = arm_pin + np.array([-g["arm"]["length"], 0.0])
+    link_pin = _laid_forward(bucket_pin, g["bucket"]["link_pin"])
+    rocker_pivot = _laid_forward(arm_pin, g["arm"]["rocker_pivot"])
+    bk_base = _laid_forward(arm_pin, g["arm"]["bucket_cylinder_base_pin"])
+    joints = _circle_intersections(rocker_pivot, g["bucket_linkage"]["rocker_length"], link_pin,
+                                   g["bucket_linkage"]["link_length"])
+    joint = max(joints, key=lambda p: p[1])  # the rocker joint rides above the arm (cylinder on the arm top)
+    q3 = np.linalg.norm(joint - bk_base) - cyl["bucket"]["reference_length"]
+    k = machine.forward_kinematics(np.array([q1, q2, q3]))
+    assert k["valid"]
+    np.testing.assert_allclose(k["arm_pin"], arm_pin, atol=1e-9)
+    np.testing.assert_allclose(k["bucket_pin"], bucket_pin, atol=1e-9)
+    np.testing.assert_allclose(k["rocker_joint"], joint, atol=1e-9)
+    tip = bucket_pin + np.array([-g["bucket"]["tip_radius"], 0.0])
+    np.testing.assert_allclose(k["bucket_tip"], tip, atol=1e-9)
+    for name in ("boom_angle", "arm_angle", "bucket_angle"):  # pointing at the work area = pi about +y
+        assert abs(np.cos(k[name]) + 1.0) < 1e-12, name
+    # the same pose in Warp (float32), as frame B: tip at (tip_radius, 0, 0) in B
+    out = exc.evaluate_warp(params.to_warp(), np.array([[q1, q2, q3]]))
+    xf = wp.transform(wp.vec3(*out["pose"][0][:3]), wp.quat(*out["pose"][0][3:]))
+    tip_w = wp.transform_point(xf, wp.vec3(params.tip_radius, 0.0, 0.0))
+    np.testing.assert_allclose(np.array(tip_w)[[0, 2]], tip, atol=2e-5)
+    # and z_B (the mouth) then faces down, the shell side (-z_B) up
+    np.testing.assert_allclose(np.array(wp.transform_vector(xf, wp.vec3(0.0, 0.0, 1.0))), [0, 0, -1], atol=1e-6)
+
+
+def test_closures_hold_and_jacobian_matches_finite_differences(params, machine):
+    rng = np.random.default_rng(1)
+    h = 1e-6
+    for q in rng.uniform(params.stroke_min, params.stroke_max, (20, 3)):
+        k = machine.forward_kinematics(q)
+        assert k["valid"]
+        L = params.reference_length + q
+        np.testing.assert_allclose(np.linalg.norm(k["boom_cylinder_rod"] - k["boom_cylinder_base"]), L[0], atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(k["arm_cylinder_rod"] - k["arm_cylinder_base"]), L[1], atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(k["rocker_joint"] - k["bucket_cylinder_base"]), L[2], atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(k["rocker_joint"] - k["rocker_pivot"]), params.rocker_length,
+                                   atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(k["bucket_link_pin"] - k["rocker_joint"]), params.link_length,
+                                   atol=1e-9)
+        fd = np.zeros((3, 3))
+        for i in range(3):
+            dq = np.zeros(3)
+            dq[i] = h
+            (pp, ap), (pm, am) = machine.bucket_pose(q + dq), machine.bucket_pose(q - dq)
+            fd[:, i] = [(pp[0] - pm[0]) / (2 * h), (pp[2] - pm[2]) / (2 * h),
+                        np.angle(np.exp(1j * (ap - am))) / (2 * h)]
+        np.testing.assert_allclose(machine.jacobian(q), fd, atol=2e-5)
+        # sense of the cylinders: boom extension raises, arm and bucket extension curl in
+        k1, k2, k3 = k["dtheta_dq"]
+        assert k1 > 0 and k2 < 0 and k3 < 0
+
+
+def test_warp_matches_numpy_reference(params, machine):
+    rng = np.random.default_rng(2)
+    n = 32
+    q = rng.uniform(params.stroke_min, params.stroke_max, (n, 3))
+    qd = rng.uniform(-params.speed_limits, params.speed_limits, (n, 3))
+    f = rng.normal(0.0, 1e5, (n, 3))
+    m = rng.normal(0.0, 1e5, (n, 3))
+    out = exc.evaluate_warp(params.to_warp(), q, qd, f, m)
+    assert np.all(out["valid"] == 1.0)
+    for i in range(n):
+        pin, alpha = machine.bucket_pose(q[i])
+        np.testing.assert_allclose(out["pose"][i][:3], pin, atol=2e-4)
+        quat = np.array([0.0, np.sin(alpha / 2), 0.0, np.cos(alpha / 2)])
+        assert min(np.abs(out["pose"][i][3:] - quat).max(), np.abs(out["pose"][i][3:] + quat).max()) < 2e-5
+        np.testing.assert_allclose(out["jacobian"][i], machine.jacobian(q[i]), rtol=1e-4, atol=1e-4)
+        lin, ang = machine.bucket_velocity(q[i], qd[i])
+        np.testing.assert_allclose(out["twist"][i], np.concatenate([ang, lin]), atol=1e-4)
+        ref = machine.cylinder_forces_kN(q[i], f[i], m[i])
+        np.testing.assert_allclose(out["force_kN"][i], ref, rtol=2e-4, atol=0.05)
+        np.testing.assert_allclose(out["tilt"][i], machine.base_tilt(q[i], f[i], m[i]), rtol=1e-3, atol=2e-6)
+
+
+def test_initial_table_rows_clear_the_rock(params, machine):
+    """Every appendix-A row at its band's far edge (x_rock = lower edge; x >= -8.0 at -8.0; the open last row,
+    which uniform sampling on [-11.5, -8.0] never reaches, at -11.5): strokes inside the limits, the whole tip
+    circle above the soil, pin beyond the rock centre, tip beyond the rock's far side (0.6 m half size) and
+    pin and tip above the rock top (CoM up to 1.0 m above the surface + 0.6 m)."""
+    edges, rows = params.initial_q_table()
+    assert len(rows) == 9 and np.allclose(edges, [-8.0, -8.5, -9.0, -9.5, -10.0, -10.5, -11.0, -11.5])
+    far_edges = list(edges) + [edges[-1]]
+    rock_half, rock_top = 0.6, SURFACE_Z + 1.0 + 0.6
+    for q, x_rock in zip(rows, far_edges):
+        assert np.all(q >= params.stroke_min) and np.all(q <= params.stroke_max), q
+        k = machine.forward_kinematics(q)
+        pin, tip = k["bucket_pin"], k["bucket_tip"]
+        assert pin[1] - params.tip_radius > SURFACE_Z, (q, pin)
+        assert pin[0] < x_rock and tip[0] < x_rock - rock_half, (q, pin, tip)
+        assert pin[1] > rock_top and tip[1] > rock_top, (q, pin, tip)
+    # the lookup: row k for edges[k] <= x < edges[k-1]
+    xs = np.array([-7.5, -8.0, -8.2, -8.5, -9.99, -11.5, -11.6])
+    np.testing.assert_array_equal(params.initial_q_for_rock_x(xs), rows[[0, 0, 1, 1, 4, 7, 8]])
+
+
+def test_reach_at_ground_and_digging_depth(machine):
+    reach = machine.reach_at_ground()
+    assert abs(reach - 13.0) < 0.7, reach
+    depth = machine.max_digging_depth()
+    assert 8.0 < depth < 9.7, depth
+
+
+def _control_step(params, q, cmd, force_kN, dt):
+    n = len(q)
+    arrays = dict(q=wp.array(np.asarray(q, np.float32), dtype=wp.vec3),
+                  speed=wp.zeros(n, wp.vec3), p0=wp.zeros(n, wp.transform), p1=wp.zeros(n, wp.transform),
+                  twist=wp.zeros(n, wp.spatial_vector))
+    wp.launch(exc.excavator_control_step, n, inputs=[
+        params.to_warp(), wp.array(np.asarray(cmd, np.float32), dtype=wp.vec3),
+        wp.array(np.asarray(force_kN, np.float32), dtype=wp.vec3), float(dt)],
+        outputs=[arrays["q"], arrays["speed"], arrays["p0"], arrays["p1"], arrays["twist"]])
+    return {k: v.numpy() for k, v in arrays.items()}
+
+
+def test_speed_and_stroke_limits(params, machine):
+    dt = 1.0 / 60.0
+    lo, hi, vmax = params.stroke_min, params.stroke_max, params.speed_limits
+    q = np.array([[0.0, 0.0, 0.0],                      # free: commands above the limits get clamped
+                  [0.0, 0.0, 0.0],
+                  hi - np.array([0.001, 0.002, 0.001]),  # a step from the end: stops at the end
+                  hi.copy(),                              # at the end: pushing further does nothing
+                  lo.copy()])                             # at the retracted end: pulling does nothing
+    cmd = np.array([[1.0, -1.0, 1.0], [0.1, -0.2, 0.05], vmax, vmax, -vmax])
+    out = _control_step(params, q, cmd, np.zeros((5, 3)), dt)
+    np.testing.assert_allclose(out["speed"][0], [0.3, -0.3, 0.2], atol=1e-5)
+    np.testing.assert_allclose(out["speed"][1], [0.1, -0.2, 0.05], atol=1e-5)
+    np.testing.assert_allclose(out["q"][2], hi, atol=1e-6)
+    np.testing.assert_allclose(out["speed"][2], [0.06, 0.12, 0.06], atol=1e-3)
+    np.testing.assert_allclose(out["speed"][3], 0.0, atol=1e-6)
+    np.testing.assert_allclose(out["speed"][4], 0.0, atol=1e-6)
+    for i in range(5):
+        q_ref, v_ref = machine.actuate(q[i], cmd[i], np.zeros(3), dt)
+        np.testing.assert_allclose(out["q"][i], q_ref, atol=1e-5)
+        np.testing.assert_allclose(out["speed"][i], v_ref, atol=1e-3)
+    # kinematic outputs: poses at start/end and the start twist match the reference
+    pin0, _ = machine.bucket_pose(q[1])
+    pin1, _ = machine.bucket_pose(out["q"][1])
+    np.testing.assert_allclose(out["p0"][1][:3], pin0, atol=2e-4)
+    np.testing.assert_allclose(out["p1"][1][:3], pin1, atol=2e-4)
+    lin, ang = machine.bucket_velocity(q[1], out["speed"][1])
+    np.testing.assert_allclose(out["twist"][1], np.concatenate([ang, lin]), atol=1e-4)
+    # the twist integrates to the pose change over the step (first order)
+    np.testing.assert_allclose((pin1 - pin0) / dt, lin, rtol=0.02, atol=1e-3)
+
+
+def test_stall_when_load_exceeds_force_limit(params):
+    push, pull = params.force_limits_kN, params.pull_force_limits_kN
+    q = np.zeros((4, 3))
+    cmd = np.array([[0.3, 0.3, 0.2], [-0.3, -0.3, -0.2], [-0.3, -0.3, -0.2], [0.3, 0.3, 0.2]])
+    force = np.array([push * 1.01,     # extending against more than the push capacity: stall
+                      push * 1.01,     # retracting with that load: the load helps, moves
+                      -pull * 1.01,    # retracting against more than the pull capacity: stall
+                      push * 0.99])    # just within capacity: moves
+    out = _control_step(params, q, cmd, force, 1.0 / 60.0)
+    np.testing.assert_allclose(out["speed"][0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(out["speed"][1], cmd[1], atol=1e-5)
+    np.testing.assert_allclose(out["speed"][2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(out["speed"][3], cmd[3], atol=1e-5)
+    # capacities: 35 MPa on the class bores (2 x 190 mm boom, 215 mm arm, 190 mm bucket)
+    np.testing.assert_allclose(push, 35e6 * np.pi / 4 * np.array([2 * 0.19**2, 0.215**2, 0.19**2]) / 1e3, rtol=1e-9)
+
+
+def _line_distance(p, a, b):
+    d = (b - a) / np.linalg.norm(b - a)
+    r = p - a
+    return abs(r[0] * d[1] - r[1] * d[0])
+
+
+def test_static_cylinder_forces_for_a_payload_at_the_pin(params, machine):
+    """5 t hanging at the bucket pin: the extra cylinder forces equal the payload moment about each joint divided
+    by that cylinder's lever arm (perpendicular distance of its line of action from the joint); the bucket
+    cylinder sees nothing (the load passes through its joint)."""
+    payload = 5000.0 * G
+    q = params.table_q[4]
+    k = machine.forward_kinematics(q)
+    base = machine.cylinder_forces_kN(q, np.zeros(3), np.zeros(3))
+    loaded = machine.cylinder_forces_kN(q, np.array([0.0, 0.0, -payload]), np.zeros(3))
+    extra = loaded - base
+    pin = k["bucket_pin"]
+    # boom: payload moment about the boom foot (pin ahead of it -> pulls the boom down -> cylinder pushes)
+    d1 = _line_distance(k["boom_foot"], k["boom_cylinder_base"], k["boom_cylinder_rod"])
+    np.testing.assert_allclose(extra[0], payload * (k["boom_foot"][0] - pin[0]) / d1 / 1e3, rtol=1e-9)
+    # arm: payload moment about the arm pin; it curls the arm (tip ahead of and below A) -> cylinder pulls
+    d2 = _line_distance(k["arm_pin"], k["arm_cylinder_base"], k["arm_cylinder_rod"])
+    np.testing.assert_allclose(abs(extra[1]), payload * abs(k["arm_pin"][0] - pin[0]) / d2 / 1e3, rtol=1e-9)
+    assert extra[1] < 0
+    assert abs(extra[2]) < 1e-9
+    # the same by virtual work on the pin height: F_i = m g dz_pin/dq_i
+    np.testing.assert_allclose(extra, payload * machine.jacobian(q)[1] / 1e3, rtol=1e-9, atol=1e-9)
+    # class magnitudes: the boom cylinders carry hundreds of kN holding the front out, within capacity
+    assert 300.0 < base[0] < params.force_limits_kN[0], base
+    assert 50.0 < abs(base[1]) < params.pull_force_limits_kN[1], base
+
+
+def test_bucket_moment_maps_through_the_four_bar(params, machine):
+    """A pure moment on the bucket: the bucket cylinder force equals -M dalpha/dq3 (virtual work), and the same
+    moment is reacted by every joint behind it."""
+    q = params.table_q[2]
+    k = machine.forward_kinematics(q)
+    base = machine.cylinder_forces_kN(q, np.zeros(3), np.zeros(3))
+    m = 50e3
+    extra = machine.cylinder_forces_kN(q, np.zeros(3), np.array([0.0, m, 0.0])) - base
+    np.testing.assert_allclose(extra, -m * k["dtheta_dq"] / 1e3, rtol=1e-12)
+
+
+def _k_pitch_and_roll(p):
+    """Analytic stiffness of the spring layout: per spring k = k_s * (L/n) * (w/2); sum of x^2 over a midpoint
+    grid = n (L/n)^2 (n^2 - 1)/12, four rows; rows at y = +-g/2 +- w/4."""
+    n, L, w, gauge = p.springs_along, p.track_length, p.shoe_width, p.track_gauge
+    k = p.subgrade_modulus * (L / n) * (w / 2)
+    k_pitch = 4 * k * (L / n) ** 2 * n * (n**2 - 1) / 12
+    k_roll = 4 * n * k * ((gauge / 2) ** 2 + (w / 4) ** 2)
+    return k_pitch, k_roll
+
+
+def test_tilt_zero_at_rest_and_rising_with_a_bucket_pushed_into_the_ground(params, machine):
+    model = params.to_warp()
+    q0 = params.reference_q
+    # rest: ground-bearing pressure in the class range, zero tilt (numpy and Warp)
+    area = 2 * params.track_length * params.shoe_width
+    assert 80e3 < params.operating_weight * G / area < 100e3
+    np.testing.assert_allclose(machine.base_tilt(q0, np.zeros(3), np.zeros(3)), 0.0, atol=1e-12)
+    out = exc.evaluate_warp(model, q0[None])
+    np.testing.assert_allclose(out["tilt"][0], 0.0, atol=1e-6)
+    # the ground pushes up on the bucket (bucket pressed down): the front (-x) rises, pitch > 0, linear in the
+    # load while every spring stays in contact, matching the analytic pitch stiffness
+    k_pitch, _ = _k_pitch_and_roll(params)
+    x_pin = machine.forward_kinematics(q0)["bucket_pin"][0]
+    forces = np.array([5e3, 10e3, 20e3, 40e3])
+    pitch = np.array([machine.base_tilt(q0, [0.0, 0.0, f], np.zeros(3))[0] for f in forces])
+    assert np.all(np.diff(pitch) > 0) and pitch[0] > 0
+    np.testing.assert_allclose(pitch, -x_pin * forces / k_pitch, rtol=1e-6)
+    assert np.degrees(pitch[-1]) < 0.5  # a fraction of a degree for a 40 kN push at ~11 m
+    out = exc.evaluate_warp(model, np.repeat(q0[None], 4, 0), bucket_force=np.c_[0 * forces, 0 * forces, forces])
+    np.testing.assert_allclose(out["tilt"][:, 0], pitch, rtol=2e-3)
+
+
+def test_liftoff_then_tipping_when_pushed_past_the_limit(params, machine):
+    q0 = params.reference_q
+    k_pitch, _ = _k_pitch_and_roll(params)
+    x_pin = machine.forward_kinematics(q0)["bucket_pin"][0]
+    x, y, k = machine.track_springs()
+    # 100 kN up at the bucket: the centre of pressure leaves the kern (L/6), the front springs lift off, the
+    # pitch exceeds the all-in-contact (linear) prediction, and the springs still balance the load
+    f_up = 100e3
+    loads = machine.support_loads(q0, [0.0, 0.0, f_up], np.zeros(3))
+    pitch, roll, tipped, heave = machine.support_tilt_raw(*loads)
+    assert not tipped
+    comp = -heave + x * pitch - y * roll
+    forces = k * np.maximum(comp, 0.0)
+    assert np.any(comp < 0) and np.all(comp[x > 0] > 0)  # the front (-x) lifted, the rear carries
+    np.testing.assert_allclose([forces.sum(), (x * forces).sum(), -(y * forces).sum()],
+                               [-loads[0], loads[1], loads[2]], rtol=1e-6, atol=1e-3 * abs(loads[0]))
+    rel = machine.base_tilt(q0, [0.0, 0.0, f_up], np.zeros(3))[0]
+    assert rel > 1.2 * (-x_pin * f_up / k_pitch)
+    # past the rear track edge the machine tips: pitch saturates at the limit (numpy and Warp)
+    f_tip = 200e3
+    assert machine.base_tilt(q0, [0.0, 0.0, f_tip], np.zeros(3))[0] == pytest.approx(params.tilt_limit)
+    out = exc.evaluate_warp(params.to_warp(), np.stack([q0, q0]), bucket_force=[[0, 0, f_up], [0, 0, f_tip]])
+    assert out["tilt"][0, 0] == pytest.approx(rel, rel=2e-3)
+    assert out["tilt"][1, 0] == pytest.approx(params.tilt_limit, rel=1e-6)
+
+
+def test_off_centre_load_rolls_the_machine(params, machine):
+    q0 = params.reference_q
+    _, k_roll = _k_pitch_and_roll(params)
+    z_pin = machine.forward_kinematics(q0)["bucket_pin"][1]
+    # 20 kN down acting 0.8 m toward +y of the pin (a rock off-centre in the bucket): +y side goes down
+    f = np.array([0.0, 0.0, -20e3])
+    mom = np.cross([0.0, 0.8, 0.0], f)
+    roll = machine.base_tilt(q0, f, mom)[1]
+    np.testing.assert_allclose(roll, -0.8 * 20e3 / k_roll, rtol=1e-6)
+    # a lateral force on the bucket (+y) at pin height rolls it toward +y, proportional to the height above ground
+    roll_lat = machine.base_tilt(q0, [0.0, 10e3, 0.0], np.zeros(3))[1]
+    np.testing.assert_allclose(roll_lat, -(z_pin - params.ground_z) * 10e3 / k_roll, rtol=1e-6)
+    assert machine.base_tilt(q0, np.zeros(3), np.zeros(3))[1] == 0.0
+    out = exc.evaluate_warp(params.to_warp(), np.stack([q0, q0]), bucket_force=[f, [0, 10e3, 0]],
+                            bucket_moment=[mom, [0, 0, 0]])
+    np.testing.assert_allclose(out["tilt"][:, 1], [roll, roll_lat], rtol=2e-3)
+
+
+def test_config_errors_name_the_key(cfg):
+    import copy
+
+    bad = copy.deepcopy(cfg)
+    bad["speed_limits"] = [0.3, -0.3, 0.2]
+    with pytest.raises(ConfigError, match="machine.speed_limits"):
+        exc.ExcavatorParams.from_cfg(bad)
+    bad = copy.deepcopy(cfg)
+    bad["initial_configuration"]["q"][3] = [0.03, -0.15, -2.0]
+    with pytest.raises(ConfigError, match=r"machine.initial_configuration.q\[3\]"):
+        exc.ExcavatorParams.from_cfg(bad)
+    bad = copy.deepcopy(cfg)
+    bad["geometry"]["bucket_linkage"]["link_length"] = 3.0
+    with pytest.raises(ConfigError, match="machine.geometry"):
+        exc.ExcavatorParams.from_cfg(bad)
+    bad = copy.deepcopy(cfg)
+    del bad["masses"]["arm"]
+    with pytest.raises(ConfigError, match="machine.masses.arm"):
+        exc.ExcavatorParams.from_cfg(bad)
