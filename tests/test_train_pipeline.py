@@ -53,20 +53,22 @@ class PointMassCaptureEnv(EnvBase):
 
     def __init__(self, cfg):
         n = int(cfg.sim.num_envs)
-        super().__init__(device=torch.device("cpu"), batch_size=[n])
+        dev = torch.device(str(cfg.device))  # resolved by resolve_runtime before the env is made
+        super().__init__(device=dev, batch_size=[n])
         self.cfg = cfg
         self.n = n
         self.dt = 1.0 / float(cfg.sim.control_hz)
         self.horizon = int(cfg.task.horizon)
-        self.goal_mean = torch.tensor(list(cfg.randomization.goal_mean))
-        self.rng = torch.Generator().manual_seed(0)
-        self.pos = torch.zeros(n, 2)
-        self.goal = torch.zeros(n, 2)
-        self.t = torch.zeros(n, dtype=torch.long)
-        self.ret = torch.zeros(n)
-        self.ever = torch.zeros(n, dtype=torch.bool)
-        self.first_goal_t = torch.full((n,), float("nan"))
-        self.prev_action = torch.zeros(n, 3)
+        self.goal_mean = torch.tensor(list(cfg.randomization.goal_mean), device=dev)
+        self.action_scale = torch.tensor(list(cfg.task.action_scale), device=dev)
+        self.rng = torch.Generator(device=dev).manual_seed(0)
+        self.pos = torch.zeros(n, 2, device=dev)
+        self.goal = torch.zeros(n, 2, device=dev)
+        self.t = torch.zeros(n, dtype=torch.long, device=dev)
+        self.ret = torch.zeros(n, device=dev)
+        self.ever = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.first_goal_t = torch.full((n,), float("nan"), device=dev)
+        self.prev_action = torch.zeros(n, 3, device=dev)
         ep = Composite(
             success=Binary(n=1, shape=(n, 1), dtype=torch.bool), ever_success=Binary(n=1, shape=(n, 1), dtype=torch.bool),
             rock_thrown=Binary(n=1, shape=(n, 1), dtype=torch.bool),
@@ -86,37 +88,39 @@ class PointMassCaptureEnv(EnvBase):
         self.rng.manual_seed(int(seed))
 
     def _obs(self, episode=None):
-        obs = torch.zeros(self.n, 17)
+        dev = self.device
+        obs = torch.zeros(self.n, 17, device=dev)
         obs[:, 0:2] = ((self.pos - self.goal_mean) / 2.0).clamp(-1, 1)
         obs[:, 2:4] = ((self.goal - self.goal_mean) / 2.0).clamp(-1, 1)
         obs[:, 4:7] = self.prev_action
-        z1 = torch.zeros(self.n, 1)
+        z1 = torch.zeros(self.n, 1, device=dev)
         td = TensorDict({
             "observation": obs,
-            "raw": {"rock_pos": self.pos.clone(), "bucket_pos": self.pos.clone() + torch.tensor([0.3, 0.2]),
-                    "goal": self.goal.clone(), "q_speed": self.prev_action * torch.tensor(list(self.cfg.task.action_scale)),
+            "raw": {"rock_pos": self.pos.clone(), "bucket_pos": self.pos.clone() + torch.tensor([0.3, 0.2], device=dev),
+                    "goal": self.goal.clone(), "q_speed": self.prev_action * self.action_scale,
                     "pitch": z1.clone(), "roll": z1.clone()},
             "episode": episode if episode is not None else {
                 "success": z1.bool(), "ever_success": z1.bool(), "rock_thrown": z1.bool(), "return": z1.clone(),
                 "length": z1.clone(), "time_to_goal": z1.clone(), "max_tilt": z1.clone(), "energy": z1.clone()},
-        }, batch_size=[self.n])
+        }, batch_size=[self.n], device=dev)
         return td
 
     def _reset(self, tensordict):
-        mask = torch.ones(self.n, dtype=torch.bool)
+        dev = self.device
+        mask = torch.ones(self.n, dtype=torch.bool, device=dev)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(self.n)
         k = int(mask.sum())
-        self.goal[mask] = self.goal_mean + 0.1 * torch.randn(k, 2, generator=self.rng)
-        self.pos[mask] = self.goal[mask] + (torch.rand(k, 2, generator=self.rng) - 0.5) * 1.2
+        self.goal[mask] = self.goal_mean + 0.1 * torch.randn(k, 2, generator=self.rng, device=dev)
+        self.pos[mask] = self.goal[mask] + (torch.rand(k, 2, generator=self.rng, device=dev) - 0.5) * 1.2
         self.t[mask] = 0
         self.ret[mask] = 0
         self.ever[mask] = False
         self.first_goal_t[mask] = float("nan")
         self.prev_action[mask] = 0
         td = self._obs()
-        td.update({"done": torch.zeros(self.n, 1, dtype=torch.bool), "terminated": torch.zeros(self.n, 1, dtype=torch.bool),
-                   "truncated": torch.zeros(self.n, 1, dtype=torch.bool)})
+        false = torch.zeros(self.n, 1, dtype=torch.bool, device=dev)
+        td.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return td
 
     def _step(self, tensordict):
@@ -136,12 +140,12 @@ class PointMassCaptureEnv(EnvBase):
         self.ever |= c_goal
         truncated = (self.t >= self.horizon) | (self.pos[:, 0] < task.x_truncate)
         episode = {"success": (c_goal & truncated)[:, None], "ever_success": self.ever[:, None].clone(),
-                   "rock_thrown": torch.zeros(self.n, 1, dtype=torch.bool), "return": self.ret[:, None].clone(),
+                   "rock_thrown": torch.zeros_like(c_goal)[:, None], "return": self.ret[:, None].clone(),
                    "length": self.t[:, None].float(), "time_to_goal": self.first_goal_t[:, None].clone(),
-                   "max_tilt": torch.zeros(self.n, 1), "energy": torch.zeros(self.n, 1)}
+                   "max_tilt": torch.zeros_like(reward)[:, None], "energy": torch.zeros_like(reward)[:, None]}
         td = self._obs(episode)
         td.update({"reward": reward[:, None], "done": truncated[:, None].clone(),
-                   "terminated": torch.zeros(self.n, 1, dtype=torch.bool), "truncated": truncated[:, None].clone()})
+                   "terminated": torch.zeros_like(truncated)[:, None], "truncated": truncated[:, None].clone()})
         return td
 
 
@@ -157,7 +161,7 @@ class GoalSeekingPolicy:
 
     def __call__(self, td):
         d = td["raw", "goal"] - td["raw", "rock_pos"]
-        action = torch.zeros(td.shape[0], 3)
+        action = torch.zeros(td.shape[0], 3, device=td.device)
         action[:, :2] = (20.0 * d).clamp(-1, 1)
         td["action"] = action
         return td
