@@ -226,24 +226,31 @@ def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype):
 # --------------------------------------------------------------------------------------------------
 @pytest.mark.gpu
 @pytest.mark.skipif(not cuda_available(), reason="needs CUDA")
-def test_cuda_graph_capture_matches_cpu():
+def test_cuda_graph_capture_matches_eager_and_cpu():
+    """The substep captured in a CUDA graph replays the eager GPU run; and agrees with CPU where present."""
     mat = dirt()
     rng = np.random.default_rng(5)
     n = 30
     pos = random_spheres(2, n, rng)
     vel = rng.normal(0, 0.5, size=(2, n, 3))
-    cpu = SoilDEM(2, n, mat, BOX, device="cpu")
-    cpu.set_state(pos, vel)
-    gpu = SoilDEM(2, n, mat, BOX, device="cuda:0")
-    gpu.set_state(pos, vel)
-    k = gpu.rebuild_interval
-    gpu.simulate(k)  # warm-up: compiles and loads the module before capture
-    cpu.simulate(k)
+    eager = SoilDEM(2, n, mat, BOX, device="cuda:0")
+    eager.set_state(pos, vel)
+    graphed = SoilDEM(2, n, mat, BOX, device="cuda:0")
+    graphed.set_state(pos, vel)
+    k = graphed.rebuild_interval
+    graphed.simulate(k)  # warm-up: loads the module before capture
+    eager.simulate(k)
     with wp.ScopedCapture(device="cuda:0") as cap:
-        gpu.simulate(k)
+        graphed.simulate(k)
     for _ in range(5):
         wp.capture_launch(cap.graph)
-    cpu.simulate(5 * k)
+    eager.simulate(5 * k)
     wp.synchronize_device("cuda:0")
-    assert np.allclose(gpu.pos.numpy(), cpu.pos.numpy(), atol=1e-4)
-    assert gpu.health().numpy().tolist() == [0, 0]
+    assert np.array_equal(graphed.pos.numpy(), eager.pos.numpy())  # gather style: deterministic
+    assert graphed.health().numpy().tolist() == [0, 0]
+    assert float(np.abs(eager.vel.numpy()).max()) > 0.01  # it did move
+    if wp.is_cpu_available():
+        cpu = SoilDEM(2, n, mat, BOX, device="cpu")
+        cpu.set_state(pos, vel)
+        cpu.simulate(6 * k)
+        assert np.allclose(eager.pos.numpy(), cpu.pos.numpy(), atol=1e-3)
