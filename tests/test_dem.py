@@ -107,7 +107,7 @@ def test_neighbor_lists_match_brute_force_with_clamped_grid():
     p, r = dem.pos.numpy(), dem.radius.numpy()
     for i in range(n_envs * n):
         env = i // n
-        lst = idx[i, : cnt[i]]
+        lst = idx[: cnt[i], i]
         assert np.all(np.diff(lst) > 0)  # sorted, no duplicates
         assert np.all(lst // n == env) and i not in lst  # never another env, never itself
         others = np.arange(env * n, (env + 1) * n)
@@ -218,7 +218,7 @@ def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype):
     assert np.all(after["vel"][1:] == 0)
     assert list(dem.out_of_bed_count.numpy()) == [1, 0, 0]
     # restored rows got fresh lists (history cleared), then run on normally
-    assert np.all(dem.nbr_tspring.numpy()[n:] == 0)
+    assert np.all(dem.nbr_tspring.numpy()[:, n:] == 0)
     dem.simulate(10)
     assert dem.health().numpy()[1] == 0
 

@@ -14,6 +14,9 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
 3. ``integrate``: v += F/m dt, w += T/I dt, x += v dt; particles that tunnel out of the bed are put back
    and counted; displacement since the last rebuild > skin/2 is counted (the list may have missed a pair).
 
+Memory layout: per-slot arrays are slot-major, shape (max_neighbors, N) and (5, N), so that the threads
+of a warp reading slot s of consecutive particles touch consecutive addresses (coalesced on GPU).
+
 Grid: cell edge = 2 r_max + cohesion_gap + skin; z cells are clamped to [0, nz) (and x, y to the bed).
 Clamping is monotone and 1-Lipschitz on cell indices, so two particles closer than a cell edge stay in
 adjacent (or equal) clamped cells: no neighbour is lost, the top layer just holds more particles.
@@ -145,25 +148,25 @@ def build_neighbors_kernel(
                         if count < max_neighbors:
                             # insertion by neighbour index: list order independent of the sort
                             k = count
-                            while k > 0 and new_index[i, k - 1] > j:
-                                new_index[i, k] = new_index[i, k - 1]
+                            while k > 0 and new_index[k - 1, i] > j:
+                                new_index[k, i] = new_index[k - 1, i]
                                 k -= 1
-                            new_index[i, k] = j
+                            new_index[k, i] = j
                             count += 1
                         else:
                             wp.atomic_add(overflow_count, env, 1)
     new_count[i] = count
     n_old = old_count[i]
     for s in range(count):
-        j = new_index[i, s]
+        j = new_index[s, i]
         t_spring = wp.vec3(0.0)
         r_spring = wp.vec3(0.0)
         for k in range(n_old):
-            if old_index[i, k] == j:
-                t_spring = old_tspring[i, k]
-                r_spring = old_rspring[i, k]
-        new_tspring[i, s] = t_spring
-        new_rspring[i, s] = r_spring
+            if old_index[k, i] == j:
+                t_spring = old_tspring[k, i]
+                r_spring = old_rspring[k, i]
+        new_tspring[s, i] = t_spring
+        new_rspring[s, i] = r_spring
     pos_at_rebuild[i] = xi
 
 
@@ -217,14 +220,14 @@ def soil_forces_kernel(
     t = wp.vec3(0.0)
 
     for s in range(nbr_count[i]):
-        j = nbr_index[i, s]
+        j = nbr_index[s, i]
         d = xi - pos[j]
         dist = wp.length(d)
         rj = radius[j]
         overlap = ri + rj - dist
         if dist <= 0.0 or overlap <= -soil_soil.cohesion_gap:
-            nbr_tspring[i, s] = wp.vec3(0.0)
-            nbr_rspring[i, s] = wp.vec3(0.0)
+            nbr_tspring[s, i] = wp.vec3(0.0)
+            nbr_rspring[s, i] = wp.vec3(0.0)
             continue
         n = d / dist  # pushes i away from j
         arm_i = ri - 0.5 * overlap
@@ -234,11 +237,11 @@ def soil_forces_kernel(
         m_eff = 1.0 / (inv_mi + inv_mass[j])
         r_eff = ri * rj / (ri + rj)
         cw = sphere_contact_wrench(soil_soil, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
-                                   nbr_tspring[i, s], nbr_rspring[i, s], dt)
+                                   nbr_tspring[s, i], nbr_rspring[s, i], dt)
         f += cw.force
         t += cw.torque
-        nbr_tspring[i, s] = cw.tangential_spring
-        nbr_rspring[i, s] = cw.rolling_spring
+        nbr_tspring[s, i] = cw.tangential_spring
+        nbr_rspring[s, i] = cw.rolling_spring
 
     # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i)
     for k in range(5):
@@ -262,14 +265,14 @@ def soil_forces_kernel(
             dist = y_half - xi[1]
             mat = soil_wall
         if ri - dist <= -mat.cohesion_gap:
-            wall_tspring[i, k] = wp.vec3(0.0)
-            wall_rspring[i, k] = wp.vec3(0.0)
+            wall_tspring[k, i] = wp.vec3(0.0)
+            wall_rspring[k, i] = wp.vec3(0.0)
             continue
-        cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, wall_tspring[i, k], wall_rspring[i, k], dt)
+        cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, wall_tspring[k, i], wall_rspring[k, i], dt)
         f += cw.force
         t += cw.torque
-        wall_tspring[i, k] = cw.tangential_spring
-        wall_rspring[i, k] = cw.rolling_spring
+        wall_tspring[k, i] = cw.tangential_spring
+        wall_rspring[k, i] = cw.rolling_spring
 
     force[i] = f
     torque[i] = t
@@ -408,8 +411,8 @@ def restore_particles_kernel(
     inv_inertia[i] = 1.0 / (0.4 * m * r * r)
     nbr_count[i] = 0  # no history survives a reset
     for k in range(5):
-        wall_tspring[i, k] = wp.vec3(0.0)
-        wall_rspring[i, k] = wp.vec3(0.0)
+        wall_tspring[k, i] = wp.vec3(0.0)
+        wall_rspring[k, i] = wp.vec3(0.0)
 
 
 @wp.kernel
@@ -447,6 +450,12 @@ class SoilDEM:
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
         gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
+
+    Arrays (Warp, on ``device``; N = num_envs * particles_per_env): ``pos, vel, omega, force, torque``
+    vec3 (N,) [m, m/s, rad/s, N, N m]; ``radius, inv_mass, inv_inertia`` float32 (N,) [m, 1/kg, 1/(kg m^2)];
+    Verlet lists ``nbr_index`` int32 (max_neighbors, N), ``nbr_count`` (N,), histories ``nbr_tspring``
+    [m], ``nbr_rspring`` [rad] vec3 (max_neighbors, N), ``wall_tspring/wall_rspring`` (5, N);
+    per-env int32 counters ``out_of_bed_count, overflow_count, skin_violation_count`` (num_envs,).
     """
 
     def __init__(self, num_envs: int, particles_per_env: int, material, bed_cfg, sim_cfg=None,
@@ -512,16 +521,16 @@ class SoilDEM:
         m0 = material.mass_of(material.particle_radius)
         self.inv_mass = wp.full(n, 1.0 / m0, dtype=float, device=d)
         self.inv_inertia = wp.full(n, 1.0 / (0.4 * m0 * material.particle_radius**2), dtype=float, device=d)
-        self.nbr_index = wp.zeros((n, s), dtype=wp.int32, device=d)
+        self.nbr_index = wp.zeros((s, n), dtype=wp.int32, device=d)
         self.nbr_count = wp.zeros(n, dtype=wp.int32, device=d)
-        self.nbr_tspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
-        self.nbr_rspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
-        self._new_index = wp.zeros((n, s), dtype=wp.int32, device=d)
+        self.nbr_tspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
+        self.nbr_rspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
+        self._new_index = wp.zeros((s, n), dtype=wp.int32, device=d)
         self._new_count = wp.zeros(n, dtype=wp.int32, device=d)
-        self._new_tspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
-        self._new_rspring = wp.zeros((n, s), dtype=wp.vec3, device=d)
-        self.wall_tspring = wp.zeros((n, NUM_WALLS), dtype=wp.vec3, device=d)
-        self.wall_rspring = wp.zeros((n, NUM_WALLS), dtype=wp.vec3, device=d)
+        self._new_tspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
+        self._new_rspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
+        self.wall_tspring = wp.zeros((NUM_WALLS, n), dtype=wp.vec3, device=d)
+        self.wall_rspring = wp.zeros((NUM_WALLS, n), dtype=wp.vec3, device=d)
         self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
         self._values = wp.zeros(2 * n, dtype=wp.int32, device=d)
         self._cell_start = wp.full(self.num_envs * self.cells_per_env, -1, dtype=wp.int32, device=d)
@@ -674,7 +683,7 @@ class SoilDEM:
         out = np.zeros(self.num_envs)
         for i in range(self.num_particles):
             e = i // self.particles_per_env
-            js = idx[i, : cnt[i]]
+            js = idx[: cnt[i], i]
             if len(js):
                 ov = rad[i] + rad[js] - np.linalg.norm(pos[i] - pos[js], axis=1)
                 out[e] = max(out[e], ov.max())
