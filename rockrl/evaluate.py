@@ -87,7 +87,9 @@ def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: flo
             if (counts >= per_env).all():
                 break
             td = policy(td)
-            td, td_next_root = env.step_and_maybe_reset(td)
+            # step, read this step's values, then reset the finished envs: reading before the reset
+            # keeps the numbers right even if an env's outputs alias state that its reset overwrites
+            td = env.step(td)
             nxt = td.get("next")
             raw = nxt.get("raw", None)
             action = td.get("action").clamp(-1, 1).cpu()
@@ -116,7 +118,7 @@ def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: flo
                         "success": bool(row.get("success", 0.0) > 0.5), "return": row.get("return", math.nan)})
                     buf[i] = []
                 counts[i] += 1
-            td = td_next_root
+            td = env.maybe_reset(env.step_mdp(td))
         else:
             raise RuntimeError(f"evaluation: envs did not finish {per_env} episodes within {max_steps} steps "
                                f"(task.horizon={horizon}); the env must end episodes at the horizon")
