@@ -25,7 +25,7 @@ from rockrl import evaluate as E
 from rockrl import ppo as P
 from rockrl import train as T
 from rockrl.checkpoint import load_checkpoint, save_checkpoint
-from rockrl.config import compose, resolve_runtime
+from rockrl.config import compose, load_callable, resolve_runtime
 from rockrl.errors import CheckpointError, ConfigError
 
 try:  # tests/ is on sys.path under pytest; imported as tests.test_train_pipeline by env_factory otherwise
@@ -383,3 +383,24 @@ def test_real_env_train_resume_evaluate_smoke(tmp_path):
     s = json.loads((out / "eval.json").read_text())["scenarios"]["unseen_rocks"]
     assert s["episodes"] == 2 and len(s["success_ci95"]) == 2 and math.isfinite(s["reward_mean"])
     assert Path(s["figure"]).is_file()
+
+
+@pytest.mark.parametrize("use_real_env", [False, pytest.param(True, marks=pytest.mark.skipif(
+    not _real_env_ready(), reason="rockrl.env or its configs are not in this checkout yet"))])
+def test_collected_episode_return_equals_sum_of_rewards(conf_dir, use_real_env):
+    """The contract the training metrics rely on: ("next","episode","return") at a done step, as the
+    Collector stores it, is that episode's summed reward (fails if the env's outputs alias state that
+    its reset overwrites) and ("episode","length") its number of steps."""
+    overrides = ["sim=ci", "device=cpu", "task.horizon=5"] + ([] if use_real_env else [f"env_factory={FACTORY}"])
+    cfg = resolve_runtime(compose(overrides) if use_real_env else compose(overrides, conf_dir))
+    env = P.clip_env_actions(load_callable(cfg.env_factory, "env_factory")(cfg))
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    collector = P.make_collector(env, actor, 20, 20, "cpu")
+    data = next(iter(collector))
+    collector.shutdown()
+    reward = data["next", "reward"][..., 0]
+    done = data["next", "done"][..., 0]
+    assert done.sum() == 4  # 2 envs x 10 steps / horizon 5
+    sums = reward.reshape(2, 2, 5).sum(-1).reshape(-1)
+    assert torch.allclose(data["next", "episode", "return"][..., 0][done], sums, rtol=1e-4, atol=1e-4)
+    assert torch.all(data["next", "episode", "length"][..., 0][done] == 5)
