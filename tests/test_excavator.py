@@ -91,7 +91,8 @@ def test_forward_kinematics_matches_hand_pose_with_links_aligned(cfg, params, ma
 def test_closures_hold_and_jacobian_matches_finite_differences(params, machine):
     rng = np.random.default_rng(1)
     h = 1e-6
-    for q in rng.uniform(params.stroke_min, params.stroke_max, (20, 3)):
+    for q in np.r_[rng.uniform(params.stroke_min, params.stroke_max, (20, 3)),
+                  np.c_[np.zeros((9, 2)), np.linspace(params.stroke_min[2], params.stroke_max[2], 9)]]:
         k = machine.forward_kinematics(q)
         assert k["valid"]
         L = params.reference_length + q
@@ -110,6 +111,12 @@ def test_closures_hold_and_jacobian_matches_finite_differences(params, machine):
             fd[:, i] = [(pp[0] - pm[0]) / (2 * h), (pp[2] - pm[2]) / (2 * h),
                         np.angle(np.exp(1j * (ap - am))) / (2 * h)]
         np.testing.assert_allclose(machine.jacobian(q), fd, atol=2e-5)
+        # four-bar transmission: link vs bucket crank and cylinder vs rocker stay far from dead points
+        unit = lambda v: v / np.linalg.norm(v)  # noqa: E731
+        cross = lambda a, b: abs(a[0] * b[1] - a[1] * b[0])  # noqa: E731
+        j, kk = k["bucket_link_pin"], k["rocker_joint"]
+        assert cross(unit(j - kk), unit(j - k["bucket_pin"])) > 0.40
+        assert cross(unit(kk - k["bucket_cylinder_base"]), unit(kk - k["rocker_pivot"])) > 0.40
         # sense of the cylinders: boom extension raises, arm and bucket extension curl in
         k1, k2, k3 = k["dtheta_dq"]
         assert k1 > 0 and k2 < 0 and k3 < 0

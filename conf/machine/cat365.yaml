@@ -10,14 +10,16 @@
 # Where the numbers come from: spec-sheet class figures of CAT 365/374-class machines (operating weight
 # 65,960 kg from the paper; boom 7.0-7.8 m, stick 3.3-3.9 m, 3.8 m^3 bucket with ~2.0 m tip radius, reach at
 # ground ~13 m, digging depth 8-9.6 m, 35 MPa main relief), and, for the pin positions the spec sheets do not
-# give, a documented design fit (scripts are not needed at run time): the free pins, the arm-cylinder lever
+# give, a design fit done once offline: the free pins, the arm-cylinder lever
 # and the three reference lengths were fitted (differential evolution, then rounded to cm) so that
 #   * reach at ground level ~13 m and max digging depth ~8.5 m result from the strokes below,
 #   * every row of the paper's appendix-A start table puts the bucket above the soil and above and beyond the
 #     rock (tests/test_excavator.py::test_initial_table_rows_clear_the_rock),
-#   * cylinder lengths stay within realistic retracted/extended ratios (extended/retracted <= 1.7) and the
-#     four-bar keeps transmission angles > 29 deg (sin > 0.49) over the whole bucket stroke.
-# The bucket four-bar (rocker + link, lengths below) was fitted the same way for ~170 deg of bucket rotation.
+#   * cylinder lengths stay within realistic retracted/extended ratios (extended/retracted <= 1.7).
+# The bucket four-bar (rocker + link, lengths below) was fitted the same way (random search) for ~170 deg of
+# bucket rotation; its extended length is cut at 3.64 m so the transmission angles stay >= 25 deg (the
+# effective bucket lever 1/(dalpha/dq) then spans 0.18-0.64 m).
+# Results (tests/test_excavator.py): reach at ground 13.43 m, max digging depth 8.71 m.
 
 gravity: 9.81                     # m/s^2
 
@@ -30,7 +32,7 @@ relief_pressure: 35.0e6           # Pa, main relief class figure (CAT 365: 35 MP
 cylinders:
   boom:   {retracted_length: 2.55, extended_length: 4.20, reference_length: 3.68, bore: 0.190, rod: 0.130, count: 2}
   arm:    {retracted_length: 2.54, extended_length: 4.26, reference_length: 3.46, bore: 0.215, rod: 0.150, count: 1}
-  bucket: {retracted_length: 2.24, extended_length: 3.69, reference_length: 3.30, bore: 0.190, rod: 0.130, count: 1}
+  bucket: {retracted_length: 2.24, extended_length: 3.64, reference_length: 3.30, bore: 0.190, rod: 0.130, count: 1}
 
 geometry:
   boom_foot: [-0.70, 0.85]          # base (x, z): 0.7 m ahead of the swing centre, ~2.15 m above ground

@@ -171,7 +171,10 @@ class ExcavatorParams:
         w = _num(d, "masses.operating_weight")
         require(masses.sum() < w, "machine.masses", "boom + arm + bucket must be lighter than operating_weight",
                 masses.sum())
-        edges = _vec(d, "initial_configuration.lower_edges", len(_get(d, "initial_configuration.lower_edges")))
+        raw_edges = _get(d, "initial_configuration.lower_edges")
+        require(isinstance(raw_edges, (list, tuple)) and len(raw_edges) >= 1, "machine.initial_configuration.lower_edges",
+                "must be a list of band edges", raw_edges)
+        edges = _vec(d, "initial_configuration.lower_edges", len(raw_edges))
         rows = np.asarray(_get(d, "initial_configuration.q"), dtype=np.float64)
         require(rows.ndim == 2 and rows.shape == (len(edges) + 1, 3), "machine.initial_configuration.q",
                 f"must be {len(edges) + 1} rows of 3 (one more than lower_edges)", rows.shape)
