@@ -142,6 +142,13 @@ def test_warp_matches_numpy_reference(params, machine):
         ref = machine.cylinder_forces_kN(q[i], f[i], m[i])
         np.testing.assert_allclose(out["force_kN"][i], ref, rtol=2e-4, atol=0.05)
         np.testing.assert_allclose(out["tilt"][i], machine.base_tilt(q[i], f[i], m[i]), rtol=1e-3, atol=2e-6)
+    # the per-env loads kernel the world can launch after the contact substeps gives the same numbers
+    vec3 = lambda a: wp.array(np.asarray(a, np.float32), dtype=wp.vec3)  # noqa: E731
+    force_kN, tilt = wp.zeros(n, wp.vec3), wp.zeros(n, wp.vec2)
+    wp.launch(exc.excavator_loads_step, n, inputs=[params.to_warp(), vec3(q), vec3(f), vec3(m)],
+              outputs=[force_kN, tilt])
+    np.testing.assert_allclose(force_kN.numpy(), out["force_kN"], rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(tilt.numpy(), out["tilt"], rtol=1e-6, atol=1e-8)
 
 
 def test_initial_table_rows_clear_the_rock(params, machine):

@@ -74,8 +74,9 @@ base:                               # the rest of the machine standing on its tr
   track_gauge: 2.75                 # m between track centrelines (class: 2.75-2.9)
   shoe_width: 0.65                  # m  -> 2 x 5.30 x 0.65 = 6.89 m^2, 94 kPa at 66 t
   subgrade_modulus: 3.0e7           # N/m^3, ground + undercarriage: medium-dense soil (Bowles: 24-80 MN/m^3
-                                    # for medium sands/clays): 3 mm rest sinkage, 0.12 deg pitch per 100 kN
-                                    # lifting the bucket at 10 m reach
+                                    # for medium sands/clays): 3 mm rest sinkage; pitch stiffness 4.8e8 N m/rad
+                                    # (0.06 deg per 500 kN m) while the centre of pressure stays in the kern
+                                    # (L/6), beyond it the front/rear lifts off and the tilt grows faster
   springs_along: 10                 # springs per track row along the length (2 rows per track across the shoe)
   tilt_limit: 0.30                  # rad, reported tilt saturates here; beyond the support polygon = tipping
   reference_q: [0.0, 0.0, 0.0]      # manipulator pose of the unloaded machine that defines pitch = roll = 0

@@ -131,6 +131,12 @@ class ExcavatorParams:
     table_lower_edges: np.ndarray     # (K-1,) descending
     table_q: np.ndarray               # (K, 3)
 
+    def __post_init__(self):
+        for f in dataclasses.fields(self):  # shared by env, world and renderer: no silent in-place edits
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v.flags.writeable = False
+
     @property
     def rest_mass(self) -> float:
         return self.operating_weight - float(self.link_mass.sum())
