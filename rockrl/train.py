@@ -151,11 +151,14 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         except (RuntimeError, ValueError, KeyError) as exc:
             raise CheckpointError(f"{cfg.resume}: networks do not match the config ({str(exc).splitlines()[0][:120]})") from None
 
+    # config-group choices of the run (a resumed run keeps those it was started with)
+    run_choices = dict(ckpt.get("choices") or {}) if ckpt is not None else dict(choices or {})
+
     def checkpoint() -> Path:
         return save_checkpoint(run_dir / "checkpoints" / "last.pt", {
             "policy": actor.state_dict(), "value": critic.state_dict(), "optimizer": optimizer.state_dict(),
             "frames": frames, "iteration": iteration, "rng": rng_state(), "episode_window": window.state_dict(),
-            "config": to_container(cfg), "choices": dict(choices or (ckpt or {}).get("choices") or {}),
+            "config": to_container(cfg), "choices": run_choices,
             "obs_dim": obs_dim, "action_dim": action_dim, "wall_s": wall0 + time.perf_counter() - start})
 
     metrics_csv = MetricsCSV(run_dir / "metrics.csv", iteration if ckpt is not None else None) if log.csv else None
@@ -163,7 +166,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     if log.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(run_dir / "tb"), purge_step=iteration + 1 if ckpt is not None else None)
+        writer = SummaryWriter(str(run_dir / "tb"), purge_step=frames + 1 if ckpt is not None else None)  # steps are frames
 
     remaining = total_iterations - iteration
     print(f"rockrl.train: run dir {run_dir} | device {cfg.device} | {cfg.sim.num_envs} envs | "

@@ -227,12 +227,12 @@ def test_resume_continues_from_the_checkpoint(trained_run, conf_dir, tmp_path):
     T.main(["--config-dir", str(conf_dir), *SMALL, "+scenario=sand", f"hydra.run.dir={run}"])
     before = load_checkpoint(run)
     # resume from a different cwd-relative Hydra dir: outputs go to the resumed run dir
-    T.main(["--config-dir", str(conf_dir), f"resume={run}", "ppo.total_steps=200", "+scenario=sand",
-            f"hydra.run.dir={tmp_path / 'other'}"])
+    T.main(["--config-dir", str(conf_dir), f"resume={run}", "ppo.total_steps=200", f"hydra.run.dir={tmp_path / 'other'}"])
     after = load_checkpoint(run)
     assert (before["iteration"], before["frames"]) == (3, 120)
     assert (after["iteration"], after["frames"]) == (5, 200)
     assert after["config"]["ppo"]["total_steps"] == 200 and after["config"]["scenario"]["name"] == "sand"
+    assert after["choices"]["material"] == "sand"  # the run's own group choices survive a resume
     assert not torch.equal(after["policy"]["module.0.module.0.0.weight"], before["policy"]["module.0.module.0.0.weight"])
     rows = read_csv(run / "metrics.csv")
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
