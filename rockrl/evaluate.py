@@ -69,7 +69,9 @@ def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: flo
                  record_envs: int = RECORD_ENVS) -> tuple[list[dict], list[dict]]:
     """Roll ``policy`` deterministically until every env finished ceil(episodes/N) episodes.
 
-    Returns (per-episode info rows, recorded trajectories of the first ``record_envs`` envs).
+    A policy with a ``reset(mask)`` method (a stateful controller such as the scripted baseline) is
+    told which envs started a new episode after each step. Returns (per-episode info rows, recorded
+    trajectories of the first ``record_envs`` envs).
     """
     n = int(env.batch_size[0])
     per_env = math.ceil(episodes / n)
@@ -119,6 +121,8 @@ def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: flo
                     buf[i] = []
                 counts[i] += 1
             td = env.maybe_reset(env.step_mdp(td))
+            if bool(done.any()) and callable(getattr(policy, "reset", None)):
+                policy.reset(done.cpu().numpy())  # stateful controllers (scripted baseline) restart per env
         else:
             raise RuntimeError(f"evaluation: envs did not finish {per_env} episodes within {max_steps} steps "
                                f"(task.horizon={horizon}); the env must end episodes at the horizon")

@@ -9,6 +9,7 @@ with sim=ci once rockrl.env and its configs are present.
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import math
 from pathlib import Path
@@ -158,6 +159,11 @@ class GoalSeekingPolicy:
 
     def __init__(self, env):
         self.env = env
+        self.resets = 0
+
+    def reset(self, mask):
+        self.resets += int(mask.sum())
+        GoalSeekingPolicy.total_resets = getattr(GoalSeekingPolicy, "total_resets", 0) + int(mask.sum())
 
     def __call__(self, td):
         d = td["raw", "goal"] - td["raw", "rock_pos"]
@@ -256,6 +262,8 @@ def test_evaluate_all_scenarios_writes_table_json_and_figures(trained_run, conf_
         assert math.isfinite(s["reward_mean"]) and s["reward_std"] >= 0
         assert Path(s["figure"]).is_file() and report["config"][name]["scenario"]["name"] == name
     assert report["config"]["sand"]["material"]["name"] == "sand"
+    loaded = importlib.import_module("tests.test_train_pipeline").GoalSeekingPolicy  # as baseline_policy loads it
+    assert loaded.total_resets == 3 * 4  # told of every episode end (4 per scenario)
     # the goal-seeking baseline succeeds nearly always on the stand-in: the table discriminates
     assert min(b["success_rate"] for b in report["baseline"].values()) >= 0.75
     table = (out / "eval_table.md").read_text()
