@@ -18,6 +18,10 @@ from rockrl.sim.materials import SoilMaterial, load_material_cfg
 from rockrl.sim.warp_utils import cuda_available
 
 R = 0.1
+# engine tests that also run on the GPU (the "cuda" ids skip without CUDA)
+DEVICES = [pytest.param("cpu", id="cpu"),
+           pytest.param("cuda:0", id="cuda", marks=[pytest.mark.gpu,
+                                                    pytest.mark.skipif(not cuda_available(), reason="needs CUDA")])]
 BOX = dict(x_min=-0.5, x_max=0.5, y_half_width=0.5, depth=1.0, surface_z=0.0)  # bottom z = -1
 
 
@@ -142,7 +146,8 @@ def test_rebuilds_carry_contact_history():
     assert a.health().numpy()[0] == 0
 
 
-def test_envs_do_not_influence_each_other():
+@pytest.mark.parametrize("device", DEVICES)
+def test_envs_do_not_influence_each_other(device):
     """Env 1's trajectory is bitwise the same whether env 0 is a dense pile in the same place or empty-ish."""
     mat = dirt()
     rng = np.random.default_rng(1)
@@ -154,7 +159,7 @@ def test_envs_do_not_influence_each_other():
     parked = np.array([[x, y, -1.0 + R] for x in xs for y in (-0.4, -0.1, 0.2, 0.4)])[:n]  # resting on the floor
     runs = []
     for env0 in (full, parked):
-        dem = SoilDEM(2, n, mat, BOX)
+        dem = SoilDEM(2, n, mat, BOX, device=device)
         dem.set_state(np.stack([env0, env1]), np.stack([np.zeros((n, 3)), vel1]))
         dem.simulate(300)
         runs.append(dem.state_numpy())
@@ -198,20 +203,22 @@ def test_particles_cannot_leave_the_bed_and_are_counted():
     assert flags[0] == 0 and flags[1] & HEALTH_OUT_OF_BED
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("mask_dtype", [wp.int32, wp.bool])
-def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype):
+def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype, device):
     mat = dirt()
     rng = np.random.default_rng(4)
     n = 8
     beds = random_spheres(2, n, rng, z_range=(-0.85, -0.5))
-    bank = BedBank(beds, np.zeros_like(beds), np.zeros_like(beds), np.full((2, n), R))
-    dem = SoilDEM(3, n, mat, BOX)
+    bank = BedBank(beds, np.zeros_like(beds), np.zeros_like(beds), np.full((2, n), R), device=device)
+    dem = SoilDEM(3, n, mat, BOX, device=device)
     dem.set_state(random_spheres(3, n, rng), rng.normal(0, 0.3, size=(3, n, 3)))
     dem.simulate(20)
     before = dem.state_numpy()
     dem.out_of_bed_count.assign(np.array([1, 1, 1], np.int32))
-    mask = wp.array(np.array([0, 1, 1]).astype(np.bool_ if mask_dtype == wp.bool else np.int32), dtype=mask_dtype)
-    dem.restore_envs(mask, bank, wp.array(np.array([0, 1, 0], np.int32), dtype=wp.int32))
+    mask = wp.array(np.array([0, 1, 1]).astype(np.bool_ if mask_dtype == wp.bool else np.int32), dtype=mask_dtype,
+                    device=device)
+    dem.restore_envs(mask, bank, wp.array(np.array([0, 1, 0], np.int32), dtype=wp.int32, device=device))
     after = dem.state_numpy()
     assert np.array_equal(after["pos"][0], before["pos"][0]) and np.array_equal(after["vel"][0], before["vel"][0])
     assert np.allclose(after["pos"][1], beds[1]) and np.allclose(after["pos"][2], beds[0])
