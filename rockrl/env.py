@@ -1,0 +1,281 @@
+"""RockCaptureEnv: the paper's goal-conditioned POMDP as a batched TorchRL ``EnvBase``.
+
+| key                              | shape | meaning                                                         |
+|----------------------------------|-------|-----------------------------------------------------------------|
+| ``observation``                  | 17    | the paper's o_t, each entry mapped to [-1, 1] (table below)     |
+| ``action``                       | 3     | boom, arm, bucket cylinder speed in [-1, 1] x (0.3, 0.3, 0.2) m/s|
+| ``reward``                       | 1     | paper reward r_guidance + r_goal (rockrl.reward)                |
+| ``terminated``/``truncated``     | 1     | never terminates; truncates on |y_rock|>1, x_rock<-13, t=H, fault|
+| ``("raw", k)``                   |       | the same quantities unnormalised (SI, kN), for logs and plots   |
+| ``("reward_terms", k)``          | 1     | each reward term (distance_x, distance_z, energy, ...)          |
+| ``("episode", k)``               | 1     | per-episode info, valid where ``done`` (success, return, ...)   |
+
+Observation layout and normalisation (x_norm = 2 (x - lo) / (hi - lo) - 1, clipped to [-1, 1]):
+
+| idx   | quantity                      | unit | lo .. hi                                   |
+|-------|-------------------------------|------|--------------------------------------------|
+| 0-2   | cylinder positions q          | m    | machine stroke_min .. stroke_max           |
+| 3-5   | cylinder speeds (executed)    | m/s  | -speed limit .. +speed limit               |
+| 6-8   | cylinder forces               | kN   | -pull limit .. +push limit (stall limits)  |
+| 9-10  | bucket centre (x, z)          | m    | x -14 .. -2, z -2.5 .. 4.5 (workspace box) |
+| 11-12 | rock CoM (x, z)               | m    | same box                                   |
+| 13-14 | goal (x, z)                   | m    | same box                                   |
+| 15-16 | cabin pitch, roll             | rad  | -0.25 .. 0.25                              |
+
+All positions are in the (tilted) base frame: origin at the swing pin, x to the rear, z up.
+Success (``("episode","success")``) is C_goal at the episode's last step (the paper's "goal condition
+satisfied" read at the end of the episode); ``ever_success`` is C_goal at any step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from rockrl.errors import require
+from rockrl.randomization import RandomizationParams, initial_q_from_table, sample_goal, sample_rock
+from rockrl.reward import TERM_NAMES, RewardParams, paper_reward
+
+WORKSPACE_X = (-14.0, -2.0)  # m, base frame
+WORKSPACE_Z = (-2.5, 4.5)  # m
+TILT_RANGE = 0.25  # rad
+EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown",
+                "max_rock_speed", "energy", "sim_fault")
+RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket_pos": 2, "rock_pos": 2,
+            "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1}
+
+
+def _cfg(c, key, default=None):
+    val = c.get(key, default) if hasattr(c, "get") else getattr(c, key, default)
+    return default if val is None else val
+
+
+class RockCaptureEnv(EnvBase):
+    """Batched rock capturing: ``batch_size=[N]`` envs stepped together by one :class:`rockrl.sim.World`."""
+
+    def __init__(self, cfg, world=None, num_envs: int | None = None, device: str | None = None):
+        from rockrl.sim.world import World
+
+        if world is None:
+            world = World(cfg, device=device, num_envs=num_envs)
+        self.world = world
+        torch_device = torch.device("cuda", torch.device(world.device).index or 0) if world.device.startswith("cuda") else torch.device("cpu")
+        super().__init__(device=torch_device, batch_size=torch.Size([world.num_envs]))
+        N = world.num_envs
+        self.num_envs = N
+        task = cfg.task
+        self.reward_params = RewardParams.from_cfg(task)
+        self.horizon = int(_cfg(task, "horizon", 500))
+        require(self.horizon >= 1, "task.horizon", "must be >= 1", self.horizon)
+        self.x_truncate = float(_cfg(task, "x_truncate", -13.0))
+        self.y_truncate = float(_cfg(task, "y_truncate", 1.0))
+        self.rock_thrown_speed = float(_cfg(task, "rock_thrown_speed", 4.0))
+        scale = list(_cfg(task, "action_scale", [0.3, 0.3, 0.2]))
+        require(len(scale) == 3 and all(float(s) > 0 for s in scale), "task.action_scale",
+                "must be three positive speeds (m/s)", scale)
+        self.rand = RandomizationParams.from_cfg(cfg.randomization)
+        world.drop_height = self.rand.drop_height
+
+        dev = self.device
+        m = world.machine
+        self.action_scale = torch.tensor([float(s) for s in scale], device=dev)
+        lo = np.concatenate([m.stroke_min, -m.speed_limits, -m.pull_force_limits_kN,
+                             [WORKSPACE_X[0], WORKSPACE_Z[0]] * 3, [-TILT_RANGE, -TILT_RANGE]])
+        hi = np.concatenate([m.stroke_max, m.speed_limits, m.force_limits_kN,
+                             [WORKSPACE_X[1], WORKSPACE_Z[1]] * 3, [TILT_RANGE, TILT_RANGE]])
+        self.obs_lo = torch.tensor(lo, dtype=torch.float32, device=dev)
+        self.obs_hi = torch.tensor(hi, dtype=torch.float32, device=dev)
+        edges, rows = m.initial_q_table()
+        self.table_edges = torch.tensor(np.asarray(edges), dtype=torch.float32, device=dev)
+        self.table_q = torch.tensor(np.asarray(rows), dtype=torch.float32, device=dev)
+
+        self.views = world.torch_views()
+        self.gen = torch.Generator(device=dev)
+        self.gen.manual_seed(int(_cfg(cfg, "seed", 0)))
+        self.bed_bank_size = world.bed_bank.size
+
+        # per-env episode bookkeeping (torch, on device)
+        z = lambda *s, dt=torch.float32: torch.zeros(N, *s, device=dev, dtype=dt)  # noqa: E731
+        self.goal = z(2)
+        self.prev_action = z(3)
+        self.step_count = z(dt=torch.int64)
+        self.ep_return = z()
+        self.ep_ever = z(dt=torch.bool)
+        self.ep_time_to_goal = torch.full((N,), float("nan"), device=dev)
+        self.ep_max_tilt = z()
+        self.ep_max_rock_speed = z()
+        self.ep_energy = z()
+        self.fault_count = 0
+        self._make_specs()
+
+    # ------------------------------------------------------------------------------------------
+    def _make_specs(self):
+        N, dev = self.num_envs, self.device
+        shape = (N,)
+        unb = lambda k=1: Unbounded(shape=(N, k), device=dev)  # noqa: E731
+        self.observation_spec = Composite(
+            observation=Bounded(-1.0, 1.0, shape=(N, 17), device=dev),
+            raw=Composite({k: unb(n) for k, n in RAW_KEYS.items()}, shape=shape, device=dev),
+            reward_terms=Composite({k: unb() for k in TERM_NAMES}, shape=shape, device=dev),
+            episode=Composite({k: unb() for k in EPISODE_KEYS}, shape=shape, device=dev),
+            shape=shape, device=dev)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(N, 3), device=dev)
+        self.reward_spec = Unbounded(shape=(N, 1), device=dev)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(N, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, shape=(N, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, shape=(N, 1), dtype=torch.bool, device=dev),
+            shape=shape, device=dev)
+
+    def _set_seed(self, seed: int | None):
+        seed = 0 if seed is None else int(seed)
+        self.gen.manual_seed(seed)
+        return seed + 1
+
+    # ------------------------------------------------------------------------------------------
+    def raw_state(self) -> dict:
+        """Unnormalised observation quantities (SI units, forces kN), shape [N, k]."""
+        v = self.views
+        pr = v["pitch_roll"]
+        rock = v["rock_pos_base"]
+        return {
+            "q": v["q"].clone(),
+            "q_speed": v["q_speed"].clone(),
+            "q_speed_cmd": v["q_speed_cmd"].clone(),
+            "cylinder_force": v["cylinder_force_kN"].clone(),
+            "bucket_pos": v["bucket_centre_base"][:, [0, 2]].clone(),
+            "rock_pos": rock[:, [0, 2]].clone(),
+            "rock_y": rock[:, 1:2].clone(),
+            "goal": self.goal.clone(),
+            "pitch": pr[:, 0:1].clone(),
+            "roll": pr[:, 1:2].clone(),
+            "rock_speed": v["rock_vel"].norm(dim=-1, keepdim=True),
+        }
+
+    def normalise(self, raw: dict) -> torch.Tensor:
+        x = torch.cat([raw["q"], raw["q_speed"], raw["cylinder_force"], raw["bucket_pos"], raw["rock_pos"],
+                       raw["goal"], raw["pitch"], raw["roll"]], dim=-1)
+        return (2.0 * (x - self.obs_lo) / (self.obs_hi - self.obs_lo) - 1.0).clamp(-1.0, 1.0)
+
+    def _episode_td(self, success=None, done=None, fault=None) -> TensorDict:
+        N, dev = self.num_envs, self.device
+        f = lambda x: x.to(torch.float32).reshape(N, 1)  # noqa: E731
+        zeros = torch.zeros(N, device=dev)
+        return TensorDict({
+            "success": f(success if success is not None else zeros),
+            "ever_success": f(self.ep_ever),
+            "return": f(self.ep_return),
+            "length": f(self.step_count),
+            "time_to_goal": f(self.ep_time_to_goal),
+            "max_tilt": f(self.ep_max_tilt),
+            "rock_thrown": f(self.ep_max_rock_speed > self.rock_thrown_speed),
+            "max_rock_speed": f(self.ep_max_rock_speed),
+            "energy": f(self.ep_energy),
+            "sim_fault": f(fault if fault is not None else zeros),
+        }, batch_size=[N], device=dev)
+
+    # ------------------------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        N, dev = self.num_envs, self.device
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(N).to(torch.bool)
+        else:
+            mask = torch.ones(N, dtype=torch.bool, device=dev)
+        n = N  # sample for all rows, write only the masked ones: keeps shapes static (graph friendly)
+        geometry, density, xy, quat = sample_rock(n, self.rand, self.world.num_rock_shapes, self.gen, dev)
+        goal = sample_goal(n, self.rand, self.gen, dev)
+        bed = torch.randint(0, self.bed_bank_size, (n,), generator=self.gen, device=dev, dtype=torch.int32)
+        q0 = initial_q_from_table(xy[:, 0], self.table_edges, self.table_q)
+        v = self.views
+        v["reset_mask"].copy_(mask.to(torch.int32))
+        v["reset_geometry"].copy_(geometry)
+        v["reset_density"].copy_(density)
+        v["reset_rock_xy"].copy_(xy)
+        v["reset_rock_rot"].copy_(quat)
+        v["reset_q0"].copy_(q0)
+        v["reset_bed_index"].copy_(bed)
+        v["q_speed_cmd"][mask] = 0.0
+        self.world.reset()
+
+        m = mask
+        self.goal[m] = goal[m]
+        self.prev_action[m] = 0.0
+        self.step_count[m] = 0
+        self.ep_return[m] = 0.0
+        self.ep_ever[m] = False
+        self.ep_time_to_goal[m] = float("nan")
+        self.ep_max_tilt[m] = 0.0
+        self.ep_max_rock_speed[m] = 0.0
+        self.ep_energy[m] = 0.0
+        raw = self.raw_state()
+        out = TensorDict({
+            "observation": self.normalise(raw),
+            "raw": TensorDict(raw, batch_size=[N], device=dev),
+            "reward_terms": TensorDict({k: torch.zeros(N, 1, device=dev) for k in TERM_NAMES}, batch_size=[N], device=dev),
+            "episode": self._episode_td(),
+            "done": torch.zeros(N, 1, dtype=torch.bool, device=dev),
+            "terminated": torch.zeros(N, 1, dtype=torch.bool, device=dev),
+            "truncated": torch.zeros(N, 1, dtype=torch.bool, device=dev),
+        }, batch_size=[N], device=dev)
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        N, dev = self.num_envs, self.device
+        action = tensordict.get("action").to(dev).reshape(N, 3).clamp(-1.0, 1.0)
+        v = self.views
+        v["q_speed_cmd"].copy_(action * self.action_scale)
+        self.world.step()
+        raw = self.raw_state()
+        pitch, roll = raw["pitch"][:, 0], raw["roll"][:, 0]
+        reward, terms, c_goal = paper_reward(raw["rock_pos"], self.goal, action, self.prev_action,
+                                             raw["cylinder_force"], pitch, roll, self.reward_params)
+        fault = (v["health"] & self.world.FATAL_FLAGS) != 0
+        if bool(fault.any()):  # rare: a non-finite or runaway state; zero its reward, end the episode
+            self.fault_count += int(fault.sum())
+            reward = torch.where(fault, torch.zeros_like(reward), reward)
+            raw = {k: torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) for k, t in raw.items()}
+        self.prev_action = action.clone()
+        self.step_count += 1
+        self.ep_return += reward
+        first = c_goal & ~self.ep_ever
+        self.ep_time_to_goal = torch.where(first, self.step_count.to(torch.float32) * self.world.control_dt,
+                                           self.ep_time_to_goal)  # s
+        self.ep_ever |= c_goal
+        self.ep_max_tilt = torch.maximum(self.ep_max_tilt, torch.maximum(pitch.abs(), roll.abs()))
+        self.ep_max_rock_speed = torch.maximum(self.ep_max_rock_speed, raw["rock_speed"][:, 0])
+        power_kw = (raw["cylinder_force"] * raw["q_speed"]).abs().sum(-1)  # kN * m/s = kW
+        self.ep_energy += power_kw * self.world.control_dt  # kJ
+        rock_x, rock_y = raw["rock_pos"][:, 0], raw["rock_y"][:, 0]
+        out_of_reach = (rock_y.abs() > self.y_truncate) | (rock_x < self.x_truncate)
+        time_up = self.step_count >= self.horizon
+        truncated = out_of_reach | time_up | fault
+        terminated = torch.zeros_like(truncated)
+        out = TensorDict({
+            "observation": self.normalise(raw),
+            "raw": TensorDict(raw, batch_size=[N], device=dev),
+            "reward_terms": TensorDict({k: t.reshape(N, 1) for k, t in terms.items()}, batch_size=[N], device=dev),
+            "episode": self._episode_td(success=c_goal & truncated, fault=fault),
+            "reward": reward.reshape(N, 1),
+            "done": (truncated | terminated).reshape(N, 1),
+            "terminated": terminated.reshape(N, 1),
+            "truncated": truncated.reshape(N, 1),
+        }, batch_size=[N], device=dev)
+        return out
+
+
+def make_env(cfg, world=None, num_envs: int | None = None, device: str | None = None) -> RockCaptureEnv:
+    """Build the env from a composed config (``rockrl.config.compose([...])`` or a Hydra main's cfg)."""
+    sim = cfg.sim
+    if num_envs is None:
+        num_envs = sim.get("num_envs") if hasattr(sim, "get") else None
+    if device is None:
+        device = cfg.get("device") if hasattr(cfg, "get") and cfg.get("device") not in (None, "auto") else None
+    return RockCaptureEnv(cfg, world=world, num_envs=num_envs, device=device)
+
+
+from rockrl.scripted import ScriptedCapturePolicy  # noqa: E402  (re-exported: rockrl.env.ScriptedCapturePolicy)

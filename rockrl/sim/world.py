@@ -1,0 +1,972 @@
+"""World: DEM soil + rigid rock + kinematic bucket + CAT 365 manipulator, batched over N envs.
+
+One :meth:`World.step` is one control step (1/60 s) made of ``substeps`` DEM substeps:
+
+```
+remember q, clear wrench sums                                      excavator_control_begin   N threads
+per substep s = 1..n:
+    cylinders: speed limits, strokes, stall on the last substep's  bucket_kinematics         N
+    load; bucket pose, velocity by finite difference
+    rock clump spheres to world                                   rock_spheres_to_world     N*S
+    soil-soil + ground/walls + gravity (overwrites soil.force)     SoilDEM.compute_forces    N*P
+    soil <-> bucket mesh, soil <-> rock spheres (two-way)         soil_body_contacts        N*P
+    rock spheres <-> bucket mesh, ground, walls                    rock_contacts             N*S
+    bucket mesh vertices <-> rigid bed bottom                     bucket_floor_contacts     N*V
+    rock rigid-body integration (quaternions)                     rock_integrate            N
+    soil integration                                               SoilDEM.integrate         N*P
+finalize: q += v dt, mean bucket wrench -> cylinder forces (kN),   excavator_control_end     N
+          base pitch/roll (quasi-static, low-passed), observations
+```
+
+Frames. Every array is in the env-local world frame = the base frame of the unloaded machine at rest
+(origin at the swing pin, x to the rear, z up). Base tilt (pitch about +y, roll about +x) is applied to the
+manipulator about the ground point under the swing pin, so a machine whose front rises lifts its bucket
+(feedback of the track compliance on the tool). Observations are then expressed in the tilted base frame.
+
+Everything in the step launches preallocated kernels only, so on CUDA the whole control step is captured
+once in a CUDA graph and replayed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from rockrl.errors import require
+from rockrl.sim import excavator as exc
+from rockrl.sim.contact import ContactMaterial, make_contact_material, sphere_contact_wrench
+from rockrl.sim.warp_utils import init_warp, resolve_device
+
+GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
+NUM_PLANES = 5  # rock contact slots: ground, x_min, x_max, y_min, y_max
+ROCK_FAULT = wp.constant(1 << 12)  # health bit: rock state non-finite or runaway (soil uses the low bits)
+
+# --------------------------------------------------------------------------------------------------
+# helpers (wp.func)
+# --------------------------------------------------------------------------------------------------
+
+
+@wp.func
+def tilt_rotation(pitch_roll: wp.vec2):
+    """Rotation of the machine for pitch (about +y) then roll (about +x)."""
+    q_pitch = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), pitch_roll[0])
+    q_roll = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), pitch_roll[1])
+    return q_roll * q_pitch
+
+
+@wp.func
+def base_to_world(tilt: wp.quat, pivot: wp.vec3, p: wp.vec3):
+    return pivot + wp.quat_rotate(tilt, p - pivot)
+
+
+@wp.func
+def world_to_base(tilt: wp.quat, pivot: wp.vec3, p: wp.vec3):
+    return pivot + wp.quat_rotate_inv(tilt, p - pivot)
+
+
+@wp.struct
+class MeshHit:
+    hit: int
+    normal: wp.vec3  # world, pushing the sphere away from the mesh surface
+    overlap: float  # m
+    point: wp.vec3  # world contact point on the mesh surface
+
+
+@wp.func
+def sphere_vs_bucket(
+    mesh: wp.uint64,
+    xform: wp.transform,
+    centre: wp.vec3,
+    radius: float,
+    half_thickness: float,
+    bound_centre_local: wp.vec3,
+    bound_radius: float,
+):
+    """Closest-point contact of a sphere with the bucket plates (mesh surfaces of ``half_thickness``).
+
+    The plates are treated as thin slabs: contact while the centre is within radius + half_thickness of
+    the surface, normal from the closest surface point to the centre (unsigned, so both faces of a plate
+    work and the open shell needs no inside/outside).
+    """
+    h = MeshHit()
+    h.hit = 0
+    local = wp.transform_point(wp.transform_inverse(xform), centre)
+    reach = radius + half_thickness
+    if wp.length(local - bound_centre_local) > bound_radius + reach:
+        return h
+    q = wp.mesh_query_point_no_sign(mesh, local, reach)
+    if q.result:
+        closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        d_vec = local - closest
+        d = wp.length(d_vec)
+        if d < reach and d > 1.0e-9:
+            n_local = d_vec / d
+            h.hit = 1
+            h.normal = wp.transform_vector(xform, n_local)
+            h.overlap = reach - d
+            h.point = wp.transform_point(xform, closest)
+    return h
+
+
+# --------------------------------------------------------------------------------------------------
+# kernels
+# --------------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def bucket_kinematics(
+    model: exc.ExcavatorModel,
+    q_speed_cmd: wp.array(dtype=wp.vec3),
+    pitch_roll: wp.array(dtype=wp.vec2),
+    pivot: wp.vec3,
+    dt: float,
+    q_cur: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+    bucket_force_sum: wp.array(dtype=wp.vec3),
+    bucket_moment_sum: wp.array(dtype=wp.vec3),
+    bucket_xform: wp.array(dtype=wp.transform),
+    bucket_lin_vel: wp.array(dtype=wp.vec3),
+    bucket_ang_vel: wp.array(dtype=wp.vec3),
+):
+    """Advance the cylinders one substep and pose the bucket (world frame), velocity over the substep.
+
+    The cylinders execute the commanded speeds unless the load of the last substep (link gravity + the
+    contact wrench on the bucket) exceeds a cylinder's force limit in the direction of motion: then that
+    cylinder stalls for this substep (a relief valve opening). Checking every substep keeps a kinematic
+    bucket from crushing what it presses against the rigid ground with unbounded force.
+    """
+    e = wp.tid()
+    tilt = tilt_rotation(pitch_roll[e])
+    f = wp.quat_rotate_inv(tilt, bucket_force[e])
+    mom = wp.quat_rotate_inv(tilt, bucket_moment[e])
+    bucket_force_sum[e] = bucket_force_sum[e] + bucket_force[e]
+    bucket_moment_sum[e] = bucket_moment_sum[e] + bucket_moment[e]
+    bucket_force[e] = wp.vec3(0.0)
+    bucket_moment[e] = wp.vec3(0.0)
+    qp = q_cur[e]
+    load_kN = exc.cylinder_forces_kN(model, qp, f, mom)
+    res = exc.actuate(model, qp, q_speed_cmd[e], load_kN, dt)
+    qs = res.q
+    q_cur[e] = qs
+    pose = exc.bucket_pose(model, qs)
+    pose_prev = exc.bucket_pose(model, qp)
+    p = base_to_world(tilt, pivot, wp.transform_get_translation(pose))
+    p_prev = base_to_world(tilt, pivot, wp.transform_get_translation(pose_prev))
+    rot = tilt * wp.transform_get_rotation(pose)
+    bucket_xform[e] = wp.transform(p, rot)
+    bucket_lin_vel[e] = (p - p_prev) / dt
+    # small-angle log map of the relative rotation over one substep: omega = 2 vec(dq) / dt
+    rel = wp.transform_get_rotation(pose) * wp.quat_inverse(wp.transform_get_rotation(pose_prev))
+    sgn = float(1.0)
+    if rel[3] < 0.0:
+        sgn = -1.0
+    w_base = wp.vec3(rel[0], rel[1], rel[2]) * (2.0 * sgn / dt)
+    bucket_ang_vel[e] = wp.quat_rotate(tilt, w_base)
+
+
+@wp.kernel
+def rock_spheres_to_world(
+    spheres_per_env: int,
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_rot: wp.array(dtype=wp.quat),
+    rock_vel: wp.array(dtype=wp.vec3),
+    rock_omega: wp.array(dtype=wp.vec3),
+    sphere_local: wp.array(dtype=wp.vec3),
+    sphere_pos: wp.array(dtype=wp.vec3),
+    sphere_vel: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    e = i // spheres_per_env
+    arm = wp.quat_rotate(rock_rot[e], sphere_local[i])
+    sphere_pos[i] = rock_pos[e] + arm
+    sphere_vel[i] = rock_vel[e] + wp.cross(rock_omega[e], arm)
+
+
+@wp.kernel
+def soil_body_contacts(
+    particles_per_env: int,
+    spheres_per_env: int,
+    dt: float,
+    # soil
+    pos: wp.array(dtype=wp.vec3),
+    vel: wp.array(dtype=wp.vec3),
+    omega: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    soil_force: wp.array(dtype=wp.vec3),
+    soil_torque: wp.array(dtype=wp.vec3),
+    # bucket
+    mesh: wp.uint64,
+    bucket_half_thickness: float,
+    bucket_bound_centre: wp.vec3,
+    bucket_bound_radius: float,
+    bucket_xform: wp.array(dtype=wp.transform),
+    bucket_lin_vel: wp.array(dtype=wp.vec3),
+    bucket_ang_vel: wp.array(dtype=wp.vec3),
+    soil_bucket: ContactMaterial,
+    hist_bucket_t: wp.array(dtype=wp.vec3),
+    hist_bucket_r: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+    # rock
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_omega: wp.array(dtype=wp.vec3),
+    rock_bound_radius: wp.array(dtype=float),
+    rock_inv_mass: wp.array(dtype=float),
+    sphere_pos: wp.array(dtype=wp.vec3),
+    sphere_vel: wp.array(dtype=wp.vec3),
+    sphere_radius: wp.array(dtype=float),
+    soil_rock: ContactMaterial,
+    hist_rock_t: wp.array(dtype=wp.vec3),
+    hist_rock_r: wp.array(dtype=wp.vec3),
+    rock_force: wp.array(dtype=wp.vec3),
+    rock_torque: wp.array(dtype=wp.vec3),
+):
+    """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way."""
+    i = wp.tid()
+    if inv_mass[i] <= 0.0:
+        return
+    e = i // particles_per_env
+    x = pos[i]
+    r = radius[i]
+    m_p = 1.0 / inv_mass[i]
+
+    # ---- bucket (kinematic: infinite mass, reaction summed into the bucket wrench about the pin)
+    xf = bucket_xform[e]
+    hit = sphere_vs_bucket(mesh, xf, x, r, bucket_half_thickness, bucket_bound_centre, bucket_bound_radius)
+    if hit.hit == 1:
+        pin = wp.transform_get_translation(xf)
+        v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
+        arm = r - 0.5 * hit.overlap
+        v_self = vel[i] + wp.cross(omega[i], -arm * hit.normal)
+        w = sphere_contact_wrench(soil_bucket, hit.normal, hit.overlap, arm, v_self - v_tool,
+                                  omega[i] - bucket_ang_vel[e], r, m_p, hist_bucket_t[i], hist_bucket_r[i], dt)
+        wp.atomic_add(soil_force, i, w.force)
+        wp.atomic_add(soil_torque, i, w.torque)
+        rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
+        wp.atomic_add(bucket_force, e, -w.force)
+        wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
+        hist_bucket_t[i] = w.tangential_spring
+        hist_bucket_r[i] = w.rolling_spring
+    else:
+        hist_bucket_t[i] = wp.vec3(0.0)
+        hist_bucket_r[i] = wp.vec3(0.0)
+
+    # ---- rock clump: the deepest overlapping sphere only (overlapping clump spheres must not add up
+    # their stiffness), one history slot per particle
+    com = rock_pos[e]
+    if wp.length(x - com) > rock_bound_radius[e] + r:
+        hist_rock_t[i] = wp.vec3(0.0)
+        hist_rock_r[i] = wp.vec3(0.0)
+        return
+    best = int(-1)
+    best_overlap = float(-1.0e9)
+    for k in range(spheres_per_env):
+        s = e * spheres_per_env + k
+        rs = sphere_radius[s]
+        if rs > 0.0:
+            ov = r + rs - wp.length(x - sphere_pos[s])
+            if ov > best_overlap:
+                best_overlap = ov
+                best = s
+    if best < 0 or best_overlap <= -soil_rock.cohesion_gap or (best_overlap <= 0.0 and soil_rock.cohesion_force <= 0.0):
+        hist_rock_t[i] = wp.vec3(0.0)
+        hist_rock_r[i] = wp.vec3(0.0)
+        return
+    d_vec = x - sphere_pos[best]
+    d = wp.length(d_vec)
+    if d < 1.0e-9:
+        return
+    n = d_vec / d
+    rs = sphere_radius[best]
+    arm = r - 0.5 * best_overlap
+    contact_pt = x - arm * n
+    v_self = vel[i] + wp.cross(omega[i], -arm * n)
+    v_rock = sphere_vel[best] + wp.cross(rock_omega[e], contact_pt - sphere_pos[best])
+    m_eff = m_p
+    if rock_inv_mass[e] > 0.0:
+        m_eff = 1.0 / (inv_mass[i] + rock_inv_mass[e])
+    r_eff = r * rs / (r + rs)
+    w = sphere_contact_wrench(soil_rock, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
+                              r_eff, m_eff, hist_rock_t[i], hist_rock_r[i], dt)
+    wp.atomic_add(soil_force, i, w.force)
+    wp.atomic_add(soil_torque, i, w.torque)
+    rolling = w.torque - wp.cross(-arm * n, w.force)  # rolling-resistance torque: its reaction acts on the rock
+    wp.atomic_add(rock_force, e, -w.force)
+    wp.atomic_add(rock_torque, e, wp.cross(contact_pt - com, -w.force) - rolling)
+    hist_rock_t[i] = w.tangential_spring
+    hist_rock_r[i] = w.rolling_spring
+
+
+@wp.func
+def plane_overlap(x: wp.vec3, r: float, k: int, x_min: float, x_max: float, y_half: float, z_floor: float):
+    """(normal, overlap) of a sphere against bed plane k: 0 ground, 1 x_min, 2 x_max, 3 -y, 4 +y."""
+    if k == 0:
+        return wp.vec3(0.0, 0.0, 1.0), r - (x[2] - z_floor)
+    if k == 1:
+        return wp.vec3(1.0, 0.0, 0.0), r - (x[0] - x_min)
+    if k == 2:
+        return wp.vec3(-1.0, 0.0, 0.0), r - (x_max - x[0])
+    if k == 3:
+        return wp.vec3(0.0, 1.0, 0.0), r - (x[1] + y_half)
+    return wp.vec3(0.0, -1.0, 0.0), r - (y_half - x[1])
+
+
+@wp.kernel
+def rock_contacts(
+    spheres_per_env: int,
+    dt: float,
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_omega: wp.array(dtype=wp.vec3),
+    rock_mass: wp.array(dtype=float),
+    sphere_pos: wp.array(dtype=wp.vec3),
+    sphere_vel: wp.array(dtype=wp.vec3),
+    sphere_radius: wp.array(dtype=float),
+    # bucket
+    mesh: wp.uint64,
+    bucket_half_thickness: float,
+    bucket_bound_centre: wp.vec3,
+    bucket_bound_radius: float,
+    bucket_xform: wp.array(dtype=wp.transform),
+    bucket_lin_vel: wp.array(dtype=wp.vec3),
+    bucket_ang_vel: wp.array(dtype=wp.vec3),
+    rock_bucket: ContactMaterial,
+    hist_bucket: wp.array(dtype=wp.vec3),
+    # bed box
+    x_min: float,
+    x_max: float,
+    y_half: float,
+    z_floor: float,
+    rock_ground: ContactMaterial,
+    hist_planes: wp.array(dtype=wp.vec3),
+    # outputs
+    rock_force: wp.array(dtype=wp.vec3),
+    rock_torque: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+):
+    """Rock clump spheres vs the bucket plates and the rigid bed box (no rolling resistance: the clump's
+    shape resists rolling)."""
+    s = wp.tid()
+    rs = sphere_radius[s]
+    if rs <= 0.0:
+        return
+    e = s // spheres_per_env
+    x = sphere_pos[s]
+    com = rock_pos[e]
+    m = rock_mass[e]
+    zero = wp.vec3(0.0)
+
+    xf = bucket_xform[e]
+    hit = sphere_vs_bucket(mesh, xf, x, rs, bucket_half_thickness, bucket_bound_centre, bucket_bound_radius)
+    if hit.hit == 1:
+        pin = wp.transform_get_translation(xf)
+        v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
+        v_self = sphere_vel[s] + wp.cross(rock_omega[e], hit.point - x)
+        arm = rs - 0.5 * hit.overlap
+        w = sphere_contact_wrench(rock_bucket, hit.normal, hit.overlap, arm, v_self - v_tool, zero, rs, m,
+                                  hist_bucket[s], zero, dt)
+        wp.atomic_add(rock_force, e, w.force)
+        wp.atomic_add(rock_torque, e, wp.cross(hit.point - com, w.force))
+        wp.atomic_add(bucket_force, e, -w.force)
+        wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force))
+        hist_bucket[s] = w.tangential_spring
+    else:
+        hist_bucket[s] = zero
+
+    for k in range(NUM_PLANES):
+        slot = s * NUM_PLANES + k
+        n, ov = plane_overlap(x, rs, k, x_min, x_max, y_half, z_floor)
+        if ov > 0.0:
+            arm = rs - 0.5 * ov
+            pt = x - arm * n
+            v_self = sphere_vel[s] + wp.cross(rock_omega[e], pt - x)
+            w = sphere_contact_wrench(rock_ground, n, ov, arm, v_self, zero, rs, m, hist_planes[slot], zero, dt)
+            wp.atomic_add(rock_force, e, w.force)
+            wp.atomic_add(rock_torque, e, wp.cross(pt - com, w.force))
+            hist_planes[slot] = w.tangential_spring
+        else:
+            hist_planes[slot] = zero
+
+
+@wp.kernel
+def bucket_floor_contacts(
+    verts_per_env: int,
+    probe_local: wp.array(dtype=wp.vec3),
+    probe_stiffness: float,
+    probe_damping: float,
+    z_floor: float,
+    bucket_xform: wp.array(dtype=wp.transform),
+    bucket_lin_vel: wp.array(dtype=wp.vec3),
+    bucket_ang_vel: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+):
+    """The rigid ground under the bed pushes back on bucket probe points (penalty, no friction)."""
+    i = wp.tid()
+    e = i // verts_per_env
+    v = i - e * verts_per_env
+    xf = bucket_xform[e]
+    p = wp.transform_point(xf, probe_local[v])
+    pen = z_floor - p[2]
+    if pen > 0.0:
+        pin = wp.transform_get_translation(xf)
+        vz = (bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], p - pin))[2]
+        fz = wp.max(probe_stiffness * pen - probe_damping * vz, 0.0)
+        f = wp.vec3(0.0, 0.0, fz)
+        wp.atomic_add(bucket_force, e, f)
+        wp.atomic_add(bucket_moment, e, wp.cross(p - pin, f))
+
+
+@wp.kernel
+def rock_integrate(
+    dt: float,
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_rot: wp.array(dtype=wp.quat),
+    rock_vel: wp.array(dtype=wp.vec3),
+    rock_omega: wp.array(dtype=wp.vec3),
+    rock_mass: wp.array(dtype=float),
+    rock_inertia_body: wp.array(dtype=wp.mat33),
+    rock_force: wp.array(dtype=wp.vec3),
+    rock_torque: wp.array(dtype=wp.vec3),
+):
+    """Semi-implicit Euler for the rock with the gyroscopic term; quaternion update, renormalised."""
+    e = wp.tid()
+    m = rock_mass[e]
+    if m > 0.0:
+        v = rock_vel[e] + (rock_force[e] / m + GRAVITY) * dt
+        rot = rock_rot[e]
+        R = wp.quat_to_matrix(rot)
+        I_world = R * rock_inertia_body[e] * wp.transpose(R)
+        w = rock_omega[e]
+        w = w + wp.inverse(I_world) * (rock_torque[e] - wp.cross(w, I_world * w)) * dt
+        x = rock_pos[e] + v * dt
+        dq = wp.quat(w[0], w[1], w[2], 0.0) * rot * (0.5 * dt)
+        rot = wp.normalize(rot + dq)
+        rock_pos[e] = x
+        rock_vel[e] = v
+        rock_omega[e] = w
+        rock_rot[e] = rot
+    rock_force[e] = wp.vec3(0.0)
+    rock_torque[e] = wp.vec3(0.0)
+
+
+@wp.kernel
+def excavator_control_begin(
+    q: wp.array(dtype=wp.vec3),
+    q_start: wp.array(dtype=wp.vec3),
+    q_cur: wp.array(dtype=wp.vec3),
+    bucket_force_sum: wp.array(dtype=wp.vec3),
+    bucket_moment_sum: wp.array(dtype=wp.vec3),
+):
+    """Start of a control step: remember q, clear the wrench sums (the speeds are limited per substep)."""
+    e = wp.tid()
+    q_start[e] = q[e]
+    q_cur[e] = q[e]
+    bucket_force_sum[e] = wp.vec3(0.0)
+    bucket_moment_sum[e] = wp.vec3(0.0)
+
+
+@wp.kernel
+def excavator_control_end(
+    model: exc.ExcavatorModel,
+    substeps: int,
+    control_dt: float,
+    tilt_filter: float,
+    pivot: wp.vec3,
+    cavity_centre_local: wp.vec3,
+    q_start: wp.array(dtype=wp.vec3),
+    q_cur: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+    bucket_force_sum: wp.array(dtype=wp.vec3),
+    bucket_moment_sum: wp.array(dtype=wp.vec3),
+    rock_pos: wp.array(dtype=wp.vec3),
+    # outputs
+    q: wp.array(dtype=wp.vec3),
+    q_speed: wp.array(dtype=wp.vec3),
+    cylinder_force_kN: wp.array(dtype=wp.vec3),
+    pitch_roll: wp.array(dtype=wp.vec2),
+    bucket_wrench_mean: wp.array(dtype=wp.spatial_vector),
+    bucket_centre_base: wp.array(dtype=wp.vec3),
+    rock_pos_base: wp.array(dtype=wp.vec3),
+):
+    """End of the control step: joint positions, cylinder forces from the mean contact wrench on the
+    bucket, base tilt, and the base-frame positions the policy observes."""
+    e = wp.tid()
+    qn = q_cur[e]
+    q[e] = qn
+    q_speed[e] = (qn - q_start[e]) / control_dt  # executed speed, mean over the step
+    inv_n = 1.0 / float(substeps)
+    # mean contact wrench over the substeps (the last substep's is still in the instantaneous arrays),
+    # in the base frame of the tilted machine (the linkage lives in that frame)
+    tilt_old = tilt_rotation(pitch_roll[e])
+    f = wp.quat_rotate_inv(tilt_old, (bucket_force_sum[e] + bucket_force[e]) * inv_n)
+    mom = wp.quat_rotate_inv(tilt_old, (bucket_moment_sum[e] + bucket_moment[e]) * inv_n)
+    bucket_wrench_mean[e] = wp.spatial_vector(f, mom)
+    cylinder_force_kN[e] = exc.cylinder_forces_kN(model, qn, f, mom)
+    target = exc.base_tilt(model, qn, f, mom)
+    pr = pitch_roll[e] + (target - pitch_roll[e]) * tilt_filter
+    pitch_roll[e] = pr
+    tilt = tilt_rotation(pr)
+    pose = exc.bucket_pose(model, qn)
+    bucket_centre_base[e] = wp.transform_point(pose, cavity_centre_local)
+    rock_pos_base[e] = world_to_base(tilt, pivot, rock_pos[e])
+
+
+@wp.kernel
+def reset_envs(
+    model: exc.ExcavatorModel,
+    mask: wp.array(dtype=wp.int32),
+    spheres_per_env: int,
+    # per-env reset inputs
+    geometry: wp.array(dtype=wp.int32),
+    density: wp.array(dtype=float),
+    rock_xy: wp.array(dtype=wp.vec2),
+    rock_rot_in: wp.array(dtype=wp.quat),
+    q0: wp.array(dtype=wp.vec3),
+    drop_height: float,
+    surface_z: float,
+    pivot: wp.vec3,
+    cavity_centre_local: wp.vec3,
+    # rock library (G shapes, padded to S spheres)
+    lib_sphere_local: wp.array(dtype=wp.vec3),
+    lib_sphere_radius: wp.array(dtype=float),
+    lib_volume: wp.array(dtype=float),
+    lib_inertia_unit: wp.array(dtype=wp.mat33),
+    lib_bound_radius: wp.array(dtype=float),
+    # state to overwrite
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_rot: wp.array(dtype=wp.quat),
+    rock_vel: wp.array(dtype=wp.vec3),
+    rock_omega: wp.array(dtype=wp.vec3),
+    rock_mass: wp.array(dtype=float),
+    rock_inv_mass: wp.array(dtype=float),
+    rock_inertia_body: wp.array(dtype=wp.mat33),
+    rock_bound_radius: wp.array(dtype=float),
+    rock_geometry: wp.array(dtype=wp.int32),
+    sphere_local: wp.array(dtype=wp.vec3),
+    sphere_radius: wp.array(dtype=float),
+    hist_rock_bucket: wp.array(dtype=wp.vec3),
+    hist_rock_planes: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.vec3),
+    q_cur: wp.array(dtype=wp.vec3),
+    q_speed: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+    cylinder_force_kN: wp.array(dtype=wp.vec3),
+    pitch_roll: wp.array(dtype=wp.vec2),
+    bucket_centre_base: wp.array(dtype=wp.vec3),
+    rock_pos_base: wp.array(dtype=wp.vec3),
+):
+    """Masked reset: new rock (shape, density, pose: lowest point ``drop_height`` above the soil surface),
+    manipulator at q0, machine level. The soil is restored separately from the bed bank."""
+    e = wp.tid()
+    if mask[e] == 0:
+        return
+    g = geometry[e]
+    rot = rock_rot_in[e]
+    lowest = float(1.0e9)
+    for k in range(spheres_per_env):
+        src = g * spheres_per_env + k
+        dst = e * spheres_per_env + k
+        sphere_local[dst] = lib_sphere_local[src]
+        sphere_radius[dst] = lib_sphere_radius[src]
+        hist_rock_bucket[dst] = wp.vec3(0.0)
+        for p in range(NUM_PLANES):
+            hist_rock_planes[dst * NUM_PLANES + p] = wp.vec3(0.0)
+        if lib_sphere_radius[src] > 0.0:
+            z = wp.quat_rotate(rot, lib_sphere_local[src])[2] - lib_sphere_radius[src]
+            lowest = wp.min(lowest, z)
+    m = density[e] * lib_volume[g]
+    xy = rock_xy[e]
+    pos = wp.vec3(xy[0], xy[1], surface_z + drop_height - lowest)
+    rock_pos[e] = pos
+    rock_rot[e] = rot
+    rock_vel[e] = wp.vec3(0.0)
+    rock_omega[e] = wp.vec3(0.0)
+    rock_mass[e] = m
+    rock_inv_mass[e] = 1.0 / m
+    rock_inertia_body[e] = lib_inertia_unit[g] * density[e]
+    rock_bound_radius[e] = lib_bound_radius[g]
+    rock_geometry[e] = g
+    q[e] = q0[e]
+    q_cur[e] = q0[e]
+    q_speed[e] = wp.vec3(0.0)
+    bucket_force[e] = wp.vec3(0.0)
+    bucket_moment[e] = wp.vec3(0.0)
+    cylinder_force_kN[e] = exc.cylinder_forces_kN(model, q0[e], wp.vec3(0.0), wp.vec3(0.0))
+    pitch_roll[e] = wp.vec2(0.0)
+    bucket_centre_base[e] = wp.transform_point(exc.bucket_pose(model, q0[e]), cavity_centre_local)
+    rock_pos_base[e] = world_to_base(tilt_rotation(wp.vec2(0.0)), pivot, pos)
+
+
+@wp.kernel
+def rock_health(
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_vel: wp.array(dtype=wp.vec3),
+    max_speed: float,
+    flags: wp.array(dtype=wp.int32),
+):
+    """Per-env guard: ROCK_FAULT bit = rock state non-finite or faster than ``max_speed`` (m/s)."""
+    e = wp.tid()
+    x = rock_pos[e]
+    v = rock_vel[e]
+    bad = not (wp.isfinite(x) and wp.isfinite(v))
+    if bad or wp.length(v) > max_speed:
+        flags[e] = flags[e] | ROCK_FAULT
+
+
+# --------------------------------------------------------------------------------------------------
+# host side
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ContactSettings:
+    """Contact parameters of the rigid bodies (documented choices, see conf/sim/default.yaml ``contact``)."""
+
+    steel_friction: float = 0.45  # soil on steel (bucket), wall friction angle ~24 deg
+    rock_soil_friction: float = 0.6  # rock on soil ~ the soil's own friction
+    rock_steel_friction: float = 0.5  # rock on a steel bucket (dry, rough rock)
+    rock_ground_friction: float = 0.6
+    rock_restitution: float = 0.2  # rock vs steel / the rigid ground
+    # rock vs soil grains: a rock landing on or pressed into soil deforms it plastically, which the elastic
+    # grains alone do not dissipate (the contact dashpot is sized by the light grain's mass, so the heavy rock
+    # would ring on its grains); a low restitution stands in for that plastic work
+    rock_soil_restitution: float = 0.15
+    rock_stiffness: float = 2.0e7  # N/m, rock sphere vs steel/ground: stiff (rock weighs ~1 t)
+    floor_stiffness: float = 2.0e8  # N/m summed over the bucket probes: the ground under the bed
+    tilt_time_constant: float = 0.05  # s, low-pass of the quasi-static tilt (machine inertia)
+    rock_max_speed: float = 30.0  # m/s, beyond that the rock state is flagged as runaway
+
+    @classmethod
+    def from_cfg(cls, cfg) -> "ContactSettings":
+        if cfg is None:
+            return cls()
+        kw = {}
+        for name in cls.__dataclass_fields__:
+            if name in cfg and cfg[name] is not None:
+                val = float(cfg[name])
+                require(val >= 0.0, f"sim.contact.{name}", "must be >= 0", val)
+                kw[name] = val
+        return cls(**kw)
+
+
+def _cfg_get(cfg, key, default=None):
+    if cfg is None:
+        return default
+    try:
+        val = cfg.get(key, default)
+    except AttributeError:
+        val = getattr(cfg, key, default)
+    return default if val is None else val
+
+
+class World:
+    """Soil + rock + bucket + machine for ``num_envs`` envs on one Warp device.
+
+    Inputs per control step: ``q_speed_cmd`` (N, vec3, m/s; the env writes it). Outputs (all wp arrays,
+    N rows): ``q`` (m), ``q_speed`` (m/s, executed), ``cylinder_force_kN``, ``pitch_roll`` (rad),
+    ``bucket_centre_base``, ``rock_pos_base`` (m, base frame), ``rock_pos``/``rock_vel``/``rock_rot`` (world),
+    ``health`` (int flags, 0 = fine). ``torch_views()`` gives zero-copy torch tensors of them.
+    """
+
+    # health bits that end an episode (the others are diagnostics: counted, logged)
+    FATAL_FLAGS = 1 | 2 | (1 << 12)  # soil non-finite | soil runaway | rock fault
+
+    def __init__(self, cfg, device: str | None = None, num_envs: int | None = None, bed_bank=None):
+        from rockrl.assets import RockSet, make_bucket_mesh
+        from rockrl.sim.bed import BedBank
+        from rockrl.sim.dem import SoilDEM
+        from rockrl.sim.materials import SoilMaterial
+
+        init_warp()
+        sim = cfg.sim
+        self.device = resolve_device(device if device is not None else _cfg_get(sim, "device", "auto"))
+        n = num_envs if num_envs is not None else _cfg_get(sim, "num_envs", None)
+        require(n is not None and int(n) >= 1, "sim.num_envs", "must be an integer >= 1", n)
+        self.num_envs = int(n)
+        bed = sim.bed
+        self.x_min, self.x_max = float(bed.x_min), float(bed.x_max)
+        self.y_half = float(bed.y_half_width)
+        self.surface_z = float(bed.surface_z)
+        self.z_floor = self.surface_z - float(bed.depth)
+        self.pivot = wp.vec3(0.0, 0.0, self.surface_z)
+        # the rock's lowest point starts this far above the soil (paper appendix A: 0.5 m)
+        self.drop_height = float(_cfg_get(_cfg_get(cfg, "randomization", None), "drop_height", 0.5))
+
+        # --- soil
+        self.material = SoilMaterial.from_cfg(
+            cfg.material, float(sim.particle.radius), float(_cfg_get(sim.particle, "polydispersity", 0.0)),
+            float(_cfg_get(sim, "dt_fraction", 0.1)))
+        control_hz = float(_cfg_get(sim, "control_hz", 60.0))
+        require(control_hz > 0, "sim.control_hz", "must be > 0", control_hz)
+        self.control_dt = 1.0 / control_hz
+        substeps = _cfg_get(sim, "substeps", "auto")
+        if substeps == "auto":
+            substeps = int(math.ceil(self.control_dt / self.material.stable_dt))
+        require(int(substeps) >= 1, "sim.substeps", "must be 'auto' or an integer >= 1", substeps)
+        self.substeps = int(substeps)
+        self.dt = self.control_dt / self.substeps
+        self.bed_bank = bed_bank if bed_bank is not None else BedBank.get_or_build(self.material, sim, self.device)
+        self.soil = SoilDEM(self.num_envs, self.bed_bank.particles_per_env, self.material, bed, sim, self.device,
+                            dt=self.dt)
+        self.particles_per_env = self.soil.particles_per_env
+
+        # --- machine, bucket, rocks
+        self.machine = exc.ExcavatorParams.from_cfg(cfg.machine)
+        self.model = self.machine.to_warp()
+        bucket = make_bucket_mesh(**self.machine.bucket_mesh_kwargs())
+        self.bucket = bucket
+        self.bucket_mesh = wp.Mesh(
+            points=wp.array(np.asarray(bucket.vertices, dtype=np.float32), dtype=wp.vec3, device=self.device),
+            indices=wp.array(np.asarray(bucket.faces, dtype=np.int32).reshape(-1), dtype=wp.int32, device=self.device),
+        )
+        self.bucket_half_thickness = 0.5 * float(bucket.thickness)
+        self.bucket_bound_centre = wp.vec3(*np.asarray(bucket.bounding_sphere_centre, dtype=float))
+        self.bucket_bound_radius = float(bucket.bounding_sphere_radius)
+        self.cavity_centre_local = wp.vec3(*np.asarray(bucket.cavity_centre, dtype=float))
+        probes = np.asarray(bucket.vertices, dtype=np.float32)
+        self.num_probes = len(probes)
+        self.bucket_probes = wp.array(probes, dtype=wp.vec3, device=self.device)
+
+        self.rocks = RockSet.from_cfg(cfg.rocks)
+        self.spheres_per_env = int(self.rocks.sphere_local.shape[1])
+        self.contact = ContactSettings.from_cfg(_cfg_get(sim, "contact", None))
+        c = self.contact
+        self.soil_bucket = self.material.contact_with(c.steel_friction)
+        self.soil_rock = self.material.contact_with(c.rock_soil_friction, restitution=c.rock_soil_restitution)
+        self.rock_bucket = make_contact_material(c.rock_stiffness, c.rock_restitution, self.material.tangential_stiffness_ratio,
+                                                 c.rock_steel_friction)
+        self.rock_ground = make_contact_material(c.rock_stiffness, c.rock_restitution, self.material.tangential_stiffness_ratio,
+                                                 c.rock_ground_friction)
+        self.probe_stiffness = c.floor_stiffness / self.num_probes
+        # critically damped per probe for the bucket-linkage mass scale (~5 t at the tool)
+        self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
+        self.tilt_filter = min(1.0, self.control_dt / max(c.tilt_time_constant, 1e-6))
+        self._check_stability()
+        self._allocate()
+        self.graph = None
+        self.use_graph = wp.get_device(self.device).is_cuda and bool(_cfg_get(sim, "cuda_graph", True))
+        self.reset_all_default()
+
+    # ------------------------------------------------------------------------------------------
+    def _check_stability(self):
+        """The rigid-body contacts must be resolved by the soil time step: omega * dt well below 2."""
+        m_min = float(np.min(self.rocks.volume)) * 1500.0  # lightest plausible rock
+        omega = math.sqrt(self.contact.rock_stiffness / (0.1 * m_min))  # a single sphere carries ~1/10 rotationally
+        require(omega * self.dt < 1.0, "sim.contact.rock_stiffness",
+                f"too stiff for dt={self.dt:.2e} s (omega*dt={omega * self.dt:.2f} >= 1)", self.contact.rock_stiffness)
+
+    def _allocate(self):
+        N, S, d = self.num_envs, self.spheres_per_env, self.device
+        P = self.particles_per_env
+        z = lambda n, dt: wp.zeros(n, dtype=dt, device=d)  # noqa: E731
+        self.q = z(N, wp.vec3)
+        self.q_start = z(N, wp.vec3)
+        self.q_cur = z(N, wp.vec3)
+        self.bucket_force_sum = z(N, wp.vec3)
+        self.bucket_moment_sum = z(N, wp.vec3)
+        self.q_speed = z(N, wp.vec3)
+        self.q_speed_cmd = z(N, wp.vec3)
+        self.cylinder_force_kN = z(N, wp.vec3)
+        self.pitch_roll = z(N, wp.vec2)
+        self.bucket_xform = wp.array([wp.transform_identity()] * N, dtype=wp.transform, device=d)
+        self.bucket_lin_vel = z(N, wp.vec3)
+        self.bucket_ang_vel = z(N, wp.vec3)
+        self.bucket_force = z(N, wp.vec3)
+        self.bucket_moment = z(N, wp.vec3)
+        self.bucket_wrench_mean = z(N, wp.spatial_vector)
+        self.bucket_centre_base = z(N, wp.vec3)
+        self.rock_pos = z(N, wp.vec3)
+        self.rock_pos_base = z(N, wp.vec3)
+        self.rock_rot = wp.array([wp.quat_identity()] * N, dtype=wp.quat, device=d)
+        self.rock_vel = z(N, wp.vec3)
+        self.rock_omega = z(N, wp.vec3)
+        self.rock_mass = z(N, float)
+        self.rock_inv_mass = z(N, float)
+        self.rock_inertia_body = z(N, wp.mat33)
+        self.rock_bound_radius = z(N, float)
+        self.rock_geometry = z(N, wp.int32)
+        self.rock_force = z(N, wp.vec3)
+        self.rock_torque = z(N, wp.vec3)
+        self.sphere_local = z(N * S, wp.vec3)
+        self.sphere_radius = z(N * S, float)
+        self.sphere_pos = z(N * S, wp.vec3)
+        self.sphere_vel = z(N * S, wp.vec3)
+        self.hist_rock_bucket = z(N * S, wp.vec3)
+        self.hist_rock_planes = z(N * S * NUM_PLANES, wp.vec3)
+        self.hist_soil_bucket_t = z(N * P, wp.vec3)
+        self.hist_soil_bucket_r = z(N * P, wp.vec3)
+        self.hist_soil_rock_t = z(N * P, wp.vec3)
+        self.hist_soil_rock_r = z(N * P, wp.vec3)
+        self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_FAULT
+        # reset inputs (written by the env, then reset() launches)
+        self.reset_mask = z(N, wp.int32)
+        self.reset_geometry = z(N, wp.int32)
+        self.reset_density = z(N, float)
+        self.reset_rock_xy = z(N, wp.vec2)
+        self.reset_rock_rot = wp.array([wp.quat_identity()] * N, dtype=wp.quat, device=d)
+        self.reset_q0 = z(N, wp.vec3)
+        self.reset_bed_index = z(N, wp.int32)
+        # rock library
+        r = self.rocks
+        self.lib_sphere_local = wp.array(np.asarray(r.sphere_local, np.float32).reshape(-1, 3), dtype=wp.vec3, device=d)
+        self.lib_sphere_radius = wp.array(np.asarray(r.sphere_radius, np.float32).reshape(-1), dtype=float, device=d)
+        self.lib_volume = wp.array(np.asarray(r.volume, np.float32), dtype=float, device=d)
+        self.lib_inertia_unit = wp.array(np.asarray(r.inertia_unit, np.float32), dtype=wp.mat33, device=d)
+        self.lib_bound_radius = wp.array(np.asarray(r.bounding_radius, np.float32), dtype=float, device=d)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def num_rock_shapes(self) -> int:
+        return int(len(self.rocks.volume))
+
+    def torch_views(self) -> dict:
+        """Zero-copy torch views of the per-env state (shared memory with the Warp arrays)."""
+        names = ("q", "q_speed", "q_speed_cmd", "cylinder_force_kN", "pitch_roll", "bucket_centre_base",
+                 "rock_pos_base", "rock_pos", "rock_vel", "rock_omega", "rock_rot", "rock_mass", "rock_geometry",
+                 "bucket_wrench_mean", "health", "reset_mask", "reset_geometry", "reset_density", "reset_rock_xy",
+                 "reset_rock_rot", "reset_q0", "reset_bed_index")
+        return {k: wp.to_torch(getattr(self, k)) for k in names}
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self):
+        """Masked reset from the ``reset_*`` input arrays (written by the caller; mask 1 = reset)."""
+        wp.launch(reset_envs, self.num_envs, device=self.device, inputs=[
+            self.model, self.reset_mask, self.spheres_per_env, self.reset_geometry, self.reset_density,
+            self.reset_rock_xy, self.reset_rock_rot, self.reset_q0, self.drop_height,
+            self.surface_z, self.pivot, self.cavity_centre_local,
+            self.lib_sphere_local, self.lib_sphere_radius, self.lib_volume, self.lib_inertia_unit, self.lib_bound_radius,
+            self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass, self.rock_inv_mass,
+            self.rock_inertia_body, self.rock_bound_radius, self.rock_geometry, self.sphere_local, self.sphere_radius,
+            self.hist_rock_bucket, self.hist_rock_planes, self.q, self.q_cur, self.q_speed, self.bucket_force,
+            self.bucket_moment, self.cylinder_force_kN, self.pitch_roll, self.bucket_centre_base, self.rock_pos_base])
+        wp.launch(clear_masked_particle_history, self.num_envs * self.particles_per_env, device=self.device, inputs=[
+            self.reset_mask, self.particles_per_env, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
+            self.hist_soil_rock_t, self.hist_soil_rock_r])
+        self.soil.restore_envs(self.reset_mask, self.bed_bank, self.reset_bed_index)
+
+    def reset_all_default(self, rock_x: float = -9.5, geometry: int = 0, density: float = 2000.0):
+        """Reset every env to one deterministic configuration (used at construction and by tests)."""
+        N = self.num_envs
+        q0 = self.machine.initial_q_for_rock_x(np.full(N, rock_x))
+        self.set_reset_inputs(mask=np.ones(N, np.int32), geometry=np.full(N, geometry, np.int32),
+                              density=np.full(N, density, np.float32),
+                              rock_xy=np.tile(np.array([rock_x, 0.0], np.float32), (N, 1)),
+                              rock_rot=np.tile(np.array([0, 0, 0, 1], np.float32), (N, 1)),
+                              q0=q0.astype(np.float32), bed_index=np.arange(N, dtype=np.int32) % self.bed_bank.size)
+        self.reset()
+
+    def set_reset_inputs(self, mask, geometry, density, rock_xy, rock_rot, q0, bed_index):
+        """Host (numpy) path to fill the reset inputs; the env uses the torch views instead."""
+        for arr, val in ((self.reset_mask, mask), (self.reset_geometry, geometry), (self.reset_density, density),
+                         (self.reset_rock_xy, rock_xy), (self.reset_rock_rot, rock_rot), (self.reset_q0, q0),
+                         (self.reset_bed_index, bed_index)):
+            arr.assign(np.ascontiguousarray(val))
+
+    # ------------------------------------------------------------------------------------------
+    def step(self):
+        """Advance one control step with the speeds in ``q_speed_cmd`` (m/s)."""
+        if self.use_graph:
+            if self.graph is None:
+                self._control_step()  # warm-up: compiles and loads every module before capture
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._control_step()
+                self.graph = capture.graph
+                return  # the captured launch also ran once: two steps would be taken otherwise
+            wp.capture_launch(self.graph)
+        else:
+            self._control_step()
+
+    def _control_step(self):
+        d, N = self.device, self.num_envs
+        wp.launch(excavator_control_begin, N, device=d, inputs=[
+            self.q, self.q_start, self.q_cur, self.bucket_force_sum, self.bucket_moment_sum])
+        soil = self.soil
+        for s in range(self.substeps):
+            # fixed rebuild pattern within a control step (capturable); the gap across steps is shorter
+            if s % soil.rebuild_interval == 0:
+                soil.rebuild_neighbors()
+            wp.launch(bucket_kinematics, N, device=d, inputs=[
+                self.model, self.q_speed_cmd, self.pitch_roll, self.pivot, self.dt, self.q_cur,
+                self.bucket_force, self.bucket_moment, self.bucket_force_sum, self.bucket_moment_sum,
+                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel])
+            wp.launch(rock_spheres_to_world, N * self.spheres_per_env, device=d, inputs=[
+                self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
+                self.sphere_local, self.sphere_pos, self.sphere_vel])
+            soil.compute_forces()
+            wp.launch(soil_body_contacts, N * self.particles_per_env, device=d, inputs=[
+                self.particles_per_env, self.spheres_per_env, self.dt,
+                soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
+                self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
+                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
+                self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
+                self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
+                self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
+                self.hist_soil_rock_t, self.hist_soil_rock_r, self.rock_force, self.rock_torque])
+            wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
+                self.spheres_per_env, self.dt, self.rock_pos, self.rock_omega, self.rock_mass,
+                self.sphere_pos, self.sphere_vel, self.sphere_radius,
+                self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
+                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket, self.hist_rock_bucket,
+                self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground, self.hist_rock_planes,
+                self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment])
+            wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
+                self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping, self.z_floor,
+                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force, self.bucket_moment])
+            wp.launch(rock_integrate, N, device=d, inputs=[
+                self.dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
+                self.rock_inertia_body, self.rock_force, self.rock_torque])
+            soil.integrate()
+        wp.launch(excavator_control_end, N, device=d, inputs=[
+            self.model, self.substeps, self.control_dt, self.tilt_filter, self.pivot, self.cavity_centre_local,
+            self.q_start, self.q_cur, self.bucket_force, self.bucket_moment, self.bucket_force_sum,
+            self.bucket_moment_sum, self.rock_pos, self.q, self.q_speed, self.cylinder_force_kN, self.pitch_roll, self.bucket_wrench_mean, self.bucket_centre_base,
+            self.rock_pos_base])
+        soil.health()  # writes self.health (the soil's flag array), then the rock's bit is OR-ed in
+        wp.launch(rock_health, N, device=d, inputs=[self.rock_pos, self.rock_vel, self.contact.rock_max_speed,
+                                                    self.health])
+
+    # ------------------------------------------------------------------------------------------
+    def snapshot(self, env: int = 0) -> dict:
+        """Host copy of one env's state for rendering and debugging (slow path, numpy)."""
+        P, S = self.particles_per_env, self.spheres_per_env
+        sl = slice(env * P, (env + 1) * P)
+        ss = slice(env * S, (env + 1) * S)
+        radius = self.sphere_radius.numpy()[ss]
+        keep = radius > 0
+        return {
+            "soil_pos": self.soil.pos.numpy()[sl],
+            "soil_vel": self.soil.vel.numpy()[sl],
+            "soil_radius": self.soil.radius.numpy()[sl],
+            "rock_pos": self.rock_pos.numpy()[env],
+            "rock_rot": self.rock_rot.numpy()[env],
+            "rock_sphere_pos": self.sphere_pos.numpy()[ss][keep],
+            "rock_sphere_radius": radius[keep],
+            "bucket_xform": self.bucket_xform.numpy()[env],
+            "q": self.q.numpy()[env],
+            "pitch_roll": self.pitch_roll.numpy()[env],
+        }
+
+
+@wp.kernel
+def clear_masked_particle_history(
+    mask: wp.array(dtype=wp.int32),
+    particles_per_env: int,
+    a: wp.array(dtype=wp.vec3),
+    b: wp.array(dtype=wp.vec3),
+    c: wp.array(dtype=wp.vec3),
+    d: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if mask[i // particles_per_env] != 0:
+        a[i] = wp.vec3(0.0)
+        b[i] = wp.vec3(0.0)
+        c[i] = wp.vec3(0.0)
+        d[i] = wp.vec3(0.0)
