@@ -109,6 +109,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     command line's (Hydra) overrides and group choices, used to resume (``cfg.resume``).
     """
     validate(cfg)
+    if cfg.scenario.name == "all":
+        raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
     run_dir = Path(run_dir)
     ckpt = None
     if cfg.get("resume"):

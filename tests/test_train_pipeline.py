@@ -290,6 +290,11 @@ def test_keyboard_interrupt_saves_a_resumable_checkpoint(conf_dir, tmp_path):
     assert (ck["iteration"], ck["frames"]) == (2, 80)  # step 50 falls in the third 20-step rollout
 
 
+def test_train_refuses_scenario_all(conf_dir, tmp_path):
+    with pytest.raises(ConfigError, match="scenario: all is for rockrl.evaluate"):
+        T.train(compose([*SMALL, "scenario=all"], conf_dir), tmp_path / "run")
+
+
 def test_missing_env_module_is_a_clear_config_error(conf_dir, tmp_path):
     cfg = compose([*SMALL, "env_factory=rockrl.no_such_env:make_env"], conf_dir)
     with pytest.raises(ConfigError, match="env_factory: module 'rockrl.no_such_env' not found"):
