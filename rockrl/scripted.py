@@ -47,6 +47,19 @@ def track_tip(exc: Excavator, q: np.ndarray, tip_target: np.ndarray, alpha_targe
     return np.clip(qdot / speed_limits, -1.0, 1.0)
 
 
+def level_bucket_angle(tip_radius: float) -> float:
+    """Bucket angle alpha (rad, frame B about +y) at which the mouth (strike plane) faces straight up."""
+    from rockrl.assets import bucket_profile
+
+    prof = bucket_profile(tip_radius)
+    strike = np.asarray(prof.mouth_top, float) - np.asarray(prof.tip, float)  # (x_B, z_B)
+    n = np.array([-strike[1], strike[0]])  # perpendicular to the strike line
+    if n[1] < 0:
+        n = -n  # out of the mouth: toward +z_B
+    # normal in base = n_x x_B + n_z z_B with x_B = (cos a, -sin a), z_B = (sin a, cos a): zero x-component
+    return float(np.arctan2(-n[0], n[1]))
+
+
 def wrap_angle(a: float) -> float:
     """Angle difference wrapped to (-pi, pi]."""
     return float((a + np.pi) % (2.0 * np.pi) - np.pi)
@@ -66,19 +79,8 @@ class ScriptedCapturePolicy:
         self.num_envs = env.num_envs
         self.phase = np.zeros(self.num_envs, dtype=int)
         self.alpha_dig = np.pi / 2 + 0.35  # tip pointing down, slightly away from the machine, mouth facing it
-        self.alpha_carry = self._level_alpha() - 0.25  # level mouth, tilted back so the rock rolls inward
+        self.alpha_carry = level_bucket_angle(self.exc.p.tip_radius) - 0.25  # level mouth, tilted back so the rock rolls inward
         self.device = env.device
-
-    def _level_alpha(self) -> float:
-        """Bucket angle whose mouth faces straight up (from the mesh's mouth normal in frame B)."""
-        from rockrl.assets import bucket_profile
-
-        prof = bucket_profile(self.exc.p.tip_radius)
-        strike = np.asarray(prof.mouth_top, float) - np.asarray(prof.tip, float)  # (x_B, z_B) strike line
-        n = np.array([-strike[1], strike[0]])  # perpendicular, toward +z_B (out of the mouth)
-        n = np.array([n[0], 0.0, n[1]]) if n[1] > 0 else -np.array([n[0], 0.0, n[1]])
-        # normal in base = n_x x_B + n_z z_B, x_B = (cos a, -sin a), z_B = (sin a, cos a); zero x-component:
-        return float(np.arctan2(-n[0], n[2]))
 
     def reset(self, mask=None):
         if mask is None:

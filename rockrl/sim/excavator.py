@@ -46,6 +46,10 @@ import warp as wp
 from rockrl.errors import ConfigError, require
 
 CYLINDERS = ("boom", "arm", "bucket")
+# Relief-valve band: a cylinder loaded beyond its capacity stalls, and is driven back by the load at a speed
+# growing linearly to its speed limit at RELIEF_BAND x capacity of overload. This bounds the force that a
+# kinematic bucket can exert (pressed into the ground or squeezing a rock) at what the hydraulics can hold.
+RELIEF_BAND = wp.constant(0.1)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -392,8 +396,13 @@ class Excavator:
         q = np.asarray(q, dtype=np.float64)
         v = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
         f = np.asarray(prev_force_kN, dtype=np.float64)
-        v = np.where((v > 0) & (f > p.force_limits_kN), 0.0, v)
-        v = np.where((v < 0) & (f < -p.pull_force_limits_kN), 0.0, v)
+        # relief valves: beyond its capacity a cylinder first stalls, then is driven back by the load
+        # (at full speed once the overload reaches RELIEF_BAND of the capacity)
+        push, pull = p.force_limits_kN, p.pull_force_limits_kN
+        yield_push = p.speed_limits * np.clip((f - push) / (RELIEF_BAND * push), 0.0, 1.0)
+        yield_pull = p.speed_limits * np.clip((-pull - f) / (RELIEF_BAND * pull), 0.0, 1.0)
+        v = np.where(f > push, np.minimum(v, -yield_push), v)
+        v = np.where(f < -pull, np.maximum(v, yield_pull), v)
         q_new = np.clip(q + v * dt, p.stroke_min, p.stroke_max)
         return q_new, (q_new - q) / dt
 
@@ -693,15 +702,18 @@ def cylinder_forces_kN(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, buc
 
 @wp.func
 def actuate(m: ExcavatorModel, q: wp.vec3, q_speed_cmd: wp.vec3, prev_force_kN: wp.vec3, dt: float):
-    """One control step of the cylinders: speed limits, stall (last step's force beyond the capacity in the
-    direction of motion: push limit when extending, pull limit when retracting), stroke ends."""
+    """One step of the cylinders: speed limits, relief valves (a load beyond the push/pull capacity stalls the
+    cylinder and, past it, drives it back, full speed at RELIEF_BAND overload), stroke ends."""
     q_new = wp.vec3(0.0)
     for i in range(3):
         v = wp.clamp(q_speed_cmd[i], -m.speed_limit[i], m.speed_limit[i])
-        if v > 0.0 and prev_force_kN[i] > m.push_limit_kN[i]:
-            v = 0.0
-        if v < 0.0 and prev_force_kN[i] < -m.pull_limit_kN[i]:
-            v = 0.0
+        f = prev_force_kN[i]
+        push = m.push_limit_kN[i]
+        pull = m.pull_limit_kN[i]
+        if f > push:  # relief valve: stall, then driven back by the overload
+            v = wp.min(v, -m.speed_limit[i] * wp.min((f - push) / (RELIEF_BAND * push), 1.0))
+        if f < -pull:
+            v = wp.max(v, m.speed_limit[i] * wp.min((-pull - f) / (RELIEF_BAND * pull), 1.0))
         q_new[i] = wp.clamp(q[i] + v * dt, m.stroke_min[i], m.stroke_max[i])
     res = ActuatorResult()
     res.q = q_new

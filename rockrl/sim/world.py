@@ -508,7 +508,12 @@ def excavator_control_end(
     f = wp.quat_rotate_inv(tilt_old, (bucket_force_sum[e] + bucket_force[e]) * inv_n)
     mom = wp.quat_rotate_inv(tilt_old, (bucket_moment_sum[e] + bucket_moment[e]) * inv_n)
     bucket_wrench_mean[e] = wp.spatial_vector(f, mom)
-    cylinder_force_kN[e] = exc.cylinder_forces_kN(model, qn, f, mom)
+    # the cylinders hold at most their relief pressure: the reported (observed) force is capped there
+    load = exc.cylinder_forces_kN(model, qn, f, mom)
+    cylinder_force_kN[e] = wp.vec3(
+        wp.clamp(load[0], -model.pull_limit_kN[0], model.push_limit_kN[0]),
+        wp.clamp(load[1], -model.pull_limit_kN[1], model.push_limit_kN[1]),
+        wp.clamp(load[2], -model.pull_limit_kN[2], model.push_limit_kN[2]))
     target = exc.base_tilt(model, qn, f, mom)
     pr = pitch_roll[e] + (target - pitch_roll[e]) * tilt_filter
     pitch_roll[e] = pr

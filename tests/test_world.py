@@ -1,0 +1,202 @@
+"""World coupling tests (CPU, sim=ci): rock rigid body on soil and in the bucket, bucket-soil resistance,
+cylinder loads, stall and tilt, masked reset isolation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rockrl.config import compose
+from rockrl.scripted import level_bucket_angle, track_tip, wrap_angle
+from rockrl.sim.excavator import Excavator
+from rockrl.sim.world import World
+
+G = 9.81
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return compose(["sim=ci"])
+
+
+@pytest.fixture(scope="module")
+def world(cfg):
+    return World(cfg, device="cpu", num_envs=1)
+
+
+def _rock_state(w: World, env: int = 0):
+    return w.rock_pos.numpy()[env].astype(float), w.rock_vel.numpy()[env].astype(float)
+
+
+def test_rock_free_fall_matches_symplectic_euler(world):
+    world.drop_height = 3.0  # far above the soil: no contact during the test
+    world.reset_all_default(rock_x=-9.5)
+    z0 = _rock_state(world)[0][2]
+    steps = 6
+    for _ in range(steps):
+        world.step()
+    pos, vel = _rock_state(world)
+    n = steps * world.substeps
+    dt = world.dt
+    # semi-implicit Euler: v_n = -g n dt, z_n = z_0 - g dt^2 n (n + 1) / 2
+    assert vel[2] == pytest.approx(-G * n * dt, rel=1e-4)
+    assert pos[2] == pytest.approx(z0 - G * dt * dt * n * (n + 1) / 2, abs=2e-4)
+    assert abs(pos[0] + 9.5) < 1e-5 and abs(pos[1]) < 1e-5
+    assert np.linalg.norm(world.rock_omega.numpy()[0]) < 1e-6
+    world.drop_height = 0.5
+
+
+def test_rock_comes_to_rest_on_the_soil(world):
+    world.reset_all_default(rock_x=-9.5)
+    track = []
+    for _ in range(300):  # 5 s: a 0.5 m drop, the landing, rocking on the grains, rest
+        world.step()
+        track.append(_rock_state(world))
+    pos = np.array([p for p, _ in track])
+    speed = np.array([np.linalg.norm(v) for _, v in track])
+    assert speed[-30:].mean() < 0.05, f"rock still moving: {speed[-30:].mean():.3f} m/s"
+    assert np.linalg.norm(pos[-1] - pos[-60]) < 0.02, "rock creeps"
+    # resting on top of the bed: CoM above the surface minus a shallow embedment, never through the bed
+    half = float(world.rocks.half_height[0])
+    assert pos[-1][2] - half > world.surface_z - 0.25
+    assert pos[:, 2].min() - half > world.z_floor
+    assert world.health.numpy()[0] & World.FATAL_FLAGS == 0
+
+
+def _bucket_q_for(exc: Excavator, q_arm_boom, alpha_target):
+    """Bucket cylinder q giving frame-B angle alpha_target, boom/arm fixed (bisection on the wrapped error)."""
+    lo, hi = exc.p.stroke_min[2], exc.p.stroke_max[2]
+    qs = np.linspace(lo, hi, 400)
+    err = [abs(wrap_angle(exc.bucket_pose(np.array([*q_arm_boom, qb]))[1] - alpha_target)) for qb in qs]
+    return np.array([*q_arm_boom, qs[int(np.argmin(err))]]), float(np.min(err))
+
+
+def test_rock_rests_in_bucket_tilted_15_degrees(cfg):
+    w = World(cfg, device="cpu", num_envs=1)
+    exc = Excavator(w.machine)
+    alpha_level = level_bucket_angle(w.machine.tip_radius)
+    assert abs(alpha_level + 0.34) < 0.05  # mouth normal (0.333, 0.943) in frame B
+    alpha = alpha_level + math.radians(15.0)  # mouth tilted 15 deg toward the cutting edge (dumping side)
+    # the arm curled in far enough that the bucket cylinder can reach that angle
+    q, err = min((_bucket_q_for(exc, (0.3, qa), alpha) for qa in np.linspace(-0.9, 0.8, 18)), key=lambda r: r[1])
+    assert err < 0.01
+    w.reset_all_default(rock_x=-9.5)
+    w.q.assign(q[None].astype(np.float32))
+    w.q_speed_cmd.zero_()
+    w.step()  # pose the bucket
+    pin, alpha_actual = exc.bucket_pose(q)
+    np.testing.assert_allclose(w.bucket_xform.numpy()[0][:3], pin, atol=1e-4)
+    centre = pin + _rotate_y(w.bucket.cavity_centre, alpha_actual)
+    assert centre[2] > w.surface_z + 1.5, "bucket must be clear of the soil for this test"
+    start = centre + np.array([0.0, 0.0, 0.25])
+    w.rock_pos.assign(start[None].astype(np.float32))
+    w.rock_vel.zero_()
+    w.rock_omega.zero_()
+    w.q_speed_cmd.zero_()
+    rel = []
+    for _ in range(150):
+        w.step()
+        p = w.rock_pos.numpy()[0].astype(float)
+        rel.append(_rotate_y(p - pin, -alpha_actual))
+    rel = np.array(rel)
+    speed = np.linalg.norm(w.rock_vel.numpy()[0])
+    assert np.linalg.norm(rel[-1] - rel[-60]) < 0.01, f"rock slides in the bucket: {rel[-60]} -> {rel[-1]}"
+    assert speed < 0.03
+    assert rel[-1][2] > -1.5  # still in the bucket, not fallen out
+
+
+def _rotate_y(v, angle):
+    v = np.asarray(v, dtype=float)
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([c * v[0] + s * v[2], v[1], -s * v[0] + c * v[2]])
+
+
+def _drag_force(cfg, depth: float) -> float:
+    """Mean horizontal soil force on the bucket while dragging its tip 1 m toward the machine at ``depth``."""
+    w = World(cfg, device="cpu", num_envs=1)
+    exc = Excavator(w.machine)
+    w.reset_all_default(rock_x=-6.0)  # rock out of the way, near the machine
+    alpha_dig = math.pi / 2 + 0.35
+    z = w.surface_z - depth
+    forces = []
+    phase_targets = [(np.array([-11.2, z + 0.6]), 110, False), (np.array([-11.2, z]), 60, False),
+                     (np.array([-10.2, z]), 130, True)]
+    for target, steps, record in phase_targets:
+        for _ in range(steps):
+            q = w.q.numpy()[0].astype(float)
+            a = track_tip(exc, q, target, alpha_dig, w.machine.speed_limits, max_tip_speed=0.5)
+            w.q_speed_cmd.assign((a * w.machine.speed_limits)[None].astype(np.float32))
+            w.step()
+            if record:
+                forces.append(w.bucket_wrench_mean.numpy()[0][0])  # x component of the contact force
+    return float(np.mean(forces[30:]))
+
+
+def test_drag_resistance_grows_with_depth(cfg):
+    shallow = _drag_force(cfg, 0.05)
+    deep = _drag_force(cfg, 0.30)
+    # dragging toward the machine (+x): soil pushes the bucket back (-x), harder when deeper
+    assert deep < 0.0
+    assert deep < 1.5 * min(shallow, 0.0), f"shallow {shallow:.0f} N, deep {deep:.0f} N"
+
+
+def test_cylinder_forces_hold_the_arm_out(world):
+    world.reset_all_default(rock_x=-9.5)
+    world.q_speed_cmd.zero_()
+    world.step()
+    f = world.cylinder_force_kN.numpy()[0]
+    assert 300.0 < f[0] < 1500.0  # boom cylinders push: hundreds of kN holding the arm out
+    assert abs(f[1]) > 50.0
+
+
+def test_bucket_pushed_into_ground_is_force_limited_and_tilts(cfg):
+    w = World(cfg, device="cpu", num_envs=1)
+    exc = Excavator(w.machine)
+    w.reset_all_default(rock_x=-6.0)
+    down = np.array([[-1.0, -1.0, 0.0]], np.float32) * w.machine.speed_limits.astype(np.float32)
+    pitch, tip_z, force = [], [], []
+    for _ in range(240):
+        w.q_speed_cmd.assign(down)
+        w.step()
+        pitch.append(float(w.pitch_roll.numpy()[0][0]))
+        force.append(w.cylinder_force_kN.numpy()[0].astype(float))
+        pin, alpha = exc.bucket_pose(w.q.numpy()[0].astype(float))
+        tip_z.append(pin[2] - w.machine.tip_radius * math.sin(alpha))
+    force = np.array(force)
+    # cylinder forces never exceed what the relief valves hold
+    assert np.all(force <= w.machine.force_limits_kN + 1e-3)
+    assert np.all(force >= -w.machine.pull_force_limits_kN - 1e-3)
+    # the boom presses down until its cylinders pull at their limit
+    assert force[:, 0].min() < -0.9 * w.machine.pull_force_limits_kN[0]
+    # pressing the bucket down lifts the front of the machine (pitch > 0) ...
+    assert max(pitch) > 0.01
+    # ... and the ground stops the bucket: in the machine's own frame the tip goes no deeper than the
+    # tilt explains (front lifted by pitch at the tip's reach) plus a few cm of ground compliance
+    lift = max(pitch) * 13.5
+    assert min(tip_z) > w.z_floor - lift - 0.1
+
+
+def test_masked_reset_leaves_other_envs_untouched(cfg):
+    w = World(cfg, device="cpu", num_envs=3)
+    w.q_speed_cmd.assign(np.tile(np.array([[0.1, -0.1, 0.05]], np.float32), (3, 1)))
+    for _ in range(5):
+        w.step()
+    names = ("q", "rock_pos", "rock_vel", "rock_rot", "cylinder_force_kN", "pitch_roll")
+    before = {k: getattr(w, k).numpy().copy() for k in names}
+    soil_before = w.soil.state_numpy()
+    q0 = w.machine.initial_q_for_rock_x(np.full(3, -11.0)).astype(np.float32)
+    w.set_reset_inputs(mask=np.array([0, 1, 0], np.int32), geometry=np.array([1, 1, 1], np.int32),
+                       density=np.full(3, 2100.0, np.float32), rock_xy=np.tile([-11.0, 0.0], (3, 1)).astype(np.float32),
+                       rock_rot=np.tile([0, 0, 0, 1], (3, 1)).astype(np.float32), q0=q0,
+                       bed_index=np.zeros(3, np.int32))
+    w.reset()
+    after = {k: getattr(w, k).numpy() for k in names}
+    soil_after = w.soil.state_numpy()
+    for k in names:
+        np.testing.assert_array_equal(after[k][[0, 2]], before[k][[0, 2]], err_msg=k)
+        assert not np.array_equal(after[k][1], before[k][1]) or k in ("rock_vel", "rock_rot", "pitch_roll"), k
+    for k in ("pos", "vel", "omega"):
+        np.testing.assert_array_equal(soil_after[k][[0, 2]], soil_before[k][[0, 2]], err_msg=k)
+    np.testing.assert_array_equal(soil_after["pos"][1], w.bed_bank.pos[0])
