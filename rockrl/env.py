@@ -164,7 +164,7 @@ class RockCaptureEnv(EnvBase):
 
     def _episode_td(self, success=None, done=None, fault=None) -> TensorDict:
         N, dev = self.num_envs, self.device
-        f = lambda x: x.to(torch.float32).reshape(N, 1)  # noqa: E731
+        f = lambda x: x.to(torch.float32).reshape(N, 1).clone()  # noqa: E731  (a copy: counters reset later)
         zeros = torch.zeros(N, device=dev)
         return TensorDict({
             "success": f(success if success is not None else zeros),

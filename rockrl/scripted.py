@@ -22,29 +22,56 @@ from rockrl.sim.excavator import Excavator
 APPROACH, SCOOP, CARRY = 0, 1, 2
 
 
-def pose_rate_to_cylinder_speed(exc: Excavator, q: np.ndarray, pose_rate: np.ndarray) -> np.ndarray:
-    """Cylinder speeds (m/s) that move (pin_x, pin_z, alpha) at ``pose_rate`` (m/s, m/s, rad/s)."""
+def pin_and_angle_rates_to_cylinder_speed(exc: Excavator, q: np.ndarray, pin_rate: np.ndarray,
+                                           alpha_rate: float) -> np.ndarray:
+    """Cylinder speeds (m/s) for a bucket-pin velocity (m/s, x-z) and bucket angle rate (rad/s).
+
+    The pin moves with boom and arm only (a 2x2 Jacobian block), the bucket cylinder then sets the angle rate
+    given what boom and arm already turn. A cylinder at a stroke end that would be driven further is frozen
+    and the pin task is solved with the other one in the least-squares sense.
+    """
     J = exc.jacobian(q)
-    return np.linalg.lstsq(J, pose_rate, rcond=None)[0]
+    lo, hi = exc.p.stroke_min, exc.p.stroke_max
+    free = np.ones(2, dtype=bool)
+    qdot = np.zeros(3)
+    for _ in range(2):
+        qdot[:2] = 0.0
+        qdot[:2][free] = np.linalg.lstsq(J[:2, :2][:, free], pin_rate, rcond=None)[0]
+        blocked = free & (((q[:2] >= hi[:2] - 1e-3) & (qdot[:2] > 0)) | ((q[:2] <= lo[:2] + 1e-3) & (qdot[:2] < 0)))
+        if not blocked.any():
+            break
+        free &= ~blocked
+        if not free.any():
+            qdot[:2] = 0.0
+            break
+    qdot[2] = (alpha_rate - J[2, 0] * qdot[0] - J[2, 1] * qdot[1]) / J[2, 2]
+    return qdot
 
 
 def track_tip(exc: Excavator, q: np.ndarray, tip_target: np.ndarray, alpha_target: float, speed_limits: np.ndarray,
-              gain: float = 2.0, alpha_gain: float = 1.5, max_tip_speed: float = 0.8) -> np.ndarray:
-    """Normalised action in [-1, 1]^3 driving the bucket tip to ``tip_target`` (x, z) with angle ``alpha_target``.
+              gain: float = 4.0, alpha_gain: float = 3.0, max_pin_speed: float = 3.0) -> np.ndarray:
+    """Normalised action in [-1, 1]^3 bringing the bucket tip to ``tip_target`` (x, z) at angle ``alpha_target``.
 
-    Proportional in task space, saturated at ``max_tip_speed``; each cylinder speed is clipped to its limit.
+    Proportional control of the pin toward the pin position that puts the tip on its target at the target
+    angle (saturated at ``max_pin_speed``), and of the bucket angle; each cylinder speed is clipped to its limit.
     """
     pin, alpha = exc.bucket_pose(q)
     pin_xz = np.array([pin[0], pin[2]])
     r = exc.p.tip_radius
-    pin_target = tip_target - r * np.array([np.cos(alpha_target), -np.sin(alpha_target)])
+    pin_target = np.asarray(tip_target, dtype=float) - r * np.array([np.cos(alpha_target), -np.sin(alpha_target)])
     v = gain * (pin_target - pin_xz)
     speed = np.linalg.norm(v)
-    if speed > max_tip_speed:
-        v *= max_tip_speed / speed
-    w = np.clip(alpha_gain * wrap_angle(alpha_target - alpha), -0.6, 0.6)
-    qdot = pose_rate_to_cylinder_speed(exc, q, np.array([v[0], v[1], w]))
+    if speed > max_pin_speed:
+        v *= max_pin_speed / speed
+    w = float(np.clip(alpha_gain * wrap_angle(alpha_target - alpha), -1.0, 1.0))
+    qdot = pin_and_angle_rates_to_cylinder_speed(exc, q, v, w)
     return np.clip(qdot / speed_limits, -1.0, 1.0)
+
+
+def bucket_tip(exc: Excavator, q: np.ndarray) -> np.ndarray:
+    """Cutting-edge tip (x, z) in the base frame."""
+    pin, alpha = exc.bucket_pose(q)
+    return np.array([pin[0], pin[2]]) + exc.p.tip_radius * np.array([np.cos(alpha), -np.sin(alpha)])
 
 
 def level_bucket_angle(tip_radius: float) -> float:
@@ -76,11 +103,18 @@ class ScriptedCapturePolicy:
         self.speed_limits = np.asarray(env.world.machine.speed_limits, dtype=float)
         self.surface_z = env.world.surface_z if surface_z is None else surface_z
         self.rock_r = rock_radius_guess
+        self.env = env
         self.num_envs = env.num_envs
         self.phase = np.zeros(self.num_envs, dtype=int)
-        self.alpha_dig = np.pi / 2 + 0.35  # tip pointing down, slightly away from the machine, mouth facing it
         self.alpha_carry = level_bucket_angle(self.exc.p.tip_radius) - 0.25  # level mouth, tilted back so the rock rolls inward
         self.device = env.device
+
+    @staticmethod
+    def dig_angle(tip_x: float) -> float:
+        """Bucket angle (rad) for entering the soil at tip x: the angle the linkage can hold with the tip at the
+        surface there (far: tip pointing down, mouth facing the machine; near: curled), from a scan of the
+        CAT 365 workspace at ground level (about 0.2 rad at x = -9 m, 1.8 rad at -12 m)."""
+        return float(np.clip(0.2 + 0.53 * (-9.0 - tip_x), 0.3, 1.8))
 
     def reset(self, mask=None):
         if mask is None:
@@ -97,37 +131,35 @@ class ScriptedCapturePolicy:
         for e, o in enumerate(raw):
             q, rock, goal = o[0:3], o[11:13], o[13:15]
             bucket_centre = o[9:11]
-            pin, alpha = self.exc.bucket_pose(q)
-            pin_xz = np.array([pin[0], pin[2]])
-            tip = pin_xz + self.exc.p.tip_radius * np.array([np.cos(alpha), -np.sin(alpha)])
+            tip = bucket_tip(self.exc, q)
             ph = self.phase[e]
             if ph == APPROACH:
-                target = np.array([rock[0] - self.rock_r - 0.35, self.surface_z + 0.05])
-                a = track_tip(self.exc, q, target, self.alpha_dig, self.speed_limits)
-                if np.linalg.norm(tip - target) < 0.2:
+                target = np.array([rock[0] - self.rock_r - 0.4, self.surface_z + 0.15])
+                a = track_tip(self.exc, q, target, self.dig_angle(target[0]), self.speed_limits)
+                if np.linalg.norm(tip - target) < 0.25:
                     ph = SCOOP
             elif ph == SCOOP:
                 target = np.array([rock[0] + 0.6, self.surface_z - 0.12])
                 # curl progressively as the tip passes under the rock
-                progress = np.clip((tip[0] - (rock[0] - self.rock_r)) / (2 * self.rock_r), 0.0, 1.0)
-                alpha_t = self.alpha_dig + progress * (0.5 * (self.alpha_dig + self.alpha_carry) - self.alpha_dig)
-                a = track_tip(self.exc, q, target, alpha_t, self.speed_limits, max_tip_speed=0.6)
-                in_bucket = np.linalg.norm(rock - bucket_centre) < 0.9
-                if tip[0] > rock[0] + 0.2 or (in_bucket and progress > 0.8):
+                progress = np.clip((tip[0] - (rock[0] - self.rock_r - 0.4)) / (2 * self.rock_r + 0.4), 0.0, 1.0)
+                alpha_dig = self.dig_angle(tip[0])
+                alpha_t = alpha_dig + progress * wrap_angle(self.alpha_carry - alpha_dig)
+                a = track_tip(self.exc, q, target, alpha_t, self.speed_limits, max_pin_speed=1.0)
+                in_bucket = np.linalg.norm(rock - bucket_centre) < 0.8
+                if tip[0] > rock[0] + 0.3 or (in_bucket and tip[0] > rock[0]):
                     ph = CARRY
             else:
                 # tip target that puts the rock (which sits near the cavity centre) on the goal
                 offset = tip - bucket_centre if np.linalg.norm(rock - bucket_centre) > 1.5 else tip - rock
                 target = goal + offset
-                a = track_tip(self.exc, q, target, self.alpha_carry, self.speed_limits, gain=1.2, max_tip_speed=0.7)
+                a = track_tip(self.exc, q, target, self.alpha_carry, self.speed_limits, gain=2.0, max_pin_speed=1.5)
             self.phase[e] = ph
             out[e] = a
         return np.clip(out, -1.0, 1.0)
 
     def __call__(self, td):
         obs = td.get("observation").detach().cpu().numpy()
-        done = td.get("done", None)
-        if done is not None:
-            self.reset(done.detach().cpu().numpy().reshape(-1))
+        # a new episode starts where the env's step counter is 0 (after a full or masked reset)
+        self.reset((self.env.step_count == 0).detach().cpu().numpy())
         td.set("action", torch.as_tensor(self.act_numpy(obs), dtype=torch.float32, device=td.device))
         return td

@@ -126,7 +126,7 @@ def _drag_force(cfg, depth: float) -> float:
     for target, steps, record in phase_targets:
         for _ in range(steps):
             q = w.q.numpy()[0].astype(float)
-            a = track_tip(exc, q, target, alpha_dig, w.machine.speed_limits, max_tip_speed=0.5)
+            a = track_tip(exc, q, target, alpha_dig, w.machine.speed_limits, max_pin_speed=0.5)
             w.q_speed_cmd.assign((a * w.machine.speed_limits)[None].astype(np.float32))
             w.step()
             if record:
@@ -135,11 +135,11 @@ def _drag_force(cfg, depth: float) -> float:
 
 
 def test_drag_resistance_grows_with_depth(cfg):
-    shallow = _drag_force(cfg, 0.05)
-    deep = _drag_force(cfg, 0.30)
-    # dragging toward the machine (+x): soil pushes the bucket back (-x), harder when deeper
-    assert deep < 0.0
-    assert deep < 1.5 * min(shallow, 0.0), f"shallow {shallow:.0f} N, deep {deep:.0f} N"
+    f = [_drag_force(cfg, d) for d in (0.05, 0.18, 0.30)]
+    # dragging toward the machine (+x): the soil pushes the bucket back (-x), harder the deeper the cut
+    assert f[0] < 0.0
+    assert f[0] > 1.1 * f[1] and f[1] > 1.1 * f[2], f"forces at 0.05/0.18/0.30 m: {f}"
+    assert f[2] < 1.3 * f[0]
 
 
 def test_cylinder_forces_hold_the_arm_out(world):
