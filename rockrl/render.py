@@ -46,17 +46,26 @@ DEPTH_BOTTOM_RGB = np.array([120, 88, 52], np.float32)
 LINK_WIDTH = {"boom": 0.45, "arm": 0.35, "bucket": 0.15, "bucket_linkage": 0.12,
               "boom_cylinder": 0.18, "arm_cylinder": 0.16, "bucket_cylinder": 0.14}  # m, drawn thickness
 TOP_LINK_WIDTH = 0.08  # m, links in the top view
+BODY_RGB = (150, 150, 150)
+TRACK_RGB = (70, 70, 70)
+# drawing only (the physics uses the machine config): track height and the upper structure's box in the
+# base frame, m (x rear, z up; a CAT 365-class house is ~4.5 m long, its deck ~1.2 m above the tracks)
+TRACK_HEIGHT = 1.1
+HOUSE_X = (-1.3, 3.4)
+HOUSE_Z_ABOVE_GROUND = (1.2, 2.3)
+HOUSE_HALF_WIDTH = 1.5
 
 
 @dataclasses.dataclass
 class Layout:
     """Pixel layout: both views share the x range and the scale ``px_per_m``.
 
-    Defaults: x in [-14.5, 1.5] m at 50 px/m = 800 px; side view z in [-2.0, 6.0] (400 px); top view
-    y in [-2.56, 2.56] (256 px); 4 px separator. 800 x 660 total (even sizes, as H.264 needs).
+    Defaults: x in [-14.5, 3.5] m at 50 px/m = 900 px (bed and machine); side view z in [-2.0, 6.0]
+    (400 px); top view y in [-2.56, 2.56] (256 px); 4 px separator. 900 x 660 total (even sizes, as
+    H.264 needs).
     """
 
-    x_range: tuple[float, float] = (-14.5, 1.5)
+    x_range: tuple[float, float] = (-14.5, 3.5)
     z_range: tuple[float, float] = (-2.0, 6.0)
     y_range: tuple[float, float] = (-2.56, 2.56)
     px_per_m: float = 50.0
@@ -113,6 +122,10 @@ class Stage:
     bucket_side: np.ndarray           # (M, 2) x-z convex outline of a side plate
     bucket_ears: np.ndarray           # (E, 2) x-z convex outline of the pin-boss plates (hinge, link pin)
     bucket_vertices: np.ndarray       # (V, 3) mesh vertices (top-view footprint = hull of their x-y)
+    ground_z: float = -1.3            # machine: track contact plane (base frame), m
+    track_length: float = 5.3         # m
+    track_gauge: float = 2.75         # m, track centre to centre
+    shoe_width: float = 0.65          # m
 
     @property
     def pivot(self) -> np.ndarray:
@@ -126,6 +139,8 @@ class Stage:
     def from_arrays(cls, d) -> "Stage":
         kw = {}
         for f in dataclasses.fields(cls):
+            if f.name not in d and f.default is not dataclasses.MISSING:
+                continue  # recorded before the field existed: its default
             v = np.asarray(d[f.name])
             kw[f.name] = float(v) if v.ndim == 0 else v
         return cls(**kw)
@@ -309,6 +324,24 @@ def render_frame(stage: Stage, scene: Scene, layout: Layout | None = None) -> np
                                                                               stage.y_half, stage.y_half])
     draw_polyline(img, box_top, 2, BED_RGB, closed=True)
 
+    # machine body (drawing only): tracks and house, tilted with the base
+    g = stage.ground_z
+    tl = 0.5 * stage.track_length
+    for xz, rgb in ((((-tl, g), (tl, g), (tl, g + TRACK_HEIGHT), (-tl, g + TRACK_HEIGHT)), TRACK_RGB),
+                    (((HOUSE_X[0], g + HOUSE_Z_ABOVE_GROUND[0]), (HOUSE_X[1], g + HOUSE_Z_ABOVE_GROUND[0]),
+                      (HOUSE_X[1], g + HOUSE_Z_ABOVE_GROUND[1]), (HOUSE_X[0], g + HOUSE_Z_ABOVE_GROUND[1])), BODY_RGB)):
+        pw = base_xz_to_world(np.array(xz), scene.pitch_roll, pivot)
+        fill_polygon(img, L.side_px(pw[:, 0], pw[:, 2]), rgb)
+    R = tilt_matrix(scene.pitch_roll)
+    hw = 0.5 * stage.shoe_width
+    for (y0, y1), rgb in (((-HOUSE_HALF_WIDTH, HOUSE_HALF_WIDTH), BODY_RGB),
+                          ((-0.5 * stage.track_gauge - hw, -0.5 * stage.track_gauge + hw), TRACK_RGB),
+                          ((0.5 * stage.track_gauge - hw, 0.5 * stage.track_gauge + hw), TRACK_RGB)):
+        x0, x1 = (HOUSE_X if rgb == BODY_RGB else (-tl, tl))
+        corners = np.array([[x0, y0, g], [x1, y0, g], [x1, y1, g], [x0, y1, g]])
+        pw = pivot + (corners - pivot) @ R.T
+        fill_polygon(img, L.top_px(pw[:, 0], pw[:, 1]), rgb)
+
     # bucket: side plate (translucent, the cavity stays visible), steel section, top-view footprint
     for outline in (stage.bucket_side, stage.bucket_ears):
         side_w = bucket_to_world(_xz_to_B(outline), scene.bucket_xform)
@@ -346,13 +379,15 @@ def render_frame(stage: Stage, scene: Scene, layout: Layout | None = None) -> np
 
 
 def stage_from_world(world, delta_prox: float) -> Stage:
-    b = world.bucket
+    b, m = world.bucket, world.machine
     return Stage(x_min=world.x_min, x_max=world.x_max, y_half=world.y_half, surface_z=world.surface_z,
                  z_floor=world.z_floor, delta_prox=float(delta_prox),
                  bucket_shell=np.asarray(b.profile.shell_outline, np.float32),
                  bucket_side=np.asarray(b.profile.side_outline, np.float32),
                  bucket_ears=np.asarray(b.profile.ear_outline, np.float32),
-                 bucket_vertices=np.asarray(b.vertices, np.float32))
+                 bucket_vertices=np.asarray(b.vertices, np.float32), ground_z=float(m.ground_z),
+                 track_length=float(m.track_length), track_gauge=float(m.track_gauge),
+                 shoe_width=float(m.shoe_width))
 
 
 def bucket_xform_from_kinematics(kinematics, q, pitch_roll, pivot) -> np.ndarray:

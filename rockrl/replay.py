@@ -145,7 +145,10 @@ def load_episode(path) -> dict:
             group, name = k.split(".", 1)
             if group in ("step", "frame", "const"):
                 ep[group][name] = v
-    ep["stage"] = Stage.from_arrays({k[len("stage."):]: v for k, v in d.items() if k.startswith("stage.")})
+    try:
+        ep["stage"] = Stage.from_arrays({k[len("stage."):]: v for k, v in d.items() if k.startswith("stage.")})
+    except KeyError as exc:
+        raise AssetError(f"{path}: recorded episode lacks stage.{exc.args[0]}") from None
     return ep
 
 
@@ -201,6 +204,20 @@ def record_policy_episode(env, policy, env_index: int = 0, frame_stride: int = 2
             if bool(done.any()) and callable(getattr(policy, "reset", None)):
                 policy.reset(done.cpu().numpy())
     raise RuntimeError(f"record_policy_episode: env {env_index} not done within {limit} steps")
+
+
+def record_scenario_video(env, policy, run_dir, scenario: str, seed: int, controller: str = "ppo",
+                          layout: Layout | None = None) -> dict:
+    """``rockrl.evaluate video=true``: one deterministic episode of env 0 from ``env.set_seed(seed)``,
+    saved to ``<run_dir>/episodes/<scenario>.npz`` and rendered to ``<run_dir>/videos/<scenario>.mp4``
+    and ``.gif``. Returns {"episode": path, "mp4": path, "gif": path, "success": bool} (paths as str)."""
+    run_dir = Path(run_dir)
+    env.set_seed(int(seed))
+    ep = record_policy_episode(env, policy, 0, meta={"controller": controller, "scenario": scenario, "seed": int(seed)})
+    npz = save_episode(ep, run_dir / "episodes" / f"{scenario}.npz")
+    mp4, gif = render_episode(ep, [run_dir / "videos" / f"{scenario}.mp4", run_dir / "videos" / f"{scenario}.gif"],
+                              layout)
+    return {"episode": str(npz), "mp4": str(mp4), "gif": str(gif), "success": bool(ep["info"].get("success", 0) > 0.5)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -148,6 +148,8 @@ def run_teleop(cfg: DictConfig, run_dir, episodes: int | None = None, key_script
                         held.add(pygame.key.name(event.key))
                     elif event.type == pygame.KEYUP:
                         held.discard(pygame.key.name(event.key))
+                    elif event.type == getattr(pygame, "WINDOWFOCUSLOST", None):
+                        held.clear()  # the key-ups go to another window: stop rather than run on
                 if quit_requested:
                     break
                 action = action_from_keys(held)

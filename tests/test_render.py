@@ -11,7 +11,7 @@ import torch
 
 from rockrl.config import compose
 from rockrl.env import make_env
-from rockrl.render import (BUCKET_RGB, GOAL_RGB, ROCK_RGB, Layout, Scene, base_xz_to_world,
+from rockrl.render import (BUCKET_RGB, GOAL_RGB, ROCK_RGB, TRACK_RGB, Layout, Scene, base_xz_to_world,
                            bucket_xform_from_kinematics, fill_discs, render_frame, rock_spheres_from_pose, scene_from_world,
                            stage_from_world, write_video)
 from rockrl.replay import EpisodeRecorder, load_episode, main as replay_main, record_policy_episode, save_episode, scenes
@@ -145,10 +145,13 @@ def test_reset_frame_poses_match_world(env, live):
     """The reset frame's bucket (from q) and rock spheres (from the rock pose) agree with what the World
     computes itself in a step: bucket to the float32 kinematics, spheres to one substep of motion."""
     _, _, kin = live
+    # a tilted base exercises the tilt convention: the World places the bucket in each substep with the
+    # pitch/roll from the step's start (it updates them only at the step's end)
+    tilt = np.array([0.1, 0.05], np.float32)
+    env.world.pitch_roll.assign(tilt[None])
     env.world.step()  # zero speed command: the bucket holds still, the rock may still settle
     snap = env.world.snapshot(0)
-    x = bucket_xform_from_kinematics(kin, np.array(snap["q"]), np.array(snap["pitch_roll"]),
-                                     np.array([float(c) for c in env.world.pivot]))
+    x = bucket_xform_from_kinematics(kin, np.array(snap["q"]), tilt, np.array([float(c) for c in env.world.pivot]))
     w = np.array(snap["bucket_xform"], float)
     assert np.allclose(x[:3], w[:3], atol=2e-3)
     assert abs(abs(float(np.dot(x[3:], w[3:]))) - 1.0) < 1e-5  # same rotation (q and -q)
@@ -158,6 +161,19 @@ def test_reset_frame_poses_match_world(env, live):
     reach = np.linalg.norm(snap["rock_sphere_pos"] - snap["rock_pos"], axis=1).max()
     tol = (v + omega * reach) * w_.dt + 1e-4
     assert np.abs(rock_spheres_from_pose(w_, 0) - snap["rock_sphere_pos"]).max() < tol
+
+
+def test_machine_drawing_tilts_with_the_base(live):
+    """Pitch rotates the drawn tracks about the pivot: their bottom edge at x = -2 m rises by 2 tan(pitch)."""
+    stage, scene, _ = live
+    L = Layout()
+    col = int(L.side_px(-2.0, 0.0)[1])
+
+    def bottom_row(pitch):
+        img = render_frame(stage, Scene(**{**scene.__dict__, "pitch_roll": np.array([pitch, 0.0])}), L)
+        return np.nonzero(_mask(img[:L.side_height, col:col + 1], TRACK_RGB))[0].max()
+
+    assert bottom_row(0.0) - bottom_row(0.1) == pytest.approx(2.0 * math.tan(0.1) * L.px_per_m, abs=1.5)
 
 
 def test_video_files_roundtrip(tmp_path, live):
