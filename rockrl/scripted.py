@@ -20,6 +20,7 @@ import torch
 from rockrl.sim.excavator import Excavator
 
 APPROACH, SCOOP, CARRY = 0, 1, 2
+DLS_DAMPING = 1.0  # m/m, damping of the pin Jacobian inverse (its entries are 0.5-10 m per m of stroke)
 
 
 def pin_and_angle_rates_to_cylinder_speed(exc: Excavator, q: np.ndarray, pin_rate: np.ndarray,
@@ -28,7 +29,7 @@ def pin_and_angle_rates_to_cylinder_speed(exc: Excavator, q: np.ndarray, pin_rat
 
     The pin moves with boom and arm only (a 2x2 Jacobian block), the bucket cylinder then sets the angle rate
     given what boom and arm already turn. A cylinder at a stroke end that would be driven further is frozen
-    and the pin task is solved with the other one in the least-squares sense.
+    and the pin task is solved with the other one (damped least squares throughout).
     """
     J = exc.jacobian(q)
     lo, hi = exc.p.stroke_min, exc.p.stroke_max
@@ -36,7 +37,10 @@ def pin_and_angle_rates_to_cylinder_speed(exc: Excavator, q: np.ndarray, pin_rat
     qdot = np.zeros(3)
     for _ in range(2):
         qdot[:2] = 0.0
-        qdot[:2][free] = np.linalg.lstsq(J[:2, :2][:, free], pin_rate, rcond=None)[0]
+        A = J[:2, :2][:, free]
+        # damped least squares: the arm stretched out along the boom is a singular pose (both move the pin
+        # the same way), where a plain inverse would chatter between full-speed commands of opposite sign
+        qdot[:2][free] = A.T @ np.linalg.solve(A @ A.T + DLS_DAMPING**2 * np.eye(2), pin_rate)
         blocked = free & (((q[:2] >= hi[:2] - 1e-3) & (qdot[:2] > 0)) | ((q[:2] <= lo[:2] + 1e-3) & (qdot[:2] < 0)))
         if not blocked.any():
             break

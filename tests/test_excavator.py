@@ -232,13 +232,13 @@ def test_stall_when_load_exceeds_force_limit(params):
                       push * 0.99])    # just within capacity: moves
     out = _control_step(params, q, cmd, force, 1.0 / 60.0)
     limits = params.speed_limits
-    band = 0.1  # exc.RELIEF_BAND; 1 % overload = a tenth of the band: driven back at a tenth of the speed limit
+    band = 1.0  # exc.RELIEF_BAND; 1 % overload: driven back at 1 % of the speed limit
     np.testing.assert_allclose(out["speed"][0], -limits * 0.01 / band, atol=1e-5)
     np.testing.assert_allclose(out["speed"][1], cmd[1], atol=1e-5)
     np.testing.assert_allclose(out["speed"][2], limits * 0.01 / band, atol=1e-5)
     np.testing.assert_allclose(out["speed"][3], cmd[3], atol=1e-5)
-    # 10x the band of overload: driven back at the speed limit, never faster
-    out = _control_step(params, q[:1], cmd[:1], (push * 2.0)[None], 1.0 / 60.0)
+    # twice the band of overload: driven back at the speed limit, never faster
+    out = _control_step(params, q[:1], cmd[:1], (push * 3.0)[None], 1.0 / 60.0)
     np.testing.assert_allclose(out["speed"][0], -limits, atol=1e-5)
     # capacities: 35 MPa on the class bores (2 x 190 mm boom, 215 mm arm, 190 mm bucket)
     np.testing.assert_allclose(push, 35e6 * np.pi / 4 * np.array([2 * 0.19**2, 0.215**2, 0.19**2]) / 1e3, rtol=1e-9)

@@ -18,6 +18,9 @@ particle:
 neighbor:
   skin: 0.5             # Verlet skin as a fraction of the mean radius
   max_neighbors: 24
+  # the lists are rebuilt every floor(skin/2 / (max_speed * dt)) substeps; the bucket throws grains at a few
+  # m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
+  max_speed: 6.0
 bed_bank:
   size: 4               # distinct pre-settled beds per material; resets copy one into the env slot
   settle_time: 2.0      # s of simulated settling when a bed is generated

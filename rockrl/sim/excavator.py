@@ -47,9 +47,10 @@ from rockrl.errors import ConfigError, require
 
 CYLINDERS = ("boom", "arm", "bucket")
 # Relief-valve band: a cylinder loaded beyond its capacity stalls, and is driven back by the load at a speed
-# growing linearly to its speed limit at RELIEF_BAND x capacity of overload. This bounds the force that a
+# growing linearly to its speed limit at RELIEF_BAND x capacity of overload (a relief valve's flow rises with
+# the overpressure; a narrow band makes the tool hammer on what it presses). This bounds the force that a
 # kinematic bucket can exert (pressed into the ground or squeezing a rock) at what the hydraulics can hold.
-RELIEF_BAND = wp.constant(0.1)
+RELIEF_BAND = wp.constant(1.0)
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -87,9 +87,9 @@ def sphere_vs_bucket(
 ):
     """Closest-point contact of a sphere with the bucket plates (mesh surfaces of ``half_thickness``).
 
-    The plates are treated as thin slabs: contact while the centre is within radius + half_thickness of
-    the surface, normal from the closest surface point to the centre (unsigned, so both faces of a plate
-    work and the open shell needs no inside/outside).
+    The plates are closed slabs of steel (rockrl.assets): contact while the centre is within radius +
+    half_thickness of their surface, normal from the closest surface point to the centre, reversed when the
+    centre is inside a slab (winding-number sign), so a deep penetration is resolved outward.
     """
     h = MeshHit()
     h.hit = 0
@@ -97,17 +97,24 @@ def sphere_vs_bucket(
     reach = radius + half_thickness
     if wp.length(local - bound_centre_local) > bound_radius + reach:
         return h
-    q = wp.mesh_query_point_no_sign(mesh, local, reach)
+    q = wp.mesh_query_point(mesh, local, reach)
     if q.result:
         closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         d_vec = local - closest
         d = wp.length(d_vec)
-        if d < reach and d > 1.0e-9:
+        if d > 1.0e-9:
+            # the plates are closed steel slabs: a centre that got inside one (q.sign < 0) is pushed back out
+            # through the nearest face, never on through the plate
             n_local = d_vec / d
-            h.hit = 1
-            h.normal = wp.transform_vector(xform, n_local)
-            h.overlap = reach - d
-            h.point = wp.transform_point(xform, closest)
+            overlap = reach - d
+            if q.sign < 0.0:
+                n_local = -n_local
+                overlap = reach + d
+            if overlap > 0.0:
+                h.hit = 1
+                h.normal = wp.transform_vector(xform, n_local)
+                h.overlap = overlap
+                h.point = wp.transform_point(xform, closest)
     return h
 
 
