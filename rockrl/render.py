@@ -365,7 +365,8 @@ def render_frame(stage: Stage, scene: Scene, layout: Layout | None = None) -> np
         if not name.endswith("cylinder"):
             draw_polyline(img, L.top_px(pw[:, 0], pw[:, 1]), TOP_LINK_WIDTH * s, rgb)
 
-    # goal square (side 2 delta_prox in the base x-z plane) and its x-band across the bed in the top view
+    # goal square (side 2 delta_prox in the base x-z plane); top view: the same x extent at |y| < delta_prox
+    # (the goal has no y: it lies in the machine's plane)
     gx, gz = float(scene.goal[0]), float(scene.goal[1])
     d = stage.delta_prox
     sq = base_xz_to_world([[gx - d, gz - d], [gx + d, gz - d], [gx + d, gz + d], [gx - d, gz + d]],
