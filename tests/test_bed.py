@@ -40,7 +40,7 @@ def test_particle_count_from_bulk_volume_and_solid_fraction():
     mat = material_for(cfg)
     p = particles_per_env(mat, cfg.bed)
     volume = 8.5 * 3.2 * 0.4
-    assert p == round(volume * 0.60 / mean_particle_volume(0.14, 0.1))
+    assert p == round(volume * mat.solid_fraction / mean_particle_volume(0.14, 0.1))
     # polydispersity raises the mean volume above the mean radius' volume
     assert mean_particle_volume(0.14, 0.1) > 4 / 3 * np.pi * 0.14**3
 

@@ -175,8 +175,8 @@ def test_material_mapping_dirt_and_sand():
     # Rumpf: the cohesion force, spread over a packing, gives back the bulk cohesion
     sigma_t = d.solid_fraction * d.coordination_number * d.cohesion_force / (math.pi * 0.16**2)
     assert sigma_t * math.tan(0.70) == pytest.approx(2100.0, rel=1e-6)
-    # stiffness scales with E: sand 4.5x dirt
-    assert s.k_normal / d.k_normal == pytest.approx(4.5, rel=1e-6)
+    # stiffness scales with E / solid fraction: sand has 4.5x dirt's modulus
+    assert s.k_normal / d.k_normal == pytest.approx(4.5 * d.solid_fraction / s.solid_fraction, rel=1e-6)
     # dt is dt_fraction of the lightest pair's contact time
     m_eff = 0.5 * d.mass_of(0.08 * 0.9)
     assert d.stable_dt == pytest.approx(0.1 * math.pi * math.sqrt(m_eff / d.k_normal), rel=1e-6)

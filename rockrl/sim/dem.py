@@ -123,38 +123,43 @@ def build_neighbors_kernel(
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
     count = int(0)
-    for dz in range(-1, 2):
-        z = c[2] + dz
-        if z < 0 or z >= nz:
+    # 9 rows (dz, dy) of 3 x-adjacent cells; their keys are consecutive, so each row is one contiguous
+    # run of the sorted array. A dynamic loop (9 > max_unroll) keeps the kernel small on GPU.
+    for row in range(9):
+        z = c[2] + row // 3 - 1
+        y = c[1] + row % 3 - 1
+        if z < 0 or z >= nz or y < 0 or y >= ny:
             continue
-        for dy in range(-1, 2):
-            y = c[1] + dy
-            if y < 0 or y >= ny:
-                continue
-            for dx in range(-1, 2):
-                x = c[0] + dx
-                if x < 0 or x >= nx:
-                    continue
-                key = env * cells_per_env + (z * ny + y) * nx + x
-                start = cell_start[key]
+        base = env * cells_per_env + (z * ny + y) * nx
+        x_lo = wp.max(c[0] - 1, 0)
+        x_hi = wp.min(c[0] + 1, nx - 1)
+        start = int(-1)
+        end = int(-1)
+        for x in range(x_lo, x_hi + 1):
+            if cell_start[base + x] >= 0:
                 if start < 0:
-                    continue
-                end = cell_end[key]
-                for s in range(start, end):
-                    j = sorted_index[s]
-                    if j == i:
-                        continue
-                    if wp.length(xi - pos[j]) < ri + radius[j] + cutoff_extra:
-                        if count < max_neighbors:
-                            # insertion by neighbour index: list order independent of the sort
-                            k = count
-                            while k > 0 and new_index[k - 1, i] > j:
-                                new_index[k, i] = new_index[k - 1, i]
-                                k -= 1
-                            new_index[k, i] = j
-                            count += 1
-                        else:
-                            wp.atomic_add(overflow_count, env, 1)
+                    start = cell_start[base + x]
+                end = cell_end[base + x]
+        if start < 0:
+            continue
+        for s in range(start, end):
+            j = sorted_index[s]
+            if j == i:
+                continue
+            if wp.length(xi - pos[j]) < ri + radius[j] + cutoff_extra:
+                if count < max_neighbors:
+                    # insertion by neighbour index: list order independent of the sort
+                    k = count
+                    while k > 0:
+                        prev = new_index[k - 1, i]
+                        if prev < j:
+                            break
+                        new_index[k, i] = prev
+                        k -= 1
+                    new_index[k, i] = j
+                    count += 1
+                else:
+                    wp.atomic_add(overflow_count, env, 1)
     new_count[i] = count
     n_old = old_count[i]
     for s in range(count):
