@@ -8,6 +8,9 @@ with the same contact law, no history, no grid) + the same integrator.
 
 Args (all optional): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50  sim=default|ci
 material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
+
+World part (``part=world``): control steps/s of the whole World (soil + rock + bucket + machine) for a list
+``num_envs=256,1024,...`` (``steps`` control steps per timed run), graph-captured on CUDA.
 """
 
 from __future__ import annotations
@@ -202,6 +205,48 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
     return result
 
 
+def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, overrides=(), repeats: int = 3) -> list:
+    """Control steps/s of the full World (soil + rock + bucket + machine) for each ``num_envs``.
+
+    env_steps_per_s counts 60 Hz control steps summed over envs; particle_updates_per_s counts soil particles x
+    substeps. Each timing is the median of ``repeats`` synchronised runs of ``steps`` control steps after a
+    warm-up (which also captures the CUDA graph). GPU memory is the device's used memory after the runs.
+    """
+    from rockrl.config import compose
+    from rockrl.sim.world import World
+
+    device = resolve_device(device)
+    cfg = compose(list(overrides))
+    out = []
+    for n in num_envs_list:
+        w = World(cfg, device=device, num_envs=int(n))
+        cmd = np.tile(np.array([[0.0, -0.1, 0.05]], np.float32), (int(n), 1))
+        w.q_speed_cmd.assign(cmd)
+        w.step()
+        w.step()
+
+        def run():
+            for _ in range(int(steps)):
+                w.step()
+
+        seconds = _time_runs(run, device, repeats)
+        mem = None
+        if wp.get_device(device).is_cuda:
+            import torch
+
+            free, total = torch.cuda.mem_get_info()
+            mem = (total - free) / 1e9
+        out.append({
+            "num_envs": int(n), "particles_per_env": w.particles_per_env, "substeps": w.substeps,
+            "rebuild_interval": w.soil.rebuild_interval, "cuda_graph": w.graph is not None,
+            "env_steps_per_s": int(n) * int(steps) / seconds,
+            "particle_updates_per_s": int(n) * int(steps) * w.particles_per_env * w.substeps / seconds,
+            "gpu_mem_gb": mem, "unhealthy_envs": int(np.count_nonzero(w.health.numpy() & World.FATAL_FLAGS)),
+        })
+        del w
+    return out
+
+
 def parse_args(argv) -> dict:
     out = {}
     for a in argv:
@@ -214,11 +259,16 @@ def parse_args(argv) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out"}
+    known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps"}
     unknown = set(args) - known
     try:
         if unknown:
             raise ConfigError(f"bench: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
+        part = args.get("part", "soil")
+        if part not in ("soil", "world"):
+            raise ConfigError(f"bench: part must be soil or world, got {part!r}")
+        if part == "world":
+            return _main_world(args)
         res = bench_soil(
             device=args.get("device", "auto"),
             num_envs=int(args["num_envs"]) if "num_envs" in args else None,
@@ -241,6 +291,33 @@ def main(argv=None) -> int:
     if "out" in args:
         Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
         Path(args["out"]).write_text(json.dumps(res, indent=2))
+        print(f"  wrote {args['out']}")
+    return 0
+
+
+def _main_world(args) -> int:
+    import subprocess
+
+    envs = [int(x) for x in args.get("num_envs", "2").split(",")]
+    sim = args.get("sim", "default")
+    rows = bench_world(device=args.get("device", "auto"), num_envs_list=envs, steps=int(args.get("steps", 30)),
+                       overrides=[f"sim={sim}"], repeats=int(args.get("repeats", 3)))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=CONF.parent).stdout.strip() or None
+    except OSError:
+        commit = None
+    dev = resolve_device(args.get("device", "auto"))
+    print(f"world on {dev} ({wp.get_device(dev).name}), sim={sim}, commit {commit}")
+    print("  num_envs  env-steps/s  particle-updates/s  substeps  gpu_mem_gb")
+    for r in rows:
+        mem = "-" if r["gpu_mem_gb"] is None else f"{r['gpu_mem_gb']:.1f}"
+        print(f"  {r['num_envs']:8d}  {r['env_steps_per_s']:11.1f}  {r['particle_updates_per_s']:18.3e}  "
+              f"{r['substeps']:8d}  {mem:>10}")
+    if "out" in args:
+        Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
+        Path(args["out"]).write_text(json.dumps({"device": dev, "device_name": wp.get_device(dev).name,
+                                                 "commit": commit, "sim": sim, "runs": rows}, indent=2))
         print(f"  wrote {args['out']}")
     return 0
 

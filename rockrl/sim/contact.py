@@ -8,6 +8,9 @@ Model (all SI units):
   Because of the clamp the restitution coefficient of this law is *not* ``exp(-zeta*pi/sqrt(1-zeta^2))``;
   :func:`restitution_of_damping_ratio` gives the exact value and :func:`damping_ratio_for_restitution`
   inverts it (materials use it, so the restitution set in a YAML is the one measured).
+* Crush limit: beyond ``crush_overlap`` the spring force stops growing (the grain yields). Settled beds overlap
+  ~1-2 % of the radius, far below it; it only acts where a kinematic tool squeezes grains against a rock or the
+  ground with forces the soft grains cannot carry, and keeps that stored energy (and its release) bounded.
 * Tangential (Cundall-Strack): spring ``k_t = k_tangential_ratio * k_n`` on the accumulated tangential
   displacement ``xi`` (per-contact history), plus a dashpot of the same damping ratio; the force is capped
   by Coulomb, ``|F_t| <= mu * F_rep`` with ``F_rep`` the repulsive normal part (which includes the
@@ -44,6 +47,7 @@ class ContactMaterial:
     rolling_friction: float  # mu_r (-): |rolling torque| <= mu_r * r_eff * F_n
     cohesion_force: float  # N, constant attraction while overlap > -cohesion_gap
     cohesion_gap: float  # m, range of cohesion beyond touching
+    crush_overlap: float  # m, overlap beyond which the spring force stops growing (grain yields); 0 = never
 
 
 @wp.struct
@@ -82,7 +86,10 @@ def contact_force(
     if overlap > 0.0:
         vn = wp.dot(rel_vel, normal)
         c_n = 2.0 * mat.damping_ratio * wp.sqrt(mat.k_normal * m_eff)
-        fn_rep = wp.max(mat.k_normal * overlap - c_n * vn, 0.0)
+        spring_overlap = overlap
+        if mat.crush_overlap > 0.0:
+            spring_overlap = wp.min(overlap, mat.crush_overlap)
+        fn_rep = wp.max(mat.k_normal * spring_overlap - c_n * vn, 0.0)
         vt = rel_vel - vn * normal
         k_t = mat.k_tangential_ratio * mat.k_normal
         if k_t > 0.0 and mat.friction > 0.0:
@@ -210,6 +217,7 @@ def make_contact_material(
     rolling_friction: float = 0.0,
     cohesion_force: float = 0.0,
     cohesion_gap: float = 0.0,
+    crush_overlap: float = 0.0,
 ) -> ContactMaterial:
     """Build a :class:`ContactMaterial`; zeta from ``restitution`` (1.0 = undamped)."""
     mat = ContactMaterial()
@@ -220,13 +228,14 @@ def make_contact_material(
     mat.rolling_friction = float(rolling_friction)
     mat.cohesion_force = float(cohesion_force)
     mat.cohesion_gap = float(cohesion_gap)
+    mat.crush_overlap = float(crush_overlap)
     return mat
 
 
 def contact_material_dict(mat: ContactMaterial) -> dict:
     """Plain-Python view of a ContactMaterial (for hashing, logging)."""
     keys = ("k_normal", "damping_ratio", "k_tangential_ratio", "friction", "rolling_friction",
-            "cohesion_force", "cohesion_gap")
+            "cohesion_force", "cohesion_gap", "crush_overlap")
     return {k: float(np.float32(getattr(mat, k))) for k in keys}
 
 

@@ -113,6 +113,7 @@ class SoilMaterial:
     tangential_stiffness_ratio: float
     cohesion_scale: float
     cohesion_gap: float  # m
+    crush_overlap: float  # m, spring force stops growing beyond this overlap (rockrl.sim.contact)
     ground_friction: float
     ground_cohesion_scale: float
     wall_friction: float
@@ -163,6 +164,11 @@ class SoilMaterial:
         require(0.0 < p["tangential_stiffness_ratio"] <= 1.0, "material.particle.tangential_stiffness_ratio",
                 "must be in (0, 1]", p["tangential_stiffness_ratio"])
 
+        # optional: overlap (fraction of the smallest radius) beyond which a grain yields instead of storing
+        # more elastic energy; settled beds overlap ~2 %, so 0.3 never acts there
+        crush_fraction = float(_get(part, "crush_overlap_fraction") or 0.3)
+        require(0.0 < crush_fraction <= 1.0, "material.particle.crush_overlap_fraction", "must be in (0, 1]",
+                crush_fraction)
         phi = p["solid_fraction"]
         d = 2.0 * r
         particle_density = m["density_kg_m3"] / phi
@@ -192,6 +198,7 @@ class SoilMaterial:
             tangential_stiffness_ratio=p["tangential_stiffness_ratio"],
             cohesion_scale=p["cohesion_scale"],
             cohesion_gap=p["cohesion_gap_fraction"] * r,
+            crush_overlap=crush_fraction * r * (1.0 - float(polydispersity)),
             ground_friction=p["ground_friction"],
             ground_cohesion_scale=p["ground_cohesion_scale"],
             wall_friction=p["wall_friction"],
@@ -236,6 +243,7 @@ class SoilMaterial:
             rolling_friction=rolling,
             cohesion_force=cohesion_force,
             cohesion_gap=self.cohesion_gap if cohesion_force > 0 else 0.0,
+            crush_overlap=self.crush_overlap,
         )
 
     @property

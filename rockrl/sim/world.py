@@ -67,6 +67,15 @@ def world_to_base(tilt: wp.quat, pivot: wp.vec3, p: wp.vec3):
     return pivot + wp.quat_rotate_inv(tilt, p - pivot)
 
 
+@wp.func
+def rigid_point_mass(inv_mass: float, inv_inertia_world: wp.mat33, lever: wp.vec3, normal: wp.vec3):
+    """Effective mass (kg) of a rigid body at a contact point along ``normal`` (translation + rotation):
+    1 / (1/m + (r x n) . I^-1 (r x n)). The dashpot must be sized with it, not with the whole body's mass,
+    or an explicit dashpot on a body touching at several points becomes unstable."""
+    rn = wp.cross(lever, normal)
+    return 1.0 / (inv_mass + wp.dot(rn, inv_inertia_world * rn))
+
+
 @wp.struct
 class MeshHit:
     hit: int
@@ -221,9 +230,11 @@ def soil_body_contacts(
     bucket_moment: wp.array(dtype=wp.vec3),
     # rock
     rock_pos: wp.array(dtype=wp.vec3),
+    rock_rot: wp.array(dtype=wp.quat),
     rock_omega: wp.array(dtype=wp.vec3),
     rock_bound_radius: wp.array(dtype=float),
     rock_inv_mass: wp.array(dtype=float),
+    rock_inertia_body: wp.array(dtype=wp.mat33),
     sphere_pos: wp.array(dtype=wp.vec3),
     sphere_vel: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
@@ -296,7 +307,10 @@ def soil_body_contacts(
     v_rock = sphere_vel[best] + wp.cross(rock_omega[e], contact_pt - sphere_pos[best])
     m_eff = m_p
     if rock_inv_mass[e] > 0.0:
-        m_eff = 1.0 / (inv_mass[i] + rock_inv_mass[e])
+        R = wp.quat_to_matrix(rock_rot[e])
+        inv_I = R * wp.inverse(rock_inertia_body[e]) * wp.transpose(R)
+        m_rock = rigid_point_mass(rock_inv_mass[e], inv_I, contact_pt - com, n)
+        m_eff = 1.0 / (inv_mass[i] + 1.0 / m_rock)
     r_eff = r * rs / (r + rs)
     w = sphere_contact_wrench(soil_rock, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
                               r_eff, m_eff, hist_rock_t[i], hist_rock_r[i], dt)
@@ -328,8 +342,10 @@ def rock_contacts(
     spheres_per_env: int,
     dt: float,
     rock_pos: wp.array(dtype=wp.vec3),
+    rock_rot: wp.array(dtype=wp.quat),
     rock_omega: wp.array(dtype=wp.vec3),
-    rock_mass: wp.array(dtype=float),
+    rock_inv_mass: wp.array(dtype=float),
+    rock_inertia_body: wp.array(dtype=wp.mat33),
     sphere_pos: wp.array(dtype=wp.vec3),
     sphere_vel: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
@@ -365,7 +381,9 @@ def rock_contacts(
     e = s // spheres_per_env
     x = sphere_pos[s]
     com = rock_pos[e]
-    m = rock_mass[e]
+    inv_m = rock_inv_mass[e]
+    R = wp.quat_to_matrix(rock_rot[e])
+    inv_I = R * wp.inverse(rock_inertia_body[e]) * wp.transpose(R)
     zero = wp.vec3(0.0)
 
     xf = bucket_xform[e]
@@ -375,6 +393,7 @@ def rock_contacts(
         v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
         v_self = sphere_vel[s] + wp.cross(rock_omega[e], hit.point - x)
         arm = rs - 0.5 * hit.overlap
+        m = rigid_point_mass(inv_m, inv_I, hit.point - com, hit.normal)
         w = sphere_contact_wrench(rock_bucket, hit.normal, hit.overlap, arm, v_self - v_tool, zero, rs, m,
                                   hist_bucket[s], zero, dt)
         wp.atomic_add(rock_force, e, w.force)
@@ -392,6 +411,7 @@ def rock_contacts(
             arm = rs - 0.5 * ov
             pt = x - arm * n
             v_self = sphere_vel[s] + wp.cross(rock_omega[e], pt - x)
+            m = rigid_point_mass(inv_m, inv_I, pt - com, n)
             w = sphere_contact_wrench(rock_ground, n, ov, arm, v_self, zero, rs, m, hist_planes[slot], zero, dt)
             wp.atomic_add(rock_force, e, w.force)
             wp.atomic_add(rock_torque, e, wp.cross(pt - com, w.force))
@@ -651,7 +671,7 @@ class ContactSettings:
     # grains alone do not dissipate (the contact dashpot is sized by the light grain's mass, so the heavy rock
     # would ring on its grains); a low restitution stands in for that plastic work
     rock_soil_restitution: float = 0.15
-    rock_stiffness: float = 2.0e7  # N/m, rock sphere vs steel/ground: stiff (rock weighs ~1 t)
+    rock_stiffness: float = 5.0e6  # N/m, rock sphere vs steel/ground (overlap ~1 mm under a 0.5 t rock)
     floor_stiffness: float = 2.0e8  # N/m summed over the bucket probes: the ground under the bed
     tilt_time_constant: float = 0.05  # s, low-pass of the quasi-static tilt (machine inertia)
     rock_max_speed: float = 30.0  # m/s, beyond that the rock state is flagged as runaway
@@ -769,9 +789,11 @@ class World:
 
     # ------------------------------------------------------------------------------------------
     def _check_stability(self):
-        """The rigid-body contacts must be resolved by the soil time step: omega * dt well below 2."""
+        """The rigid-body contacts must be resolved by the soil time step. A rock may touch steel or the ground at
+        ~8 clump spheres at once, whose springs add up on an effective mass of ~a quarter of the lightest rock's
+        (rotation about the CoM): omega * dt well below 2 (symplectic Euler's limit)."""
         m_min = float(np.min(self.rocks.volume)) * 1500.0  # lightest plausible rock
-        omega = math.sqrt(self.contact.rock_stiffness / (0.1 * m_min))  # a single sphere carries ~1/10 rotationally
+        omega = math.sqrt(8.0 * self.contact.rock_stiffness / (0.25 * m_min))
         require(omega * self.dt < 1.0, "sim.contact.rock_stiffness",
                 f"too stiff for dt={self.dt:.2e} s (omega*dt={omega * self.dt:.2f} >= 1)", self.contact.rock_stiffness)
 
@@ -919,12 +941,12 @@ class World:
                 self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
                 self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
-                self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
-                self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
+                self.rock_pos, self.rock_rot, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
+                self.rock_inertia_body, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.hist_soil_rock_t, self.hist_soil_rock_r, self.rock_force, self.rock_torque])
             wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
-                self.spheres_per_env, self.dt, self.rock_pos, self.rock_omega, self.rock_mass,
-                self.sphere_pos, self.sphere_vel, self.sphere_radius,
+                self.spheres_per_env, self.dt, self.rock_pos, self.rock_rot, self.rock_omega, self.rock_inv_mass,
+                self.rock_inertia_body, self.sphere_pos, self.sphere_vel, self.sphere_radius,
                 self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket, self.hist_rock_bucket,
                 self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground, self.hist_rock_planes,
