@@ -1,0 +1,83 @@
+# Soil calibration (issue 7): `python -m rockrl.calibrate material=dirt size=small`.
+# Config of the calibrate entry point only (the training config stays clean). All lengths in m,
+# stresses in Pa, speeds in m/s, times in s of simulated time. The particle radius is the fidelity's
+# (sim.particle.radius, 0.08 m for sim=default): sizes change specimen dimensions, never the radius.
+defaults:
+  - material: dirt
+  - sim: default
+  - _self_
+
+size: small            # small (2-core CPU, minutes) | default (larger specimens, for the GPU machine)
+device: cpu            # auto | cpu | cuda | cuda:N
+seed: 0                # specimen k of a test uses seed + k
+tests: [shear, density, repose, cut]
+
+tolerance:             # acceptance windows (issue 7)
+  friction_angle_rad: 0.05
+  cohesion_fraction: 0.25      # cohesive soils: +-25 % of the table
+  cohesionless_pa: 500.0       # "near zero" for a table cohesion of 0 Pa
+  density_fraction: 0.05
+
+sizes:
+  small:
+    shear:
+      length: 1.6              # 10 grain diameters
+      width: 1.6
+      height: 0.96             # split at mid-height
+      normal_stresses_pa: [2000.0, 4000.0, 6000.0, 8000.0, 10000.0, 12000.0, 14000.0, 16000.0]
+      replicates: 2            # specimens (own seed, own env) per normal stress: fit scatter / sqrt(2)
+      consolidation_time: 2.0    # cap; ends when the normal force is within 3 % of target
+      approach_speed: 0.1
+      servo_time: 0.05         # lid force relaxation time
+      servo_max_speed: 0.3
+      shear_speed: 0.05        # quasi-static: inertial number ~1e-2 at 3 kPa
+      max_displacement_fraction: 0.12
+      samples: 40
+    density:
+      length: 2.4
+      width: 2.4
+      depth: 1.2
+    repose:
+      side: 1.12               # column footprint (square); covers the disk
+      height: 1.6
+      platform_radius: 0.79    # disk of the fixed-base heap (5 grain diameters)
+      platform_height: 0.5     # disk centres above the ground: the overflow falls off
+      duration: 3.0
+    cut:
+      side: 0.8
+      height: 0.4              # the bed depth: the wall of a bucket's trench
+      duration: 2.0
+  default:
+    shear:
+      length: 2.4
+      width: 2.4
+      height: 1.6
+      normal_stresses_pa: [2000.0, 4000.0, 6000.0, 8000.0, 10000.0, 12000.0, 14000.0, 16000.0]
+      replicates: 2
+      consolidation_time: 2.0
+      approach_speed: 0.1
+      servo_time: 0.05
+      servo_max_speed: 0.3
+      shear_speed: 0.05
+      max_displacement_fraction: 0.12
+      samples: 60
+    density:
+      length: 3.2
+      width: 3.2
+      depth: 1.6
+    repose:
+      side: 2.26
+      height: 3.2
+      platform_radius: 1.6
+      platform_height: 0.5
+      duration: 5.0
+    cut:
+      side: 1.6
+      height: 0.4
+      duration: 2.0
+
+hydra:
+  run:
+    dir: outputs/calibrate/${material.name}_${size}/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

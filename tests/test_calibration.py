@@ -1,0 +1,173 @@
+"""Soil calibration (issue 7): rig kernels against analytic statics, measurement helpers against exact
+geometry, and the calibrated presets against their tables at a reduced size (CI).
+
+Reduced-size bounds (the full ``size=small`` run meets the issue's windows, see CALIBRATION.md): a
+1.28 m shear box with 4 normal stresses and 8 % travel has a larger scatter, so here
+friction angle +-0.10 rad of the table, dirt cohesion 2100 Pa +-50 %, sand |c| < 1500 Pa,
+interior bulk density +-7 % of 1474 kg/m^3; dirt's 0.4 m cut stands, sand's slumps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from rockrl import calibrate as C
+from rockrl.config import compose
+from rockrl.sim.materials import SoilMaterial, load_material_cfg
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = OmegaConf.load(ROOT / "conf" / "sim" / "default.yaml")
+
+
+def material(name="dirt", radius=0.08, poly=0.1):
+    return SoilMaterial.from_cfg(load_material_cfg(name), radius, poly, 0.1)
+
+
+# --- measurement helpers ---------------------------------------------------------------------------
+def test_slab_sphere_volume_exact_caps():
+    r = 0.1
+    full = 4.0 / 3.0 * math.pi * r**3
+    assert C.slab_sphere_volume([0.0], [r], -1.0, 1.0)[0] == pytest.approx(full, rel=1e-12)
+    assert C.slab_sphere_volume([0.0], [r], 0.0, 1.0)[0] == pytest.approx(0.5 * full, rel=1e-12)
+    h = 0.03  # cap of height h: pi h^2 (3r - h) / 3
+    assert C.slab_sphere_volume([0.0], [r], r - h, 1.0)[0] == pytest.approx(math.pi * h * h * (3 * r - h) / 3)
+    assert C.slab_sphere_volume([0.5], [r], -1.0, 0.0)[0] == 0.0
+    # simple cubic packing of touching spheres: solid fraction pi/6 in any slab of whole periods
+    z = np.arange(-20, 21) * 2 * r
+    v = C.slab_sphere_volume(z, np.full(z.size, r), -0.37, -0.37 + 10 * 2 * r).sum()
+    assert v / (10 * (2 * r) ** 3) == pytest.approx(math.pi / 6, rel=1e-9)
+
+
+def test_wall_lattices_hold_the_smallest_grain():
+    """No gap in a tube wall or a disk lets the smallest soil sphere through (square lattice of touching
+    spheres: the largest hole admits a sphere of radius (sqrt 2 - 1) r)."""
+    m = material()
+    r = m.particle_radius
+    walls = C.tube_walls(0.0, 1.0, -0.5, 0.5, r, 1.0, r)
+    # the x = 0 wall: sample its plane densely; the nearest centre is never farther than r + r_min
+    face = walls[np.isclose(walls[:, 0], -r)]
+    yy, zz = np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(r, 1.0, 41), indexing="ij")
+    pts = np.stack([np.full(yy.size, -r), yy.ravel(), zz.ravel()], axis=1)
+    nearest = np.min(np.linalg.norm(pts[:, None] - face[None], axis=2), axis=1)
+    assert nearest.max() <= math.sqrt(2.0) * r + 1e-9 < r + m.min_radius
+    disk = C.disk_lattice((0.0, 0.0), 0.79, 0.5, r)
+    assert np.all(np.hypot(disk[:, 0], disk[:, 1]) <= 0.79 - r + 1e-9)
+    assert len(disk) > 0.7 * math.pi * (0.79 - r) ** 2 / (2 * r) ** 2
+
+
+def test_rankine_critical_height():
+    m = material("dirt")
+    gamma = m.bulk_density * 9.81
+    expected = 2 * 2100.0 / gamma * math.tan(math.radians(45) + 0.35)
+    assert C.rankine_critical_height(m) == pytest.approx(expected)
+    assert C.rankine_critical_height(material("sand")) == 0.0
+
+
+# --- rig kernels -------------------------------------------------------------------------------------
+def _rig(mat, pos, group, gravity):
+    pos = np.asarray(pos, float)[None]
+    rad = np.full(pos.shape[:2], mat.particle_radius)
+    box = {"x_min": -2.0, "x_max": 2.0, "y_half_width": 2.0, "z_bottom": -2.0, "height": 4.0}
+    return C.Rig(mat, pos, rad, np.asarray(group, np.int32), box, SIM, "cpu", gravity=gravity)
+
+
+def test_reaction_on_a_fixed_group_is_the_weight_it_carries():
+    """A free sphere resting on a frozen one: the frozen group's contact reaction is -m g (statics),
+    and the free sphere sits at the elastic overlap m g / k_n."""
+    mat = material("sand", poly=0.0)
+    r = mat.particle_radius
+    rig = _rig(mat, [[0, 0, 0], [0, 0, 2 * r + 1e-3]], [C.FIXED, C.FREE], (0.0, 0.0, -9.81))
+    rig.run(1.5)
+    rig.mean_reaction()
+    rig.run(0.2)
+    rea = rig.mean_reaction()[0]
+    weight = mat.mass_of(r) * 9.81
+    assert rea[C.FIXED, 2] == pytest.approx(-weight, rel=2e-3)
+    z = rig.state()["pos"][0, 1, 2]
+    assert 2 * r - z == pytest.approx(weight / mat.k_normal, rel=2e-2)
+
+
+def test_moving_group_follows_its_drive_exactly():
+    mat = material("sand", poly=0.0)
+    rig = _rig(mat, [[0, 0, 0], [1.0, 0, 0]], [C.MOVING, C.FREE], (0.0, 0.0, 0.0))
+    rig.set_drive((0.05, 0.0, -0.02))
+    steps = 500
+    for _ in range(steps):
+        rig.substep()
+    p = rig.state()["pos"][0]
+    t = steps * rig.dt
+    np.testing.assert_allclose(p[0], [0.05 * t, 0.0, -0.02 * t], atol=1e-6)
+    np.testing.assert_allclose(p[1], [1.0, 0.0, 0.0], atol=1e-7)  # free, no gravity, no contact
+
+
+def test_lid_servo_reaches_and_holds_the_normal_force():
+    """LID sphere pressing a free sphere onto a fixed one (no gravity): the PI servo settles on the target
+    force, and the two contacts in series are compressed by F / k_n each."""
+    mat = material("sand", poly=0.0)
+    r = mat.particle_radius
+    rig = _rig(mat, [[0, 0, 0], [0, 0, 2 * r], [0, 0, 4 * r + 0.01]], [C.FIXED, C.FREE, C.LID], (0.0, 0.0, 0.0))
+    target = 200.0
+    rig.lid_target_force.assign(np.array([target], np.float32))
+    rig.servo_time = 0.02
+    rig.servo_gain = 1.0 / (rig.servo_time * 0.5 * mat.k_normal)
+    rig.servo_max_speed = 0.3
+    rig.approach_speed = 0.1
+    rig.run(0.6)
+    rig.mean_reaction()
+    rig.run(0.1)
+    rea = rig.mean_reaction()[0]
+    assert rea[C.LID, 2] == pytest.approx(target, rel=1e-2)
+    assert rea[C.FIXED, 2] == pytest.approx(-target, rel=1e-2)
+    p = rig.state()["pos"][0, :, 2]
+    assert 4 * r - (p[2] - p[0]) == pytest.approx(2 * target / mat.k_normal, rel=2e-2)
+
+
+# --- calibrated presets (CI size) ------------------------------------------------------------------
+CI_SIZE = [
+    "sizes.small.shear.length=1.28", "sizes.small.shear.width=1.28",
+    "sizes.small.shear.normal_stresses_pa=[3000.0,7000.0,11000.0,15000.0]", "sizes.small.shear.replicates=1",
+    "sizes.small.shear.max_displacement_fraction=0.08", "sizes.small.shear.samples=20",
+    "sizes.small.density.length=1.6", "sizes.small.density.width=1.6",
+    "sizes.small.repose.height=1.2", "sizes.small.repose.duration=2.0",
+    "sizes.small.cut.duration=1.5",
+]
+
+
+def _composed(name, extra=()):
+    return compose([f"material={name}", "size=small", *CI_SIZE, *extra], config_name="calibrate", check=False)
+
+
+@pytest.mark.parametrize("name", ["dirt", "sand"])
+def test_calibrated_preset_stays_within_bounds(name, tmp_path):
+    res = C.calibrate(_composed(name), tmp_path)
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    for key in ("material", "friction_angle_rad", "cohesion_pa", "bulk_density_kg_m3", "angle_of_repose_rad",
+                "vertical_cut_stands"):
+        assert key in saved
+    assert (tmp_path / "calibration.png").stat().st_size > 0
+    table = {"dirt": (0.70, 2100.0), "sand": (0.68, 0.0)}[name]
+    assert abs(res["friction_angle_rad"] - table[0]) <= 0.10
+    if table[1] > 0:
+        assert 0.5 * table[1] <= res["cohesion_pa"] <= 1.5 * table[1]
+    else:
+        assert abs(res["cohesion_pa"]) < 1500.0
+    assert abs(res["bulk_density_kg_m3"] / 1474.0 - 1.0) <= 0.07
+    assert res["vertical_cut_stands"] is (name == "dirt")
+    assert 0.3 < res["angle_of_repose_rad"] < 1.2
+    assert res["shear"]["healthy"] and res["repose"]["healthy"] and res["cut"]["healthy"]
+
+
+def test_cli_bad_input_is_one_line_error():
+    out = subprocess.run([sys.executable, "-m", "rockrl.calibrate", "material=dirt", "size=huge"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    err = [ln for ln in out.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "size" in err[0]
