@@ -1,11 +1,11 @@
 # Cohesive dirt, the training soil (paper appendix A). `macro` is the paper's table verbatim;
 # `particle` holds the DEM particle-level parameters. rockrl/sim/materials.py derives the rest in code:
-#   particle density = density / solid_fraction          (1474 / 0.60 = 2457 kg/m^3)
+#   particle density = density / solid_fraction          (1474 / 0.645 = 2285 kg/m^3)
 #   k_n = E 5 pi r (4 + a) / (solid_fraction Z (2 + 3 a)), a = k_t/k_n  (random packing has modulus E)
 #   cohesion force F = cohesion_scale * c pi d^2 / (solid_fraction * coordination_number * tan(phi_int))
 #                                                        (Rumpf tensile strength + Mohr-Coulomb cut-off)
 #   damping ratio from restitution (exact relation of the clamped dashpot), dt = dt_fraction * t_c
-# Particle friction / rolling friction are initial values, to be calibrated (issue 7: direct shear).
+# Particle values checked by virtual lab tests (issue 7): see CALIBRATION.md (python -m rockrl.calibrate).
 name: dirt
 macro:
   cohesion_pa: 2100.0            # bulk cohesion, Pa
@@ -17,9 +17,9 @@ macro:
   swell_factor: 1.10             # - (continuum-model parameter, not mapped)
   repose_compaction_rate: 24.0   # - (continuum-model parameter, not mapped)
 particle:
-  solid_fraction: 0.60           # of a settled random packing of slightly polydisperse spheres
+  solid_fraction: 0.645          # measured interior packing of a generated bed (CALIBRATION.md; was 0.60)
   coordination_number: 6.0       # mean contacts per particle at that packing (Rumpf's Z)
-  friction: 0.60                 # inter-particle Coulomb mu (spheres need mu~0.5 + rolling resistance for 0.7 rad)
+  friction: 0.60                 # inter-particle Coulomb mu; meets phi 0.70 rad with mu_r 0.10 (CALIBRATION.md)
   rolling_friction: 0.10         # mu_r, type-C rolling resistance (stands in for grain angularity)
   restitution: 0.30              # moist soil grains are strongly dissipative
   tangential_stiffness_ratio: 0.2857   # k_t / k_n = 2/7: tangential mode as fast as the normal one

@@ -11,9 +11,9 @@ macro:
   swell_factor: 1.0              # - (continuum-model parameter, not mapped)
   repose_compaction_rate: 1.0    # - (continuum-model parameter, not mapped)
 particle:
-  solid_fraction: 0.60
+  solid_fraction: 0.635          # measured interior packing of a generated bed (CALIBRATION.md; was 0.60)
   coordination_number: 6.0
-  friction: 0.55                 # initial value, to be calibrated (issue 7)
+  friction: 0.45                 # calibrated (CALIBRATION.md; raw 0.55 gave phi 0.71 rad, c -0.3..-0.7 kPa)
   rolling_friction: 0.10
   restitution: 0.50              # dry grains rebound more than moist dirt
   tangential_stiffness_ratio: 0.2857
