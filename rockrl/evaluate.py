@@ -16,6 +16,12 @@ scenario; every env contributes the same number of episodes, ceil(episodes / num
 - ``eval_table.md``: the paper-style table (also printed).
 - ``episode_<scenario>.png``: the paper's three figures for one randomly sampled successful episode
   among the recorded envs (the first ``RECORD_ENVS``); if none succeeded, the highest-return one, titled so.
+- ``video=true``: ``videos/<scenario>.mp4`` and ``.gif`` of one policy episode (env 0, same seed), its
+  recording in ``episodes/<scenario>.npz`` (re-render with ``python -m rockrl.replay``).
+
+Human operator: ``+scenario=human`` needs no checkpoint; it summarises the episodes recorded by
+``python -m rockrl.teleop`` under ``<run dir>/episodes/human`` (same hydra.run.dir). Any evaluation
+into a run dir holding such episodes adds the "human" row to the table and eval.json ("human").
 
 Success is ("episode","success") from the env: C_goal holds at the episode's last step.
 """
@@ -37,7 +43,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint
 from rockrl.config import CONF_DIR, compose, from_container, load_callable, resolve_runtime, run_cli, user_errors_exit, validate
-from rockrl.errors import CheckpointError, ConfigError, require
+from rockrl.errors import CheckpointError, require
 from rockrl.plots import plot_episode
 from rockrl.stats import mean_std, wilson_interval
 
@@ -176,6 +182,15 @@ def pick_episode(trajectories: list[dict], rng: np.random.Generator) -> dict | N
     return chosen
 
 
+def human_summary(run_dir: str | Path) -> dict | None:
+    """Summary of the episodes ``python -m rockrl.teleop`` recorded under <run_dir>/episodes/human; None if none."""
+    from rockrl.replay import load_rows
+    from rockrl.teleop import HUMAN_EPISODE_DIR
+
+    rows = load_rows(Path(run_dir) / HUMAN_EPISODE_DIR)
+    return summarise(rows) if rows else None
+
+
 def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_env: Callable | None = None,
              make_baseline: Callable | None = None) -> dict:
     """Evaluate cfg.checkpoint on each (name, cfg) scenario; writes eval.json, eval_table.md, figures.
@@ -189,13 +204,17 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
     report = {"checkpoint": None, "scenarios": {}, "baseline": {}}
     for name, cfg in scenarios:
         validate(cfg)
+        if cfg.scenario.mode == "human":  # no policy: the episodes recorded by python -m rockrl.teleop
+            human = human_summary(run_dir)
+            require(human is not None, "scenario.mode", f"human: no recorded teleop episodes under "
+                    f"{run_dir / 'episodes' / 'human'} (record them: python -m rockrl.teleop hydra.run.dir={run_dir})")
+            results[name] = {"human": human}
+            report.setdefault("human", {})[name] = human
+            report.setdefault("config", {})[name] = OmegaConf.to_container(cfg, resolve=True)
+            continue
         require(cfg.get("checkpoint") is not None, "checkpoint", "required: checkpoint=<run dir>/checkpoints/last.pt")
-        if cfg.scenario.mode == "human":
-            raise ConfigError("scenario.mode: human episodes are driven by the teleop feature, not rockrl.evaluate")
         cfg = resolve_runtime(cfg)
         ckpt = load_checkpoint(cfg.checkpoint, map_location="cpu")  # fail fast, before building the env
-        if cfg.video:
-            print("note: video=true is not implemented yet (rendering comes later); continuing without", file=sys.stderr)
         device = torch.device(cfg.device)
         torch.manual_seed(int(cfg.seed))
         env = P.clip_env_actions((make_env or load_callable(cfg.env_factory, "env_factory"))(cfg))
@@ -218,10 +237,17 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
                 suffix = "" if ctrl == "ppo" else f"_{ctrl}"
                 chosen["title"] = f"{name} / {ctrl}: {chosen['title']}"
                 summary["figure"] = str(plot_episode(chosen, run_dir / f"episode_{name}{suffix}.png"))
+            if cfg.video and ctrl == "ppo":  # one episode of env 0 from the same seed, rendered (rockrl.replay)
+                from rockrl.replay import record_scenario_video
+
+                summary["video"] = record_scenario_video(env, policy, run_dir, name, int(cfg.seed))
             results[name][ctrl] = summary
             (report["scenarios"] if ctrl == "ppo" else report["baseline"])[name] = summary
         env.close()
         report.setdefault("config", {})[name] = OmegaConf.to_container(cfg, resolve=True)
+    if not any("human" in by_ctrl for by_ctrl in results.values()) and (human := human_summary(run_dir)) is not None:
+        results["human"] = {"human": human}
+        report.setdefault("human", {})["human"] = human
     table = format_table(results)
     (run_dir / "eval_table.md").write_text(table + "\n")
     (run_dir / "eval.json").write_text(json.dumps(report, indent=2, allow_nan=True))

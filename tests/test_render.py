@@ -214,3 +214,26 @@ def test_recorded_episode_replays(tmp_path, env):
     assert replay_main([str(path), "--out", str(tmp_path / "v"), "--formats", "mp4,gif"]) == 0
     assert (tmp_path / "v" / "ep.mp4").stat().st_size > 1000 and (tmp_path / "v" / "ep.gif").stat().st_size > 1000
     assert replay_main([str(tmp_path / "v" / "ep.gif")]) == 2  # not an episode: one-line error
+
+
+def test_evaluate_video_true_writes_scenario_videos(tmp_path):
+    """``python -m rockrl.evaluate ... video=true``: videos/<scenario>.mp4 and .gif plus the episode."""
+    from rockrl import evaluate as E
+    from rockrl import train as T
+
+    run = tmp_path / "run"
+    short = ["sim=ci", "device=cpu", "task.horizon=6", "ppo.steps_per_env=6", "logger.progress_bar=false"]
+    T.main([*short, "ppo.total_steps=12", f"hydra.run.dir={run}"])
+    out = tmp_path / "eval"
+    E.main([f"checkpoint={run / 'checkpoints' / 'last.pt'}", "+scenario=sand", *short[:3], "episodes=2", "video=true",
+            f"hydra.run.dir={out}"])
+    s = json.loads((out / "eval.json").read_text())["scenarios"]["sand"]
+    assert s["video"]["mp4"] == str(out / "videos" / "sand.mp4") and s["video"]["gif"] == str(out / "videos" / "sand.gif")
+    import imageio.v2 as imageio
+
+    frames = [f for f in imageio.get_reader(out / "videos" / "sand.mp4")]
+    assert len(frames) == 4  # reset frame, steps 2, 4, 6 (stride 2, horizon 6)
+    gif = imageio.mimread(out / "videos" / "sand.gif")
+    assert len(gif) == 4 and _mask(gif[-1][..., :3], ROCK_RGB).sum() > 50  # the rock is in the picture
+    ep = load_episode(out / "episodes" / "sand.npz")
+    assert ep["meta"]["controller"] == "ppo" and ep["meta"]["scenario"] == "sand" and ep["info"]["length"] == 6

@@ -76,3 +76,23 @@ def test_realtime_pacing(tmp_path, cfg):
     t0 = time.perf_counter()
     run_teleop(cfg.copy(), tmp_path, episodes=1, key_script=KeyScript([(HORIZON, set())]), realtime=True)
     assert time.perf_counter() - t0 >= HORIZON / 60.0 * 0.95
+
+
+def test_evaluate_prints_the_human_row(tmp_path, cfg, capsys):
+    """``python -m rockrl.evaluate +scenario=human hydra.run.dir=<teleop run dir>``: no checkpoint needed."""
+    import json
+
+    from rockrl import evaluate as E
+
+    base = ["+scenario=human", "sim=ci", "device=cpu", f"hydra.run.dir={tmp_path}"]
+    with pytest.raises(SystemExit) as exc:  # nothing recorded yet: one-line error naming the key
+        E.main(base)
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("error: scenario.mode: human: no recorded")
+    saved = run_teleop(cfg.copy(), tmp_path, episodes=1, key_script=KeyScript([(HORIZON, {"s"})]), realtime=False)
+    E.main(base)
+    out = capsys.readouterr().out
+    assert "| human | human | 1 |" in out
+    report = json.loads((tmp_path / "eval.json").read_text())
+    assert report["human"]["human"]["episodes"] == 1
+    assert report["human"]["human"]["reward_mean"] == pytest.approx(load_episode(saved[0])["info"]["return"])
