@@ -73,8 +73,9 @@ def _bucket_q_for(exc: Excavator, q_arm_boom, alpha_target):
     return np.array([*q_arm_boom, qs[int(np.argmin(err))]]), float(np.min(err))
 
 
-def test_rock_rests_in_bucket_tilted_15_degrees(cfg):
-    w = World(cfg, device="cpu", num_envs=1)
+def test_rock_rests_in_bucket_tilted_15_degrees():
+    # the default fidelity's time step (28 substeps): at sim=ci's coarser 16 the rock creeps in yaw in the bucket
+    w = World(compose(["sim=ci", "sim.substeps=28"]), device="cpu", num_envs=1)
     exc = Excavator(w.machine)
     alpha_level = level_bucket_angle(w.machine.tip_radius)
     assert abs(alpha_level + 0.34) < 0.05  # mouth normal (0.333, 0.943) in frame B
@@ -96,13 +97,14 @@ def test_rock_rests_in_bucket_tilted_15_degrees(cfg):
     w.rock_omega.zero_()
     w.q_speed_cmd.zero_()
     rel = []
-    for _ in range(150):
+    for _ in range(240):  # 1 s to land and settle, then 1 s watched
         w.step()
         p = w.rock_pos.numpy()[0].astype(float)
         rel.append(_rotate_y(p - pin, -alpha_actual))
     rel = np.array(rel)
     speed = np.linalg.norm(w.rock_vel.numpy()[0])
     assert np.linalg.norm(rel[-1] - rel[-60]) < 0.01, f"rock slides in the bucket: {rel[-60]} -> {rel[-1]}"
+    assert np.linalg.norm(rel[-1] - rel[-120]) < 0.02
     assert speed < 0.03
     assert rel[-1][2] > -1.5  # still in the bucket, not fallen out
 

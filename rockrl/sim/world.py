@@ -352,6 +352,7 @@ def rock_contacts(
     # bucket
     mesh: wp.uint64,
     bucket_half_thickness: float,
+    rock_bucket_margin: float,
     bucket_bound_centre: wp.vec3,
     bucket_bound_radius: float,
     bucket_xform: wp.array(dtype=wp.transform),
@@ -359,6 +360,7 @@ def rock_contacts(
     bucket_ang_vel: wp.array(dtype=wp.vec3),
     rock_bucket: ContactMaterial,
     hist_bucket: wp.array(dtype=wp.vec3),
+    hist_bucket_roll: wp.array(dtype=wp.vec3),
     # bed box
     x_min: float,
     x_max: float,
@@ -366,14 +368,15 @@ def rock_contacts(
     z_floor: float,
     rock_ground: ContactMaterial,
     hist_planes: wp.array(dtype=wp.vec3),
+    hist_planes_roll: wp.array(dtype=wp.vec3),
     # outputs
     rock_force: wp.array(dtype=wp.vec3),
     rock_torque: wp.array(dtype=wp.vec3),
     bucket_force: wp.array(dtype=wp.vec3),
     bucket_moment: wp.array(dtype=wp.vec3),
 ):
-    """Rock clump spheres vs the bucket plates and the rigid bed box (no rolling resistance: the clump's
-    shape resists rolling)."""
+    """Rock clump spheres vs the bucket plates and the rigid bed box. Rolling resistance stands in for the
+    corners the clump rounds off (a clump of spheres would otherwise roll like a ball)."""
     s = wp.tid()
     rs = sphere_radius[s]
     if rs <= 0.0:
@@ -387,22 +390,26 @@ def rock_contacts(
     zero = wp.vec3(0.0)
 
     xf = bucket_xform[e]
-    hit = sphere_vs_bucket(mesh, xf, x, rs, bucket_half_thickness, bucket_bound_centre, bucket_bound_radius)
+    hit = sphere_vs_bucket(mesh, xf, x, rs, bucket_half_thickness + rock_bucket_margin, bucket_bound_centre,
+                           bucket_bound_radius)
     if hit.hit == 1:
         pin = wp.transform_get_translation(xf)
         v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
         v_self = sphere_vel[s] + wp.cross(rock_omega[e], hit.point - x)
         arm = rs - 0.5 * hit.overlap
         m = rigid_point_mass(inv_m, inv_I, hit.point - com, hit.normal)
-        w = sphere_contact_wrench(rock_bucket, hit.normal, hit.overlap, arm, v_self - v_tool, zero, rs, m,
-                                  hist_bucket[s], zero, dt)
+        w = sphere_contact_wrench(rock_bucket, hit.normal, hit.overlap, arm, v_self - v_tool,
+                                  rock_omega[e] - bucket_ang_vel[e], rs, m, hist_bucket[s], hist_bucket_roll[s], dt)
+        rolling = w.torque - wp.cross(-arm * hit.normal, w.force)
         wp.atomic_add(rock_force, e, w.force)
-        wp.atomic_add(rock_torque, e, wp.cross(hit.point - com, w.force))
+        wp.atomic_add(rock_torque, e, wp.cross(hit.point - com, w.force) + rolling)
         wp.atomic_add(bucket_force, e, -w.force)
-        wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force))
+        wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
         hist_bucket[s] = w.tangential_spring
+        hist_bucket_roll[s] = w.rolling_spring
     else:
         hist_bucket[s] = zero
+        hist_bucket_roll[s] = zero
 
     for k in range(NUM_PLANES):
         slot = s * NUM_PLANES + k
@@ -412,12 +419,16 @@ def rock_contacts(
             pt = x - arm * n
             v_self = sphere_vel[s] + wp.cross(rock_omega[e], pt - x)
             m = rigid_point_mass(inv_m, inv_I, pt - com, n)
-            w = sphere_contact_wrench(rock_ground, n, ov, arm, v_self, zero, rs, m, hist_planes[slot], zero, dt)
+            w = sphere_contact_wrench(rock_ground, n, ov, arm, v_self, rock_omega[e], rs, m, hist_planes[slot],
+                                      hist_planes_roll[slot], dt)
+            rolling = w.torque - wp.cross(-arm * n, w.force)
             wp.atomic_add(rock_force, e, w.force)
-            wp.atomic_add(rock_torque, e, wp.cross(pt - com, w.force))
+            wp.atomic_add(rock_torque, e, wp.cross(pt - com, w.force) + rolling)
             hist_planes[slot] = w.tangential_spring
+            hist_planes_roll[slot] = w.rolling_spring
         else:
             hist_planes[slot] = zero
+            hist_planes_roll[slot] = zero
 
 
 @wp.kernel
@@ -585,6 +596,8 @@ def reset_envs(
     sphere_radius: wp.array(dtype=float),
     hist_rock_bucket: wp.array(dtype=wp.vec3),
     hist_rock_planes: wp.array(dtype=wp.vec3),
+    hist_rock_bucket_roll: wp.array(dtype=wp.vec3),
+    hist_rock_planes_roll: wp.array(dtype=wp.vec3),
     q: wp.array(dtype=wp.vec3),
     q_cur: wp.array(dtype=wp.vec3),
     q_speed: wp.array(dtype=wp.vec3),
@@ -609,8 +622,10 @@ def reset_envs(
         sphere_local[dst] = lib_sphere_local[src]
         sphere_radius[dst] = lib_sphere_radius[src]
         hist_rock_bucket[dst] = wp.vec3(0.0)
+        hist_rock_bucket_roll[dst] = wp.vec3(0.0)
         for p in range(NUM_PLANES):
             hist_rock_planes[dst * NUM_PLANES + p] = wp.vec3(0.0)
+            hist_rock_planes_roll[dst * NUM_PLANES + p] = wp.vec3(0.0)
         if lib_sphere_radius[src] > 0.0:
             z = wp.quat_rotate(rot, lib_sphere_local[src])[2] - lib_sphere_radius[src]
             lowest = wp.min(lowest, z)
@@ -667,14 +682,21 @@ class ContactSettings:
     rock_steel_friction: float = 0.5  # rock on a steel bucket (dry, rough rock)
     rock_ground_friction: float = 0.6
     rock_restitution: float = 0.2  # rock vs steel / the rigid ground
+    rock_rolling_friction: float = 0.0  # mu_r of the clump spheres on steel / ground (0: the clump shape alone)
     # rock vs soil grains: a rock landing on or pressed into soil deforms it plastically, which the elastic
     # grains alone do not dissipate (the contact dashpot is sized by the light grain's mass, so the heavy rock
     # would ring on its grains); a low restitution stands in for that plastic work
     rock_soil_restitution: float = 0.15
-    rock_stiffness: float = 5.0e6  # N/m, rock sphere vs steel/ground (overlap ~1 mm under a 0.5 t rock)
+    # N/m, rock sphere vs steel/ground; 0 = auto: the stiffest spring the soil time step resolves (see
+    # World._rock_stiffness; 5e6 at the default fidelity, overlap ~1 mm under a 0.5 t rock)
+    rock_stiffness: float = 0.0
     floor_stiffness: float = 2.0e8  # N/m summed over the bucket probes: the ground under the bed
     tilt_time_constant: float = 0.05  # s, low-pass of the quasi-static tilt (machine inertia)
     rock_max_speed: float = 30.0  # m/s, beyond that the rock state is flagged as runaway
+    # extra collision thickness of the bucket plates for rock spheres (m). 0.02-0.04 stops a 4 cm plate pressed
+    # onto a rock from cutting into the clump (thrown rocks in ~1/6 scripted scoops at sim=ci), but makes a rock
+    # resting in the bucket creep (yaw) at the plate junctions: kept off until the junction contacts are fixed
+    rock_bucket_margin: float = 0.0
 
     @classmethod
     def from_cfg(cls, cfg) -> "ContactSettings":
@@ -773,29 +795,38 @@ class World:
         c = self.contact
         self.soil_bucket = self.material.contact_with(c.steel_friction)
         self.soil_rock = self.material.contact_with(c.rock_soil_friction, restitution=c.rock_soil_restitution)
-        self.rock_bucket = make_contact_material(c.rock_stiffness, c.rock_restitution, self.material.tangential_stiffness_ratio,
-                                                 c.rock_steel_friction)
-        self.rock_ground = make_contact_material(c.rock_stiffness, c.rock_restitution, self.material.tangential_stiffness_ratio,
-                                                 c.rock_ground_friction)
+        kt = self.material.tangential_stiffness_ratio
+        self.rock_stiffness = self._rock_stiffness()
+        self.rock_bucket = make_contact_material(self.rock_stiffness, c.rock_restitution, kt, c.rock_steel_friction,
+                                                 c.rock_rolling_friction)
+        self.rock_ground = make_contact_material(self.rock_stiffness, c.rock_restitution, kt, c.rock_ground_friction,
+                                                 c.rock_rolling_friction)
         self.probe_stiffness = c.floor_stiffness / self.num_probes
         # critically damped per probe for the bucket-linkage mass scale (~5 t at the tool)
         self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
         self.tilt_filter = min(1.0, self.control_dt / max(c.tilt_time_constant, 1e-6))
-        self._check_stability()
         self._allocate()
         self.graph = None
         self.use_graph = wp.get_device(self.device).is_cuda and bool(_cfg_get(sim, "cuda_graph", True))
         self.reset_all_default()
 
     # ------------------------------------------------------------------------------------------
-    def _check_stability(self):
-        """The rigid-body contacts must be resolved by the soil time step. A rock may touch steel or the ground at
-        ~8 clump spheres at once, whose springs add up on an effective mass of ~a quarter of the lightest rock's
-        (rotation about the CoM): omega * dt well below 2 (symplectic Euler's limit)."""
+    # A rock may touch steel or the ground at ~8 clump spheres at once, whose springs add up on an effective mass
+    # of ~a quarter of the lightest rock's (rotation about the CoM). Symplectic Euler is stable for omega*dt < 2;
+    # a rock resting in the bucket only settles (no creep in yaw) for omega*dt <= ~0.5, measured at sim=ci.
+    ROCK_CONTACTS = 8.0
+    ROCK_OMEGA_DT = 0.5
+
+    def _rock_stiffness(self) -> float:
         m_min = float(np.min(self.rocks.volume)) * 1500.0  # lightest plausible rock
-        omega = math.sqrt(8.0 * self.contact.rock_stiffness / (0.25 * m_min))
-        require(omega * self.dt < 1.0, "sim.contact.rock_stiffness",
-                f"too stiff for dt={self.dt:.2e} s (omega*dt={omega * self.dt:.2f} >= 1)", self.contact.rock_stiffness)
+        m_eff = 0.25 * m_min
+        k_auto = (self.ROCK_OMEGA_DT / self.dt) ** 2 * m_eff / self.ROCK_CONTACTS
+        k = self.contact.rock_stiffness or k_auto
+        omega = math.sqrt(self.ROCK_CONTACTS * k / m_eff)
+        require(omega * self.dt <= self.ROCK_OMEGA_DT * 1.0001, "sim.contact.rock_stiffness",
+                f"too stiff for dt={self.dt:.2e} s (omega*dt={omega * self.dt:.2f} > {self.ROCK_OMEGA_DT}); 0 = auto "
+                f"({k_auto:.3g} N/m)", self.contact.rock_stiffness)
+        return k
 
     def _allocate(self):
         N, S, d = self.num_envs, self.spheres_per_env, self.device
@@ -835,6 +866,8 @@ class World:
         self.sphere_vel = z(N * S, wp.vec3)
         self.hist_rock_bucket = z(N * S, wp.vec3)
         self.hist_rock_planes = z(N * S * NUM_PLANES, wp.vec3)
+        self.hist_rock_bucket_roll = z(N * S, wp.vec3)
+        self.hist_rock_planes_roll = z(N * S * NUM_PLANES, wp.vec3)
         self.hist_soil_bucket_t = z(N * P, wp.vec3)
         self.hist_soil_bucket_r = z(N * P, wp.vec3)
         self.hist_soil_rock_t = z(N * P, wp.vec3)
@@ -879,7 +912,8 @@ class World:
             self.lib_sphere_local, self.lib_sphere_radius, self.lib_volume, self.lib_inertia_unit, self.lib_bound_radius,
             self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass, self.rock_inv_mass,
             self.rock_inertia_body, self.rock_bound_radius, self.rock_geometry, self.sphere_local, self.sphere_radius,
-            self.hist_rock_bucket, self.hist_rock_planes, self.q, self.q_cur, self.q_speed, self.bucket_force,
+            self.hist_rock_bucket, self.hist_rock_planes, self.hist_rock_bucket_roll, self.hist_rock_planes_roll,
+            self.q, self.q_cur, self.q_speed, self.bucket_force,
             self.bucket_moment, self.cylinder_force_kN, self.pitch_roll, self.bucket_centre_base, self.rock_pos_base])
         wp.launch(clear_masked_particle_history, self.num_envs * self.particles_per_env, device=self.device, inputs=[
             self.reset_mask, self.particles_per_env, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
@@ -919,7 +953,7 @@ class World:
             self._control_step()
 
     def _control_step(self):
-        d, N = self.device, self.num_envs
+        d, N, c = self.device, self.num_envs, self.contact
         wp.launch(excavator_control_begin, N, device=d, inputs=[
             self.q, self.q_start, self.q_cur, self.bucket_force_sum, self.bucket_moment_sum])
         soil = self.soil
@@ -947,9 +981,11 @@ class World:
             wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
                 self.spheres_per_env, self.dt, self.rock_pos, self.rock_rot, self.rock_omega, self.rock_inv_mass,
                 self.rock_inertia_body, self.sphere_pos, self.sphere_vel, self.sphere_radius,
-                self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
+                self.bucket_mesh.id, self.bucket_half_thickness, c.rock_bucket_margin, self.bucket_bound_centre,
+                self.bucket_bound_radius,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket, self.hist_rock_bucket,
-                self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground, self.hist_rock_planes,
+                self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
+                self.hist_rock_planes, self.hist_rock_planes_roll,
                 self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment])
             wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
                 self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping, self.z_floor,
