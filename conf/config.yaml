@@ -18,12 +18,12 @@ resume: null           # train: a previous run dir; continues from <dir>/checkpo
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
 episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
 baseline: false        # evaluate: also run rockrl.env.ScriptedCapturePolicy for comparison
-video: false           # evaluate: record videos (rendering feature, not yet implemented)
+video: false           # evaluate: also save videos/<scenario>.mp4 and .gif of one episode (rockrl.render)
 env_factory: rockrl.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
 baseline_policy: rockrl.env:ScriptedCapturePolicy      # "module:callable", called as f(env) -> policy
 
 # The training condition is the base config; overlays in conf/scenario/ replace this block.
 scenario:
   name: training
-  mode: policy         # policy | human (human: a later teleop feature drives the env)
+  mode: policy         # policy | human (human: episodes recorded by python -m rockrl.teleop)
   members: []          # only for scenario=all: the scenarios evaluated one after another

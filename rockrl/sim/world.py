@@ -1011,7 +1011,7 @@ class World:
         ss = slice(env * S, (env + 1) * S)
         radius = self.sphere_radius.numpy()[ss]
         keep = radius > 0
-        return {
+        snap = {
             "soil_pos": self.soil.pos.numpy()[sl],
             "soil_vel": self.soil.vel.numpy()[sl],
             "soil_radius": self.soil.radius.numpy()[sl],
@@ -1023,6 +1023,8 @@ class World:
             "q": self.q.numpy()[env],
             "pitch_roll": self.pitch_roll.numpy()[env],
         }
+        # on CPU .numpy() aliases the live arrays: copy, so the snapshot does not change as the world steps
+        return {k: np.array(v, copy=True) for k, v in snap.items()}
 
 
 @wp.kernel
