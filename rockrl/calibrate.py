@@ -98,8 +98,13 @@ def drive_kernel(reaction: wp.array(dtype=wp.vec3), drive_velocity: wp.array(dty
         vz = -approach_speed
     elif servo_gain > 0.0:
         integral = servo_integral[e] + err * dt
-        servo_integral[e] = integral
         vz = wp.clamp(servo_gain * (err + integral / (4.0 * servo_time)), -servo_max_speed, servo_max_speed)
+        if vz > 0.0 and reaction[e * NUM_GROUPS + LID][2] < 0.1 * target:
+            # the frame alone carries the load (soil wedged in it): lifting a lid that carries nothing
+            # cannot lower it; hold the lid and stop the integral (no wind-up, the lid stays on)
+            vz = 0.0
+            integral = servo_integral[e]
+        servo_integral[e] = integral
     group_velocity[e * NUM_GROUPS + LID] = wp.vec3(v[0], 0.0, vz)
 
 
