@@ -168,8 +168,9 @@ def test_calibrated_preset_stays_within_bounds(name, tmp_path):
     assert res["shear"]["healthy"] and res["repose"]["healthy"] and res["cut"]["healthy"]
 
 
-def test_cli_bad_input_is_one_line_error():
-    out = subprocess.run([sys.executable, "-m", "rockrl.calibrate", "material=dirt", "size=huge"], cwd=ROOT,
+def test_cli_bad_input_is_one_line_error(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "rockrl.calibrate", "material=dirt", "size=huge",
+                          f"hydra.run.dir={tmp_path}"], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     err = [ln for ln in out.stderr.strip().splitlines() if ln.startswith("error:")]
