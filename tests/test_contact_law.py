@@ -172,9 +172,10 @@ def test_material_mapping_dirt_and_sand():
     assert d.bulk_cohesion_pa == 2100.0 and s.bulk_cohesion_pa == 0.0
     assert d.particle_density == pytest.approx(1474.0 / d.solid_fraction)
     assert s.cohesion_force == 0.0 and d.cohesion_force > 0.0
-    # Rumpf: the cohesion force, spread over a packing, gives back the bulk cohesion
+    # Rumpf: the cohesion force, spread over a packing, gives back the bulk cohesion (times the calibration
+    # knob cohesion_scale, CALIBRATION.md)
     sigma_t = d.solid_fraction * d.coordination_number * d.cohesion_force / (math.pi * 0.16**2)
-    assert sigma_t * math.tan(0.70) == pytest.approx(2100.0, rel=1e-6)
+    assert sigma_t * math.tan(0.70) == pytest.approx(2100.0 * d.cohesion_scale, rel=1e-6)
     # stiffness scales with E / solid fraction: sand has 4.5x dirt's modulus
     assert s.k_normal / d.k_normal == pytest.approx(4.5 * d.solid_fraction / s.solid_fraction, rel=1e-6)
     # dt is dt_fraction of the lightest pair's contact time
