@@ -10,6 +10,7 @@ defaults:
   - sim: default             # DEM fidelity (ci = small, for tests and smoke runs)
   - ppo: paper               # the paper's PPO table (gpu = tuned for thousands of envs)
   - logger: default          # csv + tensorboard, checkpoint interval
+  - realism: paper           # paper = exact; sim2real = actuation delay/lag, sensor noise, rock estimate
   - _self_
 
 seed: 0                # seeds torch/numpy/python RNGs and the env

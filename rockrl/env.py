@@ -22,7 +22,9 @@ Observation layout and normalisation (x_norm = 2 (x - lo) / (hi - lo) - 1, clipp
 | 13-14 | goal (x, z)                   | m    | same box                                   |
 | 15-16 | cabin pitch, roll             | rad  | -0.25 .. 0.25                              |
 
-All positions are in the (tilted) base frame: origin at the swing pin, x to the rear, z up.
+All positions are in the (tilted) base frame: origin at the swing pin, x to the rear, z up. With
+``realism=sim2real`` the commands reach the cylinders after a dead time and a lag, and the observation is noisy
+with a noisy, intermittent rock estimate (rockrl.realism); the ``raw`` keys stay exact.
 Success (``("episode","success")``) is C_goal at the episode's last step (the paper's "goal condition
 satisfied" read at the end of the episode); ``ever_success`` is C_goal at any step.
 """
@@ -39,6 +41,7 @@ from torchrl.envs import EnvBase
 
 from rockrl.errors import require
 from rockrl.randomization import RandomizationParams, initial_q_from_table, sample_goal, sample_rock
+from rockrl.realism import Actuation, RealismParams, RockEstimate, observation_noise
 from rockrl.reward import TERM_NAMES, RewardParams, paper_reward
 
 WORKSPACE_X = (-14.0, -2.0)  # m, base frame
@@ -111,6 +114,10 @@ class RockCaptureEnv(EnvBase):
         self.ep_max_rock_speed = z()
         self.ep_energy = z()
         self.fault_count = 0
+        # sim-to-real features (config group realism; paper = exact, the default)
+        self.realism = RealismParams.from_cfg(cfg.get("realism") if hasattr(cfg, "get") else None)
+        self.actuation = Actuation(self.realism, N, world.control_dt, self.gen, dev)
+        self.rock_estimate = RockEstimate(self.realism, N, self.gen, dev)
         self._make_specs()
 
     # ------------------------------------------------------------------------------------------
@@ -157,6 +164,18 @@ class RockCaptureEnv(EnvBase):
             "rock_speed": v["rock_vel"].norm(dim=-1, keepdim=True),
         }
 
+    def policy_observation(self, raw: dict, reset_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The normalised observation the policy sees: exact (realism off) or with the rock estimate and
+        sensor noise of the realism group. ``reset_mask`` re-initialises the estimate of those envs."""
+        if not self.realism.active:
+            return self.normalise(raw)
+        if reset_mask is not None:
+            self.rock_estimate.reset(reset_mask, raw["rock_pos"])
+            seen = dict(raw, rock_pos=self.rock_estimate.estimate)
+        else:
+            seen = dict(raw, rock_pos=self.rock_estimate(raw["rock_pos"]))
+        return observation_noise(self.normalise(seen), self.realism.noise_std, self.gen)
+
     def normalise(self, raw: dict) -> torch.Tensor:
         x = torch.cat([raw["q"], raw["q_speed"], raw["cylinder_force"], raw["bucket_pos"], raw["rock_pos"],
                        raw["goal"], raw["pitch"], raw["roll"]], dim=-1)
@@ -200,6 +219,7 @@ class RockCaptureEnv(EnvBase):
         v["reset_q0"].copy_(q0)
         v["reset_bed_index"].copy_(bed)
         v["q_speed_cmd"][mask] = 0.0
+        self.actuation.reset(mask)
         self.world.reset()
 
         m = mask
@@ -214,7 +234,7 @@ class RockCaptureEnv(EnvBase):
         self.ep_energy[m] = 0.0
         raw = self.raw_state()
         out = TensorDict({
-            "observation": self.normalise(raw),
+            "observation": self.policy_observation(raw, reset_mask=mask),
             "raw": TensorDict(raw, batch_size=[N], device=dev),
             "reward_terms": TensorDict({k: torch.zeros(N, 1, device=dev) for k in TERM_NAMES}, batch_size=[N], device=dev),
             "episode": self._episode_td(),
@@ -228,7 +248,8 @@ class RockCaptureEnv(EnvBase):
         N, dev = self.num_envs, self.device
         action = tensordict.get("action").to(dev).reshape(N, 3).clamp(-1.0, 1.0)
         v = self.views
-        v["q_speed_cmd"].copy_(action * self.action_scale)
+        command = action * self.action_scale  # m/s
+        v["q_speed_cmd"].copy_(self.actuation(command) if self.realism.active else command)
         self.world.step()
         raw = self.raw_state()
         pitch, roll = raw["pitch"][:, 0], raw["roll"][:, 0]
@@ -256,7 +277,7 @@ class RockCaptureEnv(EnvBase):
         truncated = out_of_reach | time_up | fault
         terminated = torch.zeros_like(truncated)
         out = TensorDict({
-            "observation": self.normalise(raw),
+            "observation": self.policy_observation(raw),
             "raw": TensorDict(raw, batch_size=[N], device=dev),
             "reward_terms": TensorDict({k: t.reshape(N, 1) for k, t in terms.items()}, batch_size=[N], device=dev),
             "episode": self._episode_td(success=c_goal & truncated, fault=fault),

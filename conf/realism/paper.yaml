@@ -1,0 +1,10 @@
+# The paper's setup: commanded cylinder speeds are executed immediately, observations are exact.
+# (rockrl/realism.py; `realism=sim2real` switches the sim-to-real gap features on.) Named "paper", not "off": YAML reads off as false.
+name: paper
+actuation:
+  delay_steps: [0, 0]       # dead time between command and valve, control steps, ~ U{lo..hi} per env per episode
+  time_constant: [0.0, 0.0] # s, first-order lag of the executed cylinder speed, ~ U(lo, hi) per env per episode
+observation:
+  noise_std: 0.0            # Gaussian noise on every normalised observation entry (then clipped to [-1, 1])
+  rock_noise_std: 0.0       # m, noise of the rock-position estimate (x, z) (a vision system's error)
+  rock_dropout: 0.0         # probability per step that the rock estimate is not refreshed (held from before)
