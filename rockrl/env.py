@@ -39,6 +39,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
 from rockrl.randomization import RandomizationParams, initial_q_from_table, sample_goal, sample_rock
 from rockrl.realism import Actuation, RealismParams, RockEstimate, observation_noise
@@ -51,11 +52,6 @@ EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "
                 "max_rock_speed", "energy", "sim_fault")
 RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket_pos": 2, "rock_pos": 2,
             "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1}
-
-
-def _cfg(c, key, default=None):
-    val = c.get(key, default) if hasattr(c, "get") else getattr(c, key, default)
-    return default if val is None else val
 
 
 class RockCaptureEnv(EnvBase):
@@ -73,12 +69,12 @@ class RockCaptureEnv(EnvBase):
         self.num_envs = N
         task = cfg.task
         self.reward_params = RewardParams.from_cfg(task)
-        self.horizon = int(_cfg(task, "horizon", 500))
+        self.horizon = int(cfg_get(task, "horizon", 500))
         require(self.horizon >= 1, "task.horizon", "must be >= 1", self.horizon)
-        self.x_truncate = float(_cfg(task, "x_truncate", -13.0))
-        self.y_truncate = float(_cfg(task, "y_truncate", 1.0))
-        self.rock_thrown_speed = float(_cfg(task, "rock_thrown_speed", 4.0))
-        scale = list(_cfg(task, "action_scale", [0.3, 0.3, 0.2]))
+        self.x_truncate = float(cfg_get(task, "x_truncate", -13.0))
+        self.y_truncate = float(cfg_get(task, "y_truncate", 1.0))
+        self.rock_thrown_speed = float(cfg_get(task, "rock_thrown_speed", 4.0))
+        scale = list(cfg_get(task, "action_scale", [0.3, 0.3, 0.2]))
         require(len(scale) == 3 and all(float(s) > 0 for s in scale), "task.action_scale",
                 "must be three positive speeds (m/s)", scale)
         self.rand = RandomizationParams.from_cfg(cfg.randomization)
@@ -99,7 +95,7 @@ class RockCaptureEnv(EnvBase):
 
         self.views = world.torch_views()
         self.gen = torch.Generator(device=dev)
-        self.gen.manual_seed(int(_cfg(cfg, "seed", 0)))
+        self.gen.manual_seed(int(cfg_get(cfg, "seed", 0)))
         self.bed_bank_size = world.bed_bank.size
 
         # per-env episode bookkeeping (torch, on device)

@@ -19,8 +19,10 @@ import torch
 from rockrl.errors import require
 
 
-def _pair(cfg, key, cast):
-    val = cfg.get(key.rsplit(".", 1)[-1]) if hasattr(cfg, "get") else None
+def _pair(section, name: str, cast):
+    """``realism.actuation.<name>`` as a (low, high) range."""
+    val = section.get(name)
+    key = f"realism.actuation.{name}"
     require(val is not None and len(val) == 2 and cast(val[0]) <= cast(val[1]), key, "must be [low, high]", val)
     return cast(val[0]), cast(val[1])
 
@@ -38,8 +40,8 @@ class RealismParams:
         if cfg is None:
             return cls()
         act, obs = cfg.get("actuation") or {}, cfg.get("observation") or {}
-        p = cls(delay_steps=_pair(act, "realism.actuation.delay_steps", int) if act else (0, 0),
-                time_constant=_pair(act, "realism.actuation.time_constant", float) if act else (0.0, 0.0),
+        p = cls(delay_steps=_pair(act, "delay_steps", int) if act else (0, 0),
+                time_constant=_pair(act, "time_constant", float) if act else (0.0, 0.0),
                 noise_std=float(obs.get("noise_std", 0.0)) if obs else 0.0,
                 rock_noise_std=float(obs.get("rock_noise_std", 0.0)) if obs else 0.0,
                 rock_dropout=float(obs.get("rock_dropout", 0.0)) if obs else 0.0)

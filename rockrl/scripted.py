@@ -72,12 +72,6 @@ def track_tip(exc: Excavator, q: np.ndarray, tip_target: np.ndarray, alpha_targe
     return np.clip(qdot / speed_limits, -1.0, 1.0)
 
 
-def bucket_tip(exc: Excavator, q: np.ndarray) -> np.ndarray:
-    """Cutting-edge tip (x, z) in the base frame."""
-    pin, alpha = exc.bucket_pose(q)
-    return np.array([pin[0], pin[2]]) + exc.p.tip_radius * np.array([np.cos(alpha), -np.sin(alpha)])
-
-
 def level_bucket_angle(tip_radius: float) -> float:
     """Bucket angle alpha (rad, frame B about +y) at which the mouth (strike plane) faces straight up."""
     from rockrl.assets import bucket_profile
@@ -135,7 +129,7 @@ class ScriptedCapturePolicy:
         for e, o in enumerate(raw):
             q, rock, goal = o[0:3], o[11:13], o[13:15]
             bucket_centre = o[9:11]
-            tip = bucket_tip(self.exc, q)
+            tip = self.exc.forward_kinematics(q)["bucket_tip"]  # cutting edge (x, z), base frame
             ph = self.phase[e]
             if ph == APPROACH:
                 target = np.array([rock[0] - self.rock_r - 0.4, self.surface_z + 0.15])

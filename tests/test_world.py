@@ -164,8 +164,7 @@ def test_bucket_pushed_into_ground_is_force_limited_and_tilts(cfg):
         w.step()
         pitch.append(float(w.pitch_roll.numpy()[0][0]))
         force.append(w.cylinder_force_kN.numpy()[0].astype(float))
-        pin, alpha = exc.bucket_pose(w.q.numpy()[0].astype(float))
-        tip_z.append(pin[2] - w.machine.tip_radius * math.sin(alpha))
+        tip_z.append(exc.forward_kinematics(w.q.numpy()[0].astype(float))["bucket_tip"][1])
     force = np.array(force)
     # cylinder forces never exceed what the relief valves hold
     assert np.all(force <= w.machine.force_limits_kN + 1e-3)

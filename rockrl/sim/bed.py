@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from rockrl.cfgutil import cfg_get
 from rockrl.errors import AssetError, require
 from rockrl.sim.contact import make_contact_material
-from rockrl.sim.dem import SoilDEM, _cfg_get
+from rockrl.sim.dem import SoilDEM
 
 BED_VERSION = 1  # bump when generation changes: invalidates caches
 REST_SPEED = 5e-3  # m/s, mean particle speed below which a bed counts as settled
@@ -91,7 +92,7 @@ def _settle(dem: SoilDEM, duration: float, max_duration: float, chunk: float = 0
 def generate_beds(material, sim_cfg, seeds, device: str = "cpu") -> dict:
     """Fill and settle one bed per seed; returns numpy arrays (K, P, ...) and generation stats."""
     bed_cfg = sim_cfg["bed"]
-    settle_time = float(_cfg_get(sim_cfg.get("bed_bank"), "settle_time", 2.0))
+    settle_time = float(cfg_get(sim_cfg.get("bed_bank"), "settle_time", 2.0))
     require(settle_time > 0, "sim.bed_bank.settle_time", "must be > 0", settle_time)
     k = len(seeds)
     p_keep = particles_per_env(material, bed_cfg)
@@ -177,7 +178,7 @@ class BedBank:
             "version": BED_VERSION,
             "material": material.fingerprint(),
             "bed": {k: float(sim_cfg["bed"][k]) for k in ("x_min", "x_max", "y_half_width", "depth", "surface_z")},
-            "settle_time": float(_cfg_get(sim_cfg.get("bed_bank"), "settle_time", 2.0)),
+            "settle_time": float(cfg_get(sim_cfg.get("bed_bank"), "settle_time", 2.0)),
             "neighbor": {k: str(nb.get(k)) for k in ("skin", "max_neighbors", "rebuild_interval", "max_speed")},
             "seeds": [int(s) for s in seeds],
         }
@@ -186,7 +187,7 @@ class BedBank:
     @classmethod
     def build(cls, material, sim_cfg, device: str = "cpu", seeds=None) -> "BedBank":
         bank_cfg = sim_cfg.get("bed_bank") or {}
-        size = int(_cfg_get(bank_cfg, "size", 4))
+        size = int(cfg_get(bank_cfg, "size", 4))
         require(size >= 1, "sim.bed_bank.size", "must be >= 1", size)
         seeds = list(range(size)) if seeds is None else list(seeds)
         out = generate_beds(material, sim_cfg, seeds, device)
@@ -198,9 +199,9 @@ class BedBank:
     def get_or_build(cls, material, sim_cfg, device: str = "cpu", seeds=None, cache_dir=None) -> "BedBank":
         """Load the cached bank for these parameters, or build and cache it (``sim.bed_bank.cache_dir``)."""
         bank_cfg = sim_cfg.get("bed_bank") or {}
-        size = int(_cfg_get(bank_cfg, "size", 4))
+        size = int(cfg_get(bank_cfg, "size", 4))
         seeds = list(range(size)) if seeds is None else list(seeds)
-        cache_dir = Path(cache_dir or _cfg_get(bank_cfg, "cache_dir", "outputs/cache/beds"))
+        cache_dir = Path(cache_dir or cfg_get(bank_cfg, "cache_dir", "outputs/cache/beds"))
         path = cache_dir / f"bed_{material.name}_{cls.cache_key(material, sim_cfg, seeds)}.npz"
         if path.exists():
             return cls.load(path, device)

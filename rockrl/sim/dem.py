@@ -29,6 +29,7 @@ import math
 import numpy as np
 import warp as wp
 
+from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
 from rockrl.sim.contact import ContactMaterial, sphere_contact_wrench
 from rockrl.sim.warp_utils import init_warp
@@ -179,6 +180,21 @@ def build_neighbors_kernel(
 # forces
 # --------------------------------------------------------------------------------------------------
 @wp.func
+def bed_plane(x: wp.vec3, k: int, x_min: float, x_max: float, y_half: float, z_bottom: float):
+    """Plane k of the bed box (0 bottom, 1 x_min, 2 x_max, 3 -y side, 4 +y side): its inward unit normal and
+    the signed distance of point ``x`` from it (m, positive inside the bed)."""
+    if k == 0:
+        return wp.vec3(0.0, 0.0, 1.0), x[2] - z_bottom
+    if k == 1:
+        return wp.vec3(1.0, 0.0, 0.0), x[0] - x_min
+    if k == 2:
+        return wp.vec3(-1.0, 0.0, 0.0), x_max - x[0]
+    if k == 3:
+        return wp.vec3(0.0, 1.0, 0.0), x[1] + y_half
+    return wp.vec3(0.0, -1.0, 0.0), y_half - x[1]
+
+
+@wp.func
 def plane_contact_wrench(mat: ContactMaterial, normal: wp.vec3, centre_distance: float, r: float,
                          v: wp.vec3, w: wp.vec3, m: float, t_spring: wp.vec3, r_spring: wp.vec3, dt: float):
     """Sphere (radius r, centre at ``centre_distance`` from a fixed plane of inward ``normal``)."""
@@ -249,25 +265,10 @@ def soil_forces_kernel(
         nbr_rspring[s, i] = cw.rolling_spring
 
     # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i)
-    for k in range(5):
-        n = wp.vec3(0.0, 0.0, 1.0)
-        dist = xi[2] - z_bottom
+    for k in range(NUM_WALLS):
+        n, dist = bed_plane(xi, k, x_min, x_max, y_half, z_bottom)
         mat = soil_ground
-        if k == 1:
-            n = wp.vec3(1.0, 0.0, 0.0)
-            dist = xi[0] - x_min
-            mat = soil_wall
-        elif k == 2:
-            n = wp.vec3(-1.0, 0.0, 0.0)
-            dist = x_max - xi[0]
-            mat = soil_wall
-        elif k == 3:
-            n = wp.vec3(0.0, 1.0, 0.0)
-            dist = xi[1] + y_half
-            mat = soil_wall
-        elif k == 4:
-            n = wp.vec3(0.0, -1.0, 0.0)
-            dist = y_half - xi[1]
+        if k > 0:
             mat = soil_wall
         if ri - dist <= -mat.cohesion_gap:
             wall_tspring[k, i] = wp.vec3(0.0)
@@ -434,13 +435,6 @@ def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_cou
 # --------------------------------------------------------------------------------------------------
 # host class
 # --------------------------------------------------------------------------------------------------
-def _cfg_get(cfg, key, default=None):
-    if cfg is None:
-        return default
-    val = cfg.get(key, default) if hasattr(cfg, "get") else getattr(cfg, key, default)
-    return default if val is None else val
-
-
 class SoilDEM:
     """Soil particles of ``num_envs`` envs, ``particles_per_env`` each (see module docstring).
 
@@ -479,11 +473,11 @@ class SoilDEM:
         self.drag = 0.0  # 1/s, extra viscous drag (settling only)
 
         # bed geometry
-        self.x_min = float(_cfg_get(bed_cfg, "x_min"))
-        self.x_max = float(_cfg_get(bed_cfg, "x_max"))
-        self.y_half = float(_cfg_get(bed_cfg, "y_half_width"))
-        self.depth = float(_cfg_get(bed_cfg, "depth"))
-        self.surface_z = float(_cfg_get(bed_cfg, "surface_z"))
+        self.x_min = float(cfg_get(bed_cfg, "x_min"))
+        self.x_max = float(cfg_get(bed_cfg, "x_max"))
+        self.y_half = float(cfg_get(bed_cfg, "y_half_width"))
+        self.depth = float(cfg_get(bed_cfg, "depth"))
+        self.surface_z = float(cfg_get(bed_cfg, "surface_z"))
         require(self.x_max > self.x_min, "sim.bed.x_max", "must be > x_min", self.x_max)
         require(self.y_half > 0, "sim.bed.y_half_width", "must be > 0", self.y_half)
         require(self.depth > 0, "sim.bed.depth", "must be > 0", self.depth)
@@ -495,20 +489,20 @@ class SoilDEM:
         self.soil_wall = material.soil_wall
 
         # neighbour search parameters
-        nb = _cfg_get(sim_cfg, "neighbor", {})
-        self.skin = float(_cfg_get(nb, "skin", 0.5)) * material.particle_radius
-        self.max_neighbors = int(_cfg_get(nb, "max_neighbors", 24))
+        nb = cfg_get(sim_cfg, "neighbor", {})
+        self.skin = float(cfg_get(nb, "skin", 0.5)) * material.particle_radius
+        self.max_neighbors = int(cfg_get(nb, "max_neighbors", 24))
         require(self.skin > 0, "sim.neighbor.skin", "must be > 0", self.skin)
         require(self.max_neighbors >= 1, "sim.neighbor.max_neighbors", "must be >= 1", self.max_neighbors)
-        max_speed = float(_cfg_get(nb, "max_speed", 2.0))
-        interval = _cfg_get(nb, "rebuild_interval", "auto")
+        max_speed = float(cfg_get(nb, "max_speed", 2.0))
+        interval = cfg_get(nb, "rebuild_interval", "auto")
         if interval in ("auto", None):
             interval = max(1, int(math.floor(0.5 * self.skin / (max_speed * self.dt))))
         self.rebuild_interval = int(interval)
         require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
         self.cell_size = 2.0 * material.max_radius + material.cohesion_gap + self.skin
         self.cutoff_extra = material.cohesion_gap + self.skin
-        grid_height = float(_cfg_get(nb, "grid_height", self.depth + 1.0))
+        grid_height = float(cfg_get(nb, "grid_height", self.depth + 1.0))
         self.grid_origin = wp.vec3(self.x_min, -self.y_half, self.z_bottom)
         self.nx = max(1, int(math.ceil((self.x_max - self.x_min) / self.cell_size)))
         self.ny = max(1, int(math.ceil(2.0 * self.y_half / self.cell_size)))

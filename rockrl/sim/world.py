@@ -35,13 +35,15 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
 from rockrl.sim import excavator as exc
 from rockrl.sim.contact import ContactMaterial, make_contact_material, sphere_contact_wrench
+from rockrl.sim.dem import NUM_WALLS, bed_plane
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
-NUM_PLANES = 5  # rock contact slots: ground, x_min, x_max, y_min, y_max
+NUM_PLANES = NUM_WALLS  # rock contact slots per sphere: the bed box planes (rockrl.sim.dem.bed_plane)
 ROCK_FAULT = wp.constant(1 << 12)  # health bit: rock state non-finite or runaway (soil uses the low bits)
 
 # --------------------------------------------------------------------------------------------------
@@ -65,6 +67,13 @@ def base_to_world(tilt: wp.quat, pivot: wp.vec3, p: wp.vec3):
 @wp.func
 def world_to_base(tilt: wp.quat, pivot: wp.vec3, p: wp.vec3):
     return pivot + wp.quat_rotate_inv(tilt, p - pivot)
+
+
+@wp.func
+def world_inverse_inertia(rot: wp.quat, inv_inertia_body: wp.mat33):
+    """I^-1 in the world frame, R I_body^-1 R^T (1/(kg m^2))."""
+    R = wp.quat_to_matrix(rot)
+    return R * inv_inertia_body * wp.transpose(R)
 
 
 @wp.func
@@ -230,11 +239,10 @@ def soil_body_contacts(
     bucket_moment: wp.array(dtype=wp.vec3),
     # rock
     rock_pos: wp.array(dtype=wp.vec3),
-    rock_rot: wp.array(dtype=wp.quat),
     rock_omega: wp.array(dtype=wp.vec3),
     rock_bound_radius: wp.array(dtype=float),
     rock_inv_mass: wp.array(dtype=float),
-    rock_inertia_body: wp.array(dtype=wp.mat33),
+    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
     sphere_pos: wp.array(dtype=wp.vec3),
     sphere_vel: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
@@ -307,9 +315,7 @@ def soil_body_contacts(
     v_rock = sphere_vel[best] + wp.cross(rock_omega[e], contact_pt - sphere_pos[best])
     m_eff = m_p
     if rock_inv_mass[e] > 0.0:
-        R = wp.quat_to_matrix(rock_rot[e])
-        inv_I = R * wp.inverse(rock_inertia_body[e]) * wp.transpose(R)
-        m_rock = rigid_point_mass(rock_inv_mass[e], inv_I, contact_pt - com, n)
+        m_rock = rigid_point_mass(rock_inv_mass[e], rock_inv_inertia_world[e], contact_pt - com, n)
         m_eff = 1.0 / (inv_mass[i] + 1.0 / m_rock)
     r_eff = r * rs / (r + rs)
     w = sphere_contact_wrench(soil_rock, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
@@ -323,29 +329,14 @@ def soil_body_contacts(
     hist_rock_r[i] = w.rolling_spring
 
 
-@wp.func
-def plane_overlap(x: wp.vec3, r: float, k: int, x_min: float, x_max: float, y_half: float, z_floor: float):
-    """(normal, overlap) of a sphere against bed plane k: 0 ground, 1 x_min, 2 x_max, 3 -y, 4 +y."""
-    if k == 0:
-        return wp.vec3(0.0, 0.0, 1.0), r - (x[2] - z_floor)
-    if k == 1:
-        return wp.vec3(1.0, 0.0, 0.0), r - (x[0] - x_min)
-    if k == 2:
-        return wp.vec3(-1.0, 0.0, 0.0), r - (x_max - x[0])
-    if k == 3:
-        return wp.vec3(0.0, 1.0, 0.0), r - (x[1] + y_half)
-    return wp.vec3(0.0, -1.0, 0.0), r - (y_half - x[1])
-
-
 @wp.kernel
 def rock_contacts(
     spheres_per_env: int,
     dt: float,
     rock_pos: wp.array(dtype=wp.vec3),
-    rock_rot: wp.array(dtype=wp.quat),
     rock_omega: wp.array(dtype=wp.vec3),
     rock_inv_mass: wp.array(dtype=float),
-    rock_inertia_body: wp.array(dtype=wp.mat33),
+    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
     sphere_pos: wp.array(dtype=wp.vec3),
     sphere_vel: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
@@ -385,8 +376,7 @@ def rock_contacts(
     x = sphere_pos[s]
     com = rock_pos[e]
     inv_m = rock_inv_mass[e]
-    R = wp.quat_to_matrix(rock_rot[e])
-    inv_I = R * wp.inverse(rock_inertia_body[e]) * wp.transpose(R)
+    inv_I = rock_inv_inertia_world[e]
     zero = wp.vec3(0.0)
 
     xf = bucket_xform[e]
@@ -413,7 +403,8 @@ def rock_contacts(
 
     for k in range(NUM_PLANES):
         slot = s * NUM_PLANES + k
-        n, ov = plane_overlap(x, rs, k, x_min, x_max, y_half, z_floor)
+        n, dist = bed_plane(x, k, x_min, x_max, y_half, z_floor)
+        ov = rs - dist
         if ov > 0.0:
             arm = rs - 0.5 * ov
             pt = x - arm * n
@@ -469,10 +460,13 @@ def rock_integrate(
     rock_omega: wp.array(dtype=wp.vec3),
     rock_mass: wp.array(dtype=float),
     rock_inertia_body: wp.array(dtype=wp.mat33),
+    rock_inv_inertia_body: wp.array(dtype=wp.mat33),
     rock_force: wp.array(dtype=wp.vec3),
     rock_torque: wp.array(dtype=wp.vec3),
+    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
 ):
-    """Semi-implicit Euler for the rock with the gyroscopic term; quaternion update, renormalised."""
+    """Semi-implicit Euler for the rock with the gyroscopic term; quaternion update, renormalised. Refreshes
+    the world-frame inverse inertia that the contact kernels of the next substep use."""
     e = wp.tid()
     m = rock_mass[e]
     if m > 0.0:
@@ -481,7 +475,7 @@ def rock_integrate(
         R = wp.quat_to_matrix(rot)
         I_world = R * rock_inertia_body[e] * wp.transpose(R)
         w = rock_omega[e]
-        w = w + wp.inverse(I_world) * (rock_torque[e] - wp.cross(w, I_world * w)) * dt
+        w = w + rock_inv_inertia_world[e] * (rock_torque[e] - wp.cross(w, I_world * w)) * dt
         x = rock_pos[e] + v * dt
         dq = wp.quat(w[0], w[1], w[2], 0.0) * rot * (0.5 * dt)
         rot = wp.normalize(rot + dq)
@@ -489,6 +483,7 @@ def rock_integrate(
         rock_vel[e] = v
         rock_omega[e] = w
         rock_rot[e] = rot
+        rock_inv_inertia_world[e] = world_inverse_inertia(rot, rock_inv_inertia_body[e])
     rock_force[e] = wp.vec3(0.0)
     rock_torque[e] = wp.vec3(0.0)
 
@@ -590,6 +585,8 @@ def reset_envs(
     rock_mass: wp.array(dtype=float),
     rock_inv_mass: wp.array(dtype=float),
     rock_inertia_body: wp.array(dtype=wp.mat33),
+    rock_inv_inertia_body: wp.array(dtype=wp.mat33),
+    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
     rock_bound_radius: wp.array(dtype=float),
     rock_geometry: wp.array(dtype=wp.int32),
     sphere_local: wp.array(dtype=wp.vec3),
@@ -639,6 +636,8 @@ def reset_envs(
     rock_mass[e] = m
     rock_inv_mass[e] = 1.0 / m
     rock_inertia_body[e] = lib_inertia_unit[g] * density[e]
+    rock_inv_inertia_body[e] = wp.inverse(lib_inertia_unit[g]) / density[e]
+    rock_inv_inertia_world[e] = world_inverse_inertia(rot, rock_inv_inertia_body[e])
     rock_bound_radius[e] = lib_bound_radius[g]
     rock_geometry[e] = g
     q[e] = q0[e]
@@ -711,16 +710,6 @@ class ContactSettings:
         return cls(**kw)
 
 
-def _cfg_get(cfg, key, default=None):
-    if cfg is None:
-        return default
-    try:
-        val = cfg.get(key, default)
-    except AttributeError:
-        val = getattr(cfg, key, default)
-    return default if val is None else val
-
-
 class World:
     """Soil + rock + bucket + machine for ``num_envs`` envs on one Warp device.
 
@@ -741,8 +730,8 @@ class World:
 
         init_warp()
         sim = cfg.sim
-        self.device = resolve_device(device if device is not None else _cfg_get(sim, "device", "auto"))
-        n = num_envs if num_envs is not None else _cfg_get(sim, "num_envs", None)
+        self.device = resolve_device(device if device is not None else cfg_get(sim, "device", "auto"))
+        n = num_envs if num_envs is not None else cfg_get(sim, "num_envs", None)
         require(n is not None and int(n) >= 1, "sim.num_envs", "must be an integer >= 1", n)
         self.num_envs = int(n)
         bed = sim.bed
@@ -752,16 +741,16 @@ class World:
         self.z_floor = self.surface_z - float(bed.depth)
         self.pivot = wp.vec3(0.0, 0.0, self.surface_z)
         # the rock's lowest point starts this far above the soil (paper appendix A: 0.5 m)
-        self.drop_height = float(_cfg_get(_cfg_get(cfg, "randomization", None), "drop_height", 0.5))
+        self.drop_height = float(cfg_get(cfg_get(cfg, "randomization", None), "drop_height", 0.5))
 
         # --- soil
         self.material = SoilMaterial.from_cfg(
-            cfg.material, float(sim.particle.radius), float(_cfg_get(sim.particle, "polydispersity", 0.0)),
-            float(_cfg_get(sim, "dt_fraction", 0.1)))
-        control_hz = float(_cfg_get(sim, "control_hz", 60.0))
+            cfg.material, float(sim.particle.radius), float(cfg_get(sim.particle, "polydispersity", 0.0)),
+            float(cfg_get(sim, "dt_fraction", 0.1)))
+        control_hz = float(cfg_get(sim, "control_hz", 60.0))
         require(control_hz > 0, "sim.control_hz", "must be > 0", control_hz)
         self.control_dt = 1.0 / control_hz
-        substeps = _cfg_get(sim, "substeps", "auto")
+        substeps = cfg_get(sim, "substeps", "auto")
         if substeps == "auto":
             substeps = int(math.ceil(self.control_dt / self.material.stable_dt))
         require(int(substeps) >= 1, "sim.substeps", "must be 'auto' or an integer >= 1", substeps)
@@ -791,7 +780,7 @@ class World:
 
         self.rocks = RockSet.from_cfg(cfg.rocks)
         self.spheres_per_env = int(self.rocks.sphere_local.shape[1])
-        self.contact = ContactSettings.from_cfg(_cfg_get(sim, "contact", None))
+        self.contact = ContactSettings.from_cfg(cfg_get(sim, "contact", None))
         c = self.contact
         self.soil_bucket = self.material.contact_with(c.steel_friction)
         self.soil_rock = self.material.contact_with(c.rock_soil_friction, restitution=c.rock_soil_restitution)
@@ -807,7 +796,7 @@ class World:
         self.tilt_filter = min(1.0, self.control_dt / max(c.tilt_time_constant, 1e-6))
         self._allocate()
         self.graph = None
-        self.use_graph = wp.get_device(self.device).is_cuda and bool(_cfg_get(sim, "cuda_graph", True))
+        self.use_graph = wp.get_device(self.device).is_cuda and bool(cfg_get(sim, "cuda_graph", True))
         self.reset_all_default()
 
     # ------------------------------------------------------------------------------------------
@@ -856,6 +845,8 @@ class World:
         self.rock_mass = z(N, float)
         self.rock_inv_mass = z(N, float)
         self.rock_inertia_body = z(N, wp.mat33)
+        self.rock_inv_inertia_body = z(N, wp.mat33)
+        self.rock_inv_inertia_world = z(N, wp.mat33)  # refreshed by rock_integrate, read by the contacts
         self.rock_bound_radius = z(N, float)
         self.rock_geometry = z(N, wp.int32)
         self.rock_force = z(N, wp.vec3)
@@ -911,7 +902,8 @@ class World:
             self.surface_z, self.pivot, self.cavity_centre_local,
             self.lib_sphere_local, self.lib_sphere_radius, self.lib_volume, self.lib_inertia_unit, self.lib_bound_radius,
             self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass, self.rock_inv_mass,
-            self.rock_inertia_body, self.rock_bound_radius, self.rock_geometry, self.sphere_local, self.sphere_radius,
+            self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_inv_inertia_world, self.rock_bound_radius,
+            self.rock_geometry, self.sphere_local, self.sphere_radius,
             self.hist_rock_bucket, self.hist_rock_planes, self.hist_rock_bucket_roll, self.hist_rock_planes_roll,
             self.q, self.q_cur, self.q_speed, self.bucket_force,
             self.bucket_moment, self.cylinder_force_kN, self.pitch_roll, self.bucket_centre_base, self.rock_pos_base])
@@ -975,12 +967,12 @@ class World:
                 self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
                 self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
-                self.rock_pos, self.rock_rot, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
-                self.rock_inertia_body, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
+                self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
+                self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.hist_soil_rock_t, self.hist_soil_rock_r, self.rock_force, self.rock_torque])
             wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
-                self.spheres_per_env, self.dt, self.rock_pos, self.rock_rot, self.rock_omega, self.rock_inv_mass,
-                self.rock_inertia_body, self.sphere_pos, self.sphere_vel, self.sphere_radius,
+                self.spheres_per_env, self.dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
+                self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
                 self.bucket_mesh.id, self.bucket_half_thickness, c.rock_bucket_margin, self.bucket_bound_centre,
                 self.bucket_bound_radius,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket, self.hist_rock_bucket,
@@ -992,7 +984,8 @@ class World:
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force, self.bucket_moment])
             wp.launch(rock_integrate, N, device=d, inputs=[
                 self.dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
-                self.rock_inertia_body, self.rock_force, self.rock_torque])
+                self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_force, self.rock_torque,
+                self.rock_inv_inertia_world])
             soil.integrate()
         wp.launch(excavator_control_end, N, device=d, inputs=[
             self.model, self.substeps, self.control_dt, self.tilt_filter, self.pivot, self.cavity_centre_local,
