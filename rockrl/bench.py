@@ -9,8 +9,12 @@ with the same contact law, no history, no grid) + the same integrator.
 Args (all optional): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50  sim=default|ci
 material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
 
-World part (``part=world``): control steps/s of the whole World (soil + rock + bucket + machine) for a list
-``num_envs=256,1024,...`` (``steps`` control steps per timed run), graph-captured on CUDA.
+World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps/s of the whole World (soil +
+rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
+steps/s with the PPO update (``train=0`` skips), the soil's naive ratio (``naive=0`` skips), GPU memory and the
+kernel share of one control step (CUDA only; ``profile=0`` skips). ``out=FILE.json`` keys: device, commit,
+runs[] with num_envs, env_steps_per_s, train_steps_per_s, particle_updates_per_s, naive_ratio, gpu_mem_gb,
+kernel_profile.
 """
 
 from __future__ import annotations
@@ -205,18 +209,64 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
     return result
 
 
-def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, overrides=(), repeats: int = 3) -> list:
-    """Control steps/s of the full World (soil + rock + bucket + machine) for each ``num_envs``.
+def kernel_profile(world) -> dict:
+    """Share of GPU time per kernel over one eager (not graph-replayed) control step of ``world``.
 
-    env_steps_per_s counts 60 Hz control steps summed over envs; particle_updates_per_s counts soil particles x
-    substeps. Each timing is the median of ``repeats`` synchronised runs of ``steps`` control steps after a
-    warm-up (which also captures the CUDA graph). GPU memory is the device's used memory after the runs.
+    Warp's activity timing (wp.timing_begin) sees the kernels of a graph only as one graph launch, so the
+    step is run once outside the graph. Returns {kernel name: {"ms": total, "share": fraction, "launches": k}}
+    sorted by time; {} on CPU (no CUDA activity timing there)."""
+    if not wp.get_device(world.device).is_cuda:
+        return {}
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    world._control_step()
+    results = wp.timing_end()
+    by_name: dict[str, list] = {}
+    for r in results:
+        name = str(r.name).split("(")[0]
+        acc = by_name.setdefault(name, [0.0, 0])
+        acc[0] += float(r.elapsed)
+        acc[1] += 1
+    total = sum(v[0] for v in by_name.values()) or 1.0
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1][0])
+    return {k: {"ms": v[0], "share": v[0] / total, "launches": v[1]} for k, v in ranked}
+
+
+def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int = 2) -> float:
+    """Env steps/s of rockrl.train itself (collection + PPO update, ppo=gpu, no warm start), from the
+    metrics.csv row of its last iteration (the first one includes the CUDA-graph capture)."""
+    import csv
+    import tempfile
+
+    from rockrl.config import compose
+    from rockrl.train import train
+
+    fpb = int(num_envs) * 32
+    cfg = compose(list(overrides) + [
+        "ppo=gpu", f"device={device}", f"sim.num_envs={num_envs}", "ppo.steps_per_env=32",
+        f"ppo.total_steps={iterations * fpb}", "ppo.demo_init.enabled=false", "logger.tensorboard=false",
+        "logger.plots=false", "logger.progress_bar=false", "logger.checkpoint_interval=1000000"])
+    with tempfile.TemporaryDirectory() as tmp:
+        train(cfg, tmp)
+        rows = list(csv.DictReader(open(Path(tmp) / "metrics.csv")))
+    return float(rows[-1]["env_steps_per_s"])
+
+
+def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, overrides=(), repeats: int = 3,
+                naive: bool = True, train: bool = True, profile: bool = True) -> list:
+    """The full World (soil + rock + bucket + machine) for each ``num_envs``.
+
+    Per num_envs: env_steps_per_s (60 Hz control steps summed over envs; median of ``repeats`` synchronised
+    runs of ``steps`` control steps after a warm-up that also captures the CUDA graph), particle_updates_per_s
+    (soil particles x substeps / s), gpu_mem_gb (device memory in use after the runs); with ``train``
+    train_steps_per_s (rockrl.train's collection + PPO update, :func:`train_steps_per_s`); with ``naive`` the
+    soil substep's particle-updates/s and the naive all-pairs kernel's in the same run (``naive_ratio``, soil
+    part: the world's time is ~all soil); with ``profile`` the GPU kernel share of one control step.
     """
     from rockrl.config import compose
     from rockrl.sim.world import World
 
     device = resolve_device(device)
-    cfg = compose(list(overrides))
+    cfg = compose(list(overrides) + [f"device={device}"])
     out = []
     for n in num_envs_list:
         w = World(cfg, device=device, num_envs=int(n))
@@ -236,14 +286,24 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
 
             free, total = torch.cuda.mem_get_info()
             mem = (total - free) / 1e9
-        out.append({
+        row = {
             "num_envs": int(n), "particles_per_env": w.particles_per_env, "substeps": w.substeps,
             "rebuild_interval": w.soil.rebuild_interval, "cuda_graph": w.graph is not None,
             "env_steps_per_s": int(n) * int(steps) / seconds,
             "particle_updates_per_s": int(n) * int(steps) * w.particles_per_env * w.substeps / seconds,
             "gpu_mem_gb": mem, "unhealthy_envs": int(np.count_nonzero(w.health.numpy() & World.FATAL_FLAGS)),
-        })
+        }
+        if profile:
+            row["kernel_profile"] = kernel_profile(w)
         del w
+        if naive:
+            soil = bench_soil(device=device, num_envs=int(n), substeps=10, repeats=3, naive=True, sim_cfg=cfg.sim)
+            row["soil_particle_updates_per_s"] = soil["particle_updates_per_s"]
+            row["naive_particle_updates_per_s"] = soil["naive_particle_updates_per_s"]
+            row["naive_ratio"] = soil["ratio"]
+        if train:
+            row["train_steps_per_s"] = train_steps_per_s(device, int(n), overrides)
+        out.append(row)
     return out
 
 
@@ -259,7 +319,8 @@ def parse_args(argv) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps"}
+    known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
+             "profile"}
     unknown = set(args) - known
     try:
         if unknown:
@@ -276,7 +337,7 @@ def main(argv=None) -> int:
             sim=args.get("sim", "default"),
             material=args.get("material", "dirt"),
             repeats=int(args.get("repeats", 5)),
-            naive=args.get("naive", "1") not in ("0", "false", "False"),
+            naive=_flag(args, "naive"),
         )
     except RockRLError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -295,25 +356,42 @@ def main(argv=None) -> int:
     return 0
 
 
-def _main_world(args) -> int:
+def _flag(args, key: str, default: bool = True) -> bool:
+    return args.get(key, "1" if default else "0") not in ("0", "false", "False")
+
+
+def current_commit() -> str | None:
+    """Short git commit of the checkout, or $ROCKRL_COMMIT where the tree travels without .git (GPU machine)."""
+    import os
     import subprocess
 
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=CONF.parent).stdout.strip()
+    except OSError:
+        out = ""
+    return out or os.environ.get("ROCKRL_COMMIT") or None
+
+
+def _main_world(args) -> int:
     envs = [int(x) for x in args.get("num_envs", "2").split(",")]
     sim = args.get("sim", "default")
     rows = bench_world(device=args.get("device", "auto"), num_envs_list=envs, steps=int(args.get("steps", 30)),
-                       overrides=[f"sim={sim}"], repeats=int(args.get("repeats", 3)))
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=CONF.parent).stdout.strip() or None
-    except OSError:
-        commit = None
+                       overrides=[f"sim={sim}"], repeats=int(args.get("repeats", 3)), naive=_flag(args, "naive"),
+                       train=_flag(args, "train"), profile=_flag(args, "profile"))
+    commit = current_commit()
     dev = resolve_device(args.get("device", "auto"))
     print(f"world on {dev} ({wp.get_device(dev).name}), sim={sim}, commit {commit}")
-    print("  num_envs  env-steps/s  particle-updates/s  substeps  gpu_mem_gb")
+    print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:
         mem = "-" if r["gpu_mem_gb"] is None else f"{r['gpu_mem_gb']:.1f}"
-        print(f"  {r['num_envs']:8d}  {r['env_steps_per_s']:11.1f}  {r['particle_updates_per_s']:18.3e}  "
-              f"{r['substeps']:8d}  {mem:>10}")
+        tr = f"{r['train_steps_per_s']:13.1f}" if "train_steps_per_s" in r else f"{'-':>13}"
+        ratio = f"{r['naive_ratio']:10.1f}x" if "naive_ratio" in r else f"{'-':>11}"
+        print(f"  {r['num_envs']:8d}  {r['env_steps_per_s']:11.1f}  {tr}  {r['particle_updates_per_s']:18.3e}  "
+              f"{ratio}  {r['substeps']:8d}  {mem:>10}")
+        top = list(r.get("kernel_profile", {}).items())[:6]
+        if top:
+            print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
     if "out" in args:
         Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
         Path(args["out"]).write_text(json.dumps({"device": dev, "device_name": wp.get_device(dev).name,

@@ -6,7 +6,7 @@
   scenario and the top-level keys) plus range checks; unknown keys are rejected. Every failure raises
   ``ConfigError("<key>: <what>, got <value>")``.
 - ``resolve_runtime(cfg)``: fills run-time choices in place: device (auto -> cuda:0 | cpu),
-  sim.num_envs (null -> 4096 on cuda, 4 on cpu), episodes (null -> 100 on cuda, 10 on cpu) and
+  sim.num_envs (null -> 4096 on cuda, 4 on cpu), episodes (null -> 200 on cuda, 4 on cpu) and
   ppo.frames_per_batch (null -> steps_per_env * num_envs, capped at total_steps).
 """
 
@@ -31,11 +31,24 @@ CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 CPU_NUM_ENVS = 4
 CUDA_NUM_ENVS = 4096
-CPU_EPISODES = 10
-CUDA_EPISODES = 100
+CPU_EPISODES = 4  # a quick look on a CPU (~1 min per scenario at default fidelity); pass episodes=N
+CUDA_EPISODES = 200  # the full table (issue 11: >= 200 episodes per scenario)
 
 
 # --- typed schema of the groups owned by the pipeline -------------------------------------------
+
+
+@dataclass
+class DemoInitConfig:
+    enabled: bool = False
+    num_envs: int = 256
+    rollouts: int = 1
+    success_only: bool = True
+    epochs: int = 30
+    batch_size: int = 4096
+    lr: float = 1e-3
+    log_std: float = -1.0
+    critic: bool = True
 
 
 @dataclass
@@ -65,6 +78,7 @@ class PPOConfig:
     policy: str = "mlp"
     lstm_hidden_size: int = 256
     lstm_seq_len: int = 32
+    demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
 
 
 @dataclass
@@ -222,6 +236,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(p.policy in POLICIES, "ppo.policy", f"must be one of {', '.join(POLICIES)}", p.policy)
     require(p.lstm_hidden_size >= 1, "ppo.lstm_hidden_size", "must be >= 1", p.lstm_hidden_size)
     require(p.lstm_seq_len >= 1, "ppo.lstm_seq_len", "must be >= 1", p.lstm_seq_len)
+    d = p.demo_init
+    for key in ("num_envs", "rollouts", "epochs", "batch_size"):
+        require(getattr(d, key) >= 1, f"ppo.demo_init.{key}", "must be >= 1", getattr(d, key))
+    require(d.lr > 0 and math.isfinite(d.lr), "ppo.demo_init.lr", "must be > 0", d.lr)
+    require(math.isfinite(d.log_std), "ppo.demo_init.log_std", "must be a finite number", d.log_std)
 
     t = typed["task"]
     require(t.horizon >= 1, "task.horizon", "must be >= 1", t.horizon)

@@ -99,10 +99,7 @@ class RockCaptureEnv(EnvBase):
         dev = self.device
         m = world.machine
         self.action_scale = torch.tensor([float(s) for s in scale], device=dev)
-        lo = np.concatenate([m.stroke_min, -m.speed_limits, -m.pull_force_limits_kN,
-                             [WORKSPACE_X[0], WORKSPACE_Z[0]] * 3, [-TILT_RANGE, -TILT_RANGE]])
-        hi = np.concatenate([m.stroke_max, m.speed_limits, m.force_limits_kN,
-                             [WORKSPACE_X[1], WORKSPACE_Z[1]] * 3, [TILT_RANGE, TILT_RANGE]])
+        lo, hi = observation_bounds(m)
         self.obs_lo = torch.tensor(lo, dtype=torch.float32, device=dev)
         self.obs_hi = torch.tensor(hi, dtype=torch.float32, device=dev)
         self.push_limit_kN = torch.tensor(m.force_limits_kN, dtype=torch.float32, device=dev)
@@ -339,6 +336,17 @@ class RockCaptureEnv(EnvBase):
             "truncated": truncated.reshape(N, 1),
         }, batch_size=[N], device=dev)
         return out
+
+
+def observation_bounds(machine) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of the 17 raw observation entries (SI units, forces kN; the module table) for an
+    ExcavatorParams: x_norm = 2 (x - lo) / (hi - lo) - 1."""
+    m = machine
+    lo = np.concatenate([m.stroke_min, -m.speed_limits, -m.pull_force_limits_kN,
+                         [WORKSPACE_X[0], WORKSPACE_Z[0]] * 3, [-TILT_RANGE, -TILT_RANGE]])
+    hi = np.concatenate([m.stroke_max, m.speed_limits, m.force_limits_kN,
+                         [WORKSPACE_X[1], WORKSPACE_Z[1]] * 3, [TILT_RANGE, TILT_RANGE]])
+    return lo, hi
 
 
 def make_env(cfg, world=None, num_envs: int | None = None, device: str | None = None) -> RockCaptureEnv:

@@ -2,6 +2,7 @@
 
 Examples::
 
+    python -m rockrl.evaluate              # the shipped policy (assets/policies), every scenario
     python -m rockrl.evaluate checkpoint=outputs/smoke/checkpoints/last.pt +scenario=unseen_rocks sim=ci episodes=4
     python -m rockrl.evaluate checkpoint=outputs/run/checkpoints/last.pt scenario=all baseline=true
 
@@ -40,7 +41,7 @@ from typing import Callable
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
@@ -51,6 +52,9 @@ from rockrl.plots import plot_episode
 from rockrl.stats import mean_std, wilson_interval
 
 RECORD_ENVS = 4  # envs whose per-step trajectories are recorded for the figures
+# the trained policy shipped with the repo (weights + the config it was trained with): evaluated when no
+# checkpoint is given; written by scripts/ship_policy.py from a training run
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "assets" / "policies" / "rockrl_ppo.pt"
 
 
 def load_policy(checkpoint: str | Path, obs_dim: int, action_dim: int, device, ckpt: dict | None = None) -> P.ProbabilisticActor:
@@ -233,8 +237,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
             report.setdefault("human", {})[name] = human
             report.setdefault("config", {})[name] = OmegaConf.to_container(cfg, resolve=True)
             continue
-        require(cfg.get("checkpoint") is not None, "checkpoint", "required: checkpoint=<run dir>/checkpoints/last.pt")
-        cfg = resolve_runtime(cfg)
+        cfg = resolve_eval_runtime(cfg)
         ckpt = load_checkpoint(cfg.checkpoint, map_location="cpu")  # fail fast, before building the env
         device = torch.device(cfg.device)
         torch.manual_seed(int(cfg.seed))
@@ -278,6 +281,22 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
     return report
 
 
+def resolve_eval_runtime(cfg: DictConfig) -> DictConfig:
+    """resolve_runtime for evaluation: the checkpoint (null = the shipped policy, SHIPPED_POLICY) and, when
+    sim.num_envs is auto, no more envs than episodes (each env runs ceil(episodes / num_envs) episodes)."""
+    with open_dict(cfg):
+        if cfg.get("checkpoint") is None:
+            require(SHIPPED_POLICY.is_file(), "checkpoint", f"required: no checkpoint given and no shipped policy "
+                    f"at {SHIPPED_POLICY} (pass checkpoint=<run dir>/checkpoints/last.pt)")
+            cfg.checkpoint = str(SHIPPED_POLICY)
+        auto_envs = cfg.sim.get("num_envs", None) is None
+    cfg = resolve_runtime(cfg)
+    if auto_envs:
+        with open_dict(cfg):
+            cfg.sim.num_envs = min(int(cfg.sim.num_envs), int(cfg.episodes))
+    return cfg
+
+
 def scenario_configs(cfg: DictConfig, overrides: list[str]) -> list[tuple[str, DictConfig]]:
     """``scenario=all`` expands into one composed config per member; otherwise the config itself."""
     if cfg.scenario.name != "all":
@@ -296,7 +315,11 @@ def _hydra_main(cfg: DictConfig) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    run_cli(_hydra_main, argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    keys = {a.lstrip("+~").partition("=")[0] for a in args if "=" in a}
+    if not keys & {"checkpoint", "scenario"}:  # out of the box: the shipped policy over every scenario
+        args.append("scenario=all")
+    run_cli(_hydra_main, args)
 
 
 if __name__ == "__main__":

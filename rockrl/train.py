@@ -20,6 +20,7 @@ Multi-GPU (rockrl.distributed): ``torchrun --nproc_per_node=K -m rockrl.train ..
 from __future__ import annotations
 
 import csv
+import json
 import math
 import random
 import sys
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from rockrl import demos
 from rockrl import distributed as D
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -175,6 +177,11 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     actor = P.make_actor(obs_dim, action_dim, ppo, device)
     critic = P.make_critic(obs_dim, ppo, device)
     P.add_recurrent_primers(env, actor, critic)
+    demo_stats = None
+    if ckpt is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.demos)
+        demo_stats = demos.warm_start(actor, critic, cfg, make_env, device)
+        if main:
+            (run_dir / "demo_init.json").write_text(json.dumps(demo_stats, indent=2))
     D.broadcast_parameters(dist, actor, critic)  # one initial policy for all ranks
     loss, advantage = P.make_loss(actor, critic, ppo)
     optimizer = P.make_optimizer(loss, ppo)
@@ -229,7 +236,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     bar = tqdm(total=total_iterations * fpb * dist.world_size, initial=frames, unit="step", dynamic_ncols=True,
                disable=not (log.progress_bar and main), file=sys.stderr)
     start = time.perf_counter()
-    wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else 0.0
+    # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
+    wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     interrupted = False
     try:
         t_iter = time.perf_counter()

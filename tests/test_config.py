@@ -96,7 +96,7 @@ def test_bad_override_is_a_one_line_config_error_naming_the_key(conf_dir, overri
 
 def test_resolve_runtime_on_cpu(conf_dir):
     cfg = resolve_runtime(compose(["device=cpu"], conf_dir))
-    assert (cfg.device, cfg.sim.device, cfg.sim.num_envs, cfg.episodes) == ("cpu", "cpu", 4, 10)
+    assert (cfg.device, cfg.sim.device, cfg.sim.num_envs, cfg.episodes) == ("cpu", "cpu", 4, 4)
     assert cfg.ppo.frames_per_batch == 2048 * 4  # SB3 n_steps per env
     small = resolve_runtime(compose(["device=cpu", "sim=ci", "ppo.total_steps=4096"], conf_dir))
     assert small.sim.num_envs == 2 and small.ppo.frames_per_batch == 4096  # capped at total_steps

@@ -358,7 +358,8 @@ def test_wilson_interval_in_eval_summary():
     assert s["time_to_goal_mean"] == 1.0 and s["max_tilt_max"] == 0.03
 
 
-def test_evaluate_cli_errors_are_one_line(conf_dir, tmp_path, capsys):
+def test_evaluate_cli_errors_are_one_line(conf_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(E, "SHIPPED_POLICY", tmp_path / "no_policy.pt")  # no checkpoint and nothing shipped
     base = ["--config-dir", str(conf_dir), "sim=ci", "device=cpu", f"env_factory={FACTORY}", f"hydra.run.dir={tmp_path}"]
     for extra, expected in ((["checkpoint=nowhere/last.pt"], "error: nowhere/last.pt: checkpoint not found"),
                             ([], "error: checkpoint: required"), (["+scenario=human", "checkpoint=x.pt"], "error: scenario.mode")):

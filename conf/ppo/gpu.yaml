@@ -15,3 +15,8 @@ minibatch_size: null
 num_minibatches: 4
 steps_per_env: 32
 reward_scale: 0.1
+# Warm start (rockrl.demos): clone the scripted controller from 256 demonstration episodes before the first
+# iteration (~1 min on a GPU), then fine-tune with PPO; the policy starts where the controller is (~0.8
+# success) instead of at a random Gaussian policy. std 0.37 (log_std -1) explores around the cloned motion.
+demo_init:
+  enabled: true

@@ -1,0 +1,29 @@
+"""rockrl.bench: the world sweep's JSON keys and its argument errors (CPU, sim=ci; speed is judged on GPU)."""
+
+import json
+
+from rockrl import bench
+
+
+def test_world_bench_writes_every_key_per_num_envs(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert bench.main(["part=world", "device=cpu", "num_envs=1,2", "sim=ci", "steps=2", "repeats=1",
+                       f"out={out}"]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["device"] == "cpu" and "commit" in rep
+    assert [r["num_envs"] for r in rep["runs"]] == [1, 2]
+    for r in rep["runs"]:
+        for key in ("env_steps_per_s", "train_steps_per_s", "particle_updates_per_s", "naive_ratio"):
+            assert r[key] > 0, key
+        assert r["gpu_mem_gb"] is None and r["kernel_profile"] == {}  # CUDA-only figures
+        assert r["unhealthy_envs"] == 0
+        # particle updates = env steps x particles x substeps
+        assert abs(r["particle_updates_per_s"] / (r["env_steps_per_s"] * r["particles_per_env"] * r["substeps"]) - 1) < 1e-9
+    assert "train-steps/s" in capsys.readouterr().out
+
+
+def test_bench_rejects_unknown_keys_and_parts(capsys):
+    assert bench.main(["part=world", "num_env=4"]) == 2
+    assert bench.main(["part=fluid"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key(s) ['num_env']" in err and "part must be soil or world" in err

@@ -1,0 +1,120 @@
+"""Warm start from demonstrations (rockrl.demos): segmentation, returns, cloning, and the train hook."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rockrl import demos
+from rockrl import ppo as P
+from rockrl.config import compose
+from rockrl.errors import ConfigError
+from rockrl.train import train
+
+
+def test_episode_segments_and_discounted_returns():
+    done = np.array([[0, 0, 1, 0, 1, 0],
+                     [0, 0, 0, 0, 0, 1]], dtype=bool)
+    # env 0: episodes 0..2 and 3..4 (step 5 starts an unfinished one); env 1: 0..5
+    assert demos.episode_segments(done) == [(0, 0, 2), (0, 3, 4), (1, 0, 5)]
+    g = demos.discounted_returns(np.array([1.0, 2.0, 3.0]), 0.5)
+    np.testing.assert_allclose(g, [1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3.0])
+
+
+def _rollout(success_last: bool) -> TensorDict:
+    """A fake [2, 4] rollout: env 0 one episode ending at step 3 (success as given), env 1 never done."""
+    n, t = 2, 4
+    done = torch.zeros(n, t, 1, dtype=torch.bool)
+    done[0, 3] = True
+    success = torch.zeros(n, t, 1, dtype=torch.bool)
+    success[0, 3] = success_last
+    obs = torch.arange(n * t * 17, dtype=torch.float32).reshape(n, t, 17)
+    return TensorDict({"observation": obs, "action": torch.full((n, t, 3), 2.0),  # clipped to 1
+                       "next": TensorDict({"reward": torch.ones(n, t, 1), "done": done,
+                                           "episode": TensorDict({"success": success}, [n, t])}, [n, t])}, [n, t])
+
+
+def test_dataset_filters_successes_and_clips_actions():
+    ds = demos.demonstration_dataset(_rollout(True), gamma=0.5, reward_scale=2.0, success_only=True)
+    assert (ds["episodes"], ds["successes"], ds["bc_from_successes"]) == (1, 1, True)
+    assert ds["bc_obs"].shape == (4, 17) and np.all(ds["bc_act"] == 1.0)
+    np.testing.assert_allclose(ds["value_return"], [2 * (1 + .5 + .25 + .125), 2 * (1 + .5 + .25), 2 * 1.5, 2.0])
+    # no success: all complete episodes are cloned (the unfinished one of env 1 never is)
+    ds = demos.demonstration_dataset(_rollout(False), gamma=0.5, reward_scale=1.0, success_only=True)
+    assert (ds["successes"], ds["bc_from_successes"], ds["bc_obs"].shape[0]) == (0, False, 4)
+
+
+def test_fit_actor_learns_the_demonstrated_mapping_and_sets_the_std():
+    cfg = compose(["ppo=gpu", "device=cpu"])
+    torch.manual_seed(0)
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    obs = torch.rand(2048, 17) * 2 - 1
+    target = torch.tanh(obs[:, :3] * 1.5 - obs[:, 3:6])  # a smooth mapping an MLP can fit
+    td = TensorDict({"observation": obs}, [2048])
+    before = float(((actor(td.clone())["loc"] - target) ** 2).mean())
+    mse = demos.fit_actor(actor, obs, target, "observation", epochs=200, batch=512, lr=3e-3, log_std=-1.5,
+                          gen=torch.Generator().manual_seed(0))
+    after = float(((actor(td.clone())["loc"] - target) ** 2).mean())
+    assert before > 0.1 and after < 0.01 and mse < 0.01
+    assert P.action_std(actor) == pytest.approx(np.exp(-1.5), rel=1e-6)
+
+
+def test_fit_critic_explains_the_returns():
+    cfg = compose(["ppo=gpu", "device=cpu"])
+    torch.manual_seed(0)
+    critic = P.make_critic(17, cfg.ppo, "cpu")
+    obs = torch.rand(2048, 17) * 2 - 1
+    ret = 10.0 * obs[:, 0] - 5.0 * obs[:, 1] ** 2
+    ev = demos.fit_critic(critic, obs, ret, "observation", epochs=200, batch=512, lr=3e-3,
+                          gen=torch.Generator().manual_seed(0))
+    assert ev > 0.95
+
+
+def test_train_warm_starts_from_the_scripted_controller(tmp_path):
+    cfg = compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=2", "ppo.total_steps=64", "ppo.steps_per_env=32",
+                   "ppo.demo_init.num_envs=2", "ppo.demo_init.epochs=100", "task.horizon=120",
+                   "logger.plots=false", "logger.tensorboard=false", "logger.progress_bar=false"])
+    seen = {}
+
+    def recording_controller(env):  # the configured controller, with its demonstrations recorded
+        from rockrl.env import ScriptedCapturePolicy
+
+        pol = ScriptedCapturePolicy(env)
+
+        def call(td):
+            td = pol(td)
+            seen.setdefault("obs", []).append(td["observation"].clone())
+            seen.setdefault("act", []).append(td["action"].clone())
+            return td
+        return call
+
+    import rockrl.demos as D
+    orig = D.load_callable
+    D.load_callable = lambda path, key: recording_controller if key == "baseline_policy" else orig(path, key)
+    try:
+        summary = train(cfg, tmp_path / "run")
+    finally:
+        D.load_callable = orig
+    stats = json.loads((tmp_path / "run" / "demo_init.json").read_text())
+    assert stats["demo_episodes"] == 2 and stats["bc_transitions"] == 240
+    ckpt = torch.load(summary["checkpoint"], weights_only=False)
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    fresh = P.make_actor(17, 3, cfg.ppo, "cpu")
+    actor.load_state_dict(ckpt["policy"])
+    obs, act = torch.cat(seen["obs"]), torch.cat(seen["act"]).clamp(-1, 1)
+    with torch.no_grad():
+        err = float(((actor(TensorDict({"observation": obs}, [len(obs)]))["loc"] - act) ** 2).mean())
+        err0 = float(((fresh(TensorDict({"observation": obs}, [len(obs)]))["loc"] - act) ** 2).mean())
+    # one PPO iteration after the cloning: the policy still does what the controller did
+    assert err < 0.25 * err0, (err, err0)
+    assert P.action_std(actor) < 0.5  # exp(-1) = 0.37 after cloning, not the fresh policy's 1.0
+
+
+def test_demo_init_rejects_memory_policies_and_bad_values(tmp_path):
+    with pytest.raises(ConfigError, match="ppo.demo_init.num_envs"):
+        train(compose(["sim=ci", "device=cpu", "ppo=gpu", "ppo.demo_init.num_envs=0"]), tmp_path / "a")
+    with pytest.raises(ConfigError, match="ppo.demo_init.enabled"):
+        train(compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=1", "ppo.frame_stack=2",
+                       "ppo.total_steps=32", "logger.progress_bar=false"]), tmp_path / "b")

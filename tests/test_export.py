@@ -1,0 +1,54 @@
+"""rockrl.export: the ONNX controller equals the torch actor (normalisation, MLP mean, clip, m/s scale)."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rockrl import export as X
+from rockrl import ppo as P
+from rockrl.checkpoint import rng_state, save_checkpoint
+from rockrl.config import compose, to_container
+
+ort = pytest.importorskip("onnxruntime")
+
+
+def _checkpoint(path, overrides=()):
+    cfg = compose(["device=cpu", *overrides])
+    torch.manual_seed(3)
+    actor = P.make_actor(17 * int(cfg.ppo.frame_stack), 3, cfg.ppo, "cpu")
+    with torch.no_grad():  # a policy with large outputs, so that the clip to [-1, 1] is exercised
+        for p in actor.parameters():
+            p.mul_(0).add_(torch.randn_like(p))
+    save_checkpoint(path, {"policy": actor.state_dict(), "value": {}, "optimizer": {}, "frames": 7, "iteration": 1, "rng": rng_state(),
+                           "config": to_container(cfg), "obs_dim": 17 * int(cfg.ppo.frame_stack), "action_dim": 3})
+    return cfg, actor
+
+
+def test_onnx_controller_matches_the_torch_actor_in_machine_units(tmp_path):
+    cfg, actor = _checkpoint(tmp_path / "ck.pt")
+    report = X.export_onnx(tmp_path / "ck.pt", tmp_path / "policy.onnx", samples=512)
+    assert report["max_abs_action_diff"] <= 1e-4 and report["samples"] == 515
+    # independent check on raw observations in SI units: normalise with the env's bounds by hand
+    from rockrl.env import observation_bounds
+    from rockrl.sim.excavator import ExcavatorParams
+
+    lo, hi = observation_bounds(ExcavatorParams.from_cfg(cfg.machine))
+    raw = X.sample_observations(lo, hi, 64, seed=1)
+    norm = np.clip(2 * (raw - lo) / (hi - lo) - 1, -1, 1).astype(np.float32)
+    with torch.no_grad():
+        want = actor(TensorDict({"observation": torch.as_tensor(norm)}, [64]))["loc"].clamp(-1, 1).numpy()
+    action, speed = ort.InferenceSession(str(tmp_path / "policy.onnx")).run(None, {"observation": raw})
+    np.testing.assert_allclose(action, want, atol=1e-4)
+    np.testing.assert_allclose(speed, want * np.array(cfg.task.action_scale), atol=1e-4)
+    assert (np.abs(action) == 1.0).any()  # the clip is in the graph
+
+
+def test_export_cli_errors_are_one_line(tmp_path, capsys):
+    assert X.main([f"checkpoint={tmp_path / 'missing.pt'}"]) == 2
+    _checkpoint(tmp_path / "lstm.pt", ["ppo.policy=lstm"])
+    assert X.main([f"checkpoint={tmp_path / 'lstm.pt'}", f"out={tmp_path / 'x.onnx'}"]) == 2
+    assert X.main(["checkpoints=x"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert len(err) == 3
+    assert "missing.pt: checkpoint not found" in err[0] and "ppo.policy" in err[1] and "unknown key" in err[2]
