@@ -252,7 +252,7 @@ def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int 
 
 
 def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, overrides=(), repeats: int = 3,
-                naive: bool = True, train: bool = True, profile: bool = True) -> list:
+                naive: bool = True, train: bool = True, profile: bool = True, on_row=None) -> list:
     """The full World (soil + rock + bucket + machine) for each ``num_envs``.
 
     Per num_envs: env_steps_per_s (60 Hz control steps summed over envs; median of ``repeats`` synchronised
@@ -261,6 +261,7 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
     train_steps_per_s (rockrl.train's collection + PPO update, :func:`train_steps_per_s`); with ``naive`` the
     soil substep's particle-updates/s and the naive all-pairs kernel's in the same run (``naive_ratio``, soil
     part: the world's time is ~all soil); with ``profile`` the GPU kernel share of one control step.
+    ``on_row(rows so far)`` is called after each num_envs (so a sweep cut short keeps what it measured).
     """
     from rockrl.config import compose
     from rockrl.sim.world import World
@@ -304,6 +305,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
         if train:
             row["train_steps_per_s"] = train_steps_per_s(device, int(n), overrides)
         out.append(row)
+        if on_row is not None:
+            on_row(out)
     return out
 
 
@@ -376,11 +379,18 @@ def current_commit() -> str | None:
 def _main_world(args) -> int:
     envs = [int(x) for x in args.get("num_envs", "2").split(",")]
     sim = args.get("sim", "default")
-    rows = bench_world(device=args.get("device", "auto"), num_envs_list=envs, steps=int(args.get("steps", 30)),
-                       overrides=[f"sim={sim}"], repeats=int(args.get("repeats", 3)), naive=_flag(args, "naive"),
-                       train=_flag(args, "train"), profile=_flag(args, "profile"))
-    commit = current_commit()
     dev = resolve_device(args.get("device", "auto"))
+    commit = current_commit()
+
+    def write(rows):
+        if "out" in args:
+            Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
+            Path(args["out"]).write_text(json.dumps({"device": dev, "device_name": wp.get_device(dev).name,
+                                                     "commit": commit, "sim": sim, "runs": rows}, indent=2))
+
+    rows = bench_world(device=dev, num_envs_list=envs, steps=int(args.get("steps", 30)), overrides=[f"sim={sim}"],
+                       repeats=int(args.get("repeats", 3)), naive=_flag(args, "naive"), train=_flag(args, "train"),
+                       profile=_flag(args, "profile"), on_row=write)
     print(f"world on {dev} ({wp.get_device(dev).name}), sim={sim}, commit {commit}")
     print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:
@@ -393,9 +403,6 @@ def _main_world(args) -> int:
         if top:
             print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
     if "out" in args:
-        Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
-        Path(args["out"]).write_text(json.dumps({"device": dev, "device_name": wp.get_device(dev).name,
-                                                 "commit": commit, "sim": sim, "runs": rows}, indent=2))
         print(f"  wrote {args['out']}")
     return 0
 

@@ -92,18 +92,22 @@ def read_metrics(csv_path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, weight: float = 0.9) -> Path:
+    """Mean episode return and success rate (raw and EMA-smoothed) against env steps (top row) and against
+    the run's wall-clock time in minutes (bottom row), from a run's metrics.csv."""
     m = read_metrics(csv_path)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, key, label in ((axes[0], "return_mean", "mean episode return"),
-                           (axes[1], "success_rate", "success rate")):
-        x, y = m.get("frames", np.zeros(0)), m.get(key, np.zeros(0))
-        ax.plot(x, y, alpha=0.3, color="tab:blue")
-        ax.plot(x, ema_smooth(y, weight), color="tab:blue", label=f"smoothed (w_s={weight:g})")
-        ax.set_xlabel("env steps")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[1].set_ylim(-0.02, 1.02)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    wall_min = m.get("wall_s", np.zeros(0)) / 60.0
+    for row, (x, xlabel) in enumerate(((m.get("frames", np.zeros(0)), "env steps"), (wall_min, "wall-clock [min]"))):
+        for ax, key, label in ((axes[row, 0], "return_mean", "mean episode return"),
+                               (axes[row, 1], "success_rate", "success rate")):
+            y = m.get(key, np.zeros(0))
+            ax.plot(x, y, alpha=0.3, color="tab:blue")
+            ax.plot(x, ema_smooth(y, weight), color="tab:blue", label=f"smoothed (w_s={weight:g})")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        axes[row, 1].set_ylim(-0.02, 1.02)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
