@@ -52,3 +52,24 @@ def test_export_cli_errors_are_one_line(tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
     assert len(err) == 3
     assert "missing.pt: checkpoint not found" in err[0] and "ppo.policy" in err[1] and "unknown key" in err[2]
+
+
+def test_evaluate_without_checkpoint_takes_the_shipped_policy(tmp_path, monkeypatch):
+    from rockrl import evaluate as E
+
+    _checkpoint(tmp_path / "shipped.pt")
+    monkeypatch.setattr(E, "SHIPPED_POLICY", tmp_path / "shipped.pt")
+    cfg = E.resolve_eval_runtime(compose(["device=cpu", "episodes=2"]))
+    assert cfg.checkpoint == str(tmp_path / "shipped.pt")
+    assert cfg.sim.num_envs == 2  # auto envs: no more than the episodes asked for
+    cfg = E.resolve_eval_runtime(compose(["device=cpu", "sim.num_envs=3", "checkpoint=x.pt"]))
+    assert (cfg.checkpoint, cfg.sim.num_envs, cfg.episodes) == ("x.pt", 3, 4)  # explicit choices stay
+
+
+def test_the_shipped_policy_loads_and_exports(tmp_path):
+    from rockrl.evaluate import SHIPPED_POLICY
+
+    if not SHIPPED_POLICY.is_file():
+        pytest.skip(f"no shipped policy at {SHIPPED_POLICY}")
+    report = X.export_onnx(SHIPPED_POLICY, tmp_path / "shipped.onnx", samples=256)
+    assert report["max_abs_action_diff"] <= 1e-4
