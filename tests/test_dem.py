@@ -261,3 +261,74 @@ def test_cuda_graph_capture_matches_eager_and_cpu():
         cpu.set_state(pos, vel)
         cpu.simulate(6 * k)
         assert np.allclose(eager.pos.numpy(), cpu.pos.numpy(), atol=1e-3)
+
+
+# --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("max_neighbors", [32, 5])
+def test_rebuild_matches_brute_force_lists_and_carries_history_by_neighbour(max_neighbors):
+    """The rebuild gives each particle its brute-force neighbours sorted by index (a sorted subset of
+    ``max_neighbors`` of them, the rest counted as overflow, when full) and each slot the history its
+    neighbour had in a known old list (zero for a new contact); old entries of pairs now apart vanish."""
+    mat = dirt(polydispersity=0.1)
+    sim_cfg = {"neighbor": {"skin": 2.0, "max_neighbors": max_neighbors}}  # wide skin: ~10-20 neighbours
+    rng = np.random.default_rng(7)
+    n_envs, n = 2, 30
+    pos = random_spheres(n_envs, n, rng, z_range=(-0.9, -0.2)).reshape(-1, 3)
+    rad = (R * (1 + rng.uniform(-0.1, 0.1, size=n_envs * n))).astype(np.float32)
+    dem = SoilDEM(n_envs, n, mat, BOX, sim_cfg)
+    dem.set_state(pos, radius=rad)
+    p = dem.pos.numpy().astype(np.float64)
+    r = dem.radius.numpy().astype(np.float64)
+    N = n_envs * n
+    gap = np.linalg.norm(p[:, None] - p[None], axis=2) - r[:, None] - r[None]
+    same_env = (np.arange(N)[:, None] // n) == (np.arange(N)[None] // n)
+    assert np.abs(gap - dem.cutoff_extra)[same_env].min() > 1e-5  # no pair at the cut-off: exact reference
+    true_nbrs = [np.flatnonzero(same_env[i] & (gap[i] < dem.cutoff_extra) & (np.arange(N) != i)) for i in range(N)]
+
+    # a known old list per particle: half of its neighbours (every other one) and 2 particles now apart,
+    # sorted by index, history encoding (particle, neighbour)
+    old_idx = np.zeros((max_neighbors, N), np.int32)
+    old_cnt = np.zeros(N, np.int32)
+    old_t = np.zeros((max_neighbors, N, 3), np.float32)
+    old_r = np.zeros((max_neighbors, N, 3), np.float32)
+    history = {}
+    for i in range(N):
+        env = i // n
+        apart = [j for j in range(env * n, (env + 1) * n) if j != i and j not in true_nbrs[i]]
+        old = np.sort(np.concatenate([true_nbrs[i][::2], rng.choice(apart, 2, replace=False)]))[:max_neighbors]
+        old_cnt[i] = len(old)
+        old_idx[: len(old), i] = old
+        for s, j in enumerate(old):
+            history[i, j] = ((i, j, 1.0), (-1.0, j, i))
+            old_t[s, i], old_r[s, i] = history[i, j]
+    dem.nbr_index.assign(old_idx)
+    dem.nbr_count.assign(old_cnt)
+    dem.nbr_tspring.assign(old_t)
+    dem.nbr_rspring.assign(old_r)
+    dem.overflow_count.zero_()
+    dem.rebuild_neighbors()
+
+    idx, cnt = dem.nbr_index.numpy(), dem.nbr_count.numpy()
+    t, rs = dem.nbr_tspring.numpy(), dem.nbr_rspring.numpy()
+    overflow = np.zeros(n_envs, np.int64)
+    carried = fresh = 0
+    for i in range(N):
+        lst = idx[: cnt[i], i]
+        assert cnt[i] == min(len(true_nbrs[i]), max_neighbors)
+        assert np.all(np.diff(lst) > 0) and set(lst) <= set(true_nbrs[i])
+        if len(true_nbrs[i]) <= max_neighbors:
+            assert np.array_equal(lst, true_nbrs[i])
+        overflow[i // n] += max(0, len(true_nbrs[i]) - max_neighbors)
+        for s, j in enumerate(lst):
+            want_t, want_r = history.get((i, j), ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+            assert np.array_equal(t[s, i], np.float32(want_t)), (i, s, j)
+            assert np.array_equal(rs[s, i], np.float32(want_r)), (i, s, j)
+            carried += (i, j) in history
+            fresh += (i, j) not in history
+    assert carried > 100 and fresh > 100  # both cases exercised
+    assert np.array_equal(dem.overflow_count.numpy(), overflow)
+    if max_neighbors == 32:
+        assert overflow.sum() == 0 and max(len(a) for a in true_nbrs) > 10
+    else:
+        assert overflow.sum() > 0
+
