@@ -332,3 +332,10 @@ def test_rebuild_matches_brute_force_lists_and_carries_history_by_neighbour(max_
     else:
         assert overflow.sum() > 0
 
+
+def test_max_neighbors_above_the_kernel_limit_is_a_config_error():
+    from rockrl.errors import ConfigError
+    from rockrl.sim.dem import MAX_NEIGHBORS_LIMIT
+
+    with pytest.raises(ConfigError, match="max_neighbors"):
+        SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"max_neighbors": MAX_NEIGHBORS_LIMIT + 1}})

@@ -91,6 +91,13 @@ def cell_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), num: int, cell_sta
         cell_end[k] = i + 1
 
 
+# Verlet lists are collected per thread in a local fixed-size vector (written to the slot-major global
+# arrays once per slot); ``sim.neighbor.max_neighbors`` must not exceed it.
+MAX_NEIGHBORS_LIMIT = 32
+nbr_vec = wp.types.vector(length=MAX_NEIGHBORS_LIMIT, dtype=wp.int32)
+INT32_MAX = wp.constant(2147483647)
+
+
 @wp.kernel
 def build_neighbors_kernel(
     pos: wp.array(dtype=wp.vec3),
@@ -123,7 +130,11 @@ def build_neighbors_kernel(
     xi = pos[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
+    x_lo = wp.max(c[0] - 1, 0)
+    x_hi = wp.min(c[0] + 1, nx - 1)
+    lst = nbr_vec()  # the list, sorted by neighbour index (max_neighbors <= MAX_NEIGHBORS_LIMIT)
     count = int(0)
+    dropped = int(0)
     # 9 rows (dz, dy) of 3 x-adjacent cells; their keys are consecutive, so each row is one contiguous
     # run of the sorted array. A dynamic loop (9 > max_unroll) keeps the kernel small on GPU.
     for row in range(9):
@@ -132,17 +143,20 @@ def build_neighbors_kernel(
         if z < 0 or z >= nz or y < 0 or y >= ny:
             continue
         base = env * cells_per_env + (z * ny + y) * nx
-        x_lo = wp.max(c[0] - 1, 0)
-        x_hi = wp.min(c[0] + 1, nx - 1)
+        # the run starts at the first occupied cell of the row and ends at the last one
         start = int(-1)
-        end = int(-1)
+        x_first = int(-1)
         for x in range(x_lo, x_hi + 1):
-            if cell_start[base + x] >= 0:
-                if start < 0:
-                    start = cell_start[base + x]
-                end = cell_end[base + x]
+            if start < 0:
+                start = cell_start[base + x]
+                x_first = x
         if start < 0:
             continue
+        end = int(-1)
+        x_last = x_hi
+        while end < 0 and x_last >= x_first:
+            end = cell_end[base + x_last]
+            x_last -= 1
         for s in range(start, end):
             j = sorted_index[s]
             if j == i:
@@ -152,25 +166,37 @@ def build_neighbors_kernel(
                     # insertion by neighbour index: list order independent of the sort
                     k = count
                     while k > 0:
-                        prev = new_index[k - 1, i]
+                        prev = lst[k - 1]
                         if prev < j:
                             break
-                        new_index[k, i] = prev
+                        lst[k] = prev
                         k -= 1
-                    new_index[k, i] = j
+                    lst[k] = j
                     count += 1
                 else:
-                    wp.atomic_add(overflow_count, env, 1)
+                    dropped += 1
+    if dropped > 0:
+        wp.atomic_add(overflow_count, env, dropped)
     new_count[i] = count
+    # history carried over by neighbour index: both lists are sorted, so a two-pointer merge
     n_old = old_count[i]
+    k_old = int(0)
+    j_old = INT32_MAX
+    if n_old > 0:
+        j_old = old_index[0, i]
     for s in range(count):
-        j = new_index[s, i]
+        j = lst[s]
+        while j_old < j:
+            k_old += 1
+            j_old = INT32_MAX
+            if k_old < n_old:
+                j_old = old_index[k_old, i]
         t_spring = wp.vec3(0.0)
         r_spring = wp.vec3(0.0)
-        for k in range(n_old):
-            if old_index[k, i] == j:
-                t_spring = old_tspring[k, i]
-                r_spring = old_rspring[k, i]
+        if j_old == j:
+            t_spring = old_tspring[k_old, i]
+            r_spring = old_rspring[k_old, i]
+        new_index[s, i] = j
         new_tspring[s, i] = t_spring
         new_rspring[s, i] = r_spring
     pos_at_rebuild[i] = xi
@@ -502,6 +528,9 @@ class SoilDEM:
         self.max_neighbors = int(cfg_get(nb, "max_neighbors", 24))
         require(self.skin > 0, "sim.neighbor.skin", "must be > 0", self.skin)
         require(self.max_neighbors >= 1, "sim.neighbor.max_neighbors", "must be >= 1", self.max_neighbors)
+        require(self.max_neighbors <= MAX_NEIGHBORS_LIMIT, "sim.neighbor.max_neighbors",
+                f"must be <= {MAX_NEIGHBORS_LIMIT} (rockrl.sim.dem.MAX_NEIGHBORS_LIMIT, the per-thread list "
+                "of the rebuild kernel)", self.max_neighbors)
         max_speed = float(cfg_get(nb, "max_speed", 2.0))
         interval = cfg_get(nb, "rebuild_interval", "auto")
         if interval in ("auto", None):
