@@ -8,7 +8,8 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
 
 1. every ``rebuild_interval`` substeps: cell keys ``env * cells_per_env + cell`` -> radix sort -> cell
    ranges -> Verlet lists (cut-off r_i + r_j + cohesion_gap + skin, at most ``max_neighbors`` slots,
-   sorted by neighbour index, tangential/rolling history carried over by neighbour index);
+   sorted by neighbour index, tangential/rolling history carried over by neighbour index, in place:
+   each thread owns its column of the slot-major lists, so no scratch lists and no copies);
 2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
    deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``;
 3. ``integrate``: v += F/m dt, w += T/I dt, x += v dt; particles that tunnel out of the bed are put back
@@ -113,14 +114,10 @@ def build_neighbors_kernel(
     sorted_index: wp.array(dtype=wp.int32),
     cutoff_extra: float,
     max_neighbors: int,
-    old_index: wp.array2d(dtype=wp.int32),
-    old_count: wp.array(dtype=wp.int32),
-    old_tspring: wp.array2d(dtype=wp.vec3),
-    old_rspring: wp.array2d(dtype=wp.vec3),
-    new_index: wp.array2d(dtype=wp.int32),
-    new_count: wp.array(dtype=wp.int32),
-    new_tspring: wp.array2d(dtype=wp.vec3),
-    new_rspring: wp.array2d(dtype=wp.vec3),
+    nbr_index: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
+    nbr_tspring: wp.array2d(dtype=wp.vec3),
+    nbr_rspring: wp.array2d(dtype=wp.vec3),
     pos_at_rebuild: wp.array(dtype=wp.vec3),
     overflow_count: wp.array(dtype=wp.int32),
 ):
@@ -177,28 +174,44 @@ def build_neighbors_kernel(
                     dropped += 1
     if dropped > 0:
         wp.atomic_add(overflow_count, env, dropped)
-    new_count[i] = count
-    # history carried over by neighbour index: both lists are sorted, so a two-pointer merge
-    n_old = old_count[i]
+    # history carried over by neighbour index, IN PLACE (thread i owns column i of the list arrays):
+    # (1) both lists are sorted, so a two-pointer merge finds the old slot src[s] of each new slot s
+    # (-1: a new contact); s -> src[s] is strictly increasing on the matched slots.
+    src = nbr_vec()
+    n_old = nbr_count[i]
     k_old = int(0)
     j_old = INT32_MAX
     if n_old > 0:
-        j_old = old_index[0, i]
+        j_old = nbr_index[0, i]
     for s in range(count):
         j = lst[s]
         while j_old < j:
             k_old += 1
             j_old = INT32_MAX
             if k_old < n_old:
-                j_old = old_index[k_old, i]
-        t_spring = wp.vec3(0.0)
-        r_spring = wp.vec3(0.0)
+                j_old = nbr_index[k_old, i]
+        src[s] = -1
         if j_old == j:
-            t_spring = old_tspring[k_old, i]
-            r_spring = old_rspring[k_old, i]
-        new_index[s, i] = j
-        new_tspring[s, i] = t_spring
-        new_rspring[s, i] = r_spring
+            src[s] = k_old
+    # (2) moves to a lower slot, ascending, then (3) moves to a higher slot, descending: by monotonicity
+    # no move overwrites a slot that a later move still reads (as memmove); (4) new contacts start at zero.
+    for s in range(count):
+        k = src[s]
+        if k > s:
+            nbr_tspring[s, i] = nbr_tspring[k, i]
+            nbr_rspring[s, i] = nbr_rspring[k, i]
+    for q in range(count):
+        s = count - 1 - q
+        k = src[s]
+        if k >= 0 and k < s:
+            nbr_tspring[s, i] = nbr_tspring[k, i]
+            nbr_rspring[s, i] = nbr_rspring[k, i]
+    for s in range(count):
+        if src[s] < 0:
+            nbr_tspring[s, i] = wp.vec3(0.0)
+            nbr_rspring[s, i] = wp.vec3(0.0)
+        nbr_index[s, i] = lst[s]
+    nbr_count[i] = count
     pos_at_rebuild[i] = xi
 
 
@@ -561,10 +574,6 @@ class SoilDEM:
         self.nbr_count = wp.zeros(n, dtype=wp.int32, device=d)
         self.nbr_tspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
         self.nbr_rspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
-        self._new_index = wp.zeros((s, n), dtype=wp.int32, device=d)
-        self._new_count = wp.zeros(n, dtype=wp.int32, device=d)
-        self._new_tspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
-        self._new_rspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
         self.wall_tspring = wp.zeros((NUM_WALLS, n), dtype=wp.vec3, device=d)
         self.wall_rspring = wp.zeros((NUM_WALLS, n), dtype=wp.vec3, device=d)
         self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
@@ -598,12 +607,7 @@ class SoilDEM:
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self._cell_start, self._cell_end, self._values, self.cutoff_extra, self.max_neighbors,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring,
-            self._new_index, self._new_count, self._new_tspring, self._new_rspring,
-            self.pos_at_rebuild, self.overflow_count], device=d)
-        wp.copy(self.nbr_index, self._new_index)
-        wp.copy(self.nbr_count, self._new_count)
-        wp.copy(self.nbr_tspring, self._new_tspring)
-        wp.copy(self.nbr_rspring, self._new_rspring)
+            self.pos_at_rebuild, self.overflow_count], device=d)  # in place: no scratch lists, no copies
 
     def compute_forces(self) -> None:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed)."""
