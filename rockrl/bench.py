@@ -364,16 +364,19 @@ def _flag(args, key: str, default: bool = True) -> bool:
 
 
 def current_commit() -> str | None:
-    """Short git commit of the checkout, or $ROCKRL_COMMIT where the tree travels without .git (GPU machine)."""
+    """$ROCKRL_COMMIT when set (the GPU machine gets a copy of the working tree, whose .git, if any, is not
+    this checkout's), else the short git commit of the checkout."""
     import os
     import subprocess
 
+    if os.environ.get("ROCKRL_COMMIT"):
+        return os.environ["ROCKRL_COMMIT"]
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                              cwd=CONF.parent).stdout.strip()
     except OSError:
         out = ""
-    return out or os.environ.get("ROCKRL_COMMIT") or None
+    return out or None
 
 
 def _main_world(args) -> int:

@@ -43,6 +43,7 @@ class DemoInitConfig:
     enabled: bool = False
     num_envs: int = 256
     rollouts: int = 1
+    dagger_rounds: int = 0
     success_only: bool = True
     epochs: int = 30
     batch_size: int = 4096
@@ -239,6 +240,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     d = p.demo_init
     for key in ("num_envs", "rollouts", "epochs", "batch_size"):
         require(getattr(d, key) >= 1, f"ppo.demo_init.{key}", "must be >= 1", getattr(d, key))
+    require(d.dagger_rounds >= 0, "ppo.demo_init.dagger_rounds", "must be >= 0", d.dagger_rounds)
     require(d.lr > 0 and math.isfinite(d.lr), "ppo.demo_init.lr", "must be > 0", d.lr)
     require(math.isfinite(d.log_std), "ppo.demo_init.log_std", "must be a finite number", d.log_std)
 

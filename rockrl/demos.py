@@ -12,6 +12,15 @@ rockrl.scripted) already solves most episodes, so with ``ppo.demo_init.enabled``
 3. fit the critic to the discounted returns of the controller's complete episodes (rewards scaled by
    ppo.reward_scale, as PPO sees them), so the first PPO advantages are not those of a random critic.
 
+Cloning alone compounds its errors: the controller is a state machine (approach, descend, drag, curl, carry)
+and the network, which sees only o_t, drifts into states the controller never visited (measured on an H100:
+MSE 0.002 on 248k demonstration steps, yet 0.02 closed-loop success where the controller has 0.96). So with
+``demo_init.dagger_rounds`` = k > 0, k DAgger rounds follow (Ross et al. 2011): the cloned policy drives
+(deterministic mean), the controller runs alongside in shadow on the same observations (its phase machine
+follows the policy's trajectory) and labels every visited state with its action; the labels are added to the
+set and the actor is refitted on all of it. The critic is fitted to the returns of the last rollout (the
+policy PPO starts from).
+
 Only the memoryless MLP policy is supported (``ppo.policy=mlp``, ``ppo.frame_stack=1``): the controller
 reads the paper's 17-d observation, the cloned network sees the same.
 """
@@ -26,6 +35,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
 from rockrl.cfgutil import cfg_get
@@ -41,21 +51,43 @@ def demo_config(cfg: DictConfig) -> DictConfig:
     return demo
 
 
-def collect_demonstrations(cfg: DictConfig, make_env, make_controller=None) -> TensorDict:
-    """Roll the scripted controller for demo_init.rollouts x task.horizon steps in an env of
-    demo_init.num_envs envs; returns the rollout [num_envs, T] (observation, action, next: reward, done,
-    episode info). The env is closed afterwards."""
-    di = cfg.ppo.demo_init
+def demo_env(cfg: DictConfig, make_env, make_controller=None):
+    """(env, controller) of the demonstrations: demo_init.num_envs envs, seeded apart from the training env."""
     env = make_env(demo_config(cfg))
+    env.set_seed(int(cfg.seed) + 7_919)  # episodes distinct from the training env's first ones
+    return env, (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
+
+
+class ShadowLabeller:
+    """DAgger driver: the policy's deterministic action drives the env; the controller, fed the same
+    observations (so its phases follow this trajectory), writes its own action as ``expert_action``."""
+
+    def __init__(self, actor, controller):
+        self.actor, self.controller = actor, controller
+
+    def __call__(self, td):
+        label = self.controller(td).get("action").clone()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.actor(TensorDict({P.OBS_KEY: td.get(P.OBS_KEY)}, batch_size=td.batch_size))
+        td.set("action", out.get("loc").clamp(-1.0, 1.0))
+        td.set("expert_action", label)
+        return td
+
+
+def rollout(env, driver, cfg: DictConfig) -> TensorDict:
+    """demo_init.rollouts x task.horizon steps of all envs under ``driver`` (auto-reset, never breaking)."""
+    steps = int(cfg.ppo.demo_init.rollouts) * int(cfg.task.horizon)
+    with torch.no_grad():
+        return env.rollout(max_steps=steps, policy=driver, break_when_any_done=False, auto_reset=True)
+
+
+def collect_demonstrations(cfg: DictConfig, make_env, make_controller=None) -> TensorDict:
+    """The controller's own rollout [num_envs, T] (observation, action, next: reward, done, episode info)."""
+    env, controller = demo_env(cfg, make_env, make_controller)
     try:
-        env.set_seed(int(cfg.seed) + 7_919)  # episodes distinct from the training env's first ones
-        controller = (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
-        steps = int(di.rollouts) * int(cfg.task.horizon)
-        with torch.no_grad():
-            data = env.rollout(max_steps=steps, policy=controller, break_when_any_done=False, auto_reset=True)
+        return rollout(env, controller, cfg)
     finally:
         env.close()
-    return data
 
 
 def episode_segments(done: np.ndarray) -> list[tuple[int, int, int]]:
@@ -147,34 +179,59 @@ def fit_critic(critic, obs: torch.Tensor, ret: torch.Tensor, in_key: str, epochs
         return float(1.0 - torch.var(ret - v) / torch.var(ret).clamp_min(1e-12))
 
 
+def success_rate(data: TensorDict) -> float:
+    """Success rate of the complete episodes of a rollout [N, T] (nan if none finished)."""
+    done = data.get(("next", "done")).reshape(data.shape).cpu().numpy().astype(bool)
+    success = data.get(("next", "episode", "success")).reshape(data.shape).cpu().numpy().astype(bool)
+    return float(success[done].mean()) if done.any() else float("nan")
+
+
 def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller=None) -> dict:
-    """Collect demonstrations and clone them into ``actor`` (and ``critic``); returns the stats it printed."""
+    """Clone the controller into ``actor`` (+ DAgger rounds) and fit ``critic``; returns the stats it printed."""
     ppo = cfg.ppo
     di = ppo.demo_init
     require(P.policy_in_key(ppo) == P.OBS_KEY and not P.is_recurrent(ppo), "ppo.demo_init.enabled",
             "needs the memoryless MLP policy (ppo.policy=mlp, ppo.frame_stack=1)")
     t0 = time.perf_counter()
-    data = collect_demonstrations(cfg, make_env, make_controller)
-    t_collect = time.perf_counter() - t0
-    ds = demonstration_dataset(data, float(ppo.gamma), float(ppo.reward_scale), bool(di.success_only))
     gen = torch.Generator().manual_seed(int(cfg.seed))
-    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
-    mse = fit_actor(actor, as_t(ds["bc_obs"]), as_t(ds["bc_act"]), P.OBS_KEY, int(di.epochs), int(di.batch_size),
-                    float(di.lr), float(di.log_std), gen)
+    as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+    fit = lambda o, a: fit_actor(actor, o, a, P.OBS_KEY, int(di.epochs), int(di.batch_size), float(di.lr),  # noqa: E731
+                                 float(di.log_std), gen)
+    env, controller = demo_env(cfg, make_env, make_controller)
+    try:
+        data = rollout(env, controller, cfg)
+        t_collect = time.perf_counter() - t0
+        ds = demonstration_dataset(data, float(ppo.gamma), float(ppo.reward_scale), bool(di.success_only))
+        bc_obs, bc_act = as_t(ds["bc_obs"]), as_t(ds["bc_act"])
+        mse = fit(bc_obs, bc_act)
+        rounds = []
+        for _ in range(int(di.dagger_rounds)):
+            data = rollout(env, ShadowLabeller(actor, controller), cfg)
+            obs = data.get(P.OBS_KEY).reshape(-1, data.get(P.OBS_KEY).shape[-1]).float()
+            label = data.get("expert_action").reshape(-1, 3).float().clamp(-1.0, 1.0)
+            bc_obs, bc_act = torch.cat([bc_obs, obs.to(device)]), torch.cat([bc_act, label.to(device)])
+            rounds.append({"policy_success_rate": success_rate(data), "labelled_steps": int(obs.shape[0])})
+            mse = fit(bc_obs, bc_act)
+            print(f"rockrl.train: demo_init: DAgger round {len(rounds)}: the cloned policy succeeded in "
+                  f"{rounds[-1]['policy_success_rate']:.2f} of its episodes; refitted on {bc_obs.shape[0]} steps "
+                  f"(MSE {mse:.4f})", file=sys.stderr)
+    finally:
+        env.close()
     ev = None
-    if bool(di.critic):
-        ev = fit_critic(critic, as_t(ds["value_obs"]), as_t(ds["value_return"]), P.OBS_KEY, int(di.epochs),
+    if bool(di.critic):  # the returns of the last rollout: the controller's, or the cloned policy's
+        vs = demonstration_dataset(data, float(ppo.gamma), float(ppo.reward_scale), False)
+        ev = fit_critic(critic, as_t(vs["value_obs"]), as_t(vs["value_return"]), P.OBS_KEY, int(di.epochs),
                         int(di.batch_size), float(di.lr), gen)
     stats = {"demo_episodes": ds["episodes"], "demo_successes": ds["successes"],
-             "demo_success_rate": ds["successes"] / ds["episodes"], "bc_transitions": int(ds["bc_obs"].shape[0]),
-             "bc_from_successes": ds["bc_from_successes"], "bc_mse": mse, "critic_explained_variance": ev,
-             "collect_s": t_collect, "total_s": time.perf_counter() - t0}
+             "demo_success_rate": ds["successes"] / ds["episodes"], "bc_transitions": int(bc_obs.shape[0]),
+             "bc_from_successes": ds["bc_from_successes"], "bc_mse": mse, "dagger_rounds": rounds,
+             "critic_explained_variance": ev, "collect_s": t_collect, "total_s": time.perf_counter() - t0}
     if bool(di.success_only) and not ds["bc_from_successes"]:
         print("rockrl.train: demo_init: no demonstration succeeded; cloned all complete episodes", file=sys.stderr)
     ev_txt = "-" if ev is None else f"{ev:.2f}"
     print(f"rockrl.train: demo_init: {ds['successes']}/{ds['episodes']} scripted episodes succeeded; cloned "
-          f"{stats['bc_transitions']} steps (MSE {mse:.4f}), critic explained variance {ev_txt}, "
-          f"{stats['total_s']:.0f} s", file=sys.stderr)
+          f"{stats['bc_transitions']} steps (MSE {mse:.4f}, {len(rounds)} DAgger rounds), critic explained "
+          f"variance {ev_txt}, {stats['total_s']:.0f} s", file=sys.stderr)
     return stats
 
 

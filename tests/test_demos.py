@@ -118,3 +118,33 @@ def test_demo_init_rejects_memory_policies_and_bad_values(tmp_path):
     with pytest.raises(ConfigError, match="ppo.demo_init.enabled"):
         train(compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=1", "ppo.frame_stack=2",
                        "ppo.total_steps=32", "logger.progress_bar=false"]), tmp_path / "b")
+
+
+def test_shadow_labeller_drives_with_the_policy_and_labels_with_the_controller():
+    cfg = compose(["ppo=gpu", "device=cpu"])
+    torch.manual_seed(0)
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    with torch.no_grad():  # a policy whose mean saturates, so the clip is visible
+        for p in actor.parameters():
+            p.mul_(0).add_(torch.randn_like(p))
+
+    def controller(td):
+        td.set("action", torch.full((td.shape[0], 3), 0.5))
+        return td
+
+    obs = torch.rand(6, 17) * 2 - 1
+    td = demos.ShadowLabeller(actor, controller)(TensorDict({"observation": obs}, [6]))
+    with torch.no_grad():
+        loc = actor(TensorDict({"observation": obs}, [6]))["loc"]
+    assert torch.equal(td["expert_action"], torch.full((6, 3), 0.5))
+    assert torch.allclose(td["action"], loc.clamp(-1, 1)) and (td["action"].abs() == 1).any()
+
+
+def test_dagger_rounds_add_the_controllers_labels_of_the_policys_states(tmp_path):
+    cfg = compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=2", "ppo.total_steps=64", "ppo.steps_per_env=32",
+                   "ppo.demo_init.num_envs=2", "ppo.demo_init.dagger_rounds=2", "ppo.demo_init.epochs=5",
+                   "task.horizon=30", "logger.plots=false", "logger.tensorboard=false", "logger.progress_bar=false"])
+    train(cfg, tmp_path / "run")
+    stats = json.loads((tmp_path / "run" / "demo_init.json").read_text())
+    assert [r["labelled_steps"] for r in stats["dagger_rounds"]] == [60, 60]
+    assert stats["bc_transitions"] == 60 + 2 * 60  # no success in 30 steps: all demo steps, then 2 x 60 labels

@@ -36,7 +36,8 @@ lstm_seq_len: 32              # BPTT chunk length in steps (0.53 s at 60 Hz); mu
 demo_init:
   enabled: false
   num_envs: 256                # envs of the demonstration rollout (the training config otherwise)
-  rollouts: 1                  # rollouts of task.horizon steps each, all demo envs together
+  rollouts: 1                  # rollouts of task.horizon steps each, all demo envs together (per round)
+  dagger_rounds: 0             # then k DAgger rounds: the cloned policy drives, the controller labels (rockrl.demos)
   success_only: true           # clone only the episodes that ended in success (filtered BC)
   epochs: 30                   # passes over the demonstrations (actor and critic alike)
   batch_size: 4096
