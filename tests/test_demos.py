@@ -74,7 +74,7 @@ def test_fit_critic_explains_the_returns():
 
 def test_train_warm_starts_from_the_scripted_controller(tmp_path):
     cfg = compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=2", "ppo.total_steps=64", "ppo.steps_per_env=32",
-                   "ppo.demo_init.num_envs=2", "ppo.demo_init.epochs=100", "task.horizon=120",
+                   "ppo.demo_init.num_envs=2", "ppo.demo_init.dagger_rounds=0", "ppo.demo_init.epochs=100", "task.horizon=120",
                    "logger.plots=false", "logger.tensorboard=false", "logger.progress_bar=false"])
     seen = {}
 
