@@ -337,6 +337,39 @@ def _apex(pivot, anchor, r_pivot, r_anchor, branch):
     return x, branch * r_anchor / (r_pivot * dl * s), ok
 
 
+# batched forms over a leading axis: points (n, 2) (or (2,), broadcast), angles and lengths (n,); same
+# arithmetic, operation for operation, as the scalar helpers above (forward_kinematics_batch agrees with
+# forward_kinematics to rounding)
+
+
+def _rot_batch(beta: np.ndarray, v: np.ndarray) -> np.ndarray:
+    c, s = np.cos(beta), np.sin(beta)
+    v = np.broadcast_to(v, (len(c), 2))
+    return np.stack([v[:, 0] * c + v[:, 1] * s, -v[:, 0] * s + v[:, 1] * c], -1)
+
+
+def _swirl_batch(r: np.ndarray) -> np.ndarray:
+    return np.stack([r[:, 1], -r[:, 0]], -1)
+
+
+def _angle_batch(v: np.ndarray) -> np.ndarray:
+    return np.arctan2(-v[:, 1], v[:, 0])
+
+
+def _apex_batch(pivot, anchor, r_pivot, r_anchor, branch):
+    """``_apex`` for n triangles: pivot, anchor (n, 2) or (2,), r_anchor (n,) -> X (n, 2), d(angle)/d r_anchor
+    (n,), closes (n,) bool."""
+    d = np.broadcast_to(anchor - pivot, (len(r_anchor), 2))
+    dl = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    dh = d / dl[:, None]
+    c = (r_pivot**2 + dl**2 - r_anchor**2) / (2 * r_pivot * dl)
+    ok = np.abs(c) < 1.0
+    c = np.clip(c, -1.0, 1.0)
+    s = np.sqrt(np.maximum(1.0 - c * c, 1e-12))
+    x = pivot + r_pivot * (c[:, None] * dh + branch * s[:, None] * _swirl_batch(dh))
+    return x, branch * r_anchor / (r_pivot * dl * s), ok
+
+
 class Excavator:
     """Numpy (float64) reference of the Warp functions below; also gives link polylines for rendering."""
 
@@ -374,6 +407,49 @@ class Excavator:
             bucket_cog=bucket_pin + _rot(alpha, p.link_cog[2]),
             boom_angle=boom, arm_angle=arm, bucket_angle=alpha, dtheta_dq=np.array([k1, k2, kr * ratio]),
             cylinder_length=length, valid=bool(ok1 and ok2 and ok3 and ok4))
+
+    def forward_kinematics_batch(self, q) -> dict:
+        """q (n, 3) -> the controller's fields of ``forward_kinematics`` for n configurations at once: boom_foot,
+        arm_pin, bucket_pin, bucket_tip (n, 2), bucket_angle (n,), dtheta_dq (n, 3), valid (n,) bool."""
+        p = self.p
+        q = np.asarray(q, dtype=np.float64).reshape(-1, 3)
+        n = len(q)
+        length = p.reference_length + q
+        br = p.branches
+        foot = p.boom_foot
+        rod1, k1, ok1 = _apex_batch(foot, p.boom_cylinder_base, np.linalg.norm(p.boom_cylinder_rod), length[:, 0],
+                                    br[0])
+        boom = _angle_batch(rod1 - foot) - _angle(p.boom_cylinder_rod)
+        arm_pin = foot + _rot_batch(boom, p.boom_arm_pin)
+        arm_cyl_base = foot + _rot_batch(boom, p.boom_arm_cylinder_base)
+        rod2, k2, ok2 = _apex_batch(arm_pin, arm_cyl_base, np.linalg.norm(p.arm_cylinder_rod), length[:, 1], br[1])
+        arm = _angle_batch(rod2 - arm_pin) - _angle(p.arm_cylinder_rod)
+        bucket_pin = arm_pin + _rot_batch(arm, p.arm_bucket_pin)
+        rocker_pivot = arm_pin + _rot_batch(arm, p.arm_rocker_pivot)
+        bk_cyl_base = arm_pin + _rot_batch(arm, p.arm_bucket_cylinder_base)
+        rocker_joint, kr, ok3 = _apex_batch(rocker_pivot, bk_cyl_base, p.rocker_length, length[:, 2], br[2])
+        link_pin, _, ok4 = _apex_batch(bucket_pin, rocker_joint, np.linalg.norm(p.bucket_link_pin),
+                                       np.full(n, p.link_length), br[3])
+        alpha = _angle_batch(link_pin - bucket_pin) - _angle(p.bucket_link_pin)
+        link = link_pin - rocker_joint
+        sw_r, sw_p = _swirl_batch(rocker_joint - rocker_pivot), _swirl_batch(link_pin - bucket_pin)
+        ratio = ((sw_r[:, 0] * link[:, 0] + sw_r[:, 1] * link[:, 1])
+                 / (sw_p[:, 0] * link[:, 0] + sw_p[:, 1] * link[:, 1]))
+        return dict(
+            boom_foot=np.broadcast_to(foot, (n, 2)).copy(), arm_pin=arm_pin, bucket_pin=bucket_pin,
+            bucket_tip=bucket_pin + _rot_batch(alpha, np.array([p.tip_radius, 0.0])), bucket_angle=alpha,
+            dtheta_dq=np.stack([k1, k2, kr * ratio], -1), valid=ok1 & ok2 & ok3 & ok4)
+
+    def jacobian_batch(self, q=None, fk: dict | None = None) -> np.ndarray:
+        """``jacobian`` for n configurations: (n, 3, 3); from ``fk`` (a ``forward_kinematics_batch`` result)
+        when given, else from q (n, 3)."""
+        k = self.forward_kinematics_batch(q) if fk is None else fk
+        kq = k["dtheta_dq"]
+        j = np.zeros((len(kq), 3, 3))
+        j[:, :2, 0] = kq[:, 0, None] * _swirl_batch(k["bucket_pin"] - k["boom_foot"])
+        j[:, :2, 1] = kq[:, 1, None] * _swirl_batch(k["bucket_pin"] - k["arm_pin"])
+        j[:, 2] = kq
+        return j
 
     def bucket_pose(self, q) -> tuple[np.ndarray, float]:
         """(bucket pin (x, 0, z), alpha): frame B = translation(pin) * R_y(alpha)."""
