@@ -36,52 +36,88 @@ DLS_DAMPING = 1.0  # m/m, damping of the pin Jacobian inverse (its entries are 0
 
 
 def pin_and_angle_rates_to_cylinder_speed(exc: Excavator, q: np.ndarray, pin_rate: np.ndarray,
-                                           alpha_rate: float) -> np.ndarray:
+                                           alpha_rate, jac: np.ndarray | None = None) -> np.ndarray:
     """Cylinder speeds (m/s) for a bucket-pin velocity (m/s, x-z) and bucket angle rate (rad/s).
 
     The pin moves with boom and arm only (a 2x2 Jacobian block), the bucket cylinder then sets the angle rate
     given what boom and arm already turn. A cylinder at a stroke end that would be driven further is frozen
     and the pin task is solved with the other one (damped least squares throughout).
+
+    One configuration (q (3,), pin_rate (2,), alpha_rate scalar -> (3,)) or n at once (q (n, 3), pin_rate
+    (n, 2), alpha_rate (n,) -> (n, 3)); ``jac`` (n, 3, 3) is ``exc.jacobian_batch(q)`` if already known.
     """
-    J = exc.jacobian(q)
-    lo, hi = exc.p.stroke_min, exc.p.stroke_max
-    free = np.ones(2, dtype=bool)
-    qdot = np.zeros(3)
+    q = np.asarray(q, dtype=np.float64)
+    single = q.ndim == 1
+    q = q.reshape(-1, 3)
+    n = len(q)
+    J = exc.jacobian_batch(q) if jac is None else jac
+    pin_rate = np.broadcast_to(np.asarray(pin_rate, dtype=np.float64), (n, 2))
+    alpha_rate = np.broadcast_to(np.asarray(alpha_rate, dtype=np.float64), (n,))
+    lo, hi = exc.p.stroke_min[:2], exc.p.stroke_max[:2]
+    at_hi, at_lo = q[:, :2] >= hi - 1e-3, q[:, :2] <= lo + 1e-3
+    free = np.ones((n, 2), dtype=bool)
+    solving = np.ones(n, dtype=bool)  # envs whose last solve drove a frozen-to-be cylinder further
+    qd = np.zeros((n, 2))
+    d2 = DLS_DAMPING**2
     for _ in range(2):
-        qdot[:2] = 0.0
-        A = J[:2, :2][:, free]
+        A = J[:, :2, :2] * free[:, None, :]  # a frozen cylinder's column is zero: it takes no part
         # damped least squares: the arm stretched out along the boom is a singular pose (both move the pin
-        # the same way), where a plain inverse would chatter between full-speed commands of opposite sign
-        qdot[:2][free] = A.T @ np.linalg.solve(A @ A.T + DLS_DAMPING**2 * np.eye(2), pin_rate)
-        blocked = free & (((q[:2] >= hi[:2] - 1e-3) & (qdot[:2] > 0)) | ((q[:2] <= lo[:2] + 1e-3) & (qdot[:2] < 0)))
-        if not blocked.any():
-            break
+        # the same way), where a plain inverse would chatter between full-speed commands of opposite sign.
+        # qd = A^T (A A^T + d^2 I)^-1 pin_rate, the symmetric 2x2 inverse in closed form
+        m00 = A[:, 0, 0] * A[:, 0, 0] + A[:, 0, 1] * A[:, 0, 1] + d2
+        m01 = A[:, 0, 0] * A[:, 1, 0] + A[:, 0, 1] * A[:, 1, 1]
+        m11 = A[:, 1, 0] * A[:, 1, 0] + A[:, 1, 1] * A[:, 1, 1] + d2
+        det = m00 * m11 - m01 * m01
+        y0 = (m11 * pin_rate[:, 0] - m01 * pin_rate[:, 1]) / det
+        y1 = (m00 * pin_rate[:, 1] - m01 * pin_rate[:, 0]) / det
+        step = A[:, 0, :] * y0[:, None] + A[:, 1, :] * y1[:, None]
+        qd = np.where(solving[:, None], step, qd)
+        blocked = free & ((at_hi & (qd > 0)) | (at_lo & (qd < 0))) & solving[:, None]
+        solving &= blocked.any(1)
         free &= ~blocked
-        if not free.any():
-            qdot[:2] = 0.0
-            break
-    qdot[2] = (alpha_rate - J[2, 0] * qdot[0] - J[2, 1] * qdot[1]) / J[2, 2]
-    return qdot
+        stuck = solving & ~free.any(1)  # both frozen: the pin stays
+        qd[stuck] = 0.0
+        solving &= ~stuck
+    qd2 = (alpha_rate - J[:, 2, 0] * qd[:, 0] - J[:, 2, 1] * qd[:, 1]) / J[:, 2, 2]
+    qdot = np.concatenate([qd, qd2[:, None]], 1)
+    return qdot[0] if single else qdot
 
 
-def track_tip(exc: Excavator, q: np.ndarray, tip_target: np.ndarray, alpha_target: float, speed_limits: np.ndarray,
-              gain: float = 4.0, alpha_gain: float = 3.0, max_pin_speed: float = 3.0) -> np.ndarray:
+def track_tip(exc: Excavator, q: np.ndarray, tip_target: np.ndarray, alpha_target, speed_limits: np.ndarray,
+              gain=4.0, alpha_gain=3.0, max_pin_speed=3.0, fk: dict | None = None) -> np.ndarray:
     """Normalised action in [-1, 1]^3 bringing the bucket tip to ``tip_target`` (x, z) at angle ``alpha_target``.
 
     Proportional control of the pin toward the pin position that puts the tip on its target at the target
     angle (saturated at ``max_pin_speed``), and of the bucket angle; each cylinder speed is clipped to its limit.
+
+    One configuration (q (3,) -> (3,)) or n at once (q (n, 3), tip_target (n, 2), alpha_target and the gains
+    scalars or (n,) -> (n, 3)); ``fk`` is ``exc.forward_kinematics_batch(q)`` if already known.
     """
-    pin, alpha = exc.bucket_pose(q)
-    pin_xz = np.array([pin[0], pin[2]])
+    q = np.asarray(q, dtype=np.float64)
+    single = q.ndim == 1
+    q = q.reshape(-1, 3)
+    n = len(q)
+    k = exc.forward_kinematics_batch(q) if fk is None else fk
+    pin_xz, alpha = k["bucket_pin"], k["bucket_angle"]
+    alpha_target = np.broadcast_to(np.asarray(alpha_target, dtype=np.float64), (n,))
+    tip_target = np.broadcast_to(np.asarray(tip_target, dtype=np.float64), (n, 2))
+    gain, alpha_gain, max_pin_speed = (np.broadcast_to(np.asarray(x, dtype=np.float64), (n,))
+                                       for x in (gain, alpha_gain, max_pin_speed))
     r = exc.p.tip_radius
-    pin_target = np.asarray(tip_target, dtype=float) - r * np.array([np.cos(alpha_target), -np.sin(alpha_target)])
-    v = gain * (pin_target - pin_xz)
-    speed = np.linalg.norm(v)
-    if speed > max_pin_speed:
-        v *= max_pin_speed / speed
-    w = float(np.clip(alpha_gain * wrap_angle(alpha_target - alpha), -1.0, 1.0))
-    qdot = pin_and_angle_rates_to_cylinder_speed(exc, q, v, w)
-    return np.clip(qdot / speed_limits, -1.0, 1.0)
+    pin_target = tip_target - r * np.stack([np.cos(alpha_target), -np.sin(alpha_target)], -1)
+    v = gain[:, None] * (pin_target - pin_xz)
+    speed = _norm(v)
+    scale = np.divide(max_pin_speed, speed, out=np.ones(n), where=speed > max_pin_speed)
+    v = v * scale[:, None]
+    w = np.clip(alpha_gain * wrap_angle(alpha_target - alpha), -1.0, 1.0)
+    qdot = pin_and_angle_rates_to_cylinder_speed(exc, q, v, w, jac=exc.jacobian_batch(fk=k))
+    a = np.clip(qdot / speed_limits, -1.0, 1.0)
+    return a[0] if single else a
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    """Length of each row of (n, 2)."""
+    return np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
 
 
 def level_bucket_angle(tip_radius: float) -> float:
@@ -97,9 +133,10 @@ def level_bucket_angle(tip_radius: float) -> float:
     return float(np.arctan2(-n[0], n[1]))
 
 
-def wrap_angle(a: float) -> float:
-    """Angle difference wrapped to (-pi, pi]."""
-    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
+def wrap_angle(a):
+    """Angle difference wrapped to (-pi, pi] (a float for a scalar, elementwise for an array)."""
+    w = (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+    return float(w) if w.ndim == 0 else w
 
 
 def ground_tip_angle_limits(exc: Excavator, ground_z: float, x_bins: np.ndarray, band: tuple = (-0.35, 0.10),
@@ -164,21 +201,24 @@ class ScriptedCapturePolicy:
         self.device = env.device
 
     # ---------------------------------------------------------------- frames
-    def to_world(self, p_base: np.ndarray, pitch: float) -> np.ndarray:
-        """Base-frame (x, z) -> world (x, z): rotation by the pitch about +y through the tilt pivot."""
+    def to_world(self, p_base: np.ndarray, pitch) -> np.ndarray:
+        """Base-frame (x, z) -> world (x, z): rotation by the pitch about +y through the tilt pivot. One point
+        (2,) with a scalar pitch, or n points (n, 2) with pitches (n,)."""
         c, s = np.cos(pitch), np.sin(pitch)
         d = np.asarray(p_base, float) - self.pivot_xz
-        return self.pivot_xz + np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+        return self.pivot_xz + np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
-    def to_base(self, p_world: np.ndarray, pitch: float) -> np.ndarray:
+    def to_base(self, p_world: np.ndarray, pitch) -> np.ndarray:
         return self.to_world(p_world, -pitch)
 
-    def dig_phi(self, tip_x: float) -> float:
-        """Tip angle (rad, world) for dragging at tip x: 5 deg inside what the linkage holds there, within
-        [-15, 20] deg of vertical (attack angle of the cutting plate 35-55 deg)."""
-        lo = float(np.interp(tip_x, self.x_bins, self.phi_min)) + np.radians(5.0)
-        hi = float(np.interp(tip_x, self.x_bins, self.phi_max)) - np.radians(5.0)
-        return float(np.clip(np.clip(0.0, lo, hi), np.radians(-15.0), np.radians(20.0)))
+    def dig_phi(self, tip_x):
+        """Tip angle (rad, world) for dragging at tip x (a float, or elementwise for an array): 5 deg inside
+        what the linkage holds there, within [-15, 20] deg of vertical (attack angle of the cutting plate
+        35-55 deg)."""
+        lo = np.interp(tip_x, self.x_bins, self.phi_min) + np.radians(5.0)
+        hi = np.interp(tip_x, self.x_bins, self.phi_max) - np.radians(5.0)
+        phi = np.clip(np.clip(0.0, lo, hi), np.radians(-15.0), np.radians(20.0))
+        return float(phi) if np.ndim(phi) == 0 else phi
 
     def reset(self, mask=None):
         if mask is None:
@@ -190,63 +230,78 @@ class ScriptedCapturePolicy:
         return self.lo + (obs + 1.0) * 0.5 * (self.hi - self.lo)
 
     def _track(self, q, tip_w, alpha_w, pitch, **kw) -> np.ndarray:
-        """Action bringing the tip to world ``tip_w`` at world frame-B angle ``alpha_w``."""
+        """Action bringing the tip to world ``tip_w`` at world frame-B angle ``alpha_w`` (per env: (n, ...))."""
         return track_tip(self.exc, q, self.to_base(tip_w, pitch), alpha_w - pitch, self.speed_limits, **kw)
 
     def act_numpy(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (n, 3) for observations (n, 17), all envs at once: each env's phase picks its tracking
+        command (tip target, bucket angle, gains) and its transition test; an env changes phase at most once
+        per call, and runs the new phase's command from the next call on."""
         raw = self.denormalise(np.asarray(obs, dtype=float).reshape(-1, 17))
-        out = np.zeros((raw.shape[0], 3))
+        n = raw.shape[0]
         s, r = self.surface_z, self.rock_r
-        for e, o in enumerate(raw):
-            q, pitch = o[0:3], float(o[15])
-            k = self.exc.forward_kinematics(q)
-            tip = self.to_world(k["bucket_tip"], pitch)
-            alpha = k["bucket_angle"] + pitch  # world frame-B angle
-            rock, goal = self.to_world(o[11:13], pitch), self.to_world(o[13:15], pitch)
-            centre = self.to_world(o[9:11], pitch)
-            ph = self.phase[e]
-            if ph == APPROACH:
-                self.phase_steps[e] = 0
-                x_in = rock[0] - r - self.beyond
-                target = np.array([x_in, s + self.clearance])
-                phi = self.dig_phi(x_in)
-                a = self._track(q, target, np.pi / 2 - phi, pitch, max_pin_speed=2.0)
-                if np.linalg.norm(tip - target) < 0.2 and abs(wrap_angle(alpha - (np.pi / 2 - phi))) < 0.2:
-                    ph, self.entry_x[e] = DESCEND, x_in
-            elif ph == DESCEND:
-                target = np.array([self.entry_x[e], s - self.dig_depth])
-                a = self._track(q, target, np.pi / 2 - self.dig_phi(self.entry_x[e]), pitch, max_pin_speed=0.6)
-                self.phase_steps[e] += 1
-                # the soil may refuse a vertical push: drag from where the tip is once it stalls (lifting the
-                # front of the machine instead of going down) or after 0.75 s
-                if tip[1] < s - self.dig_depth + 0.06 or pitch > self.max_press_pitch or self.phase_steps[e] > 45:
-                    ph = DRAG
-            elif ph == DRAG:
-                # a carrot ahead of the tip at the digging depth, raised while the machine's front lifts (the
-                # bucket presses harder than the soil yields)
-                lift = 5.0 * max(pitch - self.max_press_pitch, 0.0)
-                target = np.array([tip[0] + 0.8, s - self.dig_depth + lift])
-                # curl progressively while the tip passes under the rock: the edge sweeps up behind it
-                progress = np.clip((tip[0] - self.entry_x[e]) / max(rock[0] + self.curl_at - self.entry_x[e], 0.1), 0, 1)
-                alpha_dig = np.pi / 2 - self.dig_phi(tip[0] + 0.3)
-                alpha_t = alpha_dig + self.drag_curl * progress * wrap_angle(self.alpha_carry - alpha_dig)
-                a = self._track(q, target, alpha_t, pitch, max_pin_speed=self.drag_speed)
-                if tip[0] > rock[0] + self.curl_at or np.linalg.norm(rock - centre) < 0.5:
-                    ph = CURL
-            elif ph == CURL:
-                # curl while already heading for the goal, slowly (the rock must roll in before it is lifted far)
-                target = goal + (tip - centre)
-                a = self._track(q, target, self.alpha_carry, pitch, max_pin_speed=self.curl_lift_speed,
-                                alpha_gain=6.0)
-                if abs(wrap_angle(alpha - self.alpha_carry)) < 0.25:
-                    ph = CARRY
-            else:
-                # tip target that puts the rock (which sits near the cavity centre) on the goal
-                offset = tip - centre if np.linalg.norm(rock - centre) > 1.5 else tip - rock
-                a = self._track(q, goal + offset, self.alpha_carry, pitch, gain=2.0, max_pin_speed=1.5)
-            self.phase[e] = ph
-            out[e] = a
-        return np.clip(out, -1.0, 1.0)
+        q, pitch = raw[:, 0:3], raw[:, 15]
+        k = self.exc.forward_kinematics_batch(q)
+        tip = self.to_world(k["bucket_tip"], pitch)
+        alpha = k["bucket_angle"] + pitch  # world frame-B angle
+        rock, goal = self.to_world(raw[:, 11:13], pitch), self.to_world(raw[:, 13:15], pitch)
+        centre = self.to_world(raw[:, 9:11], pitch)
+        ph = self.phase.copy()
+        approach, descend, drag, curl = ph == APPROACH, ph == DESCEND, ph == DRAG, ph == CURL
+        carry = ~(approach | descend | drag | curl)
+        # the tracking command of each env's phase (every phase's formula is evaluated for all envs, each env
+        # takes its own phase's row)
+        target = np.zeros((n, 2))
+        alpha_w = np.zeros(n)
+        gain, alpha_gain, max_pin = np.full(n, 4.0), np.full(n, 3.0), np.full(n, 3.0)
+        full = lambda x: np.full(n, x)  # noqa: E731
+
+        # APPROACH: tip above the soil just beyond the rock's far side, pointing down
+        x_in = rock[:, 0] - r - self.beyond
+        t = np.stack([x_in, full(s + self.clearance)], -1)
+        a_t = np.pi / 2 - self.dig_phi(x_in)
+        target[approach], alpha_w[approach], max_pin[approach] = t[approach], a_t[approach], 2.0
+        self.phase_steps[approach] = 0
+        to_descend = approach & (_norm(tip - t) < 0.2) & (np.abs(wrap_angle(alpha - a_t)) < 0.2)
+
+        # DESCEND: straight down to the digging depth at the entry point
+        t = np.stack([self.entry_x, full(s - self.dig_depth)], -1)
+        a_t = np.pi / 2 - self.dig_phi(self.entry_x)
+        target[descend], alpha_w[descend], max_pin[descend] = t[descend], a_t[descend], 0.6
+        self.phase_steps[descend] += 1
+        # the soil may refuse a vertical push: drag from where the tip is once it stalls (lifting the front of
+        # the machine instead of going down) or after 0.75 s
+        to_drag = descend & ((tip[:, 1] < s - self.dig_depth + 0.06) | (pitch > self.max_press_pitch)
+                             | (self.phase_steps > 45))
+
+        # DRAG: a carrot ahead of the tip at the digging depth, raised while the machine's front lifts (the
+        # bucket presses harder than the soil yields)
+        lift = 5.0 * np.maximum(pitch - self.max_press_pitch, 0.0)
+        t = np.stack([tip[:, 0] + 0.8, s - self.dig_depth + lift], -1)
+        # curl progressively while the tip passes under the rock: the edge sweeps up behind it
+        progress = np.clip((tip[:, 0] - self.entry_x) / np.maximum(rock[:, 0] + self.curl_at - self.entry_x, 0.1),
+                           0, 1)
+        alpha_dig = np.pi / 2 - self.dig_phi(tip[:, 0] + 0.3)
+        a_t = alpha_dig + self.drag_curl * progress * wrap_angle(self.alpha_carry - alpha_dig)
+        target[drag], alpha_w[drag], max_pin[drag] = t[drag], a_t[drag], self.drag_speed
+        to_curl = drag & ((tip[:, 0] > rock[:, 0] + self.curl_at) | (_norm(rock - centre) < 0.5))
+
+        # CURL: curl while already heading for the goal, slowly (the rock must roll in before it is lifted far)
+        t = goal + (tip - centre)
+        target[curl], alpha_w[curl], max_pin[curl], alpha_gain[curl] = t[curl], self.alpha_carry, \
+            self.curl_lift_speed, 6.0
+        to_carry = curl & (np.abs(wrap_angle(alpha - self.alpha_carry)) < 0.25)
+
+        # CARRY: tip target that puts the rock (which sits near the cavity centre) on the goal
+        offset = np.where((_norm(rock - centre) > 1.5)[:, None], tip - centre, tip - rock)
+        t = goal + offset
+        target[carry], alpha_w[carry], gain[carry], max_pin[carry] = t[carry], self.alpha_carry, 2.0, 1.5
+
+        self.entry_x[to_descend] = x_in[to_descend]
+        self.phase[to_descend], self.phase[to_drag], self.phase[to_curl] = DESCEND, DRAG, CURL
+        self.phase[to_carry] = CARRY
+        a = self._track(q, target, alpha_w, pitch, gain=gain, alpha_gain=alpha_gain, max_pin_speed=max_pin, fk=k)
+        return np.clip(a, -1.0, 1.0)
 
     def __call__(self, td):
         obs = td.get("observation").detach().cpu().numpy()

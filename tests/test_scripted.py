@@ -1,0 +1,206 @@
+"""The scripted controller's batched form (rockrl.scripted: all envs at once) against the per-env loop it
+replaced, and the batched linkage kinematics against the scalar numpy reference."""
+
+import numpy as np
+import pytest
+import torch
+
+from rockrl.config import compose
+from rockrl.scripted import APPROACH, CARRY, CURL, DESCEND, DLS_DAMPING, DRAG, ScriptedCapturePolicy, track_tip
+from rockrl.sim.excavator import Excavator, ExcavatorParams
+
+
+# ------------------------------------------------------------------------------------------------------
+# reference: the per-env loop of rockrl.scripted before it was batched (copied verbatim, scalar helpers
+# included), driven by the policy's own parameters and kept state of its own
+# ------------------------------------------------------------------------------------------------------
+
+
+def _ref_wrap_angle(a: float) -> float:
+    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _ref_pin_and_angle_rates_to_cylinder_speed(exc, q, pin_rate, alpha_rate):
+    J = exc.jacobian(q)
+    lo, hi = exc.p.stroke_min, exc.p.stroke_max
+    free = np.ones(2, dtype=bool)
+    qdot = np.zeros(3)
+    for _ in range(2):
+        qdot[:2] = 0.0
+        A = J[:2, :2][:, free]
+        qdot[:2][free] = A.T @ np.linalg.solve(A @ A.T + DLS_DAMPING**2 * np.eye(2), pin_rate)
+        blocked = free & (((q[:2] >= hi[:2] - 1e-3) & (qdot[:2] > 0)) | ((q[:2] <= lo[:2] + 1e-3) & (qdot[:2] < 0)))
+        if not blocked.any():
+            break
+        free &= ~blocked
+        if not free.any():
+            qdot[:2] = 0.0
+            break
+    qdot[2] = (alpha_rate - J[2, 0] * qdot[0] - J[2, 1] * qdot[1]) / J[2, 2]
+    return qdot
+
+
+def _ref_track_tip(exc, q, tip_target, alpha_target, speed_limits, gain=4.0, alpha_gain=3.0, max_pin_speed=3.0):
+    pin, alpha = exc.bucket_pose(q)
+    pin_xz = np.array([pin[0], pin[2]])
+    r = exc.p.tip_radius
+    pin_target = np.asarray(tip_target, dtype=float) - r * np.array([np.cos(alpha_target), -np.sin(alpha_target)])
+    v = gain * (pin_target - pin_xz)
+    speed = np.linalg.norm(v)
+    if speed > max_pin_speed:
+        v *= max_pin_speed / speed
+    w = float(np.clip(alpha_gain * _ref_wrap_angle(alpha_target - alpha), -1.0, 1.0))
+    qdot = _ref_pin_and_angle_rates_to_cylinder_speed(exc, q, v, w)
+    return np.clip(qdot / speed_limits, -1.0, 1.0)
+
+
+class _ReferenceLoop:
+    def __init__(self, pol: ScriptedCapturePolicy):
+        self.p = pol
+        self.phase = np.zeros(pol.num_envs, dtype=int)
+        self.entry_x = np.zeros(pol.num_envs)
+        self.phase_steps = np.zeros(pol.num_envs, dtype=int)
+
+    def reset(self, mask):
+        self.phase[np.asarray(mask, dtype=bool).reshape(-1)] = APPROACH
+
+    def to_world(self, p_base, pitch):
+        c, s = np.cos(pitch), np.sin(pitch)
+        d = np.asarray(p_base, float) - self.p.pivot_xz
+        return self.p.pivot_xz + np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+    def dig_phi(self, tip_x):
+        p = self.p
+        lo = float(np.interp(tip_x, p.x_bins, p.phi_min)) + np.radians(5.0)
+        hi = float(np.interp(tip_x, p.x_bins, p.phi_max)) - np.radians(5.0)
+        return float(np.clip(np.clip(0.0, lo, hi), np.radians(-15.0), np.radians(20.0)))
+
+    def _track(self, q, tip_w, alpha_w, pitch, **kw):
+        return _ref_track_tip(self.p.exc, q, self.to_world(tip_w, -pitch), alpha_w - pitch, self.p.speed_limits, **kw)
+
+    def act_numpy(self, obs):
+        P = self.p
+        raw = P.denormalise(np.asarray(obs, dtype=float).reshape(-1, 17))
+        out = np.zeros((raw.shape[0], 3))
+        s, r = P.surface_z, P.rock_r
+        for e, o in enumerate(raw):
+            q, pitch = o[0:3], float(o[15])
+            k = P.exc.forward_kinematics(q)
+            tip = self.to_world(k["bucket_tip"], pitch)
+            alpha = k["bucket_angle"] + pitch
+            rock, goal = self.to_world(o[11:13], pitch), self.to_world(o[13:15], pitch)
+            centre = self.to_world(o[9:11], pitch)
+            ph = self.phase[e]
+            if ph == APPROACH:
+                self.phase_steps[e] = 0
+                x_in = rock[0] - r - P.beyond
+                target = np.array([x_in, s + P.clearance])
+                phi = self.dig_phi(x_in)
+                a = self._track(q, target, np.pi / 2 - phi, pitch, max_pin_speed=2.0)
+                if np.linalg.norm(tip - target) < 0.2 and abs(_ref_wrap_angle(alpha - (np.pi / 2 - phi))) < 0.2:
+                    ph, self.entry_x[e] = DESCEND, x_in
+            elif ph == DESCEND:
+                target = np.array([self.entry_x[e], s - P.dig_depth])
+                a = self._track(q, target, np.pi / 2 - self.dig_phi(self.entry_x[e]), pitch, max_pin_speed=0.6)
+                self.phase_steps[e] += 1
+                if tip[1] < s - P.dig_depth + 0.06 or pitch > P.max_press_pitch or self.phase_steps[e] > 45:
+                    ph = DRAG
+            elif ph == DRAG:
+                lift = 5.0 * max(pitch - P.max_press_pitch, 0.0)
+                target = np.array([tip[0] + 0.8, s - P.dig_depth + lift])
+                progress = np.clip((tip[0] - self.entry_x[e]) / max(rock[0] + P.curl_at - self.entry_x[e], 0.1), 0, 1)
+                alpha_dig = np.pi / 2 - self.dig_phi(tip[0] + 0.3)
+                alpha_t = alpha_dig + P.drag_curl * progress * _ref_wrap_angle(P.alpha_carry - alpha_dig)
+                a = self._track(q, target, alpha_t, pitch, max_pin_speed=P.drag_speed)
+                if tip[0] > rock[0] + P.curl_at or np.linalg.norm(rock - centre) < 0.5:
+                    ph = CURL
+            elif ph == CURL:
+                target = goal + (tip - centre)
+                a = self._track(q, target, P.alpha_carry, pitch, max_pin_speed=P.curl_lift_speed, alpha_gain=6.0)
+                if abs(_ref_wrap_angle(alpha - P.alpha_carry)) < 0.25:
+                    ph = CARRY
+            else:
+                offset = tip - centre if np.linalg.norm(rock - centre) > 1.5 else tip - rock
+                a = self._track(q, goal + offset, P.alpha_carry, pitch, gain=2.0, max_pin_speed=1.5)
+            self.phase[e] = ph
+            out[e] = a
+        return np.clip(out, -1.0, 1.0)
+
+
+# ------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def machine():
+    return Excavator(ExcavatorParams.from_cfg(compose(["sim=ci", "device=cpu"]).machine))
+
+
+def test_batched_kinematics_match_the_scalar_reference(machine):
+    p = machine.p
+    q = np.random.default_rng(0).uniform(p.stroke_min, p.stroke_max, (500, 3))
+    q[:20] = np.where(np.random.default_rng(1).random((20, 3)) < 0.5, p.stroke_min, p.stroke_max)  # corners
+    fk, J = machine.forward_kinematics_batch(q), machine.jacobian_batch(q)
+    for i in range(len(q)):
+        k = machine.forward_kinematics(q[i])
+        for f in ("boom_foot", "arm_pin", "bucket_pin", "bucket_tip", "bucket_angle", "dtheta_dq"):
+            np.testing.assert_allclose(fk[f][i], k[f], rtol=0, atol=1e-12, err_msg=f)
+        assert bool(fk["valid"][i]) == k["valid"]
+        np.testing.assert_allclose(J[i], machine.jacobian(q[i]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(machine.jacobian_batch(fk=fk), J)
+
+
+def test_batched_tip_tracking_matches_the_scalar_reference(machine):
+    """Random poses, targets and gains, with cylinders parked at their stroke ends (the frozen-joint passes)."""
+    p = machine.p
+    rng = np.random.default_rng(2)
+    n = 400
+    q = rng.uniform(p.stroke_min, p.stroke_max, (n, 3))
+    ends = rng.random((n, 2))
+    q[:, :2] = np.where(ends < 0.25, p.stroke_min[:2], np.where(ends > 0.75, p.stroke_max[:2], q[:, :2]))
+    tip = machine.forward_kinematics_batch(q)["bucket_tip"] + rng.normal(0, 1.5, (n, 2))
+    alpha_t = rng.uniform(-np.pi, np.pi, n)
+    gain, alpha_gain, max_pin = rng.uniform(1, 5, n), rng.uniform(1, 7, n), rng.uniform(0.3, 3, n)
+    a = track_tip(machine, q, tip, alpha_t, p.speed_limits, gain=gain, alpha_gain=alpha_gain, max_pin_speed=max_pin)
+    ref = np.stack([_ref_track_tip(machine, q[i], tip[i], alpha_t[i], p.speed_limits, gain=gain[i],
+                                   alpha_gain=alpha_gain[i], max_pin_speed=max_pin[i]) for i in range(n)])
+    np.testing.assert_allclose(a, ref, rtol=0, atol=1e-9)
+    assert (np.abs(a) == 1).any() and ((q[:, :2] == p.stroke_min[:2]) | (q[:, :2] == p.stroke_max[:2])).any()
+    np.testing.assert_array_equal(track_tip(machine, q[7], tip[7], alpha_t[7], p.speed_limits, gain=gain[7],
+                                            alpha_gain=alpha_gain[7], max_pin_speed=max_pin[7]), a[7])
+
+
+def test_batched_controller_matches_the_per_env_loop_on_a_recorded_rollout():
+    """300 steps of the controller on sim=ci (4 envs): the recorded observations (and episode starts) replayed
+    through the batched act_numpy and the old per-env loop give the same phase at every step and the same
+    actions to 1e-9."""
+    from rockrl.env import make_env
+
+    cfg = compose(["sim=ci", "device=cpu"])
+    env = make_env(cfg, num_envs=4, device="cpu")
+    env.set_seed(0)
+    pol = ScriptedCapturePolicy(env)
+    record = []
+
+    def recorder(td):
+        starts = (env.step_count == 0).cpu().numpy().reshape(-1).copy()
+        record.append((td.get("observation").cpu().numpy().copy(), starts))
+        return pol(td)
+
+    with torch.no_grad():
+        env.rollout(300, recorder, break_when_any_done=False)
+    assert len(record) == 300
+
+    new, ref = ScriptedCapturePolicy(env), _ReferenceLoop(pol)
+    phases = []
+    for obs, starts in record:
+        new.reset(starts)
+        ref.reset(starts)
+        a_new, a_ref = new.act_numpy(obs), ref.act_numpy(obs)
+        np.testing.assert_array_equal(new.phase, ref.phase)
+        np.testing.assert_array_equal(new.phase_steps, ref.phase_steps)
+        np.testing.assert_allclose(new.entry_x, ref.entry_x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a_new, a_ref, rtol=0, atol=1e-9)
+        phases.append(new.phase.copy())
+    phases = np.array(phases)
+    # the replay went through every phase (so every branch and transition was compared)
+    assert set(np.unique(phases)) == {APPROACH, DESCEND, DRAG, CURL, CARRY}, np.unique(phases)
