@@ -170,12 +170,12 @@ def test_batched_tip_tracking_matches_the_scalar_reference(machine):
 
 
 def test_batched_controller_matches_the_per_env_loop_on_a_recorded_rollout():
-    """300 steps of the controller on sim=ci (4 envs): the recorded observations (and episode starts) replayed
-    through the batched act_numpy and the old per-env loop give the same phase at every step and the same
-    actions to 1e-9."""
+    """300 steps of the controller on sim=ci (4 envs, 250-step episodes: every env restarts once): the recorded
+    observations (and episode starts) replayed through the batched act_numpy and the old per-env loop give the
+    same phase at every step and the same actions to 1e-9."""
     from rockrl.env import make_env
 
-    cfg = compose(["sim=ci", "device=cpu"])
+    cfg = compose(["sim=ci", "device=cpu", "task.horizon=250"])
     env = make_env(cfg, num_envs=4, device="cpu")
     env.set_seed(0)
     pol = ScriptedCapturePolicy(env)
@@ -189,6 +189,7 @@ def test_batched_controller_matches_the_per_env_loop_on_a_recorded_rollout():
     with torch.no_grad():
         env.rollout(300, recorder, break_when_any_done=False)
     assert len(record) == 300
+    assert sum(starts.any() for _, starts in record[1:]) >= 1  # episodes restarted mid-replay
 
     new, ref = ScriptedCapturePolicy(env), _ReferenceLoop(pol)
     phases = []
