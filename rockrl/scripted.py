@@ -56,7 +56,7 @@ def pin_and_angle_rates_to_cylinder_speed(exc: Excavator, q: np.ndarray, pin_rat
     lo, hi = exc.p.stroke_min[:2], exc.p.stroke_max[:2]
     at_hi, at_lo = q[:, :2] >= hi - 1e-3, q[:, :2] <= lo + 1e-3
     free = np.ones((n, 2), dtype=bool)
-    solving = np.ones(n, dtype=bool)  # envs whose last solve drove a frozen-to-be cylinder further
+    solving = np.ones(n, dtype=bool)  # envs still solving: their last solve drove a cylinder past a stroke end
     qd = np.zeros((n, 2))
     d2 = DLS_DAMPING**2
     for _ in range(2):
@@ -254,18 +254,17 @@ class ScriptedCapturePolicy:
         target = np.zeros((n, 2))
         alpha_w = np.zeros(n)
         gain, alpha_gain, max_pin = np.full(n, 4.0), np.full(n, 3.0), np.full(n, 3.0)
-        full = lambda x: np.full(n, x)  # noqa: E731
 
         # APPROACH: tip above the soil just beyond the rock's far side, pointing down
         x_in = rock[:, 0] - r - self.beyond
-        t = np.stack([x_in, full(s + self.clearance)], -1)
+        t = np.stack([x_in, np.full(n, s + self.clearance)], -1)
         a_t = np.pi / 2 - self.dig_phi(x_in)
         target[approach], alpha_w[approach], max_pin[approach] = t[approach], a_t[approach], 2.0
         self.phase_steps[approach] = 0
         to_descend = approach & (_norm(tip - t) < 0.2) & (np.abs(wrap_angle(alpha - a_t)) < 0.2)
 
         # DESCEND: straight down to the digging depth at the entry point
-        t = np.stack([self.entry_x, full(s - self.dig_depth)], -1)
+        t = np.stack([self.entry_x, np.full(n, s - self.dig_depth)], -1)
         a_t = np.pi / 2 - self.dig_phi(self.entry_x)
         target[descend], alpha_w[descend], max_pin[descend] = t[descend], a_t[descend], 0.6
         self.phase_steps[descend] += 1
@@ -288,8 +287,8 @@ class ScriptedCapturePolicy:
 
         # CURL: curl while already heading for the goal, slowly (the rock must roll in before it is lifted far)
         t = goal + (tip - centre)
-        target[curl], alpha_w[curl], max_pin[curl], alpha_gain[curl] = t[curl], self.alpha_carry, \
-            self.curl_lift_speed, 6.0
+        target[curl], alpha_w[curl], alpha_gain[curl] = t[curl], self.alpha_carry, 6.0
+        max_pin[curl] = self.curl_lift_speed
         to_carry = curl & (np.abs(wrap_angle(alpha - self.alpha_carry)) < 0.25)
 
         # CARRY: tip target that puts the rock (which sits near the cavity centre) on the goal
