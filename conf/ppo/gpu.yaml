@@ -16,8 +16,8 @@ num_minibatches: 4
 steps_per_env: 32
 reward_scale: 0.1
 # Warm start (rockrl.demos): clone the scripted controller from 256 demonstration episodes before the first
-# iteration (~1 min on an H100), then 6 DAgger rounds (the cloned policy drives, the controller labels; ~1 min
-# each), then PPO. Plain cloning reached 0.02 closed-loop success at default fidelity (H100, RESULTS.md) against
+# iteration, then 6 DAgger rounds (the cloned policy drives, the controller labels; each round one rollout of
+# the 256 demo envs, ~12 s of sim on an H100), then PPO. Plain cloning reached 0.02 closed-loop success at default fidelity (H100, RESULTS.md) against
 # the controller's 0.96; 6 DAgger rounds raised a sim=ci clone from 0/16 to 11/16 on new episodes (controller
 # 12/16; scripts/clone_check.py, RESULTS.md). std 0.37 (log_std -1) explores around the cloned motion.
 demo_init:
