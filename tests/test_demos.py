@@ -109,7 +109,7 @@ def test_train_warm_starts_from_the_scripted_controller(tmp_path):
         err0 = float(((fresh(TensorDict({"observation": obs}, [len(obs)]))["loc"] - act) ** 2).mean())
     # one PPO iteration after the cloning: the policy still does what the controller did
     assert err < 0.25 * err0, (err, err0)
-    assert P.action_std(actor) < 0.5  # exp(-1) = 0.37 after cloning, not the fresh policy's 1.0
+    assert P.action_std(actor) < 0.5  # exp(demo_init.log_std) after cloning, not the fresh policy's 1.0
 
 
 def test_demo_init_rejects_memory_policies_and_bad_values(tmp_path):
