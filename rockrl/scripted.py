@@ -146,21 +146,18 @@ def ground_tip_angle_limits(exc: Excavator, ground_z: float, x_bins: np.ndarray,
     Bins the scan does not reach get the nearest reached bin's limits."""
     p = exc.p
     grids = [np.linspace(p.stroke_min[i], p.stroke_max[i], samples[i]) for i in range(3)]
-    half = 0.5 * (x_bins[1] - x_bins[0])
+    q = np.stack(np.meshgrid(*grids, indexing="ij"), -1).reshape(-1, 3)
+    k = exc.forward_kinematics_batch(q)
+    tip, pin = k["bucket_tip"], k["bucket_pin"]
+    i = np.round((tip[:, 0] - x_bins[0]) / (x_bins[1] - x_bins[0])).astype(int)
+    keep = k["valid"] & (band[0] <= tip[:, 1] - ground_z) & (tip[:, 1] - ground_z <= band[1]) \
+        & (i >= 0) & (i < len(x_bins))
+    d = tip[keep] - pin[keep]
+    phi = np.arctan2(d[:, 0], -d[:, 1])
     lo = np.full(len(x_bins), np.inf)
     hi = np.full(len(x_bins), -np.inf)
-    for qb in grids[0]:
-        for qa in grids[1]:
-            for qk in grids[2]:
-                k = exc.forward_kinematics(np.array([qb, qa, qk]))
-                tip, pin = k["bucket_tip"], k["bucket_pin"]
-                if not k["valid"] or not (band[0] <= tip[1] - ground_z <= band[1]):
-                    continue
-                i = int(np.round((tip[0] - x_bins[0]) / (2 * half)))
-                if 0 <= i < len(x_bins):
-                    d = tip - pin
-                    phi = float(np.arctan2(d[0], -d[1]))
-                    lo[i], hi[i] = min(lo[i], phi), max(hi[i], phi)
+    np.minimum.at(lo, i[keep], phi)
+    np.maximum.at(hi, i[keep], phi)
     reached = np.isfinite(lo)
     if not reached.any():
         raise ValueError("ground_tip_angle_limits: the linkage never reaches ground level")

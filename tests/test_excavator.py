@@ -452,7 +452,7 @@ def test_goal_region_reachable_with_a_level_bucket(params, machine):
         a = k["bucket_angle"]
         if not k["valid"] or abs((a - level + np.pi) % (2 * np.pi) - np.pi) > 0.45:
             continue
-        centre = k["bucket_pin"] + exc._rot(a, np.array([c[0], c[2]]))  # frame B (x_B, z_B) -> base (x, z)
+        centre = k["bucket_pin"] + exc._rot_batch(np.array([a]), np.array([c[0], c[2]]))[0]  # frame B (x_B, z_B) -> base (x, z)
         if abs(centre[1] - 1.5) < 0.15:
             best = max(best, centre[0])
     assert best > -6.5, best

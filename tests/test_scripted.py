@@ -135,18 +135,30 @@ def machine():
     return Excavator(ExcavatorParams.from_cfg(compose(["sim=ci", "device=cpu"]).machine))
 
 
-def test_batched_kinematics_match_the_scalar_reference(machine):
+def test_batched_kinematics_match_the_warp_linkage(machine):
+    """The numpy kinematics (batched; forward_kinematics / jacobian are its one-row case) against the Warp
+    functions the simulator runs (an independent float32 implementation)."""
+    from rockrl.sim import excavator as exc
+
     p = machine.p
     q = np.random.default_rng(0).uniform(p.stroke_min, p.stroke_max, (500, 3))
     q[:20] = np.where(np.random.default_rng(1).random((20, 3)) < 0.5, p.stroke_min, p.stroke_max)  # corners
+    q = q.astype(np.float32).astype(np.float64)  # the inputs Warp sees
     fk, J = machine.forward_kinematics_batch(q), machine.jacobian_batch(q)
-    for i in range(len(q)):
-        k = machine.forward_kinematics(q[i])
-        for f in ("boom_foot", "arm_pin", "bucket_pin", "bucket_tip", "bucket_angle", "dtheta_dq"):
-            np.testing.assert_allclose(fk[f][i], k[f], rtol=0, atol=1e-12, err_msg=f)
-        assert bool(fk["valid"][i]) == k["valid"]
-        np.testing.assert_allclose(J[i], machine.jacobian(q[i]), rtol=0, atol=1e-12)
+    out = exc.evaluate_warp(p.to_warp(), q)
+    pin = out["pose"][:, [0, 2]]
+    angle = 2.0 * np.arctan2(out["pose"][:, 4], out["pose"][:, 6])  # frame B = R_y(alpha): quat (0, sin, 0, cos)
+    np.testing.assert_allclose(out["pose"][:, [3, 5]], 0.0, atol=1e-6)
+    np.testing.assert_allclose(fk["bucket_pin"], pin, rtol=0, atol=5e-5)
+    np.testing.assert_allclose(np.cos(fk["bucket_angle"] - angle), 1.0, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(J, out["jacobian"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(fk["valid"], out["valid"] > 0.5)
     np.testing.assert_array_equal(machine.jacobian_batch(fk=fk), J)
+    # the one-configuration forms are rows of the batch
+    k = machine.forward_kinematics(q[7])
+    assert isinstance(k["bucket_angle"], float) and isinstance(k["valid"], bool)
+    np.testing.assert_array_equal(k["bucket_tip"], fk["bucket_tip"][7])
+    np.testing.assert_array_equal(machine.jacobian(q[7]), J[7])
 
 
 def test_batched_tip_tracking_matches_the_scalar_reference(machine):

@@ -304,16 +304,6 @@ class ExcavatorParams:
 # ------------------------------------------------------------------------------------------------------
 
 
-def _rot(beta: float, v: np.ndarray) -> np.ndarray:
-    c, s = np.cos(beta), np.sin(beta)
-    return np.array([v[0] * c + v[1] * s, -v[0] * s + v[1] * c])
-
-
-def _swirl(r: np.ndarray) -> np.ndarray:
-    """Velocity of point r (relative to the axis) for a unit rotation rate about +y."""
-    return np.array([r[1], -r[0]])
-
-
 def _angle(v: np.ndarray) -> float:
     return float(np.arctan2(-v[1], v[0]))
 
@@ -323,23 +313,7 @@ def _moment_y(r: np.ndarray, f: np.ndarray) -> float:
     return float(r[1] * f[0] - r[0] * f[1])
 
 
-def _apex(pivot, anchor, r_pivot, r_anchor, branch):
-    """Point X with |X - pivot| = r_pivot, |X - anchor| = r_anchor, on side ``branch`` of pivot->anchor.
-    Returns X, d(angle of X - pivot)/d r_anchor, closes (bool)."""
-    d = anchor - pivot
-    dl = np.linalg.norm(d)
-    dh = d / dl
-    c = (r_pivot**2 + dl**2 - r_anchor**2) / (2 * r_pivot * dl)
-    ok = abs(c) < 1.0
-    c = float(np.clip(c, -1.0, 1.0))
-    s = np.sqrt(max(1.0 - c * c, 1e-12))
-    x = pivot + r_pivot * (c * dh + branch * s * _swirl(dh))
-    return x, branch * r_anchor / (r_pivot * dl * s), ok
-
-
-# batched forms over a leading axis: points (n, 2) (or (2,), broadcast), angles and lengths (n,); same
-# arithmetic, operation for operation, as the scalar helpers above (forward_kinematics_batch agrees with
-# forward_kinematics to rounding)
+# planar helpers over a leading axis: points (n, 2) (or (2,), broadcast), angles and lengths (n,)
 
 
 def _rot_batch(beta: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -357,8 +331,9 @@ def _angle_batch(v: np.ndarray) -> np.ndarray:
 
 
 def _apex_batch(pivot, anchor, r_pivot, r_anchor, branch):
-    """``_apex`` for n triangles: pivot, anchor (n, 2) or (2,), r_anchor (n,) -> X (n, 2), d(angle)/d r_anchor
-    (n,), closes (n,) bool."""
+    """Points X with |X - pivot| = r_pivot, |X - anchor| = r_anchor, on side ``branch`` of pivot->anchor, for n
+    triangles: pivot, anchor (n, 2) or (2,), r_anchor (n,) -> X (n, 2), d(angle of X - pivot)/d r_anchor (n,),
+    closes (n,) bool."""
     d = np.broadcast_to(anchor - pivot, (len(r_anchor), 2))
     dl = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
     dh = d / dl[:, None]
@@ -378,39 +353,14 @@ class Excavator:
 
     def forward_kinematics(self, q) -> dict:
         """q (3,) -> dict of base-frame points (x, z), absolute link angles (rad, about +y), dtheta/dq (3,)
-        (rad/m, each link relative to its parent), cylinder lengths and ``valid`` (every closure assembles)."""
-        p = self.p
-        q = np.asarray(q, dtype=np.float64)
-        length = p.reference_length + q
-        br = p.branches
-        foot = p.boom_foot
-        rod1, k1, ok1 = _apex(foot, p.boom_cylinder_base, np.linalg.norm(p.boom_cylinder_rod), length[0], br[0])
-        boom = _angle(rod1 - foot) - _angle(p.boom_cylinder_rod)
-        arm_pin = foot + _rot(boom, p.boom_arm_pin)
-        arm_cyl_base = foot + _rot(boom, p.boom_arm_cylinder_base)
-        rod2, k2, ok2 = _apex(arm_pin, arm_cyl_base, np.linalg.norm(p.arm_cylinder_rod), length[1], br[1])
-        arm = _angle(rod2 - arm_pin) - _angle(p.arm_cylinder_rod)
-        bucket_pin = arm_pin + _rot(arm, p.arm_bucket_pin)
-        rocker_pivot = arm_pin + _rot(arm, p.arm_rocker_pivot)
-        bk_cyl_base = arm_pin + _rot(arm, p.arm_bucket_cylinder_base)
-        rocker_joint, kr, ok3 = _apex(rocker_pivot, bk_cyl_base, p.rocker_length, length[2], br[2])
-        link_pin, _, ok4 = _apex(bucket_pin, rocker_joint, np.linalg.norm(p.bucket_link_pin), p.link_length, br[3])
-        alpha = _angle(link_pin - bucket_pin) - _angle(p.bucket_link_pin)
-        link = link_pin - rocker_joint
-        ratio = (_swirl(rocker_joint - rocker_pivot) @ link) / (_swirl(link_pin - bucket_pin) @ link)
-        return dict(
-            boom_foot=foot.copy(), boom_cylinder_base=p.boom_cylinder_base.copy(), boom_cylinder_rod=rod1,
-            arm_pin=arm_pin, arm_cylinder_base=arm_cyl_base, arm_cylinder_rod=rod2, bucket_pin=bucket_pin,
-            rocker_pivot=rocker_pivot, bucket_cylinder_base=bk_cyl_base, rocker_joint=rocker_joint,
-            bucket_link_pin=link_pin, bucket_tip=bucket_pin + _rot(alpha, np.array([p.tip_radius, 0.0])),
-            boom_cog=foot + _rot(boom, p.link_cog[0]), arm_cog=arm_pin + _rot(arm, p.link_cog[1]),
-            bucket_cog=bucket_pin + _rot(alpha, p.link_cog[2]),
-            boom_angle=boom, arm_angle=arm, bucket_angle=alpha, dtheta_dq=np.array([k1, k2, kr * ratio]),
-            cylinder_length=length, valid=bool(ok1 and ok2 and ok3 and ok4))
+        (rad/m, each link relative to its parent), cylinder lengths and ``valid`` (every closure assembles):
+        ``forward_kinematics_batch`` of one configuration."""
+        k = self.forward_kinematics_batch(np.asarray(q, dtype=np.float64)[None])
+        return {name: (v[0] if v[0].ndim else v[0].item()) for name, v in k.items()}
 
     def forward_kinematics_batch(self, q) -> dict:
-        """q (n, 3) -> the controller's fields of ``forward_kinematics`` for n configurations at once: boom_foot,
-        arm_pin, bucket_pin, bucket_tip (n, 2), bucket_angle (n,), dtheta_dq (n, 3), valid (n,) bool."""
+        """q (n, 3) -> the fields of ``forward_kinematics`` for n configurations at once: points (n, 2), angles
+        (n,), dtheta_dq and cylinder_length (n, 3), valid (n,) bool."""
         p = self.p
         q = np.asarray(q, dtype=np.float64).reshape(-1, 3)
         n = len(q)
@@ -436,9 +386,15 @@ class Excavator:
         ratio = ((sw_r[:, 0] * link[:, 0] + sw_r[:, 1] * link[:, 1])
                  / (sw_p[:, 0] * link[:, 0] + sw_p[:, 1] * link[:, 1]))
         return dict(
-            boom_foot=np.broadcast_to(foot, (n, 2)).copy(), arm_pin=arm_pin, bucket_pin=bucket_pin,
-            bucket_tip=bucket_pin + _rot_batch(alpha, np.array([p.tip_radius, 0.0])), bucket_angle=alpha,
-            dtheta_dq=np.stack([k1, k2, kr * ratio], -1), valid=ok1 & ok2 & ok3 & ok4)
+            boom_foot=np.broadcast_to(foot, (n, 2)).copy(),
+            boom_cylinder_base=np.broadcast_to(p.boom_cylinder_base, (n, 2)).copy(), boom_cylinder_rod=rod1,
+            arm_pin=arm_pin, arm_cylinder_base=arm_cyl_base, arm_cylinder_rod=rod2, bucket_pin=bucket_pin,
+            rocker_pivot=rocker_pivot, bucket_cylinder_base=bk_cyl_base, rocker_joint=rocker_joint,
+            bucket_link_pin=link_pin, bucket_tip=bucket_pin + _rot_batch(alpha, np.array([p.tip_radius, 0.0])),
+            boom_cog=foot + _rot_batch(boom, p.link_cog[0]), arm_cog=arm_pin + _rot_batch(arm, p.link_cog[1]),
+            bucket_cog=bucket_pin + _rot_batch(alpha, p.link_cog[2]),
+            boom_angle=boom, arm_angle=arm, bucket_angle=alpha, dtheta_dq=np.stack([k1, k2, kr * ratio], -1),
+            cylinder_length=length, valid=ok1 & ok2 & ok3 & ok4)
 
     def jacobian_batch(self, q=None, fk: dict | None = None) -> np.ndarray:
         """``jacobian`` for n configurations: (n, 3, 3); from ``fk`` (a ``forward_kinematics_batch`` result)
@@ -457,14 +413,8 @@ class Excavator:
         return np.array([k["bucket_pin"][0], 0.0, k["bucket_pin"][1]]), k["bucket_angle"]
 
     def jacobian(self, q) -> np.ndarray:
-        """d(pin_x, pin_z, alpha)/dq (3, 3), analytic."""
-        k = self.forward_kinematics(q)
-        k1, k2, k3 = k["dtheta_dq"]
-        j = np.zeros((3, 3))
-        j[:2, 0] = k1 * _swirl(k["bucket_pin"] - k["boom_foot"])
-        j[:2, 1] = k2 * _swirl(k["bucket_pin"] - k["arm_pin"])
-        j[2] = [k1, k2, k3]
-        return j
+        """d(pin_x, pin_z, alpha)/dq (3, 3), analytic: ``jacobian_batch`` of one configuration."""
+        return self.jacobian_batch(np.asarray(q, dtype=np.float64)[None])[0]
 
     def bucket_velocity(self, q, q_speed) -> tuple[np.ndarray, np.ndarray]:
         """(pin linear velocity (3,), angular velocity (3,)) in the base frame for cylinder speeds q_speed."""
