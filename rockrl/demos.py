@@ -34,7 +34,6 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict import TensorDict
-from tensordict.nn import AddStateIndependentNormalScale
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
@@ -79,15 +78,6 @@ def rollout(env, driver, cfg: DictConfig) -> TensorDict:
     steps = int(cfg.ppo.demo_init.rollouts) * int(cfg.task.horizon)
     with torch.no_grad():
         return env.rollout(max_steps=steps, policy=driver, break_when_any_done=False, auto_reset=True)
-
-
-def collect_demonstrations(cfg: DictConfig, make_env, make_controller=None) -> TensorDict:
-    """The controller's own rollout [num_envs, T] (observation, action, next: reward, done, episode info)."""
-    env, controller = demo_env(cfg, make_env, make_controller)
-    try:
-        return rollout(env, controller, cfg)
-    finally:
-        env.close()
 
 
 def episode_segments(done: np.ndarray) -> list[tuple[int, int, int]]:
@@ -157,10 +147,7 @@ def fit_actor(actor, obs: torch.Tensor, action: torch.Tensor, in_key: str, epoch
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
-    for m in actor.modules():
-        if isinstance(m, AddStateIndependentNormalScale):
-            with torch.no_grad():
-                m.state_independent_scale.fill_(float(log_std))
+    P.set_log_std(actor, log_std)
     return float(np.mean(losses[-per_epoch:]))
 
 
@@ -219,7 +206,7 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
         env.close()
     ev = None
     if bool(di.critic):  # the returns of the last rollout: the controller's, or the cloned policy's
-        vs = demonstration_dataset(data, float(ppo.gamma), float(ppo.reward_scale), False)
+        vs = demonstration_dataset(data, float(ppo.gamma), float(ppo.reward_scale), False) if rounds else ds
         ev = fit_critic(critic, as_t(vs["value_obs"]), as_t(vs["value_return"]), P.OBS_KEY, int(di.epochs),
                         int(di.batch_size), float(di.lr), gen)
     stats = {"demo_episodes": ds["episodes"], "demo_successes": ds["successes"],

@@ -45,9 +45,12 @@ class DeployedController(nn.Module):
         self.register_buffer("obs_hi", torch.as_tensor(obs_hi, dtype=torch.float32))
         self.register_buffer("action_scale", torch.as_tensor(list(action_scale), dtype=torch.float32))
 
+    def normalise(self, observation: torch.Tensor) -> torch.Tensor:
+        """Raw o_t -> the policy's [-1, 1] input (RockCaptureEnv.normalise)."""
+        return (2.0 * (observation - self.obs_lo) / (self.obs_hi - self.obs_lo) - 1.0).clamp(-1.0, 1.0)
+
     def forward(self, observation: torch.Tensor):
-        x = (2.0 * (observation - self.obs_lo) / (self.obs_hi - self.obs_lo) - 1.0).clamp(-1.0, 1.0)
-        action = self.mlp(x).clamp(-1.0, 1.0)
+        action = self.mlp(self.normalise(observation)).clamp(-1.0, 1.0)
         return action, action * self.action_scale
 
 
@@ -86,8 +89,7 @@ def sample_observations(lo: np.ndarray, hi: np.ndarray, n: int, seed: int = 0) -
 
 def torch_reference(actor, controller: DeployedController, raw: np.ndarray) -> np.ndarray:
     """The torch actor's deterministic action (as rockrl.evaluate runs it) on raw observations."""
-    x = torch.as_tensor(raw)
-    norm = (2.0 * (x - controller.obs_lo) / (controller.obs_hi - controller.obs_lo) - 1.0).clamp(-1.0, 1.0)
+    norm = controller.normalise(torch.as_tensor(raw))
     with torch.no_grad():
         loc = actor(TensorDict({P.OBS_KEY: norm}, batch_size=[len(norm)]))["loc"]
     return loc.clamp(-1.0, 1.0).numpy()

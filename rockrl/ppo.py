@@ -253,6 +253,14 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
     return metrics
 
 
+def set_log_std(actor: ProbabilisticActor, value: float) -> None:
+    """Set the state-independent log-std of the Gaussian policy (every action dimension) to ``value``."""
+    for m in actor.modules():
+        if isinstance(m, AddStateIndependentNormalScale):
+            with torch.no_grad():
+                m.state_independent_scale.fill_(float(value))
+
+
 def action_std(actor: ProbabilisticActor) -> float:
     """Mean policy std (exp of the state-independent log-std) — a learning-progress diagnostic."""
     for m in actor.modules():

@@ -12,7 +12,6 @@ import sys
 import time
 
 import torch
-from tensordict.nn import AddStateIndependentNormalScale
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import demos
@@ -20,13 +19,6 @@ from rockrl import evaluate as E
 from rockrl import ppo as P
 from rockrl.config import compose, resolve_runtime
 from rockrl.env import make_env
-
-
-def set_log_std(actor, value: float) -> None:
-    for m in actor.modules():
-        if isinstance(m, AddStateIndependentNormalScale):
-            with torch.no_grad():
-                m.state_independent_scale.fill_(float(value))
 
 
 def episodes(env, actor, cfg, sampled: bool) -> dict:
@@ -57,7 +49,7 @@ def main(argv):
     env = P.clip_env_actions(make_env(cfg))
     for log_std in [None, *stds]:
         if log_std is not None:
-            set_log_std(actor, log_std)
+            P.set_log_std(actor, log_std)
         s = episodes(env, actor, cfg, sampled=log_std is not None)
         how = "deterministic" if log_std is None else f"sampled, log_std {log_std:g}"
         print(f"cloned policy, {how}: success {s['success_rate']:.2f} on {s['episodes']} new episodes "
