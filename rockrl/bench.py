@@ -12,9 +12,12 @@ material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
 World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps/s of the whole World (soil +
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
 steps/s with the PPO update (``train=0`` skips), the soil's naive ratio (``naive=0`` skips), GPU memory and the
-kernel share of one control step (CUDA only; ``profile=0`` skips). ``out=FILE.json`` keys: device, commit,
-runs[] with num_envs, env_steps_per_s, train_steps_per_s, particle_updates_per_s, naive_ratio, gpu_mem_gb,
-kernel_profile.
+kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
+world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
+``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
+particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, list_overflows and skin_violations (soil
+particles over max_neighbors / past half the skin between two rebuilds: both
+must stay 0 for the lists to be exact; summed over the warm-up and the timed steps).
 """
 
 from __future__ import annotations
@@ -293,6 +296,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             "env_steps_per_s": int(n) * int(steps) / seconds,
             "particle_updates_per_s": int(n) * int(steps) * w.particles_per_env * w.substeps / seconds,
             "gpu_mem_gb": mem, "unhealthy_envs": int(np.count_nonzero(w.health.numpy() & World.FATAL_FLAGS)),
+            "dt": w.soil.dt, "list_overflows": int(w.soil.overflow_count.numpy().sum()),
+            "skin_violations": int(w.soil.skin_violation_count.numpy().sum()),
         }
         if profile:
             row["kernel_profile"] = kernel_profile(w)
@@ -324,7 +329,7 @@ def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
              "profile"}
-    unknown = set(args) - known
+    unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
     try:
         if unknown:
             raise ConfigError(f"bench: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
@@ -384,24 +389,27 @@ def _main_world(args) -> int:
     sim = args.get("sim", "default")
     dev = resolve_device(args.get("device", "auto"))
     commit = current_commit()
+    overrides = [f"sim={sim}"] + [f"{k}={v}" for k, v in args.items() if "." in k]
 
     def write(rows):
         if "out" in args:
             Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
             Path(args["out"]).write_text(json.dumps({"device": dev, "device_name": wp.get_device(dev).name,
-                                                     "commit": commit, "sim": sim, "runs": rows}, indent=2))
+                                                     "commit": commit, "sim": sim, "overrides": overrides[1:],
+                                                     "runs": rows}, indent=2))
 
-    rows = bench_world(device=dev, num_envs_list=envs, steps=int(args.get("steps", 30)), overrides=[f"sim={sim}"],
+    rows = bench_world(device=dev, num_envs_list=envs, steps=int(args.get("steps", 30)), overrides=overrides,
                        repeats=int(args.get("repeats", 3)), naive=_flag(args, "naive"), train=_flag(args, "train"),
                        profile=_flag(args, "profile"), on_row=write)
-    print(f"world on {dev} ({wp.get_device(dev).name}), sim={sim}, commit {commit}")
+    print(f"world on {dev} ({wp.get_device(dev).name}), {' '.join(overrides)}, commit {commit}")
     print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:
         mem = "-" if r["gpu_mem_gb"] is None else f"{r['gpu_mem_gb']:.1f}"
         tr = f"{r['train_steps_per_s']:13.1f}" if "train_steps_per_s" in r else f"{'-':>13}"
         ratio = f"{r['naive_ratio']:10.1f}x" if "naive_ratio" in r else f"{'-':>11}"
         print(f"  {r['num_envs']:8d}  {r['env_steps_per_s']:11.1f}  {tr}  {r['particle_updates_per_s']:18.3e}  "
-              f"{ratio}  {r['substeps']:8d}  {mem:>10}")
+              f"{ratio}  {r['substeps']:8d}  {mem:>10}  (lists: {r['list_overflows']} overflows, "
+              f"{r['skin_violations']} skin violations)")
         top = list(r.get("kernel_profile", {}).items())[:6]
         if top:
             print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
