@@ -32,6 +32,7 @@ CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 CPU_NUM_ENVS = 4
 CUDA_NUM_ENVS = 4096
 CPU_EPISODES = 4  # a quick look on a CPU (~1 min per scenario at default fidelity); pass episodes=N
+CPU_TORCH_THREADS = 1  # torch intra-op threads on a CPU device (resolve_runtime)
 CUDA_EPISODES = 200  # the full table (issue 11: >= 200 episodes per scenario)
 
 
@@ -50,6 +51,13 @@ class DemoInitConfig:
     lr: float = 1e-3
     log_std: float = -1.0
     critic: bool = True
+
+
+@dataclass
+class GuidanceConfig:
+    enabled: bool = False
+    coef: float = 1.0
+    decay_steps: int = 0
 
 
 @dataclass
@@ -80,6 +88,7 @@ class PPOConfig:
     lstm_hidden_size: int = 256
     lstm_seq_len: int = 32
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
 
 @dataclass
@@ -243,6 +252,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(d.dagger_rounds >= 0, "ppo.demo_init.dagger_rounds", "must be >= 0", d.dagger_rounds)
     require(d.lr > 0 and math.isfinite(d.lr), "ppo.demo_init.lr", "must be > 0", d.lr)
     require(math.isfinite(d.log_std), "ppo.demo_init.log_std", "must be a finite number", d.log_std)
+    g = p.guidance
+    require(g.coef >= 0 and math.isfinite(g.coef), "ppo.guidance.coef", "must be >= 0", g.coef)
+    require(g.decay_steps >= 0, "ppo.guidance.decay_steps", "must be >= 0 (0 = constant)", g.decay_steps)
+    require(not (g.enabled and p.policy != "mlp"), "ppo.guidance.enabled",
+            "needs the MLP policy (ppo.policy=mlp): the controller's labels are per step", p.policy)
 
     t = typed["task"]
     require(t.horizon >= 1, "task.horizon", "must be >= 1", t.horizon)
@@ -381,6 +395,10 @@ def compose(overrides: list[str] | None = None, config_dir: str | os.PathLike | 
 def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
     """Fill run-time choices in place (device, num_envs, episodes, frames_per_batch); returns cfg.
 
+    On a CPU device it also limits torch to CPU_TORCH_THREADS intra-op threads: the networks are small MLPs,
+    and while Warp's CPU kernels keep the main thread busy, torch's pool spin-waits (a 1024-sample Adam step of
+    the 128x128 actor took 0.32 s with 2 threads, 7 ms with 1, on the 2-core CI machine under load).
+
     ``world_size`` (multi-GPU training): ranks that each run sim.num_envs envs; frames_per_batch stays
     per rank and is capped so that all ranks together collect about ppo.total_steps."""
     from rockrl.sim.warp_utils import resolve_device
@@ -391,6 +409,10 @@ def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
     except ConfigError as exc:
         raise ConfigError(str(exc).replace("sim.device", "device", 1)) from None
     on_cuda = device.startswith("cuda")
+    if not on_cuda:
+        import torch
+
+        torch.set_num_threads(min(torch.get_num_threads(), CPU_TORCH_THREADS))
     with open_dict(cfg):
         cfg.device = device
         cfg.sim.device = device

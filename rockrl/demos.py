@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
@@ -224,3 +225,58 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
 
 def enabled(ppo) -> bool:
     return bool(cfg_get(cfg_get(ppo, "demo_init", {}) or {}, "enabled", False))
+
+
+# --------------------------------------------------------------------------------------------------
+# expert guidance during PPO (ppo.guidance)
+# --------------------------------------------------------------------------------------------------
+EXPERT_KEY = "expert_action"
+
+
+def guidance_enabled(ppo) -> bool:
+    return bool(cfg_get(cfg_get(ppo, "guidance", {}) or {}, "enabled", False))
+
+
+def guidance_coef(ppo, frames: int) -> float:
+    """Weight of the expert MSE term for the update after ``frames`` env steps (0 when guidance is off):
+    ppo.guidance.coef, falling linearly to 0 at ppo.guidance.decay_steps (0 = constant)."""
+    if not guidance_enabled(ppo):
+        return 0.0
+    g = ppo.guidance
+    coef, steps = float(cfg_get(g, "coef", 1.0)), int(cfg_get(g, "decay_steps", 0))
+    return coef if steps <= 0 else coef * max(0.0, 1.0 - float(frames) / steps)
+
+
+class ExpertLabels(TensorDictModuleBase):
+    """Collector stage after the actor: the controller, fed the same observation, writes its action as
+    ``expert_action`` (the env still steps the actor's sample). Its phase machine follows the policy's
+    trajectory, as in the DAgger rounds; it resets per env where the env's step counter is 0."""
+
+    def __init__(self, controller):
+        super().__init__()
+        self.controller = controller
+        self.in_keys, self.out_keys = [P.OBS_KEY], [EXPERT_KEY]
+
+    def forward(self, td):
+        shadow = TensorDict({P.OBS_KEY: td.get(P.OBS_KEY)}, batch_size=td.batch_size, device=td.device)
+        td.set(EXPERT_KEY, self.controller(shadow).get("action").clamp(-1.0, 1.0))
+        return td
+
+
+def guided_policy(policy, env, cfg: DictConfig, make_controller=None):
+    """The collection policy followed by ExpertLabels (``env``: the base env the controller reads)."""
+    controller = (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
+    return TensorDictSequential(policy, ExpertLabels(controller))
+
+
+def expert_loss(actor, batch) -> torch.Tensor:
+    """Negative log-likelihood of the controller's labels (``expert_action``) under the policy's Gaussian, up to
+    its constant, with the std held fixed (detached): mean over steps and action dims of (mu - a_e)^2 / (2 std^2).
+
+    Why the likelihood and not a plain MSE: PPO's surrogate pulls on the mean as A (a - mu) / std^2, i.e. ~A / std
+    per sample; at the small std after cloning (0.08) a plain MSE term would need a ~1/(2 std^2) = 78x larger
+    weight to compete. Scaled like this, ppo.guidance.coef = 1 weighs the expert as one more demonstration-sized
+    log-likelihood term, as in DAPG, at any std (the std is detached so the term never widens the policy)."""
+    params = actor.get_dist_params(batch.select(*actor.in_keys).clone(False))
+    var = params.get("scale").detach() ** 2
+    return ((params.get("loc") - batch.get(EXPERT_KEY)) ** 2 / (2.0 * var)).mean()

@@ -203,18 +203,21 @@ def make_minibatch_buffer(frames_per_batch: int, ppo: DictConfig, device, seq_le
 
 def ppo_update(data: TensorDictBase, loss: ClipPPOLoss, advantage: GAE, optimizer: torch.optim.Optimizer,
                buffer: ReplayBuffer, ppo: DictConfig, lr: float, seq_len: int = 1,
-               grad_sync=None) -> dict[str, float]:
+               grad_sync=None, aux_loss=None) -> dict[str, float]:
     """One PPO iteration on a rollout ``data`` of shape [N, T]: GAE once, then epochs x minibatches.
 
     ``seq_len`` > 1 (LSTM): minibatches are chunks [B, seq_len] replayed in recurrent mode.
     ``grad_sync(params)`` (multi-GPU) averages the gradients over ranks before clipping and the step.
+    ``aux_loss(minibatch)`` (weighted, e.g. the expert term of ppo.guidance) is added to every minibatch's loss
+    and reported as ``loss_aux``.
     Returns mean losses and diagnostics (kl_approx, clip_fraction, grad_norm, explained_variance).
     """
     with set_recurrent_mode(is_recurrent(ppo)):
-        return _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync)
+        return _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync, aux_loss)
 
 
-def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync) -> dict[str, float]:
+def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync,
+                aux_loss) -> dict[str, float]:
     for group in optimizer.param_groups:
         group["lr"] = lr
     scale = float(ppo.reward_scale)
@@ -235,13 +238,16 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
             total = out["loss_objective"] + out["loss_critic"]
             if "loss_entropy" in out.keys():
                 total = total + out["loss_entropy"]
+            if aux_loss is not None:
+                out["loss_aux"] = aux_loss(batch)
+                total = total + out["loss_aux"]
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             if grad_sync is not None:
                 grad_sync(params)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, float(ppo.max_grad_norm))
             optimizer.step()
-            stats = {k: out[k] for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy",
+            stats = {k: out[k] for k in ("loss_objective", "loss_critic", "loss_entropy", "loss_aux", "entropy",
                                          "kl_approx", "clip_fraction", "explained_variance") if k in out.keys()}
             stats["grad_norm"] = grad_norm
             for k, v in stats.items():

@@ -46,7 +46,7 @@ from rockrl.stats import EpisodeWindow
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy")
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
-               "loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
+               "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx", "clip_fraction",
                "explained_variance", "grad_norm", "lr", "action_std")
 
 
@@ -230,6 +230,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     buffer = P.make_minibatch_buffer(fpb, ppo, device, seq_len)
     grad_sync = D.make_grad_sync(dist)
     policy = P.collection_policy(actor, critic, ppo)
+    if demos.guidance_enabled(ppo):  # the controller labels the visited states in shadow (ppo.guidance)
+        policy = demos.guided_policy(policy, env.base_env, cfg)
     collector = P.make_collector(env, policy, fpb, max(remaining, 1) * fpb, device) if remaining > 0 else None
     from tqdm import tqdm
 
@@ -239,6 +241,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
     wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     interrupted = False
+    if demo_stats is not None:  # the warm start took minutes: keep it (resume from iteration 0)
+        checkpoint()
     try:
         t_iter = time.perf_counter()
         for data in collector or ():
@@ -250,8 +254,11 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             eps = D.gather_episodes(dist, episodes_in(data))
             if eps:
                 window.add(**eps)
+            coef = demos.guidance_coef(ppo, frames - batch_frames)
+            aux = (lambda b, c=coef: c * demos.expert_loss(actor, b)) if coef > 0 else None
             stats = P.ppo_update(data, loss, advantage, optimizer, buffer, ppo, P.lr_at(ppo, frames - batch_frames),
-                                 seq_len=seq_len, grad_sync=grad_sync)
+                                 seq_len=seq_len, grad_sync=grad_sync, aux_loss=aux)
+            stats["guidance_coef"] = coef
             stats = D.mean_over_ranks(dist, stats)
             collector.update_policy_weights_()
             now = time.perf_counter()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
 
 from rockrl import demos
 from rockrl import ppo as P
@@ -148,3 +149,59 @@ def test_dagger_rounds_add_the_controllers_labels_of_the_policys_states(tmp_path
     stats = json.loads((tmp_path / "run" / "demo_init.json").read_text())
     assert [r["labelled_steps"] for r in stats["dagger_rounds"]] == [60, 60]
     assert stats["bc_transitions"] == 60 + 2 * 60  # no success in 30 steps: all demo steps, then 2 x 60 labels
+
+
+def test_guidance_coef_decays_linearly_and_is_zero_when_off():
+    on = compose(["ppo=gpu", "ppo.guidance.enabled=true", "ppo.guidance.coef=2.0", "ppo.guidance.decay_steps=1000"]).ppo
+    assert [demos.guidance_coef(on, f) for f in (0, 250, 1000, 5000)] == [2.0, 1.5, 0.0, 0.0]
+    const = compose(["ppo=gpu", "ppo.guidance.enabled=true", "ppo.guidance.coef=0.5"]).ppo
+    assert demos.guidance_coef(const, 10**9) == 0.5
+    assert demos.guidance_coef(compose(["ppo=gpu"]).ppo, 0) == 0.0
+    with pytest.raises(ConfigError, match="ppo.guidance.coef"):
+        compose(["ppo=gpu", "ppo.guidance.coef=-1"])
+    with pytest.raises(ConfigError, match="ppo.guidance.enabled"):
+        compose(["ppo=gpu", "ppo.guidance.enabled=true", "ppo.policy=lstm"])
+
+
+def test_expert_labels_follow_the_controller_and_the_term_pulls_the_policy_to_them():
+    cfg = compose(["ppo=gpu", "device=cpu", "ppo.guidance.enabled=true"])
+    torch.manual_seed(0)
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    target = torch.tensor([0.5, -0.25, 2.0])  # the label is clipped to the action range
+
+    def controller(td):
+        td.set("action", target.expand(td.shape[0], 3).clone())
+        return td
+
+    obs = torch.rand(64, 17) * 2 - 1
+    td = TensorDictSequential(actor, demos.ExpertLabels(controller))(TensorDict({"observation": obs}, [64]))
+    label = torch.tensor([0.5, -0.25, 1.0]).expand(64, 3)
+    assert torch.equal(td["expert_action"], label)
+    assert not torch.allclose(td["action"], label)  # the env still gets the actor's sample
+    # the term is the Gaussian NLL of the labels with the std fixed: MSE / (2 std^2)
+    P.set_log_std(actor, float(np.log(0.1)))
+    with torch.no_grad():
+        mse = float(((actor(TensorDict({"observation": obs}, [64]))["loc"] - label) ** 2).mean())
+    before = float(demos.expert_loss(actor, td).detach())
+    assert before == pytest.approx(mse / (2 * 0.1**2), rel=1e-5) and before > 10
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    for _ in range(100):
+        loss = demos.expert_loss(actor, td)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(demos.expert_loss(actor, td)) < 0.01 * before
+    assert P.action_std(actor) == pytest.approx(0.1, rel=1e-6)  # the std gets no gradient from the term
+
+
+def test_train_with_guidance_logs_the_term(tmp_path):
+    cfg = compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=2", "ppo.total_steps=128", "ppo.steps_per_env=32",
+                   "ppo.demo_init.enabled=false", "ppo.guidance.enabled=true", "ppo.guidance.coef=1.0",
+                   "ppo.guidance.decay_steps=128", "task.horizon=30", "logger.plots=false", "logger.tensorboard=false",
+                   "logger.progress_bar=false", "logger.log_interval=1"])
+    train(cfg, tmp_path / "run")
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [float(r["guidance_coef"]) for r in rows] == [1.0, 0.5]
+    assert all(float(r["loss_aux"]) > 0 for r in rows)

@@ -44,3 +44,12 @@ demo_init:
   lr: 1.0e-3                   # Adam, for the cloning only
   log_std: -1.0                # policy log-std after cloning (std 0.37 of the [-1,1] action range)
   critic: true                 # also fit the critic to the controller's discounted returns
+# Beyond the paper (rockrl.demos.ExpertLabels): expert guidance during PPO. The scripted controller runs in shadow
+# in the collector and labels every visited state; the loss adds coef x the Gaussian negative log-likelihood of its
+# action (std held fixed: (mu - a_e)^2 / (2 std^2)), the weight falling linearly to 0 over decay_steps env steps
+# (0 = constant). A DAgger term inside PPO, as DAPG's decaying demonstration term (Rajeswaran et al. 2018) but on
+# the policy's own states: it holds PPO near the cloned motion while the advantages refine it. Off = the paper.
+guidance:
+  enabled: false
+  coef: 1.0                    # weight of the expert log-likelihood term next to PPO's surrogate
+  decay_steps: 0               # env steps (all envs) over which coef falls linearly to 0; 0 = constant
