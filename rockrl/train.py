@@ -23,6 +23,7 @@ import csv
 import json
 import math
 import random
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -241,8 +242,10 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
     wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     interrupted = False
-    if demo_stats is not None:  # the warm start took minutes: keep it (resume from iteration 0)
-        checkpoint()
+    if demo_stats is not None:  # the warm start took minutes: keep it (resume from iteration 0), and a copy of
+        path = checkpoint()     # the cloned policy before PPO (checkpoints/warm_start.pt, to evaluate it alone)
+        if main:
+            shutil.copy2(path, path.with_name("warm_start.pt"))
     try:
         t_iter = time.perf_counter()
         for data in collector or ():

@@ -76,6 +76,7 @@ def test_fit_critic_explains_the_returns():
 def test_train_warm_starts_from_the_scripted_controller(tmp_path):
     cfg = compose(["sim=ci", "device=cpu", "ppo=gpu", "sim.num_envs=2", "ppo.total_steps=64", "ppo.steps_per_env=32",
                    "ppo.demo_init.num_envs=2", "ppo.demo_init.dagger_rounds=0", "ppo.demo_init.epochs=100", "task.horizon=120",
+                   "ppo.guidance.enabled=false",  # the recorder would also see the labels of the PPO states
                    "logger.plots=false", "logger.tensorboard=false", "logger.progress_bar=false"])
     seen = {}
 
@@ -100,6 +101,8 @@ def test_train_warm_starts_from_the_scripted_controller(tmp_path):
         D.load_callable = orig
     stats = json.loads((tmp_path / "run" / "demo_init.json").read_text())
     assert stats["demo_episodes"] == 2 and stats["bc_transitions"] == 240
+    clone = torch.load(tmp_path / "run" / "checkpoints" / "warm_start.pt", weights_only=False)
+    assert (clone["frames"], clone["iteration"]) == (0, 0)  # the cloned policy, before any PPO update
     ckpt = torch.load(summary["checkpoint"], weights_only=False)
     actor = P.make_actor(17, 3, cfg.ppo, "cpu")
     fresh = P.make_actor(17, 3, cfg.ppo, "cpu")
@@ -156,7 +159,7 @@ def test_guidance_coef_decays_linearly_and_is_zero_when_off():
     assert [demos.guidance_coef(on, f) for f in (0, 250, 1000, 5000)] == [2.0, 1.5, 0.0, 0.0]
     const = compose(["ppo=gpu", "ppo.guidance.enabled=true", "ppo.guidance.coef=0.5"]).ppo
     assert demos.guidance_coef(const, 10**9) == 0.5
-    assert demos.guidance_coef(compose(["ppo=gpu"]).ppo, 0) == 0.0
+    assert demos.guidance_coef(compose(["ppo=paper"]).ppo, 0) == 0.0  # off in the paper preset
     with pytest.raises(ConfigError, match="ppo.guidance.coef"):
         compose(["ppo=gpu", "ppo.guidance.coef=-1"])
     with pytest.raises(ConfigError, match="ppo.guidance.enabled"):

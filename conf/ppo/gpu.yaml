@@ -25,3 +25,12 @@ demo_init:
   enabled: true
   dagger_rounds: 6
   log_std: -2.5
+# Expert guidance during PPO (rockrl.demos.ExpertLabels): the controller keeps labelling the policy's states and PPO
+# adds their Gaussian log-likelihood (coef 1, constant; the lr anneals to 0). Without it PPO unlearned the clone
+# (training success 0.69 -> 0.33 in 41k steps, sim=ci CPU, RESULTS.md); with an MSE term of weight 1 (~78x weaker
+# at std 0.08) the first 48 training episodes succeeded 0.23, with this term 0.56 (34 episodes), same clone
+# (sim=ci, 16 envs; small samples, RESULTS.md).
+guidance:
+  enabled: true
+  coef: 1.0
+  decay_steps: 0
