@@ -2,6 +2,7 @@
 material mapping (rockrl.sim.materials)."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,15 +77,47 @@ def test_restitution_from_damping_setting(e):
     assert rel_v[-1] / v0 == pytest.approx(e, rel=0.02)
 
 
+def _default_dt_fraction():
+    from omegaconf import OmegaConf
+
+    from rockrl.config import CONF_DIR
+
+    return float(OmegaConf.load(Path(CONF_DIR) / "sim" / "default.yaml").dt_fraction)
+
+
 def test_restitution_at_production_time_step():
-    """At the default dt (0.1 t_c of the lightest pair) explicit time stepping of the strongly damped
-    dashpot (zeta ~0.5) costs a few % of restitution (measured 0.284 for 0.30): bound it at 8 %."""
-    mat = dirt()
+    """At the default dt (sim.dt_fraction of conf/sim/default.yaml, 0.1 t_c of the lightest pair) explicit time
+    stepping of the strongly damped dashpot (zeta ~0.5) costs a few % of restitution (measured 0.284 for 0.30 at
+    0.1): bound it at 8 %. Follows the configured default (issue 6). One contact phase only: 0.307 at 0.15 t_c
+    and 0.327 at 0.2 with this start, so the phase test below is the stricter check."""
+    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction())
     cm = mat.soil_soil
     dem = SoilDEM(1, 2, mat, BOX, gravity=(0.0, 0.0, 0.0))  # dt = material.stable_dt
     dem.soil_soil = make_contact_material(cm.k_normal, mat.restitution, cm.k_tangential_ratio, 0.0)
     _, rel_v = run_head_on(dem, 0.5, 100)
     assert rel_v[-1] / 0.5 == pytest.approx(mat.restitution, rel=0.08)
+
+
+def test_restitution_over_contact_phases_at_production_time_step():
+    """The explicit step resolves a damped contact in ~10 steps at 0.1 t_c, so one collision's restitution
+    depends on where within a step the contact starts. Over 8 onset phases (gaps spread over one step of
+    approach) at the default dt: measured 0.237 .. 0.327 for 0.30 at 0.1 t_c; 0.204 .. 0.359 at 0.15 and
+    0.172 .. 0.386 at 0.2 (issue 6, scripts/dt_check.py). Bound: every phase within -25 % / +10 %."""
+    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction())
+    cm = mat.soil_soil
+    v0 = 0.5
+    es = []
+    for k in range(8):
+        dem = SoilDEM(1, 2, mat, BOX, gravity=(0.0, 0.0, 0.0))
+        dem.soil_soil = make_contact_material(cm.k_normal, mat.restitution, cm.k_tangential_ratio, 0.0)
+        gap = 1e-5 + 0.5 * v0 * dem.dt * k / 8
+        dem.set_state(np.array([[-R - gap, 0.0, 0.0], [R + gap, 0.0, 0.0]]),
+                      np.array([[0.5 * v0, 0.0, 0.0], [-0.5 * v0, 0.0, 0.0]]))
+        dem.simulate(int(3 * mat.contact_time / dem.dt) + 20)
+        v = dem.vel.numpy()
+        es.append((v[1, 0] - v[0, 0]) / v0)
+    rel = np.array(es) / mat.restitution - 1.0
+    assert rel.min() > -0.25 and rel.max() < 0.10, rel
 
 
 def test_exact_restitution_relation():

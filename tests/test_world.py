@@ -11,6 +11,7 @@ import pytest
 from rockrl.config import compose
 from rockrl.scripted import level_bucket_angle, track_tip, wrap_angle
 from rockrl.sim.excavator import Excavator
+from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.world import World
 
 G = 9.81
@@ -74,8 +75,14 @@ def _bucket_q_for(exc: Excavator, q_arm_boom, alpha_target):
 
 
 def test_rock_rests_in_bucket_tilted_15_degrees():
-    # the default fidelity's time step (28 substeps): at sim=ci's coarser 16 the rock creeps in yaw in the bucket
-    w = World(compose(["sim=ci", "sim.substeps=28"]), device="cpu", num_envs=1)
+    # the default fidelity's time step (28 substeps at dt_fraction 0.1: dirt, radius 0.08 m): at sim=ci's coarser
+    # 16 the rock creeps in yaw in the bucket. Taken from the configured default, so a change of sim.dt_fraction
+    # is checked here too.
+    default = compose(["sim=default"])
+    dirt = SoilMaterial.from_cfg(default.material, default.sim.particle.radius, default.sim.particle.polydispersity,
+                                 default.sim.dt_fraction)
+    substeps = math.ceil(1.0 / float(default.sim.control_hz) / dirt.stable_dt)
+    w = World(compose(["sim=ci", f"sim.substeps={substeps}"]), device="cpu", num_envs=1)
     exc = Excavator(w.machine)
     alpha_level = level_bucket_angle(w.machine.tip_radius)
     assert abs(alpha_level + 0.34) < 0.05  # mouth normal (0.333, 0.943) in frame B
