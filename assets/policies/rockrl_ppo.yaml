@@ -232,7 +232,7 @@ task:
     steps: 5000000
 sim:
   device: cuda:0
-  num_envs: 1024
+  num_envs: 2048
   control_hz: 60.0
   substeps: auto
   dt_fraction: 0.1
@@ -272,7 +272,7 @@ ppo:
   num_minibatches: 4
   total_steps: 5000000
   steps_per_env: 32
-  frames_per_batch: 32768
+  frames_per_batch: 65536
   normalize_advantage: true
   reward_scale: 0.1
   log_std_init: 0.0
@@ -285,12 +285,17 @@ ppo:
     enabled: true
     num_envs: 256
     rollouts: 1
+    dagger_rounds: 6
     success_only: true
     epochs: 30
     batch_size: 4096
     lr: 0.001
-    log_std: -1.0
+    log_std: -2.5
     critic: true
+  guidance:
+    enabled: true
+    coef: 1.0
+    decay_steps: 0
 logger:
   name: default
   csv: true
@@ -320,7 +325,7 @@ realism:
     pump_efficiency: 0.85
 seed: 0
 device: cuda:0
-resume: null
+resume: outputs/gpu_run4
 checkpoint: null
 episodes: 200
 baseline: false
