@@ -106,7 +106,8 @@ def naive_substep(dem: SoilDEM) -> None:
     wp.launch(integrate_kernel, dem.num_particles, inputs=[
         dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.inv_inertia, dem.force, dem.torque,
         dem.pos_at_rebuild, dem.particles_per_env, 1e30, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
-        dem.dt, dem.out_of_bed_count, dem.skin_violation_count], device=dem.device)
+        dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang],
+        device=dem.device)  # the naive reference kernel is explicit only
 
 
 def load_sim_cfg(name: str = "default"):
@@ -158,7 +159,7 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
     if num_envs is None:
         num_envs = 2 if device == "cpu" else 4096
     mat = SoilMaterial.from_cfg(load_material_cfg(material), cfg.particle.radius, cfg.particle.polydispersity,
-                                cfg.dt_fraction)
+                                cfg.dt_fraction, str(cfg.get("contact_damping", "explicit")))
     dem = _settled_soil(mat, cfg, int(num_envs), device)
     substeps = int(substeps)
     n = dem.num_particles

@@ -41,7 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rockrl.errors import require
 from rockrl.sim.bed import generate_beds
-from rockrl.sim.dem import SoilDEM
+from rockrl.sim.dem import SoilDEM, implicit_velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -113,13 +113,17 @@ def rig_integrate_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.ve
                          omega: wp.array(dtype=wp.vec3), force: wp.array(dtype=wp.vec3),
                          torque: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
                          inv_inertia: wp.array(dtype=float), group: wp.array(dtype=wp.int32),
-                         particles_per_env: int, group_velocity: wp.array(dtype=wp.vec3), dt: float):
+                         particles_per_env: int, group_velocity: wp.array(dtype=wp.vec3), dt: float,
+                         implicit: int, damp_lin: wp.array(dtype=float), damp_ang: wp.array(dtype=float)):
     """Semi-implicit Euler (as SoilDEM.integrate) for free particles; kinematic ones follow their group."""
     i = wp.tid()
     g = group[i]
     if g == FREE:
         v = vel[i] + force[i] * (inv_mass[i] * dt)
         w = omega[i] + torque[i] * (inv_inertia[i] * dt)
+        if implicit != 0:
+            v, w = implicit_velocity_update(vel[i], omega[i], force[i], torque[i], inv_mass[i], inv_inertia[i],
+                                            damp_lin[i], damp_ang[i], dt)
     else:
         v = group_velocity[(i // particles_per_env) * NUM_GROUPS + g]
         w = wp.vec3(0.0)
@@ -186,7 +190,8 @@ class Rig:
             self.servo_integral, self.group_velocity], device=self.device)
         wp.launch(rig_integrate_kernel, d.num_particles, inputs=[
             d.pos, d.vel, d.omega, d.force, d.torque, d.inv_mass, d.inv_inertia, self.group,
-            self.particles_per_env, self.group_velocity, d.dt], device=self.device)
+            self.particles_per_env, self.group_velocity, d.dt, d.implicit_damping, d.damp_lin, d.damp_ang],
+            device=self.device)
         d._substep_count += 1
         self.steps_summed += 1
 
@@ -664,7 +669,7 @@ def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
     device = resolve_device(str(cfg.device))
     sim = cfg.sim
     material = SoilMaterial.from_cfg(cfg.material, float(sim.particle.radius), float(sim.particle.polydispersity),
-                                     float(sim.dt_fraction))
+                                     float(sim.dt_fraction), str(sim.get("contact_damping", "explicit")))
     tests = [str(t) for t in cfg.tests]
     for t in tests:
         require(t in ("shear", "density", "repose", "cut"), "tests", "entries must be shear|density|repose|cut", t)

@@ -6,6 +6,7 @@ num_envs: null          # null = auto (cpu: 4, cuda: 4096); the entry points res
 control_hz: 60.0        # policy rate (paper: 60 Hz)
 substeps: auto          # DEM substeps per control step; auto = ceil(control_dt / material stable dt)
 dt_fraction: 0.1        # DEM dt as a fraction of the binary contact duration t_c (stable, accurate)
+contact_damping: explicit  # explicit | implicit: linearly implicit dashpots (rockrl.sim.contact, issue 6; opt-in)
 bed:                    # the work area in front of the machine (soil bed), metres, base frame
   x_min: -13.5
   x_max: -5.0

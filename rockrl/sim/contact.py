@@ -168,6 +168,81 @@ def rolling_resistance_torque(
     return res
 
 
+# --------------------------------------------------------------------------------------------------
+# opt-in linearly implicit dashpots (sim.contact_damping: implicit; issue 6)
+# --------------------------------------------------------------------------------------------------
+# The explicit step limits a strongly damped packing: a grain with Z contacts sees a damping rate ~Z c / m, and
+# symplectic Euler needs h * (that rate) below ~2. The implicit option treats the dashpots of a grain with
+# v_{n+1} (backward Euler on the damping, its Jacobian approximated by its diagonal D_i = sum of the dashpot
+# coefficients of the grain's contacts):  v_{n+1} = v_n + h F_n / (m_i + h D_i)  (same for omega with the
+# rotational D). At rest (F = 0) nothing changes; in a collision the grain responds as if its mass were
+# m_i + h D_i. A binary collision is then a spring-dashpot of pair mass m_eff' = m_eff (1 + beta zeta' omega0 h)
+# (beta = 2 m_eff^2 (1/m_i^2 + 1/m_j^2): 1 for equal spheres, 2 for a fixed wall), so the damping ratio it acts
+# with is zeta' / sqrt(1 + beta zeta' omega0 h). The contact is therefore run with zeta' solving
+# zeta' / sqrt(1 + beta zeta' omega0 h) = zeta (the material's zeta from its restitution), which keeps the
+# binary restitution (measured: scripts/dt_check.py --contact-damping implicit).
+
+
+@wp.func
+def implicit_damping_ratio(zeta: float, omega_h: float, beta: float):
+    """zeta' with zeta' / sqrt(1 + beta zeta' omega_h) = zeta (positive root); omega_h = sqrt(k/m_eff) dt."""
+    b = beta * omega_h * zeta * zeta
+    return 0.5 * (b + wp.sqrt(b * b + 4.0 * zeta * zeta))
+
+
+def implicit_damping_ratio_host(zeta: float, omega_h: float, beta: float) -> float:
+    """Host version of :func:`implicit_damping_ratio`."""
+    b = beta * omega_h * zeta * zeta
+    return 0.5 * (b + math.sqrt(b * b + 4.0 * zeta * zeta))
+
+
+@wp.func
+def implicit_beta(inv_m_self: float, inv_m_other: float):
+    """beta = 2 m_eff^2 (1/m_i^2 + 1/m_j^2) of a pair (inv_m_other = 0: a fixed wall, beta = 2)."""
+    m_eff = 1.0 / (inv_m_self + inv_m_other)
+    return 2.0 * m_eff * m_eff * (inv_m_self * inv_m_self + inv_m_other * inv_m_other)
+
+
+@wp.func
+def implicit_contact_material(mat: ContactMaterial, m_eff: float, beta: float, dt: float):
+    """``mat`` with the damping ratio zeta' that the implicit dashpot needs to deliver mat's restitution."""
+    m = ContactMaterial()
+    m.k_normal = mat.k_normal
+    m.damping_ratio = implicit_damping_ratio(mat.damping_ratio, wp.sqrt(mat.k_normal / m_eff) * dt, beta)
+    m.k_tangential_ratio = mat.k_tangential_ratio
+    m.friction = mat.friction
+    m.rolling_friction = mat.rolling_friction
+    m.cohesion_force = mat.cohesion_force
+    m.cohesion_gap = mat.cohesion_gap
+    m.crush_overlap = mat.crush_overlap
+    return m
+
+
+@wp.func
+def dashpot_rates(mat: ContactMaterial, overlap: float, arm: float, r_eff: float, m_eff: float):
+    """Diagonal of the damping Jacobian of one contact on self: (linear N s/m, rotational N m s).
+
+    Linear: c_n (the largest eigenvalue of c_n nn^T + c_t (1 - nn^T), c_t < c_n); rotational: the tangential
+    dashpot's c_t arm^2 plus the rolling dashpot's c_r (same coefficients as :func:`contact_force` and
+    :func:`rolling_resistance_torque`). Zero where the dashpots do not act (no overlap).
+    """
+    r = wp.vec2(0.0, 0.0)
+    if overlap > 0.0:
+        c_n = 2.0 * mat.damping_ratio * wp.sqrt(mat.k_normal * m_eff)
+        ang = float(0.0)
+        k_t = mat.k_tangential_ratio * mat.k_normal
+        if k_t > 0.0 and mat.friction > 0.0:
+            ang += 2.0 * mat.damping_ratio * wp.sqrt(k_t * m_eff) * arm * arm
+        if mat.rolling_friction > 0.0:
+            k_r = 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
+            ang += 2.0 * mat.damping_ratio * wp.sqrt(k_r * 1.4 * m_eff * r_eff * r_eff)
+        r = wp.vec2(c_n, ang)
+    return r
+
+
+CONTACT_DAMPING_MODES = ("explicit", "implicit")
+
+
 @wp.func
 def contact_duration(k: float, m_eff: float, zeta: float):
     """Binary contact time t_c = pi / omega_d (s) of the *unclamped* linear dashpot, zeta < 1."""

@@ -32,7 +32,15 @@ import warp as wp
 
 from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
-from rockrl.sim.contact import ContactMaterial, scaled_material, sphere_contact_wrench
+from rockrl.sim.contact import (
+    CONTACT_DAMPING_MODES,
+    ContactMaterial,
+    dashpot_rates,
+    implicit_beta,
+    implicit_contact_material,
+    scaled_material,
+    sphere_contact_wrench,
+)
 from rockrl.sim.warp_utils import init_warp
 
 # per-env health bits (``SoilDEM.health()``)
@@ -271,6 +279,9 @@ def soil_forces_kernel(
     dt: float,
     force: wp.array(dtype=wp.vec3),
     torque: wp.array(dtype=wp.vec3),
+    implicit: int,
+    damp_lin: wp.array(dtype=float),
+    damp_ang: wp.array(dtype=float),
 ):
     i = wp.tid()
     xi = pos[i]
@@ -284,6 +295,8 @@ def soil_forces_kernel(
     soil_soil_env = scaled_material(soil_soil, friction_scale[env], cohesion_scale[env])
     f = mi * gravity - (drag * mi) * vi  # drag: optional settling aid, 0 in normal use
     t = wp.vec3(0.0)
+    d_lin = float(0.0)
+    d_ang = float(0.0)
 
     for s in range(nbr_count[i]):
         j = nbr_index[s, i]
@@ -302,7 +315,13 @@ def soil_forces_kernel(
         v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(wj, arm_j * n))
         m_eff = 1.0 / (inv_mi + inv_mass[j])
         r_eff = ri * rj / (ri + rj)
-        cw = sphere_contact_wrench(soil_soil_env, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
+        mat_c = soil_soil_env
+        if implicit != 0:
+            mat_c = implicit_contact_material(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mass[j]), dt)
+            rates = dashpot_rates(mat_c, overlap, arm_i, r_eff, m_eff)
+            d_lin += rates[0]
+            d_ang += rates[1]
+        cw = sphere_contact_wrench(mat_c, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
                                    nbr_tspring[s, i], nbr_rspring[s, i], dt)
         f += cw.force
         t += cw.torque
@@ -319,6 +338,11 @@ def soil_forces_kernel(
             wall_tspring[k, i] = wp.vec3(0.0)
             wall_rspring[k, i] = wp.vec3(0.0)
             continue
+        if implicit != 0:
+            mat = implicit_contact_material(mat, mi, 2.0, dt)
+            rates = dashpot_rates(mat, ri - dist, dist, ri, mi)
+            d_lin += rates[0]
+            d_ang += rates[1]
         cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, wall_tspring[k, i], wall_rspring[k, i], dt)
         f += cw.force
         t += cw.torque
@@ -327,6 +351,19 @@ def soil_forces_kernel(
 
     force[i] = f
     torque[i] = t
+    if implicit != 0:
+        damp_lin[i] = d_lin
+        damp_ang[i] = d_ang
+
+
+@wp.func
+def implicit_velocity_update(v: wp.vec3, w: wp.vec3, f: wp.vec3, t: wp.vec3, inv_m: float, inv_i: float,
+                             d_lin: float, d_ang: float, dt: float):
+    """Linearly implicit dashpots (sim.contact_damping: implicit): v += h F / (m + h D), the diagonal damping
+    Jacobian D of the grain's contacts (rockrl.sim.contact.dashpot_rates); same for omega."""
+    v_new = v + f * (dt / (1.0 / inv_m + dt * d_lin))
+    w_new = w + t * (dt / (1.0 / inv_i + dt * d_ang))
+    return v_new, w_new
 
 
 @wp.kernel
@@ -349,11 +386,17 @@ def integrate_kernel(
     dt: float,
     out_of_bed_count: wp.array(dtype=wp.int32),
     skin_violation_count: wp.array(dtype=wp.int32),
+    implicit: int,
+    damp_lin: wp.array(dtype=float),
+    damp_ang: wp.array(dtype=float),
 ):
     i = wp.tid()
     env = i // particles_per_env
     v = vel[i] + force[i] * (inv_mass[i] * dt)
     w = omega[i] + torque[i] * (inv_inertia[i] * dt)  # spheres: isotropic inertia, no gyroscopic term
+    if implicit != 0:
+        v, w = implicit_velocity_update(vel[i], omega[i], force[i], torque[i], inv_mass[i], inv_inertia[i],
+                                        damp_lin[i], damp_ang[i], dt)
     x = pos[i] + v * dt
     # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
     r = radius[i]
@@ -591,6 +634,14 @@ class SoilDEM:
         # rockrl.randomization); 1.0 = the material as configured, bitwise
         self.friction_scale = wp.ones(e, dtype=float, device=d)
         self.cohesion_scale = wp.ones(e, dtype=float, device=d)
+        # sim.contact_damping (the material carries it, so every SoilDEM of it agrees): explicit (default) |
+        # implicit (linearly implicit dashpots, rockrl.sim.contact); D_i accumulated by the force kernel
+        mode = str(getattr(material, "contact_damping", "explicit"))
+        require(mode in CONTACT_DAMPING_MODES, "sim.contact_damping", f"must be one of {CONTACT_DAMPING_MODES}", mode)
+        self.implicit_damping = 1 if mode == "implicit" else 0
+        nd = n if self.implicit_damping else 1
+        self.damp_lin = wp.zeros(nd, dtype=float, device=d)
+        self.damp_ang = wp.zeros(nd, dtype=float, device=d)
         self._substep_count = 0
 
     # ---------------------------------------------------------------------------------------------
@@ -616,7 +667,7 @@ class SoilDEM:
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring,
             self.wall_tspring, self.wall_rspring, self.soil_soil, self.soil_ground, self.soil_wall,
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half, self.z_bottom, self.gravity, float(self.drag), self.dt,
-            self.force, self.torque], device=self.device)
+            self.force, self.torque, self.implicit_damping, self.damp_lin, self.damp_ang], device=self.device)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""
@@ -624,7 +675,8 @@ class SoilDEM:
             self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
             self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
-            self.out_of_bed_count, self.skin_violation_count], device=self.device)
+            self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang],
+            device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: rebuild when due (every ``rebuild_interval``), forces, integrate.

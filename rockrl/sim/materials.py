@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 from rockrl.errors import require
 from rockrl.sim.contact import (
+    CONTACT_DAMPING_MODES,
     MIN_RESTITUTION,
     ContactMaterial,
     contact_duration_host,
@@ -122,10 +123,12 @@ class SoilMaterial:
     particle_density: float  # kg/m^3
     k_normal: float  # N/m
     cohesion_force: float  # N
+    # "explicit" (default) | "implicit": linearly implicit dashpots (rockrl.sim.contact; sim.contact_damping)
+    contact_damping: str = "explicit"
 
     @classmethod
     def from_cfg(cls, material_cfg, particle_radius: float, polydispersity: float = 0.0,
-                 dt_fraction: float = 0.1) -> "SoilMaterial":
+                 dt_fraction: float = 0.1, contact_damping: str = "explicit") -> "SoilMaterial":
         """Build from ``conf/material/<name>.yaml`` (``macro:`` and ``particle:`` sections)."""
         require(material_cfg is not None, "material", "missing")
         name = str(_get(material_cfg, "name") or "soil")
@@ -139,6 +142,8 @@ class SoilMaterial:
         require(r > 0.0, "sim.particle.radius", "must be > 0", particle_radius)
         require(0.0 <= polydispersity < 0.5, "sim.particle.polydispersity", "must be in [0, 0.5)",
                 polydispersity)
+        require(contact_damping in CONTACT_DAMPING_MODES, "sim.contact_damping",
+                f"must be one of {CONTACT_DAMPING_MODES}", contact_damping)
         require(0.0 < dt_fraction <= 0.3, "sim.dt_fraction", "must be in (0, 0.3] for stability",
                 dt_fraction)
 
@@ -203,6 +208,7 @@ class SoilMaterial:
             ground_cohesion_scale=p["ground_cohesion_scale"],
             wall_friction=p["wall_friction"],
             dt_fraction=float(dt_fraction),
+            contact_damping=str(contact_damping),
             particle_density=particle_density,
             k_normal=k_normal,
             cohesion_force=cohesion_force,
@@ -284,7 +290,10 @@ class SoilMaterial:
 
     def fingerprint(self) -> str:
         """Hash of every parameter (for bed caches)."""
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        d = asdict(self)
+        if d.get("contact_damping") == "explicit":
+            del d["contact_damping"]  # the default keeps the pre-option hashes (and bed caches)
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def load_material_cfg(name: str, conf_dir: str | None = None):
