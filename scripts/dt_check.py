@@ -33,8 +33,8 @@ G = 9.81
 BOX = dict(x_min=-5.0, x_max=5.0, y_half_width=5.0, depth=5.0, surface_z=0.0)  # bottom at z = -5
 
 
-def material(name, f, radius=0.08, poly=0.10):
-    return SoilMaterial.from_cfg(load_material_cfg(name), radius, poly, f)
+def material(name, f, radius=0.08, poly=0.10, contact_damping="explicit"):
+    return SoilMaterial.from_cfg(load_material_cfg(name), radius, poly, f, contact_damping)
 
 
 def binary(mat, e, v0=0.5, phases=8):
@@ -122,9 +122,12 @@ def column(mat, n=12, seconds=1.0, undamped=False):
     return out
 
 
-def packing(mat, name, seconds=0.6, settled_at=0.1):
-    cfg = compose(["sim=default", f"material={name}", f"sim.dt_fraction={settled_at}"])
-    base = SoilMaterial.from_cfg(cfg.material, cfg.sim.particle.radius, cfg.sim.particle.polydispersity, settled_at)
+def packing(mat, name, seconds=0.6, settled_at=0.1, bed_damping="explicit"):
+    """``bed_damping``: the contact damping the bank was settled with (the 0.1 bed: explicit, the production one)."""
+    cfg = compose(["sim=default", f"material={name}", f"sim.dt_fraction={settled_at}",
+                   f"sim.contact_damping={bed_damping}"])
+    base = SoilMaterial.from_cfg(cfg.material, cfg.sim.particle.radius, cfg.sim.particle.polydispersity, settled_at,
+                                 bed_damping)
     bank = BedBank.get_or_build(base, cfg.sim)
     ne = min(2, bank.size)
     dem = SoilDEM(ne, bank.particles_per_env, mat, cfg.sim.bed, cfg.sim)
@@ -152,11 +155,14 @@ def main():
     ap.add_argument("--no-bed", action="store_true")
     ap.add_argument("--own-bed", action="store_true", help="also the bed bank settled at the candidate dt "
                     "(built and cached on first use, ~1 min each on CPU)")
+    ap.add_argument("--contact-damping", default="explicit", choices=("explicit", "implicit"),
+                    help="sim.contact_damping of the candidate (the own bed is settled with it too)")
+    ap.add_argument("--materials", default="dirt,sand")
     a = ap.parse_args()
     res = {}
-    for name in ("dirt", "sand"):
+    for name in a.materials.split(","):
         for f in [float(x) for x in a.fractions.split(",")]:
-            mat = material(name, f)
+            mat = material(name, f, contact_damping=a.contact_damping)
             row = {"dt_s": mat.stable_dt, "substeps_60hz": math.ceil((1 / 60) / mat.stable_dt),
                    "binary_production": binary(mat, mat.restitution),
                    "binary_undamped": binary(mat, 1.0),
@@ -164,7 +170,7 @@ def main():
             if not a.no_bed:
                 row["packing"] = packing(mat, name)
                 if a.own_bed:
-                    row["packing_own_bed"] = packing(mat, name, settled_at=f)
+                    row["packing_own_bed"] = packing(mat, name, settled_at=f, bed_damping=a.contact_damping)
             res[f"{name}@{f}"] = row
             print(name, f, json.dumps(row), flush=True)
     with open(a.out, "w") as fh:
