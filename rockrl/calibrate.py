@@ -549,7 +549,8 @@ def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=
            "particle_radius_m": material.particle_radius,
            "particle": {k: getattr(material, k) for k in ("solid_fraction", "friction", "rolling_friction",
                                                          "cohesion_scale", "restitution")},
-           "cohesion_force_n": material.cohesion_force, "dt_s": material.stable_dt, "timings_s": {}}
+           "cohesion_force_n": material.cohesion_force, "dt_s": material.stable_dt,
+           "dt_fraction": material.dt_fraction, "contact_damping": material.contact_damping, "timings_s": {}}
     for name, fn in (("shear", direct_shear), ("density", bulk_density), ("repose", angle_of_repose),
                      ("cut", vertical_cut)):
         if name not in tests:
