@@ -40,7 +40,15 @@ import warp as wp
 from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
 from rockrl.sim import excavator as exc
-from rockrl.sim.contact import ContactMaterial, make_contact_material, scaled_material, sphere_contact_wrench
+from rockrl.sim.contact import (
+    ContactMaterial,
+    dashpot_rates,
+    implicit_beta,
+    implicit_contact_material,
+    make_contact_material,
+    scaled_material,
+    sphere_contact_wrench,
+)
 from rockrl.sim.dem import NUM_WALLS, bed_plane
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -270,8 +278,13 @@ def soil_body_contacts(
     hist_rock_r: wp.array(dtype=wp.vec3),
     rock_force: wp.array(dtype=wp.vec3),
     rock_torque: wp.array(dtype=wp.vec3),
+    implicit: int,
+    damp_lin: wp.array(dtype=float),
+    damp_ang: wp.array(dtype=float),
 ):
-    """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way."""
+    """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
+    ``implicit`` (sim.contact_damping): these contacts join the grain's implicit dashpots (their diagonal damping
+    added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
     i = wp.tid()
     if inv_mass[i] <= 0.0:
         return
@@ -288,7 +301,13 @@ def soil_body_contacts(
         v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
         arm = r - 0.5 * hit.overlap
         v_self = vel[i] + wp.cross(omega[i], -arm * hit.normal)
-        w = sphere_contact_wrench(soil_bucket, hit.normal, hit.overlap, arm, v_self - v_tool,
+        mat_b = soil_bucket
+        if implicit != 0:
+            mat_b = implicit_contact_material(soil_bucket, m_p, 2.0, dt)  # kinematic bucket: a fixed wall
+            rates = dashpot_rates(mat_b, hit.overlap, arm, r, m_p)
+            damp_lin[i] = damp_lin[i] + rates[0]
+            damp_ang[i] = damp_ang[i] + rates[1]
+        w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
                                   omega[i] - bucket_ang_vel[e], r, m_p, hist_bucket_t[i], hist_bucket_r[i], dt)
         wp.atomic_add(soil_force, i, w.force)
         wp.atomic_add(soil_torque, i, w.torque)
@@ -338,6 +357,11 @@ def soil_body_contacts(
         m_eff = 1.0 / (inv_mass[i] + 1.0 / m_rock)
     r_eff = r * rs / (r + rs)
     soil_rock_env = scaled_material(soil_rock, rock_soil_friction_scale[e], 1.0)  # per-env (randomisation)
+    if implicit != 0:
+        soil_rock_env = implicit_contact_material(soil_rock_env, m_eff, implicit_beta(inv_mass[i], 1.0 / m_eff - inv_mass[i]), dt)
+        rates = dashpot_rates(soil_rock_env, best_overlap, arm, r_eff, m_eff)
+        damp_lin[i] = damp_lin[i] + rates[0]
+        damp_ang[i] = damp_ang[i] + rates[1]
     w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
                               r_eff, m_eff, hist_rock_t[i], hist_rock_r[i], dt)
     wp.atomic_add(soil_force, i, w.force)
@@ -1016,7 +1040,7 @@ class World:
                 self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.rock_force,
-                self.rock_torque])
+                self.rock_torque, soil.implicit_damping, soil.damp_lin, soil.damp_ang])
             wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
                 self.spheres_per_env, self.dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
