@@ -23,7 +23,7 @@ def ci_sim_cfg(cache_dir):
 
 def material_for(cfg, name="dirt"):
     return SoilMaterial.from_cfg(load_material_cfg(name), cfg.particle.radius, cfg.particle.polydispersity,
-                                 cfg.dt_fraction)
+                                 cfg.dt_fraction, str(cfg.get("contact_damping", "explicit")))
 
 
 @pytest.fixture(scope="module")

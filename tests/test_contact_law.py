@@ -85,12 +85,20 @@ def _default_dt_fraction():
     return float(OmegaConf.load(Path(CONF_DIR) / "sim" / "default.yaml").dt_fraction)
 
 
+def _default_contact_damping():
+    from omegaconf import OmegaConf
+
+    from rockrl.config import CONF_DIR
+
+    return str(OmegaConf.load(Path(CONF_DIR) / "sim" / "default.yaml").get("contact_damping", "explicit"))
+
+
 def test_restitution_at_production_time_step():
     """At the default dt (sim.dt_fraction of conf/sim/default.yaml, 0.1 t_c of the lightest pair) explicit time
     stepping of the strongly damped dashpot (zeta ~0.5) costs a few % of restitution (measured 0.284 for 0.30 at
     0.1): bound it at 8 %. Follows the configured default (issue 6). One contact phase only: 0.307 at 0.15 t_c
     and 0.327 at 0.2 with this start, so the phase test below is the stricter check."""
-    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction())
+    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
     cm = mat.soil_soil
     dem = SoilDEM(1, 2, mat, BOX, gravity=(0.0, 0.0, 0.0))  # dt = material.stable_dt
     dem.soil_soil = make_contact_material(cm.k_normal, mat.restitution, cm.k_tangential_ratio, 0.0)
@@ -103,7 +111,7 @@ def test_restitution_over_contact_phases_at_production_time_step():
     depends on where within a step the contact starts. Over 8 onset phases (gaps spread over one step of
     approach) at the default dt: measured 0.237 .. 0.327 for 0.30 at 0.1 t_c; 0.204 .. 0.359 at 0.15 and
     0.172 .. 0.386 at 0.2 (issue 6, scripts/dt_check.py). Bound: every phase within -25 % / +10 %."""
-    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction())
+    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
     cm = mat.soil_soil
     v0 = 0.5
     es = []
