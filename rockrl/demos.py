@@ -238,8 +238,8 @@ def guidance_enabled(ppo) -> bool:
 
 
 def guidance_coef(ppo, frames: int) -> float:
-    """Weight of the expert MSE term for the update after ``frames`` env steps (0 when guidance is off):
-    ppo.guidance.coef, falling linearly to 0 at ppo.guidance.decay_steps (0 = constant)."""
+    """Weight of the expert log-likelihood term (:func:`expert_loss`) for the update after ``frames`` env steps:
+    ppo.guidance.coef, falling linearly to 0 at ppo.guidance.decay_steps (0 = constant); 0 when guidance is off."""
     if not guidance_enabled(ppo):
         return 0.0
     g = ppo.guidance

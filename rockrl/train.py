@@ -47,8 +47,8 @@ from rockrl.stats import EpisodeWindow
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy")
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
-               "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx", "clip_fraction",
-               "explained_variance", "grad_norm", "lr", "action_std")
+               "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx",
+               "clip_fraction", "explained_variance", "grad_norm", "lr", "action_std")
 
 
 def seed_everything(seed: int) -> None:
