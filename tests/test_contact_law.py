@@ -106,25 +106,13 @@ def test_restitution_at_production_time_step():
     assert rel_v[-1] / 0.5 == pytest.approx(mat.restitution, rel=0.08)
 
 
-def test_restitution_over_contact_phases_at_production_time_step():
+def test_restitution_over_contact_phases_at_production_time_step(restitution_over_contact_phases):
     """The explicit step resolves a damped contact in ~10 steps at 0.1 t_c, so one collision's restitution
     depends on where within a step the contact starts. Over 8 onset phases (gaps spread over one step of
     approach) at the default dt: measured 0.237 .. 0.327 for 0.30 at 0.1 t_c; 0.204 .. 0.359 at 0.15 and
     0.172 .. 0.386 at 0.2 (issue 6, scripts/dt_check.py). Bound: every phase within -25 % / +10 %."""
     mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
-    cm = mat.soil_soil
-    v0 = 0.5
-    es = []
-    for k in range(8):
-        dem = SoilDEM(1, 2, mat, BOX, gravity=(0.0, 0.0, 0.0))
-        dem.soil_soil = make_contact_material(cm.k_normal, mat.restitution, cm.k_tangential_ratio, 0.0)
-        gap = 1e-5 + 0.5 * v0 * dem.dt * k / 8
-        dem.set_state(np.array([[-R - gap, 0.0, 0.0], [R + gap, 0.0, 0.0]]),
-                      np.array([[0.5 * v0, 0.0, 0.0], [-0.5 * v0, 0.0, 0.0]]))
-        dem.simulate(int(3 * mat.contact_time / dem.dt) + 20)
-        v = dem.vel.numpy()
-        es.append((v[1, 0] - v[0, 0]) / v0)
-    rel = np.array(es) / mat.restitution - 1.0
+    rel = restitution_over_contact_phases(mat, R) / mat.restitution - 1.0
     assert rel.min() > -0.25 and rel.max() < 0.10, rel
 
 

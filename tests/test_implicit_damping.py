@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from rockrl.config import CONF_DIR
 from rockrl.errors import ConfigError
 from rockrl.sim.bed import BedBank
-from rockrl.sim.contact import implicit_damping_ratio_host, make_contact_material
+from rockrl.sim.contact import implicit_damping_ratio_host
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial, load_material_cfg
 
@@ -60,26 +60,14 @@ def test_implicit_damping_ratio_solves_its_relation():
 
 
 @pytest.mark.parametrize("name", ["dirt", "sand"])
-def test_implicit_restitution_over_contact_phases_at_large_time_step(name):
+def test_implicit_restitution_over_contact_phases_at_large_time_step(name, restitution_over_contact_phases):
     """Binary head-on collision of two lightest spheres at dt = 0.2 t_c with the option on, 8 contact-onset
     phases. Measured (scripts/dt_check.py): dirt 0.275 mean (0.193 .. 0.377) for 0.30, sand 0.484 (0.415 .. 0.574)
     for 0.50 -- the same accuracy as the explicit law at this dt (0.272, 0.481). Without the zeta' correction
     (zeta' = zeta) the implicit dashpot under-damps: dirt 0.316 (0.237 .. 0.414), caught by the phase bound.
     Bound: mean within -12 % / +8 %, every phase within -40 % / +30 %."""
     mat = SoilMaterial.from_cfg(load_material_cfg(name), 0.08, 0.1, CANDIDATE_DT_FRACTION, "implicit")
-    r = mat.min_radius
-    v0 = 0.5
-    es = []
-    for k in range(8):
-        dem = SoilDEM(1, 2, mat, BOX, gravity=(0.0, 0.0, 0.0))
-        dem.soil_soil = make_contact_material(mat.k_normal, mat.restitution, mat.tangential_stiffness_ratio, 0.0)
-        gap = 1e-5 + 0.5 * v0 * dem.dt * k / 8
-        dem.set_state(np.array([[-r - gap, 0.0, 0.0], [r + gap, 0.0, 0.0]]),
-                      np.array([[0.5 * v0, 0.0, 0.0], [-0.5 * v0, 0.0, 0.0]]), radius=np.array([r, r]))
-        dem.simulate(int(3 * mat.contact_time / dem.dt) + 20)
-        v = dem.vel.numpy()
-        es.append((v[1, 0] - v[0, 0]) / v0)
-    rel = np.array(es) / mat.restitution - 1.0
+    rel = restitution_over_contact_phases(mat, mat.min_radius) / mat.restitution - 1.0
     assert -0.12 < rel.mean() < 0.08, rel
     assert rel.min() > -0.40 and rel.max() < 0.30, rel
 
