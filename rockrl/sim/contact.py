@@ -51,19 +51,52 @@ class ContactMaterial:
 
 
 @wp.func
-def scaled_material(mat: ContactMaterial, friction_scale: float, cohesion_scale: float):
-    """``mat`` with its Coulomb friction and cohesion force multiplied by per-env factors (domain
-    randomisation, rockrl.randomization; 1.0 = unchanged, exactly: x * 1.0 is x in IEEE arithmetic)."""
-    m = ContactMaterial()  # a fresh struct, field by field: never writes through to the caller's ``mat``
+def copy_material(mat: ContactMaterial):
+    """A fresh copy of ``mat``, field by field: edits to it never write through to the caller's ``mat``."""
+    m = ContactMaterial()
     m.k_normal = mat.k_normal
     m.damping_ratio = mat.damping_ratio
     m.k_tangential_ratio = mat.k_tangential_ratio
-    m.friction = mat.friction * friction_scale
+    m.friction = mat.friction
     m.rolling_friction = mat.rolling_friction
-    m.cohesion_force = mat.cohesion_force * cohesion_scale
+    m.cohesion_force = mat.cohesion_force
     m.cohesion_gap = mat.cohesion_gap
     m.crush_overlap = mat.crush_overlap
     return m
+
+
+@wp.func
+def scaled_material(mat: ContactMaterial, friction_scale: float, cohesion_scale: float):
+    """``mat`` with its Coulomb friction and cohesion force multiplied by per-env factors (domain
+    randomisation, rockrl.randomization; 1.0 = unchanged, exactly: x * 1.0 is x in IEEE arithmetic)."""
+    m = copy_material(mat)
+    m.friction = mat.friction * friction_scale
+    m.cohesion_force = mat.cohesion_force * cohesion_scale
+    return m
+
+
+@wp.func
+def normal_dashpot(mat: ContactMaterial, m_eff: float):
+    """c_n = 2 zeta sqrt(k_n m_eff) (N s/m), the normal dashpot of a contact of pair mass ``m_eff``."""
+    return 2.0 * mat.damping_ratio * wp.sqrt(mat.k_normal * m_eff)
+
+
+@wp.func
+def tangential_dashpot(mat: ContactMaterial, k_t: float, m_eff: float):
+    """c_t = 2 zeta sqrt(k_t m_eff) (N s/m), the tangential dashpot (same damping ratio as the normal one)."""
+    return 2.0 * mat.damping_ratio * wp.sqrt(k_t * m_eff)
+
+
+@wp.func
+def rolling_stiffness(mat: ContactMaterial, r_eff: float):
+    """k_r = 2.25 k_n mu_r^2 r_eff^2 (N m/rad), the type-C rolling spring (Ai et al. 2011)."""
+    return 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
+
+
+@wp.func
+def rolling_dashpot(mat: ContactMaterial, k_r: float, m_eff: float, r_eff: float):
+    """C_r = 2 zeta sqrt(k_r I_r) (N m s/rad) with the rolling inertia I_r = 1.4 m_eff r_eff^2 (kg m^2)."""
+    return 2.0 * mat.damping_ratio * wp.sqrt(k_r * 1.4 * m_eff * r_eff * r_eff)
 
 
 @wp.struct
@@ -101,7 +134,7 @@ def contact_force(
     xi = wp.vec3(0.0)
     if overlap > 0.0:
         vn = wp.dot(rel_vel, normal)
-        c_n = 2.0 * mat.damping_ratio * wp.sqrt(mat.k_normal * m_eff)
+        c_n = normal_dashpot(mat, m_eff)
         spring_overlap = overlap
         if mat.crush_overlap > 0.0:
             spring_overlap = wp.min(overlap, mat.crush_overlap)
@@ -112,7 +145,7 @@ def contact_force(
             # keep the history in the current tangent plane (contact frame rotates with the pair)
             xi = tangential_spring - wp.dot(tangential_spring, normal) * normal
             xi = xi + vt * dt
-            c_t = 2.0 * mat.damping_ratio * wp.sqrt(k_t * m_eff)
+            c_t = tangential_dashpot(mat, k_t, m_eff)
             ft = -k_t * xi - c_t * vt
             ft_max = mat.friction * fn_rep
             ft_mag = wp.length(ft)
@@ -155,8 +188,8 @@ def rolling_resistance_torque(
     w_roll = rel_omega - wp.dot(rel_omega, normal) * normal
     theta = rolling_spring - wp.dot(rolling_spring, normal) * normal
     theta = theta + w_roll * dt
-    k_r = 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
-    c_r = 2.0 * mat.damping_ratio * wp.sqrt(k_r * 1.4 * m_eff * r_eff * r_eff)
+    k_r = rolling_stiffness(mat, r_eff)
+    c_r = rolling_dashpot(mat, k_r, m_eff, r_eff)
     m = -k_r * theta - c_r * w_roll
     m_max = mat.rolling_friction * r_eff * normal_force_mag
     m_mag = wp.length(m)
@@ -206,15 +239,8 @@ def implicit_beta(inv_m_self: float, inv_m_other: float):
 @wp.func
 def implicit_contact_material(mat: ContactMaterial, m_eff: float, beta: float, dt: float):
     """``mat`` with the damping ratio zeta' that the implicit dashpot needs to deliver mat's restitution."""
-    m = ContactMaterial()
-    m.k_normal = mat.k_normal
+    m = copy_material(mat)
     m.damping_ratio = implicit_damping_ratio(mat.damping_ratio, wp.sqrt(mat.k_normal / m_eff) * dt, beta)
-    m.k_tangential_ratio = mat.k_tangential_ratio
-    m.friction = mat.friction
-    m.rolling_friction = mat.rolling_friction
-    m.cohesion_force = mat.cohesion_force
-    m.cohesion_gap = mat.cohesion_gap
-    m.crush_overlap = mat.crush_overlap
     return m
 
 
@@ -223,20 +249,18 @@ def dashpot_rates(mat: ContactMaterial, overlap: float, arm: float, r_eff: float
     """Diagonal of the damping Jacobian of one contact on self: (linear N s/m, rotational N m s).
 
     Linear: c_n (the largest eigenvalue of c_n nn^T + c_t (1 - nn^T), c_t < c_n); rotational: the tangential
-    dashpot's c_t arm^2 plus the rolling dashpot's c_r (same coefficients as :func:`contact_force` and
-    :func:`rolling_resistance_torque`). Zero where the dashpots do not act (no overlap).
+    dashpot's c_t arm^2 plus the rolling dashpot's c_r (the coefficients :func:`contact_force` and
+    :func:`rolling_resistance_torque` use). Zero where the dashpots do not act (no overlap).
     """
     r = wp.vec2(0.0, 0.0)
     if overlap > 0.0:
-        c_n = 2.0 * mat.damping_ratio * wp.sqrt(mat.k_normal * m_eff)
         ang = float(0.0)
         k_t = mat.k_tangential_ratio * mat.k_normal
         if k_t > 0.0 and mat.friction > 0.0:
-            ang += 2.0 * mat.damping_ratio * wp.sqrt(k_t * m_eff) * arm * arm
+            ang += tangential_dashpot(mat, k_t, m_eff) * arm * arm
         if mat.rolling_friction > 0.0:
-            k_r = 2.25 * mat.k_normal * mat.rolling_friction * mat.rolling_friction * r_eff * r_eff
-            ang += 2.0 * mat.damping_ratio * wp.sqrt(k_r * 1.4 * m_eff * r_eff * r_eff)
-        r = wp.vec2(c_n, ang)
+            ang += rolling_dashpot(mat, rolling_stiffness(mat, r_eff), m_eff, r_eff)
+        r = wp.vec2(normal_dashpot(mat, m_eff), ang)
     return r
 
 
