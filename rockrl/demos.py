@@ -55,7 +55,32 @@ def demo_env(cfg: DictConfig, make_env, make_controller=None):
     """(env, controller) of the demonstrations: demo_init.num_envs envs, seeded apart from the training env."""
     env = make_env(demo_config(cfg))
     env.set_seed(int(cfg.seed) + 7_919)  # episodes distinct from the training env's first ones
-    return env, (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
+    return env, controller_for(env, cfg, make_controller)
+
+
+def controller_for(env, cfg: DictConfig, make_controller=None):
+    """The scripted controller (``make_controller``, else cfg.baseline_policy) built for ``env``."""
+    return (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
+
+
+EXPERT_KEY = "expert_action"  # the controller's action for the visited state (DAgger rounds, ppo.guidance)
+
+
+class ExpertLabels(TensorDictModuleBase):
+    """The controller, fed the observation of ``td``, writes its action (clipped to [-1, 1]) as ``expert_action``
+    and nothing else: the env steps the driver's action. Its phase machine follows the driver's trajectory and
+    resets per env where the env's step counter is 0. The DAgger rounds' ShadowLabeller and, after the actor, the
+    PPO collector (ppo.guidance) label with it."""
+
+    def __init__(self, controller):
+        super().__init__()
+        self.controller = controller
+        self.in_keys, self.out_keys = [P.OBS_KEY], [EXPERT_KEY]
+
+    def forward(self, td):
+        shadow = TensorDict({P.OBS_KEY: td.get(P.OBS_KEY)}, batch_size=td.batch_size, device=td.device)
+        td.set(EXPERT_KEY, self.controller(shadow).get("action").clamp(-1.0, 1.0))
+        return td
 
 
 class ShadowLabeller:
@@ -63,14 +88,13 @@ class ShadowLabeller:
     observations (so its phases follow this trajectory), writes its own action as ``expert_action``."""
 
     def __init__(self, actor, controller):
-        self.actor, self.controller = actor, controller
+        self.actor, self.label = actor, ExpertLabels(controller)
 
     def __call__(self, td):
-        label = self.controller(td).get("action").clone()
+        self.label(td)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             out = self.actor(TensorDict({P.OBS_KEY: td.get(P.OBS_KEY)}, batch_size=td.batch_size))
         td.set("action", out.get("loc").clamp(-1.0, 1.0))
-        td.set("expert_action", label)
         return td
 
 
@@ -196,7 +220,7 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
         for _ in range(int(di.dagger_rounds)):
             data = rollout(env, ShadowLabeller(actor, controller), cfg)
             obs = data.get(P.OBS_KEY).reshape(-1, data.get(P.OBS_KEY).shape[-1]).float()
-            label = data.get("expert_action").reshape(-1, 3).float().clamp(-1.0, 1.0)
+            label = data.get(EXPERT_KEY).reshape(-1, 3).float()  # clipped by ExpertLabels
             bc_obs, bc_act = torch.cat([bc_obs, obs.to(device)]), torch.cat([bc_act, label.to(device)])
             rounds.append({"policy_success_rate": success_rate(data), "labelled_steps": int(obs.shape[0])})
             mse = fit(bc_obs, bc_act)
@@ -230,9 +254,6 @@ def enabled(ppo) -> bool:
 # --------------------------------------------------------------------------------------------------
 # expert guidance during PPO (ppo.guidance)
 # --------------------------------------------------------------------------------------------------
-EXPERT_KEY = "expert_action"
-
-
 def guidance_enabled(ppo) -> bool:
     return bool(cfg_get(cfg_get(ppo, "guidance", {}) or {}, "enabled", False))
 
@@ -247,26 +268,9 @@ def guidance_coef(ppo, frames: int) -> float:
     return coef if steps <= 0 else coef * max(0.0, 1.0 - float(frames) / steps)
 
 
-class ExpertLabels(TensorDictModuleBase):
-    """Collector stage after the actor: the controller, fed the same observation, writes its action as
-    ``expert_action`` (the env still steps the actor's sample). Its phase machine follows the policy's
-    trajectory, as in the DAgger rounds; it resets per env where the env's step counter is 0."""
-
-    def __init__(self, controller):
-        super().__init__()
-        self.controller = controller
-        self.in_keys, self.out_keys = [P.OBS_KEY], [EXPERT_KEY]
-
-    def forward(self, td):
-        shadow = TensorDict({P.OBS_KEY: td.get(P.OBS_KEY)}, batch_size=td.batch_size, device=td.device)
-        td.set(EXPERT_KEY, self.controller(shadow).get("action").clamp(-1.0, 1.0))
-        return td
-
-
 def guided_policy(policy, env, cfg: DictConfig, make_controller=None):
     """The collection policy followed by ExpertLabels (``env``: the base env the controller reads)."""
-    controller = (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
-    return TensorDictSequential(policy, ExpertLabels(controller))
+    return TensorDictSequential(policy, ExpertLabels(controller_for(env, cfg, make_controller)))
 
 
 def expert_loss(actor, batch) -> torch.Tensor:

@@ -46,6 +46,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint
+from rockrl.demos import controller_for
 from rockrl.config import CONF_DIR, compose, from_container, load_callable, resolve_runtime, run_cli, user_errors_exit, validate
 from rockrl.errors import CheckpointError, require
 from rockrl.plots import plot_episode
@@ -251,7 +252,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         dt = 1.0 / float(cfg.sim.control_hz)
         controllers = [("ppo", actor)]
         if cfg.baseline:
-            controllers.append(("scripted", (make_baseline or load_callable(cfg.baseline_policy, "baseline_policy"))(env.base_env)))
+            controllers.append(("scripted", controller_for(env.base_env, cfg, make_baseline)))
         results[name] = {}
         for ctrl, policy in controllers:
             env.set_seed(int(cfg.seed))  # same episode randomisation for every controller
