@@ -41,7 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rockrl.errors import require
 from rockrl.sim.bed import generate_beds
-from rockrl.sim.dem import SoilDEM, implicit_velocity_update
+from rockrl.sim.dem import SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -115,15 +115,11 @@ def rig_integrate_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.ve
                          inv_inertia: wp.array(dtype=float), group: wp.array(dtype=wp.int32),
                          particles_per_env: int, group_velocity: wp.array(dtype=wp.vec3), dt: float,
                          implicit: int, damp_lin: wp.array(dtype=float), damp_ang: wp.array(dtype=float)):
-    """Semi-implicit Euler (as SoilDEM.integrate) for free particles; kinematic ones follow their group."""
+    """Free particles: rockrl.sim.dem.velocity_update (as SoilDEM.integrate); kinematic ones follow their group."""
     i = wp.tid()
     g = group[i]
     if g == FREE:
-        v = vel[i] + force[i] * (inv_mass[i] * dt)
-        w = omega[i] + torque[i] * (inv_inertia[i] * dt)
-        if implicit != 0:
-            v, w = implicit_velocity_update(vel[i], omega[i], force[i], torque[i], inv_mass[i], inv_inertia[i],
-                                            damp_lin[i], damp_ang[i], dt)
+        v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
     else:
         v = group_velocity[(i // particles_per_env) * NUM_GROUPS + g]
         w = wp.vec3(0.0)

@@ -264,6 +264,15 @@ def dashpot_rates(mat: ContactMaterial, overlap: float, arm: float, r_eff: float
     return r
 
 
+@wp.func
+def implicit_contact(mat: ContactMaterial, m_eff: float, beta: float, dt: float, overlap: float, arm: float,
+                     r_eff: float):
+    """One contact under the implicit option: (``mat`` with zeta', :func:`implicit_contact_material`) and that
+    contact's diagonal dashpot rates on self (:func:`dashpot_rates`), to be added to the grain's D."""
+    m = implicit_contact_material(mat, m_eff, beta, dt)
+    return m, dashpot_rates(m, overlap, arm, r_eff, m_eff)
+
+
 CONTACT_DAMPING_MODES = ("explicit", "implicit")
 
 

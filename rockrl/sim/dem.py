@@ -35,9 +35,8 @@ from rockrl.errors import require
 from rockrl.sim.contact import (
     CONTACT_DAMPING_MODES,
     ContactMaterial,
-    dashpot_rates,
     implicit_beta,
-    implicit_contact_material,
+    implicit_contact,
     scaled_material,
     sphere_contact_wrench,
 )
@@ -317,8 +316,8 @@ def soil_forces_kernel(
         r_eff = ri * rj / (ri + rj)
         mat_c = soil_soil_env
         if implicit != 0:
-            mat_c = implicit_contact_material(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mass[j]), dt)
-            rates = dashpot_rates(mat_c, overlap, arm_i, r_eff, m_eff)
+            mat_c, rates = implicit_contact(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mass[j]), dt, overlap,
+                                            arm_i, r_eff)
             d_lin += rates[0]
             d_ang += rates[1]
         cw = sphere_contact_wrench(mat_c, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
@@ -339,8 +338,7 @@ def soil_forces_kernel(
             wall_rspring[k, i] = wp.vec3(0.0)
             continue
         if implicit != 0:
-            mat = implicit_contact_material(mat, mi, 2.0, dt)
-            rates = dashpot_rates(mat, ri - dist, dist, ri, mi)
+            mat, rates = implicit_contact(mat, mi, 2.0, dt, ri - dist, dist, ri)
             d_lin += rates[0]
             d_ang += rates[1]
         cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, wall_tspring[k, i], wall_rspring[k, i], dt)
@@ -357,13 +355,19 @@ def soil_forces_kernel(
 
 
 @wp.func
-def implicit_velocity_update(v: wp.vec3, w: wp.vec3, f: wp.vec3, t: wp.vec3, inv_m: float, inv_i: float,
-                             d_lin: float, d_ang: float, dt: float):
-    """Linearly implicit dashpots (sim.contact_damping: implicit): v += h F / (m + h D), the diagonal damping
-    Jacobian D of the grain's contacts (rockrl.sim.contact.dashpot_rates); same for omega."""
-    v_new = v + f * (dt / (1.0 / inv_m + dt * d_lin))
-    w_new = w + t * (dt / (1.0 / inv_i + dt * d_ang))
-    return v_new, w_new
+def velocity_update(i: int, vel: wp.array(dtype=wp.vec3), omega: wp.array(dtype=wp.vec3),
+                    force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
+                    inv_inertia: wp.array(dtype=float), implicit: int, damp_lin: wp.array(dtype=float),
+                    damp_ang: wp.array(dtype=float), dt: float):
+    """Particle i's new (v, omega) from its force and torque: semi-implicit Euler, v += h F / m; with ``implicit``
+    (sim.contact_damping: implicit) the linearly implicit dashpots v += h F / (m + h D), D the diagonal damping
+    Jacobian of its contacts (rockrl.sim.contact.dashpot_rates; ``damp_*`` are only read then), same for omega."""
+    v = vel[i] + force[i] * (inv_mass[i] * dt)
+    w = omega[i] + torque[i] * (inv_inertia[i] * dt)  # spheres: isotropic inertia, no gyroscopic term
+    if implicit != 0:
+        v = vel[i] + force[i] * (dt / (1.0 / inv_mass[i] + dt * damp_lin[i]))
+        w = omega[i] + torque[i] * (dt / (1.0 / inv_inertia[i] + dt * damp_ang[i]))
+    return v, w
 
 
 @wp.kernel
@@ -392,11 +396,7 @@ def integrate_kernel(
 ):
     i = wp.tid()
     env = i // particles_per_env
-    v = vel[i] + force[i] * (inv_mass[i] * dt)
-    w = omega[i] + torque[i] * (inv_inertia[i] * dt)  # spheres: isotropic inertia, no gyroscopic term
-    if implicit != 0:
-        v, w = implicit_velocity_update(vel[i], omega[i], force[i], torque[i], inv_mass[i], inv_inertia[i],
-                                        damp_lin[i], damp_ang[i], dt)
+    v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
     x = pos[i] + v * dt
     # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
     r = radius[i]

@@ -42,9 +42,8 @@ from rockrl.errors import require
 from rockrl.sim import excavator as exc
 from rockrl.sim.contact import (
     ContactMaterial,
-    dashpot_rates,
     implicit_beta,
-    implicit_contact_material,
+    implicit_contact,
     make_contact_material,
     scaled_material,
     sphere_contact_wrench,
@@ -303,8 +302,7 @@ def soil_body_contacts(
         v_self = vel[i] + wp.cross(omega[i], -arm * hit.normal)
         mat_b = soil_bucket
         if implicit != 0:
-            mat_b = implicit_contact_material(soil_bucket, m_p, 2.0, dt)  # kinematic bucket: a fixed wall
-            rates = dashpot_rates(mat_b, hit.overlap, arm, r, m_p)
+            mat_b, rates = implicit_contact(soil_bucket, m_p, 2.0, dt, hit.overlap, arm, r)  # bucket: a fixed wall
             damp_lin[i] = damp_lin[i] + rates[0]
             damp_ang[i] = damp_ang[i] + rates[1]
         w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
@@ -358,8 +356,8 @@ def soil_body_contacts(
     r_eff = r * rs / (r + rs)
     soil_rock_env = scaled_material(soil_rock, rock_soil_friction_scale[e], 1.0)  # per-env (randomisation)
     if implicit != 0:
-        soil_rock_env = implicit_contact_material(soil_rock_env, m_eff, implicit_beta(inv_mass[i], 1.0 / m_eff - inv_mass[i]), dt)
-        rates = dashpot_rates(soil_rock_env, best_overlap, arm, r_eff, m_eff)
+        soil_rock_env, rates = implicit_contact(soil_rock_env, m_eff, implicit_beta(inv_mass[i], 1.0 / m_eff - inv_mass[i]),
+                                                dt, best_overlap, arm, r_eff)
         damp_lin[i] = damp_lin[i] + rates[0]
         damp_ang[i] = damp_ang[i] + rates[1]
     w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
