@@ -196,7 +196,7 @@ class RockCaptureEnv(EnvBase):
     def normalise(self, raw: dict) -> torch.Tensor:
         x = torch.cat([raw["q"], raw["q_speed"], raw["cylinder_force"], raw["bucket_pos"], raw["rock_pos"],
                        raw["goal"], raw["pitch"], raw["roll"]], dim=-1)
-        return (2.0 * (x - self.obs_lo) / (self.obs_hi - self.obs_lo) - 1.0).clamp(-1.0, 1.0)
+        return normalise_observation(x, self.obs_lo, self.obs_hi)
 
     def _episode_td(self, success=None, done=None, fault=None) -> TensorDict:
         N, dev = self.num_envs, self.device
@@ -336,6 +336,12 @@ class RockCaptureEnv(EnvBase):
             "truncated": truncated.reshape(N, 1),
         }, batch_size=[N], device=dev)
         return out
+
+
+def normalise_observation(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Raw o_t (SI units, the module table) -> the policy's input: 2 (x - lo) / (hi - lo) - 1, clipped to [-1, 1].
+    The env and the exported controller (rockrl.export) both use it."""
+    return (2.0 * (x - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0)
 
 
 def observation_bounds(machine) -> tuple[np.ndarray, np.ndarray]:

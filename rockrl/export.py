@@ -32,6 +32,7 @@ from torch import nn
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint
 from rockrl.config import from_container
+from rockrl.env import normalise_observation, observation_bounds
 from rockrl.errors import ConfigError, RockRLError, require
 
 
@@ -46,8 +47,8 @@ class DeployedController(nn.Module):
         self.register_buffer("action_scale", torch.as_tensor(list(action_scale), dtype=torch.float32))
 
     def normalise(self, observation: torch.Tensor) -> torch.Tensor:
-        """Raw o_t -> the policy's [-1, 1] input (RockCaptureEnv.normalise)."""
-        return (2.0 * (observation - self.obs_lo) / (self.obs_hi - self.obs_lo) - 1.0).clamp(-1.0, 1.0)
+        """Raw o_t -> the policy's [-1, 1] input, as the env computes it (rockrl.env.normalise_observation)."""
+        return normalise_observation(observation, self.obs_lo, self.obs_hi)
 
     def forward(self, observation: torch.Tensor):
         action = self.mlp(self.normalise(observation)).clamp(-1.0, 1.0)
@@ -64,7 +65,6 @@ def mean_network(actor) -> nn.Module:
 
 def load_controller(checkpoint: str | Path) -> tuple[DeployedController, object, dict]:
     """(DeployedController, the torch actor, checkpoint) from a rockrl.train checkpoint."""
-    from rockrl.env import observation_bounds
     from rockrl.sim.excavator import ExcavatorParams
 
     ckpt = load_checkpoint(checkpoint, map_location="cpu")
