@@ -7,7 +7,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from rockrl.errors import AssetError
-from rockrl.sim.bed import BedBank, mean_particle_volume, particles_per_env
+from rockrl.sim.bed import BedBank, mean_particle_volume, particles_per_env, spatial_order
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial, load_material_cfg
 
@@ -83,6 +83,25 @@ def test_bank_cache_round_trip(ci_bank, tmp_path):
     cfg2 = cfg.copy()
     cfg2.bed.depth = 0.5
     assert BedBank.cache_key(mat, cfg2, [0]) != BedBank.cache_key(mat, cfg, [0])
+
+
+def test_bank_beds_are_in_z_order_same_particles(ci_bank):
+    """A bank stores each bed's particles in Z order (memory locality of the neighbour gathers): the same
+    particles (rows as a set) as given, and index neighbours are space neighbours (a shuffled bed is far worse)."""
+    bank, cfg, mat, cache = ci_bank
+    rng = np.random.default_rng(0)
+    shuffle = rng.permutation(bank.particles_per_env)
+    again = BedBank(bank.pos[:, shuffle], bank.vel[:, shuffle], bank.omega[:, shuffle], bank.radius[:, shuffle])
+    for k in ("pos", "vel", "omega", "radius"):  # sorted back to the very same order (the key is the position)
+        assert np.array_equal(getattr(again, k), getattr(bank, k))
+    gap = lambda p: np.median(np.linalg.norm(np.diff(p, axis=0), axis=1))  # noqa: E731
+    assert gap(bank.pos[0]) < 3.0 * mat.particle_radius < gap(bank.pos[0][shuffle])
+    # Z order of a lattice of unit cells: every 8 consecutive points form one 2x2x2 block
+    g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5
+    g = g[rng.permutation(len(g))]
+    blocks = g[spatial_order(g, 1.0)]
+    for b in range(0, 64, 8):
+        assert np.ptp(blocks[b:b + 8], axis=0).max() == 1.0
 
 
 def test_broken_bank_file_raises_asset_error(tmp_path):

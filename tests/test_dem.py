@@ -221,7 +221,7 @@ def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype, device):
     dem.restore_envs(mask, bank, wp.array(np.array([0, 1, 0], np.int32), dtype=wp.int32, device=device))
     after = dem.state_numpy()
     assert np.array_equal(after["pos"][0], before["pos"][0]) and np.array_equal(after["vel"][0], before["vel"][0])
-    assert np.allclose(after["pos"][1], beds[1]) and np.allclose(after["pos"][2], beds[0])
+    assert np.array_equal(after["pos"][1], bank.pos[1]) and np.array_equal(after["pos"][2], bank.pos[0])
     assert np.all(after["vel"][1:] == 0)
     assert list(dem.out_of_bed_count.numpy()) == [1, 0, 0]
     # restored rows got fresh lists (history cleared), then run on normally

@@ -76,6 +76,28 @@ def _lattice(material, bed_cfg, count: int, rng: np.random.Generator):
     return pos, radius
 
 
+def _spread_bits_3d(v: np.ndarray) -> np.ndarray:
+    """The low 10 bits of each int spread to every third bit (the Morton interleave of one axis)."""
+    v = v.astype(np.uint64) & np.uint64(0x3FF)
+    for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def spatial_order(pos: np.ndarray, cell: float) -> np.ndarray:
+    """Permutation that puts particles in Morton (Z-curve) order of cells of edge ``cell`` (m).
+
+    The soil kernels run one thread per particle and gather each neighbour's state by index, so the order of the
+    particles in memory is their memory locality: in Z order the grains of one GPU warp are neighbours of each
+    other and read the same cache lines (a settled production bed: ~19 distinct 128-byte lines of positions per
+    warp of 32, against ~150 in the height order the bed is generated in). Positions beyond 1024 cells per axis
+    share the last cell (order only, never physics)."""
+    pos = np.asarray(pos, np.float64).reshape(-1, 3)
+    q = np.clip(np.floor((pos - pos.min(axis=0)) / float(cell)), 0, 1023).astype(np.int64)
+    code = _spread_bits_3d(q[:, 0]) | (_spread_bits_3d(q[:, 1]) << np.uint64(1)) | (_spread_bits_3d(q[:, 2]) << np.uint64(2))
+    return np.lexsort((pos[:, 0], pos[:, 1], pos[:, 2], code))  # ties within a cell: by position, not input order
+
+
 def _settle(dem: SoilDEM, duration: float, max_duration: float, chunk: float = 0.1) -> float:
     """Run until the mean speed < REST_SPEED after ``duration`` s (cap ``max_duration``); returns time."""
     steps_chunk = max(1, int(round(chunk / dem.dt)))
@@ -145,6 +167,12 @@ class BedBank:
         self.vel = np.asarray(vel, np.float32).reshape(pos.shape)
         self.omega = np.asarray(omega, np.float32).reshape(pos.shape)
         self.radius = np.asarray(radius, np.float32).reshape(pos.shape[:2])
+        # each bed's particles in Z order (spatial_order; the physics does not depend on the order)
+        cell = 2.0 * float(self.radius.mean())
+        order = np.stack([spatial_order(p, cell) for p in self.pos])
+        for name in ("pos", "vel", "omega"):
+            setattr(self, name, np.take_along_axis(getattr(self, name), order[..., None], axis=1))
+        self.radius = np.take_along_axis(self.radius, order, axis=1)
         self.meta = dict(meta or {})
         self.device = device
         self.pos_wp = wp.array(self.pos.reshape(-1, 3), dtype=wp.vec3, device=device)

@@ -125,6 +125,7 @@ def build_neighbors_kernel(
     nbr_count: wp.array(dtype=wp.int32),
     nbr_tspring: wp.array2d(dtype=wp.vec3),
     nbr_rspring: wp.array2d(dtype=wp.vec3),
+    nbr_active: wp.array(dtype=wp.int32),
     pos_at_rebuild: wp.array(dtype=wp.vec3),
     overflow_count: wp.array(dtype=wp.int32),
 ):
@@ -213,12 +214,18 @@ def build_neighbors_kernel(
         if k >= 0 and k < s:
             nbr_tspring[s, i] = nbr_tspring[k, i]
             nbr_rspring[s, i] = nbr_rspring[k, i]
+    # a carried slot may hold history (its bit is set, the force kernel clears it again once the pair is apart);
+    # a new one is zero
+    active = int(0)
     for s in range(count):
         if src[s] < 0:
             nbr_tspring[s, i] = wp.vec3(0.0)
             nbr_rspring[s, i] = wp.vec3(0.0)
+        else:
+            active = active | (1 << s)
         nbr_index[s, i] = lst[s]
     nbr_count[i] = count
+    nbr_active[i] = active
     pos_at_rebuild[i] = xi
 
 
@@ -250,108 +257,142 @@ def plane_contact_wrench(mat: ContactMaterial, normal: wp.vec3, centre_distance:
     return sphere_contact_wrench(mat, normal, overlap, arm, v_contact, w, r, m, t_spring, r_spring, dt)
 
 
-@wp.kernel
-def soil_forces_kernel(
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    omega: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    nbr_index: wp.array2d(dtype=wp.int32),
-    nbr_count: wp.array(dtype=wp.int32),
-    nbr_tspring: wp.array2d(dtype=wp.vec3),
-    nbr_rspring: wp.array2d(dtype=wp.vec3),
-    wall_tspring: wp.array2d(dtype=wp.vec3),
-    wall_rspring: wp.array2d(dtype=wp.vec3),
-    soil_soil: ContactMaterial,
-    soil_ground: ContactMaterial,
-    soil_wall: ContactMaterial,
-    particles_per_env: int,
-    friction_scale: wp.array(dtype=float),
-    cohesion_scale: wp.array(dtype=float),
-    x_min: float,
-    x_max: float,
-    y_half: float,
-    z_bottom: float,
-    gravity: wp.vec3,
-    drag: float,
-    dt: float,
-    force: wp.array(dtype=wp.vec3),
-    torque: wp.array(dtype=wp.vec3),
-    implicit: int,
-    damp_lin: wp.array(dtype=float),
-    damp_ang: wp.array(dtype=float),
-):
-    i = wp.tid()
-    xi = pos[i]
-    vi = vel[i]
-    wi = omega[i]
-    ri = radius[i]
-    inv_mi = inv_mass[i]
-    mi = 1.0 / inv_mi
-    env = i // particles_per_env
-    # per-env soil-soil friction and cohesion (domain randomisation; 1.0 = the material as configured)
-    soil_soil_env = scaled_material(soil_soil, friction_scale[env], cohesion_scale[env])
-    f = mi * gravity - (drag * mi) * vi  # drag: optional settling aid, 0 in normal use
-    t = wp.vec3(0.0)
-    d_lin = float(0.0)
-    d_ang = float(0.0)
+def _soil_forces_kernel(implicit: bool):
+    """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
+    dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them."""
 
-    for s in range(nbr_count[i]):
-        j = nbr_index[s, i]
-        d = xi - pos[j]
-        dist = wp.length(d)
-        rj = radius[j]
-        overlap = ri + rj - dist
-        if dist <= 0.0 or overlap <= -soil_soil.cohesion_gap:
-            nbr_tspring[s, i] = wp.vec3(0.0)
-            nbr_rspring[s, i] = wp.vec3(0.0)
-            continue
-        n = d / dist  # pushes i away from j
-        arm_i = ri - 0.5 * overlap
-        arm_j = rj - 0.5 * overlap
-        wj = omega[j]
-        v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(wj, arm_j * n))
-        m_eff = 1.0 / (inv_mi + inv_mass[j])
-        r_eff = ri * rj / (ri + rj)
-        mat_c = soil_soil_env
-        if implicit != 0:
-            mat_c, rates = implicit_contact(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mass[j]), dt, overlap,
-                                            arm_i, r_eff)
-            d_lin += rates[0]
-            d_ang += rates[1]
-        cw = sphere_contact_wrench(mat_c, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff,
-                                   nbr_tspring[s, i], nbr_rspring[s, i], dt)
-        f += cw.force
-        t += cw.torque
-        nbr_tspring[s, i] = cw.tangential_spring
-        nbr_rspring[s, i] = cw.rolling_spring
+    @wp.kernel
+    def soil_forces_kernel(
+        pos: wp.array(dtype=wp.vec3),
+        vel: wp.array(dtype=wp.vec3),
+        omega: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
+        nbr_index: wp.array2d(dtype=wp.int32),
+        nbr_count: wp.array(dtype=wp.int32),
+        nbr_tspring: wp.array2d(dtype=wp.vec3),
+        nbr_rspring: wp.array2d(dtype=wp.vec3),
+        nbr_active: wp.array(dtype=wp.int32),
+        wall_tspring: wp.array2d(dtype=wp.vec3),
+        wall_rspring: wp.array2d(dtype=wp.vec3),
+        wall_active: wp.array(dtype=wp.int32),
+        soil_soil: ContactMaterial,
+        soil_ground: ContactMaterial,
+        soil_wall: ContactMaterial,
+        particles_per_env: int,
+        friction_scale: wp.array(dtype=float),
+        cohesion_scale: wp.array(dtype=float),
+        x_min: float,
+        x_max: float,
+        y_half: float,
+        z_bottom: float,
+        gravity: wp.vec3,
+        drag: float,
+        dt: float,
+        force: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        damp_lin: wp.array(dtype=float),
+        damp_ang: wp.array(dtype=float),
+    ):
+        i = wp.tid()
+        xi = pos[i]
+        vi = vel[i]
+        wi = omega[i]
+        ri = radius[i]
+        inv_mi = inv_mass[i]
+        mi = 1.0 / inv_mi
+        env = i // particles_per_env
+        # per-env soil-soil friction and cohesion (domain randomisation; 1.0 = the material as configured)
+        soil_soil_env = scaled_material(soil_soil, friction_scale[env], cohesion_scale[env])
+        f = mi * gravity - (drag * mi) * vi  # drag: optional settling aid, 0 in normal use
+        t = wp.vec3(0.0)
+        d_lin = float(0.0)
+        d_ang = float(0.0)
+        # bit s of nbr_active: slot s may hold non-zero history; clear = its history IS zero, so a slot out of
+        # contact costs no history traffic (no reads, no zero writes: most list slots are skin, not contacts)
+        active = nbr_active[i]
+        now_active = int(0)
 
-    # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i)
-    for k in range(NUM_WALLS):
-        n, dist = bed_plane(xi, k, x_min, x_max, y_half, z_bottom)
-        mat = soil_ground
-        if k > 0:
-            mat = soil_wall
-        if ri - dist <= -mat.cohesion_gap:
-            wall_tspring[k, i] = wp.vec3(0.0)
-            wall_rspring[k, i] = wp.vec3(0.0)
-            continue
-        if implicit != 0:
-            mat, rates = implicit_contact(mat, mi, 2.0, dt, ri - dist, dist, ri)
-            d_lin += rates[0]
-            d_ang += rates[1]
-        cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, wall_tspring[k, i], wall_rspring[k, i], dt)
-        f += cw.force
-        t += cw.torque
-        wall_tspring[k, i] = cw.tangential_spring
-        wall_rspring[k, i] = cw.rolling_spring
+        for s in range(nbr_count[i]):
+            j = nbr_index[s, i]
+            d = xi - pos[j]
+            dist = wp.length(d)
+            rj = radius[j]
+            overlap = ri + rj - dist
+            was_active = (active >> s) & 1
+            if dist <= 0.0 or overlap <= -soil_soil.cohesion_gap:
+                if was_active != 0:
+                    nbr_tspring[s, i] = wp.vec3(0.0)
+                    nbr_rspring[s, i] = wp.vec3(0.0)
+                continue
+            t_spring = wp.vec3(0.0)
+            r_spring = wp.vec3(0.0)
+            if was_active != 0:
+                t_spring = nbr_tspring[s, i]
+                r_spring = nbr_rspring[s, i]
+            n = d / dist  # pushes i away from j
+            arm_i = ri - 0.5 * overlap
+            arm_j = rj - 0.5 * overlap
+            wj = omega[j]
+            v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(wj, arm_j * n))
+            m_eff = 1.0 / (inv_mi + inv_mass[j])
+            r_eff = ri * rj / (ri + rj)
+            mat_c = soil_soil_env
+            if wp.static(implicit):
+                mat_c, rates = implicit_contact(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mass[j]), dt,
+                                                overlap, arm_i, r_eff)
+                d_lin += rates[0]
+                d_ang += rates[1]
+            cw = sphere_contact_wrench(mat_c, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff, t_spring, r_spring, dt)
+            f += cw.force
+            t += cw.torque
+            nbr_tspring[s, i] = cw.tangential_spring
+            nbr_rspring[s, i] = cw.rolling_spring
+            now_active = now_active | (1 << s)
+        nbr_active[i] = now_active
 
-    force[i] = f
-    torque[i] = t
-    if implicit != 0:
-        damp_lin[i] = d_lin
-        damp_ang[i] = d_ang
+        # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i); wall_active as nbr_active
+        walls_was = wall_active[i]
+        walls_now = int(0)
+        for k in range(NUM_WALLS):
+            n, dist = bed_plane(xi, k, x_min, x_max, y_half, z_bottom)
+            mat = soil_ground
+            if k > 0:
+                mat = soil_wall
+            was_active = (walls_was >> k) & 1
+            if ri - dist <= -mat.cohesion_gap:
+                if was_active != 0:
+                    wall_tspring[k, i] = wp.vec3(0.0)
+                    wall_rspring[k, i] = wp.vec3(0.0)
+                continue
+            t_spring = wp.vec3(0.0)
+            r_spring = wp.vec3(0.0)
+            if was_active != 0:
+                t_spring = wall_tspring[k, i]
+                r_spring = wall_rspring[k, i]
+            if wp.static(implicit):
+                mat, rates = implicit_contact(mat, mi, 2.0, dt, ri - dist, dist, ri)
+                d_lin += rates[0]
+                d_ang += rates[1]
+            cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, t_spring, r_spring, dt)
+            f += cw.force
+            t += cw.torque
+            wall_tspring[k, i] = cw.tangential_spring
+            wall_rspring[k, i] = cw.rolling_spring
+            walls_now = walls_now | (1 << k)
+        wall_active[i] = walls_now
+
+        force[i] = f
+        torque[i] = t
+        if wp.static(implicit):
+            damp_lin[i] = d_lin
+            damp_ang[i] = d_ang
+
+    return soil_forces_kernel
+
+
+# the two specialisations, keyed by SoilDEM.implicit_damping (both built at import: one module, one compile)
+SOIL_FORCES_KERNELS = (_soil_forces_kernel(False), _soil_forces_kernel(True))
 
 
 @wp.func
@@ -486,8 +527,10 @@ def restore_particles_kernel(
     inv_mass: wp.array(dtype=float),
     inv_inertia: wp.array(dtype=float),
     nbr_count: wp.array(dtype=wp.int32),
+    nbr_active: wp.array(dtype=wp.int32),
     wall_tspring: wp.array2d(dtype=wp.vec3),
     wall_rspring: wp.array2d(dtype=wp.vec3),
+    wall_active: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     env = i // particles_per_env
@@ -504,9 +547,11 @@ def restore_particles_kernel(
     inv_mass[i] = 1.0 / m
     inv_inertia[i] = 1.0 / (0.4 * m * r * r)
     nbr_count[i] = 0  # no history survives a reset
-    for k in range(5):
+    nbr_active[i] = 0
+    for k in range(NUM_WALLS):
         wall_tspring[k, i] = wp.vec3(0.0)
         wall_rspring[k, i] = wp.vec3(0.0)
+    wall_active[i] = 0
 
 
 @wp.kernel
@@ -619,6 +664,10 @@ class SoilDEM:
         self.nbr_rspring = wp.zeros((s, n), dtype=wp.vec3, device=d)
         self.wall_tspring = wp.zeros((NUM_WALLS, n), dtype=wp.vec3, device=d)
         self.wall_rspring = wp.zeros((NUM_WALLS, n), dtype=wp.vec3, device=d)
+        # per-particle bit masks: bit s (list slot) / k (wall) set = that history may be non-zero; clear = it is
+        # zero (kept so by every writer), which lets the force kernel skip the history of pairs out of contact
+        self.nbr_active = wp.zeros(n, dtype=wp.int32, device=d)
+        self.wall_active = wp.zeros(n, dtype=wp.int32, device=d)
         self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
         self._values = wp.zeros(2 * n, dtype=wp.int32, device=d)
         self._cell_start = wp.full(self.num_envs * self.cells_per_env, -1, dtype=wp.int32, device=d)
@@ -657,17 +706,18 @@ class SoilDEM:
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self._cell_start, self._cell_end, self._values, self.cutoff_extra, self.max_neighbors,
-            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring,
+            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.pos_at_rebuild, self.overflow_count], device=d)  # in place: no scratch lists, no copies
 
     def compute_forces(self) -> None:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed)."""
-        wp.launch(soil_forces_kernel, self.num_particles, inputs=[
+        wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping], self.num_particles, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass,
-            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring,
-            self.wall_tspring, self.wall_rspring, self.soil_soil, self.soil_ground, self.soil_wall,
-            self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half, self.z_bottom, self.gravity, float(self.drag), self.dt,
-            self.force, self.torque, self.implicit_damping, self.damp_lin, self.damp_ang], device=self.device)
+            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
+            self.wall_tspring, self.wall_rspring, self.wall_active, self.soil_soil, self.soil_ground, self.soil_wall,
+            self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
+            self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
+            self.damp_ang], device=self.device)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""
@@ -718,8 +768,8 @@ class SoilDEM:
 
     def clear_history(self) -> None:
         """Forget all contact history and health counters."""
-        for a in (self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.wall_tspring, self.wall_rspring,
-                  self.out_of_bed_count, self.overflow_count, self.skin_violation_count):
+        for a in (self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active, self.wall_tspring,
+                  self.wall_rspring, self.wall_active, self.out_of_bed_count, self.overflow_count, self.skin_violation_count):
             a.zero_()
 
     def state_numpy(self) -> dict:
@@ -752,7 +802,8 @@ class SoilDEM:
             mask, bank_index, bank.size, bank.pos_wp, bank.vel_wp, bank.omega_wp, bank.radius_wp,
             self.particles_per_env, float(self.material.particle_density),
             self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
-            self.nbr_count, self.wall_tspring, self.wall_rspring], device=self.device)
+            self.nbr_count, self.nbr_active, self.wall_tspring, self.wall_rspring, self.wall_active],
+            device=self.device)
         wp.launch(clear_env_counters_kernel, self.num_envs, inputs=[
             mask, self.out_of_bed_count, self.overflow_count, self.skin_violation_count], device=self.device)
         self.rebuild_neighbors()

@@ -236,141 +236,173 @@ def rock_spheres_to_world(
     sphere_vel[i] = rock_vel[e] + wp.cross(rock_omega[e], arm)
 
 
-@wp.kernel
-def soil_body_contacts(
-    particles_per_env: int,
-    spheres_per_env: int,
-    dt: float,
-    # soil
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    omega: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    soil_force: wp.array(dtype=wp.vec3),
-    soil_torque: wp.array(dtype=wp.vec3),
-    # bucket
-    mesh: wp.uint64,
-    bucket_half_thickness: float,
-    bucket_bound_centre: wp.vec3,
-    bucket_bound_radius: float,
-    bucket_xform: wp.array(dtype=wp.transform),
-    bucket_lin_vel: wp.array(dtype=wp.vec3),
-    bucket_ang_vel: wp.array(dtype=wp.vec3),
-    soil_bucket: ContactMaterial,
-    hist_bucket_t: wp.array(dtype=wp.vec3),
-    hist_bucket_r: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
-    # rock
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_omega: wp.array(dtype=wp.vec3),
-    rock_bound_radius: wp.array(dtype=float),
-    rock_inv_mass: wp.array(dtype=float),
-    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
-    sphere_pos: wp.array(dtype=wp.vec3),
-    sphere_vel: wp.array(dtype=wp.vec3),
-    sphere_radius: wp.array(dtype=float),
-    soil_rock: ContactMaterial,
-    rock_soil_friction_scale: wp.array(dtype=float),
-    hist_rock_t: wp.array(dtype=wp.vec3),
-    hist_rock_r: wp.array(dtype=wp.vec3),
-    rock_force: wp.array(dtype=wp.vec3),
-    rock_torque: wp.array(dtype=wp.vec3),
-    implicit: int,
-    damp_lin: wp.array(dtype=float),
-    damp_ang: wp.array(dtype=float),
-):
-    """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
-    ``implicit`` (sim.contact_damping): these contacts join the grain's implicit dashpots (their diagonal damping
-    added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
-    i = wp.tid()
-    if inv_mass[i] <= 0.0:
-        return
-    e = i // particles_per_env
-    x = pos[i]
-    r = radius[i]
-    m_p = 1.0 / inv_mass[i]
+# bits of World.hist_soil_active: that history of the grain may be non-zero (clear = it is zero)
+ACTIVE_BUCKET = wp.constant(1)
+ACTIVE_ROCK = wp.constant(2)
 
-    # ---- bucket (kinematic: infinite mass, reaction summed into the bucket wrench about the pin)
-    xf = bucket_xform[e]
-    hit = sphere_vs_bucket(mesh, xf, x, r, bucket_half_thickness, bucket_bound_centre, bucket_bound_radius)
-    if hit.hit == 1:
-        pin = wp.transform_get_translation(xf)
-        v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
-        arm = r - 0.5 * hit.overlap
-        v_self = vel[i] + wp.cross(omega[i], -arm * hit.normal)
-        mat_b = soil_bucket
-        if implicit != 0:
-            mat_b, rates = implicit_contact(soil_bucket, m_p, 2.0, dt, hit.overlap, arm, r)  # bucket: a fixed wall
+
+def _soil_body_contacts_kernel(implicit: bool):
+    """soil_body_contacts for one damping mode (sim.contact_damping), fixed at compile time as the soil force
+    kernel is (rockrl.sim.dem.SOIL_FORCES_KERNELS): the explicit default does not carry the implicit registers."""
+
+    @wp.kernel
+    def soil_body_contacts(
+        particles_per_env: int,
+        spheres_per_env: int,
+        dt: float,
+        # soil
+        pos: wp.array(dtype=wp.vec3),
+        vel: wp.array(dtype=wp.vec3),
+        omega: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
+        soil_force: wp.array(dtype=wp.vec3),
+        soil_torque: wp.array(dtype=wp.vec3),
+        # bucket
+        mesh: wp.uint64,
+        bucket_half_thickness: float,
+        bucket_bound_centre: wp.vec3,
+        bucket_bound_radius: float,
+        bucket_xform: wp.array(dtype=wp.transform),
+        bucket_lin_vel: wp.array(dtype=wp.vec3),
+        bucket_ang_vel: wp.array(dtype=wp.vec3),
+        soil_bucket: ContactMaterial,
+        hist_bucket_t: wp.array(dtype=wp.vec3),
+        hist_bucket_r: wp.array(dtype=wp.vec3),
+        bucket_force: wp.array(dtype=wp.vec3),
+        bucket_moment: wp.array(dtype=wp.vec3),
+        # rock
+        rock_pos: wp.array(dtype=wp.vec3),
+        rock_omega: wp.array(dtype=wp.vec3),
+        rock_bound_radius: wp.array(dtype=float),
+        rock_inv_mass: wp.array(dtype=float),
+        rock_inv_inertia_world: wp.array(dtype=wp.mat33),
+        sphere_pos: wp.array(dtype=wp.vec3),
+        sphere_vel: wp.array(dtype=wp.vec3),
+        sphere_radius: wp.array(dtype=float),
+        soil_rock: ContactMaterial,
+        rock_soil_friction_scale: wp.array(dtype=float),
+        hist_rock_t: wp.array(dtype=wp.vec3),
+        hist_rock_r: wp.array(dtype=wp.vec3),
+        hist_active: wp.array(dtype=wp.int32),
+        rock_force: wp.array(dtype=wp.vec3),
+        rock_torque: wp.array(dtype=wp.vec3),
+        damp_lin: wp.array(dtype=float),
+        damp_ang: wp.array(dtype=float),
+    ):
+        """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
+        ``hist_active``: bits ACTIVE_BUCKET / ACTIVE_ROCK set = that history may be non-zero, clear = it is zero
+        (a grain away from the bucket and rock costs no history traffic). With implicit damping these contacts join the grain's implicit dashpots (their diagonal damping
+        added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
+        i = wp.tid()
+        if inv_mass[i] <= 0.0:
+            return
+        e = i // particles_per_env
+        x = pos[i]
+        r = radius[i]
+        m_p = 1.0 / inv_mass[i]
+        was = hist_active[i]
+        now = int(0)
+
+        # ---- bucket (kinematic: infinite mass, reaction summed into the bucket wrench about the pin)
+        xf = bucket_xform[e]
+        hit = sphere_vs_bucket(mesh, xf, x, r, bucket_half_thickness, bucket_bound_centre, bucket_bound_radius)
+        if hit.hit == 1:
+            pin = wp.transform_get_translation(xf)
+            v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
+            arm = r - 0.5 * hit.overlap
+            v_self = vel[i] + wp.cross(omega[i], -arm * hit.normal)
+            mat_b = soil_bucket
+            if wp.static(implicit):
+                mat_b, rates = implicit_contact(soil_bucket, m_p, 2.0, dt, hit.overlap, arm, r)  # bucket: a fixed wall
+                damp_lin[i] = damp_lin[i] + rates[0]
+                damp_ang[i] = damp_ang[i] + rates[1]
+            t_spring = wp.vec3(0.0)
+            r_spring = wp.vec3(0.0)
+            if (was & ACTIVE_BUCKET) != 0:
+                t_spring = hist_bucket_t[i]
+                r_spring = hist_bucket_r[i]
+            w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
+                                      omega[i] - bucket_ang_vel[e], r, m_p, t_spring, r_spring, dt)
+            wp.atomic_add(soil_force, i, w.force)
+            wp.atomic_add(soil_torque, i, w.torque)
+            rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
+            wp.atomic_add(bucket_force, e, -w.force)
+            wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
+            hist_bucket_t[i] = w.tangential_spring
+            hist_bucket_r[i] = w.rolling_spring
+            now = ACTIVE_BUCKET
+        elif (was & ACTIVE_BUCKET) != 0:
+            hist_bucket_t[i] = wp.vec3(0.0)
+            hist_bucket_r[i] = wp.vec3(0.0)
+
+        # ---- rock clump: the deepest overlapping sphere only (overlapping clump spheres must not add up
+        # their stiffness), one history slot per particle
+        com = rock_pos[e]
+        if wp.length(x - com) > rock_bound_radius[e] + r:
+            if (was & ACTIVE_ROCK) != 0:
+                hist_rock_t[i] = wp.vec3(0.0)
+                hist_rock_r[i] = wp.vec3(0.0)
+            hist_active[i] = now
+            return
+        best = int(-1)
+        best_overlap = float(-1.0e9)
+        for k in range(spheres_per_env):
+            s = e * spheres_per_env + k
+            rs = sphere_radius[s]
+            if rs > 0.0:
+                ov = r + rs - wp.length(x - sphere_pos[s])
+                if ov > best_overlap:
+                    best_overlap = ov
+                    best = s
+        if best < 0 or best_overlap <= -soil_rock.cohesion_gap or (best_overlap <= 0.0 and soil_rock.cohesion_force <= 0.0):
+            if (was & ACTIVE_ROCK) != 0:
+                hist_rock_t[i] = wp.vec3(0.0)
+                hist_rock_r[i] = wp.vec3(0.0)
+            hist_active[i] = now
+            return
+        d_vec = x - sphere_pos[best]
+        d = wp.length(d_vec)
+        if d < 1.0e-9:
+            hist_active[i] = now | (was & ACTIVE_ROCK)  # degenerate: the rock history is kept as it is
+            return
+        n = d_vec / d
+        rs = sphere_radius[best]
+        arm = r - 0.5 * best_overlap
+        contact_pt = x - arm * n
+        v_self = vel[i] + wp.cross(omega[i], -arm * n)
+        v_rock = sphere_vel[best] + wp.cross(rock_omega[e], contact_pt - sphere_pos[best])
+        m_eff = m_p
+        if rock_inv_mass[e] > 0.0:
+            m_rock = rigid_point_mass(rock_inv_mass[e], rock_inv_inertia_world[e], contact_pt - com, n)
+            m_eff = 1.0 / (inv_mass[i] + 1.0 / m_rock)
+        r_eff = r * rs / (r + rs)
+        soil_rock_env = scaled_material(soil_rock, rock_soil_friction_scale[e], 1.0)  # per-env (randomisation)
+        if wp.static(implicit):
+            soil_rock_env, rates = implicit_contact(soil_rock_env, m_eff, implicit_beta(inv_mass[i], 1.0 / m_eff - inv_mass[i]),
+                                                    dt, best_overlap, arm, r_eff)
             damp_lin[i] = damp_lin[i] + rates[0]
             damp_ang[i] = damp_ang[i] + rates[1]
-        w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
-                                  omega[i] - bucket_ang_vel[e], r, m_p, hist_bucket_t[i], hist_bucket_r[i], dt)
+        t_spring = wp.vec3(0.0)
+        r_spring = wp.vec3(0.0)
+        if (was & ACTIVE_ROCK) != 0:
+            t_spring = hist_rock_t[i]
+            r_spring = hist_rock_r[i]
+        w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
+                                  r_eff, m_eff, t_spring, r_spring, dt)
         wp.atomic_add(soil_force, i, w.force)
         wp.atomic_add(soil_torque, i, w.torque)
-        rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
-        wp.atomic_add(bucket_force, e, -w.force)
-        wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
-        hist_bucket_t[i] = w.tangential_spring
-        hist_bucket_r[i] = w.rolling_spring
-    else:
-        hist_bucket_t[i] = wp.vec3(0.0)
-        hist_bucket_r[i] = wp.vec3(0.0)
+        rolling = w.torque - wp.cross(-arm * n, w.force)  # rolling-resistance torque: its reaction acts on the rock
+        wp.atomic_add(rock_force, e, -w.force)
+        wp.atomic_add(rock_torque, e, wp.cross(contact_pt - com, -w.force) - rolling)
+        hist_rock_t[i] = w.tangential_spring
+        hist_rock_r[i] = w.rolling_spring
+        hist_active[i] = now | ACTIVE_ROCK
 
-    # ---- rock clump: the deepest overlapping sphere only (overlapping clump spheres must not add up
-    # their stiffness), one history slot per particle
-    com = rock_pos[e]
-    if wp.length(x - com) > rock_bound_radius[e] + r:
-        hist_rock_t[i] = wp.vec3(0.0)
-        hist_rock_r[i] = wp.vec3(0.0)
-        return
-    best = int(-1)
-    best_overlap = float(-1.0e9)
-    for k in range(spheres_per_env):
-        s = e * spheres_per_env + k
-        rs = sphere_radius[s]
-        if rs > 0.0:
-            ov = r + rs - wp.length(x - sphere_pos[s])
-            if ov > best_overlap:
-                best_overlap = ov
-                best = s
-    if best < 0 or best_overlap <= -soil_rock.cohesion_gap or (best_overlap <= 0.0 and soil_rock.cohesion_force <= 0.0):
-        hist_rock_t[i] = wp.vec3(0.0)
-        hist_rock_r[i] = wp.vec3(0.0)
-        return
-    d_vec = x - sphere_pos[best]
-    d = wp.length(d_vec)
-    if d < 1.0e-9:
-        return
-    n = d_vec / d
-    rs = sphere_radius[best]
-    arm = r - 0.5 * best_overlap
-    contact_pt = x - arm * n
-    v_self = vel[i] + wp.cross(omega[i], -arm * n)
-    v_rock = sphere_vel[best] + wp.cross(rock_omega[e], contact_pt - sphere_pos[best])
-    m_eff = m_p
-    if rock_inv_mass[e] > 0.0:
-        m_rock = rigid_point_mass(rock_inv_mass[e], rock_inv_inertia_world[e], contact_pt - com, n)
-        m_eff = 1.0 / (inv_mass[i] + 1.0 / m_rock)
-    r_eff = r * rs / (r + rs)
-    soil_rock_env = scaled_material(soil_rock, rock_soil_friction_scale[e], 1.0)  # per-env (randomisation)
-    if implicit != 0:
-        soil_rock_env, rates = implicit_contact(soil_rock_env, m_eff, implicit_beta(inv_mass[i], 1.0 / m_eff - inv_mass[i]),
-                                                dt, best_overlap, arm, r_eff)
-        damp_lin[i] = damp_lin[i] + rates[0]
-        damp_ang[i] = damp_ang[i] + rates[1]
-    w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
-                              r_eff, m_eff, hist_rock_t[i], hist_rock_r[i], dt)
-    wp.atomic_add(soil_force, i, w.force)
-    wp.atomic_add(soil_torque, i, w.torque)
-    rolling = w.torque - wp.cross(-arm * n, w.force)  # rolling-resistance torque: its reaction acts on the rock
-    wp.atomic_add(rock_force, e, -w.force)
-    wp.atomic_add(rock_torque, e, wp.cross(contact_pt - com, -w.force) - rolling)
-    hist_rock_t[i] = w.tangential_spring
-    hist_rock_r[i] = w.rolling_spring
+    return soil_body_contacts
 
 
+SOIL_BODY_CONTACTS_KERNELS = (_soil_body_contacts_kernel(False), _soil_body_contacts_kernel(True))
 @wp.kernel
 def rock_contacts(
     spheres_per_env: int,
@@ -916,6 +948,7 @@ class World:
         self.hist_soil_bucket_r = z(N * P, wp.vec3)
         self.hist_soil_rock_t = z(N * P, wp.vec3)
         self.hist_soil_rock_r = z(N * P, wp.vec3)
+        self.hist_soil_active = z(N * P, wp.int32)  # ACTIVE_BUCKET | ACTIVE_ROCK bits of each grain's history
         self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_FAULT
         # reset inputs (written by the env, then reset() launches)
         self.reset_mask = z(N, wp.int32)
@@ -1029,7 +1062,7 @@ class World:
                 self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
                 self.sphere_local, self.sphere_pos, self.sphere_vel])
             soil.compute_forces()
-            wp.launch(soil_body_contacts, N * self.particles_per_env, device=d, inputs=[
+            wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
                 soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
                 self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
@@ -1037,8 +1070,8 @@ class World:
                 self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
                 self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
-                self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.rock_force,
-                self.rock_torque, soil.implicit_damping, soil.damp_lin, soil.damp_ang])
+                self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
+                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang])
             wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
                 self.spheres_per_env, self.dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
