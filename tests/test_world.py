@@ -39,8 +39,8 @@ def test_rock_free_fall_matches_symplectic_euler(world):
     for _ in range(steps):
         world.step()
     pos, vel = _rock_state(world)
-    n = steps * world.substeps
-    dt = world.dt
+    n = steps * world.substeps * world.contact.rock_substeps  # the rock's own steps (multirate rock)
+    dt = world.rock_dt
     # semi-implicit Euler: v_n = -g n dt, z_n = z_0 - g dt^2 n (n + 1) / 2
     assert vel[2] == pytest.approx(-G * n * dt, rel=1e-4)
     assert pos[2] == pytest.approx(z0 - G * dt * dt * n * (n + 1) / 2, abs=2e-4)
@@ -74,15 +74,11 @@ def _bucket_q_for(exc: Excavator, q_arm_boom, alpha_target):
     return np.array([*q_arm_boom, qs[int(np.argmin(err))]]), float(np.min(err))
 
 
-def test_rock_rests_in_bucket_tilted_15_degrees():
-    # the default fidelity's time step (28 substeps at dt_fraction 0.1: dirt, radius 0.08 m): at sim=ci's coarser
-    # 16 the rock creeps in yaw in the bucket. Taken from the configured default, so a change of sim.dt_fraction
-    # is checked here too.
-    default = compose(["sim=default"])
-    dirt = SoilMaterial.from_cfg(default.material, default.sim.particle.radius, default.sim.particle.polydispersity,
-                                 default.sim.dt_fraction)
-    substeps = math.ceil(1.0 / float(default.sim.control_hz) / dirt.stable_dt)
-    w = World(compose(["sim=ci", f"sim.substeps={substeps}"]), device="cpu", num_envs=1)
+def _rock_in_tilted_bucket(substeps: int, rock_substeps: int = 1):
+    """A rock dropped into the bucket held still in the air, mouth tilted 15 deg toward the cutting edge, 2 s:
+    (rock position in the bucket frame per control step, final rock speed, the world)."""
+    w = World(compose(["sim=ci", f"sim.substeps={substeps}", f"sim.contact.rock_substeps={rock_substeps}"]),
+              device="cpu", num_envs=1)
     exc = Excavator(w.machine)
     alpha_level = level_bucket_angle(w.machine.tip_radius)
     assert abs(alpha_level + 0.34) < 0.05  # mouth normal (0.333, 0.943) in frame B
@@ -114,12 +110,51 @@ def test_rock_rests_in_bucket_tilted_15_degrees():
         w.step()
         p = w.rock_pos.numpy()[0].astype(float)
         rel.append(_rotate_y(p - pin, -alpha_actual))
-    rel = np.array(rel)
-    speed = np.linalg.norm(w.rock_vel.numpy()[0])
+    return np.array(rel), float(np.linalg.norm(w.rock_vel.numpy()[0])), w
+
+
+def _assert_rock_at_rest_in_bucket(rel, speed):
     assert np.linalg.norm(rel[-1] - rel[-60]) < 0.01, f"rock slides in the bucket: {rel[-60]} -> {rel[-1]}"
     assert np.linalg.norm(rel[-1] - rel[-120]) < 0.02
     assert speed < 0.03
     assert rel[-1][2] > -1.5  # still in the bucket, not fallen out
+
+
+def _assert_bucket_carries_the_rock_weight(w):
+    """The control step's mean contact wrench on the still bucket is the resting rock's weight (base frame ~ world
+    here; it counted one substep too many before, +1/n)."""
+    weight = float(w.rock_mass.numpy()[0]) * 9.81
+    f = w.bucket_wrench_mean.numpy()[0][:3]  # N: the rock pushes the bucket down
+    assert abs(f[2] + weight) < 0.01 * weight and np.hypot(f[0], f[1]) < 0.01 * weight, (f, weight)
+
+
+def _default_substeps() -> int:
+    """Substeps per control step of the configured default fidelity (dirt, radius 0.08 m, sim.dt_fraction)."""
+    default = compose(["sim=default"])
+    dirt = SoilMaterial.from_cfg(default.material, default.sim.particle.radius, default.sim.particle.polydispersity,
+                                 default.sim.dt_fraction)
+    return math.ceil(1.0 / float(default.sim.control_hz) / dirt.stable_dt)
+
+
+def test_rock_rests_in_bucket_tilted_15_degrees():
+    # the default fidelity's time step (28 substeps at dt_fraction 0.1: dirt, radius 0.08 m): at sim=ci's coarser
+    # 16 the rock creeps in yaw in the bucket. Taken from the configured default, so a change of sim.dt_fraction
+    # is checked here too.
+    default = compose(["sim=default"])
+    rel, speed, w = _rock_in_tilted_bucket(_default_substeps(), int(default.sim.contact.rock_substeps))
+    _assert_rock_at_rest_in_bucket(rel, speed)
+    _assert_bucket_carries_the_rock_weight(w)
+
+
+def test_rock_substeps_keep_the_rock_still_at_a_coarse_soil_step_and_load_the_bucket_with_its_weight():
+    """Multirate rock (sim.contact.rock_substeps): at half the default's soil substeps, 2 rock substeps give the
+    rock the default's own step, so it rests in the tilted bucket as it does there; the bucket's mean load (the
+    reaction of each rock substep weighted 1/k) is the rock's weight."""
+    coarse = max(1, _default_substeps() // 2)
+    rel, speed, w = _rock_in_tilted_bucket(coarse, 2)
+    assert w.rock_dt == pytest.approx(w.dt / 2)
+    _assert_rock_at_rest_in_bucket(rel, speed)
+    _assert_bucket_carries_the_rock_weight(w)
 
 
 def _rotate_y(v, angle):

@@ -22,6 +22,8 @@ neighbor:
   # the lists are rebuilt every floor(skin/2 / (max_speed * dt)) substeps; the bucket throws grains at a few
   # m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
   max_speed: 6.0
+contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
+  rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
 bed_bank:
   size: 4               # distinct pre-settled beds per material; resets copy one into the env slot
   settle_time: 2.0      # s of simulated settling when a bed is generated

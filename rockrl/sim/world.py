@@ -440,9 +440,11 @@ def rock_contacts(
     rock_torque: wp.array(dtype=wp.vec3),
     bucket_force: wp.array(dtype=wp.vec3),
     bucket_moment: wp.array(dtype=wp.vec3),
+    bucket_weight: float,
 ):
     """Rock clump spheres vs the bucket plates and the rigid bed box. Rolling resistance stands in for the
-    corners the clump rounds off (a clump of spheres would otherwise roll like a ball)."""
+    corners the clump rounds off (a clump of spheres would otherwise roll like a ball). ``bucket_weight``: the
+    share of the soil substep this rock substep covers (1 / rock_substeps), so the bucket's load is the mean."""
     s = wp.tid()
     rs = sphere_radius[s]
     if rs <= 0.0:
@@ -469,8 +471,8 @@ def rock_contacts(
         rolling = w.torque - wp.cross(-arm * hit.normal, w.force)
         wp.atomic_add(rock_force, e, w.force)
         wp.atomic_add(rock_torque, e, wp.cross(hit.point - com, w.force) + rolling)
-        wp.atomic_add(bucket_force, e, -w.force)
-        wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
+        wp.atomic_add(bucket_force, e, -w.force * bucket_weight)
+        wp.atomic_add(bucket_moment, e, (wp.cross(hit.point - pin, -w.force) - rolling) * bucket_weight)
         hist_bucket[s] = w.tangential_spring
         hist_bucket_roll[s] = w.rolling_spring
     else:
@@ -540,9 +542,14 @@ def rock_integrate(
     rock_force: wp.array(dtype=wp.vec3),
     rock_torque: wp.array(dtype=wp.vec3),
     rock_inv_inertia_world: wp.array(dtype=wp.mat33),
+    carry: int,
+    carry_force: wp.array(dtype=wp.vec3),
+    carry_torque: wp.array(dtype=wp.vec3),
 ):
     """Semi-implicit Euler for the rock with the gyroscopic term; quaternion update, renormalised. Refreshes
-    the world-frame inverse inertia that the contact kernels of the next substep use."""
+    the world-frame inverse inertia that the contact kernels of the next substep use. The force accumulators
+    restart at zero, or with ``carry`` at ``carry_force/torque`` (the soil's push, held over the rock substeps
+    of one soil substep)."""
     e = wp.tid()
     m = rock_mass[e]
     if m > 0.0:
@@ -560,8 +567,12 @@ def rock_integrate(
         rock_omega[e] = w
         rock_rot[e] = rot
         rock_inv_inertia_world[e] = world_inverse_inertia(rot, rock_inv_inertia_body[e])
-    rock_force[e] = wp.vec3(0.0)
-    rock_torque[e] = wp.vec3(0.0)
+    if carry != 0:
+        rock_force[e] = carry_force[e]
+        rock_torque[e] = carry_torque[e]
+    else:
+        rock_force[e] = wp.vec3(0.0)
+        rock_torque[e] = wp.vec3(0.0)
 
 
 @wp.kernel
@@ -569,15 +580,21 @@ def excavator_control_begin(
     q: wp.array(dtype=wp.vec3),
     q_start: wp.array(dtype=wp.vec3),
     q_cur: wp.array(dtype=wp.vec3),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
     bucket_force_sum: wp.array(dtype=wp.vec3),
     bucket_moment_sum: wp.array(dtype=wp.vec3),
 ):
-    """Start of a control step: remember q, clear the wrench sums (the speeds are limited per substep)."""
+    """Start of a control step: remember q, start the wrench sums (the speeds are limited per substep).
+
+    The previous step's last substep load is still in ``bucket_force/moment`` (the first substep's relief check
+    reads it) and that substep adds it to the sums: they start at its negative, so the step's mean wrench covers
+    this step's substeps only (it counted n + 1 loads over n before: +1/n, 3.6 % at 28 substeps)."""
     e = wp.tid()
     q_start[e] = q[e]
     q_cur[e] = q[e]
-    bucket_force_sum[e] = wp.vec3(0.0)
-    bucket_moment_sum[e] = wp.vec3(0.0)
+    bucket_force_sum[e] = -bucket_force[e]
+    bucket_moment_sum[e] = -bucket_moment[e]
 
 
 @wp.kernel
@@ -776,6 +793,12 @@ class ContactSettings:
     # onto a rock from cutting into the clump (thrown rocks in ~1/6 scripted scoops at sim=ci), but makes a rock
     # resting in the bucket creep (yaw) at the plate junctions: kept off until the junction contacts are fixed
     rock_bucket_margin: float = 0.0
+    # rigid-rock substeps per soil substep: the rock's own contacts (bucket, ground) and its integration run at
+    # dt / rock_substeps, with its auto stiffness for that step, while the soil's push on it is held over the
+    # soil substep (multirate). The rock's contact stiffness, and so how still it lies in a tilted bucket,
+    # follows the rock's step, not the soil's: a coarse soil step (sim.dt_fraction 0.2) keeps the default's rock
+    # with 2. 1 = the rock steps with the soil.
+    rock_substeps: int = 1
 
     @classmethod
     def from_cfg(cls, cfg) -> "ContactSettings":
@@ -784,6 +807,12 @@ class ContactSettings:
         kw = {}
         for name in cls.__dataclass_fields__:
             if name in cfg and cfg[name] is not None:
+                if name == "rock_substeps":
+                    val = cfg[name]
+                    require(isinstance(val, int) and not isinstance(val, bool) and val >= 1,
+                            "sim.contact.rock_substeps", "must be an integer >= 1", val)
+                    kw[name] = int(val)
+                    continue
                 val = float(cfg[name])
                 require(val >= 0.0, f"sim.contact.{name}", "must be >= 0", val)
                 kw[name] = val
@@ -865,6 +894,7 @@ class World:
         self.spheres_per_env = int(self.rocks.sphere_local.shape[1])
         self.contact = ContactSettings.from_cfg(cfg_get(sim, "contact", None))
         c = self.contact
+        self.rock_dt = self.dt / c.rock_substeps  # s, the rock's own step (ContactSettings.rock_substeps)
         self.soil_bucket = self.material.contact_with(c.steel_friction)
         self.soil_rock = self.material.contact_with(c.rock_soil_friction, restitution=c.rock_soil_restitution)
         kt = self.material.tangential_stiffness_ratio
@@ -891,11 +921,12 @@ class World:
     def _rock_stiffness(self) -> float:
         m_min = float(np.min(self.rocks.volume)) * 1500.0  # lightest plausible rock
         m_eff = 0.25 * m_min
-        k_auto = (self.ROCK_OMEGA_DT / self.dt) ** 2 * m_eff / self.ROCK_CONTACTS
+        k_auto = (self.ROCK_OMEGA_DT / self.rock_dt) ** 2 * m_eff / self.ROCK_CONTACTS
         k = self.contact.rock_stiffness or k_auto
         omega = math.sqrt(self.ROCK_CONTACTS * k / m_eff)
-        require(omega * self.dt <= self.ROCK_OMEGA_DT * 1.0001, "sim.contact.rock_stiffness",
-                f"too stiff for dt={self.dt:.2e} s (omega*dt={omega * self.dt:.2f} > {self.ROCK_OMEGA_DT}); 0 = auto "
+        require(omega * self.rock_dt <= self.ROCK_OMEGA_DT * 1.0001, "sim.contact.rock_stiffness",
+                f"too stiff for the rock's dt={self.rock_dt:.2e} s (omega*dt={omega * self.rock_dt:.2f} > "
+                f"{self.ROCK_OMEGA_DT}); 0 = auto "
                 f"({k_auto:.3g} N/m)", self.contact.rock_stiffness)
         return k
 
@@ -936,6 +967,9 @@ class World:
         self.rock_geometry = z(N, wp.int32)
         self.rock_force = z(N, wp.vec3)
         self.rock_torque = z(N, wp.vec3)
+        # the soil's push on the rock over one soil substep, held while the rock substeps (rock_substeps > 1)
+        self.rock_soil_force = z(N, wp.vec3)
+        self.rock_soil_torque = z(N, wp.vec3)
         self.sphere_local = z(N * S, wp.vec3)
         self.sphere_radius = z(N * S, float)
         self.sphere_pos = z(N * S, wp.vec3)
@@ -1047,7 +1081,8 @@ class World:
     def _control_step(self):
         d, N, c = self.device, self.num_envs, self.contact
         wp.launch(excavator_control_begin, N, device=d, inputs=[
-            self.q, self.q_start, self.q_cur, self.bucket_force_sum, self.bucket_moment_sum])
+            self.q, self.q_start, self.q_cur, self.bucket_force, self.bucket_moment, self.bucket_force_sum,
+            self.bucket_moment_sum])
         soil = self.soil
         for s in range(self.substeps):
             # fixed rebuild pattern within a control step (capturable); the gap across steps is shorter
@@ -1072,23 +1107,34 @@ class World:
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
                 self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang])
-            wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
-                self.spheres_per_env, self.dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
-                self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
-                self.bucket_mesh.id, self.bucket_half_thickness, c.rock_bucket_margin, self.bucket_bound_centre,
-                self.bucket_bound_radius,
-                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket,
-                self.rock_steel_friction_scale, self.hist_rock_bucket,
-                self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
-                self.hist_rock_planes, self.hist_rock_planes_roll,
-                self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment])
-            wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
-                self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping, self.z_floor,
-                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force, self.bucket_moment])
-            wp.launch(rock_integrate, N, device=d, inputs=[
-                self.dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
-                self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_force, self.rock_torque,
-                self.rock_inv_inertia_world])
+            k = c.rock_substeps
+            if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
+                wp.copy(self.rock_soil_force, self.rock_force)
+                wp.copy(self.rock_soil_torque, self.rock_torque)
+            for j in range(k):
+                if j > 0:
+                    wp.launch(rock_spheres_to_world, N * self.spheres_per_env, device=d, inputs=[
+                        self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
+                        self.sphere_local, self.sphere_pos, self.sphere_vel])
+                wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
+                    self.spheres_per_env, self.rock_dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
+                    self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
+                    self.bucket_mesh.id, self.bucket_half_thickness, c.rock_bucket_margin, self.bucket_bound_centre,
+                    self.bucket_bound_radius,
+                    self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket,
+                    self.rock_steel_friction_scale, self.hist_rock_bucket,
+                    self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
+                    self.hist_rock_planes, self.hist_rock_planes_roll,
+                    self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment, 1.0 / k])
+                if j == 0:
+                    wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
+                        self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping, self.z_floor,
+                        self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force,
+                        self.bucket_moment])
+                wp.launch(rock_integrate, N, device=d, inputs=[
+                    self.rock_dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
+                    self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_force, self.rock_torque,
+                    self.rock_inv_inertia_world, int(j < k - 1), self.rock_soil_force, self.rock_soil_torque])
             soil.integrate()
         wp.launch(excavator_control_end, N, device=d, inputs=[
             self.model, self.substeps, self.control_dt, self.pivot, self.cavity_centre_local,
