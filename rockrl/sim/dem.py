@@ -257,6 +257,24 @@ def plane_contact_wrench(mat: ContactMaterial, normal: wp.vec3, centre_distance:
     return sphere_contact_wrench(mat, normal, overlap, arm, v_contact, w, r, m, t_spring, r_spring, dt)
 
 
+@wp.func
+def active_history(active: int, t_spring: wp.array2d(dtype=wp.vec3), r_spring: wp.array2d(dtype=wp.vec3), s: int,
+                   i: int):
+    """(tangential, rolling) history of slot ``s`` of particle ``i`` under its active bit: stored while ``active``,
+    zero otherwise (and then zero in memory too, so not read: the bit masks' invariant)."""
+    if active != 0:
+        return t_spring[s, i], r_spring[s, i]
+    return wp.vec3(0.0), wp.vec3(0.0)
+
+
+@wp.func
+def active_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.array(dtype=wp.vec3), i: int):
+    """The same for a single history slot per particle (the world's soil-bucket and soil-rock contacts)."""
+    if active != 0:
+        return t_spring[i], r_spring[i]
+    return wp.vec3(0.0), wp.vec3(0.0)
+
+
 def _soil_forces_kernel(implicit: bool):
     """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them."""
@@ -325,11 +343,7 @@ def _soil_forces_kernel(implicit: bool):
                     nbr_tspring[s, i] = wp.vec3(0.0)
                     nbr_rspring[s, i] = wp.vec3(0.0)
                 continue
-            t_spring = wp.vec3(0.0)
-            r_spring = wp.vec3(0.0)
-            if was_active != 0:
-                t_spring = nbr_tspring[s, i]
-                r_spring = nbr_rspring[s, i]
+            t_spring, r_spring = active_history(was_active, nbr_tspring, nbr_rspring, s, i)
             n = d / dist  # pushes i away from j
             arm_i = ri - 0.5 * overlap
             arm_j = rj - 0.5 * overlap
@@ -365,11 +379,7 @@ def _soil_forces_kernel(implicit: bool):
                     wall_tspring[k, i] = wp.vec3(0.0)
                     wall_rspring[k, i] = wp.vec3(0.0)
                 continue
-            t_spring = wp.vec3(0.0)
-            r_spring = wp.vec3(0.0)
-            if was_active != 0:
-                t_spring = wall_tspring[k, i]
-                r_spring = wall_rspring[k, i]
+            t_spring, r_spring = active_history(was_active, wall_tspring, wall_rspring, k, i)
             if wp.static(implicit):
                 mat, rates = implicit_contact(mat, mi, 2.0, dt, ri - dist, dist, ri)
                 d_lin += rates[0]

@@ -48,7 +48,7 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.dem import NUM_WALLS, bed_plane
+from rockrl.sim.dem import NUM_WALLS, active_history, bed_plane
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
@@ -317,11 +317,7 @@ def _soil_body_contacts_kernel(implicit: bool):
                 mat_b, rates = implicit_contact(soil_bucket, m_p, 2.0, dt, hit.overlap, arm, r)  # bucket: a fixed wall
                 damp_lin[i] = damp_lin[i] + rates[0]
                 damp_ang[i] = damp_ang[i] + rates[1]
-            t_spring = wp.vec3(0.0)
-            r_spring = wp.vec3(0.0)
-            if (was & ACTIVE_BUCKET) != 0:
-                t_spring = hist_bucket_t[i]
-                r_spring = hist_bucket_r[i]
+            t_spring, r_spring = active_history(was & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
             w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
                                       omega[i] - bucket_ang_vel[e], r, m_p, t_spring, r_spring, dt)
             wp.atomic_add(soil_force, i, w.force)
@@ -383,11 +379,7 @@ def _soil_body_contacts_kernel(implicit: bool):
                                                     dt, best_overlap, arm, r_eff)
             damp_lin[i] = damp_lin[i] + rates[0]
             damp_ang[i] = damp_ang[i] + rates[1]
-        t_spring = wp.vec3(0.0)
-        r_spring = wp.vec3(0.0)
-        if (was & ACTIVE_ROCK) != 0:
-            t_spring = hist_rock_t[i]
-            r_spring = hist_rock_r[i]
+        t_spring, r_spring = active_history(was & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
         w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
                                   r_eff, m_eff, t_spring, r_spring, dt)
         wp.atomic_add(soil_force, i, w.force)
