@@ -149,3 +149,21 @@ def test_mean_std_smoothing_and_window():
     w2 = EpisodeWindow(1)
     w2.load_state_dict(w.state_dict())
     assert w2.total == 4 and w2.mean("ret") == 3.0
+
+
+def test_fast_preset_halves_the_soil_substeps_and_keeps_the_default_rock_step(conf_dir):
+    """sim=fast: dt 0.2 t_c with the implicit dashpots, and 2 rock substeps, so the rock steps as at the default."""
+    from rockrl.sim.materials import SoilMaterial
+
+    def steps(over):
+        c = compose(over, conf_dir)
+        mat = SoilMaterial.from_cfg(c.material, c.sim.particle.radius, c.sim.particle.polydispersity,
+                                    c.sim.dt_fraction, c.sim.contact_damping)
+        n = math.ceil(1.0 / float(c.sim.control_hz) / mat.stable_dt)
+        return c, n, 1.0 / float(c.sim.control_hz) / n / int(c.sim.contact.rock_substeps)
+
+    default, n_default, rock_dt_default = steps([])
+    fast, n_fast, rock_dt_fast = steps(["sim=fast"])
+    assert fast.sim.contact_damping == "implicit" and default.sim.contact_damping == "explicit"
+    assert n_fast == 14 and n_default == 28
+    assert rock_dt_fast == pytest.approx(rock_dt_default, rel=1e-9)

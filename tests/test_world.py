@@ -128,6 +128,14 @@ def _assert_bucket_carries_the_rock_weight(w):
     assert abs(f[2] + weight) < 0.01 * weight and np.hypot(f[0], f[1]) < 0.01 * weight, (f, weight)
 
 
+@pytest.mark.parametrize("value", [0, 1.5, "two"])
+def test_bad_rock_substeps_is_a_config_error_naming_the_key(value):
+    from rockrl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sim.contact.rock_substeps"):
+        World(compose(["sim=ci", f"sim.contact.rock_substeps={value}"]), device="cpu", num_envs=1)
+
+
 def _default_substeps() -> int:
     """Substeps per control step of the configured default fidelity (dirt, radius 0.08 m, sim.dt_fraction)."""
     default = compose(["sim=default"])
