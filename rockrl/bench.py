@@ -106,7 +106,7 @@ def naive_substep(dem: SoilDEM) -> None:
     wp.launch(integrate_kernel, dem.num_particles, inputs=[
         dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.inv_inertia, dem.force, dem.torque,
         dem.pos_at_rebuild, dem.particles_per_env, 1e30, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
-        dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang],
+        dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang, 1e30, dem.rebuild_due],
         device=dem.device)  # the naive reference kernel is explicit only
 
 

@@ -173,7 +173,7 @@ class Rig:
 
     def substep(self) -> None:
         d = self.dem
-        if d._substep_count % d.rebuild_interval == 0:
+        if d._substep_count % d.rebuild_interval == 0:  # fixed schedule: the rig's integrator flags no env
             d.rebuild_neighbors()
         d.compute_forces()
         self.reaction.zero_()

@@ -128,9 +128,13 @@ def build_neighbors_kernel(
     nbr_active: wp.array(dtype=wp.int32),
     pos_at_rebuild: wp.array(dtype=wp.vec3),
     overflow_count: wp.array(dtype=wp.int32),
+    only_due: int,
+    rebuild_due: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     env = i // particles_per_env
+    if only_due != 0 and rebuild_due[env] == 0:
+        return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
     cells_per_env = nx * ny * nz
     xi = pos[i]
     ri = radius[i]
@@ -444,6 +448,8 @@ def integrate_kernel(
     implicit: int,
     damp_lin: wp.array(dtype=float),
     damp_ang: wp.array(dtype=float),
+    rebuild_trigger: float,
+    rebuild_due: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     env = i // particles_per_env
@@ -474,7 +480,10 @@ def integrate_kernel(
         out = 1
     if out != 0:
         wp.atomic_add(out_of_bed_count, env, 1)
-    if wp.length(x - pos_at_rebuild[i]) > half_skin:
+    moved = wp.length(x - pos_at_rebuild[i])
+    if moved > rebuild_trigger:
+        rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
+    if moved > half_skin:
         wp.atomic_add(skin_violation_count, env, 1)
     vel[i] = v
     omega[i] = w
@@ -565,6 +574,11 @@ def restore_particles_kernel(
 
 
 @wp.kernel
+def clear_int_kernel(a: wp.array(dtype=wp.int32)):
+    a[wp.tid()] = 0
+
+
+@wp.kernel
 def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_count: wp.array(dtype=wp.int32),
                               overflow_count: wp.array(dtype=wp.int32),
                               skin_violation_count: wp.array(dtype=wp.int32)):
@@ -648,6 +662,23 @@ class SoilDEM:
             interval = max(1, int(math.floor(0.5 * self.skin / (max_speed * self.dt))))
         self.rebuild_interval = int(interval)
         require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
+        # sim.neighbor.rebuild: fixed = every env every rebuild_interval substeps; adaptive = every check_interval
+        # substeps the grid is sorted again, and only the envs where a grain moved more than rebuild_trigger since
+        # its env's last rebuild get new lists. rebuild_trigger leaves room for max_speed over one check interval,
+        # so no grain passes skin/2 before its env's lists are rebuilt: the lists hold every contact in both modes,
+        # and the contact sums (over index-sorted lists) are the same.
+        self.rebuild_mode = str(cfg_get(nb, "rebuild", "fixed"))
+        require(self.rebuild_mode in ("fixed", "adaptive"), "sim.neighbor.rebuild", "must be fixed or adaptive",
+                self.rebuild_mode)
+        self.check_interval = int(cfg_get(nb, "check_interval", 1))
+        require(self.check_interval >= 1, "sim.neighbor.check_interval", "must be >= 1", self.check_interval)
+        self.rebuild_trigger = 0.5 * self.skin - max_speed * self.dt * self.check_interval
+        if self.rebuild_mode == "adaptive":
+            require(self.rebuild_trigger > 0.0, "sim.neighbor.check_interval", "too long: a grain at "
+                    f"neighbor.max_speed would pass skin/2 within it (at most {self.rebuild_interval})",
+                    self.check_interval)
+        else:
+            self.rebuild_trigger = 1.0e30  # never due: fixed rebuilds
         self.cell_size = 2.0 * material.max_radius + material.cohesion_gap + self.skin
         self.cutoff_extra = material.cohesion_gap + self.skin
         grid_height = float(cfg_get(nb, "grid_height", self.depth + 1.0))
@@ -689,6 +720,7 @@ class SoilDEM:
         self._health = wp.zeros(e, dtype=wp.int32, device=d)
         self._mask_int = wp.zeros(e, dtype=wp.int32, device=d)
         self._all_envs = wp.ones(e, dtype=wp.int32, device=d)
+        self.rebuild_due = wp.zeros(e, dtype=wp.int32, device=d)  # adaptive rebuild: env flagged by integrate
         # per-env multipliers of the soil-soil Coulomb friction and cohesion force (domain randomisation,
         # rockrl.randomization); 1.0 = the material as configured, bitwise
         self.friction_scale = wp.ones(e, dtype=float, device=d)
@@ -704,8 +736,9 @@ class SoilDEM:
         self._substep_count = 0
 
     # ---------------------------------------------------------------------------------------------
-    def rebuild_neighbors(self) -> None:
-        """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index)."""
+    def rebuild_neighbors(self, only_due: bool = False) -> None:
+        """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index); with ``only_due``
+        the lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
         n, d = self.num_particles, self.device
         inv_cell = 1.0 / self.cell_size
         wp.launch(clear_cell_ranges_kernel, n, inputs=[self._keys, self._cell_start, self._cell_end], device=d)
@@ -717,7 +750,19 @@ class SoilDEM:
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self._cell_start, self._cell_end, self._values, self.cutoff_extra, self.max_neighbors,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.pos_at_rebuild, self.overflow_count], device=d)  # in place: no scratch lists, no copies
+            self.pos_at_rebuild, self.overflow_count, int(only_due), self.rebuild_due],
+            device=d)  # in place: no scratch lists, no copies
+        if only_due:
+            wp.launch(clear_int_kernel, self.num_envs, inputs=[self.rebuild_due], device=d)
+
+    def rebuild_if_scheduled(self, substep: int) -> None:
+        """The rebuild of ``substep`` (a host count, so a captured sequence replays it): fixed, every
+        ``rebuild_interval``: all envs; adaptive, every ``check_interval``: the envs that are due."""
+        if self.rebuild_mode == "adaptive":
+            if substep % self.check_interval == 0:
+                self.rebuild_neighbors(only_due=True)
+        elif substep % self.rebuild_interval == 0:
+            self.rebuild_neighbors()
 
     def compute_forces(self) -> None:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed)."""
@@ -735,8 +780,8 @@ class SoilDEM:
             self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
             self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
-            self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang],
-            device=self.device)
+            self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
+            self.rebuild_trigger, self.rebuild_due], device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: rebuild when due (every ``rebuild_interval``), forces, integrate.
@@ -744,8 +789,7 @@ class SoilDEM:
         The rebuild schedule is a host counter, so a captured sequence of k * rebuild_interval substeps
         replays exactly; a world that captures a control step may call ``rebuild_neighbors`` itself.
         """
-        if self._substep_count % self.rebuild_interval == 0:
-            self.rebuild_neighbors()
+        self.rebuild_if_scheduled(self._substep_count)
         self.compute_forces()
         self.integrate()
         self._substep_count += 1

@@ -1078,8 +1078,7 @@ class World:
         soil = self.soil
         for s in range(self.substeps):
             # fixed rebuild pattern within a control step (capturable); the gap across steps is shorter
-            if s % soil.rebuild_interval == 0:
-                soil.rebuild_neighbors()
+            soil.rebuild_if_scheduled(s)
             wp.launch(bucket_kinematics, N, device=d, inputs=[
                 self.model, self.q_speed_cmd, self.pivot, self.dt, self.q_cur,
                 self.bucket_force, self.bucket_moment, self.bucket_force_sum, self.bucket_moment_sum,
