@@ -305,3 +305,15 @@ class ScriptedCapturePolicy:
         self.reset((self.env.step_count == 0).detach().cpu().numpy())
         td.set("action", torch.as_tensor(self.act_numpy(obs), dtype=torch.float32, device=td.device))
         return td
+
+
+class EarlyCurlCapturePolicy(ScriptedCapturePolicy):
+    """The scripted controller with ``curl_at=-0.25``: DRAG turns to CURL once the tip is within 0.25 m of the
+    rock's x instead of past it. In sand the drag pushes the rock 0.6-0.9 m ahead of the cutting edge, so the tip
+    reaches the rock's centre late and rocks far from the machine run out of time in the carry
+    (scripts/sand_failures.py). Select it with
+    ``baseline_policy=rockrl.scripted:EarlyCurlCapturePolicy``."""
+
+    def __init__(self, env, **kw):
+        kw.setdefault("curl_at", -0.25)
+        super().__init__(env, **kw)

@@ -193,8 +193,12 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     ap.add_argument("--ctrl", nargs="*", default=[], help="ScriptedCapturePolicy constructor parameters k=v")
     ap.add_argument("--traces", action="store_true", help="also store the per-step traces in the json")
+    ap.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"), default=None,
+                    help="no simulation: per-episode table of two saved runs over their common seeds")
     ap.add_argument("overrides", nargs="*", help="hydra overrides")
     args = ap.parse_args(argv)
+    if args.compare:
+        return compare(*args.compare)
     ov = [f"+scenario={args.scenario}", "device=cpu", f"sim.num_envs={args.envs}", *args.overrides]
     cfg = resolve_runtime(compose(ov))
     ctrl_kw = _parse_ctrl(args.ctrl)
@@ -222,6 +226,42 @@ def main(argv=None):
     print("| class | episodes |\n|---|---|")
     for c, k in sorted(classes.items(), key=lambda x: -x[1]):
         print(f"| {c} | {k} |")
+
+
+def drag_stats(row: dict, tr: dict | None) -> tuple[int, float]:
+    """(drag steps, rock x displacement during the drag, m: > 0 = pushed toward the machine)."""
+    tg, tc = row["t_drag"], row["t_curl"]
+    if tr is None or tg < 0 or tc < 0:
+        return -1, math.nan
+    return tc - tg, float(tr["rock"][tc][0] - tr["rock"][tg][0])
+
+
+def compare(a_path: str, b_path: str) -> None:
+    a, b = (json.loads(Path(p).read_text()) for p in (a_path, b_path))
+    key = lambda r: (r["seed"], r["env"])  # noqa: E731
+    ta = {key(r): t for r, t in zip(a["rows"], a["traces"] or [None] * len(a["rows"]))}
+    tb = {key(r): t for r, t in zip(b["rows"], b["traces"] or [None] * len(b["rows"]))}
+    rb = {key(r): r for r in b["rows"]}
+    print(f"| seed/env | rock x0 [m] | A: class | A: drag steps, rock push [m] | A: curl/carry/first C_goal step | "
+          f"B: class | B: drag steps, rock push [m] | B: curl/carry/first C_goal step |\n|---|---|---|---|---|---|---|---|")
+    na = nb = n = 0
+    for ra in sorted(a["rows"], key=key):
+        k = key(ra)
+        if k not in rb:
+            continue
+        r2 = rb[k]
+        n += 1
+        na += ra["success"]
+        nb += r2["success"]
+        cells = []
+        for r, t in ((ra, ta[k]), (r2, tb[k])):
+            ds, push = drag_stats(r, t)
+            cg = -1
+            if t is not None and any(t["c_goal"]):
+                cg = int(np.nonzero(np.asarray(t["c_goal"]))[0][0])
+            cells += [r["class"], f"{ds}, {push:+.2f}", f"{r['t_curl']}/{r['t_carry']}/{cg}"]
+        print(f"| {k[0]}/{k[1]} | {ra['rock_x0']:+.2f} | " + " | ".join(cells) + " |")
+    print(f"\nA {a_path} ctrl={a['ctrl'] or 'default'}: {na}/{n};  B {b_path} ctrl={b['ctrl'] or 'default'}: {nb}/{n}")
 
 
 def tally(rows):

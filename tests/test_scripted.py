@@ -217,3 +217,44 @@ def test_batched_controller_matches_the_per_env_loop_on_a_recorded_rollout():
     phases = np.array(phases)
     # the replay went through every phase (so every branch and transition was compared)
     assert set(np.unique(phases)) == {APPROACH, DESCEND, DRAG, CURL, CARRY}, np.unique(phases)
+
+
+def _stub_env(params, surface_z=-1.30):
+    """What ScriptedCapturePolicy reads from an env (machine model, observation bounds, soil surface, tilt
+    pivot), without a simulation."""
+    from types import SimpleNamespace
+
+    from rockrl.env import observation_bounds
+
+    lo, hi = observation_bounds(params)
+    world = SimpleNamespace(machine=params, surface_z=surface_z, pivot=(0.0, 0.0, surface_z))
+    return SimpleNamespace(world=world, obs_lo=torch.tensor(lo, dtype=torch.float32),
+                           obs_hi=torch.tensor(hi, dtype=torch.float32), num_envs=1, device="cpu")
+
+
+def test_negative_curl_at_starts_the_curl_before_the_tip_passes_a_pushed_rock(machine):
+    """Sand pushes the rock ahead of the cutting edge during the drag (scripts/sand_failures.py), so the tip
+    reaches the rock's centre late. curl_at < 0 (rockrl.scripted.EarlyCurlCapturePolicy: -0.25 m) switches DRAG
+    to CURL once the tip is within |curl_at| of the rock's x; the default (0) keeps dragging."""
+    from rockrl.env import observation_bounds
+    from rockrl.scripted import EarlyCurlCapturePolicy
+
+    p = machine.p
+    env = _stub_env(p)
+    lo, hi = observation_bounds(p)
+    q = 0.5 * (p.stroke_min + p.stroke_max)
+    tip = machine.forward_kinematics_batch(q[None])["bucket_tip"][0]  # base = world at zero pitch
+    raw = np.zeros(17)
+    raw[0:3] = q
+    raw[9:11] = tip + np.array([-1.0, 1.0])  # bucket centre: > 0.5 m from the rock (that trigger stays off)
+    raw[11:13] = tip + np.array([0.2, 0.5])  # rock 0.2 m ahead of the tip (toward the machine), above it
+    raw[13:15] = (-7.0, 1.5)  # goal
+    obs = np.clip(2.0 * (raw - lo) / (hi - lo) - 1.0, -1.0, 1.0)[None]
+    phases = {}
+    for name, pol in (("default", ScriptedCapturePolicy(env)), ("early", EarlyCurlCapturePolicy(env))):
+        pol.phase[:] = DRAG
+        pol.entry_x[:] = tip[0] - 0.6
+        pol.act_numpy(obs)
+        phases[name] = int(pol.phase[0])
+    assert EarlyCurlCapturePolicy(env).curl_at == -0.25
+    assert phases == {"default": DRAG, "early": CURL}, phases
