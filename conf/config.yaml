@@ -18,10 +18,10 @@ device: auto           # auto | cpu | cuda | cuda:N ; wins over sim.device when 
 resume: null           # train: a previous run dir; continues from <dir>/checkpoints/last.pt
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
 episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
-baseline: false        # evaluate: also run rockrl.env.ScriptedCapturePolicy for comparison
+baseline: false        # evaluate: also run the scripted controller (baseline_policy) for comparison
 video: false           # evaluate: also save videos/<scenario>.mp4 and .gif of one episode (rockrl.render)
 env_factory: rockrl.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
-baseline_policy: rockrl.env:ScriptedCapturePolicy      # "module:callable", called as f(env) -> policy
+baseline_policy: rockrl.scripted:EarlyCurlCapturePolicy  # "module:callable", called as f(env) -> policy: the scripted controller, curling early (RESULTS.md)
 
 # Multi-GPU training (rockrl.train): one process per GPU, each with its own World of sim.num_envs envs and
 # its own collector; PPO gradients averaged over ranks every minibatch (NCCL on CUDA, gloo on CPU); rank 0

@@ -180,7 +180,7 @@ class TopLevelConfig:
     baseline: bool = False
     video: bool = False
     env_factory: str = "rockrl.env:make_env"
-    baseline_policy: str = "rockrl.env:ScriptedCapturePolicy"
+    baseline_policy: str = "rockrl.scripted:EarlyCurlCapturePolicy"
 
 
 SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,

@@ -222,7 +222,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
     """Evaluate cfg.checkpoint on each (name, cfg) scenario; writes eval.json, eval_table.md, figures.
 
     ``make_env(cfg)`` defaults to cfg.env_factory (rockrl.env:make_env); ``make_baseline(env)`` (used
-    when cfg.baseline) to cfg.baseline_policy (rockrl.env:ScriptedCapturePolicy), called with the env. Returns the eval.json content.
+    when cfg.baseline) to cfg.baseline_policy (rockrl.scripted:EarlyCurlCapturePolicy), called with the env. Returns the eval.json content.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -22,10 +22,11 @@ neighbor:
   # the lists are rebuilt every floor(skin/2 / (max_speed * dt)) substeps; the bucket throws grains at a few
   # m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
   max_speed: 6.0
-  # fixed: every env's lists every rebuild_interval substeps. adaptive: the grid is sorted every check_interval
-  # substeps and only the envs where a grain moved more than skin/2 - max_speed * dt * check_interval since
-  # their last rebuild get new lists (the same contacts either way, rockrl.sim.dem)
-  rebuild: fixed
+  # adaptive: the grid is sorted every check_interval substeps and only the envs where a grain moved more than
+  # skin/2 - max_speed * dt * check_interval since their last rebuild get new lists; fixed: every env's lists every
+  # rebuild_interval substeps. The same contacts and the same motion either way (rockrl.sim.dem); adaptive builds
+  # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
+  rebuild: adaptive
   check_interval: 1
 contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
   rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
