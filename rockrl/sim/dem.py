@@ -6,14 +6,22 @@ the contact law itself is in :mod:`rockrl.sim.contact`.
 
 Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed launches, no host sync):
 
-1. every ``rebuild_interval`` substeps: cell keys ``env * cells_per_env + cell`` -> radix sort -> cell
+1. the rebuild (``rebuild_if_scheduled``): cell keys ``env * cells_per_env + cell`` -> radix sort -> cell
    ranges -> Verlet lists (cut-off r_i + r_j + cohesion_gap + skin, at most ``max_neighbors`` slots,
    sorted by neighbour index, tangential/rolling history carried over by neighbour index, in place:
-   each thread owns its column of the slot-major lists, so no scratch lists and no copies);
+   each thread owns its column of the slot-major lists, so no scratch lists and no copies). Adaptive
+   (``sim.neighbor.rebuild``, default): the grid every ``check_interval`` substeps, new lists only for the envs
+   flagged by ``integrate``; fixed: every env every ``rebuild_interval`` substeps. The same contacts either way;
 2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
-   deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``;
+   deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``. A history is read and
+   written only while its bit in ``nbr_active`` / ``wall_active`` is set (clear = it is zero);
 3. ``integrate``: v += F/m dt, w += T/I dt, x += v dt; particles that tunnel out of the bed are put back
-   and counted; displacement since the last rebuild > skin/2 is counted (the list may have missed a pair).
+   and counted; an env whose grain moved more than ``rebuild_trigger`` since its lists were built is flagged for
+   the next check; displacement > skin/2 is counted (the list may have missed a pair).
+
+The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
+the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
+(:func:`rockrl.sim.bed.spatial_order`), so the grains a GPU warp gathers share cache lines.
 
 Memory layout: per-slot arrays are slot-major, shape (max_neighbors, N) and (5, N), so that the threads
 of a warp reading slot s of consecutive particles touch consecutive addresses (coalesced on GPU).
@@ -271,7 +279,7 @@ def active_history(active: int, t_spring: wp.array2d(dtype=wp.vec3), r_spring: w
     return wp.vec3(0.0), wp.vec3(0.0)
 
 
-@wp.func
+@wp.func  # an overload of active_history (Warp dispatches on the argument types)
 def active_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.array(dtype=wp.vec3), i: int):
     """The same for a single history slot per particle (the world's soil-bucket and soil-rock contacts)."""
     if active != 0:
@@ -601,7 +609,8 @@ class SoilDEM:
         bed_cfg: ``x_min, x_max, y_half_width, depth, surface_z`` (m); bottom at surface_z - depth.
         sim_cfg: optional, reads ``neighbor.skin`` (fraction of mean radius, 0.5),
             ``neighbor.max_neighbors`` (24), ``neighbor.rebuild_interval`` (auto),
-            ``neighbor.max_speed`` (m/s the auto interval is safe for, 2.0),
+            ``neighbor.max_speed`` (m/s the auto interval is safe for, 2.0), ``neighbor.rebuild`` (fixed | adaptive,
+            fixed when absent), ``neighbor.check_interval`` (substeps between adaptive checks, 1),
             ``neighbor.grid_height`` (m of grid above the bottom before z cells clamp, depth + 1.0).
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
@@ -610,8 +619,11 @@ class SoilDEM:
     Arrays (Warp, on ``device``; N = num_envs * particles_per_env): ``pos, vel, omega, force, torque``
     vec3 (N,) [m, m/s, rad/s, N, N m]; ``radius, inv_mass, inv_inertia`` float32 (N,) [m, 1/kg, 1/(kg m^2)];
     Verlet lists ``nbr_index`` int32 (max_neighbors, N), ``nbr_count`` (N,), histories ``nbr_tspring``
-    [m], ``nbr_rspring`` [rad] vec3 (max_neighbors, N), ``wall_tspring/wall_rspring`` (5, N);
-    per-env int32 counters ``out_of_bed_count, overflow_count, skin_violation_count`` (num_envs,).
+    [m], ``nbr_rspring`` [rad] vec3 (max_neighbors, N), ``wall_tspring/wall_rspring`` (5, N), their int32 bit
+    masks ``nbr_active`` / ``wall_active`` (N,) (bit set = that history may be non-zero; anything that writes a
+    non-zero history from outside must set it, or rebuild, which marks every carried slot);
+    per-env int32 counters ``out_of_bed_count, overflow_count, skin_violation_count`` and the adaptive rebuild's
+    ``rebuild_due`` flags (num_envs,).
     Per-env float32 (num_envs,) ``friction_scale``, ``cohesion_scale`` (-): multipliers of the soil-soil
     Coulomb friction and cohesion force, 1.0 by default (domain randomisation writes them on reset).
     """
