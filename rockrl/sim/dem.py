@@ -141,8 +141,9 @@ def build_neighbors_kernel(
 ):
     i = wp.tid()
     env = i // particles_per_env
-    if only_due != 0 and rebuild_due[env] == 0:
-        return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
+    if only_due != 0:
+        if rebuild_due[env] == 0:
+            return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
     cells_per_env = nx * ny * nz
     xi = pos[i]
     ri = radius[i]
