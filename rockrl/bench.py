@@ -280,9 +280,9 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
         w.step()
         w.step()
 
-        def run():
+        def run(world=w):  # bound now: ``w`` is deleted below, before the next num_envs
             for _ in range(int(steps)):
-                w.step()
+                world.step()
 
         seconds = _time_runs(run, device, repeats)
         mem = None

@@ -43,7 +43,6 @@ Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failu
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import torch
