@@ -288,6 +288,24 @@ def active_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
     return wp.vec3(0.0), wp.vec3(0.0)
 
 
+@wp.func
+def retire_history(active: int, t_spring: wp.array2d(dtype=wp.vec3), r_spring: wp.array2d(dtype=wp.vec3), s: int,
+                   i: int):
+    """A pair is apart: its history becomes zero, written only if its ``active`` bit says it may hold one (the
+    caller then leaves the bit clear)."""
+    if active != 0:
+        t_spring[s, i] = wp.vec3(0.0)
+        r_spring[s, i] = wp.vec3(0.0)
+
+
+@wp.func  # an overload of retire_history, one history slot per particle
+def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.array(dtype=wp.vec3), i: int):
+    """The same for a single history slot per particle (the world's soil-bucket and soil-rock contacts)."""
+    if active != 0:
+        t_spring[i] = wp.vec3(0.0)
+        r_spring[i] = wp.vec3(0.0)
+
+
 def _soil_forces_kernel(implicit: bool):
     """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them."""
@@ -352,9 +370,7 @@ def _soil_forces_kernel(implicit: bool):
             overlap = ri + rj - dist
             was_active = (active >> s) & 1
             if dist <= 0.0 or overlap <= -soil_soil.cohesion_gap:
-                if was_active != 0:
-                    nbr_tspring[s, i] = wp.vec3(0.0)
-                    nbr_rspring[s, i] = wp.vec3(0.0)
+                retire_history(was_active, nbr_tspring, nbr_rspring, s, i)
                 continue
             t_spring, r_spring = active_history(was_active, nbr_tspring, nbr_rspring, s, i)
             n = d / dist  # pushes i away from j
@@ -388,9 +404,7 @@ def _soil_forces_kernel(implicit: bool):
                 mat = soil_wall
             was_active = (walls_was >> k) & 1
             if ri - dist <= -mat.cohesion_gap:
-                if was_active != 0:
-                    wall_tspring[k, i] = wp.vec3(0.0)
-                    wall_rspring[k, i] = wp.vec3(0.0)
+                retire_history(was_active, wall_tspring, wall_rspring, k, i)
                 continue
             t_spring, r_spring = active_history(was_active, wall_tspring, wall_rspring, k, i)
             if wp.static(implicit):
@@ -583,11 +597,6 @@ def restore_particles_kernel(
 
 
 @wp.kernel
-def clear_int_kernel(a: wp.array(dtype=wp.int32)):
-    a[wp.tid()] = 0
-
-
-@wp.kernel
 def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_count: wp.array(dtype=wp.int32),
                               overflow_count: wp.array(dtype=wp.int32),
                               skin_violation_count: wp.array(dtype=wp.int32)):
@@ -766,7 +775,7 @@ class SoilDEM:
             self.pos_at_rebuild, self.overflow_count, int(only_due), self.rebuild_due],
             device=d)  # in place: no scratch lists, no copies
         if only_due:
-            wp.launch(clear_int_kernel, self.num_envs, inputs=[self.rebuild_due], device=d)
+            self.rebuild_due.zero_()
 
     def rebuild_if_scheduled(self, substep: int) -> None:
         """The rebuild of ``substep`` (a host count, so a captured sequence replays it): fixed, every
@@ -797,10 +806,10 @@ class SoilDEM:
             self.rebuild_trigger, self.rebuild_due], device=self.device)
 
     def substep(self) -> None:
-        """Soil-only substep: rebuild when due (every ``rebuild_interval``), forces, integrate.
+        """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.
 
         The rebuild schedule is a host counter, so a captured sequence of k * rebuild_interval substeps
-        replays exactly; a world that captures a control step may call ``rebuild_neighbors`` itself.
+        replays exactly; a world that captures a control step schedules by its own substep index.
         """
         self.rebuild_if_scheduled(self._substep_count)
         self.compute_forces()

@@ -48,7 +48,7 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.dem import NUM_WALLS, active_history, bed_plane
+from rockrl.sim.dem import NUM_WALLS, active_history, bed_plane, retire_history
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
@@ -328,33 +328,25 @@ def _soil_body_contacts_kernel(implicit: bool):
             hist_bucket_t[i] = w.tangential_spring
             hist_bucket_r[i] = w.rolling_spring
             now = ACTIVE_BUCKET
-        elif (was & ACTIVE_BUCKET) != 0:
-            hist_bucket_t[i] = wp.vec3(0.0)
-            hist_bucket_r[i] = wp.vec3(0.0)
+        else:
+            retire_history(was & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
 
         # ---- rock clump: the deepest overlapping sphere only (overlapping clump spheres must not add up
         # their stiffness), one history slot per particle
         com = rock_pos[e]
-        if wp.length(x - com) > rock_bound_radius[e] + r:
-            if (was & ACTIVE_ROCK) != 0:
-                hist_rock_t[i] = wp.vec3(0.0)
-                hist_rock_r[i] = wp.vec3(0.0)
-            hist_active[i] = now
-            return
-        best = int(-1)
+        best = int(-1)  # stays -1 beyond the clump's bounding sphere
         best_overlap = float(-1.0e9)
-        for k in range(spheres_per_env):
-            s = e * spheres_per_env + k
-            rs = sphere_radius[s]
-            if rs > 0.0:
-                ov = r + rs - wp.length(x - sphere_pos[s])
-                if ov > best_overlap:
-                    best_overlap = ov
-                    best = s
+        if wp.length(x - com) <= rock_bound_radius[e] + r:
+            for k in range(spheres_per_env):
+                s = e * spheres_per_env + k
+                rs = sphere_radius[s]
+                if rs > 0.0:
+                    ov = r + rs - wp.length(x - sphere_pos[s])
+                    if ov > best_overlap:
+                        best_overlap = ov
+                        best = s
         if best < 0 or best_overlap <= -soil_rock.cohesion_gap or (best_overlap <= 0.0 and soil_rock.cohesion_force <= 0.0):
-            if (was & ACTIVE_ROCK) != 0:
-                hist_rock_t[i] = wp.vec3(0.0)
-                hist_rock_r[i] = wp.vec3(0.0)
+            retire_history(was & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
             hist_active[i] = now
             return
         d_vec = x - sphere_pos[best]
@@ -1070,6 +1062,12 @@ class World:
         else:
             self._control_step()
 
+    def _pose_rock_spheres(self):
+        """World position and velocity of every clump sphere from the rock's state (the contacts read them)."""
+        wp.launch(rock_spheres_to_world, self.num_envs * self.spheres_per_env, device=self.device, inputs=[
+            self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
+            self.sphere_local, self.sphere_pos, self.sphere_vel])
+
     def _control_step(self):
         d, N, c = self.device, self.num_envs, self.contact
         wp.launch(excavator_control_begin, N, device=d, inputs=[
@@ -1077,16 +1075,14 @@ class World:
             self.bucket_moment_sum])
         soil = self.soil
         for s in range(self.substeps):
-            # fixed rebuild pattern within a control step (capturable); the gap across steps is shorter
+            # the rebuild schedule follows the substep index within a control step (capturable)
             soil.rebuild_if_scheduled(s)
             wp.launch(bucket_kinematics, N, device=d, inputs=[
                 self.model, self.q_speed_cmd, self.pivot, self.dt, self.q_cur,
                 self.bucket_force, self.bucket_moment, self.bucket_force_sum, self.bucket_moment_sum,
                 self.base_u, self.base_u_dot, self.pitch_roll, self.base_heave,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel])
-            wp.launch(rock_spheres_to_world, N * self.spheres_per_env, device=d, inputs=[
-                self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
-                self.sphere_local, self.sphere_pos, self.sphere_vel])
+            self._pose_rock_spheres()
             soil.compute_forces()
             wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
@@ -1104,9 +1100,7 @@ class World:
                 wp.copy(self.rock_soil_torque, self.rock_torque)
             for j in range(k):
                 if j > 0:
-                    wp.launch(rock_spheres_to_world, N * self.spheres_per_env, device=d, inputs=[
-                        self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
-                        self.sphere_local, self.sphere_pos, self.sphere_vel])
+                    self._pose_rock_spheres()  # the rock moved in the previous rock substep
                 wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
                     self.spheres_per_env, self.rock_dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
                     self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
