@@ -16,6 +16,8 @@ defaults:
 seed: 0                # seeds torch/numpy/python RNGs and the env
 device: auto           # auto | cpu | cuda | cuda:N ; wins over sim.device when not auto
 resume: null           # train: a previous run dir; continues from <dir>/checkpoints/last.pt
+init_from: null        # train: a checkpoint (.pt or run dir) whose policy/value weights start a new run (fine-tuning;
+                       # fresh optimizer, counters and lr schedule; the run's own config, not the checkpoint's)
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
 episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
 baseline: false        # evaluate: also run the scripted controller (baseline_policy) for comparison

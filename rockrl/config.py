@@ -175,6 +175,7 @@ class TopLevelConfig:
     seed: int = 0
     device: str = "auto"
     resume: Optional[str] = None
+    init_from: Optional[str] = None
     checkpoint: Optional[str] = None
     episodes: Optional[int] = None
     baseline: bool = False

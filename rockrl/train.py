@@ -5,6 +5,7 @@ Examples::
     python -m rockrl.train +scenario=sand sim=ci ppo.total_steps=4096 hydra.run.dir=outputs/smoke
     python -m rockrl.train ppo=gpu                       # thousands of envs on one GPU
     python -m rockrl.train resume=outputs/smoke ppo.total_steps=8192   # continue / extend a run
+    python -m rockrl.train init_from=assets/policies/rockrl_ppo.pt ppo=gpu ppo.lr=1e-4   # fine-tune: a new run
     python -m rockrl.train -m seed=0,1,2 +scenario=training,sand sim=ci ppo.total_steps=4096
 
 The run dir (Hydra's outputs/<date>/<time>, or hydra.run.dir=...) receives config.yaml (resolved),
@@ -55,6 +56,18 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def load_weights(state: dict, source, actor, critic, optimizer=None) -> None:
+    """Policy and value weights (and the optimizer state, to resume) from checkpoint ``state`` read from
+    ``source``; a CheckpointError naming it when the networks differ from the config's."""
+    try:
+        actor.load_state_dict(state["policy"])
+        critic.load_state_dict(state["value"])
+        if optimizer is not None:
+            optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{source}: networks do not match the config ({str(exc).splitlines()[0][:120]})") from None
 
 
 def merge_resumed_config(saved: dict, composed: DictConfig, overrides: list[str], saved_choices: dict) -> DictConfig:
@@ -179,7 +192,10 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     critic = P.make_critic(obs_dim, ppo, device)
     P.add_recurrent_primers(env, actor, critic)
     demo_stats = None
-    if ckpt is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.demos)
+    init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.get("init_from") else None
+    if init is not None:  # fine-tune: the weights of another run (e.g. assets/policies/rockrl_ppo.pt), nothing else
+        load_weights(init, cfg.init_from, actor, critic)
+    if ckpt is None and init is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.demos)
         demo_stats = demos.warm_start(actor, critic, cfg, make_env, device)
         if main:
             (run_dir / "demo_init.json").write_text(json.dumps(demo_stats, indent=2))
@@ -187,12 +203,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     loss, advantage = P.make_loss(actor, critic, ppo)
     optimizer = P.make_optimizer(loss, ppo)
     if ckpt is not None:
-        try:
-            actor.load_state_dict(ckpt["policy"])
-            critic.load_state_dict(ckpt["value"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise CheckpointError(f"{cfg.resume}: networks do not match the config ({str(exc).splitlines()[0][:120]})") from None
+        load_weights(ckpt, cfg.resume, actor, critic, optimizer)
 
     # config-group choices of the run (a resumed run keeps those it was started with)
     run_choices = dict(ckpt.get("choices") or {}) if ckpt is not None else dict(choices or {})

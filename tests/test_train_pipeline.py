@@ -418,3 +418,25 @@ def test_collected_episode_return_equals_sum_of_rewards(conf_dir, use_real_env):
     sums = reward.reshape(2, 2, 5).sum(-1).reshape(-1)
     assert torch.allclose(data["next", "episode", "return"][..., 0][done], sums, rtol=1e-4, atol=1e-4)
     assert torch.all(data["next", "episode", "length"][..., 0][done] == 5)
+
+
+def test_init_from_starts_a_fresh_run_from_the_weights(trained_run, conf_dir, tmp_path, capsys):
+    src = load_checkpoint(trained_run)
+    runs = {}
+    for name, extra in (("finetune", [f"init_from={trained_run}"]), ("fresh", [])):
+        T.main(["--config-dir", str(conf_dir), *SMALL, *extra, "seed=7", "ppo.total_steps=40",
+                f"hydra.run.dir={tmp_path / name}"])
+        runs[name] = load_checkpoint(tmp_path / name)
+    ck = runs["finetune"]
+    assert (ck["iteration"], ck["frames"]) == (1, 40)  # fresh counters: one iteration of its own
+    assert ck["config"]["scenario"]["name"] == "training"  # the new run's config, not the source's (sand)
+
+    def dist(a, b):
+        return sum(float((a[k] - b[k]).norm()) for k in a)
+    # one PPO iteration moves the weights a little; a fresh initialisation (another seed) is far from the source's
+    for part in ("policy", "value"):
+        assert dist(ck[part], src[part]) < 0.1 * dist(runs["fresh"][part], src[part]), part
+    with pytest.raises(SystemExit) as exc:
+        T.main(["--config-dir", str(conf_dir), *SMALL, "init_from=nowhere/last.pt", f"hydra.run.dir={tmp_path / 'x'}"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert exc.value.code == 2 and len(err) == 1 and "nowhere/last.pt: checkpoint not found" in err[0], err
