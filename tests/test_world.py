@@ -136,6 +136,16 @@ def test_bad_rock_substeps_is_a_config_error_naming_the_key(value):
         World(compose(["sim=ci", f"sim.contact.rock_substeps={value}"]), device="cpu", num_envs=1)
 
 
+@pytest.mark.parametrize("key,value", [("steel_friction", "rough"), ("rock_restitution", -0.1), ("rock_stiffness", True)])
+def test_bad_contact_coefficient_is_a_config_error_naming_the_key(key, value):
+    from rockrl.errors import ConfigError
+    from rockrl.sim.world import ContactSettings
+
+    with pytest.raises(ConfigError, match=f"sim.contact.{key}"):
+        ContactSettings.from_cfg({key: value})
+    assert ContactSettings.from_cfg({key: 1}).__dict__[key] == 1.0  # an integer is a number
+
+
 def _default_substeps() -> int:
     """Substeps per control step of the configured default fidelity (dirt, radius 0.08 m, sim.dt_fraction)."""
     default = compose(["sim=default"])

@@ -790,16 +790,17 @@ class ContactSettings:
             return cls()
         kw = {}
         for name in cls.__dataclass_fields__:
-            if name in cfg and cfg[name] is not None:
-                if name == "rock_substeps":
-                    val = cfg[name]
-                    require(isinstance(val, int) and not isinstance(val, bool) and val >= 1,
-                            "sim.contact.rock_substeps", "must be an integer >= 1", val)
-                    kw[name] = int(val)
-                    continue
-                val = float(cfg[name])
-                require(val >= 0.0, f"sim.contact.{name}", "must be >= 0", val)
-                kw[name] = val
+            if name not in cfg or cfg[name] is None:
+                continue
+            val, key = cfg[name], f"sim.contact.{name}"
+            if isinstance(getattr(cls, name), int):  # a count (rock_substeps): an integer >= 1, never a float
+                require(isinstance(val, int) and not isinstance(val, bool) and val >= 1, key,
+                        "must be an integer >= 1", val)
+                kw[name] = int(val)
+            else:  # a physical coefficient: a number >= 0
+                require(isinstance(val, (int, float)) and not isinstance(val, bool), key, "must be a number", val)
+                require(val >= 0.0, key, "must be >= 0", val)
+                kw[name] = float(val)
         return cls(**kw)
 
 
