@@ -158,8 +158,7 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
     cfg = sim_cfg if sim_cfg is not None else load_sim_cfg(sim)
     if num_envs is None:
         num_envs = 2 if device == "cpu" else 4096
-    mat = SoilMaterial.from_cfg(load_material_cfg(material), cfg.particle.radius, cfg.particle.polydispersity,
-                                cfg.dt_fraction, str(cfg.get("contact_damping", "explicit")))
+    mat = SoilMaterial.for_sim(load_material_cfg(material), cfg)
     dem = _settled_soil(mat, cfg, int(num_envs), device)
     substeps = int(substeps)
     n = dem.num_particles

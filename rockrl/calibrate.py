@@ -665,8 +665,7 @@ def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
     init_warp()
     device = resolve_device(str(cfg.device))
     sim = cfg.sim
-    material = SoilMaterial.from_cfg(cfg.material, float(sim.particle.radius), float(sim.particle.polydispersity),
-                                     float(sim.dt_fraction), str(sim.get("contact_damping", "explicit")))
+    material = SoilMaterial.for_sim(cfg.material, sim)
     tests = [str(t) for t in cfg.tests]
     for t in tests:
         require(t in ("shear", "density", "repose", "cut"), "tests", "entries must be shear|density|repose|cut", t)

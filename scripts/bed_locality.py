@@ -6,8 +6,7 @@ import numpy as np
 from rockrl.bench import load_sim_cfg, _settled_soil
 from rockrl.sim.materials import SoilMaterial, load_material_cfg
 cfg = load_sim_cfg("default")
-mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), cfg.particle.radius, cfg.particle.polydispersity,
-                            contact_damping=cfg.contact_damping, dt_fraction=cfg.dt_fraction)
+mat = SoilMaterial.for_sim(load_material_cfg("dirt"), cfg)
 dem = _settled_soil(mat, cfg, 1, "cpu")
 dem.rebuild_neighbors(); dem.compute_forces()
 cnt = dem.nbr_count.numpy(); idx = dem.nbr_index.numpy(); ts = dem.nbr_tspring.numpy()

@@ -22,8 +22,7 @@ def ci_sim_cfg(cache_dir):
 
 
 def material_for(cfg, name="dirt"):
-    return SoilMaterial.from_cfg(load_material_cfg(name), cfg.particle.radius, cfg.particle.polydispersity,
-                                 cfg.dt_fraction, str(cfg.get("contact_damping", "explicit")))
+    return SoilMaterial.for_sim(load_material_cfg(name), cfg)
 
 
 @pytest.fixture(scope="module")

@@ -157,8 +157,7 @@ def test_fast_preset_halves_the_soil_substeps_and_keeps_the_default_rock_step(co
 
     def steps(over):
         c = compose(over, conf_dir)
-        mat = SoilMaterial.from_cfg(c.material, c.sim.particle.radius, c.sim.particle.polydispersity,
-                                    c.sim.dt_fraction, c.sim.contact_damping)
+        mat = SoilMaterial.for_sim(c.material, c.sim)
         n = math.ceil(1.0 / float(c.sim.control_hz) / mat.stable_dt)
         return c, n, 1.0 / float(c.sim.control_hz) / n / int(c.sim.contact.rock_substeps)
 

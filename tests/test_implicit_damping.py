@@ -81,8 +81,7 @@ def test_settled_bed_at_rest_at_candidate_time_step_with_implicit_damping(tmp_pa
     cfg.bed_bank.size = 1
     cfg.dt_fraction = CANDIDATE_DT_FRACTION
     cfg.contact_damping = "implicit"
-    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), cfg.particle.radius, cfg.particle.polydispersity,
-                                cfg.dt_fraction, cfg.contact_damping)
+    mat = SoilMaterial.for_sim(load_material_cfg("dirt"), cfg)
     bank = BedBank.get_or_build(mat, cfg)
     dem = SoilDEM(bank.size, bank.particles_per_env, mat, cfg.bed, cfg)
     assert dem.implicit_damping == 1

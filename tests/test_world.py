@@ -149,8 +149,7 @@ def test_bad_contact_coefficient_is_a_config_error_naming_the_key(key, value):
 def _default_substeps() -> int:
     """Substeps per control step of the configured default fidelity (dirt, radius 0.08 m, sim.dt_fraction)."""
     default = compose(["sim=default"])
-    dirt = SoilMaterial.from_cfg(default.material, default.sim.particle.radius, default.sim.particle.polydispersity,
-                                 default.sim.dt_fraction)
+    dirt = SoilMaterial.for_sim(default.material, default.sim)
     return math.ceil(1.0 / float(default.sim.control_hz) / dirt.stable_dt)
 
 

@@ -37,6 +37,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 
+from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
 from rockrl.sim.contact import (
     CONTACT_DAMPING_MODES,
@@ -125,6 +126,16 @@ class SoilMaterial:
     cohesion_force: float  # N
     # "explicit" (default) | "implicit": linearly implicit dashpots (rockrl.sim.contact; sim.contact_damping)
     contact_damping: str = "explicit"
+
+    @classmethod
+    def for_sim(cls, material_cfg, sim_cfg) -> "SoilMaterial":
+        """The material at a simulation fidelity: ``from_cfg`` with the ``sim`` config's particle.radius,
+        particle.polydispersity (0), dt_fraction (0.1) and contact_damping (explicit)."""
+        part = cfg_get(sim_cfg, "particle", None)
+        require(part is not None, "sim.particle", "missing section")
+        return cls.from_cfg(material_cfg, float(cfg_get(part, "radius", 0.0)),
+                            float(cfg_get(part, "polydispersity", 0.0)), float(cfg_get(sim_cfg, "dt_fraction", 0.1)),
+                            str(cfg_get(sim_cfg, "contact_damping", "explicit")))
 
     @classmethod
     def from_cfg(cls, material_cfg, particle_radius: float, polydispersity: float = 0.0,

@@ -841,9 +841,7 @@ class World:
         self.drop_height = float(cfg_get(cfg_get(cfg, "randomization", None), "drop_height", 0.5))
 
         # --- soil
-        self.material = SoilMaterial.from_cfg(
-            cfg.material, float(sim.particle.radius), float(cfg_get(sim.particle, "polydispersity", 0.0)),
-            float(cfg_get(sim, "dt_fraction", 0.1)), str(cfg_get(sim, "contact_damping", "explicit")))
+        self.material = SoilMaterial.for_sim(cfg.material, sim)
         control_hz = float(cfg_get(sim, "control_hz", 60.0))
         require(control_hz > 0, "sim.control_hz", "must be > 0", control_hz)
         self.control_dt = 1.0 / control_hz
