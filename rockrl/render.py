@@ -253,7 +253,7 @@ def fill_discs(img, centres_px, radii_px, colours, depth):
         return
     h, w = img.shape[:2]
     radii = np.maximum(np.asarray(radii_px, np.float64), 0.5)
-    idx_all, key_all, src_all = [], [], []
+    idx_all, src_all = [], []
     for r in np.unique(np.ceil(radii)):  # one stencil per integer radius bucket
         sel = np.nonzero(np.ceil(radii) == r)[0]
         k = int(r)

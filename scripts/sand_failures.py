@@ -242,8 +242,8 @@ def compare(a_path: str, b_path: str) -> None:
     ta = {key(r): t for r, t in zip(a["rows"], a["traces"] or [None] * len(a["rows"]))}
     tb = {key(r): t for r, t in zip(b["rows"], b["traces"] or [None] * len(b["rows"]))}
     rb = {key(r): r for r in b["rows"]}
-    print(f"| seed/env | rock x0 [m] | A: class | A: drag steps, rock push [m] | A: curl/carry/first C_goal step | "
-          f"B: class | B: drag steps, rock push [m] | B: curl/carry/first C_goal step |\n|---|---|---|---|---|---|---|---|")
+    print("| seed/env | rock x0 [m] | A: class | A: drag steps, rock push [m] | A: curl/carry/first C_goal step | "
+          "B: class | B: drag steps, rock push [m] | B: curl/carry/first C_goal step |\n|---|---|---|---|---|---|---|---|")
     na = nb = n = 0
     for ra in sorted(a["rows"], key=key):
         k = key(ra)
