@@ -106,8 +106,8 @@ def naive_substep(dem: SoilDEM) -> None:
     wp.launch(integrate_kernel, dem.num_particles, inputs=[
         dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.inv_inertia, dem.force, dem.torque,
         dem.pos_at_rebuild, dem.particles_per_env, 1e30, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
-        dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang, 1e30, dem.rebuild_due],
-        device=dem.device)  # the naive reference kernel is explicit only
+        dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang, 1e30, dem.rebuild_due,
+        0, 0.0, dem.quiet_steps], device=dem.device)  # the naive reference kernel is explicit only, never sleeps
 
 
 def load_sim_cfg(name: str = "default"):
@@ -141,7 +141,8 @@ def _settled_soil(material, sim_cfg, num_envs: int, device: str):
     from rockrl.sim.bed import BedBank
 
     bank = BedBank.get_or_build(material, sim_cfg, device)
-    dem = SoilDEM(num_envs, bank.particles_per_env, material, sim_cfg.bed, sim_cfg, device=device)
+    # sim.sleep off: a settled bed would sleep in full, and this bench times the substep of every grain
+    dem = SoilDEM(num_envs, bank.particles_per_env, material, sim_cfg.bed, sim_cfg, device=device, allow_sleep=False)
     dem.set_state(np.take(bank.pos, np.arange(num_envs) % bank.size, axis=0),
                   np.take(bank.vel, np.arange(num_envs) % bank.size, axis=0),
                   np.take(bank.omega, np.arange(num_envs) % bank.size, axis=0),
@@ -298,6 +299,9 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             "gpu_mem_gb": mem, "unhealthy_envs": int(np.count_nonzero(w.health.numpy() & World.FATAL_FLAGS)),
             "dt": w.soil.dt, "list_overflows": int(w.soil.overflow_count.numpy().sum()),
             "skin_violations": int(w.soil.skin_violation_count.numpy().sum()),
+            # sim.sleep: the share of grains asleep at the end; this bench's fixed command barely touches the bed,
+            # so with sleep on it runs faster than episodes do (train_steps_per_s is the honest figure then)
+            "asleep_share": float(w.soil.sleeping_share().mean()),
         }
         if profile:
             row["kernel_profile"] = kernel_profile(w)

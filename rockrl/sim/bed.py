@@ -125,7 +125,7 @@ def generate_beds(material, sim_cfg, seeds, device: str = "cpu") -> dict:
         pos[b], rad[b] = _lattice(material, bed_cfg, p_fill, np.random.default_rng(int(seed)))
 
     # rain with drag
-    rain = SoilDEM(k, p_fill, material, bed_cfg, sim_cfg, device=device)
+    rain = SoilDEM(k, p_fill, material, bed_cfg, sim_cfg, device=device, allow_sleep=False)
     rain.set_state(pos.reshape(-1, 3), radius=rad.reshape(-1))
     rain.drag = SETTLING_DRAG
     rain.soil_soil = make_contact_material(material.k_normal, material.restitution,
@@ -136,7 +136,7 @@ def generate_beds(material, sim_cfg, seeds, device: str = "cpu") -> dict:
     # keep the lowest P of each bed (by the top of the sphere), settle at true parameters
     keep = np.argsort(st["pos"][:, :, 2] + st["radius"], axis=1)[:, :p_keep]
     take = lambda a: np.take_along_axis(a, keep[..., None] if a.ndim == 3 else keep, axis=1)  # noqa: E731
-    dem = SoilDEM(k, p_keep, material, bed_cfg, sim_cfg, device=device)
+    dem = SoilDEM(k, p_keep, material, bed_cfg, sim_cfg, device=device, allow_sleep=False)
     dem.set_state(take(st["pos"]), take(st["vel"]), take(st["omega"]), take(st["radius"]))
     t_final = _settle(dem, 0.4 * settle_time, 3.0 * settle_time)
     st = dem.state_numpy()

@@ -19,6 +19,13 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    and counted; an env whose grain moved more than ``rebuild_trigger`` since its lists were built is flagged for
    the next check; displacement > skin/2 is counted (the list may have missed a pair).
 
+Sleeping grains (``sim.sleep``, opt-in): a grain whose |v| and |omega| r stayed below ``sleep.speed`` for
+``sleep.after`` substeps is put at rest and skipped by the force kernel and ``integrate`` (its force is 0 and it
+does not move) until a list neighbour moves faster than that speed or it enters a wake zone (``set_wake_zones``:
+the world's bucket and rock reach, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
+awake neighbours (they gather its position). A wake reaches the neighbours in the next substep, as a force
+change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones.
+
 The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
 the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
 (:func:`rockrl.sim.bed.spatial_order`), so the grains a GPU warp gathers share cache lines.
@@ -306,6 +313,24 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
         r_spring[i] = wp.vec3(0.0)
 
 
+@wp.func
+def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
+                 nbr_count: wp.array(dtype=wp.int32), quiet_steps: wp.array(dtype=wp.int32),
+                 wake_zone: wp.array(dtype=wp.vec4), zones_per_env: int):
+    """Whether sleeping grain i stays asleep this substep: no list neighbour moved in the last substep
+    (quiet_steps == 0 marks a grain faster than sim.sleep.speed) and its centre is in none of its env's wake
+    zones (spheres around the bodies, which must never touch a sleeping grain). Reads 4 B per neighbour, not
+    the 60 B of state a contact gathers."""
+    for k in range(zones_per_env):
+        z = wake_zone[env * zones_per_env + k]
+        if wp.length(x - wp.vec3(z[0], z[1], z[2])) <= z[3] + r:
+            return False
+    for s in range(nbr_count[i]):
+        if quiet_steps[nbr_index[s, i]] == 0:
+            return False
+    return True
+
+
 def _soil_forces_kernel(implicit: bool):
     """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them."""
@@ -342,15 +367,28 @@ def _soil_forces_kernel(implicit: bool):
         torque: wp.array(dtype=wp.vec3),
         damp_lin: wp.array(dtype=float),
         damp_ang: wp.array(dtype=float),
+        sleep_after: int,
+        quiet_steps: wp.array(dtype=wp.int32),
+        wake_zone: wp.array(dtype=wp.vec4),
+        zones_per_env: int,
     ):
         i = wp.tid()
         xi = pos[i]
+        ri = radius[i]
+        env = i // particles_per_env
+        if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
+            if quiet_steps[i] >= sleep_after:
+                if stays_asleep(i, xi, ri, env, nbr_index, nbr_count, quiet_steps, wake_zone, zones_per_env):
+                    force[i] = wp.vec3(0.0)
+                    torque[i] = wp.vec3(0.0)
+                    return
+                # woken: awake again for sleep_after substeps at least. Other threads read quiet_steps[i] in
+                # this launch, but only to compare it with 0, which neither the old value nor 1 is
+                quiet_steps[i] = 1
         vi = vel[i]
         wi = omega[i]
-        ri = radius[i]
         inv_mi = inv_mass[i]
         mi = 1.0 / inv_mi
-        env = i // particles_per_env
         # per-env soil-soil friction and cohesion (domain randomisation; 1.0 = the material as configured)
         soil_soil_env = scaled_material(soil_soil, friction_scale[env], cohesion_scale[env])
         f = mi * gravity - (drag * mi) * vi  # drag: optional settling aid, 0 in normal use
@@ -473,9 +511,15 @@ def integrate_kernel(
     damp_ang: wp.array(dtype=float),
     rebuild_trigger: float,
     rebuild_due: wp.array(dtype=wp.int32),
+    sleep_after: int,
+    sleep_speed: float,
+    quiet_steps: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     env = i // particles_per_env
+    if sleep_after > 0:
+        if quiet_steps[i] >= sleep_after:
+            return  # asleep (and not woken by the force kernel): at rest, v = omega = 0, nothing to integrate
     v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
     x = pos[i] + v * dt
     # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
@@ -508,6 +552,16 @@ def integrate_kernel(
         rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
     if moved > half_skin:
         wp.atomic_add(skin_violation_count, env, 1)
+    if sleep_after > 0:
+        # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
+        # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped)
+        q = int(0)
+        if wp.max(wp.length(v), wp.length(w) * r) < sleep_speed:
+            q = wp.min(quiet_steps[i] + 1, sleep_after)
+        if q >= sleep_after:
+            v = wp.vec3(0.0)
+            w = wp.vec3(0.0)
+        quiet_steps[i] = q
     vel[i] = v
     omega[i] = w
     pos[i] = x
@@ -573,6 +627,7 @@ def restore_particles_kernel(
     wall_tspring: wp.array2d(dtype=wp.vec3),
     wall_rspring: wp.array2d(dtype=wp.vec3),
     wall_active: wp.array(dtype=wp.int32),
+    quiet_steps: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     env = i // particles_per_env
@@ -594,6 +649,7 @@ def restore_particles_kernel(
         wall_tspring[k, i] = wp.vec3(0.0)
         wall_rspring[k, i] = wp.vec3(0.0)
     wall_active[i] = 0
+    quiet_steps[i] = 0  # awake: a new bed sleeps again only once it has been quiet for sleep_after substeps
 
 
 @wp.kernel
@@ -621,10 +677,12 @@ class SoilDEM:
             ``neighbor.max_neighbors`` (24), ``neighbor.rebuild_interval`` (auto),
             ``neighbor.max_speed`` (m/s the auto interval is safe for, 2.0), ``neighbor.rebuild`` (fixed | adaptive,
             fixed when absent), ``neighbor.check_interval`` (substeps between adaptive checks, 1),
-            ``neighbor.grid_height`` (m of grid above the bottom before z cells clamp, depth + 1.0).
+            ``neighbor.grid_height`` (m of grid above the bottom before z cells clamp, depth + 1.0),
+            ``sleep.enabled`` (False), ``sleep.speed`` (m/s, 0.01), ``sleep.after`` (substeps, 28).
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
         gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
+        allow_sleep: False keeps ``sim.sleep`` off whatever the config says (bed generation: a bed settles in full).
 
     Arrays (Warp, on ``device``; N = num_envs * particles_per_env): ``pos, vel, omega, force, torque``
     vec3 (N,) [m, m/s, rad/s, N, N m]; ``radius, inv_mass, inv_inertia`` float32 (N,) [m, 1/kg, 1/(kg m^2)];
@@ -639,7 +697,7 @@ class SoilDEM:
     """
 
     def __init__(self, num_envs: int, particles_per_env: int, material, bed_cfg, sim_cfg=None,
-                 device: str = "cpu", dt: float | None = None, gravity=(0.0, 0.0, -9.81)):
+                 device: str = "cpu", dt: float | None = None, gravity=(0.0, 0.0, -9.81), allow_sleep: bool = True):
         init_warp()
         require(int(num_envs) >= 1, "sim.num_envs", "must be >= 1", num_envs)
         require(int(particles_per_env) >= 1, "particles_per_env", "must be >= 1", particles_per_env)
@@ -755,7 +813,35 @@ class SoilDEM:
         nd = n if self.implicit_damping else 1
         self.damp_lin = wp.zeros(nd, dtype=float, device=d)
         self.damp_ang = wp.zeros(nd, dtype=float, device=d)
+        # sim.sleep: grains quiet (|v| and |omega| r below sleep.speed) for sleep.after consecutive substeps sleep:
+        # the force kernel skips them (4 B per neighbour read to check for a moving one) and integrate leaves them
+        # at rest, until a list neighbour moves or a wake zone (set_wake_zones: the bodies) reaches them.
+        sl = cfg_get(sim_cfg, "sleep", {})
+        self.sleep_enabled = bool(cfg_get(sl, "enabled", False)) and allow_sleep
+        self.sleep_speed = float(cfg_get(sl, "speed", 0.01))
+        self.sleep_after = int(cfg_get(sl, "after", 28)) if self.sleep_enabled else 0
+        if self.sleep_enabled:
+            require(self.sleep_speed > 0.0, "sim.sleep.speed", "must be > 0 (m/s)", self.sleep_speed)
+            require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
+        self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
+        self.zones_per_env = 0
+        self.wake_zone = wp.zeros(1, dtype=wp.vec4, device=d)  # (num_envs * zones_per_env,) xyz centre [m], w radius
         self._substep_count = 0
+
+    def set_wake_zones(self, wake_zone: wp.array, zones_per_env: int) -> None:
+        """Spheres, ``zones_per_env`` per env (vec4: centre, radius, m), in which no grain sleeps: a body that may
+        touch soil must keep its reach inside one (the world: bucket and rock). The array is read at every substep,
+        so its owner updates it in place."""
+        require(wake_zone.shape[0] == self.num_envs * zones_per_env, "wake_zone", "needs num_envs * zones_per_env "
+                "entries", wake_zone.shape)
+        self.wake_zone, self.zones_per_env = wake_zone, int(zones_per_env)
+
+    def sleeping_share(self) -> np.ndarray:
+        """Per-env share of the grains asleep now (host copy; diagnostics)."""
+        if not self.sleep_enabled:
+            return np.zeros(self.num_envs)
+        q = self.quiet_steps.numpy().reshape(self.num_envs, -1)
+        return (q >= self.sleep_after).mean(axis=1)
 
     # ---------------------------------------------------------------------------------------------
     def rebuild_neighbors(self, only_due: bool = False) -> None:
@@ -794,7 +880,7 @@ class SoilDEM:
             self.wall_tspring, self.wall_rspring, self.wall_active, self.soil_soil, self.soil_ground, self.soil_wall,
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
             self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
-            self.damp_ang], device=self.device)
+            self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_zone, self.zones_per_env], device=self.device)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""
@@ -803,7 +889,8 @@ class SoilDEM:
             self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
             self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
-            self.rebuild_trigger, self.rebuild_due], device=self.device)
+            self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps],
+            device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.
@@ -845,7 +932,8 @@ class SoilDEM:
     def clear_history(self) -> None:
         """Forget all contact history and health counters."""
         for a in (self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active, self.wall_tspring,
-                  self.wall_rspring, self.wall_active, self.out_of_bed_count, self.overflow_count, self.skin_violation_count):
+                  self.wall_rspring, self.wall_active, self.out_of_bed_count, self.overflow_count, self.skin_violation_count,
+                  self.quiet_steps):
             a.zero_()
 
     def state_numpy(self) -> dict:
@@ -878,8 +966,8 @@ class SoilDEM:
             mask, bank_index, bank.size, bank.pos_wp, bank.vel_wp, bank.omega_wp, bank.radius_wp,
             self.particles_per_env, float(self.material.particle_density),
             self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
-            self.nbr_count, self.nbr_active, self.wall_tspring, self.wall_rspring, self.wall_active],
-            device=self.device)
+            self.nbr_count, self.nbr_active, self.wall_tspring, self.wall_rspring, self.wall_active,
+            self.quiet_steps], device=self.device)
         wp.launch(clear_env_counters_kernel, self.num_envs, inputs=[
             mask, self.out_of_bed_count, self.overflow_count, self.skin_violation_count], device=self.device)
         self.rebuild_neighbors()

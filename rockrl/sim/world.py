@@ -236,6 +236,26 @@ def rock_spheres_to_world(
     sphere_vel[i] = rock_vel[e] + wp.cross(rock_omega[e], arm)
 
 
+@wp.kernel
+def body_wake_zones(
+    bucket_xform: wp.array(dtype=wp.transform),
+    bucket_bound_centre: wp.vec3,
+    bucket_reach: float,
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_bound_radius: wp.array(dtype=float),
+    margin: float,
+    wake_zone: wp.array(dtype=wp.vec4),
+):
+    """sim.sleep: per env, the spheres in which soil_body_contacts can touch a grain (bucket: its bounding sphere
+    + plate half thickness; rock: its clump's bounding sphere), widened by ``margin``; SoilDEM keeps every grain
+    whose centre is within (zone + grain radius) awake, so a body never pushes a sleeping grain."""
+    e = wp.tid()
+    c = wp.transform_point(bucket_xform[e], bucket_bound_centre)
+    wake_zone[2 * e] = wp.vec4(c[0], c[1], c[2], bucket_reach + margin)
+    p = rock_pos[e]
+    wake_zone[2 * e + 1] = wp.vec4(p[0], p[1], p[2], rock_bound_radius[e] + margin)
+
+
 # bits of World.hist_soil_active: that history of the grain may be non-zero (clear = it is zero)
 ACTIVE_BUCKET = wp.constant(1)
 ACTIVE_ROCK = wp.constant(2)
@@ -966,6 +986,9 @@ class World:
         self.hist_soil_rock_t = z(N * P, wp.vec3)
         self.hist_soil_rock_r = z(N * P, wp.vec3)
         self.hist_soil_active = z(N * P, wp.int32)  # ACTIVE_BUCKET | ACTIVE_ROCK bits of each grain's history
+        if self.soil.sleep_enabled:  # the bucket's and the rock's reach, refreshed every substep (body_wake_zones)
+            self.wake_zone = z(N * 2, wp.vec4)
+            self.soil.set_wake_zones(self.wake_zone, 2)
         self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_FAULT
         # reset inputs (written by the env, then reset() launches)
         self.reset_mask = z(N, wp.int32)
@@ -1082,6 +1105,10 @@ class World:
                 self.base_u, self.base_u_dot, self.pitch_roll, self.base_heave,
                 self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel])
             self._pose_rock_spheres()
+            if soil.sleep_enabled:
+                wp.launch(body_wake_zones, N, device=d, inputs=[
+                    self.bucket_xform, self.bucket_bound_centre, self.bucket_bound_radius + self.bucket_half_thickness,
+                    self.rock_pos, self.rock_bound_radius, soil.cutoff_extra, self.wake_zone])
             soil.compute_forces()
             wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,

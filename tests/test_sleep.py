@@ -1,0 +1,109 @@
+"""Sleeping grains (sim.sleep, rockrl.sim.dem): a settled bed falls asleep and then does not move at all; a moving
+grain wakes its list neighbours at once, and the bed's response to it matches the bed with sleeping off; a wake
+zone (a body's reach) keeps its grains awake; off is the default and changes nothing (the hash test of
+tests/test_implicit_damping.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rockrl.config import compose
+from rockrl.errors import ConfigError
+from rockrl.sim.bed import BedBank
+from rockrl.sim.dem import SoilDEM
+from rockrl.sim.materials import SoilMaterial
+
+SUBSTEPS = 150  # 0.19 s at sim=ci: the bank's bed is settled, so most grains fall asleep well within it
+
+
+def soil(sleep: bool, **over):
+    cfg = compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}", *[f"sim.sleep.{k}={v}" for k, v in over.items()]])
+    sim = cfg.sim
+    mat = SoilMaterial.for_sim(cfg.material, sim)
+    bank = BedBank.get_or_build(mat, sim, "cpu")
+    dem = SoilDEM(1, bank.particles_per_env, mat, sim.bed, sim, device="cpu")
+    import warp as wp
+
+    dem.restore_envs(wp.array([1], dtype=wp.int32), bank, wp.array([0], dtype=wp.int32))
+    return dem
+
+
+@pytest.fixture(scope="module")
+def asleep_and_awake():
+    beds = soil(True), soil(False)
+    for b in beds:
+        b.simulate(SUBSTEPS)
+    return beds
+
+
+def test_settled_bed_falls_asleep_and_then_does_not_move(asleep_and_awake):
+    dem = asleep_and_awake[0]
+    share = float(dem.sleeping_share()[0])
+    assert share > 0.5, share
+    q = dem.quiet_steps.numpy()
+    pos0, vel0 = dem.pos.numpy().copy(), dem.vel.numpy()
+    asleep = q >= dem.sleep_after
+    assert np.all(vel0[asleep] == 0.0) and np.all(dem.omega.numpy()[asleep] == 0.0)
+    dem.simulate(5)
+    still = asleep & (dem.quiet_steps.numpy() >= dem.sleep_after)
+    assert still.mean() > 0.5 * asleep.mean()
+    assert np.array_equal(dem.pos.numpy()[still], pos0[still])  # to the bit: nothing integrates a sleeping grain
+
+
+def test_sleeping_bed_is_the_awake_bed_at_rest(asleep_and_awake):
+    """Dropping the sub-speed jitter moves no grain by more than a few hundredths of a radius."""
+    on, off = asleep_and_awake
+    d = np.linalg.norm(on.pos.numpy() - off.pos.numpy(), axis=1)
+    assert d.max() < 0.05 * on.material.particle_radius, d.max()
+
+
+def test_a_moving_grain_wakes_its_neighbours_and_the_bed_answers_as_if_awake():
+    on, off = soil(True), soil(False)
+    for b in (on, off):
+        b.simulate(SUBSTEPS)
+    pos = off.pos.numpy().copy()  # (numpy() of a CPU array is a view)
+    top = int(np.argmax(pos[:, 2] - 0.1 * np.abs(pos[:, 0] - pos[:, 0].mean())))  # a surface grain, mid-bed
+    kick = np.array([0.0, 0.0, -1.5], np.float32)  # m/s into the bed
+    for b in (on, off):
+        v = b.vel.numpy()
+        v[top] = kick
+        b.vel.assign(v)
+    q = on.quiet_steps.numpy()
+    q[top] = 0  # what integrate writes for a grain that moved
+    on.quiet_steps.assign(q)
+    nbrs = on.nbr_index.numpy()[: on.nbr_count.numpy()[top], top]
+    assert np.any(q[nbrs] >= on.sleep_after)  # some of its neighbours were asleep
+    on.simulate(1)
+    assert np.all(on.quiet_steps.numpy()[nbrs] < on.sleep_after)  # all awake after one substep
+    r = on.material.particle_radius
+    for _ in range(4):
+        on.simulate(10)
+        off.simulate(10)
+        d = np.linalg.norm(on.pos.numpy() - off.pos.numpy(), axis=1)
+        assert d.max() < 0.05 * r, d.max()
+    moved = np.linalg.norm(off.pos.numpy() - pos, axis=1)
+    assert moved[top] > 0.03 * r and (moved > 0.003 * r).sum() > 5, (moved[top], (moved > 0.003 * r).sum())  # a real push
+
+
+def test_wake_zone_keeps_its_grains_awake():
+    import warp as wp
+
+    dem = soil(True)
+    pos = dem.pos.numpy()
+    centre = pos.mean(axis=0)
+    zone = wp.array([wp.vec4(float(centre[0]), float(centre[1]), float(centre[2]), 0.4)], dtype=wp.vec4)
+    dem.set_wake_zones(zone, 1)
+    dem.simulate(SUBSTEPS)
+    # a quiet grain falls asleep in integrate wherever it is; in a zone the next force evaluation wakes it
+    dem.compute_forces()
+    inside = np.linalg.norm(dem.pos.numpy() - centre, axis=1) <= 0.4 + dem.radius.numpy()
+    q = dem.quiet_steps.numpy()
+    assert inside.sum() > 10 and np.all(q[inside] < dem.sleep_after)
+    assert (q[~inside] >= dem.sleep_after).mean() > 0.5
+
+
+@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1)])
+def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
+    with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
+        soil(True, **{key: value})
