@@ -309,6 +309,8 @@ def _soil_body_contacts_kernel(implicit: bool):
         rock_torque: wp.array(dtype=wp.vec3),
         damp_lin: wp.array(dtype=float),
         damp_ang: wp.array(dtype=float),
+        sleep_after: int,
+        quiet_steps: wp.array(dtype=wp.int32),
     ):
         """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
         ``hist_active``: bits ACTIVE_BUCKET / ACTIVE_ROCK set = that history may be non-zero, clear = it is zero
@@ -317,6 +319,13 @@ def _soil_body_contacts_kernel(implicit: bool):
         i = wp.tid()
         if inv_mass[i] <= 0.0:
             return
+        if sleep_after > 0:
+            if quiet_steps[i] >= sleep_after:
+                # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
+                retire_history(hist_active[i] & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
+                retire_history(hist_active[i] & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
+                hist_active[i] = 0
+                return
         e = i // particles_per_env
         x = pos[i]
         r = radius[i]
@@ -1119,7 +1128,7 @@ class World:
                 self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
-                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang])
+                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, soil.sleep_after, soil.quiet_steps])
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
