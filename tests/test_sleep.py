@@ -92,12 +92,17 @@ def test_wake_zone_keeps_its_grains_awake():
     dem = soil(True)
     pos = dem.pos.numpy()
     centre = pos.mean(axis=0)
-    zone = wp.array([wp.vec4(float(centre[0]), float(centre[1]), float(centre[2]), 0.4)], dtype=wp.vec4)
-    dem.set_wake_zones(zone, 1)
+    half = np.array([0.5, 0.3, 0.2])
+    rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), 0.6)  # an oriented box, as the bucket's
+    frame = wp.array([wp.transform(wp.vec3(*centre.astype(float)), rot)], dtype=wp.transform)
+    dem.set_wake_zones(frame, wp.array([wp.vec3(*half)], dtype=wp.vec3), 1)
     dem.simulate(SUBSTEPS)
     # a quiet grain falls asleep in integrate wherever it is; in a zone the next force evaluation wakes it
     dem.compute_forces()
-    inside = np.linalg.norm(dem.pos.numpy() - centre, axis=1) <= 0.4 + dem.radius.numpy()
+    c, s_ = np.cos(0.6), np.sin(0.6)
+    d = dem.pos.numpy() - centre
+    local = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)  # R(z, 0.6)^T d
+    inside = np.all(np.abs(local) <= half + dem.radius.numpy()[:, None], axis=1)
     q = dem.quiet_steps.numpy()
     assert inside.sum() > 10 and np.all(q[inside] < dem.sleep_after)
     assert (q[~inside] >= dem.sleep_after).mean() > 0.5

@@ -180,8 +180,9 @@ def _rotate_y(v, angle):
     return np.array([c * v[0] + s * v[2], v[1], -s * v[0] + c * v[2]])
 
 
-def _drag_force(cfg, depth: float) -> float:
-    """Mean horizontal soil force on the bucket while dragging its tip 1 m toward the machine at ``depth``."""
+def _drag_force(cfg, depth: float, on_step=None, series: list | None = None) -> float:
+    """Mean horizontal soil force on the bucket while dragging its tip 1 m toward the machine at ``depth``;
+    ``on_step(world)`` after every control step; ``series`` receives the per-step forces averaged."""
     w = World(cfg, device="cpu", num_envs=1)
     exc = Excavator(w.machine)
     w.reset_all_default(rock_x=-6.0)  # rock out of the way, near the machine
@@ -196,9 +197,20 @@ def _drag_force(cfg, depth: float) -> float:
             a = track_tip(exc, q, target, alpha_dig, w.machine.speed_limits, max_pin_speed=0.5)
             w.q_speed_cmd.assign((a * w.machine.speed_limits)[None].astype(np.float32))
             w.step()
+            if on_step is not None:
+                on_step(w)
             if record:
                 forces.append(w.bucket_wrench_mean.numpy()[0][0])  # x component of the contact force
+    if series is not None:
+        series.extend(forces[30:])
     return float(np.mean(forces[30:]))
+
+
+def _standard_error(x) -> float:
+    """Standard error of the mean of a correlated series, from 10 block means."""
+    x = np.asarray(x, float)
+    blocks = x[: len(x) // 10 * 10].reshape(10, -1).mean(axis=1)
+    return float(blocks.std(ddof=1) / math.sqrt(10))
 
 
 def test_drag_resistance_grows_with_depth(cfg):
@@ -207,6 +219,39 @@ def test_drag_resistance_grows_with_depth(cfg):
     assert f[0] < 0.0
     assert f[0] > 1.1 * f[1] and f[1] > 1.1 * f[2], f"forces at 0.05/0.18/0.30 m: {f}"
     assert f[2] < 1.3 * f[0]
+
+
+def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_one():
+    """sim.sleep: every grain a body touched in the last substep lies in that body's wake zone (so it was awake,
+    and a sleeping one would have been woken), while most of the bed sleeps; the drag resistance at 0.18 m does not
+    differ from the awake bed's by more than 3 standard errors (the drag of one cut fluctuates by ~10 %: a 10 %
+    bound would test the noise)."""
+    from rockrl.sim.world import ACTIVE_BUCKET, ACTIVE_ROCK
+
+    seen = {"touched": 0, "asleep": []}
+
+    def check(w):
+        soil, r = w.soil, w.soil.radius.numpy()
+        touched = w.hist_soil_active.numpy()
+        frames, halves = w.wake_frame.numpy(), w.wake_half.numpy()  # (p, q) and half extents, zone 0 bucket, 1 rock
+        for zone, bit in ((0, int(ACTIVE_BUCKET)), (1, int(ACTIVE_ROCK))):
+            idx = np.nonzero(touched & bit)[0]
+            if len(idx) == 0:
+                continue
+            p, q = frames[zone][:3], frames[zone][3:]  # quaternion x, y, z, w
+            d = soil.pos.numpy()[idx] - p
+            u, qw = -q[:3], q[3]  # rotate d by the inverse rotation
+            local = d + 2.0 * np.cross(u, np.cross(u, d) + qw * d)
+            assert np.all(np.abs(local) <= halves[zone] + r[idx, None]), zone
+            seen["touched"] += len(idx)
+        seen["asleep"].append(float(soil.sleeping_share()[0]))
+
+    s_awake, s_asleep = [], []
+    awake = _drag_force(compose(["sim=ci"]), 0.18, series=s_awake)
+    asleep = _drag_force(compose(["sim=ci", "sim.sleep.enabled=true"]), 0.18, on_step=check, series=s_asleep)
+    assert seen["touched"] > 100 and np.mean(seen["asleep"]) > 0.3, (seen["touched"], np.mean(seen["asleep"]))
+    se = math.hypot(_standard_error(s_awake), _standard_error(s_asleep))
+    assert abs(asleep - awake) < 3.0 * se and se < 0.2 * abs(awake), (asleep, awake, se)
 
 
 def test_cylinder_forces_hold_the_arm_out(world):

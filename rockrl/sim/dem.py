@@ -22,7 +22,7 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
 Sleeping grains (``sim.sleep``, opt-in): a grain whose |v| and |omega| r stayed below ``sleep.speed`` for
 ``sleep.after`` substeps is put at rest and skipped by the force kernel and ``integrate`` (its force is 0 and it
 does not move) until a list neighbour moves faster than that speed or it enters a wake zone (``set_wake_zones``:
-the world's bucket and rock reach, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
+boxes around the world's bucket and rock, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
 awake neighbours (they gather its position). A wake reaches the neighbours in the next substep, as a force
 change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones.
 
@@ -316,14 +316,16 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
 @wp.func
 def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
                  nbr_count: wp.array(dtype=wp.int32), quiet_steps: wp.array(dtype=wp.int32),
-                 wake_zone: wp.array(dtype=wp.vec4), zones_per_env: int):
+                 wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
     """Whether sleeping grain i stays asleep this substep: no list neighbour moved in the last substep
-    (quiet_steps == 0 marks a grain faster than sim.sleep.speed) and its centre is in none of its env's wake
-    zones (spheres around the bodies, which must never touch a sleeping grain). Reads 4 B per neighbour, not
-    the 60 B of state a contact gathers."""
+    (quiet_steps == 0 marks a grain faster than sim.sleep.speed) and it overlaps none of its env's wake zones
+    (boxes around the bodies, which must never touch a sleeping grain). Reads 4 B per neighbour, not the 60 B of
+    state a contact gathers."""
     for k in range(zones_per_env):
-        z = wake_zone[env * zones_per_env + k]
-        if wp.length(x - wp.vec3(z[0], z[1], z[2])) <= z[3] + r:
+        z = env * zones_per_env + k
+        local = wp.transform_point(wp.transform_inverse(wake_frame[z]), x)
+        h = wake_half[z]
+        if wp.abs(local[0]) <= h[0] + r and wp.abs(local[1]) <= h[1] + r and wp.abs(local[2]) <= h[2] + r:
             return False
     for s in range(nbr_count[i]):
         if quiet_steps[nbr_index[s, i]] == 0:
@@ -369,7 +371,8 @@ def _soil_forces_kernel(implicit: bool):
         damp_ang: wp.array(dtype=float),
         sleep_after: int,
         quiet_steps: wp.array(dtype=wp.int32),
-        wake_zone: wp.array(dtype=wp.vec4),
+        wake_frame: wp.array(dtype=wp.transform),
+        wake_half: wp.array(dtype=wp.vec3),
         zones_per_env: int,
     ):
         i = wp.tid()
@@ -378,7 +381,8 @@ def _soil_forces_kernel(implicit: bool):
         env = i // particles_per_env
         if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
             if quiet_steps[i] >= sleep_after:
-                if stays_asleep(i, xi, ri, env, nbr_index, nbr_count, quiet_steps, wake_zone, zones_per_env):
+                if stays_asleep(i, xi, ri, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half,
+                                zones_per_env):
                     force[i] = wp.vec3(0.0)
                     torque[i] = wp.vec3(0.0)
                     return
@@ -825,16 +829,19 @@ class SoilDEM:
             require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
         self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
         self.zones_per_env = 0
-        self.wake_zone = wp.zeros(1, dtype=wp.vec4, device=d)  # (num_envs * zones_per_env,) xyz centre [m], w radius
+        self.wake_frame = wp.zeros(1, dtype=wp.transform, device=d)  # (num_envs * zones_per_env,): box pose, m
+        self.wake_half = wp.zeros(1, dtype=wp.vec3, device=d)  # its half extents, m
         self._substep_count = 0
 
-    def set_wake_zones(self, wake_zone: wp.array, zones_per_env: int) -> None:
-        """Spheres, ``zones_per_env`` per env (vec4: centre, radius, m), in which no grain sleeps: a body that may
-        touch soil must keep its reach inside one (the world: bucket and rock). The array is read at every substep,
-        so its owner updates it in place."""
-        require(wake_zone.shape[0] == self.num_envs * zones_per_env, "wake_zone", "needs num_envs * zones_per_env "
-                "entries", wake_zone.shape)
-        self.wake_zone, self.zones_per_env = wake_zone, int(zones_per_env)
+    def set_wake_zones(self, frame: wp.array, half_extents: wp.array, zones_per_env: int) -> None:
+        """Oriented boxes, ``zones_per_env`` per env (``frame``: wp.transform of the box centre, env-local;
+        ``half_extents``: vec3, m), which no sleeping grain may overlap: a body that may touch soil must keep its
+        reach inside one (the world: bucket and rock). The arrays are read at every substep, so their owner updates
+        them in place."""
+        n = self.num_envs * int(zones_per_env)
+        require(frame.shape[0] == n and half_extents.shape[0] == n, "wake zones",
+                "need num_envs * zones_per_env entries", (frame.shape, half_extents.shape))
+        self.wake_frame, self.wake_half, self.zones_per_env = frame, half_extents, int(zones_per_env)
 
     def sleeping_share(self) -> np.ndarray:
         """Per-env share of the grains asleep now (host copy; diagnostics)."""
@@ -880,7 +887,8 @@ class SoilDEM:
             self.wall_tspring, self.wall_rspring, self.wall_active, self.soil_soil, self.soil_ground, self.soil_wall,
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
             self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
-            self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_zone, self.zones_per_env], device=self.device)
+            self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env],
+            device=self.device)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""

@@ -239,21 +239,24 @@ def rock_spheres_to_world(
 @wp.kernel
 def body_wake_zones(
     bucket_xform: wp.array(dtype=wp.transform),
-    bucket_bound_centre: wp.vec3,
-    bucket_reach: float,
+    bucket_box_centre: wp.vec3,
+    bucket_box_half: wp.vec3,
     rock_pos: wp.array(dtype=wp.vec3),
     rock_bound_radius: wp.array(dtype=float),
     margin: float,
-    wake_zone: wp.array(dtype=wp.vec4),
+    wake_frame: wp.array(dtype=wp.transform),
+    wake_half: wp.array(dtype=wp.vec3),
 ):
-    """sim.sleep: per env, the spheres in which soil_body_contacts can touch a grain (bucket: its bounding sphere
-    + plate half thickness; rock: its clump's bounding sphere), widened by ``margin``; SoilDEM keeps every grain
-    whose centre is within (zone + grain radius) awake, so a body never pushes a sleeping grain."""
+    """sim.sleep: per env, boxes that hold every grain centre soil_body_contacts can touch, less the grain's radius
+    (bucket: the plates' box in the bucket frame + their half thickness; rock: the cube around its clump's bounding
+    sphere), widened by ``margin``. SoilDEM keeps every grain overlapping one awake, so a body never pushes a
+    sleeping grain."""
     e = wp.tid()
-    c = wp.transform_point(bucket_xform[e], bucket_bound_centre)
-    wake_zone[2 * e] = wp.vec4(c[0], c[1], c[2], bucket_reach + margin)
-    p = rock_pos[e]
-    wake_zone[2 * e + 1] = wp.vec4(p[0], p[1], p[2], rock_bound_radius[e] + margin)
+    xf = bucket_xform[e]
+    wake_frame[2 * e] = wp.transform(wp.transform_point(xf, bucket_box_centre), wp.transform_get_rotation(xf))
+    wake_half[2 * e] = bucket_box_half + wp.vec3(margin)
+    wake_frame[2 * e + 1] = wp.transform(rock_pos[e], wp.quat_identity())
+    wake_half[2 * e + 1] = wp.vec3(rock_bound_radius[e] + margin)
 
 
 # bits of World.hist_soil_active: that history of the grain may be non-zero (clear = it is zero)
@@ -899,6 +902,10 @@ class World:
         self.bucket_bound_radius = float(bucket.bounding_sphere_radius)
         self.cavity_centre_local = wp.vec3(*np.asarray(bucket.cavity_centre, dtype=float))
         probes = np.asarray(bucket.vertices, dtype=np.float32)
+        # the plates' box in the bucket frame, grown by their half thickness (sim.sleep's bucket wake zone)
+        lo, hi = probes.min(axis=0), probes.max(axis=0)
+        self.bucket_box_centre = wp.vec3(*(0.5 * (lo + hi)).astype(float))
+        self.bucket_box_half = wp.vec3(*(0.5 * (hi - lo) + self.bucket_half_thickness).astype(float))
         self.num_probes = len(probes)
         self.bucket_probes = wp.array(probes, dtype=wp.vec3, device=self.device)
 
@@ -996,8 +1003,9 @@ class World:
         self.hist_soil_rock_r = z(N * P, wp.vec3)
         self.hist_soil_active = z(N * P, wp.int32)  # ACTIVE_BUCKET | ACTIVE_ROCK bits of each grain's history
         if self.soil.sleep_enabled:  # the bucket's and the rock's reach, refreshed every substep (body_wake_zones)
-            self.wake_zone = z(N * 2, wp.vec4)
-            self.soil.set_wake_zones(self.wake_zone, 2)
+            self.wake_frame = wp.array([wp.transform_identity()] * (2 * N), dtype=wp.transform, device=d)
+            self.wake_half = z(N * 2, wp.vec3)
+            self.soil.set_wake_zones(self.wake_frame, self.wake_half, 2)
         self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_FAULT
         # reset inputs (written by the env, then reset() launches)
         self.reset_mask = z(N, wp.int32)
@@ -1116,8 +1124,8 @@ class World:
             self._pose_rock_spheres()
             if soil.sleep_enabled:
                 wp.launch(body_wake_zones, N, device=d, inputs=[
-                    self.bucket_xform, self.bucket_bound_centre, self.bucket_bound_radius + self.bucket_half_thickness,
-                    self.rock_pos, self.rock_bound_radius, soil.cutoff_extra, self.wake_zone])
+                    self.bucket_xform, self.bucket_box_centre, self.bucket_box_half, self.rock_pos,
+                    self.rock_bound_radius, soil.cutoff_extra, self.wake_frame, self.wake_half])
             soil.compute_forces()
             wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
