@@ -213,15 +213,25 @@ def _standard_error(x) -> float:
     return float(blocks.std(ddof=1) / math.sqrt(10))
 
 
-def test_drag_resistance_grows_with_depth(cfg):
-    f = [_drag_force(cfg, d) for d in (0.05, 0.18, 0.30)]
+@pytest.fixture(scope="module")
+def awake_drag(cfg):
+    """depth -> (mean drag, per-step series) of the awake bed, shared by the tests below."""
+    out = {}
+    for d in (0.05, 0.18, 0.30):
+        series = []
+        out[d] = (_drag_force(cfg, d, series=series), series)
+    return out
+
+
+def test_drag_resistance_grows_with_depth(awake_drag):
+    f = [awake_drag[d][0] for d in (0.05, 0.18, 0.30)]
     # dragging toward the machine (+x): the soil pushes the bucket back (-x), harder the deeper the cut
     assert f[0] < 0.0
     assert f[0] > 1.1 * f[1] and f[1] > 1.1 * f[2], f"forces at 0.05/0.18/0.30 m: {f}"
     assert f[2] < 1.3 * f[0]
 
 
-def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_one():
+def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_one(awake_drag):
     """sim.sleep: every grain a body touched in the last substep lies in that body's wake zone (so it was awake,
     and a sleeping one would have been woken), while most of the bed sleeps; the drag resistance at 0.18 m does not
     differ from the awake bed's by more than 3 standard errors (the drag of one cut fluctuates by ~10 %: a 10 %
@@ -246,8 +256,8 @@ def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_
             seen["touched"] += len(idx)
         seen["asleep"].append(float(soil.sleeping_share()[0]))
 
-    s_awake, s_asleep = [], []
-    awake = _drag_force(compose(["sim=ci"]), 0.18, series=s_awake)
+    awake, s_awake = awake_drag[0.18]
+    s_asleep = []
     asleep = _drag_force(compose(["sim=ci", "sim.sleep.enabled=true"]), 0.18, on_step=check, series=s_asleep)
     assert seen["touched"] > 100 and np.mean(seen["asleep"]) > 0.3, (seen["touched"], np.mean(seen["asleep"]))
     se = math.hypot(_standard_error(s_awake), _standard_error(s_asleep))
