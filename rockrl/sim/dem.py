@@ -821,10 +821,10 @@ class SoilDEM:
         # the force kernel skips them (4 B per neighbour read to check for a moving one) and integrate leaves them
         # at rest, until a list neighbour moves or a wake zone (set_wake_zones: the bodies) reaches them.
         sl = cfg_get(sim_cfg, "sleep", {})
-        self.sleep_enabled = bool(cfg_get(sl, "enabled", False)) and allow_sleep
+        enabled = bool(cfg_get(sl, "enabled", False)) and allow_sleep
         self.sleep_speed = float(cfg_get(sl, "speed", 0.01))
-        self.sleep_after = int(cfg_get(sl, "after", 28)) if self.sleep_enabled else 0
-        if self.sleep_enabled:
+        self.sleep_after = int(cfg_get(sl, "after", 28)) if enabled else 0  # 0 = off, what the kernels test
+        if enabled:
             require(self.sleep_speed > 0.0, "sim.sleep.speed", "must be > 0 (m/s)", self.sleep_speed)
             require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
         self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
@@ -842,6 +842,10 @@ class SoilDEM:
         require(frame.shape[0] == n and half_extents.shape[0] == n, "wake zones",
                 "need num_envs * zones_per_env entries", (frame.shape, half_extents.shape))
         self.wake_frame, self.wake_half, self.zones_per_env = frame, half_extents, int(zones_per_env)
+
+    @property
+    def sleep_enabled(self) -> bool:
+        return self.sleep_after > 0
 
     def sleeping_share(self) -> np.ndarray:
         """Per-env share of the grains asleep now (host copy; diagnostics)."""

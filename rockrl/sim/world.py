@@ -325,8 +325,9 @@ def _soil_body_contacts_kernel(implicit: bool):
         if sleep_after > 0:
             if quiet_steps[i] >= sleep_after:
                 # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
-                retire_history(hist_active[i] & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
-                retire_history(hist_active[i] & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
+                asleep_was = hist_active[i]
+                retire_history(asleep_was & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
+                retire_history(asleep_was & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
                 hist_active[i] = 0
                 return
         e = i // particles_per_env
