@@ -41,7 +41,7 @@ from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from rockrl.config import (CONF_DIR, _group_names, from_container, load_callable, resolve_runtime, run_cli, to_container,
                            user_errors_exit, validate)
-from rockrl.errors import CheckpointError, ConfigError
+from rockrl.errors import CheckpointError, ConfigError, require
 from rockrl.reward import CurriculumSchedule
 from rockrl.stats import EpisodeWindow
 
@@ -144,6 +144,9 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     run_dir = Path(D.broadcast_object(dist, str(run_dir)))  # rank 0's (torchrun: Hydra dirs may differ)
     ckpt = None
     if cfg.get("resume"):
+        # (checked on the command line's config: a resumed fine-tuning run carries its init_from in the saved one)
+        require(not cfg.get("init_from"), "init_from", "cannot be combined with resume (a resumed run continues "
+                "from its own checkpoint)", cfg.get("init_from"))
         resume = Path(str(cfg.resume))
         ckpt = load_checkpoint(resume)
         run_dir = resume.parent.parent if resume.suffix == ".pt" else resume

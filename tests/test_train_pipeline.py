@@ -440,3 +440,9 @@ def test_init_from_starts_a_fresh_run_from_the_weights(trained_run, conf_dir, tm
         T.main(["--config-dir", str(conf_dir), *SMALL, "init_from=nowhere/last.pt", f"hydra.run.dir={tmp_path / 'x'}"])
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
     assert exc.value.code == 2 and len(err) == 1 and "nowhere/last.pt: checkpoint not found" in err[0], err
+    with pytest.raises(SystemExit) as exc:  # one or the other: resume continues its own checkpoint
+        T.main(["--config-dir", str(conf_dir), f"resume={tmp_path / 'finetune'}", f"init_from={trained_run}"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("error: init_from"), err
+    T.main(["--config-dir", str(conf_dir), f"resume={tmp_path / 'finetune'}", "ppo.total_steps=80"])  # its own resume
+    assert load_checkpoint(tmp_path / "finetune")["frames"] == 80
