@@ -13,25 +13,31 @@ from rockrl.errors import ConfigError
 from rockrl.sim.bed import BedBank
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial
+from rockrl.sim.warp_utils import cuda_available
 
+# the physics tests also run on the GPU, where sleeping races with nothing but must still be exact: each compares
+# sleep on and off on one device (the device machine has no Warp CPU backend)
+DEVICES = [pytest.param("cpu", id="cpu"),
+           pytest.param("cuda:0", id="cuda", marks=[pytest.mark.gpu,
+                                                    pytest.mark.skipif(not cuda_available(), reason="needs CUDA")])]
 SUBSTEPS = 150  # 0.19 s at sim=ci: the bank's bed is settled, so most grains fall asleep well within it
 
 
-def soil(sleep: bool, **over):
+def soil(sleep: bool, device: str = "cpu", **over):
     cfg = compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}", *[f"sim.sleep.{k}={v}" for k, v in over.items()]])
     sim = cfg.sim
     mat = SoilMaterial.for_sim(cfg.material, sim)
-    bank = BedBank.get_or_build(mat, sim, "cpu")
-    dem = SoilDEM(1, bank.particles_per_env, mat, sim.bed, sim, device="cpu")
+    bank = BedBank.get_or_build(mat, sim, device)
+    dem = SoilDEM(1, bank.particles_per_env, mat, sim.bed, sim, device=device)
     import warp as wp
 
-    dem.restore_envs(wp.array([1], dtype=wp.int32), bank, wp.array([0], dtype=wp.int32))
+    dem.restore_envs(wp.array([1], dtype=wp.int32, device=device), bank, wp.array([0], dtype=wp.int32, device=device))
     return dem
 
 
-@pytest.fixture(scope="module")
-def asleep_and_awake():
-    beds = soil(True), soil(False)
+@pytest.fixture(scope="module", params=DEVICES)
+def asleep_and_awake(request):
+    beds = soil(True, request.param), soil(False, request.param)
     for b in beds:
         b.simulate(SUBSTEPS)
     return beds
@@ -58,11 +64,12 @@ def test_sleeping_bed_is_the_awake_bed_at_rest(asleep_and_awake):
     assert d.max() < 0.05 * on.material.particle_radius, d.max()
 
 
-def test_a_moving_grain_wakes_its_neighbours_and_the_bed_answers_as_if_awake():
-    on, off = soil(True), soil(False)
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_moving_grain_wakes_its_neighbours_and_the_bed_answers_as_if_awake(device):
+    on, off = soil(True, device), soil(False, device)
     for b in (on, off):
         b.simulate(SUBSTEPS)
-    pos = off.pos.numpy().copy()  # (numpy() of a CPU array is a view)
+    pos = off.pos.numpy().copy()  # (numpy() of a CPU array is a view; of a CUDA one, a copy)
     top = int(np.argmax(pos[:, 2] - 0.1 * np.abs(pos[:, 0] - pos[:, 0].mean())))  # a surface grain, mid-bed
     kick = np.array([0.0, 0.0, -1.5], np.float32)  # m/s into the bed
     for b in (on, off):
@@ -86,16 +93,17 @@ def test_a_moving_grain_wakes_its_neighbours_and_the_bed_answers_as_if_awake():
     assert moved[top] > 0.03 * r and (moved > 0.003 * r).sum() > 5, (moved[top], (moved > 0.003 * r).sum())  # a real push
 
 
-def test_wake_zone_keeps_its_grains_awake():
+@pytest.mark.parametrize("device", DEVICES)
+def test_wake_zone_keeps_its_grains_awake(device):
     import warp as wp
 
-    dem = soil(True)
+    dem = soil(True, device)
     pos = dem.pos.numpy()
     centre = pos.mean(axis=0)
     half = np.array([0.5, 0.3, 0.2])
     rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), 0.6)  # an oriented box, as the bucket's
-    frame = wp.array([wp.transform(wp.vec3(*centre.astype(float)), rot)], dtype=wp.transform)
-    dem.set_wake_zones(frame, wp.array([wp.vec3(*half)], dtype=wp.vec3), 1)
+    frame = wp.array([wp.transform(wp.vec3(*centre.astype(float)), rot)], dtype=wp.transform, device=device)
+    dem.set_wake_zones(frame, wp.array([wp.vec3(*half)], dtype=wp.vec3, device=device), 1)
     dem.simulate(SUBSTEPS)
     # a quiet grain falls asleep in integrate wherever it is; in a zone the next force evaluation wakes it
     dem.compute_forces()
