@@ -136,8 +136,9 @@ def test_same_seed_same_first_50_steps(cfg):
     assert not torch.equal(a[:3], c)
 
 
-def test_random_policy_runs_two_episodes(cfg):
-    env = make_env(cfg, num_envs=2, device="cpu")
+def test_random_policy_runs_two_episodes():
+    # 60-step episodes: the auto-reset at the horizon is what this checks, not the length (500 steps cost 40 s)
+    env = make_env(compose(["sim=ci", "task.horizon=60"]), num_envs=2, device="cpu")
     env.set_seed(0)
     ro = env.rollout(2 * env.horizon, break_when_any_done=False)  # auto-resets finished envs
     done = ro["next", "done"].squeeze(-1)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -184,7 +185,7 @@ class BedBank:
     def save(self, path) -> None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # per process: parallel test workers may build one bed
         np.savez_compressed(tmp, pos=self.pos, vel=self.vel, omega=self.omega, radius=self.radius,
                             meta=np.array(json.dumps(self.meta)))
         tmp.replace(path)
