@@ -11,7 +11,8 @@ material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
 
 World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps/s of the whole World (soil +
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
-steps/s with the PPO update (``train=0`` skips), the soil's naive ratio (``naive=0`` skips), GPU memory and the
+steps/s with the PPO update (``train=0`` skips; ``train_iters=N`` iterations of 32 steps per env, default 2, the
+first not timed; ``policy=CKPT`` starts it from trained weights, a policy that digs), the soil's naive ratio (``naive=0`` skips), GPU memory and the
 kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
 world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
 ``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
@@ -235,9 +236,12 @@ def kernel_profile(world) -> dict:
     return {k: {"ms": v[0], "share": v[0] / total, "launches": v[1]} for k, v in ranked}
 
 
-def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int = 2) -> float:
-    """Env steps/s of rockrl.train itself (collection + PPO update, ppo=gpu, no warm start), from the
-    metrics.csv row of its last iteration (the first one includes the CUDA-graph capture)."""
+def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int = 2, policy: str | None = None) -> float:
+    """Env steps/s of rockrl.train itself (collection + PPO update, ppo=gpu, no warm start) over its iterations
+    after the first (which includes the CUDA-graph capture): their frames over their time. ``policy`` (a
+    checkpoint, e.g. the shipped one) starts it from trained weights (``init_from``): a policy that digs, so the
+    figure is that of real work (``iterations`` >= 2), where a fresh policy mostly waves the bucket in the air (with sim.sleep the
+    difference matters: a bed nobody touches sleeps)."""
     import csv
     import tempfile
 
@@ -247,16 +251,19 @@ def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int 
     fpb = int(num_envs) * 32
     cfg = compose(list(overrides) + [
         "ppo=gpu", f"device={device}", f"sim.num_envs={num_envs}", "ppo.steps_per_env=32",
-        f"ppo.total_steps={iterations * fpb}", "ppo.demo_init.enabled=false", "logger.tensorboard=false",
-        "logger.plots=false", "logger.progress_bar=false", "logger.checkpoint_interval=1000000"])
+        f"ppo.total_steps={int(iterations) * fpb}", "ppo.demo_init.enabled=false", "logger.tensorboard=false",
+        "logger.plots=false", "logger.progress_bar=false", "logger.checkpoint_interval=1000000"]
+        + ([f"init_from={policy}"] if policy else []))
     with tempfile.TemporaryDirectory() as tmp:
         train(cfg, tmp)
         rows = list(csv.DictReader(open(Path(tmp) / "metrics.csv")))
-    return float(rows[-1]["env_steps_per_s"])
+    rates = [float(r["env_steps_per_s"]) for r in rows[1:]]  # equal frames per iteration: harmonic mean
+    return len(rates) / sum(1.0 / x for x in rates)
 
 
 def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, overrides=(), repeats: int = 3,
-                naive: bool = True, train: bool = True, profile: bool = True, on_row=None) -> list:
+                naive: bool = True, train: bool = True, profile: bool = True, on_row=None, train_iterations: int = 2,
+                policy: str | None = None) -> list:
     """The full World (soil + rock + bucket + machine) for each ``num_envs``.
 
     Per num_envs: env_steps_per_s (60 Hz control steps summed over envs; median of ``repeats`` synchronised
@@ -270,6 +277,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
     from rockrl.config import compose
     from rockrl.sim.world import World
 
+    if train and int(train_iterations) < 2:
+        raise ConfigError(f"bench: train_iters must be >= 2 (the first iteration is not timed), got {train_iterations}")
     device = resolve_device(device)
     cfg = compose(list(overrides) + [f"device={device}"])
     out = []
@@ -312,7 +321,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             row["naive_particle_updates_per_s"] = soil["naive_particle_updates_per_s"]
             row["naive_ratio"] = soil["ratio"]
         if train:
-            row["train_steps_per_s"] = train_steps_per_s(device, int(n), overrides)
+            row["train_steps_per_s"] = train_steps_per_s(device, int(n), overrides, train_iterations, policy)
+            row["train_iterations"], row["train_policy"] = int(train_iterations), policy
         out.append(row)
         if on_row is not None:
             on_row(out)
@@ -332,7 +342,7 @@ def parse_args(argv) -> dict:
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
-             "profile"}
+             "profile", "train_iters", "policy"}
     unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
     try:
         if unknown:
@@ -344,11 +354,11 @@ def main(argv=None) -> int:
             return _main_world(args)
         res = bench_soil(
             device=args.get("device", "auto"),
-            num_envs=int(args["num_envs"]) if "num_envs" in args else None,
-            substeps=int(args.get("substeps", 50)),
+            num_envs=_int(args, "num_envs", None),
+            substeps=_int(args, "substeps", 50),
             sim=args.get("sim", "default"),
             material=args.get("material", "dirt"),
-            repeats=int(args.get("repeats", 5)),
+            repeats=_int(args, "repeats", 5),
             naive=_flag(args, "naive"),
         )
     except RockRLError as exc:
@@ -366,6 +376,15 @@ def main(argv=None) -> int:
         Path(args["out"]).write_text(json.dumps(res, indent=2))
         print(f"  wrote {args['out']}")
     return 0
+
+
+def _int(args, key: str, default):
+    if key not in args:
+        return default
+    try:
+        return int(args[key])
+    except ValueError:
+        raise ConfigError(f"bench: {key} must be an integer, got {args[key]!r}") from None
 
 
 def _flag(args, key: str, default: bool = True) -> bool:
@@ -389,7 +408,7 @@ def current_commit() -> str | None:
 
 
 def _main_world(args) -> int:
-    envs = [int(x) for x in args.get("num_envs", "2").split(",")]
+    envs = [_int({"num_envs": x}, "num_envs", None) for x in args.get("num_envs", "2").split(",")]
     sim = args.get("sim", "default")
     dev = resolve_device(args.get("device", "auto"))
     commit = current_commit()
@@ -402,9 +421,13 @@ def _main_world(args) -> int:
                                                      "commit": commit, "sim": sim, "overrides": overrides[1:],
                                                      "runs": rows}, indent=2))
 
-    rows = bench_world(device=dev, num_envs_list=envs, steps=int(args.get("steps", 30)), overrides=overrides,
-                       repeats=int(args.get("repeats", 3)), naive=_flag(args, "naive"), train=_flag(args, "train"),
-                       profile=_flag(args, "profile"), on_row=write)
+    policy = args.get("policy")
+    if policy is not None and not Path(policy).exists():  # before the first row, not after its world bench
+        raise ConfigError(f"bench: policy={policy}: no such checkpoint")
+    rows = bench_world(device=dev, num_envs_list=envs, steps=_int(args, "steps", 30), overrides=overrides,
+                       repeats=_int(args, "repeats", 3), naive=_flag(args, "naive"), train=_flag(args, "train"),
+                       profile=_flag(args, "profile"), on_row=write, train_iterations=_int(args, "train_iters", 2),
+                       policy=policy)
     print(f"world on {dev} ({wp.get_device(dev).name}), {' '.join(overrides)}, commit {commit}")
     print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:

@@ -3,6 +3,8 @@
 # of each row below in ONE call (same machine: comparable), 4096 envs, with train-steps/s, JSON and log under $OUT.
 #   bash scripts/device_bench.sh                       # the rows below
 #   ROWS="default|;sleep|sim.sleep.enabled=true" bash scripts/device_bench.sh
+#   EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=4" bash ...   # appended to every row: the train figure
+#                                                                          # of a policy that digs (rockrl.bench)
 # ROCKRL_COMMIT names the commit in the JSON (the GPU machine's copy has no usable git history).
 set -u
 ROWS=${ROWS:-"default|;sleep|sim.sleep.enabled=true;fast_sleep|sim=fast sim.sleep.enabled=true"}
@@ -11,7 +13,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/gpu.txt"
 IFS=';' read -ra rows <<< "$ROWS"
 for row in "${rows[@]}"; do
   name=${row%%|*}; over=${row#*|}
-  python3 -m rockrl.bench part=world device=cuda:0 num_envs=$N steps=10 naive=0 train=1 profile=1 $over \
+  python3 -m rockrl.bench part=world device=cuda:0 num_envs=$N steps=10 naive=0 train=1 profile=1 $over ${EXTRA:-} \
     out="$OUT/bench_$name.json" > "$OUT/bench_$name.log" 2>&1
   echo "$name rc $? ${T0:+at $(( $(date +%s) - T0 )) s}" >> "$OUT/gpu.txt"
 done
