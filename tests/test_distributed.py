@@ -91,10 +91,6 @@ def test_distributed_config_errors_name_the_key(tmp_path):
 
 def test_two_ranks_each_step_their_own_world(tmp_path):
     """The real RockCaptureEnv (sim=ci, 1 env per rank): each rank builds and steps its own Warp World."""
-    from test_train_pipeline import _real_env_ready
-
-    if not _real_env_ready():
-        pytest.skip("rockrl.env or its configs are not in this checkout yet")
     run = tmp_path / "real"
     T.main(["sim=ci", "device=cpu", "sim.num_envs=1", "task.horizon=6", "ppo.steps_per_env=6", "ppo.minibatch_size=6",
             "ppo.total_steps=12", "logger.progress_bar=false", "logger.plots=false", "distributed=true",

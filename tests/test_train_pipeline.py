@@ -369,20 +369,6 @@ def test_evaluate_cli_errors_are_one_line(conf_dir, tmp_path, capsys, monkeypatc
         assert exc.value.code == 2 and len(err) == 1 and err[0].startswith(expected), err
 
 
-def _real_env_ready() -> bool:
-    from rockrl.config import CONF_DIR
-    from test_config import OTHER_GROUP_FILES
-
-    if not all((CONF_DIR / f).is_file() for f in OTHER_GROUP_FILES):
-        return False
-    try:
-        from rockrl.env import make_env  # noqa: F401
-    except Exception:  # noqa: BLE001 - absent or mid-integration
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _real_env_ready(), reason="rockrl.env or its configs are not in this checkout yet")
 def test_real_env_train_resume_evaluate_smoke(tmp_path):
     """The README's two commands, shortened: the real RockCaptureEnv with sim=ci on CPU."""
     run = tmp_path / "smoke"
@@ -399,8 +385,7 @@ def test_real_env_train_resume_evaluate_smoke(tmp_path):
     assert Path(s["figure"]).is_file()
 
 
-@pytest.mark.parametrize("use_real_env", [False, pytest.param(True, marks=pytest.mark.skipif(
-    not _real_env_ready(), reason="rockrl.env or its configs are not in this checkout yet"))])
+@pytest.mark.parametrize("use_real_env", [False, True])
 def test_collected_episode_return_equals_sum_of_rewards(conf_dir, use_real_env):
     """The contract the training metrics rely on: ("next","episode","return") at a done step, as the
     Collector stores it, is that episode's summed reward (fails if the env's outputs alias state that
