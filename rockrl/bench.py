@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from rockrl.errors import ConfigError, RockRLError
+from rockrl.errors import CheckpointError, ConfigError, RockRLError
 from rockrl.sim.contact import ContactMaterial, contact_force
 from rockrl.sim.dem import SoilDEM, integrate_kernel, plane_contact_wrench
 from rockrl.sim.warp_utils import resolve_device
@@ -354,11 +354,11 @@ def main(argv=None) -> int:
             return _main_world(args)
         res = bench_soil(
             device=args.get("device", "auto"),
-            num_envs=_int(args, "num_envs", None),
-            substeps=_int(args, "substeps", 50),
+            num_envs=_int("num_envs", args["num_envs"]) if "num_envs" in args else None,
+            substeps=_int("substeps", args.get("substeps", 50)),
             sim=args.get("sim", "default"),
             material=args.get("material", "dirt"),
-            repeats=_int(args, "repeats", 5),
+            repeats=_int("repeats", args.get("repeats", 5)),
             naive=_flag(args, "naive"),
         )
     except RockRLError as exc:
@@ -378,13 +378,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def _int(args, key: str, default):
-    if key not in args:
-        return default
+def _int(key: str, value) -> int:
     try:
-        return int(args[key])
+        return int(value)
     except ValueError:
-        raise ConfigError(f"bench: {key} must be an integer, got {args[key]!r}") from None
+        raise ConfigError(f"bench: {key} must be an integer, got {value!r}") from None
 
 
 def _flag(args, key: str, default: bool = True) -> bool:
@@ -408,7 +406,7 @@ def current_commit() -> str | None:
 
 
 def _main_world(args) -> int:
-    envs = [_int({"num_envs": x}, "num_envs", None) for x in args.get("num_envs", "2").split(",")]
+    envs = [_int("num_envs", x) for x in args.get("num_envs", "2").split(",")]
     sim = args.get("sim", "default")
     dev = resolve_device(args.get("device", "auto"))
     commit = current_commit()
@@ -422,12 +420,17 @@ def _main_world(args) -> int:
                                                      "runs": rows}, indent=2))
 
     policy = args.get("policy")
-    if policy is not None and not Path(policy).exists():  # before the first row, not after its world bench
-        raise ConfigError(f"bench: policy={policy}: no such checkpoint")
-    rows = bench_world(device=dev, num_envs_list=envs, steps=_int(args, "steps", 30), overrides=overrides,
-                       repeats=_int(args, "repeats", 3), naive=_flag(args, "naive"), train=_flag(args, "train"),
-                       profile=_flag(args, "profile"), on_row=write, train_iterations=_int(args, "train_iters", 2),
-                       policy=policy)
+    if policy is not None:  # checked before the first row's world bench, not after it
+        from rockrl.checkpoint import load_checkpoint
+
+        try:
+            load_checkpoint(policy)
+        except CheckpointError as exc:
+            raise ConfigError(f"bench: policy={policy}: {exc}") from None
+    rows = bench_world(device=dev, num_envs_list=envs, steps=_int("steps", args.get("steps", 30)), overrides=overrides,
+                       repeats=_int("repeats", args.get("repeats", 3)), naive=_flag(args, "naive"),
+                       train=_flag(args, "train"), profile=_flag(args, "profile"), on_row=write,
+                       train_iterations=_int("train_iters", args.get("train_iters", 2)), policy=policy)
     print(f"world on {dev} ({wp.get_device(dev).name}), {' '.join(overrides)}, commit {commit}")
     print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:
