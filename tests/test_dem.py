@@ -17,11 +17,9 @@ from rockrl.sim.dem import (
 from rockrl.sim.materials import SoilMaterial, load_material_cfg
 from rockrl.sim.warp_utils import cuda_available
 
+from devices import DEVICES  # engine tests that also run on the GPU
+
 R = 0.1
-# engine tests that also run on the GPU (the "cuda" ids skip without CUDA)
-DEVICES = [pytest.param("cpu", id="cpu"),
-           pytest.param("cuda:0", id="cuda", marks=[pytest.mark.gpu,
-                                                    pytest.mark.skipif(not cuda_available(), reason="needs CUDA")])]
 BOX = dict(x_min=-0.5, x_max=0.5, y_half_width=0.5, depth=1.0, surface_z=0.0)  # bottom z = -1
 
 

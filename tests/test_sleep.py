@@ -13,13 +13,9 @@ from rockrl.errors import ConfigError
 from rockrl.sim.bed import BedBank
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial
-from rockrl.sim.warp_utils import cuda_available
 
-# the physics tests also run on the GPU, where sleeping races with nothing but must still be exact: each compares
-# sleep on and off on one device (the device machine has no Warp CPU backend)
-DEVICES = [pytest.param("cpu", id="cpu"),
-           pytest.param("cuda:0", id="cuda", marks=[pytest.mark.gpu,
-                                                    pytest.mark.skipif(not cuda_available(), reason="needs CUDA")])]
+from devices import DEVICES  # the physics tests also run on the GPU: each compares sleep on and off on one device
+
 SUBSTEPS = 150  # 0.19 s at sim=ci: the bank's bed is settled, so most grains fall asleep well within it
 
 
