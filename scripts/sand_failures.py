@@ -7,7 +7,9 @@ Runs the scripted controller (built as ``rockrl.evaluate baseline=true`` builds 
 or ``ScriptedCapturePolicy(env, **ctrl)`` when ``--ctrl`` gives constructor parameters) on ``batches`` x ``envs``
 episodes at the default simulation fidelity on the CPU. Batch b uses env seed ``seed + b`` (the randomisation
 depends on the seed only, so the same seeds give the same rocks, goals and beds in every material and for every
-controller variant). Records per step: rock CoM (base frame x, y, z), rock speed, bucket centre, bucket tip and
+controller variant). ``--policy CKPT`` runs a trained policy instead (deterministic, as ``rockrl.evaluate`` runs it);
+it has no phases, so the dig starts where the bucket tip first goes below the surface and the phase columns read -1.
+Records per step: rock CoM (base frame x, y, z), rock speed, bucket centre, bucket tip and
 frame-B angle (world frame, the controller's forward kinematics), the controller's phase, C_goal and its parts
 (|dx|, |dz| < delta_prox, tilt < delta_tilt). Each episode is classified (``classify``), a table is printed and
 everything (summary + per-step traces) goes to the json.
@@ -26,9 +28,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rockrl.config import compose, resolve_runtime
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from rockrl import ppo as P
+from rockrl.checkpoint import load_checkpoint
+from rockrl.config import compose, from_container, resolve_runtime
 from rockrl.demos import controller_for
 from rockrl.env import make_env
+from rockrl.evaluate import load_policy, policy_env
 from rockrl.scripted import PHASES, ScriptedCapturePolicy
 
 IN_BUCKET_DIST = 0.9  # m, rock CoM to bucket centre
@@ -44,27 +51,36 @@ def _parse_ctrl(items):
     return kw
 
 
-def run_batch(cfg, seed: int, ctrl_kw: dict) -> list[dict]:
-    env = make_env(cfg)
+def run_batch(cfg, seed: int, ctrl_kw: dict, policy_ckpt: str | None = None) -> list[dict]:
+    env = base = make_env(cfg)
     make = functools.partial(ScriptedCapturePolicy, **ctrl_kw) if ctrl_kw else None
-    ctrl = controller_for(env, cfg, make)
+    ctrl = controller_for(base, cfg, make)  # the actor with no --policy; its kinematics (tip, frame-B angle) always
+    act = ctrl
+    if policy_ckpt:
+        ckpt = load_checkpoint(policy_ckpt, map_location="cpu")
+        env = policy_env(base, ckpt)
+        ppo = from_container(ckpt["config"]["ppo"])
+        obs_dim = int(env.observation_spec[P.policy_in_key(ppo)].shape[-1])
+        act = load_policy(policy_ckpt, obs_dim, int(env.action_spec.shape[-1]), torch.device(cfg.device), ckpt)
+        P.add_recurrent_primers(env, act)
     env.set_seed(seed)
     td = env.reset()
-    n, horizon = env.num_envs, env.horizon
-    dp, dtilt = env.reward_params.delta_prox, env.reward_params.delta_tilt
-    push, pull = env.push_limit_kN.cpu().numpy().astype(float), env.pull_limit_kN.cpu().numpy().astype(float)
+    n, horizon = base.num_envs, base.horizon
+    dp, dtilt = base.reward_params.delta_prox, base.reward_params.delta_tilt
+    push, pull = base.push_limit_kN.cpu().numpy().astype(float), base.pull_limit_kN.cpu().numpy().astype(float)
     rec = {k: [] for k in ("rock", "rock_speed", "centre", "tip", "alpha", "phase", "goal", "pitch", "roll",
                            "c_goal", "ok_x", "ok_z", "ok_tilt", "q", "force_ratio")}
     done_at = np.full(n, -1)
     ep_info = [None] * n
-    with torch.no_grad():
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for t in range(horizon):
-            td = ctrl(td)
-            phase = ctrl.phase.copy()  # phase that chose this action (transitions apply from the next call)
+            td = act(td)
+            # phase that chose this action (transitions apply from the next call); none for a trained policy
+            phase = ctrl.phase.copy() if act is ctrl else np.full(n, -1)
             td = env.step(td)
             nxt = td.get("next")
             raw = nxt.get("raw")
-            rock = env.views["rock_pos_base"].detach().cpu().numpy().copy()
+            rock = base.views["rock_pos_base"].detach().cpu().numpy().copy()
             q = raw["q"].cpu().numpy().astype(float)
             pitch = raw["pitch"][:, 0].cpu().numpy().astype(float)
             k = ctrl.exc.forward_kinematics_batch(q)
@@ -121,7 +137,8 @@ def classify(tr: dict, surface_z: float, dp: float) -> dict:
     T = len(phase)
     info = tr["episode"]
     success = bool(info.get("success", 0.0) > 0.5)
-    started = np.nonzero(phase >= 1)[0]
+    # the dig starts at the descend phase (scripted) or where the tip first goes 5 cm below the surface (a policy)
+    started = np.nonzero(phase >= 1)[0] if (phase >= 0).any() else np.nonzero(tr["tip"][:, 1] < surface_z - 0.05)[0]
     t_dig = int(started[0]) if len(started) else 0
     z_rest = float(rock[t_dig, 2])
     dist = np.linalg.norm(rock[:, [0, 2]] - centre, axis=1)
@@ -135,7 +152,7 @@ def classify(tr: dict, surface_z: float, dp: float) -> dict:
     d_goal = np.abs(rock[:, [0, 2]] - tr["goal"])
     first = lambda p: int(np.nonzero(phase == p)[0][0]) if (phase == p).any() else -1  # noqa: E731
     row = {"seed": int(tr["seed"]), "env": int(tr["env"]), "steps": T, "success": success,
-           "ever_success": bool(tr["c_goal"].any()), "final_phase": PHASES[int(phase[-1])],
+           "ever_success": bool(tr["c_goal"].any()), "final_phase": PHASES[int(phase[-1])] if phase[-1] >= 0 else "-",
            "t_descend": first(1), "t_drag": first(2), "t_curl": first(3), "t_carry": first(4),
            "t_capture": t_cap, "t_lost": t_lost,
            "rock_x0": float(rock[t_dig, 0]), "rock_z_rest": z_rest,
@@ -152,7 +169,7 @@ def classify(tr: dict, surface_z: float, dp: float) -> dict:
         row["final_tip_z_above_surface"] = float(tr["tip"][-1, 1] - surface_z)
         row["final_alpha"] = float(tr["alpha"][-1])
     if t_lost >= 0:
-        row.update(lost_phase=PHASES[int(phase[t_lost])], lost_tip_z_above_surface=float(tr["tip"][t_lost, 1] - surface_z),
+        row.update(lost_phase=PHASES[int(phase[t_lost])] if phase[t_lost] >= 0 else "policy", lost_tip_z_above_surface=float(tr["tip"][t_lost, 1] - surface_z),
                    lost_alpha=float(tr["alpha"][t_lost]), lost_goal_dx=float(rock[t_lost, 0] - tr["goal"][t_lost, 0]),
                    lost_rock_bucket_dx=float(rock[t_lost, 0] - centre[t_lost, 0]))
     if success:
@@ -162,7 +179,7 @@ def classify(tr: dict, surface_z: float, dp: float) -> dict:
     elif row["max_rock_speed"] > 4.0:
         cls = "rock thrown"
     elif t_cap < 0:
-        if first(3) < 0:
+        if first(3) < 0 and phase[-1] >= 0:
             cls = f"never captured: stuck in {row['final_phase']}"
         elif abs(row["rock_dx_before_capture"]) > 0.3:
             cls = "never captured: rock pushed (moved > 0.3 m in x)"
@@ -192,6 +209,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="*", default=None, help="explicit env seeds (one batch each)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--ctrl", nargs="*", default=[], help="ScriptedCapturePolicy constructor parameters k=v")
+    ap.add_argument("--policy", default=None, help="a trained policy's checkpoint (e.g. assets/policies/rockrl_ppo.pt) "
+                    "instead of the scripted controller")
     ap.add_argument("--traces", action="store_true", help="also store the per-step traces in the json")
     ap.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"), default=None,
                     help="no simulation: per-episode table of two saved runs over their common seeds")
@@ -207,7 +226,7 @@ def main(argv=None):
     args.batches = len(seeds)
     for b, seed in enumerate(seeds):
         t0 = time.time()
-        trs = run_batch(cfg, seed, ctrl_kw)
+        trs = run_batch(cfg, seed, ctrl_kw, args.policy)
         surface_z = float(cfg.sim.bed.surface_z)
         for tr in trs:
             r = classify(tr, surface_z, float(cfg.task.delta_prox))
@@ -222,7 +241,7 @@ def main(argv=None):
     classes = tally(rows)
     n = len(rows)
     succ = sum(r["success"] for r in rows)
-    print(f"\n{args.scenario} ctrl={ctrl_kw or 'default'}: {succ}/{n} success")
+    print(f"\n{args.scenario} {args.policy or 'ctrl=' + str(ctrl_kw or 'default')}: {succ}/{n} success")
     print("| class | episodes |\n|---|---|")
     for c, k in sorted(classes.items(), key=lambda x: -x[1]):
         print(f"| {c} | {k} |")
@@ -274,7 +293,7 @@ def tally(rows):
 def save(args, ov, ctrl_kw, rows, traces, partial=False):
     """The json (rewritten after every batch: a killed run keeps what it finished)."""
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"scenario": args.scenario, "overrides": ov, "ctrl": ctrl_kw,
+    Path(args.out).write_text(json.dumps({"scenario": args.scenario, "overrides": ov, "ctrl": ctrl_kw, "policy": args.policy,
                                           "seeds": sorted({r["seed"] for r in rows}), "partial": partial,
                                           "envs_per_batch": args.envs, "episodes": len(rows),
                                           "successes": sum(r["success"] for r in rows), "classes": tally(rows),
