@@ -16,20 +16,9 @@ from rockrl.config import CONF_DIR, compose, resolve_runtime
 from rockrl.errors import ConfigError
 from rockrl.stats import EpisodeWindow, ema_smooth, mean_std, wilson_interval
 
-# Group options the defaults list needs; other modules own them. Until they land, tests use
-# placeholders so that the pipeline's own configs can be tested on their own.
-OTHER_GROUP_FILES = ("machine/cat365.yaml", "material/dirt.yaml", "material/sand.yaml", "rocks/train.yaml",
-                     "rocks/unseen.yaml")
-
-
 def make_conf_copy(dst: Path) -> Path:
-    """Copy of conf/ with a placeholder for every missing group option named in OTHER_GROUP_FILES."""
+    """A copy of conf/ at ``dst``, for tests that add or break config files without touching the real one."""
     shutil.copytree(CONF_DIR, dst)
-    for rel in OTHER_GROUP_FILES:
-        path = dst / rel
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(f"# test placeholder\nname: {path.stem}\n")
     return dst
 
 

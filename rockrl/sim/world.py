@@ -325,9 +325,10 @@ def _soil_body_contacts_kernel(implicit: bool):
         if sleep_after > 0:
             if quiet_steps[i] >= sleep_after:
                 # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
-                asleep_was = hist_active[i]
-                retire_history(asleep_was & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
-                retire_history(asleep_was & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
+                # zero the body-contact histories its active bits still flag: it wakes with none
+                body_hist_bits = hist_active[i]
+                retire_history(body_hist_bits & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
+                retire_history(body_hist_bits & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
                 hist_active[i] = 0
                 return
         e = i // particles_per_env
