@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# On the GPU machine, as call B (after call A; see scripts/device_prepare.sh) or any later call on the same warm machine:
+# installs the stack if the machine is fresh, then runs one plan. Times in $OUT/times.txt, results under $OUT.
+#   bash scripts/device_call.sh ft       # fine-tune the shipped policy + 256-episode evaluation (device_finetune.sh), ~9 min
+#   bash scripts/device_call.sh bench    # world bench default vs sleep, shipped policy's train figure; GPU tests, ~6 min
+#   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
+# Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left).
+set -u
+export T0=$(date +%s)
+el() { echo $(( $(date +%s) - T0 )); }
+plan=${1:?"plan: ft | bench | tests"}
+bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
+python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
+export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
+echo "installed at $(el) s ($(nvidia-smi --query-gpu=name --format=csv,noheader))" >> $OUT/times.txt
+gpu_tests() {
+  timeout $(( ${LIMIT_S:-570} - $(el) )) python3 -m pytest -q -n 0 -m gpu -p no:cacheprovider -rA \
+    tests/test_sleep.py tests/test_dem.py > $OUT/pytest_gpu.log 2>&1
+  echo "pytest rc $? at $(el) s" >> $OUT/times.txt
+  grep -E "^(PASSED|FAILED|ERROR)|passed|failed" $OUT/pytest_gpu.log | tail -20
+}
+case $plan in
+  ft)
+    FT_S=${FT_S:-330} bash scripts/device_finetune.sh
+    cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
+  bench)
+    ROWS="default|;sleep|sim.sleep.enabled=true" EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=4" \
+      bash scripts/device_bench.sh
+    echo "bench at $(el) s" >> $OUT/times.txt
+    for f in $OUT/bench_*.json; do python3 -c "
+import json; r = json.load(open('$f'))['runs'][0]
+print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'train_steps_per_s', 'asleep_share', 'gpu_mem_gb',
+                                   'list_overflows', 'skin_violations')})"; done
+    gpu_tests ;;
+  tests) gpu_tests ;;
+  *) echo "unknown plan '$plan' (ft | bench | tests)"; exit 2 ;;
+esac
+cat $OUT/times.txt
