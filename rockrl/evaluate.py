@@ -82,6 +82,16 @@ def policy_env(base_env, ckpt: dict):
     return P.make_policy_env(base_env, from_container(ckpt["config"]["ppo"]))
 
 
+def policy_and_env(base_env, checkpoint: str | Path, ckpt: dict, device):
+    """(env, actor) for a rollout of the checkpoint's policy: ``base_env`` wrapped by ``policy_env``, the actor from
+    ``load_policy`` sized to that env's policy input, and the recurrent-state primers of an LSTM policy added."""
+    env = policy_env(base_env, ckpt)
+    obs_dim = int(env.observation_spec[P.policy_in_key(from_container(ckpt["config"]["ppo"]))].shape[-1])
+    actor = load_policy(checkpoint, obs_dim, int(env.action_spec.shape[-1]), device, ckpt)
+    P.add_recurrent_primers(env, actor)
+    return env, actor
+
+
 def _xz(v: torch.Tensor) -> np.ndarray:
     """(x, z) from a raw position: (..., 2) as is, (..., 3) as (x, z) of (x, y, z)."""
     v = v.detach().cpu().float()
@@ -242,12 +252,9 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         ckpt = load_checkpoint(cfg.checkpoint, map_location="cpu")  # fail fast, before building the env
         device = torch.device(cfg.device)
         torch.manual_seed(int(cfg.seed))
-        env = policy_env((make_env or load_callable(cfg.env_factory, "env_factory"))(cfg), ckpt)
+        env, actor = policy_and_env((make_env or load_callable(cfg.env_factory, "env_factory"))(cfg), cfg.checkpoint,
+                                    ckpt, device)
         env.set_seed(int(cfg.seed))
-        obs_dim = int(env.observation_spec[P.policy_in_key(from_container(ckpt["config"]["ppo"]))].shape[-1])
-        action_dim = int(env.action_spec.shape[-1])
-        actor = load_policy(cfg.checkpoint, obs_dim, action_dim, device, ckpt)
-        P.add_recurrent_primers(env, actor)
         report["checkpoint"] = str(cfg.checkpoint)
         dt = 1.0 / float(cfg.sim.control_hz)
         controllers = [("ppo", actor)]

@@ -30,12 +30,11 @@ import torch
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint
-from rockrl.config import compose, from_container, resolve_runtime
+from rockrl.config import compose, resolve_runtime
 from rockrl.demos import controller_for
 from rockrl.env import make_env
-from rockrl.evaluate import load_policy, policy_env
+from rockrl.evaluate import policy_and_env
 from rockrl.scripted import PHASES, ScriptedCapturePolicy
 
 IN_BUCKET_DIST = 0.9  # m, rock CoM to bucket centre
@@ -57,12 +56,7 @@ def run_batch(cfg, seed: int, ctrl_kw: dict, policy_ckpt: str | None = None) -> 
     ctrl = controller_for(base, cfg, make)  # the actor with no --policy; its kinematics (tip, frame-B angle) always
     act = ctrl
     if policy_ckpt:
-        ckpt = load_checkpoint(policy_ckpt, map_location="cpu")
-        env = policy_env(base, ckpt)
-        ppo = from_container(ckpt["config"]["ppo"])
-        obs_dim = int(env.observation_spec[P.policy_in_key(ppo)].shape[-1])
-        act = load_policy(policy_ckpt, obs_dim, int(env.action_spec.shape[-1]), torch.device(cfg.device), ckpt)
-        P.add_recurrent_primers(env, act)
+        env, act = policy_and_env(base, policy_ckpt, load_checkpoint(policy_ckpt), torch.device(cfg.device))
     env.set_seed(seed)
     td = env.reset()
     n, horizon = base.num_envs, base.horizon
