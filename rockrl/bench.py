@@ -311,6 +311,7 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             # sim.sleep: the share of grains asleep at the end; this bench's fixed command barely touches the bed,
             # so with sleep on it runs faster than episodes do (train_steps_per_s is the honest figure then)
             "asleep_share": float(w.soil.sleeping_share().mean()),
+            "asleep_warp_share": w.soil.sleeping_warp_share(),
         }
         if profile:
             row["kernel_profile"] = kernel_profile(w)

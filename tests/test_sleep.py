@@ -53,6 +53,17 @@ def test_settled_bed_falls_asleep_and_then_does_not_move(asleep_and_awake):
     assert np.array_equal(dem.pos.numpy()[still], pos0[still])  # to the bit: nothing integrates a sleeping grain
 
 
+def test_warp_share_counts_groups_of_32_all_asleep(asleep_and_awake):
+    """The GPU-relevant share: a group of 32 consecutive grains counts only when every one sleeps."""
+    dem = asleep_and_awake[0]
+    asleep = dem.quiet_steps.numpy() >= dem.sleep_after
+    n = asleep.size // 32 * 32
+    expected = asleep[:n].reshape(-1, 32).all(axis=1).mean()
+    assert dem.sleeping_warp_share() == pytest.approx(expected)
+    assert 0.0 < dem.sleeping_warp_share() <= float(dem.sleeping_share()[0])  # Z-ordered beds sleep in blocks
+    assert asleep_and_awake[1].sleeping_warp_share() == 0.0  # sleep off
+
+
 def test_sleeping_bed_is_the_awake_bed_at_rest(asleep_and_awake):
     """Dropping the sub-speed jitter moves no grain by more than a few hundredths of a radius."""
     on, off = asleep_and_awake

@@ -854,6 +854,16 @@ class SoilDEM:
         q = self.quiet_steps.numpy().reshape(self.num_envs, -1)
         return (q >= self.sleep_after).mean(axis=1)
 
+    def sleeping_warp_share(self, lanes: int = 32) -> float:
+        """Share of the groups of ``lanes`` consecutive grains (a CUDA warp of the force kernel) that are all asleep
+        now (host copy; diagnostics). A warp with one awake lane runs the whole force path, so this, not
+        :meth:`sleeping_share`, bounds what sleeping saves on a GPU. The last, partial group is dropped."""
+        if not self.sleep_enabled:
+            return 0.0
+        asleep = self.quiet_steps.numpy() >= self.sleep_after
+        n = asleep.size // lanes * lanes
+        return float(asleep[:n].reshape(-1, lanes).all(axis=1).mean()) if n else 0.0
+
     # ---------------------------------------------------------------------------------------------
     def rebuild_neighbors(self, only_due: bool = False) -> None:
         """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index); with ``only_due``
