@@ -123,7 +123,42 @@ def test_wake_zone_keeps_its_grains_awake(device):
     assert (q[~inside] >= dem.sleep_after).mean() > 0.5
 
 
-@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1)])
+@pytest.mark.parametrize("device", DEVICES)
+def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
+    """sim.sleep.compact (the force kernel over a list of the awake grains, built in any order of its runs on a GPU)
+    changes which thread computes a grain, not what it computes: a kicked bed with a wake zone evolves bitwise as with
+    the per-grain check inside the force kernel."""
+    import warp as wp
+
+    beds = soil(True, device, compact="false"), soil(True, device, compact="true")
+    assert (beds[0].sleep_compact, beds[1].sleep_compact) == (0, 1)
+    centre = beds[0].pos.numpy().mean(axis=0)
+    for b in beds:
+        b.simulate(SUBSTEPS)
+        frame = wp.array([wp.transform(wp.vec3(*centre.astype(float)), wp.quat_identity())], dtype=wp.transform,
+                         device=device)
+        b.set_wake_zones(frame, wp.array([wp.vec3(0.4, 0.3, 0.2)], dtype=wp.vec3, device=device), 1)
+        v = b.vel.numpy()
+        v[:: 97] = np.array([0.3, 0.0, -1.0], np.float32)  # kicks all over the bed, each waking its neighbours
+        b.vel.assign(v)
+        q = b.quiet_steps.numpy()
+        q[:: 97] = 0
+        b.quiet_steps.assign(q)
+    share = []
+    for _ in range(6):
+        for b in beds:
+            b.simulate(10)
+        share.append(float(beds[1].sleeping_share()[0]))
+        for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
+            assert np.array_equal(getattr(beds[0], k).numpy(), getattr(beds[1], k).numpy()), k
+    assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
+    c = beds[1]
+    c.compute_forces()  # the list holds every grain awake after the wake check, once
+    ids = c.awake_ids.numpy()[: c.awake_count.numpy()[0]]
+    assert np.array_equal(np.sort(ids), np.nonzero(c.quiet_steps.numpy() < c.sleep_after)[0])
+
+
+@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])
 def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
         soil(True, **{key: value})

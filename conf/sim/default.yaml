@@ -33,6 +33,7 @@ sleep:                  # grains at rest skip the force kernel and integration (
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
+  compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
 contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
   rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
 bed_bank:

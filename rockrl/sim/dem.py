@@ -24,7 +24,10 @@ Sleeping grains (``sim.sleep``, opt-in): a grain whose |v| and |omega| r stayed 
 does not move) until a list neighbour moves faster than that speed or it enters a wake zone (``set_wake_zones``:
 boxes around the world's bucket and rock, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
 awake neighbours (they gather its position). A wake reaches the neighbours in the next substep, as a force
-change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones.
+change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. With
+``sleep.compact`` (default when sleeping) the sleep check runs first (``wake_sleepers_kernel``), the awake grains are
+listed (``compact_awake_kernel``) and the force kernel runs over that list, so that GPU warps are full of awake grains;
+bitwise the same motion.
 
 The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
 the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
@@ -313,6 +316,9 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
         r_spring[i] = wp.vec3(0.0)
 
 
+AWAKE_RUN = wp.constant(32)  # grains per thread of compact_awake_kernel: one warp's worth
+
+
 @wp.func
 def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
                  nbr_count: wp.array(dtype=wp.int32), quiet_steps: wp.array(dtype=wp.int32),
@@ -333,9 +339,13 @@ def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(d
     return True
 
 
-def _soil_forces_kernel(implicit: bool):
+def _soil_forces_kernel(implicit: bool, compact: bool = False):
     """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
-    dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them."""
+    dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them.
+
+    ``compact`` (sim.sleep.compact): thread k computes the k-th awake grain of ``awake_ids`` (built by
+    ``wake_sleepers_kernel`` and ``compact_awake_kernel``, which also did the sleep check), so a GPU warp holds 32
+    awake grains instead of a mix with sleeping lanes that idle while the others gather."""
 
     @wp.kernel
     def soil_forces_kernel(
@@ -374,21 +384,28 @@ def _soil_forces_kernel(implicit: bool):
         wake_frame: wp.array(dtype=wp.transform),
         wake_half: wp.array(dtype=wp.vec3),
         zones_per_env: int,
+        awake_ids: wp.array(dtype=wp.int32),
+        awake_count: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
+        if wp.static(compact):
+            if i >= awake_count[0]:
+                return
+            i = awake_ids[i]
         xi = pos[i]
         ri = radius[i]
         env = i // particles_per_env
-        if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
-            if quiet_steps[i] >= sleep_after:
-                if stays_asleep(i, xi, ri, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half,
-                                zones_per_env):
-                    force[i] = wp.vec3(0.0)
-                    torque[i] = wp.vec3(0.0)
-                    return
-                # woken: awake again for sleep_after substeps at least. Other threads read quiet_steps[i] in
-                # this launch, but only to compare it with 0, which neither the old value nor 1 is
-                quiet_steps[i] = 1
+        if wp.static(not compact):  # (compact: wake_sleepers_kernel made this check)
+            if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
+                if quiet_steps[i] >= sleep_after:
+                    if stays_asleep(i, xi, ri, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half,
+                                    zones_per_env):
+                        force[i] = wp.vec3(0.0)
+                        torque[i] = wp.vec3(0.0)
+                        return
+                    # woken: awake again for sleep_after substeps at least. Other threads read quiet_steps[i] in
+                    # this launch, but only to compare it with 0, which neither the old value nor 1 is
+                    quiet_steps[i] = 1
         vi = vel[i]
         wi = omega[i]
         inv_mi = inv_mass[i]
@@ -470,8 +487,52 @@ def _soil_forces_kernel(implicit: bool):
     return soil_forces_kernel
 
 
-# the two specialisations, keyed by SoilDEM.implicit_damping (both built at import: one module, one compile)
-SOIL_FORCES_KERNELS = (_soil_forces_kernel(False), _soil_forces_kernel(True))
+# the specialisations, keyed by (SoilDEM.implicit_damping, SoilDEM.sleep_compact) (all built at import: one module,
+# one compile)
+SOIL_FORCES_KERNELS = {(m, c): _soil_forces_kernel(bool(m), bool(c)) for m in (0, 1) for c in (0, 1)}
+
+
+@wp.kernel
+def wake_sleepers_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
+                         nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32),
+                         sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
+                         wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3),
+                         zones_per_env: int, force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3)):
+    """sim.sleep.compact, before the force kernel: the sleep check that the plain force kernel makes per grain. A
+    sleeping grain that stays asleep gets force = torque = 0; a woken one quiet_steps = 1 (the same race-free write as
+    there: other threads only compare its value with 0)."""
+    i = wp.tid()
+    if quiet_steps[i] < sleep_after:
+        return
+    if stays_asleep(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, quiet_steps, wake_frame,
+                    wake_half, zones_per_env):
+        force[i] = wp.vec3(0.0)
+        torque[i] = wp.vec3(0.0)
+    else:
+        quiet_steps[i] = 1
+
+
+@wp.kernel
+def compact_awake_kernel(quiet_steps: wp.array(dtype=wp.int32), sleep_after: int, num_particles: int,
+                         awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
+    """The awake grains' indices into ``awake_ids[0:awake_count[0]]`` (awake_count zeroed before). Thread c takes the
+    run of AWAKE_RUN consecutive grains from c * AWAKE_RUN: one atomic per run reserves its slots and the run's
+    awake grains go there in index order, so a warp of the force kernel gathers from one or two runs of Z-ordered
+    neighbours. The runs land in any order; each grain's force does not depend on which thread computes it."""
+    c = wp.tid()
+    start = c * AWAKE_RUN
+    end = wp.min(start + AWAKE_RUN, num_particles)
+    n = int(0)
+    for i in range(start, end):
+        if quiet_steps[i] < sleep_after:
+            n += 1
+    if n == 0:
+        return
+    k = wp.atomic_add(awake_count, 0, n)
+    for i in range(start, end):
+        if quiet_steps[i] < sleep_after:
+            awake_ids[k] = i
+            k += 1
 
 
 @wp.func
@@ -828,6 +889,12 @@ class SoilDEM:
             require(self.sleep_speed > 0.0, "sim.sleep.speed", "must be > 0 (m/s)", self.sleep_speed)
             require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
         self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
+        # sim.sleep.compact: the force kernel runs over the awake grains only (awake_ids[0:awake_count[0]])
+        compact = cfg_get(sl, "compact", True)
+        require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
+        self.sleep_compact = 1 if (enabled and compact) else 0
+        self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
+        self.awake_count = wp.zeros(1, dtype=wp.int32, device=d)
         self.zones_per_env = 0
         self.wake_frame = wp.zeros(1, dtype=wp.transform, device=d)  # (num_envs * zones_per_env,): box pose, m
         self.wake_half = wp.zeros(1, dtype=wp.vec3, device=d)  # its half extents, m
@@ -894,15 +961,25 @@ class SoilDEM:
             self.rebuild_neighbors()
 
     def compute_forces(self) -> None:
-        """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed)."""
-        wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping], self.num_particles, inputs=[
+        """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
+        sim.sleep.compact, the sleep check first, then the list of awake grains, then the forces of those only."""
+        n, d = self.num_particles, self.device
+        if self.sleep_compact:
+            wp.launch(wake_sleepers_kernel, n, inputs=[
+                self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
+                self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, self.force, self.torque],
+                device=d)
+            self.awake_count.zero_()
+            wp.launch(compact_awake_kernel, (n + AWAKE_RUN - 1) // AWAKE_RUN, inputs=[
+                self.quiet_steps, self.sleep_after, n, self.awake_ids, self.awake_count], device=d)
+        wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.sleep_compact], n, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.wall_tspring, self.wall_rspring, self.wall_active, self.soil_soil, self.soil_ground, self.soil_wall,
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
             self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
-            self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env],
-            device=self.device)
+            self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env,
+            self.awake_ids, self.awake_count], device=d)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""
