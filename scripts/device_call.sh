@@ -2,7 +2,8 @@
 # On the GPU machine, as call B (after call A; see scripts/device_prepare.sh) or any later call on the same warm machine:
 # installs the stack if the machine is fresh, then runs one plan. Times in $OUT/times.txt, results under $OUT.
 #   bash scripts/device_call.sh ft       # fine-tune the shipped policy + 256-episode evaluation (device_finetune.sh), ~9 min
-#   bash scripts/device_call.sh bench    # world bench default vs sleep, shipped policy's train figure; GPU tests, ~6 min
+#   bash scripts/device_call.sh bench    # world bench default vs sleep (plain, compact), shipped policy's train figure;
+#                                        # GPU tests, ~7 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left).
 set -u
@@ -24,13 +25,14 @@ case $plan in
     FT_S=${FT_S:-330} bash scripts/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
-    ROWS="default|;sleep|sim.sleep.enabled=true" EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=4" \
-      bash scripts/device_bench.sh
+    ROWS="default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false;sleep_compact|sim.sleep.enabled=true" \
+      EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=4" bash scripts/device_bench.sh
     echo "bench at $(el) s" >> $OUT/times.txt
     for f in $OUT/bench_*.json; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
-print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'train_steps_per_s', 'asleep_share', 'gpu_mem_gb',
-                                   'list_overflows', 'skin_violations')})"; done
+print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'train_steps_per_s', 'asleep_share',
+                                   'asleep_warp_share', 'gpu_mem_gb', 'list_overflows', 'skin_violations')})"; done
+    (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
     gpu_tests ;;
   tests) gpu_tests ;;
   *) echo "unknown plan '$plan' (ft | bench | tests)"; exit 2 ;;
