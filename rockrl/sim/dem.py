@@ -339,6 +339,25 @@ def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(d
     return True
 
 
+@wp.func
+def sleep_check(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
+                nbr_count: wp.array(dtype=wp.int32), sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
+                wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int,
+                force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3)):
+    """The sleep check of grain i for this substep; True = it sleeps on (its force and torque are set to 0). A
+    sleeping grain that :func:`stays_asleep` says must wake is awake again for sleep_after substeps at least
+    (quiet_steps = 1): other threads read quiet_steps[i] in the same launch, but only to compare it with 0, which
+    neither the old value nor 1 is, so the write cannot race."""
+    if quiet_steps[i] < sleep_after:
+        return False
+    if stays_asleep(i, x, r, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half, zones_per_env):
+        force[i] = wp.vec3(0.0)
+        torque[i] = wp.vec3(0.0)
+        return True
+    quiet_steps[i] = 1
+    return False
+
+
 def _soil_forces_kernel(implicit: bool, compact: bool = False):
     """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them.
@@ -397,15 +416,9 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
         env = i // particles_per_env
         if wp.static(not compact):  # (compact: wake_sleepers_kernel made this check)
             if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
-                if quiet_steps[i] >= sleep_after:
-                    if stays_asleep(i, xi, ri, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half,
-                                    zones_per_env):
-                        force[i] = wp.vec3(0.0)
-                        torque[i] = wp.vec3(0.0)
-                        return
-                    # woken: awake again for sleep_after substeps at least. Other threads read quiet_steps[i] in
-                    # this launch, but only to compare it with 0, which neither the old value nor 1 is
-                    quiet_steps[i] = 1
+                if sleep_check(i, xi, ri, env, nbr_index, nbr_count, sleep_after, quiet_steps, wake_frame, wake_half,
+                               zones_per_env, force, torque):
+                    return
         vi = vel[i]
         wi = omega[i]
         inv_mi = inv_mass[i]
@@ -498,18 +511,11 @@ def wake_sleepers_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=fl
                          sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
                          wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3),
                          zones_per_env: int, force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3)):
-    """sim.sleep.compact, before the force kernel: the sleep check that the plain force kernel makes per grain. A
-    sleeping grain that stays asleep gets force = torque = 0; a woken one quiet_steps = 1 (the same race-free write as
-    there: other threads only compare its value with 0)."""
+    """sim.sleep.compact, before the force kernel: the :func:`sleep_check` that the plain force kernel makes per
+    grain, so that the awake list is built from its outcome."""
     i = wp.tid()
-    if quiet_steps[i] < sleep_after:
-        return
-    if stays_asleep(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, quiet_steps, wake_frame,
-                    wake_half, zones_per_env):
-        force[i] = wp.vec3(0.0)
-        torque[i] = wp.vec3(0.0)
-    else:
-        quiet_steps[i] = 1
+    sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after, quiet_steps,
+                wake_frame, wake_half, zones_per_env, force, torque)
 
 
 @wp.kernel
