@@ -242,8 +242,11 @@ def main(argv=None):
 
 
 def drag_stats(row: dict, tr: dict | None) -> tuple[int, float]:
-    """(drag steps, rock x displacement during the drag, m: > 0 = pushed toward the machine)."""
+    """(drag steps, rock x displacement during the drag, m: > 0 = pushed toward the machine). A policy has no
+    phases: (-1, the rock's x displacement from the dig's start to its capture, or to the end if never captured)."""
     tg, tc = row["t_drag"], row["t_curl"]
+    if tg < 0 and row["final_phase"] == "-":
+        return -1, float(row["rock_dx_before_capture"])
     if tr is None or tg < 0 or tc < 0:
         return -1, math.nan
     return tc - tg, float(tr["rock"][tc][0] - tr["rock"][tg][0])
