@@ -5,7 +5,8 @@
 #   bash scripts/device_call.sh bench    # world bench default vs sleep (plain, compact), shipped policy's train figure;
 #                                        # GPU tests, ~7 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
-# Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left).
+# Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
+# (device_bench.sh's ROWS) and TRAIN_ITERS (4) for a shorter bench.
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
@@ -25,8 +26,8 @@ case $plan in
     FT_S=${FT_S:-330} bash scripts/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
-    ROWS="default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false;sleep_compact|sim.sleep.enabled=true" \
-      EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=4" bash scripts/device_bench.sh
+    ROWS=${BENCH_ROWS:-"default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false;sleep_compact|sim.sleep.enabled=true"} \
+      EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4}" bash scripts/device_bench.sh
     echo "bench at $(el) s" >> $OUT/times.txt
     for f in $OUT/bench_*.json; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
