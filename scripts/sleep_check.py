@@ -2,7 +2,8 @@
 with sleep off and on, stepped in lockstep in one process (off, on, off, on, ...), so that a drift of this machine's
 speed weighs on both alike. Prints, per mode: the world's step time, the share of grains asleep (mean, min, max
 over the control steps) and of warps of 32 consecutive grains all asleep (what a GPU can skip), success at the
-first done, the rock's final position and the mean |cylinder force| (kN) per joint; then the largest difference of the rock trajectory between the modes.
+first done, the rock's final position and the mean |cylinder force| (kN) per joint; then the largest difference of
+the rock trajectory between the modes.
 
     PYTHONPATH=. python scripts/sleep_check.py [scenario] [steps] [overrides ...]
     PYTHONPATH=. python scripts/sleep_check.py sand 500 sim.sleep.speed=0.03
@@ -59,7 +60,8 @@ for k in range(steps):
 for name, r in runs.items():
     share = np.array(r.share)
     print(f"sleep {name}: {steps} steps, world.step {r.world_s:.1f} s; asleep share mean {share.mean():.3f} min "
-          f"{share.min():.3f} max {share.max():.3f}; warps of 32 all asleep, mean {np.mean(r.warp_share):.3f}; success at first done {r.success}; final rock "
+          f"{share.min():.3f} max {share.max():.3f}; warps of 32 all asleep, mean {np.mean(r.warp_share):.3f}; "
+          f"success at first done {r.success}; final rock "
           f"{np.round(r.rock[-1], 3).tolist()}; mean |cylinder force| kN {np.round(np.mean(r.force, axis=(0, 1)), 1).tolist()}")
 on, off = runs["on"], runs["off"]
 d = np.linalg.norm(np.array(on.rock) - np.array(off.rock), axis=-1)

@@ -56,12 +56,17 @@ def test_settled_bed_falls_asleep_and_then_does_not_move(asleep_and_awake):
 def test_warp_share_counts_groups_of_32_all_asleep(asleep_and_awake):
     """The GPU-relevant share: a group of 32 consecutive grains counts only when every one sleeps."""
     dem = asleep_and_awake[0]
-    asleep = dem.quiet_steps.numpy() >= dem.sleep_after
-    n = asleep.size // 32 * 32
-    expected = asleep[:n].reshape(-1, 32).all(axis=1).mean()
-    assert dem.sleeping_warp_share() == pytest.approx(expected)
     assert 0.0 < dem.sleeping_warp_share() <= float(dem.sleeping_share()[0])  # Z-ordered beds sleep in blocks
     assert asleep_and_awake[1].sleeping_warp_share() == 0.0  # sleep off
+    saved = dem.quiet_steps.numpy().copy()
+    groups = dem.num_particles // 32
+    q = np.full(dem.num_particles, dem.sleep_after, np.int32)  # every grain asleep ...
+    q[5] = 0  # ... but one lane of group 0,
+    q[32 * 3 + 31] = 3  # one of group 3 (quiet, not yet asleep),
+    q[32 * groups:] = 0  # and the partial last group, which is not counted
+    dem.quiet_steps.assign(q)
+    assert dem.sleeping_warp_share() == pytest.approx((groups - 2) / groups)
+    dem.quiet_steps.assign(saved)
 
 
 def test_sleeping_bed_is_the_awake_bed_at_rest(asleep_and_awake):

@@ -920,20 +920,21 @@ class SoilDEM:
     def sleep_enabled(self) -> bool:
         return self.sleep_after > 0
 
+    def asleep_mask(self) -> np.ndarray:
+        """Per grain, whether it is asleep now (host copy, shape (num_envs * P,); all False with sleep off)."""
+        if not self.sleep_enabled:
+            return np.zeros(self.num_particles, dtype=bool)
+        return self.quiet_steps.numpy() >= self.sleep_after
+
     def sleeping_share(self) -> np.ndarray:
         """Per-env share of the grains asleep now (host copy; diagnostics)."""
-        if not self.sleep_enabled:
-            return np.zeros(self.num_envs)
-        q = self.quiet_steps.numpy().reshape(self.num_envs, -1)
-        return (q >= self.sleep_after).mean(axis=1)
+        return self.asleep_mask().reshape(self.num_envs, -1).mean(axis=1)
 
     def sleeping_warp_share(self, lanes: int = 32) -> float:
         """Share of the groups of ``lanes`` consecutive grains (a CUDA warp of the force kernel) that are all asleep
         now (host copy; diagnostics). A warp with one awake lane runs the whole force path, so this, not
         :meth:`sleeping_share`, bounds what sleeping saves on a GPU. The last, partial group is dropped."""
-        if not self.sleep_enabled:
-            return 0.0
-        asleep = self.quiet_steps.numpy() >= self.sleep_after
+        asleep = self.asleep_mask()
         n = asleep.size // lanes * lanes
         return float(asleep[:n].reshape(-1, lanes).all(axis=1).mean()) if n else 0.0
 
