@@ -34,7 +34,7 @@ import warp as wp
 
 from rockrl.errors import CheckpointError, ConfigError, RockRLError
 from rockrl.sim.contact import ContactMaterial, contact_force
-from rockrl.sim.dem import SoilDEM, integrate_kernel, plane_contact_wrench
+from rockrl.sim.dem import INTEGRATE_KERNELS, SoilDEM, plane_contact_wrench
 from rockrl.sim.warp_utils import resolve_device
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -104,11 +104,11 @@ def naive_substep(dem: SoilDEM) -> None:
         dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.particles_per_env,
         dem.soil_soil, dem.soil_ground, dem.soil_wall, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
         dem.gravity, dem.dt, dem.force, dem.torque], device=dem.device)
-    wp.launch(integrate_kernel, dem.num_particles, inputs=[
+    wp.launch(INTEGRATE_KERNELS[0], dem.num_particles, inputs=[
         dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.inv_inertia, dem.force, dem.torque,
         dem.pos_at_rebuild, dem.particles_per_env, 1e30, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
         dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang, 1e30, dem.rebuild_due,
-        0, 0.0, dem.quiet_steps], device=dem.device)  # the naive reference kernel is explicit only, never sleeps
+        0, 0.0, dem.quiet_steps, dem.awake_ids, dem.awake_count], device=dem.device)  # explicit only, never sleeps
 
 
 def load_sim_cfg(name: str = "default"):

@@ -557,85 +557,100 @@ def velocity_update(i: int, vel: wp.array(dtype=wp.vec3), omega: wp.array(dtype=
     return v, w
 
 
-@wp.kernel
-def integrate_kernel(
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    omega: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    inv_inertia: wp.array(dtype=float),
-    force: wp.array(dtype=wp.vec3),
-    torque: wp.array(dtype=wp.vec3),
-    pos_at_rebuild: wp.array(dtype=wp.vec3),
-    particles_per_env: int,
-    half_skin: float,
-    x_min: float,
-    x_max: float,
-    y_half: float,
-    z_bottom: float,
-    dt: float,
-    out_of_bed_count: wp.array(dtype=wp.int32),
-    skin_violation_count: wp.array(dtype=wp.int32),
-    implicit: int,
-    damp_lin: wp.array(dtype=float),
-    damp_ang: wp.array(dtype=float),
-    rebuild_trigger: float,
-    rebuild_due: wp.array(dtype=wp.int32),
-    sleep_after: int,
-    sleep_speed: float,
-    quiet_steps: wp.array(dtype=wp.int32),
-):
-    i = wp.tid()
-    env = i // particles_per_env
-    if sleep_after > 0:
-        if quiet_steps[i] >= sleep_after:
-            return  # asleep (and not woken by the force kernel): at rest, v = omega = 0, nothing to integrate
-    v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
-    x = pos[i] + v * dt
-    # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
-    r = radius[i]
-    out = int(0)
-    if x[0] < x_min:
-        x = wp.vec3(x_min + r, x[1], x[2])
-        v = wp.vec3(wp.max(v[0], 0.0), v[1], v[2])
-        out = 1
-    if x[0] > x_max:
-        x = wp.vec3(x_max - r, x[1], x[2])
-        v = wp.vec3(wp.min(v[0], 0.0), v[1], v[2])
-        out = 1
-    if x[1] < -y_half:
-        x = wp.vec3(x[0], -y_half + r, x[2])
-        v = wp.vec3(v[0], wp.max(v[1], 0.0), v[2])
-        out = 1
-    if x[1] > y_half:
-        x = wp.vec3(x[0], y_half - r, x[2])
-        v = wp.vec3(v[0], wp.min(v[1], 0.0), v[2])
-        out = 1
-    if x[2] < z_bottom:
-        x = wp.vec3(x[0], x[1], z_bottom + r)
-        v = wp.vec3(v[0], v[1], wp.max(v[2], 0.0))
-        out = 1
-    if out != 0:
-        wp.atomic_add(out_of_bed_count, env, 1)
-    moved = wp.length(x - pos_at_rebuild[i])
-    if moved > rebuild_trigger:
-        rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
-    if moved > half_skin:
-        wp.atomic_add(skin_violation_count, env, 1)
-    if sleep_after > 0:
-        # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
-        # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped)
-        q = int(0)
-        if wp.max(wp.length(v), wp.length(w) * r) < sleep_speed:
-            q = wp.min(quiet_steps[i] + 1, sleep_after)
-        if q >= sleep_after:
-            v = wp.vec3(0.0)
-            w = wp.vec3(0.0)
-        quiet_steps[i] = q
-    vel[i] = v
-    omega[i] = w
-    pos[i] = x
+def _integrate_kernel(compact: bool):
+    """The integrator; ``compact`` (sim.sleep.compact): thread k integrates the k-th grain of the awake list that the
+    force kernel ran over (the soil-body kernel between them wakes no grain), so sleeping grains cost no lane."""
+
+    @wp.kernel
+    def integrate_kernel(
+        pos: wp.array(dtype=wp.vec3),
+        vel: wp.array(dtype=wp.vec3),
+        omega: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
+        inv_inertia: wp.array(dtype=float),
+        force: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        pos_at_rebuild: wp.array(dtype=wp.vec3),
+        particles_per_env: int,
+        half_skin: float,
+        x_min: float,
+        x_max: float,
+        y_half: float,
+        z_bottom: float,
+        dt: float,
+        out_of_bed_count: wp.array(dtype=wp.int32),
+        skin_violation_count: wp.array(dtype=wp.int32),
+        implicit: int,
+        damp_lin: wp.array(dtype=float),
+        damp_ang: wp.array(dtype=float),
+        rebuild_trigger: float,
+        rebuild_due: wp.array(dtype=wp.int32),
+        sleep_after: int,
+        sleep_speed: float,
+        quiet_steps: wp.array(dtype=wp.int32),
+        awake_ids: wp.array(dtype=wp.int32),
+        awake_count: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        if wp.static(compact):
+            if i >= awake_count[0]:
+                return
+            i = awake_ids[i]
+        env = i // particles_per_env
+        if sleep_after > 0:
+            if quiet_steps[i] >= sleep_after:
+                return  # asleep (and not woken by the force kernel): at rest, v = omega = 0, nothing to integrate
+        v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
+        x = pos[i] + v * dt
+        # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
+        r = radius[i]
+        out = int(0)
+        if x[0] < x_min:
+            x = wp.vec3(x_min + r, x[1], x[2])
+            v = wp.vec3(wp.max(v[0], 0.0), v[1], v[2])
+            out = 1
+        if x[0] > x_max:
+            x = wp.vec3(x_max - r, x[1], x[2])
+            v = wp.vec3(wp.min(v[0], 0.0), v[1], v[2])
+            out = 1
+        if x[1] < -y_half:
+            x = wp.vec3(x[0], -y_half + r, x[2])
+            v = wp.vec3(v[0], wp.max(v[1], 0.0), v[2])
+            out = 1
+        if x[1] > y_half:
+            x = wp.vec3(x[0], y_half - r, x[2])
+            v = wp.vec3(v[0], wp.min(v[1], 0.0), v[2])
+            out = 1
+        if x[2] < z_bottom:
+            x = wp.vec3(x[0], x[1], z_bottom + r)
+            v = wp.vec3(v[0], v[1], wp.max(v[2], 0.0))
+            out = 1
+        if out != 0:
+            wp.atomic_add(out_of_bed_count, env, 1)
+        moved = wp.length(x - pos_at_rebuild[i])
+        if moved > rebuild_trigger:
+            rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
+        if moved > half_skin:
+            wp.atomic_add(skin_violation_count, env, 1)
+        if sleep_after > 0:
+            # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
+            # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped)
+            q = int(0)
+            if wp.max(wp.length(v), wp.length(w) * r) < sleep_speed:
+                q = wp.min(quiet_steps[i] + 1, sleep_after)
+            if q >= sleep_after:
+                v = wp.vec3(0.0)
+                w = wp.vec3(0.0)
+            quiet_steps[i] = q
+        vel[i] = v
+        omega[i] = w
+        pos[i] = x
+
+    return integrate_kernel
+
+
+INTEGRATE_KERNELS = {c: _integrate_kernel(bool(c)) for c in (0, 1)}  # keyed by SoilDEM.sleep_compact
 
 
 # --------------------------------------------------------------------------------------------------
@@ -989,14 +1004,15 @@ class SoilDEM:
             self.awake_ids, self.awake_count], device=d)
 
     def integrate(self) -> None:
-        """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check."""
-        wp.launch(integrate_kernel, self.num_particles, inputs=[
+        """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check. With
+        sim.sleep.compact, over the awake list of the last ``compute_forces``."""
+        wp.launch(INTEGRATE_KERNELS[self.sleep_compact], self.num_particles, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
             self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
             self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
-            self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps],
-            device=self.device)
+            self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps,
+            self.awake_ids, self.awake_count], device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.
