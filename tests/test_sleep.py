@@ -158,9 +158,12 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
             assert np.array_equal(getattr(beds[0], k).numpy(), getattr(beds[1], k).numpy()), k
     assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
     c = beds[1]
-    c.compute_forces()  # the list holds every grain awake after the wake check, once
-    ids = c.awake_ids.numpy()[: c.awake_count.numpy()[0]]
-    assert np.array_equal(np.sort(ids), np.nonzero(c.quiet_steps.numpy() < c.sleep_after)[0])
+    c.compute_forces()  # the list: every grain awake after the wake check, then every sleeping one, each once
+    ids, (n_awake, n_asleep) = c.awake_ids.numpy(), c.awake_count.numpy()
+    assert n_awake + n_asleep == c.num_particles
+    awake = c.quiet_steps.numpy() < c.sleep_after
+    assert np.array_equal(np.sort(ids[:n_awake]), np.nonzero(awake)[0])
+    assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
 
 
 @pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])

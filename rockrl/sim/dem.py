@@ -521,10 +521,12 @@ def wake_sleepers_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=fl
 @wp.kernel
 def compact_awake_kernel(quiet_steps: wp.array(dtype=wp.int32), sleep_after: int, num_particles: int,
                          awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
-    """The awake grains' indices into ``awake_ids[0:awake_count[0]]`` (awake_count zeroed before). Thread c takes the
-    run of AWAKE_RUN consecutive grains from c * AWAKE_RUN: one atomic per run reserves its slots and the run's
-    awake grains go there in index order, so a warp of the force kernel gathers from one or two runs of Z-ordered
-    neighbours. The runs land in any order; each grain's force does not depend on which thread computes it."""
+    """Partition the grains: the awake ones into ``awake_ids[0:awake_count[0]]``, the sleeping ones into the tail
+    ``awake_ids[num_particles - awake_count[1]:]`` (awake_count zeroed before; the two parts fill all of awake_ids).
+    Thread c takes the run of AWAKE_RUN consecutive grains from c * AWAKE_RUN: one atomic per run and part reserves
+    its slots and the run's grains go there in index order, so a warp of the force kernel gathers from one or two runs
+    of Z-ordered neighbours, and a warp of the soil-body kernel takes one path. The runs land in any order; each
+    grain's force does not depend on which thread computes it."""
     c = wp.tid()
     start = c * AWAKE_RUN
     end = wp.min(start + AWAKE_RUN, num_particles)
@@ -532,13 +534,19 @@ def compact_awake_kernel(quiet_steps: wp.array(dtype=wp.int32), sleep_after: int
     for i in range(start, end):
         if quiet_steps[i] < sleep_after:
             n += 1
-    if n == 0:
-        return
-    k = wp.atomic_add(awake_count, 0, n)
+    k = int(0)
+    if n > 0:
+        k = wp.atomic_add(awake_count, 0, n)
+    j = int(0)
+    if n < end - start:
+        j = num_particles - wp.atomic_add(awake_count, 1, end - start - n) - (end - start - n)
     for i in range(start, end):
         if quiet_steps[i] < sleep_after:
             awake_ids[k] = i
             k += 1
+        else:
+            awake_ids[j] = i
+            j += 1
 
 
 @wp.func
@@ -910,12 +918,13 @@ class SoilDEM:
             require(self.sleep_speed > 0.0, "sim.sleep.speed", "must be > 0 (m/s)", self.sleep_speed)
             require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
         self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
-        # sim.sleep.compact: the force kernel runs over the awake grains only (awake_ids[0:awake_count[0]])
+        # sim.sleep.compact: the force kernel and the integrator run over the awake grains only
+        # (awake_ids[0:awake_count[0]]), the world's soil-body kernel over awake_ids, the awake grains first
         compact = cfg_get(sl, "compact", True)
         require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
         self.sleep_compact = 1 if (enabled and compact) else 0
         self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
-        self.awake_count = wp.zeros(1, dtype=wp.int32, device=d)
+        self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see compact_awake_kernel
         self.zones_per_env = 0
         self.wake_frame = wp.zeros(1, dtype=wp.transform, device=d)  # (num_envs * zones_per_env,): box pose, m
         self.wake_half = wp.zeros(1, dtype=wp.vec3, device=d)  # its half extents, m

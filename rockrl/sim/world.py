@@ -264,9 +264,11 @@ ACTIVE_BUCKET = wp.constant(1)
 ACTIVE_ROCK = wp.constant(2)
 
 
-def _soil_body_contacts_kernel(implicit: bool):
+def _soil_body_contacts_kernel(implicit: bool, compact: bool):
     """soil_body_contacts for one damping mode (sim.contact_damping), fixed at compile time as the soil force
-    kernel is (rockrl.sim.dem.SOIL_FORCES_KERNELS): the explicit default does not carry the implicit registers."""
+    kernel is (rockrl.sim.dem.SOIL_FORCES_KERNELS): the explicit default does not carry the implicit registers.
+    ``compact`` (sim.sleep.compact): thread k takes grain ``awake_ids[k]`` (the awake grains first, then the sleeping
+    ones: SoilDEM.compute_forces), so that a warp's lanes take one path."""
 
     @wp.kernel
     def soil_body_contacts(
@@ -314,12 +316,15 @@ def _soil_body_contacts_kernel(implicit: bool):
         damp_ang: wp.array(dtype=float),
         sleep_after: int,
         quiet_steps: wp.array(dtype=wp.int32),
+        awake_ids: wp.array(dtype=wp.int32),
     ):
         """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
         ``hist_active``: bits ACTIVE_BUCKET / ACTIVE_ROCK set = that history may be non-zero, clear = it is zero
         (a grain away from the bucket and rock costs no history traffic). With implicit damping these contacts join the grain's implicit dashpots (their diagonal damping
         added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
         i = wp.tid()
+        if wp.static(compact):
+            i = awake_ids[i]
         if inv_mass[i] <= 0.0:
             return
         if sleep_after > 0:
@@ -420,7 +425,10 @@ def _soil_body_contacts_kernel(implicit: bool):
     return soil_body_contacts
 
 
-SOIL_BODY_CONTACTS_KERNELS = (_soil_body_contacts_kernel(False), _soil_body_contacts_kernel(True))
+# keyed by (SoilDEM.implicit_damping, SoilDEM.sleep_compact)
+SOIL_BODY_CONTACTS_KERNELS = {(m, c): _soil_body_contacts_kernel(bool(m), bool(c)) for m in (0, 1) for c in (0, 1)}
+
+
 @wp.kernel
 def rock_contacts(
     spheres_per_env: int,
@@ -1129,7 +1137,8 @@ class World:
                     self.bucket_xform, self.bucket_box_centre, self.bucket_box_half, self.rock_pos,
                     self.rock_bound_radius, soil.cutoff_extra, self.wake_frame, self.wake_half])
             soil.compute_forces()
-            wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
+            wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping, soil.sleep_compact], N * self.particles_per_env,
+                      device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
                 soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
                 self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
@@ -1138,7 +1147,8 @@ class World:
                 self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
-                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, soil.sleep_after, soil.quiet_steps])
+                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, soil.sleep_after, soil.quiet_steps,
+                soil.awake_ids])
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
