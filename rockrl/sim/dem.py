@@ -863,6 +863,8 @@ class SoilDEM:
         self.cells_per_env = self.nx * self.ny * self.nz
         require(self.num_envs * self.cells_per_env < 2**31 - 1, "sim.num_envs", "grid too large for int32 keys",
                 self.num_envs)
+        # the keys' significant bits: the radix sort passes over these only (24 of 32 at 4096 envs: 3 passes, not 4)
+        self.key_bits = max(1, (self.num_envs * self.cells_per_env - 1).bit_length())
 
         n, s, d = self.num_particles, self.max_neighbors, device
         z3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
@@ -971,7 +973,7 @@ class SoilDEM:
         wp.launch(clear_cell_ranges_kernel, n, inputs=[self._keys, self._cell_start, self._cell_end], device=d)
         wp.launch(cell_keys_kernel, n, inputs=[self.pos, self.particles_per_env, self.grid_origin, inv_cell,
                                                self.nx, self.ny, self.nz, self._keys, self._values], device=d)
-        wp.utils.radix_sort_pairs(self._keys, self._values, n)
+        wp.utils.radix_sort_pairs(self._keys, self._values, n, 0, self.key_bits)
         wp.launch(cell_ranges_kernel, n, inputs=[self._keys, n, self._cell_start, self._cell_end], device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
@@ -982,14 +984,15 @@ class SoilDEM:
         if only_due:
             self.rebuild_due.zero_()
 
+    def rebuild_scheduled(self, substep: int) -> bool:
+        """Whether ``substep`` (a host count, so a captured sequence replays it) sorts the grid and rebuilds lists:
+        fixed, every ``rebuild_interval``: all envs; adaptive, every ``check_interval``: the envs that are due."""
+        return substep % (self.check_interval if self.rebuild_mode == "adaptive" else self.rebuild_interval) == 0
+
     def rebuild_if_scheduled(self, substep: int) -> None:
-        """The rebuild of ``substep`` (a host count, so a captured sequence replays it): fixed, every
-        ``rebuild_interval``: all envs; adaptive, every ``check_interval``: the envs that are due."""
-        if self.rebuild_mode == "adaptive":
-            if substep % self.check_interval == 0:
-                self.rebuild_neighbors(only_due=True)
-        elif substep % self.rebuild_interval == 0:
-            self.rebuild_neighbors()
+        """The rebuild of ``substep``, if :meth:`rebuild_scheduled`."""
+        if self.rebuild_scheduled(substep):
+            self.rebuild_neighbors(only_due=self.rebuild_mode == "adaptive")
 
     def compute_forces(self) -> None:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
