@@ -14,6 +14,9 @@ plan=${1:?"plan: ft | bench | tests"}
 bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
+if [ -f .device/c/kcache.tar.xz ]; then  # the kernels compiled here for sm_90 (scripts/warp_cache.py): no NVRTC run
+  mkdir -p /tmp/kcache && tar xJf .device/c/kcache.tar.xz -C /tmp/kcache && export WARP_CACHE_PATH=/tmp/kcache
+fi
 echo "installed at $(el) s ($(nvidia-smi --query-gpu=name --format=csv,noheader))" >> $OUT/times.txt
 gpu_tests() {
   timeout $(( ${LIMIT_S:-570} - $(el) )) python3 -m pytest -q -n 0 -m gpu -p no:cacheprovider -rA \
@@ -38,4 +41,6 @@ print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'train_steps_p
   tests) gpu_tests ;;
   *) echo "unknown plan '$plan' (ft | bench | tests)"; exit 2 ;;
 esac
+[ -n "${WARP_CACHE_PATH:-}" ] && echo "kernel cache after the run (a new hash = a module the cache missed):" \
+  $(ls $WARP_CACHE_PATH/*/) >> $OUT/times.txt
 cat $OUT/times.txt

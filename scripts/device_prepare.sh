@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Here (the CPU machine), once per checkout and again after each commit: stage the GPU machine's packages
 # (../shared/device/stage.sh -> .device/a, .device/b) unless present, and .device/c: the pytest + xdist wheels
-# (the GPU machine has no pytest) and the commit the GPU copy reports (it has no usable git history). All git-ignored.
+# (the GPU machine has no pytest), the commit the GPU copy reports (it has no usable git history) and the GPU
+# machine's Warp kernel cache (scripts/warp_cache.py). All git-ignored.
 # Then, on the GPU machine (../shared/device/README.md), two calls back to back:
 #   A: carry [".device/a"]                                   mkdir -p /root/stage && cp .device/a/* /root/stage/
 #   B: carry [".device/b", ".device/c", "outputs/cache/beds"] bash scripts/device_call.sh <plan>
@@ -12,5 +13,13 @@ mkdir -p .device/c/wheels
 ls .device/c/wheels/pytest-*.whl > /dev/null 2>&1 || \
   pip download -q --no-deps -d .device/c/wheels pytest iniconfig pluggy packaging pytest-xdist execnet
 git rev-parse --short HEAD > .device/c/commit.txt
+# the GPU machine's Warp kernel cache, built here (scripts/warp_cache.py, ~6 min) when rockrl's sources changed;
+# KCACHE=0 skips it (the GPU machine then compiles, ~2-4 min of device time)
+src=$(find rockrl -name '*.py' | sort | xargs cat | sha1sum | cut -c1-12)
+if [ "${KCACHE:-1}" = 1 ] && [ "$(cat .device/c/kcache.src 2>/dev/null)" != "$src" ]; then
+  [ -x .device/py312/bin/python ] || { python3.12 -m venv .device/py312 && \
+    .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
+  PYTHONPATH=$PWD .device/py312/bin/python scripts/warp_cache.py .device/c/kcache.tar.xz && echo "$src" > .device/c/kcache.src
+fi
 [ -z "$(git status --porcelain --untracked-files=no)" ] || echo "note: uncommitted changes; the GPU copy will say $(cat .device/c/commit.txt)"
 echo "ready: .device/{a,b,c} ($(du -sh .device | cut -f1)), commit $(cat .device/c/commit.txt)"
