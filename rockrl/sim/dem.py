@@ -342,17 +342,15 @@ def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(d
 @wp.func
 def sleep_check(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
                 nbr_count: wp.array(dtype=wp.int32), sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
-                wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int,
-                force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3)):
-    """The sleep check of grain i for this substep; True = it sleeps on (its force and torque are set to 0). A
+                wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
+    """The sleep check of grain i for this substep; True = it sleeps on (its force and torque stay the zeros that
+    ``integrate_kernel`` wrote when it fell asleep, so a sleeper costs no write here). A
     sleeping grain that :func:`stays_asleep` says must wake is awake again for sleep_after substeps at least
     (quiet_steps = 1): other threads read quiet_steps[i] in the same launch, but only to compare it with 0, which
     neither the old value nor 1 is, so the write cannot race."""
     if quiet_steps[i] < sleep_after:
         return False
     if stays_asleep(i, x, r, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half, zones_per_env):
-        force[i] = wp.vec3(0.0)
-        torque[i] = wp.vec3(0.0)
         return True
     quiet_steps[i] = 1
     return False
@@ -417,7 +415,7 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
         if wp.static(not compact):  # (compact: wake_sleepers_kernel made this check)
             if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
                 if sleep_check(i, xi, ri, env, nbr_index, nbr_count, sleep_after, quiet_steps, wake_frame, wake_half,
-                               zones_per_env, force, torque):
+                               zones_per_env):
                     return
         vi = vel[i]
         wi = omega[i]
@@ -510,12 +508,14 @@ def wake_sleepers_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=fl
                          nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32),
                          sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
                          wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3),
-                         zones_per_env: int, force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3)):
+                         zones_per_env: int):
     """sim.sleep.compact, before the force kernel: the :func:`sleep_check` that the plain force kernel makes per
     grain, so that the awake list is built from its outcome."""
     i = wp.tid()
+    if quiet_steps[i] < sleep_after:
+        return  # awake: nothing to check (and its position is not read)
     sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after, quiet_steps,
-                wake_frame, wake_half, zones_per_env, force, torque)
+                wake_frame, wake_half, zones_per_env)
 
 
 @wp.kernel
@@ -643,13 +643,16 @@ def _integrate_kernel(compact: bool):
             wp.atomic_add(skin_violation_count, env, 1)
         if sleep_after > 0:
             # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
-            # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped)
+            # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped) and its force is
+            # zeroed once, here, after its last use: no kernel reads a sleeper's force, which stays 0 until it wakes
             q = int(0)
             if wp.max(wp.length(v), wp.length(w) * r) < sleep_speed:
                 q = wp.min(quiet_steps[i] + 1, sleep_after)
             if q >= sleep_after:
                 v = wp.vec3(0.0)
                 w = wp.vec3(0.0)
+                force[i] = wp.vec3(0.0)
+                torque[i] = wp.vec3(0.0)
             quiet_steps[i] = q
         vel[i] = v
         omega[i] = w
@@ -1001,8 +1004,7 @@ class SoilDEM:
         if self.sleep_compact:
             wp.launch(wake_sleepers_kernel, n, inputs=[
                 self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
-                self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, self.force, self.torque],
-                device=d)
+                self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env], device=d)
             self.awake_count.zero_()
             wp.launch(compact_awake_kernel, (n + AWAKE_RUN - 1) // AWAKE_RUN, inputs=[
                 self.quiet_steps, self.sleep_after, n, self.awake_ids, self.awake_count], device=d)
