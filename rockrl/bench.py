@@ -346,18 +346,22 @@ def parse_args(argv) -> dict:
     out = {}
     for a in argv:
         if "=" not in a:
-            raise ConfigError(f"bench: arguments are key=value, got {a!r}")
+            raise ConfigError(f"bench: arguments are key=value (--help for the keys), got {a!r}")
         k, v = a.split("=", 1)
         out[k.strip()] = v.strip()
     return out
 
 
 def main(argv=None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(__doc__)
+        return 0
     known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
              "profile", "train_iters", "policy"}
-    unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
     try:
+        args = parse_args(argv)
+        unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
         if unknown:
             raise ConfigError(f"bench: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
         part = args.get("part", "soil")

@@ -5,12 +5,13 @@
 #   bash scripts/device_call.sh bench    # world bench default vs sleep (plain, compact), shipped policy's train figure;
 #                                        # GPU tests, ~7 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
+#   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS) and TRAIN_ITERS (4) for a shorter bench.
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
-plan=${1:?"plan: ft | bench | tests"}
+plan=${1:?"plan: ft | bench | tests | sweep"}
 bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
@@ -38,8 +39,12 @@ print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'train_steps_p
                                    'asleep_warp_share', 'gpu_mem_gb', 'list_overflows', 'skin_violations')})"; done
     (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
     gpu_tests ;;
+  sweep)  # the num_envs sweep with the naive reference, of SWEEP (default: sleep with the awake list)
+    python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
+      profile=1 ${SWEEP-sim.sleep.enabled=true} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
+    echo "sweep rc $? at $(el) s" >> $OUT/times.txt; tail -8 $OUT/bench_sweep.log ;;
   tests) gpu_tests ;;
-  *) echo "unknown plan '$plan' (ft | bench | tests)"; exit 2 ;;
+  *) echo "unknown plan '$plan' (ft | bench | tests | sweep)"; exit 2 ;;
 esac
 [ -n "${WARP_CACHE_PATH:-}" ] && echo "kernel cache after the run (a new hash = a module the cache missed):" \
   $(ls $WARP_CACHE_PATH/*/) >> $OUT/times.txt

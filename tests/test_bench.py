@@ -25,8 +25,11 @@ def test_world_bench_writes_every_key_per_num_envs(tmp_path, capsys):
 def test_bench_rejects_unknown_keys_and_parts(capsys):
     assert bench.main(["part=world", "num_env=4"]) == 2
     assert bench.main(["part=fluid"]) == 2
+    assert bench.main(["world"]) == 2  # not key=value: one line, no traceback
     err = capsys.readouterr().err
     assert "unknown key(s) ['num_env']" in err and "part must be soil or world" in err
+    assert "arguments are key=value" in err and len(err.strip().splitlines()) == 3, err
+    assert bench.main(["--help"]) == 0 and "part=world" in capsys.readouterr().out
 
 
 def test_train_figure_from_trained_weights_and_bad_bench_values_are_one_line_errors(tmp_path, capsys):
