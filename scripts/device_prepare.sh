@@ -13,9 +13,10 @@ mkdir -p .device/c/wheels
 ls .device/c/wheels/pytest-*.whl > /dev/null 2>&1 || \
   pip download -q --no-deps -d .device/c/wheels pytest iniconfig pluggy packaging pytest-xdist execnet
 git rev-parse --short HEAD > .device/c/commit.txt
-# the GPU machine's Warp kernel cache, built here (scripts/warp_cache.py, ~6 min) when rockrl's sources changed;
-# KCACHE=0 skips it (the GPU machine then compiles, ~2-4 min of device time)
-src=$(find rockrl -name '*.py' | sort | xargs cat | sha1sum | cut -c1-12)
+# the GPU machine's Warp kernel cache, built here (scripts/warp_cache.py, ~6 min) when the sources of its modules
+# changed (rockrl/sim, rockrl/calibrate.py: scripts/warp_cache.py MODULES); KCACHE=0 skips it (the GPU machine then
+# compiles, ~2-4 min of device time)
+src=$(cat rockrl/sim/*.py rockrl/calibrate.py | sha1sum | cut -c1-12)
 if [ "${KCACHE:-1}" = 1 ] && [ "$(cat .device/c/kcache.src 2>/dev/null)" != "$src" ]; then
   [ -x .device/py312/bin/python ] || { python3.12 -m venv .device/py312 && \
     .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
