@@ -12,7 +12,8 @@ material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
 World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps/s of the whole World (soil +
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
 steps/s with the PPO update (``train=0`` skips; ``train_iters=N`` iterations of 32 steps per env, default 2, the
-first not timed; ``policy=CKPT`` starts it from trained weights, a policy that digs), the soil's naive ratio (``naive=0`` skips), GPU memory and the
+first not timed; ``policy=CKPT`` starts it from trained weights, a policy that digs; with ``policy_steps=N`` also
+the env-steps/s of that policy acting over N steps, no update), the soil's naive ratio (``naive=0`` skips), GPU memory and the
 kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
 world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
 ``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
@@ -273,9 +274,45 @@ def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int 
     return len(rates) / sum(1.0 / x for x in rates)
 
 
+def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps: int, warmup: int = 4) -> dict:
+    """Env steps/s of RockCaptureEnv with the checkpoint ``policy`` acting (deterministic, no PPO update; finished
+    episodes reset as in collection), timed over ``steps`` control steps after ``warmup``: the rate of evaluation
+    and of collection. Unlike the fixed command of bench_world the bucket digs, so with sim.sleep this is the
+    env-steps/s to compare (how much of the bed sleeps depends on the work). Also the share of grains asleep after
+    the timed steps (``policy_asleep_share``)."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rockrl.checkpoint import load_checkpoint
+    from rockrl.config import compose, resolve_runtime
+    from rockrl.env import make_env
+    from rockrl.evaluate import policy_and_env
+
+    cfg = resolve_runtime(compose(list(overrides) + [f"device={device}", f"sim.num_envs={num_envs}"]))
+    base = make_env(cfg)
+    env, actor = policy_and_env(base, policy, load_checkpoint(policy), torch.device(cfg.device))
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        def run(k: int):
+            nonlocal td
+            for _ in range(k):
+                _, td = env.step_and_maybe_reset(actor(td))
+
+        run(int(warmup))  # includes the world's CUDA-graph capture
+        wp.synchronize_device(cfg.device)
+        t0 = time.perf_counter()
+        run(int(steps))
+        wp.synchronize_device(cfg.device)
+        seconds = time.perf_counter() - t0
+    out = {"policy_env_steps_per_s": int(num_envs) * int(steps) / seconds, "policy_steps": int(steps),
+           "policy_asleep_share": float(base.world.soil.sleeping_share().mean())}
+    env.close()
+    return out
+
+
 def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, overrides=(), repeats: int = 3,
                 naive: bool = True, train: bool = True, profile: bool = True, on_row=None, train_iterations: int = 2,
-                policy: str | None = None) -> list:
+                policy: str | None = None, policy_steps: int = 0) -> list:
     """The full World (soil + rock + bucket + machine) for each ``num_envs``.
 
     Per num_envs: env_steps_per_s (60 Hz control steps summed over envs; median of ``repeats`` synchronised
@@ -283,7 +320,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
     (soil particles x substeps / s), gpu_mem_gb (device memory in use after the runs); with ``train``
     train_steps_per_s (rockrl.train's collection + PPO update, :func:`train_steps_per_s`); with ``naive`` the
     soil substep's particle-updates/s and the naive all-pairs kernel's in the same run (``naive_ratio``, soil
-    part: the world's time is ~all soil); with ``profile`` the GPU kernel share of one control step.
+    part: the world's time is ~all soil); with ``profile`` the GPU kernel share of one control step; with ``policy``
+    and ``policy_steps`` > 0 the env-steps/s of that policy acting (:func:`policy_steps_per_s`).
     ``on_row(rows so far)`` is called after each num_envs (so a sweep cut short keeps what it measured).
     """
     from rockrl.config import compose
@@ -333,6 +371,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             row["soil_particle_updates_per_s"] = soil["particle_updates_per_s"]
             row["naive_particle_updates_per_s"] = soil["naive_particle_updates_per_s"]
             row["naive_ratio"] = soil["ratio"]
+        if policy and int(policy_steps) > 0:
+            row.update(policy_steps_per_s(device, int(n), overrides, policy, int(policy_steps)))
         if train:
             row["train_steps_per_s"] = train_steps_per_s(device, int(n), overrides, train_iterations, policy)
             row["train_iterations"], row["train_policy"] = int(train_iterations), policy
@@ -358,7 +398,7 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
-             "profile", "train_iters", "policy"}
+             "profile", "train_iters", "policy", "policy_steps"}
     try:
         args = parse_args(argv)
         unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
@@ -447,7 +487,8 @@ def _main_world(args) -> int:
     rows = bench_world(device=dev, num_envs_list=envs, steps=_int("steps", args.get("steps", 30)), overrides=overrides,
                        repeats=_int("repeats", args.get("repeats", 3)), naive=_flag(args, "naive"),
                        train=_flag(args, "train"), profile=_flag(args, "profile"), on_row=write,
-                       train_iterations=_int("train_iters", args.get("train_iters", 2)), policy=policy)
+                       train_iterations=_int("train_iters", args.get("train_iters", 2)), policy=policy,
+                       policy_steps=_int("policy_steps", args.get("policy_steps", 0)))
     print(f"world on {dev} ({wp.get_device(dev).name}), {' '.join(overrides)}, commit {commit}")
     print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:
@@ -457,6 +498,9 @@ def _main_world(args) -> int:
         print(f"  {r['num_envs']:8d}  {r['env_steps_per_s']:11.1f}  {tr}  {r['particle_updates_per_s']:18.3e}  "
               f"{ratio}  {r['substeps']:8d}  {mem:>10}  (lists: {r['list_overflows']} overflows, "
               f"{r['skin_violations']} skin violations)")
+        if "policy_env_steps_per_s" in r:
+            print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} env-steps/s, "
+                  f"{r['policy_asleep_share']:.2f} of the grains asleep")
         top = list(r.get("kernel_profile", {}).items())[:6]
         if top:
             print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))

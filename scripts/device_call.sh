@@ -2,12 +2,12 @@
 # On the GPU machine, as call B (after call A; see scripts/device_prepare.sh) or any later call on the same warm machine:
 # installs the stack if the machine is fresh, then runs one plan. Times in $OUT/times.txt, results under $OUT.
 #   bash scripts/device_call.sh ft       # fine-tune the shipped policy + 256-episode evaluation (device_finetune.sh), ~9 min
-#   bash scripts/device_call.sh bench    # world bench default vs sleep (plain, compact), shipped policy's train figure;
-#                                        # GPU tests, ~7 min
+#   bash scripts/device_call.sh bench    # world bench, sleep with the awake list / default / sleep without: fixed
+#                                        # command, the shipped policy acting, its train figure; GPU tests, ~8 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
-# (device_bench.sh's ROWS) and TRAIN_ITERS (4) for a shorter bench.
+# (device_bench.sh's ROWS), TRAIN_ITERS (4) and POLICY_STEPS (300: the shipped policy acting) for a shorter bench.
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
@@ -30,13 +30,15 @@ case $plan in
     FT_S=${FT_S:-330} bash scripts/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
-    ROWS=${BENCH_ROWS:-"default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false;sleep_compact|sim.sleep.enabled=true"} \
-      EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4}" bash scripts/device_bench.sh
+    ROWS=${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false"} \
+      EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}" \
+      bash scripts/device_bench.sh
     echo "bench at $(el) s" >> $OUT/times.txt
     for f in $OUT/bench_*.json; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
-print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'train_steps_per_s', 'asleep_share',
-                                   'asleep_warp_share', 'gpu_mem_gb', 'list_overflows', 'skin_violations')})"; done
+print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
+                                   'asleep_share', 'policy_asleep_share', 'asleep_warp_share', 'gpu_mem_gb',
+                                   'list_overflows', 'skin_violations')})"; done
     (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
     gpu_tests ;;
   sweep)  # the num_envs sweep with the naive reference, of SWEEP (default: sleep with the awake list)
