@@ -13,7 +13,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/gpu.txt"
 IFS=';' read -ra rows <<< "$ROWS"
 for row in "${rows[@]}"; do
   name=${row%%|*}; over=${row#*|}
-  python3 -m rockrl.bench part=world device=cuda:0 num_envs=$N steps=10 naive=0 train=1 profile=1 $over ${EXTRA:-} \
+  python3 -m rockrl.bench part=world device=cuda:0 num_envs=$N steps=10 naive=0 train=${TRAIN:-1} profile=1 $over ${EXTRA:-} \
     out="$OUT/bench_$name.json" > "$OUT/bench_$name.log" 2>&1
   echo "$name rc $? ${T0:+at $(( $(date +%s) - T0 )) s}" >> "$OUT/gpu.txt"
 done

@@ -7,7 +7,8 @@
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
-# (device_bench.sh's ROWS), TRAIN_ITERS (4) and POLICY_STEPS (300: the shipped policy acting) for a shorter bench.
+# (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
+# policy acting) for a shorter bench.
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
