@@ -13,11 +13,12 @@ World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
 steps/s with the PPO update (``train=0`` skips; ``train_iters=N`` iterations of 32 steps per env, default 2, the
 first not timed; ``policy=CKPT`` starts it from trained weights, a policy that digs; with ``policy_steps=N`` also
-the env-steps/s of that policy acting over N steps, no update), the soil's naive ratio (``naive=0`` skips), GPU memory and the
-kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
+the env-steps/s of that policy acting over N steps, no update), the soil's naive ratio (``naive=0`` skips), GPU memory
+and the kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
 world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
 ``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
-particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, list_overflows and skin_violations (soil
+particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, policy_env_steps_per_s (with policy_steps),
+list_overflows and skin_violations (soil
 particles over max_neighbors / past half the skin between two rebuilds: both
 must stay 0 for the lists to be exact; summed over the warm-up and the timed steps).
 """
@@ -499,8 +500,8 @@ def _main_world(args) -> int:
               f"{ratio}  {r['substeps']:8d}  {mem:>10}  (lists: {r['list_overflows']} overflows, "
               f"{r['skin_violations']} skin violations)")
         if "policy_env_steps_per_s" in r:
-            print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} env-steps/s, "
-                  f"{r['policy_asleep_share']:.2f} of the grains asleep")
+            print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} "
+                  f"env-steps/s, {r['policy_asleep_share']:.2f} of the grains asleep")
         top = list(r.get("kernel_profile", {}).items())[:6]
         if top:
             print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
