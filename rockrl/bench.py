@@ -241,7 +241,7 @@ def kernel_profile(world) -> dict:
         start, end = (wp.Event(world.device, enable_timing=True) for _ in range(2))
         wp.record_event(start)
         for _ in range(5):
-            wp.utils.radix_sort_pairs(soil._keys, soil._values, soil.num_particles, 0, soil.key_bits)
+            soil.sort_grid_keys()
         wp.record_event(end)
         sort_ms = wp.get_event_elapsed_time(start, end) / 5 * sorts
         by_name["radix_sort_pairs (grid keys, CUDA events)"] = [sort_ms, sorts]

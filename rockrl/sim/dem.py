@@ -976,7 +976,7 @@ class SoilDEM:
         wp.launch(clear_cell_ranges_kernel, n, inputs=[self._keys, self._cell_start, self._cell_end], device=d)
         wp.launch(cell_keys_kernel, n, inputs=[self.pos, self.particles_per_env, self.grid_origin, inv_cell,
                                                self.nx, self.ny, self.nz, self._keys, self._values], device=d)
-        wp.utils.radix_sort_pairs(self._keys, self._values, n, 0, self.key_bits)
+        self.sort_grid_keys()
         wp.launch(cell_ranges_kernel, n, inputs=[self._keys, n, self._cell_start, self._cell_end], device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
@@ -986,6 +986,11 @@ class SoilDEM:
             device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
+
+    def sort_grid_keys(self) -> None:
+        """Sort (cell key, particle) pairs by key (CUB radix sort, over the keys' ``key_bits`` only): stable, so
+        sorting keys already sorted changes nothing (rockrl.bench times it that way)."""
+        wp.utils.radix_sort_pairs(self._keys, self._values, self.num_particles, 0, self.key_bits)
 
     def rebuild_scheduled(self, substep: int) -> bool:
         """Whether ``substep`` (a host count, so a captured sequence replays it) sorts the grid and rebuilds lists:
