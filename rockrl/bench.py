@@ -221,7 +221,8 @@ def kernel_profile(world) -> dict:
 
     Warp's activity timing (wp.timing_begin) sees the kernels of a graph only as one graph launch, so the
     step is run once outside the graph. Returns {kernel name: {"ms": total, "share": fraction, "launches": k}}
-    sorted by time, with the grid's radix sort timed apart (CUDA events); {} on CPU (no CUDA activity timing there)."""
+    sorted by time (every step of the grid is a Warp kernel, so all are in it); {} on CPU (no CUDA activity timing
+    there)."""
     if not wp.get_device(world.device).is_cuda:
         return {}
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
@@ -233,18 +234,6 @@ def kernel_profile(world) -> dict:
         acc = by_name.setdefault(name, [0.0, 0])
         acc[0] += float(r.elapsed)
         acc[1] += 1
-    # the grid's radix sort (CUB) is not in Warp's activity timing: timed apart with CUDA events, on the keys the
-    # step left sorted (sorting them again changes nothing), times the sorts per control step
-    soil = world.soil
-    sorts = sum(1 for s in range(world.substeps) if soil.rebuild_scheduled(s))
-    if sorts:
-        start, end = (wp.Event(world.device, enable_timing=True) for _ in range(2))
-        wp.record_event(start)
-        for _ in range(5):
-            soil.sort_grid_keys()
-        wp.record_event(end)
-        sort_ms = wp.get_event_elapsed_time(start, end) / 5 * sorts
-        by_name["radix_sort_pairs (grid keys, CUDA events)"] = [sort_ms, sorts]
     total = sum(v[0] for v in by_name.values()) or 1.0
     ranked = sorted(by_name.items(), key=lambda kv: -kv[1][0])
     return {k: {"ms": v[0], "share": v[0] / total, "launches": v[1]} for k, v in ranked}

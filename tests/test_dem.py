@@ -105,20 +105,52 @@ def test_neighbor_lists_match_brute_force_with_clamped_grid():
     dem = SoilDEM(n_envs, n, mat, BOX, sim_cfg)
     dem.set_state(pos, radius=rad)
     assert dem.nz * dem.cell_size < 0.9 + 0.8  # the grid really is clamped below the top particles
+    assert_brute_force_lists(dem, range(n_envs))
+    assert int(dem.overflow_count.numpy().sum()) == 0
+
+
+def assert_brute_force_lists(dem, envs):
+    """The lists of ``envs`` hold exactly the pairs of their env within the cut-off (1e-5 m either side of it
+    undecided), sorted by index, never the grain itself."""
+    n = dem.particles_per_env
     idx, cnt = dem.nbr_index.numpy(), dem.nbr_count.numpy()
     p, r = dem.pos.numpy(), dem.radius.numpy()
-    for i in range(n_envs * n):
-        env = i // n
-        lst = idx[: cnt[i], i]
-        assert np.all(np.diff(lst) > 0)  # sorted, no duplicates
-        assert np.all(lst // n == env) and i not in lst  # never another env, never itself
-        others = np.arange(env * n, (env + 1) * n)
-        others = others[others != i]
-        d = np.linalg.norm(p[others] - p[i], axis=1) - r[others] - r[i]
-        must = set(others[d < dem.cutoff_extra - 1e-5])
-        may = set(others[d < dem.cutoff_extra + 1e-5])
-        assert must <= set(lst) <= may
-    assert int(dem.overflow_count.numpy().sum()) == 0
+    for env in envs:
+        for i in range(env * n, (env + 1) * n):
+            lst = idx[: cnt[i], i]
+            assert np.all(np.diff(lst) > 0)  # sorted, no duplicates
+            assert np.all(lst // n == env) and i not in lst  # never another env, never itself
+            others = np.arange(env * n, (env + 1) * n)
+            others = others[others != i]
+            d = np.linalg.norm(p[others] - p[i], axis=1) - r[others] - r[i]
+            must = set(others[d < dem.cutoff_extra - 1e-5])
+            may = set(others[d < dem.cutoff_extra + 1e-5])
+            assert must <= set(lst) <= may, (env, i)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_grid_of_the_due_envs_only_gives_their_brute_force_lists(device):
+    """A rebuild of the envs flagged in rebuild_due (the adaptive check, a masked reset) sorts their grains only:
+    their lists are the brute-force ones of their new positions, the other envs' lists stay as they were (though
+    their grains moved), the cell counts are back to 0 and the flags cleared; then the other envs in turn."""
+    mat = dirt(polydispersity=0.1)
+    rng = np.random.default_rng(3)
+    n_envs, n = 3, 40
+    dem = SoilDEM(n_envs, n, mat, BOX, {"neighbor": {"skin": 1.0, "max_neighbors": 32}}, device=device)
+    dem.set_state(random_spheres(n_envs, n, rng))
+    assert_brute_force_lists(dem, range(n_envs))
+    for due in ([0, 1, 0], [1, 0, 1]):
+        moved = random_spheres(n_envs, n, rng).reshape(-1, 3).astype(np.float32)  # every env's grains elsewhere
+        kept_idx, kept_cnt = dem.nbr_index.numpy().copy(), dem.nbr_count.numpy().copy()
+        dem.pos.assign(moved)
+        dem.rebuild_due.assign(np.array(due, np.int32))
+        dem.rebuild_neighbors(only_due=True)
+        assert_brute_force_lists(dem, [e for e in range(n_envs) if due[e]])
+        for e in (e for e in range(n_envs) if not due[e]):
+            cols = slice(e * n, (e + 1) * n)
+            assert np.array_equal(dem.nbr_count.numpy()[cols], kept_cnt[cols])
+            assert np.array_equal(dem.nbr_index.numpy()[:, cols], kept_idx[:, cols])
+        assert not dem._cell_count.numpy().any() and not dem.rebuild_due.numpy().any()
 
 
 def frictional_square(sim_cfg):
@@ -213,6 +245,7 @@ def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype, device):
     dem.set_state(random_spheres(3, n, rng), rng.normal(0, 0.3, size=(3, n, 3)))
     dem.simulate(20)
     before = dem.state_numpy()
+    lists_before = dem.nbr_index.numpy()[:, :n].copy()
     dem.out_of_bed_count.assign(np.array([1, 1, 1], np.int32))
     mask = wp.array(np.array([0, 1, 1]).astype(np.bool_ if mask_dtype == wp.bool else np.int32), dtype=mask_dtype,
                     device=device)
@@ -222,8 +255,10 @@ def test_restore_envs_copies_bank_into_masked_envs_only(mask_dtype, device):
     assert np.array_equal(after["pos"][1], bank.pos[1]) and np.array_equal(after["pos"][2], bank.pos[0])
     assert np.all(after["vel"][1:] == 0)
     assert list(dem.out_of_bed_count.numpy()) == [1, 0, 0]
-    # restored rows got fresh lists (history cleared), then run on normally
+    # restored rows got fresh lists (history cleared), env 0 kept its own; then all run on normally
     assert np.all(dem.nbr_tspring.numpy()[:, n:] == 0)
+    assert_brute_force_lists(dem, [1, 2])
+    assert np.array_equal(dem.nbr_index.numpy()[:, :n], lists_before)
     dem.simulate(10)
     assert dem.health().numpy()[1] == 0
 
@@ -264,8 +299,8 @@ def test_cuda_graph_capture_matches_eager_and_cpu():
 # --------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("max_neighbors", [32, 5])
 def test_rebuild_matches_brute_force_lists_and_carries_history_by_neighbour(max_neighbors):
-    """The rebuild gives each particle its brute-force neighbours sorted by index (a sorted subset of
-    ``max_neighbors`` of them, the rest counted as overflow, when full) and each slot the history its
+    """The rebuild gives each particle its brute-force neighbours sorted by index (the ``max_neighbors`` lowest of
+    them, the rest counted as overflow, when full) and each slot the history its
     neighbour had in a known old list (zero for a new contact); old entries of pairs now apart vanish."""
     mat = dirt(polydispersity=0.1)
     sim_cfg = {"neighbor": {"skin": 2.0, "max_neighbors": max_neighbors}}  # wide skin: ~10-20 neighbours
@@ -313,9 +348,8 @@ def test_rebuild_matches_brute_force_lists_and_carries_history_by_neighbour(max_
     for i in range(N):
         lst = idx[: cnt[i], i]
         assert cnt[i] == min(len(true_nbrs[i]), max_neighbors)
-        assert np.all(np.diff(lst) > 0) and set(lst) <= set(true_nbrs[i])
-        if len(true_nbrs[i]) <= max_neighbors:
-            assert np.array_equal(lst, true_nbrs[i])
+        # all of them, or when full the max_neighbors lowest indices (whatever order the grid visits them in)
+        assert np.array_equal(lst, true_nbrs[i][:max_neighbors])
         overflow[i // n] += max(0, len(true_nbrs[i]) - max_neighbors)
         for s, j in enumerate(lst):
             want_t, want_r = history.get((i, j), ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))

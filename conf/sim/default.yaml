@@ -22,8 +22,8 @@ neighbor:
   # the lists are rebuilt every floor(skin/2 / (max_speed * dt)) substeps; the bucket throws grains at a few
   # m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
   max_speed: 6.0
-  # adaptive: the grid is sorted every check_interval substeps and only the envs where a grain moved more than
-  # skin/2 - max_speed * dt * check_interval since their last rebuild get new lists; fixed: every env's lists every
+  # adaptive: every check_interval substeps, the envs where a grain moved more than skin/2 - max_speed * dt *
+  # check_interval since their last rebuild get a new grid and new lists; fixed: every env's every
   # rebuild_interval substeps. The same contacts and the same motion either way (rockrl.sim.dem); adaptive builds
   # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
   rebuild: adaptive

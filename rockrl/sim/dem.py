@@ -6,12 +6,13 @@ the contact law itself is in :mod:`rockrl.sim.contact`.
 
 Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed launches, no host sync):
 
-1. the rebuild (``rebuild_if_scheduled``): cell keys ``env * cells_per_env + cell`` -> radix sort -> cell
-   ranges -> Verlet lists (cut-off r_i + r_j + cohesion_gap + skin, at most ``max_neighbors`` slots,
-   sorted by neighbour index, tangential/rolling history carried over by neighbour index, in place:
-   each thread owns its column of the slot-major lists, so no scratch lists and no copies). Adaptive
-   (``sim.neighbor.rebuild``, default): the grid every ``check_interval`` substeps, new lists only for the envs
-   flagged by ``integrate``; fixed: every env every ``rebuild_interval`` substeps. The same contacts either way;
+1. the rebuild (``rebuild_if_scheduled``): a counting sort of the grains into cells, per env, for the envs rebuilt
+   only (``grid_count_kernel``, ``grid_offsets_kernel``, ``grid_scatter_kernel``) -> Verlet lists (cut-off
+   r_i + r_j + cohesion_gap + skin, at most ``max_neighbors`` slots, sorted by neighbour index, tangential/rolling
+   history carried over by neighbour index, in place: each thread owns its column of the slot-major lists, so no
+   scratch lists and no copies). Adaptive (``sim.neighbor.rebuild``, default): every ``check_interval`` substeps,
+   the grid and lists of the envs flagged by ``integrate``; fixed: every env every ``rebuild_interval`` substeps.
+   The same contacts either way;
 2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
    deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``. A history is read and
    written only while its bit in ``nbr_active`` / ``wall_active`` is set (clear = it is zero);
@@ -85,36 +86,63 @@ def grid_cell(p: wp.vec3, origin: wp.vec3, inv_cell: float, nx: int, ny: int, nz
     return wp.vec3i(ix, iy, iz)
 
 
-@wp.kernel
-def clear_cell_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
-                             cell_end: wp.array(dtype=wp.int32)):
-    """Unmark the cells occupied at the previous rebuild (O(particles), not O(cells))."""
-    i = wp.tid()
-    k = sorted_keys[i]
-    cell_start[k] = -1
-    cell_end[k] = -1
+# The grid is a counting sort per env, over the envs being rebuilt only (all of them in a full rebuild): each of
+# their grains takes a rank in its cell (grid_count_kernel), a per-env scan of the cell counts gives each cell's first
+# slot (grid_offsets_kernel, one tile-parallel block per env), and each grain goes to its cell's first slot + rank
+# (grid_scatter_kernel). An env's grains fill sorted slots [env * P, (env + 1) * P), its cells the keys
+# [env * cell_stride, (env + 1) * cell_stride): cell_stride > cells_per_env, so cell c's slots end where cell c + 1's
+# begin, also for the last cell. The work is proportional to the grains of the envs due: an adaptive check where 5 %
+# of the envs are due does 5 % of a full sort's work (a global radix sort of all keys, until session 11). The order
+# within a cell is the atomics' (any, on GPU); the lists do not depend on it (sorted by neighbour index, and on
+# overflow the lowest indices are kept).
+GRID_TILE = wp.constant(256)  # cells per step of the per-env scan (a CUDA block of 256 threads, one cell each)
 
 
 @wp.kernel
-def cell_keys_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
-                     nx: int, ny: int, nz: int, keys: wp.array(dtype=wp.int32),
-                     values: wp.array(dtype=wp.int32)):
+def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
+                      nx: int, ny: int, nz: int, cell_stride: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
+                      cell_count: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
+                      cell_rank: wp.array(dtype=wp.int32)):
+    """Grain i's cell key and its rank among the grains of that cell (cell_count starts at 0 for the envs due)."""
     i = wp.tid()
     env = i // particles_per_env
+    if only_due != 0:
+        if rebuild_due[env] == 0:
+            return
     c = grid_cell(pos[i], origin, inv_cell, nx, ny, nz)
-    keys[i] = env * (nx * ny * nz) + (c[2] * ny + c[1]) * nx + c[0]
-    values[i] = i
+    key = env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
+    cell_key[i] = key
+    cell_rank[i] = wp.atomic_add(cell_count, key, 1)
 
 
 @wp.kernel
-def cell_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), num: int, cell_start: wp.array(dtype=wp.int32),
-                       cell_end: wp.array(dtype=wp.int32)):
+def grid_offsets_kernel(cell_count: wp.array(dtype=wp.int32), particles_per_env: int, cell_stride: int,
+                        only_due: int, rebuild_due: wp.array(dtype=wp.int32), cell_first: wp.array(dtype=wp.int32)):
+    """Env e's cell_first = env * P + the exclusive scan of its cell counts, then its counts back to 0 (tiled launch,
+    one block per env; cell_stride a multiple of GRID_TILE)."""
+    env = wp.tid()
+    if only_due != 0:
+        if rebuild_due[env] == 0:
+            return
+    carry = env * particles_per_env
+    for chunk in range(cell_stride // GRID_TILE):
+        off = env * cell_stride + chunk * GRID_TILE
+        count = wp.tile_load(cell_count, shape=GRID_TILE, offset=off)
+        upto = wp.tile_scan_inclusive(count)
+        wp.tile_store(cell_first, upto - count + wp.tile_full(GRID_TILE, carry, dtype=wp.int32), offset=off)
+        carry = carry + upto[GRID_TILE - 1]
+        wp.tile_store(cell_count, wp.tile_zeros(GRID_TILE, dtype=wp.int32), offset=off)
+
+
+@wp.kernel
+def grid_scatter_kernel(particles_per_env: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
+                        cell_key: wp.array(dtype=wp.int32), cell_rank: wp.array(dtype=wp.int32),
+                        cell_first: wp.array(dtype=wp.int32), sorted_index: wp.array(dtype=wp.int32)):
     i = wp.tid()
-    k = sorted_keys[i]
-    if i == 0 or sorted_keys[i - 1] != k:
-        cell_start[k] = i
-    if i == num - 1 or sorted_keys[i + 1] != k:
-        cell_end[k] = i + 1
+    if only_due != 0:
+        if rebuild_due[i // particles_per_env] == 0:
+            return
+    sorted_index[cell_first[cell_key[i]] + cell_rank[i]] = i
 
 
 # Verlet lists are collected per thread in a local fixed-size vector (written to the slot-major global
@@ -134,8 +162,8 @@ def build_neighbors_kernel(
     nx: int,
     ny: int,
     nz: int,
-    cell_start: wp.array(dtype=wp.int32),
-    cell_end: wp.array(dtype=wp.int32),
+    cell_stride: int,
+    cell_first: wp.array(dtype=wp.int32),
     sorted_index: wp.array(dtype=wp.int32),
     cutoff_extra: float,
     max_neighbors: int,
@@ -154,7 +182,6 @@ def build_neighbors_kernel(
     if only_due != 0:
         if rebuild_due[env] == 0:
             return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
-    cells_per_env = nx * ny * nz
     xi = pos[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
@@ -170,29 +197,21 @@ def build_neighbors_kernel(
         y = c[1] + row % 3 - 1
         if z < 0 or z >= nz or y < 0 or y >= ny:
             continue
-        base = env * cells_per_env + (z * ny + y) * nx
-        # the run starts at the first occupied cell of the row and ends at the last one
-        start = int(-1)
-        x_first = int(-1)
-        for x in range(x_lo, x_hi + 1):
-            if start < 0:
-                start = cell_start[base + x]
-                x_first = x
-        if start < 0:
-            continue
-        end = int(-1)
-        x_last = x_hi
-        while end < 0 and x_last >= x_first:
-            end = cell_end[base + x_last]
-            x_last -= 1
-        for s in range(start, end):
+        base = env * cell_stride + (z * ny + y) * nx
+        for s in range(cell_first[base + x_lo], cell_first[base + x_hi + 1]):
             j = sorted_index[s]
             if j == i:
                 continue
             if wp.length(xi - pos[j]) < ri + radius[j] + cutoff_extra:
-                if count < max_neighbors:
-                    # insertion by neighbour index: list order independent of the sort
-                    k = count
+                # insertion by neighbour index; when full, the max_neighbors lowest indices stay: the list does
+                # not depend on the order in which the cells' grains are visited
+                k = count
+                if count == max_neighbors:
+                    dropped += 1
+                    k = count - 1
+                    if lst[k] < j:
+                        k = -1  # j is the highest: it is the one dropped
+                if k >= 0:
                     while k > 0:
                         prev = lst[k - 1]
                         if prev < j:
@@ -200,9 +219,8 @@ def build_neighbors_kernel(
                         lst[k] = prev
                         k -= 1
                     lst[k] = j
-                    count += 1
-                else:
-                    dropped += 1
+                    if count < max_neighbors:
+                        count += 1
     if dropped > 0:
         wp.atomic_add(overflow_count, env, dropped)
     # history carried over by neighbour index, IN PLACE (thread i owns column i of the list arrays):
@@ -752,12 +770,14 @@ def restore_particles_kernel(
 @wp.kernel
 def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_count: wp.array(dtype=wp.int32),
                               overflow_count: wp.array(dtype=wp.int32),
-                              skin_violation_count: wp.array(dtype=wp.int32)):
+                              skin_violation_count: wp.array(dtype=wp.int32), rebuild_due: wp.array(dtype=wp.int32)):
+    """A restored env: its health counters to 0, and its grid and lists due."""
     e = wp.tid()
     if env_mask[e] != 0:
         out_of_bed_count[e] = 0
         overflow_count[e] = 0
         skin_violation_count[e] = 0
+        rebuild_due[e] = 1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -840,8 +860,8 @@ class SoilDEM:
         self.rebuild_interval = int(interval)
         require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
         # sim.neighbor.rebuild: fixed = every env every rebuild_interval substeps; adaptive = every check_interval
-        # substeps the grid is sorted again, and only the envs where a grain moved more than rebuild_trigger since
-        # its env's last rebuild get new lists. rebuild_trigger leaves room for max_speed over one check interval,
+        # substeps, the envs where a grain moved more than rebuild_trigger since their last rebuild get a new grid
+        # and new lists. rebuild_trigger leaves room for max_speed over one check interval,
         # so no grain passes skin/2 before its env's lists are rebuilt: the lists hold every contact in both modes,
         # and the contact sums (over index-sorted lists) are the same.
         self.rebuild_mode = str(cfg_get(nb, "rebuild", "fixed"))
@@ -864,10 +884,10 @@ class SoilDEM:
         self.ny = max(1, int(math.ceil(2.0 * self.y_half / self.cell_size)))
         self.nz = max(1, int(math.ceil(grid_height / self.cell_size)))
         self.cells_per_env = self.nx * self.ny * self.nz
-        require(self.num_envs * self.cells_per_env < 2**31 - 1, "sim.num_envs", "grid too large for int32 keys",
+        # per-env key range: the cells, the end slot of the last one, padded to whole scan tiles
+        self.cell_stride = (self.cells_per_env // GRID_TILE + 1) * GRID_TILE
+        require(self.num_envs * self.cell_stride < 2**31 - 1, "sim.num_envs", "grid too large for int32 keys",
                 self.num_envs)
-        # the keys' significant bits: the radix sort passes over these only (24 of 32 at 4096 envs: 3 passes, not 4)
-        self.key_bits = max(1, (self.num_envs * self.cells_per_env - 1).bit_length())
 
         n, s, d = self.num_particles, self.max_neighbors, device
         z3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
@@ -888,10 +908,13 @@ class SoilDEM:
         # zero (kept so by every writer), which lets the force kernel skip the history of pairs out of contact
         self.nbr_active = wp.zeros(n, dtype=wp.int32, device=d)
         self.wall_active = wp.zeros(n, dtype=wp.int32, device=d)
-        self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
-        self._values = wp.zeros(2 * n, dtype=wp.int32, device=d)
-        self._cell_start = wp.full(self.num_envs * self.cells_per_env, -1, dtype=wp.int32, device=d)
-        self._cell_end = wp.full(self.num_envs * self.cells_per_env, -1, dtype=wp.int32, device=d)
+        # the grid (rebuild_neighbors): per grain its cell key and rank in the cell, per cell its count (0 between
+        # rebuilds) and first sorted slot, the grains in cell order
+        self._cell_key = wp.zeros(n, dtype=wp.int32, device=d)
+        self._cell_rank = wp.zeros(n, dtype=wp.int32, device=d)
+        self._cell_count = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
+        self._cell_first = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
+        self._sorted_index = wp.zeros(n, dtype=wp.int32, device=d)
         e = self.num_envs
         self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
         self.overflow_count = wp.zeros(e, dtype=wp.int32, device=d)
@@ -970,27 +993,26 @@ class SoilDEM:
     # ---------------------------------------------------------------------------------------------
     def rebuild_neighbors(self, only_due: bool = False) -> None:
         """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index); with ``only_due``
-        the lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
-        n, d = self.num_particles, self.device
+        the grid and lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
+        n, d, due = self.num_particles, self.device, int(only_due)
         inv_cell = 1.0 / self.cell_size
-        wp.launch(clear_cell_ranges_kernel, n, inputs=[self._keys, self._cell_start, self._cell_end], device=d)
-        wp.launch(cell_keys_kernel, n, inputs=[self.pos, self.particles_per_env, self.grid_origin, inv_cell,
-                                               self.nx, self.ny, self.nz, self._keys, self._values], device=d)
-        self.sort_grid_keys()
-        wp.launch(cell_ranges_kernel, n, inputs=[self._keys, n, self._cell_start, self._cell_end], device=d)
+        wp.launch(grid_count_kernel, n, inputs=[
+            self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
+            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], device=d)
+        wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
+            self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
+            block_dim=int(GRID_TILE), device=d)
+        wp.launch(grid_scatter_kernel, n, inputs=[
+            self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank, self._cell_first,
+            self._sorted_index], device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
-            self._cell_start, self._cell_end, self._values, self.cutoff_extra, self.max_neighbors,
+            self.cell_stride, self._cell_first, self._sorted_index, self.cutoff_extra, self.max_neighbors,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.pos_at_rebuild, self.overflow_count, int(only_due), self.rebuild_due],
+            self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
             device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
-
-    def sort_grid_keys(self) -> None:
-        """Sort (cell key, particle) pairs by key (CUB radix sort, over the keys' ``key_bits`` only): stable, so
-        sorting keys already sorted changes nothing (rockrl.bench times it that way)."""
-        wp.utils.radix_sort_pairs(self._keys, self._values, self.num_particles, 0, self.key_bits)
 
     def rebuild_scheduled(self, substep: int) -> bool:
         """Whether ``substep`` (a host count, so a captured sequence replays it) sorts the grid and rebuilds lists:
@@ -1097,8 +1119,8 @@ class SoilDEM:
     def restore_envs(self, env_mask: wp.array, bank, bank_index: wp.array) -> None:
         """Copy bed ``bank_index[e]`` of ``bank`` into every env ``e`` with ``env_mask[e]`` set.
 
-        History and health counters of those envs are cleared, then the lists are rebuilt (globally; the
-        other envs keep their history). Device-side only: capturable.
+        History and health counters of those envs are cleared, then their grid and lists are rebuilt (with those of
+        the envs already due; the others keep theirs). Device-side only: capturable.
         """
         require(bank.particles_per_env == self.particles_per_env, "bed_bank", "particles_per_env differs "
                 f"from the soil's ({self.particles_per_env})", bank.particles_per_env)
@@ -1110,8 +1132,9 @@ class SoilDEM:
             self.nbr_count, self.nbr_active, self.wall_tspring, self.wall_rspring, self.wall_active,
             self.quiet_steps], device=self.device)
         wp.launch(clear_env_counters_kernel, self.num_envs, inputs=[
-            mask, self.out_of_bed_count, self.overflow_count, self.skin_violation_count], device=self.device)
-        self.rebuild_neighbors()
+            mask, self.out_of_bed_count, self.overflow_count, self.skin_violation_count, self.rebuild_due],
+            device=self.device)
+        self.rebuild_neighbors(only_due=True)
 
     def health(self) -> wp.array:
         """Per-env int32 bit flags (HEALTH_*), evaluated now; counters accumulate since the last reset."""
