@@ -6,13 +6,15 @@
 #                                        # command, the shipped policy acting, its train figure; GPU tests, ~8 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
+#   bash scripts/device_call.sh quick    # the soil engine's GPU tests, then the sleep + awake-list row only (no train
+#                                        # figure): for a short budget, ~4 min
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
-# policy acting) for a shorter bench.
+# policy acting) for a shorter bench, GPU_TESTS (the test files of the GPU tests).
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
-plan=${1:?"plan: ft | bench | tests | sweep"}
+plan=${1:?"plan: ft | bench | tests | sweep | quick"}
 bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
@@ -22,26 +24,31 @@ fi
 echo "installed at $(el) s ($(nvidia-smi --query-gpu=name --format=csv,noheader))" >> $OUT/times.txt
 gpu_tests() {
   timeout $(( ${LIMIT_S:-570} - $(el) )) python3 -m pytest -q -n 0 -m gpu -p no:cacheprovider -rA \
-    tests/test_sleep.py tests/test_dem.py > $OUT/pytest_gpu.log 2>&1
+    ${GPU_TESTS:-tests/test_sleep.py tests/test_dem.py} > $OUT/pytest_gpu.log 2>&1
   echo "pytest rc $? at $(el) s" >> $OUT/times.txt
   grep -E "^(PASSED|FAILED|ERROR)|passed|failed" $OUT/pytest_gpu.log | tail -20
+}
+bench_rows() {  # device_bench.sh's rows $1 with the shipped policy acting; a summary line per row, JSON + logs in one tar
+  ROWS=$1 EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}" \
+    bash scripts/device_bench.sh
+  echo "bench at $(el) s" >> $OUT/times.txt
+  for f in $OUT/bench_*.json; do python3 -c "
+import json; r = json.load(open('$f'))['runs'][0]
+print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
+                                   'asleep_share', 'policy_asleep_share', 'asleep_warp_share', 'gpu_mem_gb',
+                                   'list_overflows', 'skin_violations')})"; done
+  (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
 }
 case $plan in
   ft)
     FT_S=${FT_S:-330} bash scripts/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
-    ROWS=${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false"} \
-      EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}" \
-      bash scripts/device_bench.sh
-    echo "bench at $(el) s" >> $OUT/times.txt
-    for f in $OUT/bench_*.json; do python3 -c "
-import json; r = json.load(open('$f'))['runs'][0]
-print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
-                                   'asleep_share', 'policy_asleep_share', 'asleep_warp_share', 'gpu_mem_gb',
-                                   'list_overflows', 'skin_violations')})"; done
-    (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
+    bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false"}"
     gpu_tests ;;
+  quick)
+    LIMIT_S=$(( $(el) + 150 )) GPU_TESTS=tests/test_dem.py gpu_tests
+    TRAIN=0 bench_rows "sleep_compact|sim.sleep.enabled=true" ;;
   sweep)  # the num_envs sweep with the naive reference, of SWEEP (default: sleep with the awake list)
     python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
       profile=1 ${SWEEP-sim.sleep.enabled=true} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
