@@ -98,6 +98,12 @@ def grid_cell(p: wp.vec3, origin: wp.vec3, inv_cell: float, nx: int, ny: int, nz
 GRID_TILE = wp.constant(256)  # cells per step of the per-env scan (a CUDA block of 256 threads, one cell each)
 
 
+@wp.func
+def env_kept(only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
+    """Whether a rebuild with ``only_due`` leaves ``env`` as it is (not flagged): its grid and lists stay."""
+    return only_due != 0 and rebuild_due[env] == 0
+
+
 @wp.kernel
 def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
                       nx: int, ny: int, nz: int, cell_stride: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
@@ -106,9 +112,8 @@ def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, orig
     """Grain i's cell key and its rank among the grains of that cell (cell_count starts at 0 for the envs due)."""
     i = wp.tid()
     env = i // particles_per_env
-    if only_due != 0:
-        if rebuild_due[env] == 0:
-            return
+    if env_kept(only_due, rebuild_due, env):
+        return
     c = grid_cell(pos[i], origin, inv_cell, nx, ny, nz)
     key = env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
     cell_key[i] = key
@@ -121,9 +126,8 @@ def grid_offsets_kernel(cell_count: wp.array(dtype=wp.int32), particles_per_env:
     """Env e's cell_first = env * P + the exclusive scan of its cell counts, then its counts back to 0 (tiled launch,
     one block per env; cell_stride a multiple of GRID_TILE)."""
     env = wp.tid()
-    if only_due != 0:
-        if rebuild_due[env] == 0:
-            return
+    if env_kept(only_due, rebuild_due, env):
+        return
     carry = env * particles_per_env
     for chunk in range(cell_stride // GRID_TILE):
         off = env * cell_stride + chunk * GRID_TILE
@@ -139,9 +143,8 @@ def grid_scatter_kernel(particles_per_env: int, only_due: int, rebuild_due: wp.a
                         cell_key: wp.array(dtype=wp.int32), cell_rank: wp.array(dtype=wp.int32),
                         cell_first: wp.array(dtype=wp.int32), sorted_index: wp.array(dtype=wp.int32)):
     i = wp.tid()
-    if only_due != 0:
-        if rebuild_due[i // particles_per_env] == 0:
-            return
+    if env_kept(only_due, rebuild_due, i // particles_per_env):
+        return
     sorted_index[cell_first[cell_key[i]] + cell_rank[i]] = i
 
 
@@ -179,9 +182,8 @@ def build_neighbors_kernel(
 ):
     i = wp.tid()
     env = i // particles_per_env
-    if only_due != 0:
-        if rebuild_due[env] == 0:
-            return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
+    if env_kept(only_due, rebuild_due, env):
+        return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
     xi = pos[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
