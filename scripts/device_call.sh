@@ -6,8 +6,8 @@
 #                                        # command, the shipped policy acting, its train figure; GPU tests, ~8 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
-#   bash scripts/device_call.sh quick    # the soil engine's GPU tests, then the sleep + awake-list row only (no train
-#                                        # figure): for a short budget, ~4 min
+#   bash scripts/device_call.sh quick    # the soil engine's GPU tests, then the sleep + awake-list row and the default
+#                                        # row (same call: comparable; no train figure): for a short budget, ~5 min
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
 # policy acting) for a shorter bench, GPU_TESTS (the test files of the GPU tests).
@@ -48,7 +48,7 @@ case $plan in
     gpu_tests ;;
   quick)
     LIMIT_S=$(( $(el) + 150 )) GPU_TESTS=tests/test_dem.py gpu_tests
-    TRAIN=0 bench_rows "sleep_compact|sim.sleep.enabled=true" ;;
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|"}" ;;
   sweep)  # the num_envs sweep with the naive reference, of SWEEP (default: sleep with the awake list)
     python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
       profile=1 ${SWEEP-sim.sleep.enabled=true} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
