@@ -54,10 +54,12 @@ def test_fit_actor_learns_the_demonstrated_mapping_and_sets_the_std():
     obs = torch.rand(2048, 17) * 2 - 1
     target = torch.tanh(obs[:, :3] * 1.5 - obs[:, 3:6])  # a smooth mapping an MLP can fit
     td = TensorDict({"observation": obs}, [2048])
-    before = float(((actor(td.clone())["loc"] - target) ** 2).mean())
+    with torch.no_grad():
+        before = float(((actor(td.clone())["loc"] - target) ** 2).mean())
     mse = demos.fit_actor(actor, obs, target, "observation", epochs=200, batch=512, lr=3e-3, log_std=-1.5,
                           gen=torch.Generator().manual_seed(0))
-    after = float(((actor(td.clone())["loc"] - target) ** 2).mean())
+    with torch.no_grad():
+        after = float(((actor(td.clone())["loc"] - target) ** 2).mean())
     assert before > 0.1 and after < 0.01 and mse < 0.01
     assert P.action_std(actor) == pytest.approx(np.exp(-1.5), rel=1e-6)
 
@@ -193,7 +195,7 @@ def test_expert_labels_follow_the_controller_and_the_term_pulls_the_policy_to_th
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(demos.expert_loss(actor, td)) < 0.01 * before
+    assert float(demos.expert_loss(actor, td).detach()) < 0.01 * before
     assert P.action_std(actor) == pytest.approx(0.1, rel=1e-6)  # the std gets no gradient from the term
 
 
