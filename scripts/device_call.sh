@@ -8,13 +8,15 @@
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
 #   bash scripts/device_call.sh quick    # the soil engine's GPU tests, then the sleep + awake-list row and the default
 #                                        # row (same call: comparable; no train figure): for a short budget, ~5 min
+#   bash scripts/device_call.sh min      # the sleep + awake-list row (150 policy steps), then the soil GPU tests in
+#                                        # what is left of LIMIT_S: the last few minutes of a budget
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
 # policy acting) for a shorter bench, GPU_TESTS (the test files of the GPU tests).
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
-plan=${1:?"plan: ft | bench | tests | sweep | quick"}
+plan=${1:?"plan: ft | bench | tests | sweep | quick | min"}
 bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
@@ -49,12 +51,15 @@ case $plan in
   quick)
     LIMIT_S=$(( $(el) + 150 )) GPU_TESTS=tests/test_dem.py gpu_tests
     TRAIN=0 bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|"}" ;;
+  min)  # a budget of ~5 min: the sleep + awake-list row first (the issue-6 figure), then the soil engine's GPU tests
+    TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true"}"
+    GPU_TESTS=tests/test_dem.py gpu_tests ;;
   sweep)  # the num_envs sweep with the naive reference, of SWEEP (default: sleep with the awake list)
     python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
       profile=1 ${SWEEP-sim.sleep.enabled=true} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
     echo "sweep rc $? at $(el) s" >> $OUT/times.txt; tail -8 $OUT/bench_sweep.log ;;
   tests) gpu_tests ;;
-  *) echo "unknown plan '$plan' (ft | bench | tests | sweep)"; exit 2 ;;
+  *) echo "unknown plan '$plan' (ft | bench | tests | sweep | quick | min)"; exit 2 ;;
 esac
 [ -n "${WARP_CACHE_PATH:-}" ] && echo "kernel cache after the run (a new hash = a module the cache missed):" \
   $(ls $WARP_CACHE_PATH/*/) >> $OUT/times.txt
