@@ -7,7 +7,7 @@
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
 #   bash scripts/device_call.sh quick    # the soil engine's GPU tests, then the sleep + awake-list row and the default
-#                                        # row (same call: comparable; no train figure): for a short budget, ~5 min
+#                                        # row (same call: comparable; no train figure): for a short budget, ~5 min (est.)
 #   bash scripts/device_call.sh min      # the sleep + awake-list row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
