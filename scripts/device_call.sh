@@ -16,7 +16,10 @@
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
-plan=${1:?"plan: ft | bench | tests | sweep | quick | min"}
+PLANS="ft bench tests sweep quick min"
+plan=${1:?"plan: $PLANS"}
+# an unknown plan fails here, before the install spends device time
+case " $PLANS " in *" $plan "*) ;; *) echo "unknown plan '$plan' ($PLANS)"; exit 2 ;; esac
 bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
@@ -59,7 +62,6 @@ case $plan in
       profile=1 ${SWEEP-sim.sleep.enabled=true} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
     echo "sweep rc $? at $(el) s" >> $OUT/times.txt; tail -8 $OUT/bench_sweep.log ;;
   tests) gpu_tests ;;
-  *) echo "unknown plan '$plan' (ft | bench | tests | sweep | quick | min)"; exit 2 ;;
 esac
 [ -n "${WARP_CACHE_PATH:-}" ] && echo "kernel cache after the run (a new hash = a module the cache missed):" \
   $(ls $WARP_CACHE_PATH/*/) >> $OUT/times.txt
