@@ -210,3 +210,27 @@ def test_train_with_guidance_logs_the_term(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert [float(r["guidance_coef"]) for r in rows] == [1.0, 0.5]
     assert all(float(r["loss_aux"]) > 0 for r in rows)
+
+
+def test_dagger_finetune_script_refits_the_policy_only(tmp_path):
+    """scripts/dagger_finetune.py: one DAgger round (the shipped policy drives, the controller labels) refits the
+    actor towards the labels (lower MSE after than before), keeps its log-std and leaves the critic as it was."""
+    import importlib.util
+    from pathlib import Path
+
+    from rockrl.checkpoint import load_checkpoint
+
+    repo = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("dagger_finetune", repo / "scripts" / "dagger_finetune.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    src = repo / "assets" / "policies" / "rockrl_ppo.pt"
+    out = tmp_path / "dagger.pt"
+    assert mod.main([str(src), str(out), "--rounds", "1", "--envs", "1", "--epochs", "30", "--lr", "1e-3",
+                     "--batch", "16", "sim=ci", "task.horizon=40"]) == 0
+    before, after = load_checkpoint(src, map_location="cpu"), load_checkpoint(out, map_location="cpu")
+    (r,) = after["dagger"]["rounds"]
+    assert r["labelled_steps"] == 40 and r["mse_after_refit"] < r["mse_before_refit"]
+    changed = [k for k in before["policy"] if not torch.equal(before["policy"][k], after["policy"][k])]
+    assert changed and all("state_independent_scale" not in k for k in changed)  # the mean moved, the std did not
+    assert all(torch.equal(before["value"][k], after["value"][k]) for k in before["value"])
