@@ -6,8 +6,9 @@
 #                                        # command, the shipped policy acting, its train figure; GPU tests, ~8 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
-#   bash scripts/device_call.sh quick    # the soil engine's GPU tests, then the sleep + awake-list row and the default
-#                                        # row (same call: comparable; no train figure): for a short budget, ~5 min (est.)
+#   bash scripts/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the sleep
+#                                        # + awake-list row and the default row (same call: comparable; no train figure):
+#                                        # for a short budget, ~6 min (est.)
 #   bash scripts/device_call.sh min      # the sleep + awake-list row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
@@ -52,7 +53,7 @@ case $plan in
     bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false"}"
     gpu_tests ;;
   quick)
-    LIMIT_S=$(( $(el) + 150 )) GPU_TESTS=tests/test_dem.py gpu_tests
+    LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests
     TRAIN=0 bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|"}" ;;
   min)  # a budget of ~5 min: the sleep + awake-list row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true"}"
