@@ -35,7 +35,7 @@ import torch
 from rockrl import demos
 from rockrl import ppo as P
 from rockrl.checkpoint import load_checkpoint, save_checkpoint
-from rockrl.config import compose, resolve_runtime
+from rockrl.config import compose, resolve_runtime, user_errors_exit
 from rockrl.env import make_env
 from rockrl.evaluate import policy_and_env
 
@@ -99,4 +99,5 @@ def main(argv) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))
+    with user_errors_exit():  # a bad checkpoint or override: one line, exit status 2
+        raise SystemExit(main(sys.argv[1:]))
