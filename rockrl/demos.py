@@ -105,6 +105,14 @@ def rollout(env, driver, cfg: DictConfig) -> TensorDict:
         return env.rollout(max_steps=steps, policy=driver, break_when_any_done=False, auto_reset=True)
 
 
+def dagger_rollout(env, actor, controller, cfg: DictConfig) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
+    """One DAgger round's data: a :func:`rollout` driven by ``actor`` with ``controller`` labelling in shadow
+    (ShadowLabeller); returns (the rollout, its observations [steps, obs_dim], the labels [steps, 3], clipped)."""
+    data = rollout(env, ShadowLabeller(actor, controller), cfg)
+    obs = data.get(P.OBS_KEY).reshape(-1, data.get(P.OBS_KEY).shape[-1]).float()
+    return data, obs, data.get(EXPERT_KEY).reshape(-1, 3).float()
+
+
 def episode_segments(done: np.ndarray) -> list[tuple[int, int, int]]:
     """(env, first step, last step) of every COMPLETE episode in a [N, T] done array (an episode ends at a
     step whose done is set; steps after an env's last done belong to an unfinished episode)."""
@@ -158,8 +166,9 @@ def _minibatches(n: int, batch: int, epochs: int, gen: torch.Generator):
 
 
 def fit_actor(actor, obs: torch.Tensor, action: torch.Tensor, in_key: str, epochs: int, batch: int, lr: float,
-              log_std: float, gen: torch.Generator) -> float:
-    """MSE regression of the actor's mean on ``action``; sets the log-std; returns the final-epoch MSE."""
+              log_std: float | None, gen: torch.Generator) -> float:
+    """MSE regression of the actor's mean on ``action``; sets the log-std (every dim; None keeps the actor's own);
+    returns the final-epoch MSE."""
     params = [p for n, p in actor.named_parameters() if "state_independent_scale" not in n]
     opt = torch.optim.Adam(params, lr=lr)
     n = obs.shape[0]
@@ -172,7 +181,8 @@ def fit_actor(actor, obs: torch.Tensor, action: torch.Tensor, in_key: str, epoch
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
-    P.set_log_std(actor, log_std)
+    if log_std is not None:
+        P.set_log_std(actor, log_std)
     return float(np.mean(losses[-per_epoch:]))
 
 
@@ -218,9 +228,7 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
         mse = fit(bc_obs, bc_act)
         rounds = []
         for _ in range(int(di.dagger_rounds)):
-            data = rollout(env, ShadowLabeller(actor, controller), cfg)
-            obs = data.get(P.OBS_KEY).reshape(-1, data.get(P.OBS_KEY).shape[-1]).float()
-            label = data.get(EXPERT_KEY).reshape(-1, 3).float()  # clipped by ExpertLabels
+            data, obs, label = dagger_rollout(env, actor, controller, cfg)
             bc_obs, bc_act = torch.cat([bc_obs, obs.to(device)]), torch.cat([bc_act, label.to(device)])
             rounds.append({"policy_success_rate": success_rate(data), "labelled_steps": int(obs.shape[0])})
             mse = fit(bc_obs, bc_act)

@@ -31,6 +31,7 @@ import sys
 import time
 
 import torch
+from tensordict import TensorDict
 
 from rockrl import demos
 from rockrl import ppo as P
@@ -38,14 +39,6 @@ from rockrl.checkpoint import load_checkpoint, save_checkpoint
 from rockrl.config import compose, resolve_runtime, user_errors_exit
 from rockrl.env import make_env
 from rockrl.evaluate import policy_and_env
-
-
-def log_std_param(actor) -> torch.nn.Parameter:
-    """The state-independent log-std (one per action dim), which the refits keep as it is."""
-    for name, p in actor.named_parameters():
-        if "state_independent_scale" in name:
-            return p
-    raise ValueError("actor has no state-independent scale")
 
 
 def main(argv) -> int:
@@ -66,25 +59,21 @@ def main(argv) -> int:
     base = make_env(cfg)
     env, actor = policy_and_env(base, args.checkpoint, ckpt, device)
     controller = demos.controller_for(base, cfg)
-    log_std = log_std_param(actor)
-    kept_log_std = log_std.detach().clone()  # fit_actor fills one value into every dim: put the per-dim ones back
     gen = torch.Generator().manual_seed(int(cfg.seed))
     obs_all, lab_all, rounds = [], [], []
     t0 = time.perf_counter()
     for k in range(args.rounds):
         env.set_seed(int(cfg.seed) + 31_337 * (k + 1))  # new episodes each round
         actor.eval()
-        data = demos.rollout(env, demos.ShadowLabeller(actor, controller), cfg)
-        obs_all.append(data.get(P.OBS_KEY).reshape(-1, data.get(P.OBS_KEY).shape[-1]).float().to(device))
-        lab_all.append(data.get(demos.EXPERT_KEY).reshape(-1, 3).float().to(device))
+        data, new_obs, new_lab = demos.dagger_rollout(env, actor, controller, cfg)
+        obs_all.append(new_obs.to(device))
+        lab_all.append(new_lab.to(device))
         obs, lab = torch.cat(obs_all), torch.cat(lab_all)
         with torch.no_grad():  # how far the driving policy was from the labels, before this refit
-            loc = actor(data.select(P.OBS_KEY).reshape(-1))["loc"]
-            gap = float(((loc.to(device) - lab_all[-1]) ** 2).mean())
+            loc = actor(TensorDict({P.OBS_KEY: obs_all[-1]}, batch_size=[obs_all[-1].shape[0]]))["loc"]
+            gap = float(((loc - lab_all[-1]) ** 2).mean())
         actor.train()
-        mse = demos.fit_actor(actor, obs, lab, P.OBS_KEY, args.epochs, args.batch, args.lr, 0.0, gen)
-        with torch.no_grad():
-            log_std.copy_(kept_log_std)
+        mse = demos.fit_actor(actor, obs, lab, P.OBS_KEY, args.epochs, args.batch, args.lr, None, gen)  # std kept
         rounds.append({"policy_success_rate": demos.success_rate(data), "labelled_steps": int(obs.shape[0]),
                        "mse_before_refit": gap, "mse_after_refit": mse, "wall_s": time.perf_counter() - t0})
         print(f"round {k + 1}: driving policy success {rounds[-1]['policy_success_rate']:.2f}, label MSE "

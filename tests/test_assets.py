@@ -1,6 +1,5 @@
 """Rock meshes, mass properties, sphere clumps, the bucket mesh (rockrl.assets, scripts/make_rocks.py)."""
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -13,16 +12,14 @@ from rockrl.assets import (
     make_bucket_mesh, mass_properties, point_in_cavity, points_inside, rock_shape_from_mesh, winding_number,
 )
 from rockrl.errors import AssetError, ConfigError
+from scripts_loader import load_script
 
 REPO = Path(__file__).resolve().parents[1]
 ROCKS = ["rock_I", "rock_II", "rock_III", "rock_IV"]
 
 
 def _make_rocks_module():
-    spec = importlib.util.spec_from_file_location("make_rocks", REPO / "scripts" / "make_rocks.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("make_rocks")
 
 
 def _write(mesh, path):

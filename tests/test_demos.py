@@ -215,16 +215,12 @@ def test_train_with_guidance_logs_the_term(tmp_path):
 def test_dagger_finetune_script_refits_the_policy_only(tmp_path):
     """scripts/dagger_finetune.py: one DAgger round (the shipped policy drives, the controller labels) refits the
     actor towards the labels (lower MSE after than before), keeps its log-std and leaves the critic as it was."""
-    import importlib.util
-    from pathlib import Path
-
     from rockrl.checkpoint import load_checkpoint
+    from rockrl.evaluate import SHIPPED_POLICY
+    from scripts_loader import load_script
 
-    repo = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("dagger_finetune", repo / "scripts" / "dagger_finetune.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    src = repo / "assets" / "policies" / "rockrl_ppo.pt"
+    mod = load_script("dagger_finetune")
+    src = SHIPPED_POLICY
     out = tmp_path / "dagger.pt"
     assert mod.main([str(src), str(out), "--rounds", "1", "--envs", "1", "--epochs", "30", "--lr", "1e-3",
                      "--batch", "16", "sim=ci", "task.horizon=40"]) == 0
