@@ -182,6 +182,7 @@ class TopLevelConfig:
     video: bool = False
     env_factory: str = "rockrl.env:make_env"
     baseline_policy: str = "rockrl.scripted:EarlyCurlCapturePolicy"
+    teacher_policy: Optional[str] = "rockrl.scripted:MemorylessCapturePolicy"
 
 
 SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,

@@ -1,7 +1,7 @@
 """Warm start from demonstrations (beyond the paper): behaviour cloning of the scripted controller.
 
 PPO from a random Gaussian policy spends most of the paper's 15M env steps discovering the capture motion
-(approach beyond the rock, dig under it, curl, lift). The scripted controller (``cfg.baseline_policy``,
+(approach beyond the rock, dig under it, curl, lift). The scripted controller (``cfg.teacher_policy``,
 rockrl.scripted) already solves most episodes, so with ``ppo.demo_init.enabled`` training starts from it:
 
 1. roll the controller in an env of its own (``demo_init.num_envs`` envs, the training config otherwise:
@@ -55,12 +55,22 @@ def demo_env(cfg: DictConfig, make_env, make_controller=None):
     """(env, controller) of the demonstrations: demo_init.num_envs envs, seeded apart from the training env."""
     env = make_env(demo_config(cfg))
     env.set_seed(int(cfg.seed) + 7_919)  # episodes distinct from the training env's first ones
-    return env, controller_for(env, cfg, make_controller)
+    return env, teacher_for(env, cfg, make_controller)
 
 
 def controller_for(env, cfg: DictConfig, make_controller=None):
     """The scripted controller (``make_controller``, else cfg.baseline_policy) built for ``env``."""
     return (make_controller or load_callable(cfg.baseline_policy, "baseline_policy"))(env)
+
+
+def teacher_for(env, cfg: DictConfig, make_controller=None):
+    """The controller that demonstrates and labels (ppo.demo_init, ppo.guidance, scripts/dagger_finetune.py):
+    ``make_controller``, else cfg.teacher_policy, else (null) cfg.baseline_policy. The default teacher,
+    rockrl.scripted.MemorylessCapturePolicy, is the evaluation baseline's strategy with its phase read from o_t, so
+    that the label of a state visited by the policy does not depend on the controller's own history in shadow."""
+    if make_controller is None and cfg_get(cfg, "teacher_policy", None):
+        make_controller = load_callable(cfg.teacher_policy, "teacher_policy")
+    return controller_for(env, cfg, make_controller)
 
 
 EXPERT_KEY = "expert_action"  # the controller's action for the visited state (DAgger rounds, ppo.guidance)
@@ -278,7 +288,7 @@ def guidance_coef(ppo, frames: int) -> float:
 
 def guided_policy(policy, env, cfg: DictConfig, make_controller=None):
     """The collection policy followed by ExpertLabels (``env``: the base env the controller reads)."""
-    return TensorDictSequential(policy, ExpertLabels(controller_for(env, cfg, make_controller)))
+    return TensorDictSequential(policy, ExpertLabels(teacher_for(env, cfg, make_controller)))
 
 
 def expert_loss(actor, batch) -> torch.Tensor:

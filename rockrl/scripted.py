@@ -317,3 +317,62 @@ class EarlyCurlCapturePolicy(ScriptedCapturePolicy):
     def __init__(self, env, **kw):
         kw.setdefault("curl_at", -0.25)
         super().__init__(env, **kw)
+
+
+class MemorylessCapturePolicy(EarlyCurlCapturePolicy):
+    """The early-curl controller with its phase read from the current observation alone, at every call.
+
+    ScriptedCapturePolicy's phase machine remembers where the dig began (``entry_x``), how long it has pressed down
+    and which phases it has passed. Labelling a *trained* policy's states with it (DAgger, ``ppo.guidance``) then
+    gives labels that depend on the controller's own history in shadow: the policy digs, say, without the approach
+    pose the controller waits for, and the controller keeps asking for that pose. This variant is a function of
+    o_t, the same as the network it teaches. Each call picks the phase from the bucket tip, the rock and the bucket
+    angle (world frame; ``s`` = soil surface height, ``d`` = |rock CoM - bucket centre|):
+
+    - CURL if the rock is in the cavity (d < ``hold_dist``), or the tip is past ``curl_at`` of the rock's x
+      and the rock within ``near_dist``; then CARRY once the bucket is within 0.25 rad of the carry attitude;
+    - else DRAG if the tip is ``drag_depth`` below the surface, up to ``max_drag_reach`` behind the rock (the
+      stateful controller's 0.75 s press ends the descent about there, -0.06 to -0.09 m: scripts in RESULTS.md),
+      or it touches the surface while the machine's front lifts;
+    - else DESCEND if the tip is within ``entry_tol`` of the entry point beyond the rock, below the approach
+      height plus 0.2 m and pointing down (within 0.3 rad);
+    - else APPROACH.
+
+    The dig's entry point is the current rock's far side (the stateful controller keeps the first one). Each phase's
+    command is ScriptedCapturePolicy's. Thresholds (m) come from the phase statistics of early-curl episodes at the
+    default fidelity: in the drag the tip lay 0.26-0.76 m behind the rock with d 0.57-1.0, in the curl d < 0.73.
+    """
+
+    def __init__(self, env, hold_dist: float = 0.5, near_dist: float = 1.0, drag_depth: float = 0.06,
+                 max_drag_reach: float = 2.0, entry_tol: float = 0.3, **kw):
+        super().__init__(env, **kw)
+        self.hold_dist, self.near_dist, self.drag_depth = hold_dist, near_dist, drag_depth
+        self.max_drag_reach, self.entry_tol = max_drag_reach, entry_tol
+
+    def infer_phase(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(phase (n,), entry x (n,), world m) of denormalised observations raw (n, 17)."""
+        s, n = self.surface_z, raw.shape[0]
+        q, pitch = raw[:, 0:3], raw[:, 15]
+        k = self.exc.forward_kinematics_batch(q)
+        tip = self.to_world(k["bucket_tip"], pitch)
+        alpha = k["bucket_angle"] + pitch
+        rock, centre = self.to_world(raw[:, 11:13], pitch), self.to_world(raw[:, 9:11], pitch)
+        d = _norm(rock - centre)
+        behind = tip[:, 0] - rock[:, 0]  # < 0: the tip is on the rock's far side
+        x_in = rock[:, 0] - self.rock_r - self.beyond
+        curling = (d < self.hold_dist) | ((behind > self.curl_at) & (d < self.near_dist))
+        carrying = curling & (np.abs(wrap_angle(alpha - self.alpha_carry)) < 0.25)
+        in_soil = (tip[:, 1] < s - self.drag_depth) | ((tip[:, 1] < s) & (pitch > self.max_press_pitch))
+        dragging = ~curling & in_soil & (behind <= self.curl_at) & (behind > -self.max_drag_reach)
+        a_down = np.pi / 2 - self.dig_phi(x_in)
+        descending = (~curling & ~dragging & (np.abs(tip[:, 0] - x_in) < self.entry_tol)
+                      & (tip[:, 1] < s + self.clearance + 0.2) & (np.abs(wrap_angle(alpha - a_down)) < 0.3))
+        phase = np.full(n, APPROACH)
+        phase[descending], phase[dragging], phase[curling], phase[carrying] = DESCEND, DRAG, CURL, CARRY
+        return phase, x_in
+
+    def act_numpy(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (n, 3) for observations (n, 17), for any n: the state arrays are rebuilt at each call."""
+        self.phase, self.entry_x = self.infer_phase(self.denormalise(np.asarray(obs, dtype=float).reshape(-1, 17)))
+        self.phase_steps = np.zeros(len(self.phase), dtype=int)  # no press timeout: DRAG starts from the tip's depth
+        return super().act_numpy(obs)

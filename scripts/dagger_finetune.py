@@ -1,23 +1,23 @@
 """DAgger fine-tune of a trained policy towards the scripted controller, on the CPU or a GPU:
 ``python scripts/dagger_finetune.py <checkpoint> <out.pt> [--rounds K] [--envs N] [hydra overrides ...]``.
 
-Why: the shipped PPO policy was anchored (ppo.guidance) to the scripted controller that curled late; the early-curl
-controller (cfg.baseline_policy, rockrl.scripted.EarlyCurlCapturePolicy) fixed that controller's sand failures
-(RESULTS.md), but the policy has not been trained under it. PPO with its guidance is the full answer
-(scripts/device_finetune.sh, GPU); this is the supervised part alone, cheap enough for the CPU: K DAgger rounds
-(Ross et al. 2011) in the training conditions (sand stays unseen), each one rollout of N envs x task.horizon steps
+Why: PPO with guidance from the early-curl controller is the fine-tune that shipped the policy (scripts/device_finetune.sh,
+GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds towards cfg.teacher_policy
+(default rockrl.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy as teacher, session 14,
+the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training conditions (sand stays unseen), each one rollout of N envs x task.horizon steps
 in which the policy drives (its deterministic mean) and the controller labels every visited state in shadow
 (rockrl.demos.ShadowLabeller), then the actor's mean refitted (MSE, rockrl.demos.fit_actor) on all the labels so
 far, starting from the current weights, with the log-std kept. The critic is not touched.
 
 Measured (session 14, CPU, default fidelity, commit 64a8813 + this script: ``... assets/policies/rockrl_ppo.pt
-outputs/dagger/dagger5.pt --rounds 5 --envs 8 randomization=material sim.sleep.enabled=true``, 9.5 min): the driving
-policy's success over each round's 8 episodes was 0.75, 1.00, 0.12, 0.00, 0.25, the label MSE before each refit 0.08,
-0.47, 0.30, 0.13, 0.08. The supervised pull alone breaks the policy. From round 2 on the refit no longer fits the
-labels (MSE 0.045-0.064 after it), as expected where the controller's phase (approach, drag, curl, ...), which the
-observation does not hold, gives one observation different labels: the refit averages them. PPO's advantages next
-to the guidance term (ppo.guidance, scripts/device_finetune.sh) are what choose among them. (That run set the mean
-log-std in all three dims, fixed since; its rollouts drive with the mean, so its figures do not depend on it.)
+outputs/dagger/dagger5.pt --rounds 5 --envs 8 randomization=material sim.sleep.enabled=true``, 9.5 min; the teacher
+was then the stateful EarlyCurlCapturePolicy): the driving policy's success over each round's 8 episodes was 0.75,
+1.00, 0.12, 0.00, 0.25, the label MSE before each refit 0.08, 0.47, 0.30, 0.13, 0.08. The supervised pull alone breaks
+the policy. From round 2 on the refit no longer fits the labels (MSE 0.045-0.064 after it), as expected where the
+controller's phase (approach, drag, curl, ...), which the observation does not hold, gives one observation different
+labels: the refit averages them. PPO's advantages next to the guidance term (ppo.guidance, scripts/device_finetune.sh)
+are what choose among them. (That run set the mean log-std in all three dims, fixed since; its rollouts drive with the
+mean, so its figures do not depend on it.)
 
 Writes <out.pt>: the input checkpoint with the refitted policy weights and a ``dagger`` record (rounds, per-round
 success of the driving policy, labelled steps, MSE, overrides). Evaluate it like any checkpoint, e.g.
@@ -58,7 +58,7 @@ def main(argv) -> int:
     ckpt = load_checkpoint(args.checkpoint, map_location="cpu")
     base = make_env(cfg)
     env, actor = policy_and_env(base, args.checkpoint, ckpt, device)
-    controller = demos.controller_for(base, cfg)
+    controller = demos.teacher_for(base, cfg)
     gen = torch.Generator().manual_seed(int(cfg.seed))
     obs_all, lab_all, rounds = [], [], []
     t0 = time.perf_counter()
@@ -82,7 +82,7 @@ def main(argv) -> int:
     out = dict(ckpt)
     out["policy"] = actor.state_dict()
     out["dagger"] = {"source": str(args.checkpoint), "overrides": ov, "rounds": rounds, "epochs": args.epochs,
-                     "lr": args.lr, "batch": args.batch, "controller": str(cfg.baseline_policy)}
+                     "lr": args.lr, "batch": args.batch, "controller": str(cfg.teacher_policy or cfg.baseline_policy)}
     print(f"wrote {save_checkpoint(args.out, out)}")
     return 0
 

@@ -96,7 +96,7 @@ def test_train_warm_starts_from_the_scripted_controller(tmp_path):
 
     import rockrl.demos as D
     orig = D.load_callable
-    D.load_callable = lambda path, key: recording_controller if key == "baseline_policy" else orig(path, key)
+    D.load_callable = lambda path, key: recording_controller if key == "teacher_policy" else orig(path, key)
     try:
         summary = train(cfg, tmp_path / "run")
     finally:
@@ -230,3 +230,18 @@ def test_dagger_finetune_script_refits_the_policy_only(tmp_path):
     changed = [k for k in before["policy"] if not torch.equal(before["policy"][k], after["policy"][k])]
     assert changed and all("state_independent_scale" not in k for k in changed)  # the mean moved, the std did not
     assert all(torch.equal(before["value"][k], after["value"][k]) for k in before["value"])
+
+
+def test_teacher_is_the_memoryless_controller_unless_configured_otherwise():
+    """ppo.demo_init and ppo.guidance learn from cfg.teacher_policy (default: the memoryless early-curl controller);
+    null falls back to baseline_policy; a bad path is a one-line error naming the key."""
+    from rockrl.env import make_env
+    from rockrl.scripted import EarlyCurlCapturePolicy, MemorylessCapturePolicy
+
+    cfg = compose(["sim=ci", "device=cpu"])
+    env = make_env(cfg, num_envs=1, device="cpu")
+    assert type(demos.teacher_for(env, cfg)) is MemorylessCapturePolicy
+    assert type(demos.controller_for(env, cfg)) is EarlyCurlCapturePolicy  # the evaluation's baseline
+    assert type(demos.teacher_for(env, compose(["sim=ci", "device=cpu", "teacher_policy=null"]))) is EarlyCurlCapturePolicy
+    with pytest.raises(ConfigError, match="teacher_policy"):
+        demos.teacher_for(env, compose(["sim=ci", "device=cpu", "teacher_policy=rockrl.scripted:NoSuchPolicy"]))

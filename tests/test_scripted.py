@@ -258,3 +258,66 @@ def test_negative_curl_at_starts_the_curl_before_the_tip_passes_a_pushed_rock(ma
         phases[name] = int(pol.phase[0])
     assert EarlyCurlCapturePolicy(env).curl_at == -0.25
     assert phases == {"default": DRAG, "early": CURL}, phases
+
+
+def _record_early_curl(steps=300):
+    """(env, [(observation, episode starts)] of the early-curl controller on sim=ci, 4 envs, 250-step episodes,
+    [the phase each step acted in])."""
+    from rockrl.env import make_env
+    from rockrl.scripted import EarlyCurlCapturePolicy
+
+    env = make_env(compose(["sim=ci", "device=cpu", "task.horizon=250"]), num_envs=4, device="cpu")
+    env.set_seed(0)
+    pol = EarlyCurlCapturePolicy(env)
+    record, acting = [], []
+
+    def recorder(td):
+        starts = (env.step_count == 0).cpu().numpy().reshape(-1).copy()
+        record.append(td.get("observation").cpu().numpy().copy())
+        pol.reset(starts)
+        acting.append(pol.phase.copy())  # act_numpy runs this phase's command, then switches for the next call
+        return pol(td)
+
+    with torch.no_grad():
+        env.rollout(steps, recorder, break_when_any_done=False)
+    return env, record, np.array(acting)
+
+
+def test_memoryless_controller_is_a_function_of_the_observation_and_follows_the_phase_machine():
+    """MemorylessCapturePolicy (the DAgger / ppo.guidance teacher) reads its phase from o_t alone: the observations
+    of early-curl episodes give the same actions, to the bit, replayed in order or shuffled through a fresh
+    instance. And its phase is the stateful controller's at most steps of those episodes, with all five phases met
+    (0.90 of the steps here, 0.97 at the default fidelity: they differ around a switch, mostly where the memoryless
+    one starts descending a few steps earlier, RESULTS.md)."""
+    from rockrl.scripted import MemorylessCapturePolicy
+
+    env, record, acting = _record_early_curl()
+    obs = np.concatenate(record)  # (steps * 4, 17)
+    in_order = MemorylessCapturePolicy(env)
+    a_in_order = np.stack([in_order.act_numpy(o) for o in record]).reshape(-1, 3)
+    perm = np.random.default_rng(0).permutation(len(obs))
+    shuffled = MemorylessCapturePolicy(env)
+    a_shuffled = np.empty_like(a_in_order)
+    for chunk in np.array_split(perm, 75):  # 75 calls of 16 observations each, from any envs and steps
+        a_shuffled[chunk] = shuffled.act_numpy(obs[chunk])
+    np.testing.assert_array_equal(a_shuffled, a_in_order)
+
+    phase, _ = in_order.infer_phase(in_order.denormalise(obs))
+    agree = (phase == acting.reshape(-1)).mean()
+    assert set(np.unique(phase)) == {APPROACH, DESCEND, DRAG, CURL, CARRY}, np.unique(phase)
+    assert agree > 0.85, agree
+
+
+def test_memoryless_controller_captures_and_carries_rocks():
+    """Driving (not only labelling), the memoryless controller solves episodes as the stateful one does (sim=ci,
+    4 envs, seed 0; both 4/4 when written; at the default fidelity 8/8 in training conditions and 7/8 in sand,
+    CPU, RESULTS.md)."""
+    from rockrl.env import make_env
+    from rockrl.evaluate import run_episodes
+    from rockrl.scripted import MemorylessCapturePolicy
+
+    cfg = compose(["sim=ci"])
+    env = make_env(cfg, num_envs=4, device="cpu")
+    env.set_seed(0)
+    rows, _ = run_episodes(env, MemorylessCapturePolicy(env), 4, cfg.task, env.world.control_dt, record_envs=0)
+    assert sum(r["success"] for r in rows) >= 3, rows

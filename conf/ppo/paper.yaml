@@ -32,7 +32,7 @@ policy: mlp                   # mlp | lstm (sb3-contrib RecurrentPPO layout: sep
 lstm_hidden_size: 256         # LSTM width (RecurrentPPO's default lstm_hidden_size)
 lstm_seq_len: 32              # BPTT chunk length in steps (0.53 s at 60 Hz); must divide the rollout length per env
 # Beyond the paper (rockrl.demos): start PPO from a behaviour-cloned copy of the scripted controller
-# (cfg.baseline_policy), rolled in an env of its own before the first iteration. Off = the paper.
+# (cfg.teacher_policy), rolled in an env of its own before the first iteration. Off = the paper.
 demo_init:
   enabled: false
   num_envs: 256                # envs of the demonstration rollout (the training config otherwise)
