@@ -17,7 +17,8 @@ the env-steps/s of that policy acting over N steps, no update), the soil's naive
 and the kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
 world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
 ``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
-particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, policy_env_steps_per_s (with policy_steps),
+particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, policy_env_steps_per_s (with policy_steps; on CUDA
+also policy_world_env_steps_per_s and policy_kernel_profile: the world alone on the bed the policy dug),
 list_overflows and skin_violations (soil
 particles over max_neighbors / past half the skin between two rebuilds: both
 must stay 0 for the lists to be exact; summed over the warm-up and the timed steps).
@@ -264,12 +265,15 @@ def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int 
     return len(rates) / sum(1.0 / x for x in rates)
 
 
-def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps: int, warmup: int = 4) -> dict:
+def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps: int, warmup: int = 4,
+                       profile: bool = False) -> dict:
     """Env steps/s of RockCaptureEnv with the checkpoint ``policy`` acting (deterministic, no PPO update; finished
     episodes reset as in collection), timed over ``steps`` control steps after ``warmup``: the rate of evaluation
     and of collection. Unlike the fixed command of bench_world the bucket digs, so with sim.sleep this is the
     env-steps/s to compare (how much of the bed sleeps depends on the work). Also the share of grains asleep after
-    the timed steps (``policy_asleep_share``)."""
+    the timed steps (``policy_asleep_share``). With ``profile`` on CUDA, on the bed as the policy left it: the
+    world's graph replayed alone for 30 steps with the last commands (``policy_world_env_steps_per_s``: the physics
+    without the env's torch work, TorchRL and the actor) and :func:`kernel_profile` (``policy_kernel_profile``)."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -296,6 +300,14 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
         seconds = time.perf_counter() - t0
     out = {"policy_env_steps_per_s": int(num_envs) * int(steps) / seconds, "policy_steps": int(steps),
            "policy_asleep_share": float(base.world.soil.sleeping_share().mean())}
+    if profile and wp.get_device(cfg.device).is_cuda:
+        k = 30
+        t0 = time.perf_counter()
+        for _ in range(k):
+            base.world.step()
+        wp.synchronize_device(cfg.device)
+        out["policy_world_env_steps_per_s"] = int(num_envs) * k / (time.perf_counter() - t0)
+        out["policy_kernel_profile"] = kernel_profile(base.world)
     env.close()
     return out
 
@@ -362,7 +374,7 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             row["naive_particle_updates_per_s"] = soil["naive_particle_updates_per_s"]
             row["naive_ratio"] = soil["ratio"]
         if policy and int(policy_steps) > 0:
-            row.update(policy_steps_per_s(device, int(n), overrides, policy, int(policy_steps)))
+            row.update(policy_steps_per_s(device, int(n), overrides, policy, int(policy_steps), profile=profile))
         if train:
             row["train_steps_per_s"] = train_steps_per_s(device, int(n), overrides, train_iterations, policy)
             row["train_iterations"], row["train_policy"] = int(train_iterations), policy
@@ -491,6 +503,10 @@ def _main_world(args) -> int:
         if "policy_env_steps_per_s" in r:
             print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} "
                   f"env-steps/s, {r['policy_asleep_share']:.2f} of the grains asleep")
+        if "policy_world_env_steps_per_s" in r:
+            top = list(r["policy_kernel_profile"].items())[:6]
+            print(f"      its world alone (graph replay, the bed it left): {r['policy_world_env_steps_per_s']:.1f} "
+                  "env-steps/s; kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
         top = list(r.get("kernel_profile", {}).items())[:6]
         if top:
             print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
