@@ -178,7 +178,7 @@ rocks:
     min_gain: 0.001
     corner_fraction: 0.2
 randomization:
-  name: paper
+  name: material
   goal_mean:
   - -7.0
   - 1.5
@@ -193,7 +193,7 @@ randomization:
   drop_height: 0.5
   geometry: uniform
   contact:
-    enabled: false
+    enabled: true
     soil_friction:
     - 0.8
     - 1.2
@@ -236,6 +236,7 @@ sim:
   control_hz: 60.0
   substeps: auto
   dt_fraction: 0.1
+  contact_damping: explicit
   bed:
     x_min: -13.5
     x_max: -5.0
@@ -249,6 +250,15 @@ sim:
     skin: 0.5
     max_neighbors: 24
     max_speed: 6.0
+    rebuild: adaptive
+    check_interval: 1
+  sleep:
+    enabled: true
+    speed: 0.01
+    after: 28
+    compact: true
+  contact:
+    rock_substeps: 1
   bed_bank:
     size: 4
     settle_time: 2.0
@@ -261,8 +271,8 @@ ppo:
   activation: tanh
   gamma: 0.99
   gae_lambda: 0.95
-  lr: 0.0003
-  lr_schedule: linear
+  lr: 0.0001
+  lr_schedule: constant
   entropy_coef: 0.0003
   value_coef: 0.5
   max_grad_norm: 0.5
@@ -270,7 +280,7 @@ ppo:
   epochs: 5
   minibatch_size: null
   num_minibatches: 4
-  total_steps: 5000000
+  total_steps: 40000000
   steps_per_env: 32
   frames_per_batch: 65536
   normalize_advantage: true
@@ -301,10 +311,10 @@ logger:
   csv: true
   tensorboard: true
   log_interval: 1
-  checkpoint_interval: 5
+  checkpoint_interval: 10
   episode_window: 100
   progress_bar: false
-  plots: false
+  plots: true
 realism:
   name: paper
   actuation:
@@ -325,13 +335,14 @@ realism:
     pump_efficiency: 0.85
 seed: 0
 device: cuda:0
-resume: outputs/gpu_run4
+resume: null
+init_from: assets/policies/rockrl_ppo.pt
 checkpoint: null
 episodes: 200
 baseline: false
 video: false
 env_factory: rockrl.env:make_env
-baseline_policy: rockrl.env:ScriptedCapturePolicy
+baseline_policy: rockrl.scripted:MemorylessCapturePolicy
 distributed:
   enabled: false
   nproc: null
