@@ -2,14 +2,14 @@
 # On the GPU machine, as call B (after call A; see scripts/device_prepare.sh) or any later call on the same warm machine:
 # installs the stack if the machine is fresh, then runs one plan. Times in $OUT/times.txt, results under $OUT.
 #   bash scripts/device_call.sh ft       # fine-tune the shipped policy + 256-episode evaluation (device_finetune.sh), ~9 min
-#   bash scripts/device_call.sh bench    # world bench, sleep with the awake list / default / sleep without: fixed
-#                                        # command, the shipped policy acting, its train figure; GPU tests, ~8 min
+#   bash scripts/device_call.sh bench    # world bench, the default (sleep + awake list) / sleep off / sleep without the
+#                                        # list: fixed command, the shipped policy acting, its train figure; GPU tests, ~8 min
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
-#   bash scripts/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the sleep
-#                                        # + awake-list row and the default row (same call: comparable; no train figure):
-#                                        # for a short budget, ~6 min (est.)
-#   bash scripts/device_call.sh min      # the sleep + awake-list row (150 policy steps), then the soil GPU tests in
+#   bash scripts/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the
+#                                        # default row (sleep + awake list) and the sleep-off row (same call: comparable;
+#                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
+#   bash scripts/device_call.sh min      # the default row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
@@ -42,7 +42,7 @@ bench_rows() {  # device_bench.sh's rows $1 with the shipped policy acting; a su
 import json; r = json.load(open('$f'))['runs'][0]
 print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
                                    'asleep_share', 'policy_asleep_share', 'asleep_warp_share', 'gpu_mem_gb',
-                                   'list_overflows', 'skin_violations')})"; done
+                                   'policy_world_env_steps_per_s', 'list_overflows', 'skin_violations')})"; done
   (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
 }
 case $plan in
@@ -50,17 +50,17 @@ case $plan in
     FT_S=${FT_S:-330} bash scripts/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
-    bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|;sleep|sim.sleep.enabled=true sim.sleep.compact=false"}"
+    bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false;sleep_plain|sim.sleep.compact=false"}"
     gpu_tests ;;
   quick)
     LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests
-    TRAIN=0 bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true;default|"}" ;;
-  min)  # a budget of ~5 min: the sleep + awake-list row first (the issue-6 figure), then the soil engine's GPU tests
-    TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"sleep_compact|sim.sleep.enabled=true"}"
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}" ;;
+  min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
+    TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
-  sweep)  # the num_envs sweep with the naive reference, of SWEEP (default: sleep with the awake list)
+  sweep)  # the num_envs sweep with the naive reference, of SWEEP (overrides; default: none)
     python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
-      profile=1 ${SWEEP-sim.sleep.enabled=true} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
+      profile=1 ${SWEEP-} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
     echo "sweep rc $? at $(el) s" >> $OUT/times.txt; tail -8 $OUT/bench_sweep.log ;;
   tests) gpu_tests ;;
 esac

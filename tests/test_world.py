@@ -214,12 +214,14 @@ def _standard_error(x) -> float:
 
 
 @pytest.fixture(scope="module")
-def awake_drag(cfg):
-    """depth -> (mean drag, per-step series) of the awake bed, shared by the tests below."""
+def awake_drag():
+    """depth -> (mean drag, per-step series) of the awake bed (sim.sleep off, whatever the default), shared by the
+    tests below: the sleeping bed is compared with it."""
     out = {}
+    awake = compose(["sim=ci", "sim.sleep.enabled=false"])
     for d in (0.05, 0.18, 0.30):
         series = []
-        out[d] = (_drag_force(cfg, d, series=series), series)
+        out[d] = (_drag_force(awake, d, series=series), series)
     return out
 
 

@@ -28,8 +28,8 @@ neighbor:
   # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
   rebuild: adaptive
   check_interval: 1
-sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem, issue 6; opt-in)
-  enabled: false
+sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem, issue 6; default since
+  enabled: true         # session 15: 1.36x env-steps/s with a policy digging, same physics tests, BENCHMARKS.md)
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
