@@ -153,6 +153,10 @@ class LoggerConfig:
     episode_window: int = 100
     progress_bar: bool = True
     plots: bool = True
+    validate_interval: int = 0
+    validate_envs: int = 16
+    validate_episodes: int = 16
+    validate_seed: int = 1_000_000
 
 
 @dataclass
@@ -298,8 +302,13 @@ def validate(cfg: DictConfig) -> DictConfig:
                 "must be a TCP port (or null = a free one)", d.master_port)
 
     lg = typed["logger"]
-    for k in ("log_interval", "checkpoint_interval", "episode_window"):
+    for k in ("log_interval", "checkpoint_interval", "episode_window", "validate_envs", "validate_episodes"):
         require(getattr(lg, k) >= 1, f"logger.{k}", "must be >= 1", getattr(lg, k))
+    require(lg.validate_interval >= 0, "logger.validate_interval", "must be >= 0 (0 = no validation)",
+            lg.validate_interval)
+    require(lg.validate_episodes % lg.validate_envs == 0, "logger.validate_episodes",
+            f"must be a multiple of logger.validate_envs={lg.validate_envs} (whole batches of episodes)",
+            lg.validate_episodes)
 
     if "scenario" in typed:
         s = typed["scenario"]

@@ -32,23 +32,20 @@ import time
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl import ppo as P
-from rockrl.cfgutil import cfg_get
+from rockrl.cfgutil import cfg_get, with_num_envs
 from rockrl.config import load_callable
 from rockrl.errors import require
 
 
 def demo_config(cfg: DictConfig) -> DictConfig:
     """The training config with the demonstration env's size (ppo.demo_init.num_envs)."""
-    demo = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    with open_dict(demo):
-        demo.sim.num_envs = int(cfg.ppo.demo_init.num_envs)
-    return demo
+    return with_num_envs(cfg, int(cfg.ppo.demo_init.num_envs))
 
 
 def demo_env(cfg: DictConfig, make_env, make_controller=None):

@@ -9,7 +9,8 @@ Examples::
     python -m rockrl.train -m seed=0,1,2 +scenario=training,sand sim=ci ppo.total_steps=4096
 
 The run dir (Hydra's outputs/<date>/<time>, or hydra.run.dir=...) receives config.yaml (resolved),
-metrics.csv, tb/ (TensorBoard), checkpoints/last.pt and training_curves.png. ``resume=<run dir>``
+metrics.csv, tb/ (TensorBoard), checkpoints/last.pt and training_curves.png (with logger.validate_interval also
+checkpoints/best.pt and best.json: the best validation so far, :class:`Validation`). ``resume=<run dir>``
 writes into that run dir: the saved config is reused, single-key overrides on the command line are
 applied on top (e.g. a larger ppo.total_steps), group overrides must match the saved choices; the device
 and the distributed block are run-time choices (taken from the command line, not the saved run).
@@ -49,7 +50,7 @@ EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx",
-               "clip_fraction", "explained_variance", "grad_norm", "lr", "action_std")
+               "clip_fraction", "explained_variance", "grad_norm", "lr", "action_std", "val_success", "val_return")
 
 
 def seed_everything(seed: int) -> None:
@@ -114,6 +115,46 @@ class MetricsCSV:
         with open(self.path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore").writerow(
                 {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+class Validation:
+    """The deterministic policy on fixed episodes every logger.validate_interval iterations (off at 0).
+
+    An env of its own (logger.validate_envs envs, the training config otherwise) is re-seeded with
+    logger.validate_seed before each validation, so every validation plays the same validate_episodes episodes
+    (rocks, goals, beds), none of training's. The actor acts with its mean, as rockrl.evaluate runs it. ``best`` is
+    the best (success, mean return) so far; a checkpoint carries it, so a resumed run keeps comparing against it."""
+
+    def __init__(self, cfg: DictConfig, make_env: Callable, actor, best: dict | None = None):
+        from rockrl.cfgutil import with_num_envs
+
+        log = cfg.logger
+        self.interval, self.episodes, self.seed = (int(log.validate_interval), int(log.validate_episodes),
+                                                   int(log.validate_seed))
+        base = make_env(with_num_envs(cfg, int(log.validate_envs)))
+        self.env = P.make_policy_env(base, cfg.ppo)
+        P.add_recurrent_primers(self.env, actor)
+        self.actor, self.task, self.dt = actor, cfg.task, 1.0 / float(cfg.sim.control_hz)
+        self.best = dict(best) if best else {"success": -1.0, "return": -math.inf, "iteration": -1}
+
+    def due(self, iteration: int) -> bool:
+        return iteration % self.interval == 0
+
+    def __call__(self, iteration: int) -> tuple[float, float, bool]:
+        """(success rate, mean return, whether it beats the best so far: then it becomes the best)."""
+        from rockrl.evaluate import run_episodes
+
+        self.env.set_seed(self.seed)
+        rows, _ = run_episodes(self.env, self.actor, self.episodes, self.task, self.dt, record_envs=0)
+        success = float(np.mean([r["success"] for r in rows]))
+        ret = float(np.mean([r["return"] for r in rows]))
+        better = (success, ret) > (self.best["success"], self.best["return"])
+        if better:
+            self.best = {"success": success, "return": ret, "iteration": int(iteration)}
+        return success, ret, better
+
+    def close(self) -> None:
+        self.env.close()
 
 
 def episodes_in(data) -> dict[str, np.ndarray]:
@@ -212,18 +253,24 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     run_choices = dict(ckpt.get("choices") or {}) if ckpt is not None else dict(choices or {})
 
     ckpt_path = run_dir / "checkpoints" / "last.pt"
+    # validation (logger.validate_interval): rank 0 only; the other ranks wait for it at the next gradient sync
+    validation = (Validation(cfg, make_env, actor, (ckpt or {}).get("val_best"))
+                  if int(log.validate_interval) > 0 and main else None)
 
-    def checkpoint(collective: bool = True) -> Path:
-        """Rank 0 writes; with K ranks (collective: all ranks call) it also stores every rank's RNG state
-        and weight digest (equal digests = the ranks hold the same weights)."""
+    def checkpoint(collective: bool = True, path: Path = ckpt_path) -> Path:
+        """Rank 0 writes ``path`` (last.pt; best.pt after a best validation); with K ranks (collective: all ranks
+        call) it also stores every rank's RNG state and weight digest (equal digests = the ranks hold the same
+        weights)."""
         state = {"policy": actor.state_dict(), "value": critic.state_dict()}
         extra = {}
         if dist.active and collective:
             extra["rng_ranks"] = D.gather_objects(dist, rng_state())
             extra["rank_param_digests"] = D.gather_objects(dist, D.parameter_digest(state["policy"], state["value"]))
+        if validation is not None:
+            extra["val_best"] = validation.best
         if not main:
-            return ckpt_path
-        return save_checkpoint(ckpt_path, {
+            return path
+        return save_checkpoint(path, {
             **state, "optimizer": optimizer.state_dict(),
             "frames": frames, "iteration": iteration, "rng": rng_state(), "episode_window": window.state_dict(),
             "config": to_container(cfg), "choices": run_choices, "world_size": dist.world_size, **extra,
@@ -288,6 +335,11 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                    "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                    "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
                    "action_std": P.action_std(actor), **stats}
+            if validation is not None and validation.due(iteration):
+                row["val_success"], row["val_return"], best = validation(iteration)
+                if best:
+                    checkpoint(collective=False, path=ckpt_path.with_name("best.pt"))
+                    (run_dir / "best.json").write_text(json.dumps({**validation.best, "frames": frames}, indent=2))
             if iteration % int(log.log_interval) == 0 or iteration == total_iterations:
                 if metrics_csv:
                     metrics_csv.write(row)
@@ -296,7 +348,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                         if k not in ("iteration", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
                             writer.add_scalar(f"train/{k}", v, frames)
             bar.update(batch_frames)
-            bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}")
+            val = {"val": f"{validation.best['success']:.2f}@{validation.best['iteration']}"} if validation else {}
+            bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}", **val)
             if iteration % int(log.checkpoint_interval) == 0:
                 checkpoint()
     except KeyboardInterrupt:
@@ -305,6 +358,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         bar.close()
         if collector is not None:
             collector.shutdown()
+        if validation is not None:
+            validation.close()
         if writer:
             writer.close()
     path = checkpoint(collective=not interrupted)  # after Ctrl-C the other ranks may be gone

@@ -431,3 +431,36 @@ def test_init_from_starts_a_fresh_run_from_the_weights(trained_run, conf_dir, tm
     assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("error: init_from"), err
     T.main(["--config-dir", str(conf_dir), f"resume={tmp_path / 'finetune'}", "ppo.total_steps=80"])  # its own resume
     assert load_checkpoint(tmp_path / "finetune")["frames"] == 80
+
+
+def test_validation_keeps_the_best_checkpoint_across_a_resume(conf_dir, tmp_path):
+    """logger.validate_interval: the deterministic policy on the same fixed episodes every k iterations;
+    val_success / val_return in metrics.csv, the best so far (success, then return) in checkpoints/best.pt and
+    best.json, and a resumed run keeps comparing against the saved best."""
+    run = tmp_path / "run"
+    val = ["logger.validate_interval=1", "logger.validate_envs=2", "logger.validate_episodes=4"]
+    T.main(["--config-dir", str(conf_dir), *SMALL, *val, "+scenario=sand", f"hydra.run.dir={run}"])
+    T.main(["--config-dir", str(conf_dir), f"resume={run}", "ppo.total_steps=240", f"hydra.run.dir={tmp_path / 'o'}"])
+    rows = read_csv(run / "metrics.csv")
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    scores = [(float(r["val_success"]), float(r["val_return"])) for r in rows]
+    best_at = max(range(6), key=lambda i: scores[i])  # first of the best (a tie does not replace it)
+    best = json.loads((run / "best.json").read_text())
+    assert best["iteration"] == best_at + 1 and (best["success"], best["return"]) == pytest.approx(scores[best_at])
+    ck = load_checkpoint(run / "checkpoints" / "best.pt")
+    assert ck["iteration"] == best_at + 1 and ck["val_best"]["iteration"] == best_at + 1
+    assert load_checkpoint(run)["val_best"]["iteration"] == best_at + 1  # last.pt carries it for the next resume
+    assert len({round(s[1], 6) for s in scores}) > 1  # the policy changed between validations
+    # best.pt's weights, validated again (twice), score what best.json recorded: the episodes are the same each time
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(run / "config.yaml")
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    actor.load_state_dict(ck["policy"])
+    v = T.Validation(cfg, make_standin_env, actor)
+    again = [v(0)[:2] for _ in range(2)]
+    assert again[0] == again[1] == pytest.approx((best["success"], best["return"]))
+    with pytest.raises(SystemExit) as exc:
+        T.main(["--config-dir", str(conf_dir), *SMALL, "logger.validate_interval=1", "logger.validate_envs=2",
+                "logger.validate_episodes=3", f"hydra.run.dir={tmp_path / 'bad'}"])
+    assert exc.value.code == 2

@@ -7,3 +7,12 @@ checkpoint_interval: 10   # iterations between checkpoints/last.pt (also written
 episode_window: 100       # success rate / mean return over the last this-many episodes (paper: 100)
 progress_bar: true        # tqdm with env steps/s, success rate, mean episode return
 plots: true               # training_curves.png at the end (smoothed as the paper, w_s = 0.9)
+# Validation (rockrl.train; off at 0): every validate_interval iterations the deterministic policy (the Gaussian's
+# mean, as rockrl.evaluate runs it) plays validate_episodes fixed episodes (env seed validate_seed, the same ones
+# each time, distinct from training's) in an env of validate_envs envs; val_success / val_return go to metrics.csv
+# and tensorboard, and the best so far (success, then return) to checkpoints/best.pt + best.json. Why: PPO's
+# deterministic success moves by several points between checkpoints (RESULTS.md), more than its training window shows.
+validate_interval: 0      # iterations; 0 = off
+validate_envs: 16         # envs of the validation env (on a GPU: e.g. 256)
+validate_episodes: 16     # episodes per validation (a multiple of validate_envs: whole batches)
+validate_seed: 1000000    # env seed of the validation episodes
