@@ -464,6 +464,11 @@ def current_commit() -> str | None:
     return out or None
 
 
+def _top_shares(profile: dict, k: int = 6) -> str:
+    """The ``k`` largest kernels of a :func:`kernel_profile` and their shares, on one line."""
+    return ", ".join(f"{name} {v['share']:.0%}" for name, v in list(profile.items())[:k])
+
+
 def _main_world(args) -> int:
     envs = [_int("num_envs", x) for x in args.get("num_envs", "2").split(",")]
     sim = args.get("sim", "default")
@@ -504,12 +509,10 @@ def _main_world(args) -> int:
             print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} "
                   f"env-steps/s, {r['policy_asleep_share']:.2f} of the grains asleep")
         if "policy_world_env_steps_per_s" in r:
-            top = list(r["policy_kernel_profile"].items())[:6]
             print(f"      its world alone (graph replay, the bed it left): {r['policy_world_env_steps_per_s']:.1f} "
-                  "env-steps/s; kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
-        top = list(r.get("kernel_profile", {}).items())[:6]
-        if top:
-            print("      kernel share: " + ", ".join(f"{k} {v['share']:.0%}" for k, v in top))
+                  f"env-steps/s; kernel share: {_top_shares(r['policy_kernel_profile'])}")
+        if r.get("kernel_profile"):
+            print(f"      kernel share: {_top_shares(r['kernel_profile'])}")
     if "out" in args:
         print(f"  wrote {args['out']}")
     return 0

@@ -230,6 +230,20 @@ class ScriptedCapturePolicy:
         """Action bringing the tip to world ``tip_w`` at world frame-B angle ``alpha_w`` (per env: (n, ...))."""
         return track_tip(self.exc, q, self.to_base(tip_w, pitch), alpha_w - pitch, self.speed_limits, **kw)
 
+    def pose(self, raw: np.ndarray) -> dict:
+        """What the phases read from denormalised observations raw (n, 17): q, pitch, the forward kinematics
+        ``fk``, and in the world frame the bucket tip, its frame-B angle alpha, the rock, goal and bucket centre."""
+        q, pitch = raw[:, 0:3], raw[:, 15]
+        k = self.exc.forward_kinematics_batch(q)
+        return {"q": q, "pitch": pitch, "fk": k, "tip": self.to_world(k["bucket_tip"], pitch),
+                "alpha": k["bucket_angle"] + pitch,  # world frame-B angle
+                "rock": self.to_world(raw[:, 11:13], pitch), "goal": self.to_world(raw[:, 13:15], pitch),
+                "centre": self.to_world(raw[:, 9:11], pitch)}
+
+    def read_phase(self, pose: dict) -> None:
+        """Hook before the phases' commands: the phase machine keeps its own state (MemorylessCapturePolicy
+        replaces it from the pose)."""
+
     def act_numpy(self, obs: np.ndarray) -> np.ndarray:
         """Actions (n, 3) for observations (n, 17), all envs at once: each env's phase picks its tracking
         command (tip target, bucket angle, gains) and its transition test; an env changes phase at most once
@@ -237,12 +251,10 @@ class ScriptedCapturePolicy:
         raw = self.denormalise(np.asarray(obs, dtype=float).reshape(-1, 17))
         n = raw.shape[0]
         s, r = self.surface_z, self.rock_r
-        q, pitch = raw[:, 0:3], raw[:, 15]
-        k = self.exc.forward_kinematics_batch(q)
-        tip = self.to_world(k["bucket_tip"], pitch)
-        alpha = k["bucket_angle"] + pitch  # world frame-B angle
-        rock, goal = self.to_world(raw[:, 11:13], pitch), self.to_world(raw[:, 13:15], pitch)
-        centre = self.to_world(raw[:, 9:11], pitch)
+        g = self.pose(raw)
+        q, pitch, k, tip, alpha = g["q"], g["pitch"], g["fk"], g["tip"], g["alpha"]
+        rock, goal, centre = g["rock"], g["goal"], g["centre"]
+        self.read_phase(g)
         ph = self.phase.copy()
         approach, descend, drag, curl = ph == APPROACH, ph == DESCEND, ph == DRAG, ph == CURL
         carry = ~(approach | descend | drag | curl)
@@ -351,13 +363,13 @@ class MemorylessCapturePolicy(EarlyCurlCapturePolicy):
 
     def infer_phase(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(phase (n,), entry x (n,), world m) of denormalised observations raw (n, 17)."""
-        s, n = self.surface_z, raw.shape[0]
-        q, pitch = raw[:, 0:3], raw[:, 15]
-        k = self.exc.forward_kinematics_batch(q)
-        tip = self.to_world(k["bucket_tip"], pitch)
-        alpha = k["bucket_angle"] + pitch
-        rock, centre = self.to_world(raw[:, 11:13], pitch), self.to_world(raw[:, 9:11], pitch)
-        d = _norm(rock - centre)
+        return self.phase_of(self.pose(raw))
+
+    def phase_of(self, pose: dict) -> tuple[np.ndarray, np.ndarray]:
+        """(phase (n,), entry x (n,), world m) of a :meth:`pose`."""
+        tip, alpha, rock, pitch = pose["tip"], pose["alpha"], pose["rock"], pose["pitch"]
+        s, n = self.surface_z, len(tip)
+        d = _norm(rock - pose["centre"])
         behind = tip[:, 0] - rock[:, 0]  # < 0: the tip is on the rock's far side
         x_in = rock[:, 0] - self.rock_r - self.beyond
         curling = (d < self.hold_dist) | ((behind > self.curl_at) & (d < self.near_dist))
@@ -371,8 +383,8 @@ class MemorylessCapturePolicy(EarlyCurlCapturePolicy):
         phase[descending], phase[dragging], phase[curling], phase[carrying] = DESCEND, DRAG, CURL, CARRY
         return phase, x_in
 
-    def act_numpy(self, obs: np.ndarray) -> np.ndarray:
-        """Actions (n, 3) for observations (n, 17), for any n: the state arrays are rebuilt at each call."""
-        self.phase, self.entry_x = self.infer_phase(self.denormalise(np.asarray(obs, dtype=float).reshape(-1, 17)))
+    def read_phase(self, pose: dict) -> None:
+        """The phase, entry point and press counter from this call's pose alone, for any n (the state arrays are
+        rebuilt at each call)."""
+        self.phase, self.entry_x = self.phase_of(pose)
         self.phase_steps = np.zeros(len(self.phase), dtype=int)  # no press timeout: DRAG starts from the tip's depth
-        return super().act_numpy(obs)

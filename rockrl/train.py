@@ -39,6 +39,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from rockrl import demos
 from rockrl import distributed as D
 from rockrl import ppo as P
+from rockrl.cfgutil import with_num_envs
 from rockrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from rockrl.config import (CONF_DIR, _group_names, from_container, load_callable, resolve_runtime, run_cli, to_container,
                            user_errors_exit, validate)
@@ -126,8 +127,6 @@ class Validation:
     the best (success, mean return) so far; a checkpoint carries it, so a resumed run keeps comparing against it."""
 
     def __init__(self, cfg: DictConfig, make_env: Callable, actor, best: dict | None = None):
-        from rockrl.cfgutil import with_num_envs
-
         log = cfg.logger
         self.interval, self.episodes, self.seed = (int(log.validate_interval), int(log.validate_episodes),
                                                    int(log.validate_seed))
@@ -349,7 +348,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                             writer.add_scalar(f"train/{k}", v, frames)
             bar.update(batch_frames)
             val = {"val": f"{validation.best['success']:.2f}@{validation.best['iteration']}"} if validation else {}
-            bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}", **val)
+            bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}",
+                            **val)
             if iteration % int(log.checkpoint_interval) == 0:
                 checkpoint()
     except KeyboardInterrupt:

@@ -1,13 +1,14 @@
 """DAgger fine-tune of a trained policy towards the scripted controller, on the CPU or a GPU:
 ``python scripts/dagger_finetune.py <checkpoint> <out.pt> [--rounds K] [--envs N] [hydra overrides ...]``.
 
-Why: PPO with guidance from the early-curl controller is the fine-tune that shipped the policy (scripts/device_finetune.sh,
-GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds towards cfg.teacher_policy
-(default rockrl.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy as teacher, session 14,
-the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training conditions (sand stays unseen), each one rollout of N envs x task.horizon steps
-in which the policy drives (its deterministic mean) and the controller labels every visited state in shadow
-(rockrl.demos.ShadowLabeller), then the actor's mean refitted (MSE, rockrl.demos.fit_actor) on all the labels so
-far, starting from the current weights, with the log-std kept. The critic is not touched.
+Why: PPO with guidance from the early-curl controller is the fine-tune that shipped the policy
+(scripts/device_finetune.sh, GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds
+towards cfg.teacher_policy (default rockrl.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy
+as teacher, session 14, the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training
+conditions (sand stays unseen), each one rollout of N envs x task.horizon steps in which the policy drives (its
+deterministic mean) and the controller labels every visited state in shadow (rockrl.demos.ShadowLabeller), then the
+actor's mean refitted (MSE, rockrl.demos.fit_actor) on all the labels so far, starting from the current weights, with
+the log-std kept. The critic is not touched.
 
 Measured (session 14, CPU, default fidelity, commit 64a8813 + this script: ``... assets/policies/rockrl_ppo.pt
 outputs/dagger/dagger5.pt --rounds 5 --envs 8 randomization=material sim.sleep.enabled=true``, 9.5 min; the teacher
