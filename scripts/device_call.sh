@@ -7,9 +7,8 @@
 #   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
 #   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
 #   bash scripts/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the
-#                                        # default row (sleep + awake list), the sleep-off row and the awake list built
-#                                        # 256 grains per thread (same call: comparable; no train figure; with the
-#                                        # policy's profile): 4.4 min on an H200 for the first two (session 15)
+#                                        # default row (sleep + awake list) and the sleep-off row (same call: comparable;
+#                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
 #   bash scripts/device_call.sh min      # the default row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
@@ -55,7 +54,7 @@ case $plan in
     gpu_tests ;;
   quick)
     LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests
-    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false;run256|sim.sleep.compact_run=256"}" ;;
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}" ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;

@@ -132,13 +132,11 @@ def test_wake_zone_keeps_its_grains_awake(device):
 def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     """sim.sleep.compact (the force kernel over a list of the awake grains, built in any order of its runs on a GPU)
     changes which thread computes a grain, not what it computes: a kicked bed with a wake zone evolves bitwise as with
-    the per-grain check inside the force kernel, whatever the run length of the list's build (sim.sleep.compact_run:
-    the default 32, and 7, which does not divide the bed)."""
+    the per-grain check inside the force kernel."""
     import warp as wp
 
-    beds = soil(True, device, compact="false"), soil(True, device, compact="true"), soil(True, device, compact_run=7)
-    assert [b.sleep_compact for b in beds] == [0, 1, 1] and [b.compact_run for b in beds[1:]] == [32, 7]
-    assert beds[2].num_particles % 7 != 0
+    beds = soil(True, device, compact="false"), soil(True, device, compact="true")
+    assert (beds[0].sleep_compact, beds[1].sleep_compact) == (0, 1)
     centre = beds[0].pos.numpy().mean(axis=0)
     for b in beds:
         b.simulate(SUBSTEPS)
@@ -157,19 +155,18 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
             b.simulate(10)
         share.append(float(beds[1].sleeping_share()[0]))
         for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
-            for b in beds[1:]:
-                assert np.array_equal(getattr(beds[0], k).numpy(), getattr(b, k).numpy()), k
+            assert np.array_equal(getattr(beds[0], k).numpy(), getattr(beds[1], k).numpy()), k
     assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
-    for c in beds[1:]:
-        c.compute_forces()  # the list: every grain awake after the wake check, then every sleeping one, each once
-        ids, (n_awake, n_asleep) = c.awake_ids.numpy(), c.awake_count.numpy()
-        assert n_awake + n_asleep == c.num_particles
-        awake = c.quiet_steps.numpy() < c.sleep_after
-        assert np.array_equal(np.sort(ids[:n_awake]), np.nonzero(awake)[0])
-        assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
+    c = beds[1]
+    c.compute_forces()  # the list: every grain awake after the wake check, then every sleeping one, each once
+    ids, (n_awake, n_asleep) = c.awake_ids.numpy(), c.awake_count.numpy()
+    assert n_awake + n_asleep == c.num_particles
+    awake = c.quiet_steps.numpy() < c.sleep_after
+    assert np.array_equal(np.sort(ids[:n_awake]), np.nonzero(awake)[0])
+    assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
 
 
-@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes"), ("compact_run", 0)])
+@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])
 def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
         soil(True, **{key: value})

@@ -34,8 +34,6 @@ sleep:                  # grains at rest skip the force kernel and integration (
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
   compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
-  compact_run: 32       # grains per thread of that list's build: 2 atomics per run (session 15: 16 ms of a 122 ms step
-                        # at 4096 envs, H200); longer runs, fewer atomics: to be timed (BENCHMARKS.md)
 contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
   rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
 bed_bank:

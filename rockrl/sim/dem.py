@@ -336,6 +336,9 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
         r_spring[i] = wp.vec3(0.0)
 
 
+AWAKE_RUN = wp.constant(32)  # grains per thread of compact_awake_kernel: one warp's worth
+
+
 @wp.func
 def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
                  nbr_count: wp.array(dtype=wp.int32), quiet_steps: wp.array(dtype=wp.int32),
@@ -536,18 +539,17 @@ def wake_sleepers_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=fl
 
 
 @wp.kernel
-def compact_awake_kernel(quiet_steps: wp.array(dtype=wp.int32), sleep_after: int, num_particles: int, run: int,
+def compact_awake_kernel(quiet_steps: wp.array(dtype=wp.int32), sleep_after: int, num_particles: int,
                          awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
     """Partition the grains: the awake ones into ``awake_ids[0:awake_count[0]]``, the sleeping ones into the tail
     ``awake_ids[num_particles - awake_count[1]:]`` (awake_count zeroed before; the two parts fill all of awake_ids).
-    Thread c takes the run of ``run`` (sim.sleep.compact_run) consecutive grains from c * run: one atomic per run and
-    part reserves its slots and the run's grains go there in index order, so a warp of the force kernel gathers from
-    one or two runs of Z-ordered neighbours, and a warp of the soil-body kernel takes one path. The runs land in any
-    order; each grain's force does not depend on which thread computes it. (The two counters take 2 atomics per run
-    from every run of the batch: a longer run means fewer, less contended atomics and fewer, longer threads.)"""
+    Thread c takes the run of AWAKE_RUN consecutive grains from c * AWAKE_RUN: one atomic per run and part reserves
+    its slots and the run's grains go there in index order, so a warp of the force kernel gathers from one or two runs
+    of Z-ordered neighbours, and a warp of the soil-body kernel takes one path. The runs land in any order; each
+    grain's force does not depend on which thread computes it."""
     c = wp.tid()
-    start = c * run
-    end = wp.min(start + run, num_particles)
+    start = c * AWAKE_RUN
+    end = wp.min(start + AWAKE_RUN, num_particles)
     n = int(0)
     for i in range(start, end):
         if quiet_steps[i] < sleep_after:
@@ -951,10 +953,6 @@ class SoilDEM:
         compact = cfg_get(sl, "compact", True)
         require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
         self.sleep_compact = 1 if (enabled and compact) else 0
-        self.compact_run = cfg_get(sl, "compact_run", 32)
-        require(isinstance(self.compact_run, int) and not isinstance(self.compact_run, bool) and self.compact_run >= 1,
-                "sim.sleep.compact_run",
-                "must be an integer >= 1 (grains per thread of the awake list's build)", self.compact_run)
         self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
         self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see compact_awake_kernel
         self.zones_per_env = 0
@@ -1037,8 +1035,8 @@ class SoilDEM:
                 self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
                 self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env], device=d)
             self.awake_count.zero_()
-            wp.launch(compact_awake_kernel, (n + self.compact_run - 1) // self.compact_run, inputs=[
-                self.quiet_steps, self.sleep_after, n, self.compact_run, self.awake_ids, self.awake_count], device=d)
+            wp.launch(compact_awake_kernel, (n + AWAKE_RUN - 1) // AWAKE_RUN, inputs=[
+                self.quiet_steps, self.sleep_after, n, self.awake_ids, self.awake_count], device=d)
         wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.sleep_compact], n, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
