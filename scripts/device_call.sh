@@ -11,13 +11,16 @@
 #                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
 #   bash scripts/device_call.sh min      # the default row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
+#   bash scripts/device_call.sh compare  # the default row of the base commit (.device/c/base.tar.gz, staged by
+#                                        # BASE=<commit> device_prepare.sh) and of this tree, same call, with the
+#                                        # policy's profile; then the GPU tests in what is left of LIMIT_S
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
 # policy acting) for a shorter bench, GPU_TESTS (the test files of the GPU tests).
 set -u
 export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
-PLANS="ft bench tests sweep quick min"
+PLANS="ft bench tests sweep quick min compare"
 plan=${1:?"plan: $PLANS"}
 # an unknown plan fails here, before the install spends device time
 case " $PLANS " in *" $plan "*) ;; *) echo "unknown plan '$plan' ($PLANS)"; exit 2 ;; esac
@@ -26,6 +29,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
 if [ -f .device/c/kcache.tar.xz ]; then  # the kernels compiled here for sm_90 (scripts/warp_cache.py): no NVRTC run
   mkdir -p /tmp/kcache && tar xJf .device/c/kcache.tar.xz -C /tmp/kcache && export WARP_CACHE_PATH=/tmp/kcache
+  [ -f .device/c/base.tar.gz ] && [ -f .device/c/kcache_base.tar.xz ] && tar xJf .device/c/kcache_base.tar.xz -C /tmp/kcache
 fi
 echo "installed at $(el) s ($(nvidia-smi --query-gpu=name --format=csv,noheader))" >> $OUT/times.txt
 gpu_tests() {
@@ -37,6 +41,9 @@ gpu_tests() {
 bench_rows() {  # device_bench.sh's rows $1 with the shipped policy acting; a summary line per row, JSON + logs in one tar
   ROWS=$1 EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}" \
     bash scripts/device_bench.sh
+  summarize_rows
+}
+summarize_rows() {
   echo "bench at $(el) s" >> $OUT/times.txt
   for f in $OUT/bench_*.json; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
@@ -55,6 +62,15 @@ case $plan in
   quick)
     LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests
     TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}" ;;
+  compare)  # the base commit's default row first (its tree in /tmp/base, the beds shared), then this tree's
+    [ -f .device/c/base.tar.gz ] || { echo "no .device/c/base.tar.gz: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
+    rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .device/c/base.tar.gz -C /tmp/base && ln -s $PWD/outputs /tmp/base/
+    (cd /tmp/base && PYTHONPATH=/tmp/base:/tmp/site ROCKRL_COMMIT=$(cat $OLDPWD/.device/c/base_commit.txt) \
+      ROWS="base|" EXTRA="policy=assets/policies/rockrl_ppo.pt policy_steps=${POLICY_STEPS:-300}" TRAIN=0 \
+      bash scripts/device_bench.sh)
+    echo "base row at $(el) s" >> $OUT/times.txt
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|"}"
+    GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py tests/test_dem.py"} gpu_tests ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
