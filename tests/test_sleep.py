@@ -135,8 +135,10 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     the per-grain check inside the force kernel."""
     import warp as wp
 
-    beds = soil(True, device, compact="false"), soil(True, device, compact="true")
-    assert (beds[0].sleep_compact, beds[1].sleep_compact) == (0, 1)
+    # the third: the list's launches as a capped grid of threads looping over it (sim.sleep.blocks_per_sm; CUDA only)
+    beds = soil(True, device, compact="false"), soil(True, device, compact="true"), soil(True, device, blocks_per_sm=1)
+    assert [b.sleep_compact for b in beds] == [0, 1, 1]
+    assert (beds[2].compact_max_blocks > 0) == device.startswith("cuda")
     centre = beds[0].pos.numpy().mean(axis=0)
     for b in beds:
         b.simulate(SUBSTEPS)
@@ -155,7 +157,8 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
             b.simulate(10)
         share.append(float(beds[1].sleeping_share()[0]))
         for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
-            assert np.array_equal(getattr(beds[0], k).numpy(), getattr(beds[1], k).numpy()), k
+            for b in beds[1:]:
+                assert np.array_equal(getattr(beds[0], k).numpy(), getattr(b, k).numpy()), k
     assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
     c = beds[1]
     c.compute_forces()  # the list: every grain awake after the wake check, then every sleeping one, each once
@@ -166,7 +169,8 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
 
 
-@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])
+@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes"), ("blocks_per_sm", -1),
+                                       ("blocks_per_sm", 2.5)])
 def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
         soil(True, **{key: value})

@@ -34,6 +34,8 @@ sleep:                  # grains at rest skip the force kernel and integration (
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
   compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
+  blocks_per_sm: 0      # GPU: the launches over that list capped at this many blocks per SM, each thread looping over
+                        # grains (no block spent on the sleepers' slots); 0 = one thread per grain. Same physics
 contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
   rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
 bed_bank:

@@ -971,6 +971,14 @@ class SoilDEM:
         compact = cfg_get(sl, "compact", True)
         require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
         self.sleep_compact = 1 if (enabled and compact) else 0
+        # sim.sleep.blocks_per_sm: on a GPU the launches over the awake list (forces, integrate, the world's soil-body
+        # contacts) as a grid of this many blocks per SM, each thread looping over list slots (Warp's grid-stride
+        # loop), so the slots past awake_count[0] cost a loop test, not a block each; 0 = one thread per grain
+        per_sm = cfg_get(sl, "blocks_per_sm", 0)
+        require(isinstance(per_sm, int) and not isinstance(per_sm, bool) and per_sm >= 0, "sim.sleep.blocks_per_sm",
+                "must be an integer >= 0", per_sm)
+        dev = wp.get_device(d)
+        self.compact_max_blocks = per_sm * dev.sm_count if (self.sleep_compact and dev.is_cuda) else 0
         self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
         self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see sleep_partition_kernel
         v0 = wp.zeros(1, dtype=wp.vec3, device=d)
@@ -1077,7 +1085,7 @@ class SoilDEM:
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
             self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
             self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env,
-            self.awake_ids, self.awake_count], device=d)
+            self.awake_ids, self.awake_count], max_blocks=self.compact_max_blocks, device=d)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check. With
@@ -1088,7 +1096,7 @@ class SoilDEM:
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
             self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
             self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps,
-            self.awake_ids, self.awake_count], device=self.device)
+            self.awake_ids, self.awake_count], max_blocks=self.compact_max_blocks, device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.

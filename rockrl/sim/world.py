@@ -1150,7 +1150,7 @@ class World:
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
                 self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, soil.sleep_after, soil.quiet_steps,
-                soil.awake_ids, soil.awake_count])
+                soil.awake_ids, soil.awake_count], max_blocks=soil.compact_max_blocks)
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
