@@ -12,8 +12,8 @@
 #   bash scripts/device_call.sh min      # the default row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
 #   bash scripts/device_call.sh compare  # the default row of the base commit (.device/c/base.tar.gz, staged by
-#                                        # BASE=<commit> device_prepare.sh) and of this tree, same call, with the
-#                                        # policy's profile; then the GPU tests in what is left of LIMIT_S
+#                                        # BASE=<commit> device_prepare.sh), then this tree's rows (BENCH_ROWS), same
+#                                        # call, with the policy's profile; then the GPU tests in what is left of LIMIT_S
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
 # policy acting) for a shorter bench, GPU_TESTS (the test files of the GPU tests).
@@ -69,7 +69,7 @@ case $plan in
       ROWS="base|" EXTRA="policy=assets/policies/rockrl_ppo.pt policy_steps=${POLICY_STEPS:-300}" TRAIN=0 \
       bash scripts/device_bench.sh)
     echo "base row at $(el) s" >> $OUT/times.txt
-    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|"}"
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;grid8|sim.sleep.blocks_per_sm=8"}"
     GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py tests/test_dem.py"} gpu_tests ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
