@@ -19,8 +19,9 @@ from devices import DEVICES  # the physics tests also run on the GPU: each compa
 SUBSTEPS = 150  # 0.19 s at sim=ci: the bank's bed is settled, so most grains fall asleep well within it
 
 
-def soil(sleep: bool, device: str = "cpu", **over):
-    cfg = compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}", *[f"sim.sleep.{k}={v}" for k, v in over.items()]])
+def soil(sleep: bool, device: str = "cpu", extra=(), **over):
+    cfg = compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}", *[f"sim.sleep.{k}={v}" for k, v in over.items()],
+                   *extra])
     sim = cfg.sim
     mat = SoilMaterial.for_sim(cfg.material, sim)
     bank = BedBank.get_or_build(mat, sim, device)
@@ -135,10 +136,13 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     the per-grain check inside the force kernel."""
     import warp as wp
 
-    # the third: the list's launches as a capped grid of threads looping over it (sim.sleep.blocks_per_sm; CUDA only)
-    beds = soil(True, device, compact="false"), soil(True, device, compact="true"), soil(True, device, blocks_per_sm=1)
+    # the third: the list's launches and the rebuilds as capped grids of threads looping over the grains
+    # (sim.blocks_per_sm; CUDA only)
+    beds = (soil(True, device, compact="false"), soil(True, device, compact="true"),
+            soil(True, device, extra=["sim.blocks_per_sm=1"]))
     assert [b.sleep_compact for b in beds] == [0, 1, 1]
     assert (beds[2].compact_max_blocks > 0) == device.startswith("cuda")
+    beds[2].compact_max_blocks = beds[2].sparse_max_blocks = 1  # one block of 256 threads looping over the grains
     centre = beds[0].pos.numpy().mean(axis=0)
     for b in beds:
         b.simulate(SUBSTEPS)
@@ -169,8 +173,13 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
 
 
-@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes"), ("blocks_per_sm", -1),
-                                       ("blocks_per_sm", 2.5)])
+@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])
 def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
         soil(True, **{key: value})
+
+
+@pytest.mark.parametrize("value", [-1, 2.5, "true"])
+def test_bad_blocks_per_sm_is_an_error_naming_the_key(value):
+    with pytest.raises(ConfigError, match="sim.blocks_per_sm"):
+        soil(True, extra=[f"sim.blocks_per_sm={value}"])

@@ -28,14 +28,15 @@ neighbor:
   # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
   rebuild: adaptive
   check_interval: 1
+blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
+                        # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the
+                        # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain
 sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem, issue 6; default since
   enabled: true         # session 15: 1.36x env-steps/s with a policy digging, same physics tests, BENCHMARKS.md)
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
   compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
-  blocks_per_sm: 0      # GPU: the launches over that list capped at this many blocks per SM, each thread looping over
-                        # grains (no block spent on the sleepers' slots); 0 = one thread per grain. Same physics
 contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
   rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
 bed_bank:

@@ -971,14 +971,16 @@ class SoilDEM:
         compact = cfg_get(sl, "compact", True)
         require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
         self.sleep_compact = 1 if (enabled and compact) else 0
-        # sim.sleep.blocks_per_sm: on a GPU the launches over the awake list (forces, integrate, the world's soil-body
-        # contacts) as a grid of this many blocks per SM, each thread looping over list slots (Warp's grid-stride
-        # loop), so the slots past awake_count[0] cost a loop test, not a block each; 0 = one thread per grain
-        per_sm = cfg_get(sl, "blocks_per_sm", 0)
-        require(isinstance(per_sm, int) and not isinstance(per_sm, bool) and per_sm >= 0, "sim.sleep.blocks_per_sm",
+        # sim.blocks_per_sm: on a GPU the per-grain launches that most threads leave at once (over the awake list:
+        # forces, integrate, the world's soil-body contacts; the rebuild of the due envs) as a grid of this many blocks
+        # per SM, each thread looping over grains (Warp's grid-stride loop), so a grain skipped costs a loop test, not
+        # a share of a block; 0 = one thread per grain. Which thread takes a grain changes, not what it computes
+        per_sm = cfg_get(sim_cfg, "blocks_per_sm", 0)
+        require(isinstance(per_sm, int) and not isinstance(per_sm, bool) and per_sm >= 0, "sim.blocks_per_sm",
                 "must be an integer >= 0", per_sm)
         dev = wp.get_device(d)
-        self.compact_max_blocks = per_sm * dev.sm_count if (self.sleep_compact and dev.is_cuda) else 0
+        self.sparse_max_blocks = per_sm * dev.sm_count if dev.is_cuda else 0
+        self.compact_max_blocks = self.sparse_max_blocks if self.sleep_compact else 0  # the awake list's launches
         self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
         self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see sleep_partition_kernel
         v0 = wp.zeros(1, dtype=wp.vec3, device=d)
@@ -1038,21 +1040,22 @@ class SoilDEM:
         the grid and lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
         n, d, due = self.num_particles, self.device, int(only_due)
         inv_cell = 1.0 / self.cell_size
+        blocks = self.sparse_max_blocks if only_due else 0  # the threads of the envs not due leave at once
         wp.launch(grid_count_kernel, n, inputs=[
             self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
-            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], device=d)
+            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
         wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
         wp.launch(grid_scatter_kernel, n, inputs=[
             self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank, self._cell_first,
-            self._sorted_index], device=d)
+            self._sorted_index], max_blocks=blocks, device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self.cell_stride, self._cell_first, self._sorted_index, self.cutoff_extra, self.max_neighbors,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
-            device=d)  # in place: no scratch lists, no copies
+            max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
 
