@@ -11,7 +11,7 @@
 #                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
 #   bash scripts/device_call.sh min      # the default row (150 policy steps), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
-#   bash scripts/device_call.sh compare  # the GPU tests (150 s at most), the default row of the base commit
+#   bash scripts/device_call.sh compare  # the GPU tests (TESTS_S, 120 s at most), the default row of the base commit
 #                                        # (.device/c/base.tar.gz, staged by BASE=<commit> device_prepare.sh), then this
 #                                        # tree's rows (BENCH_ROWS), same call, with the policy's profile
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
@@ -65,14 +65,14 @@ case $plan in
   compare)  # the GPU tests (150 s at most), the base commit's default row (its tree in /tmp/base, the beds shared),
     # then this tree's rows; all rows of one call, so comparable
     [ -f .device/c/base.tar.gz ] || { echo "no .device/c/base.tar.gz: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
-    LIMIT_S=$(( $(el) + 150 )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
+    LIMIT_S=$(( $(el) + ${TESTS_S:-120} )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
       tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists"} gpu_tests
     rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .device/c/base.tar.gz -C /tmp/base && ln -s $PWD/outputs /tmp/base/
     (cd /tmp/base && PYTHONPATH=/tmp/base:/tmp/site ROCKRL_COMMIT=$(cat $OLDPWD/.device/c/base_commit.txt) \
       ROWS="base|" EXTRA="policy=assets/policies/rockrl_ppo.pt policy_steps=${POLICY_STEPS:-300}" TRAIN=0 \
       bash scripts/device_bench.sh)
     echo "base row at $(el) s" >> $OUT/times.txt
-    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;grid8|sim.blocks_per_sm=8"}" ;;
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;grid8|sim.blocks_per_sm=8;grid8_skin75|sim.blocks_per_sm=8 sim.neighbor.skin=0.75"}" ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
