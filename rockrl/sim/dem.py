@@ -1076,7 +1076,9 @@ class SoilDEM:
         if self.sleep_compact:
             self.awake_count.zero_()
             h = self._body_hist
-            lanes = PARTITION_BLOCK if wp.get_device(d).is_cuda else 1  # Warp runs a CPU block as one thread
+            # a CPU block is one thread unless wp.config.enable_cpu_blocks (cooperative fibers: the tests run the
+            # GPU's 256 lanes that way)
+            lanes = PARTITION_BLOCK if (wp.get_device(d).is_cuda or wp.config.enable_cpu_blocks) else 1
             wp.launch_tiled(sleep_partition_kernel, dim=[(n + lanes - 1) // lanes], inputs=[
                 n, self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
                 self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4],
