@@ -38,12 +38,11 @@ gpu_tests() {
   echo "pytest rc $? at $(el) s" >> $OUT/times.txt
   grep -E "^(PASSED|FAILED|ERROR)|passed|failed" $OUT/pytest_gpu.log | tail -20
 }
-bench_rows() {  # device_bench.sh's rows $1 with the shipped policy acting; a summary line per row, JSON + logs in one tar
-  ROWS=$1 EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}" \
-    bash scripts/device_bench.sh
-  summarize_rows
-}
-summarize_rows() {
+# what every bench row adds: the shipped policy acting, and its train figure unless TRAIN=0 (read at each call: a plan
+# may set POLICY_STEPS or TRAIN_ITERS for its rows only)
+policy_extra() { echo "policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}"; }
+bench_rows() {  # device_bench.sh's rows $1; a summary line per row (and any base row before), JSON + logs in one tar
+  ROWS=$1 EXTRA=$(policy_extra) bash scripts/device_bench.sh
   echo "bench at $(el) s" >> $OUT/times.txt
   for f in $OUT/bench_*.json; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
@@ -62,7 +61,7 @@ case $plan in
   quick)
     LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests
     TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}" ;;
-  compare)  # the GPU tests (150 s at most), the base commit's default row (its tree in /tmp/base, the beds shared),
+  compare)  # the GPU tests (TESTS_S, 120 s at most), the base commit's default row (its tree in /tmp/base, the beds shared),
     # then this tree's rows; all rows of one call, so comparable
     [ -f .device/c/base.tar.gz ] || { echo "no .device/c/base.tar.gz: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
     LIMIT_S=$(( $(el) + ${TESTS_S:-120} )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
@@ -70,8 +69,7 @@ case $plan in
     export DEADLINE=$(( T0 + ${LIMIT_S:-570} ))  # device_bench.sh skips the rows that would not finish
     rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .device/c/base.tar.gz -C /tmp/base && ln -s $PWD/outputs /tmp/base/
     (cd /tmp/base && PYTHONPATH=/tmp/base:/tmp/site ROCKRL_COMMIT=$(cat $OLDPWD/.device/c/base_commit.txt) \
-      ROWS="base|" EXTRA="policy=assets/policies/rockrl_ppo.pt policy_steps=${POLICY_STEPS:-300}" TRAIN=0 \
-      bash scripts/device_bench.sh)
+      ROWS="base|" EXTRA=$(policy_extra) TRAIN=0 bash scripts/device_bench.sh)
     echo "base row at $(el) s" >> $OUT/times.txt
     TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;skin75|sim.neighbor.skin=0.75"}" ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
