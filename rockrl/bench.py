@@ -272,8 +272,9 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
     and of collection. Unlike the fixed command of bench_world the bucket digs, so with sim.sleep this is the
     env-steps/s to compare (how much of the bed sleeps depends on the work). Also the share of grains asleep after
     the timed steps (``policy_asleep_share``). With ``profile`` on CUDA, on the bed as the policy left it: the
-    world's graph replayed alone for 30 steps with the last commands (``policy_world_env_steps_per_s``: the physics
-    without the env's torch work, TorchRL and the actor) and :func:`kernel_profile` (``policy_kernel_profile``)."""
+    world's graph replayed alone with the last commands, timed as bench_world times the fixed command
+    (``policy_world_env_steps_per_s``: the physics without the env's torch work, TorchRL and the actor), and
+    :func:`kernel_profile` (``policy_kernel_profile``)."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -301,12 +302,13 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
     out = {"policy_env_steps_per_s": int(num_envs) * int(steps) / seconds, "policy_steps": int(steps),
            "policy_asleep_share": float(base.world.soil.sleeping_share().mean())}
     if profile and wp.get_device(cfg.device).is_cuda:
-        k = 30
-        t0 = time.perf_counter()
-        for _ in range(k):
-            base.world.step()
-        wp.synchronize_device(cfg.device)
-        out["policy_world_env_steps_per_s"] = int(num_envs) * k / (time.perf_counter() - t0)
+        k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
+
+        def world_alone():
+            for _ in range(k):
+                base.world.step()
+
+        out["policy_world_env_steps_per_s"] = int(num_envs) * k / _time_runs(world_alone, cfg.device, 3)
         out["policy_kernel_profile"] = kernel_profile(base.world)
     env.close()
     return out
