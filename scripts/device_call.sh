@@ -71,7 +71,7 @@ case $plan in
     (cd /tmp/base && PYTHONPATH=/tmp/base:/tmp/site ROCKRL_COMMIT=$(cat $OLDPWD/.device/c/base_commit.txt) \
       ROWS="base|" EXTRA=$(policy_extra) TRAIN=0 bash scripts/device_bench.sh)
     echo "base row at $(el) s" >> $OUT/times.txt
-    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;skin75|sim.neighbor.skin=0.75"}" ;;
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;grid8|sim.blocks_per_sm=8;grid8_skin75|sim.blocks_per_sm=8 sim.neighbor.skin=0.75"}" ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;

@@ -129,17 +129,22 @@ def assert_brute_force_lists(dem, envs):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_grid_of_the_due_envs_only_gives_their_brute_force_lists(device):
+@pytest.mark.parametrize("looped", [False, True])
+def test_grid_of_the_due_envs_only_gives_their_brute_force_lists(device, looped):
     """A rebuild of the envs flagged in rebuild_due (the adaptive check, a masked reset) sorts their grains only:
     their lists are the brute-force ones of their new positions, the other envs' lists stay as they were (though
-    their grains moved), the cell counts are back to 0 and the flags cleared; then the other envs in turn."""
+    their grains moved), the cell counts are back to 0 and the flags cleared; then the other envs in turn.
+    ``looped``: the rebuild's launches as one block whose threads loop over the grains (sim.blocks_per_sm's
+    grid-stride launch; CUDA: on the CPU max_blocks changes nothing)."""
     mat = dirt(polydispersity=0.1)
     rng = np.random.default_rng(3)
-    n_envs, n = 3, 40
+    n_envs, n = 8, 40
     dem = SoilDEM(n_envs, n, mat, BOX, {"neighbor": {"skin": 1.0, "max_neighbors": 32}}, device=device)
+    if looped:
+        dem.sparse_max_blocks = 1  # 256 threads for 320 grains
     dem.set_state(random_spheres(n_envs, n, rng))
     assert_brute_force_lists(dem, range(n_envs))
-    for due in ([0, 1, 0], [1, 0, 1]):
+    for due in ([0, 1, 0, 0, 1, 1, 0, 1], [1, 0, 1, 1, 0, 0, 1, 0]):
         moved = random_spheres(n_envs, n, rng).reshape(-1, 3).astype(np.float32)  # every env's grains elsewhere
         kept_idx, kept_cnt = dem.nbr_index.numpy().copy(), dem.nbr_count.numpy().copy()
         dem.pos.assign(moved)

@@ -11,7 +11,7 @@ import pytest
 from rockrl.config import compose
 from rockrl.errors import ConfigError
 from rockrl.sim.bed import BedBank
-from rockrl.sim.dem import SoilDEM
+from rockrl.sim.dem import PARTITION_BLOCK, SoilDEM
 from rockrl.sim.materials import SoilMaterial
 
 from devices import DEVICES  # the physics tests also run on the GPU: each compares sleep on and off on one device
@@ -19,8 +19,9 @@ from devices import DEVICES  # the physics tests also run on the GPU: each compa
 SUBSTEPS = 150  # 0.19 s at sim=ci: the bank's bed is settled, so most grains fall asleep well within it
 
 
-def soil(sleep: bool, device: str = "cpu", **over):
-    cfg = compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}", *[f"sim.sleep.{k}={v}" for k, v in over.items()]])
+def soil(sleep: bool, device: str = "cpu", extra=(), **over):
+    cfg = compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}", *[f"sim.sleep.{k}={v}" for k, v in over.items()],
+                   *extra])
     sim = cfg.sim
     mat = SoilMaterial.for_sim(cfg.material, sim)
     bank = BedBank.get_or_build(mat, sim, device)
@@ -135,8 +136,13 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     the per-grain check inside the force kernel."""
     import warp as wp
 
-    beds = soil(True, device, compact="false"), soil(True, device, compact="true")
-    assert (beds[0].sleep_compact, beds[1].sleep_compact) == (0, 1)
+    # the third: the list's launches and the rebuilds as capped grids of threads looping over the grains
+    # (sim.blocks_per_sm; CUDA only)
+    beds = (soil(True, device, compact="false"), soil(True, device, compact="true"),
+            soil(True, device, extra=["sim.blocks_per_sm=1"]))
+    assert [b.sleep_compact for b in beds] == [0, 1, 1]
+    assert (beds[2].compact_max_blocks > 0) == device.startswith("cuda")
+    beds[2].compact_max_blocks = beds[2].sparse_max_blocks = 1  # one block of 256 threads looping over the grains
     centre = beds[0].pos.numpy().mean(axis=0)
     for b in beds:
         b.simulate(SUBSTEPS)
@@ -155,7 +161,8 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
             b.simulate(10)
         share.append(float(beds[1].sleeping_share()[0]))
         for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
-            assert np.array_equal(getattr(beds[0], k).numpy(), getattr(beds[1], k).numpy()), k
+            for b in beds[1:]:
+                assert np.array_equal(getattr(beds[0], k).numpy(), getattr(b, k).numpy()), k
     assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
     c = beds[1]
     c.compute_forces()  # the list: every grain awake after the wake check, then every sleeping one, each once
@@ -166,7 +173,48 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
 
 
+def test_partition_in_gpu_sized_blocks_gives_the_same_bed_to_the_bit():
+    """sleep_partition_kernel runs one grain per block on the CPU, as Warp runs CPU blocks by default, so the block
+    scan, the broadcast of the block's slots and the per-block atomics are only exercised with wider blocks: here
+    the GPU's 256 lanes as cooperative fibers (wp.config.enable_cpu_blocks). A kicked bed with a wake zone evolves
+    bitwise as with blocks of one, and the list is a partition (every awake grain first, each grain once)."""
+    import warp as wp
+
+    def kicked(lanes_256: bool):
+        wp.config.enable_cpu_blocks = lanes_256
+        try:
+            b = soil(True, compact="true")
+            b.simulate(SUBSTEPS)
+            centre = b.pos.numpy().mean(axis=0).astype(float)
+            b.set_wake_zones(wp.array([wp.transform(wp.vec3(*centre), wp.quat_identity())], dtype=wp.transform),
+                             wp.array([wp.vec3(0.4, 0.3, 0.2)], dtype=wp.vec3), 1)
+            v, q = b.vel.numpy(), b.quiet_steps.numpy()
+            v[:: 97], q[:: 97] = np.array([0.3, 0.0, -1.0], np.float32), 0
+            b.vel.assign(v)
+            b.quiet_steps.assign(q)
+            b.simulate(60)
+            b.compute_forces()
+            return b, b.awake_ids.numpy(), b.awake_count.numpy()
+        finally:
+            wp.config.enable_cpu_blocks = False
+
+    (one, _, _), (wide, ids, (n_awake, n_asleep)) = kicked(False), kicked(True)
+    for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
+        assert np.array_equal(getattr(one, k).numpy(), getattr(wide, k).numpy()), k
+    awake = wide.quiet_steps.numpy() < wide.sleep_after
+    assert n_awake + n_asleep == wide.num_particles and 0 < n_awake < wide.num_particles
+    assert wide.num_particles > 2 * PARTITION_BLOCK  # several blocks, the last one partial
+    assert np.array_equal(np.sort(ids[:n_awake]), np.nonzero(awake)[0])
+    assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
+
+
 @pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])
 def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
         soil(True, **{key: value})
+
+
+@pytest.mark.parametrize("value", [-1, 2.5, "true"])
+def test_bad_blocks_per_sm_is_an_error_naming_the_key(value):
+    with pytest.raises(ConfigError, match="sim.blocks_per_sm"):
+        soil(True, extra=[f"sim.blocks_per_sm={value}"])

@@ -238,7 +238,7 @@ def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_
     and a sleeping one would have been woken), while most of the bed sleeps; the drag resistance at 0.18 m does not
     differ from the awake bed's by more than 3 standard errors (the drag of one cut fluctuates by ~10 %: a 10 %
     bound would test the noise)."""
-    from rockrl.sim.world import ACTIVE_BUCKET, ACTIVE_ROCK
+    from rockrl.sim.dem import BODY_HIST_BUCKET, BODY_HIST_ROCK
 
     seen = {"touched": 0, "asleep": []}
 
@@ -246,7 +246,7 @@ def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_
         soil, r = w.soil, w.soil.radius.numpy()
         touched = w.hist_soil_active.numpy()
         frames, halves = w.wake_frame.numpy(), w.wake_half.numpy()  # (p, q) and half extents, zone 0 bucket, 1 rock
-        for zone, bit in ((0, int(ACTIVE_BUCKET)), (1, int(ACTIVE_ROCK))):
+        for zone, bit in ((0, int(BODY_HIST_BUCKET)), (1, int(BODY_HIST_ROCK))):
             idx = np.nonzero(touched & bit)[0]
             if len(idx) == 0:
                 continue

@@ -28,6 +28,9 @@ neighbor:
   # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
   rebuild: adaptive
   check_interval: 1
+blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
+                        # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the
+                        # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain
 sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem, issue 6; default since
   enabled: true         # session 15: 1.36x env-steps/s with a policy digging, same physics tests, BENCHMARKS.md)
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this

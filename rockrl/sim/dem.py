@@ -20,15 +20,15 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    and counted; an env whose grain moved more than ``rebuild_trigger`` since its lists were built is flagged for
    the next check; displacement > skin/2 is counted (the list may have missed a pair).
 
-Sleeping grains (``sim.sleep``, opt-in): a grain whose |v| and |omega| r stayed below ``sleep.speed`` for
+Sleeping grains (``sim.sleep``, default on): a grain whose |v| and |omega| r stayed below ``sleep.speed`` for
 ``sleep.after`` substeps is put at rest and skipped by the force kernel and ``integrate`` (its force is 0 and it
 does not move) until a list neighbour moves faster than that speed or it enters a wake zone (``set_wake_zones``:
 boxes around the world's bucket and rock, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
 awake neighbours (they gather its position). A wake reaches the neighbours in the next substep, as a force
 change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. With
-``sleep.compact`` (default when sleeping) the sleep check runs first (``wake_sleepers_kernel``), the awake grains are
-listed (``compact_awake_kernel``) and the force kernel runs over that list, so that GPU warps are full of awake grains;
-bitwise the same motion.
+``sleep.compact`` (default when sleeping) the sleep check runs first and the awake grains are listed
+(``sleep_partition_kernel``, one tiled launch), and the force, integrate and soil-body kernels run over that list, so
+that GPU warps are full of awake grains; bitwise the same motion.
 
 The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
 the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
@@ -336,9 +336,6 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
         r_spring[i] = wp.vec3(0.0)
 
 
-AWAKE_RUN = wp.constant(32)  # grains per thread of compact_awake_kernel: one warp's worth
-
-
 @wp.func
 def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
                  nbr_count: wp.array(dtype=wp.int32), quiet_steps: wp.array(dtype=wp.int32),
@@ -381,7 +378,7 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them.
 
     ``compact`` (sim.sleep.compact): thread k computes the k-th awake grain of ``awake_ids`` (built by
-    ``wake_sleepers_kernel`` and ``compact_awake_kernel``, which also did the sleep check), so a GPU warp holds 32
+    ``sleep_partition_kernel``, which also did the sleep check), so a GPU warp holds 32
     awake grains instead of a mix with sleeping lanes that idle while the others gather."""
 
     @wp.kernel
@@ -432,7 +429,7 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
         xi = pos[i]
         ri = radius[i]
         env = i // particles_per_env
-        if wp.static(not compact):  # (compact: wake_sleepers_kernel made this check)
+        if wp.static(not compact):  # (compact: sleep_partition_kernel made this check)
             if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
                 if sleep_check(i, xi, ri, env, nbr_index, nbr_count, sleep_after, quiet_steps, wake_frame, wake_half,
                                zones_per_env):
@@ -523,50 +520,71 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
 SOIL_FORCES_KERNELS = {(m, c): _soil_forces_kernel(bool(m), bool(c)) for m in (0, 1) for c in (0, 1)}
 
 
-@wp.kernel
-def wake_sleepers_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
-                         nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32),
-                         sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
-                         wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3),
-                         zones_per_env: int):
-    """sim.sleep.compact, before the force kernel: the :func:`sleep_check` that the plain force kernel makes per
-    grain, so that the awake list is built from its outcome."""
-    i = wp.tid()
-    if quiet_steps[i] < sleep_after:
-        return  # awake: nothing to check (and its position is not read)
-    sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after, quiet_steps,
-                wake_frame, wake_half, zones_per_env)
+PARTITION_BLOCK = 256  # grains per block of sleep_partition_kernel on a GPU (Warp's default block size)
+
+# bits of a grain's body-contact history flags (World.hist_soil_active; the world's bodies: bucket, rock). A set bit:
+# that history may be non-zero (clear = it is zero). sleep_partition_kernel retires them for a grain that sleeps on.
+BODY_HIST_BUCKET = wp.constant(1)
+BODY_HIST_ROCK = wp.constant(2)
 
 
 @wp.kernel
-def compact_awake_kernel(quiet_steps: wp.array(dtype=wp.int32), sleep_after: int, num_particles: int,
-                         awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
-    """Partition the grains: the awake ones into ``awake_ids[0:awake_count[0]]``, the sleeping ones into the tail
-    ``awake_ids[num_particles - awake_count[1]:]`` (awake_count zeroed before; the two parts fill all of awake_ids).
-    Thread c takes the run of AWAKE_RUN consecutive grains from c * AWAKE_RUN: one atomic per run and part reserves
-    its slots and the run's grains go there in index order, so a warp of the force kernel gathers from one or two runs
-    of Z-ordered neighbours, and a warp of the soil-body kernel takes one path. The runs land in any order; each
-    grain's force does not depend on which thread computes it."""
-    c = wp.tid()
-    start = c * AWAKE_RUN
-    end = wp.min(start + AWAKE_RUN, num_particles)
-    n = int(0)
-    for i in range(start, end):
-        if quiet_steps[i] < sleep_after:
-            n += 1
-    k = int(0)
-    if n > 0:
-        k = wp.atomic_add(awake_count, 0, n)
-    j = int(0)
-    if n < end - start:
-        j = num_particles - wp.atomic_add(awake_count, 1, end - start - n) - (end - start - n)
-    for i in range(start, end):
-        if quiet_steps[i] < sleep_after:
-            awake_ids[k] = i
-            k += 1
+def sleep_partition_kernel(num_particles: int, pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
+                           particles_per_env: int, nbr_index: wp.array2d(dtype=wp.int32),
+                           nbr_count: wp.array(dtype=wp.int32), sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
+                           wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3),
+                           zones_per_env: int, body_hist_active: wp.array(dtype=wp.int32),
+                           bucket_hist_t: wp.array(dtype=wp.vec3), bucket_hist_r: wp.array(dtype=wp.vec3),
+                           rock_hist_t: wp.array(dtype=wp.vec3), rock_hist_r: wp.array(dtype=wp.vec3),
+                           awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
+    """sim.sleep.compact, before the force kernel, one launch per substep (tiled: a block of grains): each sleeping
+    grain makes its :func:`sleep_check`; a grain that sleeps on has its body-contact histories retired (out of every
+    wake zone, so out of both bodies' reach: it wakes with none; ``body_hist_active`` as set_body_histories gave it,
+    a single 0 = none registered); then the partition of the grains, the awake ones into
+    ``awake_ids[0:awake_count[0]]`` and the sleeping ones into the tail ``awake_ids[num_particles - awake_count[1]:]``
+    (awake_count zeroed before; the two parts fill all of awake_ids).
+
+    A block's grains are consecutive; a scan over the block ranks them, and one atomic per block and part reserves
+    their slots, so the block's grains go there in index order (coalesced reads and writes; a warp of the force
+    kernel gathers from one or two runs of Z-ordered neighbours, a warp of the soil-body kernel takes one path). The
+    blocks land in any order; a grain's force does not depend on which thread computes it. The wake check's write
+    (quiet_steps = 1) cannot race with the neighbours' reads of it (see sleep_check)."""
+    block, lane = wp.tid()
+    lanes = wp.block_dim()  # 256 on a GPU; the CPU runs blocks of 1
+    i = block * lanes + lane
+    awake = int(0)
+    valid = int(0)
+    if i < num_particles:
+        valid = 1
+        awake = 1
+        if quiet_steps[i] >= sleep_after:
+            if sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after,
+                           quiet_steps, wake_frame, wake_half, zones_per_env):
+                awake = 0
+                if body_hist_active.shape[0] == num_particles:
+                    bits = body_hist_active[i]
+                    if bits != 0:
+                        retire_history(bits & BODY_HIST_BUCKET, bucket_hist_t, bucket_hist_r, i)
+                        retire_history(bits & BODY_HIST_ROCK, rock_hist_t, rock_hist_r, i)
+                        body_hist_active[i] = 0
+    awake_upto = wp.tile_scan_inclusive(wp.tile(awake))
+    n_awake = wp.tile_extract(awake_upto, lanes - 1)
+    n_asleep = wp.tile_extract(wp.tile_sum(wp.tile(valid)), 0) - n_awake
+    first = int(0)  # lane 0 reserves the block's slots of both parts; a block sum hands them to every lane
+    last = int(0)
+    if lane == 0:
+        if n_awake > 0:
+            first = wp.atomic_add(awake_count, 0, n_awake)
+        if n_asleep > 0:
+            last = num_particles - wp.atomic_add(awake_count, 1, n_asleep) - n_asleep
+    first = wp.tile_extract(wp.tile_sum(wp.tile(first)), 0)
+    last = wp.tile_extract(wp.tile_sum(wp.tile(last)), 0)
+    if valid != 0:
+        awake_rank = wp.untile(awake_upto) - awake  # awake grains before i in the block
+        if awake != 0:
+            awake_ids[first + awake_rank] = i
         else:
-            awake_ids[j] = i
-            j += 1
+            awake_ids[last + lane - awake_rank] = i
 
 
 @wp.func
@@ -953,8 +971,20 @@ class SoilDEM:
         compact = cfg_get(sl, "compact", True)
         require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
         self.sleep_compact = 1 if (enabled and compact) else 0
+        # sim.blocks_per_sm: on a GPU the per-grain launches that most threads leave at once (over the awake list:
+        # forces, integrate, the world's soil-body contacts; the rebuild of the due envs) as a grid of this many blocks
+        # per SM, each thread looping over grains (Warp's grid-stride loop), so a grain skipped costs a loop test, not
+        # a share of a block; 0 = one thread per grain. Which thread takes a grain changes, not what it computes
+        per_sm = cfg_get(sim_cfg, "blocks_per_sm", 0)
+        require(isinstance(per_sm, int) and not isinstance(per_sm, bool) and per_sm >= 0, "sim.blocks_per_sm",
+                "must be an integer >= 0", per_sm)
+        dev = wp.get_device(d)
+        self.sparse_max_blocks = per_sm * dev.sm_count if dev.is_cuda else 0
+        self.compact_max_blocks = self.sparse_max_blocks if self.sleep_compact else 0  # the awake list's launches
         self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
-        self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see compact_awake_kernel
+        self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see sleep_partition_kernel
+        v0 = wp.zeros(1, dtype=wp.vec3, device=d)
+        self._body_hist = (wp.zeros(1, dtype=wp.int32, device=d), v0, v0, v0, v0)  # none: set_body_histories
         self.zones_per_env = 0
         self.wake_frame = wp.zeros(1, dtype=wp.transform, device=d)  # (num_envs * zones_per_env,): box pose, m
         self.wake_half = wp.zeros(1, dtype=wp.vec3, device=d)  # its half extents, m
@@ -969,6 +999,18 @@ class SoilDEM:
         require(frame.shape[0] == n and half_extents.shape[0] == n, "wake zones",
                 "need num_envs * zones_per_env entries", (frame.shape, half_extents.shape))
         self.wake_frame, self.wake_half, self.zones_per_env = frame, half_extents, int(zones_per_env)
+
+    def set_body_histories(self, active: wp.array, bucket_t: wp.array, bucket_r: wp.array, rock_t: wp.array,
+                           rock_r: wp.array) -> None:
+        """The world's per-grain soil-body contact histories (one slot per grain: tangential and rolling springs of
+        the bucket and of the rock contact, and ``active``, their BODY_HIST_BUCKET | BODY_HIST_ROCK bits). With
+        sim.sleep.compact, a grain that sleeps on has them retired in the partition (a sleeper is out of every wake
+        zone, so out of the bodies' reach), so the soil-body kernel can run over the awake grains only."""
+        n = self.num_particles
+        arrays = (active, bucket_t, bucket_r, rock_t, rock_r)
+        require(all(a.shape[0] == n for a in arrays), "body histories", "need one entry per grain",
+                [a.shape for a in arrays])
+        self._body_hist = arrays
 
     @property
     def sleep_enabled(self) -> bool:
@@ -998,21 +1040,22 @@ class SoilDEM:
         the grid and lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
         n, d, due = self.num_particles, self.device, int(only_due)
         inv_cell = 1.0 / self.cell_size
+        blocks = self.sparse_max_blocks if only_due else 0  # the threads of the envs not due leave at once
         wp.launch(grid_count_kernel, n, inputs=[
             self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
-            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], device=d)
+            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
         wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
         wp.launch(grid_scatter_kernel, n, inputs=[
             self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank, self._cell_first,
-            self._sorted_index], device=d)
+            self._sorted_index], max_blocks=blocks, device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self.cell_stride, self._cell_first, self._sorted_index, self.cutoff_extra, self.max_neighbors,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
-            device=d)  # in place: no scratch lists, no copies
+            max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
 
@@ -1031,12 +1074,15 @@ class SoilDEM:
         sim.sleep.compact, the sleep check first, then the list of awake grains, then the forces of those only."""
         n, d = self.num_particles, self.device
         if self.sleep_compact:
-            wp.launch(wake_sleepers_kernel, n, inputs=[
-                self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
-                self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env], device=d)
             self.awake_count.zero_()
-            wp.launch(compact_awake_kernel, (n + AWAKE_RUN - 1) // AWAKE_RUN, inputs=[
-                self.quiet_steps, self.sleep_after, n, self.awake_ids, self.awake_count], device=d)
+            h = self._body_hist
+            # a CPU block is one thread unless wp.config.enable_cpu_blocks (cooperative fibers: the tests run the
+            # GPU's 256 lanes that way)
+            lanes = PARTITION_BLOCK if (wp.get_device(d).is_cuda or wp.config.enable_cpu_blocks) else 1
+            wp.launch_tiled(sleep_partition_kernel, dim=[(n + lanes - 1) // lanes], inputs=[
+                n, self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
+                self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4],
+                self.awake_ids, self.awake_count], block_dim=lanes, device=d)
         wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.sleep_compact], n, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
@@ -1044,7 +1090,7 @@ class SoilDEM:
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
             self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
             self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env,
-            self.awake_ids, self.awake_count], device=d)
+            self.awake_ids, self.awake_count], max_blocks=self.compact_max_blocks, device=d)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check. With
@@ -1055,7 +1101,7 @@ class SoilDEM:
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
             self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
             self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps,
-            self.awake_ids, self.awake_count], device=self.device)
+            self.awake_ids, self.awake_count], max_blocks=self.compact_max_blocks, device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.

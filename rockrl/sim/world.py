@@ -48,7 +48,7 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.dem import NUM_WALLS, active_history, bed_plane, retire_history
+from rockrl.sim.dem import BODY_HIST_BUCKET, BODY_HIST_ROCK, NUM_WALLS, active_history, bed_plane, retire_history
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
@@ -259,16 +259,12 @@ def body_wake_zones(
     wake_half[2 * e + 1] = wp.vec3(rock_bound_radius[e] + margin)
 
 
-# bits of World.hist_soil_active: that history of the grain may be non-zero (clear = it is zero)
-ACTIVE_BUCKET = wp.constant(1)
-ACTIVE_ROCK = wp.constant(2)
-
-
 def _soil_body_contacts_kernel(implicit: bool, compact: bool):
     """soil_body_contacts for one damping mode (sim.contact_damping), fixed at compile time as the soil force
     kernel is (rockrl.sim.dem.SOIL_FORCES_KERNELS): the explicit default does not carry the implicit registers.
-    ``compact`` (sim.sleep.compact): thread k takes grain ``awake_ids[k]`` (the awake grains first, then the sleeping
-    ones: SoilDEM.compute_forces), so that a warp's lanes take one path."""
+    ``compact`` (sim.sleep.compact): thread k < awake_count[0] takes the awake grain ``awake_ids[k]`` (SoilDEM's
+    partition), and the other threads exit: a sleeping grain is out of both bodies' reach (its wake zones), and the
+    partition retired its body histories (SoilDEM.set_body_histories), as the plain path below does."""
 
     @wp.kernel
     def soil_body_contacts(
@@ -317,25 +313,29 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
         sleep_after: int,
         quiet_steps: wp.array(dtype=wp.int32),
         awake_ids: wp.array(dtype=wp.int32),
+        awake_count: wp.array(dtype=wp.int32),
     ):
         """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
-        ``hist_active``: bits ACTIVE_BUCKET / ACTIVE_ROCK set = that history may be non-zero, clear = it is zero
+        ``hist_active``: bits BODY_HIST_BUCKET / BODY_HIST_ROCK set = that history may be non-zero, clear = it is zero
         (a grain away from the bucket and rock costs no history traffic). With implicit damping these contacts join the grain's implicit dashpots (their diagonal damping
         added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
         i = wp.tid()
         if wp.static(compact):
+            if i >= awake_count[0]:
+                return  # a sleeper: out of both bodies' reach, its histories retired by SoilDEM's partition
             i = awake_ids[i]
         if inv_mass[i] <= 0.0:
             return
-        if sleep_after > 0:
-            if quiet_steps[i] >= sleep_after:
-                # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
-                # zero the body-contact histories its active bits still flag: it wakes with none
-                body_hist_bits = hist_active[i]
-                retire_history(body_hist_bits & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
-                retire_history(body_hist_bits & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
-                hist_active[i] = 0
-                return
+        if wp.static(not compact):  # (compact: the sleepers are not in this launch)
+            if sleep_after > 0:
+                if quiet_steps[i] >= sleep_after:
+                    # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
+                    # zero the body-contact histories its active bits still flag: it wakes with none
+                    body_hist_bits = hist_active[i]
+                    retire_history(body_hist_bits & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
+                    retire_history(body_hist_bits & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
+                    hist_active[i] = 0
+                    return
         e = i // particles_per_env
         x = pos[i]
         r = radius[i]
@@ -356,7 +356,7 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
                 mat_b, rates = implicit_contact(soil_bucket, m_p, 2.0, dt, hit.overlap, arm, r)  # bucket: a fixed wall
                 damp_lin[i] = damp_lin[i] + rates[0]
                 damp_ang[i] = damp_ang[i] + rates[1]
-            t_spring, r_spring = active_history(was & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
+            t_spring, r_spring = active_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
             w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
                                       omega[i] - bucket_ang_vel[e], r, m_p, t_spring, r_spring, dt)
             wp.atomic_add(soil_force, i, w.force)
@@ -366,9 +366,9 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
             wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
             hist_bucket_t[i] = w.tangential_spring
             hist_bucket_r[i] = w.rolling_spring
-            now = ACTIVE_BUCKET
+            now = BODY_HIST_BUCKET
         else:
-            retire_history(was & ACTIVE_BUCKET, hist_bucket_t, hist_bucket_r, i)
+            retire_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
 
         # ---- rock clump: the deepest overlapping sphere only (overlapping clump spheres must not add up
         # their stiffness), one history slot per particle
@@ -385,13 +385,13 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
                         best_overlap = ov
                         best = s
         if best < 0 or best_overlap <= -soil_rock.cohesion_gap or (best_overlap <= 0.0 and soil_rock.cohesion_force <= 0.0):
-            retire_history(was & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
+            retire_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
             hist_active[i] = now
             return
         d_vec = x - sphere_pos[best]
         d = wp.length(d_vec)
         if d < 1.0e-9:
-            hist_active[i] = now | (was & ACTIVE_ROCK)  # degenerate: the rock history is kept as it is
+            hist_active[i] = now | (was & BODY_HIST_ROCK)  # degenerate: the rock history is kept as it is
             return
         n = d_vec / d
         rs = sphere_radius[best]
@@ -410,7 +410,7 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
                                                     dt, best_overlap, arm, r_eff)
             damp_lin[i] = damp_lin[i] + rates[0]
             damp_ang[i] = damp_ang[i] + rates[1]
-        t_spring, r_spring = active_history(was & ACTIVE_ROCK, hist_rock_t, hist_rock_r, i)
+        t_spring, r_spring = active_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
         w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
                                   r_eff, m_eff, t_spring, r_spring, dt)
         wp.atomic_add(soil_force, i, w.force)
@@ -420,7 +420,7 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
         wp.atomic_add(rock_torque, e, wp.cross(contact_pt - com, -w.force) - rolling)
         hist_rock_t[i] = w.tangential_spring
         hist_rock_r[i] = w.rolling_spring
-        hist_active[i] = now | ACTIVE_ROCK
+        hist_active[i] = now | BODY_HIST_ROCK
 
     return soil_body_contacts
 
@@ -1011,11 +1011,13 @@ class World:
         self.hist_soil_bucket_r = z(N * P, wp.vec3)
         self.hist_soil_rock_t = z(N * P, wp.vec3)
         self.hist_soil_rock_r = z(N * P, wp.vec3)
-        self.hist_soil_active = z(N * P, wp.int32)  # ACTIVE_BUCKET | ACTIVE_ROCK bits of each grain's history
+        self.hist_soil_active = z(N * P, wp.int32)  # BODY_HIST_BUCKET | BODY_HIST_ROCK bits of each grain's history
         if self.soil.sleep_enabled:  # the bucket's and the rock's reach, refreshed every substep (body_wake_zones)
             self.wake_frame = wp.array([wp.transform_identity()] * (2 * N), dtype=wp.transform, device=d)
             self.wake_half = z(N * 2, wp.vec3)
             self.soil.set_wake_zones(self.wake_frame, self.wake_half, 2)
+            self.soil.set_body_histories(self.hist_soil_active, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
+                                         self.hist_soil_rock_t, self.hist_soil_rock_r)
         self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_FAULT
         # reset inputs (written by the env, then reset() launches)
         self.reset_mask = z(N, wp.int32)
@@ -1148,7 +1150,7 @@ class World:
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
                 self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, soil.sleep_after, soil.quiet_steps,
-                soil.awake_ids])
+                soil.awake_ids, soil.awake_count], max_blocks=soil.compact_max_blocks)
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
