@@ -11,7 +11,7 @@ import pytest
 from rockrl.config import compose
 from rockrl.errors import ConfigError
 from rockrl.sim.bed import BedBank
-from rockrl.sim.dem import PARTITION_BLOCK, SoilDEM
+from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial
 
 from devices import DEVICES  # the physics tests also run on the GPU: each compares sleep on and off on one device
@@ -131,9 +131,9 @@ def test_wake_zone_keeps_its_grains_awake(device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
-    """sim.sleep.compact (the force kernel over a list of the awake grains, built in any order of its runs on a GPU)
-    changes which thread computes a grain, not what it computes: a kicked bed with a wake zone evolves bitwise as with
-    the per-grain check inside the force kernel."""
+    """sim.sleep.compact (the force, integrate and soil-body kernels over a list of the awake grains) changes which
+    thread computes a grain, not what it computes: a kicked bed with a wake zone evolves bitwise as with the per-grain
+    check inside the force kernel, and the list holds exactly the awake grains, in index order."""
     import warp as wp
 
     # the third: the list's launches and the rebuilds as capped grids of threads looping over the grains
@@ -165,47 +165,11 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
                 assert np.array_equal(getattr(beds[0], k).numpy(), getattr(b, k).numpy()), k
     assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
     c = beds[1]
-    c.compute_forces()  # the list: every grain awake after the wake check, then every sleeping one, each once
+    c.compute_forces()  # the list: every grain awake after the wake check, in index order, each once
     ids, (n_awake, n_asleep) = c.awake_ids.numpy(), c.awake_count.numpy()
     assert n_awake + n_asleep == c.num_particles
     awake = c.quiet_steps.numpy() < c.sleep_after
-    assert np.array_equal(np.sort(ids[:n_awake]), np.nonzero(awake)[0])
-    assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
-
-
-def test_partition_in_gpu_sized_blocks_gives_the_same_bed_to_the_bit():
-    """sleep_partition_kernel runs one grain per block on the CPU, as Warp runs CPU blocks by default, so the block
-    scan, the broadcast of the block's slots and the per-block atomics are only exercised with wider blocks: here
-    the GPU's 256 lanes as cooperative fibers (wp.config.enable_cpu_blocks). A kicked bed with a wake zone evolves
-    bitwise as with blocks of one, and the list is a partition (every awake grain first, each grain once)."""
-    import warp as wp
-
-    def kicked(lanes_256: bool):
-        wp.config.enable_cpu_blocks = lanes_256
-        try:
-            b = soil(True, compact="true")
-            b.simulate(SUBSTEPS)
-            centre = b.pos.numpy().mean(axis=0).astype(float)
-            b.set_wake_zones(wp.array([wp.transform(wp.vec3(*centre), wp.quat_identity())], dtype=wp.transform),
-                             wp.array([wp.vec3(0.4, 0.3, 0.2)], dtype=wp.vec3), 1)
-            v, q = b.vel.numpy(), b.quiet_steps.numpy()
-            v[:: 97], q[:: 97] = np.array([0.3, 0.0, -1.0], np.float32), 0
-            b.vel.assign(v)
-            b.quiet_steps.assign(q)
-            b.simulate(60)
-            b.compute_forces()
-            return b, b.awake_ids.numpy(), b.awake_count.numpy()
-        finally:
-            wp.config.enable_cpu_blocks = False
-
-    (one, _, _), (wide, ids, (n_awake, n_asleep)) = kicked(False), kicked(True)
-    for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
-        assert np.array_equal(getattr(one, k).numpy(), getattr(wide, k).numpy()), k
-    awake = wide.quiet_steps.numpy() < wide.sleep_after
-    assert n_awake + n_asleep == wide.num_particles and 0 < n_awake < wide.num_particles
-    assert wide.num_particles > 2 * PARTITION_BLOCK  # several blocks, the last one partial
-    assert np.array_equal(np.sort(ids[:n_awake]), np.nonzero(awake)[0])
-    assert np.array_equal(np.sort(ids[n_awake:]), np.nonzero(~awake)[0])
+    assert np.array_equal(ids[:n_awake], np.nonzero(awake)[0])
 
 
 @pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])

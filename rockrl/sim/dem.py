@@ -26,9 +26,9 @@ does not move) until a list neighbour moves faster than that speed or it enters 
 boxes around the world's bucket and rock, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
 awake neighbours (they gather its position). A wake reaches the neighbours in the next substep, as a force
 change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. With
-``sleep.compact`` (default when sleeping) the sleep check runs first and the awake grains are listed
-(``sleep_partition_kernel``, one tiled launch), and the force, integrate and soil-body kernels run over that list, so
-that GPU warps are full of awake grains; bitwise the same motion.
+``sleep.compact`` (default when sleeping) the sleep check runs first and the awake grains are listed in index order
+(``sleep_flag_kernel``, a scan, ``awake_scatter_kernel``), and the force, integrate and soil-body kernels run over
+that list, so that GPU warps are full of awake grains; bitwise the same motion.
 
 The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
 the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
@@ -378,7 +378,7 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them.
 
     ``compact`` (sim.sleep.compact): thread k computes the k-th awake grain of ``awake_ids`` (built by
-    ``sleep_partition_kernel``, which also did the sleep check), so a GPU warp holds 32
+    ``sleep_flag_kernel``, which also did the sleep check, and ``awake_scatter_kernel``), so a GPU warp holds 32
     awake grains instead of a mix with sleeping lanes that idle while the others gather."""
 
     @wp.kernel
@@ -429,7 +429,7 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
         xi = pos[i]
         ri = radius[i]
         env = i // particles_per_env
-        if wp.static(not compact):  # (compact: sleep_partition_kernel made this check)
+        if wp.static(not compact):  # (compact: sleep_flag_kernel made this check)
             if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
                 if sleep_check(i, xi, ri, env, nbr_index, nbr_count, sleep_after, quiet_steps, wake_frame, wake_half,
                                zones_per_env):
@@ -520,71 +520,56 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
 SOIL_FORCES_KERNELS = {(m, c): _soil_forces_kernel(bool(m), bool(c)) for m in (0, 1) for c in (0, 1)}
 
 
-PARTITION_BLOCK = 256  # grains per block of sleep_partition_kernel on a GPU (Warp's default block size)
-
 # bits of a grain's body-contact history flags (World.hist_soil_active; the world's bodies: bucket, rock). A set bit:
-# that history may be non-zero (clear = it is zero). sleep_partition_kernel retires them for a grain that sleeps on.
+# that history may be non-zero (clear = it is zero). sleep_flag_kernel retires them for a grain that sleeps on.
 BODY_HIST_BUCKET = wp.constant(1)
 BODY_HIST_ROCK = wp.constant(2)
 
 
 @wp.kernel
-def sleep_partition_kernel(num_particles: int, pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
-                           particles_per_env: int, nbr_index: wp.array2d(dtype=wp.int32),
-                           nbr_count: wp.array(dtype=wp.int32), sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
-                           wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3),
-                           zones_per_env: int, body_hist_active: wp.array(dtype=wp.int32),
-                           bucket_hist_t: wp.array(dtype=wp.vec3), bucket_hist_r: wp.array(dtype=wp.vec3),
-                           rock_hist_t: wp.array(dtype=wp.vec3), rock_hist_r: wp.array(dtype=wp.vec3),
-                           awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
-    """sim.sleep.compact, before the force kernel, one launch per substep (tiled: a block of grains): each sleeping
-    grain makes its :func:`sleep_check`; a grain that sleeps on has its body-contact histories retired (out of every
-    wake zone, so out of both bodies' reach: it wakes with none; ``body_hist_active`` as set_body_histories gave it,
-    a single 0 = none registered); then the partition of the grains, the awake ones into
-    ``awake_ids[0:awake_count[0]]`` and the sleeping ones into the tail ``awake_ids[num_particles - awake_count[1]:]``
-    (awake_count zeroed before; the two parts fill all of awake_ids).
+def sleep_flag_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
+                      nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32), sleep_after: int,
+                      quiet_steps: wp.array(dtype=wp.int32), wake_frame: wp.array(dtype=wp.transform),
+                      wake_half: wp.array(dtype=wp.vec3), zones_per_env: int,
+                      body_hist_active: wp.array(dtype=wp.int32), bucket_hist_t: wp.array(dtype=wp.vec3),
+                      bucket_hist_r: wp.array(dtype=wp.vec3), rock_hist_t: wp.array(dtype=wp.vec3),
+                      rock_hist_r: wp.array(dtype=wp.vec3), awake_flag: wp.array(dtype=wp.int32)):
+    """sim.sleep.compact, first of the partition's three steps (flag, scan, scatter; SoilDEM.compute_forces), one
+    thread per grain: each sleeping grain makes its :func:`sleep_check`; ``awake_flag[i]`` = 1 if grain i is awake
+    for this substep, else 0. A grain that sleeps on has its body-contact histories retired (it is out of every wake
+    zone, so out of both bodies' reach: it wakes with none; ``body_hist_active`` as set_body_histories gave it, a
+    single 0 = none registered). The wake check's write (quiet_steps = 1) cannot race with the neighbours' reads of
+    it (see sleep_check)."""
+    i = wp.tid()
+    awake = int(1)
+    if quiet_steps[i] >= sleep_after:
+        if sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after, quiet_steps,
+                       wake_frame, wake_half, zones_per_env):
+            awake = 0
+            if body_hist_active.shape[0] == awake_flag.shape[0]:
+                bits = body_hist_active[i]
+                if bits != 0:
+                    retire_history(bits & BODY_HIST_BUCKET, bucket_hist_t, bucket_hist_r, i)
+                    retire_history(bits & BODY_HIST_ROCK, rock_hist_t, rock_hist_r, i)
+                    body_hist_active[i] = 0
+    awake_flag[i] = awake
 
-    A block's grains are consecutive; a scan over the block ranks them, and one atomic per block and part reserves
-    their slots, so the block's grains go there in index order (coalesced reads and writes; a warp of the force
-    kernel gathers from one or two runs of Z-ordered neighbours, a warp of the soil-body kernel takes one path). The
-    blocks land in any order; a grain's force does not depend on which thread computes it. The wake check's write
-    (quiet_steps = 1) cannot race with the neighbours' reads of it (see sleep_check)."""
-    block, lane = wp.tid()
-    lanes = wp.block_dim()  # 256 on a GPU; the CPU runs blocks of 1
-    i = block * lanes + lane
-    awake = int(0)
-    valid = int(0)
-    if i < num_particles:
-        valid = 1
-        awake = 1
-        if quiet_steps[i] >= sleep_after:
-            if sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after,
-                           quiet_steps, wake_frame, wake_half, zones_per_env):
-                awake = 0
-                if body_hist_active.shape[0] == num_particles:
-                    bits = body_hist_active[i]
-                    if bits != 0:
-                        retire_history(bits & BODY_HIST_BUCKET, bucket_hist_t, bucket_hist_r, i)
-                        retire_history(bits & BODY_HIST_ROCK, rock_hist_t, rock_hist_r, i)
-                        body_hist_active[i] = 0
-    awake_upto = wp.tile_scan_inclusive(wp.tile(awake))
-    n_awake = wp.tile_extract(awake_upto, lanes - 1)
-    n_asleep = wp.tile_extract(wp.tile_sum(wp.tile(valid)), 0) - n_awake
-    first = int(0)  # lane 0 reserves the block's slots of both parts; a block sum hands them to every lane
-    last = int(0)
-    if lane == 0:
-        if n_awake > 0:
-            first = wp.atomic_add(awake_count, 0, n_awake)
-        if n_asleep > 0:
-            last = num_particles - wp.atomic_add(awake_count, 1, n_asleep) - n_asleep
-    first = wp.tile_extract(wp.tile_sum(wp.tile(first)), 0)
-    last = wp.tile_extract(wp.tile_sum(wp.tile(last)), 0)
-    if valid != 0:
-        awake_rank = wp.untile(awake_upto) - awake  # awake grains before i in the block
-        if awake != 0:
-            awake_ids[first + awake_rank] = i
-        else:
-            awake_ids[last + lane - awake_rank] = i
+
+@wp.kernel
+def awake_scatter_kernel(awake_flag: wp.array(dtype=wp.int32), awake_rank: wp.array(dtype=wp.int32),
+                         awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
+    """Last step of the partition, one thread per grain: ``awake_rank`` is the exclusive scan of ``awake_flag``
+    (wp.utils.array_scan), so awake grain i goes to ``awake_ids[awake_rank[i]]``: the list of the awake grains in
+    index order (Z order: a warp of the force kernel gathers from one or two runs of neighbours), whichever thread
+    writes it. ``awake_count`` = [awake, asleep]."""
+    i = wp.tid()
+    if awake_flag[i] != 0:
+        awake_ids[awake_rank[i]] = i
+    n = awake_flag.shape[0]
+    if i == n - 1:
+        total = awake_rank[i] + awake_flag[i]
+        awake_count[0] = total
+        awake_count[1] = n - total
 
 
 @wp.func
@@ -981,8 +966,11 @@ class SoilDEM:
         dev = wp.get_device(d)
         self.sparse_max_blocks = per_sm * dev.sm_count if dev.is_cuda else 0
         self.compact_max_blocks = self.sparse_max_blocks if self.sleep_compact else 0  # the awake list's launches
-        self.awake_ids = wp.zeros(n if self.sleep_compact else 1, dtype=wp.int32, device=d)
-        self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see sleep_partition_kernel
+        n_list = n if self.sleep_compact else 1
+        self.awake_ids = wp.zeros(n_list, dtype=wp.int32, device=d)  # [0, awake_count[0]): the awake grains
+        self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see awake_scatter_kernel
+        self.awake_flag = wp.zeros(n_list, dtype=wp.int32, device=d)  # per grain, 1 = awake this substep
+        self.awake_rank = wp.zeros(n_list, dtype=wp.int32, device=d)  # its exclusive scan
         v0 = wp.zeros(1, dtype=wp.vec3, device=d)
         self._body_hist = (wp.zeros(1, dtype=wp.int32, device=d), v0, v0, v0, v0)  # none: set_body_histories
         self.zones_per_env = 0
@@ -1073,16 +1061,15 @@ class SoilDEM:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
         sim.sleep.compact, the sleep check first, then the list of awake grains, then the forces of those only."""
         n, d = self.num_particles, self.device
-        if self.sleep_compact:
-            self.awake_count.zero_()
+        if self.sleep_compact:  # the partition: flag (with the sleep check), exclusive scan, scatter
             h = self._body_hist
-            # a CPU block is one thread unless wp.config.enable_cpu_blocks (cooperative fibers: the tests run the
-            # GPU's 256 lanes that way)
-            lanes = PARTITION_BLOCK if (wp.get_device(d).is_cuda or wp.config.enable_cpu_blocks) else 1
-            wp.launch_tiled(sleep_partition_kernel, dim=[(n + lanes - 1) // lanes], inputs=[
-                n, self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
+            wp.launch(sleep_flag_kernel, n, inputs=[
+                self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
                 self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4],
-                self.awake_ids, self.awake_count], block_dim=lanes, device=d)
+                self.awake_flag], device=d)
+            wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
+            wp.launch(awake_scatter_kernel, n, inputs=[self.awake_flag, self.awake_rank, self.awake_ids,
+                                                        self.awake_count], device=d)
         wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.sleep_compact], n, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
