@@ -12,7 +12,7 @@ from rockrl.config import compose
 from rockrl.scripted import level_bucket_angle, track_tip, wrap_angle
 from rockrl.sim.excavator import Excavator
 from rockrl.sim.materials import SoilMaterial
-from rockrl.sim.world import World
+from rockrl.sim.world import BucketShape, MeshHit, World, sphere_vs_bucket
 
 G = 9.81
 
@@ -345,3 +345,47 @@ def test_awake_list_drags_the_bucket_to_the_bit():
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]), k
     assert np.mean([s[2] for s in compact]) > 0.3  # most of the bed sleeps: the list is a real partition
     assert sum(int(np.count_nonzero(s[1])) for s in compact) > 100  # grains in contact with the bucket
+
+
+def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_querys_hits(world):
+    """The bucket's clearance grid (the broad phase of sphere_vs_bucket): each cell's value is a lower bound of the
+    distance from any point in it to the plates' surface, it rejects most centres in the bounding sphere that are
+    out of reach, and the hits with it are those of the bare mesh query (a grid that never rejects), to the bit."""
+    import warp as wp
+
+    shape = world.bucket_shape
+    bare = BucketShape()
+    bare.mesh, bare.half_thickness = shape.mesh, shape.half_thickness
+    bare.bound_centre, bare.bound_radius = shape.bound_centre, shape.bound_radius
+    bare.clearance = wp.full((1, 1, 1), -1.0, dtype=float)  # never rejects: every centre in the sphere is queried
+    bare.grid_origin, bare.inv_cell = shape.grid_origin, shape.inv_cell
+
+    @wp.kernel
+    def probe(s: BucketShape, b: BucketShape, pts: wp.array(dtype=wp.vec3), radius: float,
+              dist: wp.array(dtype=float), bound: wp.array(dtype=float), hits: wp.array(dtype=MeshHit),
+              bare_hits: wp.array(dtype=MeshHit)):
+        i = wp.tid()
+        p = pts[i]
+        q = wp.mesh_query_point_no_sign(s.mesh, p, 1.0e6)
+        dist[i] = wp.length(p - wp.mesh_eval_position(s.mesh, q.face, q.u, q.v))
+        g = (p - s.grid_origin) * s.inv_cell
+        bound[i] = s.clearance[int(wp.floor(g[0])), int(wp.floor(g[1])), int(wp.floor(g[2]))]
+        hits[i] = sphere_vs_bucket(s, wp.transform_identity(), p, radius, s.half_thickness)
+        bare_hits[i] = sphere_vs_bucket(b, wp.transform_identity(), p, radius, b.half_thickness)
+
+    rng = np.random.default_rng(0)
+    centre, r_b = np.asarray(shape.bound_centre, dtype=float), shape.bound_radius
+    d = rng.normal(size=(40000, 3))
+    pts = centre + d / np.linalg.norm(d, axis=1, keepdims=True) * r_b * rng.uniform(0, 1, (len(d), 1)) ** (1 / 3)
+    n, radius = len(pts), 0.08  # a default soil grain
+    out = [wp.zeros(n, dtype=float), wp.zeros(n, dtype=float), wp.zeros(n, dtype=MeshHit), wp.zeros(n, dtype=MeshHit)]
+    wp.launch(probe, n, inputs=[shape, bare, wp.array(pts.astype(np.float32), dtype=wp.vec3), radius], outputs=out)
+    dist, bound, hits, bare_hits = (a.numpy() for a in out)
+    assert np.all(bound <= dist), (bound - dist).max()
+    reach = radius + shape.half_thickness
+    out_of_reach = dist > reach + 0.1
+    assert (bound[out_of_reach] > reach).mean() > 0.9  # the grid spares them the mesh query
+    assert (hits["hit"] == 1).sum() > 100  # enough centres within reach of a plate
+    for k in ("hit", "normal", "overlap", "point"):
+        assert np.array_equal(hits[k][hits["hit"] == 1], bare_hits[k][hits["hit"] == 1]), k
+    assert np.array_equal(hits["hit"], bare_hits["hit"])

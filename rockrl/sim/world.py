@@ -102,31 +102,48 @@ class MeshHit:
     point: wp.vec3  # world contact point on the mesh surface
 
 
+@wp.struct
+class BucketShape:
+    """The bucket plates as the contact kernels see them, in the bucket frame (m). ``clearance``: per cell of a grid
+    (edge 1 / inv_cell, first corner ``grid_origin``) over the cube about the bounding sphere, a lower bound of the
+    distance from any point of the cell to the plates' surface (:func:`bucket_clearance_grid`), the broad phase
+    that spares the grains in the bucket's sphere but away from its plates their mesh query."""
+
+    mesh: wp.uint64
+    half_thickness: float
+    bound_centre: wp.vec3
+    bound_radius: float
+    clearance: wp.array3d(dtype=float)
+    grid_origin: wp.vec3
+    inv_cell: float
+
+
 @wp.func
-def sphere_vs_bucket(
-    mesh: wp.uint64,
-    xform: wp.transform,
-    centre: wp.vec3,
-    radius: float,
-    half_thickness: float,
-    bound_centre_local: wp.vec3,
-    bound_radius: float,
-):
+def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, radius: float,
+                     half_thickness: float):
     """Closest-point contact of a sphere with the bucket plates (mesh surfaces of ``half_thickness``).
 
     The plates are closed slabs of steel (rockrl.assets): contact while the centre is within radius +
     half_thickness of their surface, normal from the closest surface point to the centre, reversed when the
-    centre is inside a slab (winding-number sign), so a deep penetration is resolved outward.
+    centre is inside a slab (winding-number sign), so a deep penetration is resolved outward. The bounding sphere
+    and then the clearance grid reject a centre farther than that from every plate before the mesh query, which
+    would find no surface point within reach there: the same hit, to the bit.
     """
     h = MeshHit()
     h.hit = 0
     local = wp.transform_point(wp.transform_inverse(xform), centre)
     reach = radius + half_thickness
-    if wp.length(local - bound_centre_local) > bound_radius + reach:
+    if wp.length(local - shape.bound_centre) > shape.bound_radius + reach:
         return h
-    q = wp.mesh_query_point(mesh, local, reach)
+    g = (local - shape.grid_origin) * shape.inv_cell
+    ix, iy, iz = int(wp.floor(g[0])), int(wp.floor(g[1])), int(wp.floor(g[2]))
+    if ix >= 0 and iy >= 0 and iz >= 0:
+        if ix < shape.clearance.shape[0] and iy < shape.clearance.shape[1] and iz < shape.clearance.shape[2]:
+            if shape.clearance[ix, iy, iz] > reach:
+                return h
+    q = wp.mesh_query_point(shape.mesh, local, reach)
     if q.result:
-        closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        closest = wp.mesh_eval_position(shape.mesh, q.face, q.u, q.v)
         d_vec = local - closest
         d = wp.length(d_vec)
         if d > 1.0e-9:
@@ -143,6 +160,44 @@ def sphere_vs_bucket(
                 h.overlap = overlap
                 h.point = wp.transform_point(xform, closest)
     return h
+
+
+CLEARANCE_CELL = 0.04  # m, edge of a cell of the bucket's clearance grid (0.5 r of a default soil grain)
+CLEARANCE_MARGIN = 0.3  # m, the grid's cube reaches this far beyond the bounding sphere: every reach below is covered
+CLEARANCE_SLACK = 1.0e-4  # m, taken off each bound: float rounding of the distance at a cell centre is ~1e-6 m
+
+
+@wp.kernel
+def bucket_clearance_kernel(mesh: wp.uint64, origin: wp.vec3, cell: float, slack: float,
+                            clearance: wp.array3d(dtype=float)):
+    """Per cell: the distance from its centre to the plates' surface, less its half diagonal and ``slack``. The
+    distance to a surface is 1-Lipschitz, so no point of the cell is nearer the surface than that."""
+    i, j, k = wp.tid()
+    c = origin + cell * wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
+    q = wp.mesh_query_point_no_sign(mesh, c, 1.0e6)
+    d = wp.length(c - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+    clearance[i, j, k] = d - 0.5 * wp.sqrt(3.0) * cell - slack
+
+
+_CLEARANCE_GRIDS: dict = {}  # (mesh bytes, device, cell) -> grid: the worlds of one process share their bucket's
+
+
+def bucket_clearance_grid(mesh: wp.Mesh, bound_centre, bound_radius: float, device,
+                          cell: float = CLEARANCE_CELL) -> tuple[wp.array, wp.vec3, float]:
+    """The clearance grid of :class:`BucketShape` over the cube of half edge bound_radius + CLEARANCE_MARGIN about
+    the bounding sphere's centre (bucket frame, m): (lower bounds of the distance to the surface per cell, the
+    cube's first corner, 1 / cell). A centre outside the cube is left to the mesh query."""
+    key = (mesh.points.numpy().tobytes(), mesh.indices.numpy().tobytes(), str(device), float(cell))
+    if key in _CLEARANCE_GRIDS:
+        return _CLEARANCE_GRIDS[key]
+    half = float(bound_radius) + CLEARANCE_MARGIN
+    n = int(math.ceil(2.0 * half / cell))
+    origin = wp.vec3(*(np.asarray(bound_centre, dtype=float) - half))
+    clearance = wp.empty((n, n, n), dtype=float, device=device)
+    wp.launch(bucket_clearance_kernel, (n, n, n), inputs=[mesh.id, origin, float(cell), CLEARANCE_SLACK, clearance],
+              device=device)
+    _CLEARANCE_GRIDS[key] = clearance, origin, 1.0 / float(cell)
+    return _CLEARANCE_GRIDS[key]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -280,10 +335,7 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
         soil_force: wp.array(dtype=wp.vec3),
         soil_torque: wp.array(dtype=wp.vec3),
         # bucket
-        mesh: wp.uint64,
-        bucket_half_thickness: float,
-        bucket_bound_centre: wp.vec3,
-        bucket_bound_radius: float,
+        bucket: BucketShape,
         bucket_xform: wp.array(dtype=wp.transform),
         bucket_lin_vel: wp.array(dtype=wp.vec3),
         bucket_ang_vel: wp.array(dtype=wp.vec3),
@@ -345,7 +397,7 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
 
         # ---- bucket (kinematic: infinite mass, reaction summed into the bucket wrench about the pin)
         xf = bucket_xform[e]
-        hit = sphere_vs_bucket(mesh, xf, x, r, bucket_half_thickness, bucket_bound_centre, bucket_bound_radius)
+        hit = sphere_vs_bucket(bucket, xf, x, r, bucket.half_thickness)
         if hit.hit == 1:
             pin = wp.transform_get_translation(xf)
             v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
@@ -441,11 +493,8 @@ def rock_contacts(
     sphere_vel: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
     # bucket
-    mesh: wp.uint64,
-    bucket_half_thickness: float,
+    bucket: BucketShape,
     rock_bucket_margin: float,
-    bucket_bound_centre: wp.vec3,
-    bucket_bound_radius: float,
     bucket_xform: wp.array(dtype=wp.transform),
     bucket_lin_vel: wp.array(dtype=wp.vec3),
     bucket_ang_vel: wp.array(dtype=wp.vec3),
@@ -483,8 +532,7 @@ def rock_contacts(
     zero = wp.vec3(0.0)
 
     xf = bucket_xform[e]
-    hit = sphere_vs_bucket(mesh, xf, x, rs, bucket_half_thickness + rock_bucket_margin, bucket_bound_centre,
-                           bucket_bound_radius)
+    hit = sphere_vs_bucket(bucket, xf, x, rs, bucket.half_thickness + rock_bucket_margin)
     if hit.hit == 1:
         pin = wp.transform_get_translation(xf)
         v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
@@ -911,6 +959,14 @@ class World:
         self.bucket_bound_centre = wp.vec3(*np.asarray(bucket.bounding_sphere_centre, dtype=float))
         self.bucket_bound_radius = float(bucket.bounding_sphere_radius)
         self.cavity_centre_local = wp.vec3(*np.asarray(bucket.cavity_centre, dtype=float))
+        self.bucket_shape = BucketShape()
+        self.bucket_shape.mesh = self.bucket_mesh.id
+        self.bucket_shape.half_thickness = self.bucket_half_thickness
+        self.bucket_shape.bound_centre = self.bucket_bound_centre
+        self.bucket_shape.bound_radius = self.bucket_bound_radius
+        (self.bucket_shape.clearance, self.bucket_shape.grid_origin,
+         self.bucket_shape.inv_cell) = bucket_clearance_grid(self.bucket_mesh, bucket.bounding_sphere_centre,
+                                                             self.bucket_bound_radius, self.device)
         probes = np.asarray(bucket.vertices, dtype=np.float32)
         # the plates' box in the bucket frame, grown by their half thickness (sim.sleep's bucket wake zone)
         lo, hi = probes.min(axis=0), probes.max(axis=0)
@@ -1143,8 +1199,7 @@ class World:
                       device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
                 soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
-                self.bucket_mesh.id, self.bucket_half_thickness, self.bucket_bound_centre, self.bucket_bound_radius,
-                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
+                self.bucket_shape, self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
                 self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
                 self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
@@ -1161,9 +1216,7 @@ class World:
                 wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
                     self.spheres_per_env, self.rock_dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
                     self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
-                    self.bucket_mesh.id, self.bucket_half_thickness, c.rock_bucket_margin, self.bucket_bound_centre,
-                    self.bucket_bound_radius,
-                    self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket,
+                    self.bucket_shape, c.rock_bucket_margin, self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket,
                     self.rock_steel_friction_scale, self.hist_rock_bucket,
                     self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
                     self.hist_rock_planes, self.hist_rock_planes_roll,
