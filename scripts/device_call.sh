@@ -65,13 +65,14 @@ case $plan in
     # then this tree's rows; all rows of one call, so comparable
     [ -f .device/c/base.tar.gz ] || { echo "no .device/c/base.tar.gz: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
     LIMIT_S=$(( $(el) + ${TESTS_S:-120} )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
-      tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists"} gpu_tests
+      tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists \
+      tests/test_dem.py::test_adaptive_rebuild_rebuilds_the_lists_near_grains_that_moved_only"} gpu_tests
     export DEADLINE=$(( T0 + ${LIMIT_S:-570} ))  # device_bench.sh skips the rows that would not finish
     rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .device/c/base.tar.gz -C /tmp/base && ln -s $PWD/outputs /tmp/base/
     (cd /tmp/base && PYTHONPATH=/tmp/base:/tmp/site ROCKRL_COMMIT=$(cat $OLDPWD/.device/c/base_commit.txt) \
       ROWS="base|" EXTRA=$(policy_extra) TRAIN=0 bash scripts/device_bench.sh)
     echo "base row at $(el) s" >> $OUT/times.txt
-    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;grid8|sim.blocks_per_sm=8;grid8_skin75|sim.blocks_per_sm=8 sim.neighbor.skin=0.75"}" ;;
+    TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;grid8|sim.blocks_per_sm=8"}" ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
