@@ -158,62 +158,6 @@ def test_grid_of_the_due_envs_only_gives_their_brute_force_lists(device, looped)
         assert not dem._cell_count.numpy().any() and not dem.rebuild_due.numpy().any()
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_adaptive_rebuild_rebuilds_the_lists_near_grains_that_moved_only(device):
-    """In an env due for an adaptive rebuild, only the grains with a grain that moved since its list was built
-    within their 27 cells (at its new place or its old one) get a new list; every list is then the brute-force one
-    of the new positions, including those kept. Grains are carried from one end of the bed to the other, so the
-    lists they left (old cells) and the ones they join (new cells) both change. An env restored from the bank
-    (REBUILD_RESET, its lists cleared) rebuilds every list."""
-    from rockrl.sim.dem import REBUILD_DUE, REBUILD_RESET
-
-    mat = dirt()
-    rng = np.random.default_rng(5)
-    box = dict(x_min=-2.0, x_max=2.0, y_half_width=0.6, depth=1.0, surface_z=0.0)
-    n_envs, n = 2, 240
-    dem = SoilDEM(n_envs, n, mat, box, {"neighbor": {"max_neighbors": 32}}, device=device)
-    dem.set_state(random_spheres(n_envs, n, rng, box=box))
-    assert_brute_force_lists(dem, range(n_envs))
-    pos = dem.pos.numpy()
-    old = pos.copy()
-    movers = np.nonzero(pos[:n, 0] < -1.7)[0][:4]  # env 0: a few grains from the x_min end ...
-    assert len(movers) == 4
-    for k, i in enumerate(movers):  # ... to free places at the x_max end
-        while True:
-            p = np.array([rng.uniform(1.75, 1.9), rng.uniform(-0.5, 0.5), rng.uniform(-0.85, 0.3)], np.float32)
-            if np.all(np.linalg.norm(pos[:n] - p, axis=1) > 2.02 * R):
-                pos[i] = p
-                break
-    pos[n + 7] += np.float32(0.01)  # env 1: one grain nudged, but env 1 is not due
-    dem.pos.assign(pos)
-    dem.nbr_active.zero_()  # marks the lists kept: a rebuilt list with a carried pair sets its bit again
-    kept_1 = dem.nbr_index.numpy()[:, n:].copy()
-    dem.rebuild_due.assign(np.array([REBUILD_DUE, 0], np.int32))
-    dem.rebuild_neighbors(only_due=True)
-    assert_brute_force_lists(dem, [0])
-    assert np.array_equal(dem.nbr_index.numpy()[:, n:], kept_1)
-
-    def cells(p):
-        c = np.floor((p - np.array([box["x_min"], -box["y_half_width"], -1.0])) / dem.cell_size).astype(int)
-        return np.clip(c, 0, [dem.nx - 1, dem.ny - 1, dem.nz - 1])
-
-    stamped = {tuple(c) for c in np.concatenate([cells(old[movers]), cells(pos[movers])])}
-    near = np.array([any((c[0] + dx, c[1] + dy, c[2] + dz) in stamped for dx in (-1, 0, 1) for dy in (-1, 0, 1)
-                         for dz in (-1, 0, 1)) for c in cells(pos[:n])])
-    rebuilt = dem.nbr_active.numpy()[:n] != 0
-    # a rebuilt list sets the bit of each pair it carried: those of a grain that stayed with a grain that stayed
-    has_kept_pair = np.array([i not in movers and len(set(dem.nbr_index.numpy()[: dem.nbr_count.numpy()[i], i])
-                                                      - set(movers)) > 0 for i in range(n)])
-    assert 0.1 < near.mean() < 0.7, near.mean()  # the grains near a mover's old or new place, and the others
-    assert np.array_equal(rebuilt[has_kept_pair], near[has_kept_pair])
-    assert not dem.nbr_active.numpy()[n:].any()  # env 1 was not due
-
-    dem.nbr_count.assign(np.where(np.arange(n_envs * n) < n, 0, dem.nbr_count.numpy()).astype(np.int32))
-    dem.rebuild_due.assign(np.array([REBUILD_RESET, 0], np.int32))  # env 0 restored: nothing moved, lists cleared
-    dem.rebuild_neighbors(only_due=True)
-    assert_brute_force_lists(dem, [0])
-
-
 def frictional_square(sim_cfg):
     """Four touching frictional, cohesive spheres on the floor under slightly tilted gravity."""
     mat = dirt()

@@ -98,72 +98,26 @@ def grid_cell(p: wp.vec3, origin: wp.vec3, inv_cell: float, nx: int, ny: int, nz
 GRID_TILE = wp.constant(256)  # cells per step of the per-env scan (a CUDA block of 256 threads, one cell each)
 
 
-# rebuild_due per env: 0 = its lists are exact; REBUILD_DUE = a grain moved more than rebuild_trigger (integrate), so
-# the next adaptive check rebuilds the lists of its grains near any that moved; REBUILD_RESET = restored from the bank
-# (clear_env_counters: its lists were cleared), so every grain's list is rebuilt
-REBUILD_DUE = wp.constant(1)
-REBUILD_RESET = wp.constant(2)
-
-
 @wp.func
 def env_kept(only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
     """Whether a rebuild with ``only_due`` leaves ``env`` as it is (not flagged): its grid and lists stay."""
     return only_due != 0 and rebuild_due[env] == 0
 
 
-@wp.func
-def cell_key(c: wp.vec3i, env: int, cell_stride: int, nx: int, ny: int):
-    return env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
-
-
 @wp.kernel
 def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
                       nx: int, ny: int, nz: int, cell_stride: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
-                      cell_count: wp.array(dtype=wp.int32), cell_key_of: wp.array(dtype=wp.int32),
-                      cell_rank: wp.array(dtype=wp.int32), pos_at_rebuild: wp.array(dtype=wp.vec3),
-                      cell_moved: wp.array(dtype=wp.int32), generation: wp.array(dtype=wp.int32)):
-    """Grain i's cell key and its rank among the grains of that cell (cell_count starts at 0 for the envs due).
-    In an adaptive rebuild (``only_due``), a grain that moved at all since its list was built stamps its cell now
-    and its cell then with this rebuild's ``generation`` (``cell_moved``): see :func:`moved_nearby`."""
+                      cell_count: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
+                      cell_rank: wp.array(dtype=wp.int32)):
+    """Grain i's cell key and its rank among the grains of that cell (cell_count starts at 0 for the envs due)."""
     i = wp.tid()
     env = i // particles_per_env
     if env_kept(only_due, rebuild_due, env):
         return
-    x = pos[i]
-    key = cell_key(grid_cell(x, origin, inv_cell, nx, ny, nz), env, cell_stride, nx, ny)
-    cell_key_of[i] = key
+    c = grid_cell(pos[i], origin, inv_cell, nx, ny, nz)
+    key = env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
+    cell_key[i] = key
     cell_rank[i] = wp.atomic_add(cell_count, key, 1)
-    if only_due != 0:
-        x0 = pos_at_rebuild[i]
-        if x[0] != x0[0] or x[1] != x0[1] or x[2] != x0[2]:
-            g = generation[0]
-            cell_moved[key] = g
-            cell_moved[cell_key(grid_cell(x0, origin, inv_cell, nx, ny, nz), env, cell_stride, nx, ny)] = g
-
-
-@wp.func
-def moved_nearby(c: wp.vec3i, env: int, cell_stride: int, nx: int, ny: int, nz: int,
-                 cell_moved: wp.array(dtype=wp.int32), g: int):
-    """Whether a grain of the 27 cells about cell c moved since its list was built, or a grain that did left them
-    (grid_count_kernel's stamps of this rebuild, ``g``). If none did, every grain within the list cutoff of c's
-    grains is where it was, and no other is: their lists are the ones a rebuild would build, to the bit (a list is a
-    function of those positions only: sorted by index, the lowest indices kept on overflow)."""
-    x_lo = wp.max(c[0] - 1, 0)
-    x_hi = wp.min(c[0] + 1, nx - 1)
-    for row in range(9):
-        z = c[2] + row // 3 - 1
-        y = c[1] + row % 3 - 1
-        if z >= 0 and z < nz and y >= 0 and y < ny:
-            base = env * cell_stride + (z * ny + y) * nx
-            for x in range(x_lo, x_hi + 1):
-                if cell_moved[base + x] == g:
-                    return True
-    return False
-
-
-@wp.kernel
-def advance_generation_kernel(generation: wp.array(dtype=wp.int32)):
-    generation[0] = generation[0] + 1
 
 
 @wp.kernel
@@ -225,8 +179,6 @@ def build_neighbors_kernel(
     overflow_count: wp.array(dtype=wp.int32),
     only_due: int,
     rebuild_due: wp.array(dtype=wp.int32),
-    cell_moved: wp.array(dtype=wp.int32),
-    generation: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     env = i // particles_per_env
@@ -235,9 +187,6 @@ def build_neighbors_kernel(
     xi = pos[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
-    if only_due != 0 and rebuild_due[env] == REBUILD_DUE:  # (REBUILD_RESET: the lists were cleared, all rebuild)
-        if not moved_nearby(c, env, cell_stride, nx, ny, nz, cell_moved, generation[0]):
-            return  # nothing moved near grain i (a sleeping part of the bed): its list and history stay exact
     x_lo = wp.max(c[0] - 1, 0)
     x_hi = wp.min(c[0] + 1, nx - 1)
     lst = nbr_vec()  # the list, sorted by neighbour index (max_neighbors <= MAX_NEIGHBORS_LIMIT)
@@ -712,8 +661,7 @@ def _integrate_kernel(compact: bool):
             wp.atomic_add(out_of_bed_count, env, 1)
         moved = wp.length(x - pos_at_rebuild[i])
         if moved > rebuild_trigger:
-            if rebuild_due[env] == 0:  # (a REBUILD_RESET stays: only 0 or REBUILD_DUE are written in this launch)
-                rebuild_due[env] = REBUILD_DUE  # adaptive rebuild: this env's lists are rebuilt at the next check
+            rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
         if moved > half_skin:
             wp.atomic_add(skin_violation_count, env, 1)
         if sleep_after > 0:
@@ -834,7 +782,7 @@ def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_cou
         out_of_bed_count[e] = 0
         overflow_count[e] = 0
         skin_violation_count[e] = 0
-        rebuild_due[e] = REBUILD_RESET
+        rebuild_due[e] = 1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -971,10 +919,6 @@ class SoilDEM:
         self._cell_rank = wp.zeros(n, dtype=wp.int32, device=d)
         self._cell_count = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._cell_first = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
-        # adaptive rebuild: per cell, the last rebuild (``_generation``, counted on the device) in which a grain there
-        # had moved (grid_count_kernel); a due env rebuilds the lists of the grains near those cells only
-        self._cell_moved = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
-        self._generation = wp.zeros(1, dtype=wp.int32, device=d)
         self._sorted_index = wp.zeros(n, dtype=wp.int32, device=d)
         e = self.num_envs
         self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
@@ -1085,12 +1029,9 @@ class SoilDEM:
         n, d, due = self.num_particles, self.device, int(only_due)
         inv_cell = 1.0 / self.cell_size
         blocks = self.sparse_max_blocks if only_due else 0  # the threads of the envs not due leave at once
-        if only_due:  # a new stamp for the cells where grains moved (the older ones are stale)
-            wp.launch(advance_generation_kernel, 1, inputs=[self._generation], device=d)
         wp.launch(grid_count_kernel, n, inputs=[
             self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
-            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank, self.pos_at_rebuild,
-            self._cell_moved, self._generation], max_blocks=blocks, device=d)
+            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
         wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
@@ -1101,7 +1042,7 @@ class SoilDEM:
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self.cell_stride, self._cell_first, self._sorted_index, self.cutoff_extra, self.max_neighbors,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due, self._cell_moved, self._generation],
+            self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
             max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
