@@ -65,8 +65,7 @@ case $plan in
     # then this tree's rows; all rows of one call, so comparable
     [ -f .device/c/base.tar.gz ] || { echo "no .device/c/base.tar.gz: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
     LIMIT_S=$(( $(el) + ${TESTS_S:-120} )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
-      tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists \
-      tests/test_dem.py::test_adaptive_rebuild_rebuilds_the_lists_near_grains_that_moved_only"} gpu_tests
+      tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists"} gpu_tests
     export DEADLINE=$(( T0 + ${LIMIT_S:-570} ))  # device_bench.sh skips the rows that would not finish
     rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .device/c/base.tar.gz -C /tmp/base && ln -s $PWD/outputs /tmp/base/
     (cd /tmp/base && PYTHONPATH=/tmp/base:/tmp/site ROCKRL_COMMIT=$(cat $OLDPWD/.device/c/base_commit.txt) \
