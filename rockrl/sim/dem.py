@@ -1067,6 +1067,7 @@ class SoilDEM:
                 self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
                 self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4],
                 self.awake_flag], device=d)
+            # CUB's device scan; under CUDA-graph capture its scratch becomes a graph allocation (timed so, session 17)
             wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
             wp.launch(awake_scatter_kernel, n, inputs=[self.awake_flag, self.awake_rank, self.awake_ids,
                                                         self.awake_count], device=d)
