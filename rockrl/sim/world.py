@@ -179,15 +179,16 @@ def bucket_clearance_kernel(mesh: wp.uint64, origin: wp.vec3, cell: float, slack
     clearance[i, j, k] = d - 0.5 * wp.sqrt(3.0) * cell - slack
 
 
-_CLEARANCE_GRIDS: dict = {}  # (mesh bytes, device, cell) -> grid: the worlds of one process share their bucket's
+_CLEARANCE_GRIDS: dict = {}  # (vertices, faces, device, cell) -> grid: the worlds of one process share their bucket's
 
 
-def bucket_clearance_grid(mesh: wp.Mesh, bound_centre, bound_radius: float, device,
-                          cell: float = CLEARANCE_CELL) -> tuple[wp.array, wp.vec3, float]:
-    """The clearance grid of :class:`BucketShape` over the cube of half edge bound_radius + CLEARANCE_MARGIN about
-    the bounding sphere's centre (bucket frame, m): (lower bounds of the distance to the surface per cell, the
-    cube's first corner, 1 / cell). A centre outside the cube is left to the mesh query."""
-    key = (mesh.points.numpy().tobytes(), mesh.indices.numpy().tobytes(), str(device), float(cell))
+def bucket_clearance_grid(mesh: wp.Mesh, vertices: np.ndarray, faces: np.ndarray, bound_centre, bound_radius: float,
+                          device, cell: float = CLEARANCE_CELL) -> tuple[wp.array, wp.vec3, float]:
+    """The clearance grid of :class:`BucketShape` for ``mesh`` (built from ``vertices``, ``faces``, which key the
+    cache) over the cube of half edge bound_radius + CLEARANCE_MARGIN about the bounding sphere's centre (bucket
+    frame, m): (lower bounds of the distance to the surface per cell, the cube's first corner, 1 / cell). A centre
+    outside the cube is left to the mesh query."""
+    key = (np.asarray(vertices, np.float32).tobytes(), np.asarray(faces, np.int32).tobytes(), str(device), float(cell))
     if key in _CLEARANCE_GRIDS:
         return _CLEARANCE_GRIDS[key]
     half = float(bound_radius) + CLEARANCE_MARGIN
@@ -198,6 +199,19 @@ def bucket_clearance_grid(mesh: wp.Mesh, bound_centre, bound_radius: float, devi
               device=device)
     _CLEARANCE_GRIDS[key] = clearance, origin, 1.0 / float(cell)
     return _CLEARANCE_GRIDS[key]
+
+
+def make_bucket_shape(mesh: wp.Mesh, bucket, device) -> BucketShape:
+    """The :class:`BucketShape` of ``bucket`` (rockrl.assets.make_bucket_mesh) and its warp ``mesh`` (which the
+    caller keeps alive: the struct holds its id)."""
+    shape = BucketShape()
+    shape.mesh = mesh.id
+    shape.half_thickness = 0.5 * float(bucket.thickness)
+    shape.bound_centre = wp.vec3(*np.asarray(bucket.bounding_sphere_centre, dtype=float))
+    shape.bound_radius = float(bucket.bounding_sphere_radius)
+    shape.clearance, shape.grid_origin, shape.inv_cell = bucket_clearance_grid(
+        mesh, bucket.vertices, bucket.faces, bucket.bounding_sphere_centre, shape.bound_radius, device)
+    return shape
 
 
 # --------------------------------------------------------------------------------------------------
@@ -955,23 +969,13 @@ class World:
             points=wp.array(np.asarray(bucket.vertices, dtype=np.float32), dtype=wp.vec3, device=self.device),
             indices=wp.array(np.asarray(bucket.faces, dtype=np.int32).reshape(-1), dtype=wp.int32, device=self.device),
         )
-        self.bucket_half_thickness = 0.5 * float(bucket.thickness)
-        self.bucket_bound_centre = wp.vec3(*np.asarray(bucket.bounding_sphere_centre, dtype=float))
-        self.bucket_bound_radius = float(bucket.bounding_sphere_radius)
+        self.bucket_shape = make_bucket_shape(self.bucket_mesh, bucket, self.device)
         self.cavity_centre_local = wp.vec3(*np.asarray(bucket.cavity_centre, dtype=float))
-        self.bucket_shape = BucketShape()
-        self.bucket_shape.mesh = self.bucket_mesh.id
-        self.bucket_shape.half_thickness = self.bucket_half_thickness
-        self.bucket_shape.bound_centre = self.bucket_bound_centre
-        self.bucket_shape.bound_radius = self.bucket_bound_radius
-        (self.bucket_shape.clearance, self.bucket_shape.grid_origin,
-         self.bucket_shape.inv_cell) = bucket_clearance_grid(self.bucket_mesh, bucket.bounding_sphere_centre,
-                                                             self.bucket_bound_radius, self.device)
         probes = np.asarray(bucket.vertices, dtype=np.float32)
         # the plates' box in the bucket frame, grown by their half thickness (sim.sleep's bucket wake zone)
         lo, hi = probes.min(axis=0), probes.max(axis=0)
         self.bucket_box_centre = wp.vec3(*(0.5 * (lo + hi)).astype(float))
-        self.bucket_box_half = wp.vec3(*(0.5 * (hi - lo) + self.bucket_half_thickness).astype(float))
+        self.bucket_box_half = wp.vec3(*(0.5 * (hi - lo) + self.bucket_shape.half_thickness).astype(float))
         self.num_probes = len(probes)
         self.bucket_probes = wp.array(probes, dtype=wp.vec3, device=self.device)
 
@@ -1216,7 +1220,8 @@ class World:
                 wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
                     self.spheres_per_env, self.rock_dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
                     self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
-                    self.bucket_shape, c.rock_bucket_margin, self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.rock_bucket,
+                    self.bucket_shape, c.rock_bucket_margin, self.bucket_xform, self.bucket_lin_vel,
+                    self.bucket_ang_vel, self.rock_bucket,
                     self.rock_steel_friction_scale, self.hist_rock_bucket,
                     self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
                     self.hist_rock_planes, self.hist_rock_planes_roll,
