@@ -347,13 +347,23 @@ def test_awake_list_drags_the_bucket_to_the_bit():
     assert sum(int(np.count_nonzero(s[1])) for s in compact) > 100  # grains in contact with the bucket
 
 
-def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_querys_hits(world):
+@pytest.mark.parametrize("plates", ["world", "thick"])
+def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_querys_hits(world, plates):
     """The bucket's clearance grid (the broad phase of sphere_vs_bucket): each cell's value is a lower bound of the
     distance from any point in it to the plates' surface, it rejects most centres in the bounding sphere that are
-    out of reach, and the hits with it are those of the bare mesh query (a grid that never rejects), to the bit."""
+    out of reach, and the hits with it are those of the bare mesh query (a grid that never rejects, always signed),
+    to the bit. ``thick``: plates of 12-16 cm, whose cells deep inside the steel are farther from its surface than
+    their half diagonal (the world's 4-8 cm plates have none): the grid must not call those outside."""
+    import trimesh
     import warp as wp
 
-    shape = world.bucket_shape
+    from rockrl.assets import make_bucket_mesh
+    from rockrl.sim.world import make_bucket_shape
+
+    bucket = world.bucket if plates == "world" else make_bucket_mesh(plate_thickness=0.12, lip_thickness=0.16)
+    mesh = wp.Mesh(points=wp.array(bucket.vertices.astype(np.float32), dtype=wp.vec3),
+                   indices=wp.array(bucket.faces.astype(np.int32).ravel(), dtype=wp.int32))
+    shape = make_bucket_shape(mesh, bucket, "cpu")
     bare = BucketShape()
     bare.mesh, bare.half_thickness = shape.mesh, shape.half_thickness
     bare.bound_centre, bare.bound_radius = shape.bound_centre, shape.bound_radius
@@ -377,6 +387,13 @@ def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_que
     centre, r_b = np.asarray(shape.bound_centre, dtype=float), shape.bound_radius
     d = rng.normal(size=(40000, 3))
     pts = centre + d / np.linalg.norm(d, axis=1, keepdims=True) * r_b * rng.uniform(0, 1, (len(d), 1)) ** (1 / 3)
+    # and centres about the plates, from inside the steel (the middle of the thickest plate) to beyond reach: grains
+    # in contact, deep ones included
+    surface = trimesh.Trimesh(bucket.vertices, bucket.faces)
+    on, face = trimesh.sample.sample_surface(surface, 20000, seed=0)
+    half = 0.5 * max(bucket.plate_thickness, bucket.lip_thickness)
+    depth = rng.uniform(-half, 0.1, len(on))
+    pts = np.concatenate([pts, on + surface.face_normals[face] * depth[:, None]])
     n, radius = len(pts), 0.08  # a default soil grain
     out = [wp.zeros(n, dtype=float), wp.zeros(n, dtype=float), wp.zeros(n, dtype=MeshHit), wp.zeros(n, dtype=MeshHit)]
     wp.launch(probe, n, inputs=[shape, bare, wp.array(pts.astype(np.float32), dtype=wp.vec3), radius], outputs=out)
@@ -385,7 +402,13 @@ def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_que
     reach = radius + shape.half_thickness
     out_of_reach = dist > reach + 0.1
     assert (bound[out_of_reach] > reach).mean() > 0.9  # the grid spares them the mesh query
-    assert (hits["hit"] == 1).sum() > 100  # enough centres within reach of a plate
+    hit = hits["hit"] == 1
+    assert hit.sum() > 5000  # enough centres within reach of a plate
+    # the contacts of a grain resting on a plate (overlap < 1 cm) take the query without the sign, their cell being
+    # outside the steel; the centres inside a plate (pushed out, overlap beyond the reach) the signed one
+    shallow = hit & (hits["overlap"] < 0.01)
+    assert shallow.sum() > 1000 and ((bound > 0) & shallow).sum() > 0.95 * shallow.sum()
+    assert (hits["overlap"][hit] > reach).sum() > 500
     for k in ("hit", "normal", "overlap", "point"):
         assert np.array_equal(hits[k][hits["hit"] == 1], bare_hits[k][hits["hit"] == 1]), k
     assert np.array_equal(hits["hit"], bare_hits["hit"])

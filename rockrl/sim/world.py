@@ -107,7 +107,8 @@ class BucketShape:
     """The bucket plates as the contact kernels see them, in the bucket frame (m). ``clearance``: per cell of a grid
     (edge 1 / inv_cell, first corner ``grid_origin``) over the cube about the bounding sphere, a lower bound of the
     distance from any point of the cell to the plates' surface (:func:`bucket_clearance_grid`), the broad phase
-    that spares the grains in the bucket's sphere but away from its plates their mesh query."""
+    that spares the grains in the bucket's sphere but away from its plates their mesh query; positive: the cell is
+    outside the steel, and a grain there needs no signed query."""
 
     mesh: wp.uint64
     half_thickness: float
@@ -127,7 +128,8 @@ def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, r
     half_thickness of their surface, normal from the closest surface point to the centre, reversed when the
     centre is inside a slab (winding-number sign), so a deep penetration is resolved outward. The bounding sphere
     and then the clearance grid reject a centre farther than that from every plate before the mesh query, which
-    would find no surface point within reach there: the same hit, to the bit.
+    would find no surface point within reach there; where the grid says the centre is outside the steel, the
+    closest-point query without the sign (its traversal is the signed query's): the same hit, to the bit.
     """
     h = MeshHit()
     h.hit = 0
@@ -137,21 +139,30 @@ def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, r
         return h
     g = (local - shape.grid_origin) * shape.inv_cell
     ix, iy, iz = int(wp.floor(g[0])), int(wp.floor(g[1])), int(wp.floor(g[2]))
+    clear = float(-1.0)  # off the grid: no bound, and the side of the steel unknown
     if ix >= 0 and iy >= 0 and iz >= 0:
         if ix < shape.clearance.shape[0] and iy < shape.clearance.shape[1] and iz < shape.clearance.shape[2]:
-            if shape.clearance[ix, iy, iz] > reach:
-                return h
-    q = wp.mesh_query_point(shape.mesh, local, reach)
+            clear = shape.clearance[ix, iy, iz]
+    if clear > reach:
+        return h
+    # a cell of positive clearance lies wholly outside the steel: the closest point alone, without the signed
+    # query's three ray casts through the whole mesh (the cost of a contact); else the signed query
+    sign = float(1.0)
+    if clear > 0.0:
+        q = wp.mesh_query_point_no_sign(shape.mesh, local, reach)
+    else:
+        q = wp.mesh_query_point(shape.mesh, local, reach)
+        sign = q.sign
     if q.result:
         closest = wp.mesh_eval_position(shape.mesh, q.face, q.u, q.v)
         d_vec = local - closest
         d = wp.length(d_vec)
         if d > 1.0e-9:
-            # the plates are closed steel slabs: a centre that got inside one (q.sign < 0) is pushed back out
+            # the plates are closed steel slabs: a centre that got inside one (sign < 0) is pushed back out
             # through the nearest face, never on through the plate
             n_local = d_vec / d
             overlap = reach - d
-            if q.sign < 0.0:
+            if sign < 0.0:
                 n_local = -n_local
                 overlap = reach + d
             if overlap > 0.0:
@@ -171,12 +182,18 @@ CLEARANCE_SLACK = 1.0e-4  # m, taken off each bound: float rounding of the dista
 def bucket_clearance_kernel(mesh: wp.uint64, origin: wp.vec3, cell: float, slack: float,
                             clearance: wp.array3d(dtype=float)):
     """Per cell: the distance from its centre to the plates' surface, less its half diagonal and ``slack``. The
-    distance to a surface is 1-Lipschitz, so no point of the cell is nearer the surface than that."""
+    distance to a surface is 1-Lipschitz, so no point of the cell is nearer the surface than that. A positive value
+    with the centre outside the steel says more: the cell, convex, holds no point of the surface, so all of it is
+    outside. A cell whose centre is inside the steel gets -1 (no bound: sphere_vs_bucket makes the signed query); a
+    plate is thinner than twice any reach, so no such cell had a bound above a reach to lose."""
     i, j, k = wp.tid()
     c = origin + cell * wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
-    q = wp.mesh_query_point_no_sign(mesh, c, 1.0e6)
+    q = wp.mesh_query_point(mesh, c, 1.0e6)  # signed: the ray-cast parity sphere_vs_bucket's signed query uses
     d = wp.length(c - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
-    clearance[i, j, k] = d - 0.5 * wp.sqrt(3.0) * cell - slack
+    bound = d - 0.5 * wp.sqrt(3.0) * cell - slack
+    if q.sign < 0.0:
+        bound = -1.0
+    clearance[i, j, k] = bound
 
 
 _CLEARANCE_GRIDS: dict = {}  # (vertices, faces, device, cell) -> grid: the worlds of one process share their bucket's
