@@ -10,7 +10,9 @@ per substep s = 1..n:
     pose, velocity by finite difference
     rock clump spheres to world                                   rock_spheres_to_world     N*S
     soil-soil + ground/walls + gravity (overwrites soil.force)     SoilDEM.compute_forces    N*P
-    soil <-> bucket mesh, soil <-> rock spheres (two-way)         soil_body_contacts        N*P
+    the grains near a body (awake ones within the bucket's reach,  soil_body_broadphase      N*P
+    in the rock's bounding sphere) listed
+    soil <-> bucket mesh, soil <-> rock spheres (two-way)         soil_body_contacts        that list
     rock spheres <-> bucket mesh, ground, walls                    rock_contacts             N*S
     bucket mesh vertices <-> rigid bed bottom                     bucket_floor_contacts     N*V
     rock rigid-body integration (quaternions)                     rock_integrate            N
@@ -120,6 +122,18 @@ class BucketShape:
 
 
 @wp.func
+def bucket_clearance_at(shape: BucketShape, local: wp.vec3):
+    """The clearance grid's value at a point of the bucket frame (m): a lower bound of its distance to the plates,
+    positive = outside the steel; -1 off the grid (no bound, the side of the steel unknown)."""
+    g = (local - shape.grid_origin) * shape.inv_cell
+    ix, iy, iz = int(wp.floor(g[0])), int(wp.floor(g[1])), int(wp.floor(g[2]))
+    if ix >= 0 and iy >= 0 and iz >= 0:
+        if ix < shape.clearance.shape[0] and iy < shape.clearance.shape[1] and iz < shape.clearance.shape[2]:
+            return shape.clearance[ix, iy, iz]
+    return -1.0
+
+
+@wp.func
 def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, radius: float,
                      half_thickness: float):
     """Closest-point contact of a sphere with the bucket plates (mesh surfaces of ``half_thickness``).
@@ -137,12 +151,7 @@ def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, r
     reach = radius + half_thickness
     if wp.length(local - shape.bound_centre) > shape.bound_radius + reach:
         return h
-    g = (local - shape.grid_origin) * shape.inv_cell
-    ix, iy, iz = int(wp.floor(g[0])), int(wp.floor(g[1])), int(wp.floor(g[2]))
-    clear = float(-1.0)  # off the grid: no bound, and the side of the steel unknown
-    if ix >= 0 and iy >= 0 and iz >= 0:
-        if ix < shape.clearance.shape[0] and iy < shape.clearance.shape[1] and iz < shape.clearance.shape[2]:
-            clear = shape.clearance[ix, iy, iz]
+    clear = bucket_clearance_at(shape, local)
     if clear > reach:
         return h
     # a cell of positive clearance lies wholly outside the steel: the closest point alone, without the signed
@@ -345,12 +354,85 @@ def body_wake_zones(
     wake_half[2 * e + 1] = wp.vec3(rock_bound_radius[e] + margin)
 
 
-def _soil_body_contacts_kernel(implicit: bool, compact: bool):
+def _soil_body_broadphase_kernel(compact: bool):
+    """soil_body_broadphase; ``compact`` (sim.sleep.compact): thread k < awake_count[0] takes the awake grain
+    ``awake_ids[k]`` (SoilDEM's partition, which retired the sleepers' body histories), the other threads exit."""
+
+    @wp.kernel
+    def soil_body_broadphase(
+        particles_per_env: int,
+        pos: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
+        bucket: BucketShape,
+        bucket_xform: wp.array(dtype=wp.transform),
+        rock_pos: wp.array(dtype=wp.vec3),
+        rock_bound_radius: wp.array(dtype=float),
+        hist_bucket_t: wp.array(dtype=wp.vec3),
+        hist_bucket_r: wp.array(dtype=wp.vec3),
+        hist_rock_t: wp.array(dtype=wp.vec3),
+        hist_rock_r: wp.array(dtype=wp.vec3),
+        hist_active: wp.array(dtype=wp.int32),
+        sleep_after: int,
+        quiet_steps: wp.array(dtype=wp.int32),
+        awake_ids: wp.array(dtype=wp.int32),
+        awake_count: wp.array(dtype=wp.int32),
+        body_ids: wp.array(dtype=wp.int32),
+        body_count: wp.array(dtype=wp.int32),
+    ):
+        """The broad phase of the soil-body contacts, a light kernel over every awake grain: one within reach of the
+        bucket's plates (its bounding sphere, then the clearance grid: sphere_vs_bucket's own tests) or inside the
+        rock clump's bounding sphere (+ its radius, soil_body_contacts' test) is appended to ``body_ids`` (count
+        ``body_count[0]``, zeroed before), the list soil_body_contacts runs over; one away from both touches neither
+        body, so its body histories are retired here, as soil_body_contacts would have. The list's order is the
+        order of the atomic appends: grain index order on the CPU (one thread), any on a GPU, where the per-env
+        force sums already add in any order."""
+        i = wp.tid()
+        if wp.static(compact):
+            if i >= awake_count[0]:
+                return  # a sleeper: out of both bodies' reach, its histories retired by SoilDEM's partition
+            i = awake_ids[i]
+        if inv_mass[i] <= 0.0:
+            return
+        was = hist_active[i]
+        if wp.static(not compact):  # (compact: the sleepers are not in this launch)
+            if sleep_after > 0:
+                if quiet_steps[i] >= sleep_after:
+                    # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
+                    # zero the body-contact histories its active bits still flag: it wakes with none
+                    retire_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
+                    retire_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
+                    hist_active[i] = 0
+                    return
+        e = i // particles_per_env
+        x = pos[i]
+        r = radius[i]
+        local = wp.transform_point(wp.transform_inverse(bucket_xform[e]), x)
+        reach = r + bucket.half_thickness
+        near = wp.length(local - bucket.bound_centre) <= bucket.bound_radius + reach
+        if near:
+            near = bucket_clearance_at(bucket, local) <= reach
+        if not near:
+            near = wp.length(x - rock_pos[e]) <= rock_bound_radius[e] + r
+        if near:
+            body_ids[wp.atomic_add(body_count, 0, 1)] = i
+        elif was != 0:
+            retire_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
+            retire_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
+            hist_active[i] = 0
+
+    return soil_body_broadphase
+
+
+# keyed by SoilDEM.sleep_compact
+SOIL_BODY_BROADPHASE_KERNELS = {c: _soil_body_broadphase_kernel(bool(c)) for c in (0, 1)}
+
+
+def _soil_body_contacts_kernel(implicit: bool):
     """soil_body_contacts for one damping mode (sim.contact_damping), fixed at compile time as the soil force
     kernel is (rockrl.sim.dem.SOIL_FORCES_KERNELS): the explicit default does not carry the implicit registers.
-    ``compact`` (sim.sleep.compact): thread k < awake_count[0] takes the awake grain ``awake_ids[k]`` (SoilDEM's
-    partition), and the other threads exit: a sleeping grain is out of both bodies' reach (its wake zones), and the
-    partition retired its body histories (SoilDEM.set_body_histories), as the plain path below does."""
+    Thread k < body_count[0] takes the grain ``body_ids[k]`` of soil_body_broadphase's list (the grains that may
+    touch a body), the other threads exit: the heavy contact path runs in warps of grains near a body only."""
 
     @wp.kernel
     def soil_body_contacts(
@@ -393,32 +475,17 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
         rock_torque: wp.array(dtype=wp.vec3),
         damp_lin: wp.array(dtype=float),
         damp_ang: wp.array(dtype=float),
-        sleep_after: int,
-        quiet_steps: wp.array(dtype=wp.int32),
-        awake_ids: wp.array(dtype=wp.int32),
-        awake_count: wp.array(dtype=wp.int32),
+        body_ids: wp.array(dtype=wp.int32),
+        body_count: wp.array(dtype=wp.int32),
     ):
         """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
         ``hist_active``: bits BODY_HIST_BUCKET / BODY_HIST_ROCK set = that history may be non-zero, clear = it is zero
         (a grain away from the bucket and rock costs no history traffic). With implicit damping these contacts join the grain's implicit dashpots (their diagonal damping
         added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
-        i = wp.tid()
-        if wp.static(compact):
-            if i >= awake_count[0]:
-                return  # a sleeper: out of both bodies' reach, its histories retired by SoilDEM's partition
-            i = awake_ids[i]
-        if inv_mass[i] <= 0.0:
+        k_list = wp.tid()
+        if k_list >= body_count[0]:
             return
-        if wp.static(not compact):  # (compact: the sleepers are not in this launch)
-            if sleep_after > 0:
-                if quiet_steps[i] >= sleep_after:
-                    # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
-                    # zero the body-contact histories its active bits still flag: it wakes with none
-                    body_hist_bits = hist_active[i]
-                    retire_history(body_hist_bits & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
-                    retire_history(body_hist_bits & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
-                    hist_active[i] = 0
-                    return
+        i = body_ids[k_list]
         e = i // particles_per_env
         x = pos[i]
         r = radius[i]
@@ -508,8 +575,8 @@ def _soil_body_contacts_kernel(implicit: bool, compact: bool):
     return soil_body_contacts
 
 
-# keyed by (SoilDEM.implicit_damping, SoilDEM.sleep_compact)
-SOIL_BODY_CONTACTS_KERNELS = {(m, c): _soil_body_contacts_kernel(bool(m), bool(c)) for m in (0, 1) for c in (0, 1)}
+# keyed by SoilDEM.implicit_damping
+SOIL_BODY_CONTACTS_KERNELS = {m: _soil_body_contacts_kernel(bool(m)) for m in (0, 1)}
 
 
 @wp.kernel
@@ -1089,6 +1156,8 @@ class World:
         self.hist_soil_rock_t = z(N * P, wp.vec3)
         self.hist_soil_rock_r = z(N * P, wp.vec3)
         self.hist_soil_active = z(N * P, wp.int32)  # BODY_HIST_BUCKET | BODY_HIST_ROCK bits of each grain's history
+        self.body_ids = z(N * P, wp.int32)  # soil_body_broadphase's list: the grains that may touch a body
+        self.body_count = z(1, wp.int32)
         if self.soil.sleep_enabled:  # the bucket's and the rock's reach, refreshed every substep (body_wake_zones)
             self.wake_frame = wp.array([wp.transform_identity()] * (2 * N), dtype=wp.transform, device=d)
             self.wake_half = z(N * 2, wp.vec3)
@@ -1216,8 +1285,14 @@ class World:
                     self.bucket_xform, self.bucket_box_centre, self.bucket_box_half, self.rock_pos,
                     self.rock_bound_radius, soil.cutoff_extra, self.wake_frame, self.wake_half])
             soil.compute_forces()
-            wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping, soil.sleep_compact], N * self.particles_per_env,
-                      device=d, inputs=[
+            self.body_count.zero_()
+            wp.launch(SOIL_BODY_BROADPHASE_KERNELS[soil.sleep_compact], N * self.particles_per_env, device=d, inputs=[
+                self.particles_per_env, soil.pos, soil.radius, soil.inv_mass, self.bucket_shape, self.bucket_xform,
+                self.rock_pos, self.rock_bound_radius, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
+                self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active, soil.sleep_after,
+                soil.quiet_steps, soil.awake_ids, soil.awake_count, self.body_ids, self.body_count],
+                max_blocks=soil.compact_max_blocks)
+            wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
                 soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
                 self.bucket_shape, self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
@@ -1225,8 +1300,8 @@ class World:
                 self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
-                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, soil.sleep_after, soil.quiet_steps,
-                soil.awake_ids, soil.awake_count], max_blocks=soil.compact_max_blocks)
+                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, self.body_ids, self.body_count],
+                max_blocks=soil.compact_max_blocks)
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
