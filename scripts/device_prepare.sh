@@ -22,19 +22,21 @@ if [ "${KCACHE:-1}" = 1 ] && [ "$(cat .device/c/kcache.src 2>/dev/null)" != "$sr
     .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
   PYTHONPATH=$PWD .device/py312/bin/python scripts/warp_cache.py .device/c/kcache.tar.xz && echo "$src" > .device/c/kcache.src
 fi
-# BASE=<commit>: also stage that commit's tree (.device/c/base.tar.gz) and its kernel cache, for device_call.sh's
-# compare plan (the base row and this tree's in one call); without BASE any staged base is removed
-rm -f .device/c/base.tar.gz .device/c/base_commit.txt
-if [ -n "${BASE:-}" ]; then
-  git archive "$BASE" rockrl conf assets scripts pyproject.toml | gzip > .device/c/base.tar.gz
-  git rev-parse --short "$BASE" > .device/c/base_commit.txt
-  tmp=$(mktemp -d) && tar xzf .device/c/base.tar.gz -C "$tmp"
+# BASE="<commit> ...": also stage each commit's tree (.device/c/bases/<commit>/tree.tar.gz) and its kernel cache
+# (kcache.tar.xz there, unless its kernels are this tree's), for device_call.sh's compare plan (the base rows and this
+# tree's in one call); without BASE any staged base is removed
+rm -rf .device/c/bases .device/c/base.tar.gz .device/c/base_commit.txt .device/c/kcache_base.tar.xz .device/c/kcache_base.src
+for b in ${BASE:-}; do
+  c=$(git rev-parse --short "$b") && dir=.device/c/bases/$c && mkdir -p "$dir"
+  git archive "$c" rockrl conf assets scripts pyproject.toml | gzip > "$dir/tree.tar.gz"
+  tmp=$(mktemp -d) && tar xzf "$dir/tree.tar.gz" -C "$tmp"
   base_src=$(cd "$tmp" && cat rockrl/sim/*.py rockrl/calibrate.py | sha1sum | cut -c1-12)
-  if [ "$base_src" != "$src" ] && [ "$(cat .device/c/kcache_base.src 2>/dev/null)" != "$base_src" ]; then
-    PYTHONPATH=$tmp .device/py312/bin/python scripts/warp_cache.py .device/c/kcache_base.tar.xz && \
-      echo "$base_src" > .device/c/kcache_base.src
+  cached=.device/kcache_by_src/$base_src.tar.xz  # kept across prepares: a base's cache is built once
+  if [ "$base_src" != "$src" ]; then
+    [ -f "$cached" ] || { mkdir -p .device/kcache_by_src && PYTHONPATH=$tmp .device/py312/bin/python scripts/warp_cache.py "$cached"; }
+    cp "$cached" "$dir/kcache.tar.xz"
   fi
   rm -rf "$tmp"
-fi
+done
 [ -z "$(git status --porcelain --untracked-files=no)" ] || echo "note: uncommitted changes; the GPU copy will say $(cat .device/c/commit.txt)"
 echo "ready: .device/{a,b,c} ($(du -sh .device | cut -f1)), commit $(cat .device/c/commit.txt)"
