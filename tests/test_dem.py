@@ -378,12 +378,13 @@ def test_max_neighbors_above_the_kernel_limit_is_a_config_error():
         SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"max_neighbors": MAX_NEIGHBORS_LIMIT + 1}})
 
 
+@pytest.mark.parametrize("check_interval", [1, 3])
 @pytest.mark.parametrize("device", DEVICES)
-def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device):
+def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device, check_interval):
     """sim.neighbor.rebuild=adaptive: an env's lists are rebuilt only once one of its grains has moved more than
-    skin/2 - max_speed * dt * check_interval, so the lists always hold every contact: the motion is the fixed
-    schedule's to the bit (contact sums run over index-sorted lists), no skin violation, and an env at rest keeps
-    its lists while a falling one gets new ones."""
+    skin/2 - max_speed * dt * (check_interval - 1), so no force uses a list beyond skin/2 and the lists always hold
+    every contact: the motion is the fixed schedule's to the bit (contact sums run over index-sorted lists), no skin
+    violation, and an env at rest keeps its lists while a falling one gets new ones."""
     mat = dirt()
     rng = np.random.default_rng(11)
     n = 16
@@ -392,7 +393,8 @@ def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device):
     pos[0] = np.stack([gx.ravel(), gy.ravel(), np.full(n, -1.0 + R)], axis=1)  # env 0: one layer at rest on the bottom
     vel = np.zeros((2, n, 3))
     vel[1] = rng.normal(0, 1.0, size=(n, 3))  # env 1: grains thrown about
-    nb = lambda mode: {"neighbor": {"skin": 0.5, "max_speed": 6.0, "rebuild": mode, "check_interval": 1}}  # noqa: E731
+    nb = lambda mode: {"neighbor": {"skin": 0.5, "max_speed": 6.0, "rebuild": mode,  # noqa: E731
+                                    "check_interval": check_interval}}
     fixed = SoilDEM(2, n, mat, BOX, nb("fixed"), device=device)
     adaptive = SoilDEM(2, n, mat, BOX, nb("adaptive"), device=device)
     for d in (fixed, adaptive):

@@ -18,7 +18,7 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    written only while its bit in ``nbr_active`` / ``wall_active`` is set (clear = it is zero);
 3. ``integrate``: v += F/m dt, w += T/I dt, x += v dt; particles that tunnel out of the bed are put back
    and counted; an env whose grain moved more than ``rebuild_trigger`` since its lists were built is flagged for
-   the next check; displacement > skin/2 is counted (the list may have missed a pair).
+   the next check; a force computed at a displacement > skin/2 is counted (the list may have missed a pair).
 
 Sleeping grains (``sim.sleep``, default on): a grain whose |v| and |omega| r stayed below ``sleep.speed`` for
 ``sleep.after`` substeps is put at rest and skipped by the force kernel and ``integrate`` (its force is 0 and it
@@ -633,7 +633,10 @@ def _integrate_kernel(compact: bool):
             if quiet_steps[i] >= sleep_after:
                 return  # asleep (and not woken by the force kernel): at rest, v = omega = 0, nothing to integrate
         v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
-        x = pos[i] + v * dt
+        x_used = pos[i]  # where the forces of this substep saw grain i
+        if wp.length(x_used - pos_at_rebuild[i]) > half_skin:
+            wp.atomic_add(skin_violation_count, env, 1)  # those forces used a list that may have missed a pair
+        x = x_used + v * dt
         # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
         r = radius[i]
         out = int(0)
@@ -659,11 +662,8 @@ def _integrate_kernel(compact: bool):
             out = 1
         if out != 0:
             wp.atomic_add(out_of_bed_count, env, 1)
-        moved = wp.length(x - pos_at_rebuild[i])
-        if moved > rebuild_trigger:
+        if wp.length(x - pos_at_rebuild[i]) > rebuild_trigger:
             rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
-        if moved > half_skin:
-            wp.atomic_add(skin_violation_count, env, 1)
         if sleep_after > 0:
             # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
             # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped) and its force is
@@ -866,15 +866,17 @@ class SoilDEM:
         require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
         # sim.neighbor.rebuild: fixed = every env every rebuild_interval substeps; adaptive = every check_interval
         # substeps, the envs where a grain moved more than rebuild_trigger since their last rebuild get a new grid
-        # and new lists. rebuild_trigger leaves room for max_speed over one check interval,
-        # so no grain passes skin/2 before its env's lists are rebuilt: the lists hold every contact in both modes,
-        # and the contact sums (over index-sorted lists) are the same.
+        # and new lists. A grain flagged by the integration of substep k is rebuilt by the check at k + c at the
+        # latest (c = check_interval), so the forces of k + 1 .. k + c - 1 still use its old list, after at most
+        # c - 1 more moves at max_speed: rebuild_trigger leaves room for those, so no force sees a grain beyond
+        # skin/2 of where its list was built. At c = 1 that is skin/2 itself: the next forces have the new list.
+        # The lists hold every contact in both modes, and the contact sums (over index-sorted lists) are the same.
         self.rebuild_mode = str(cfg_get(nb, "rebuild", "fixed"))
         require(self.rebuild_mode in ("fixed", "adaptive"), "sim.neighbor.rebuild", "must be fixed or adaptive",
                 self.rebuild_mode)
         self.check_interval = int(cfg_get(nb, "check_interval", 1))
         require(self.check_interval >= 1, "sim.neighbor.check_interval", "must be >= 1", self.check_interval)
-        self.rebuild_trigger = 0.5 * self.skin - max_speed * self.dt * self.check_interval
+        self.rebuild_trigger = 0.5 * self.skin - max_speed * self.dt * (self.check_interval - 1)
         if self.rebuild_mode == "adaptive":
             require(self.rebuild_trigger > 0.0, "sim.neighbor.check_interval", "too long: a grain at "
                     f"neighbor.max_speed would pass skin/2 within it (at most {self.rebuild_interval})",
