@@ -126,7 +126,6 @@ class RockCaptureEnv(EnvBase):
         self.ep_max_force_ratio = z()
         self.ep_max_bucket_speed_near_cabin = z()
         self.prev_bucket_pos = z(3)  # bucket centre at the previous control step (base frame, m)
-        self.fault_count = 0
         # sim-to-real features (config group realism; paper = exact, the default)
         self.realism = RealismParams.from_cfg(cfg.get("realism") if hasattr(cfg, "get") else None)
         self.actuation = Actuation(self.realism, N, world.control_dt, self.gen, dev)
@@ -293,12 +292,12 @@ class RockCaptureEnv(EnvBase):
         reward, terms, c_goal = paper_reward(raw["rock_pos"], self.goal, action, self.prev_action,
                                              raw["cylinder_force"], pitch, roll, self.reward_params)
         fault = (v["health"] & self.world.FATAL_FLAGS) != 0
-        bucket_pos = v["bucket_centre_base"].clone()
-        if bool(fault.any()):  # rare: a non-finite or runaway state; zero its reward, end the episode
-            self.fault_count += int(fault.sum())
-            reward = torch.where(fault, torch.zeros_like(reward), reward)
-            raw = {k: torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) for k, t in raw.items()}
-            bucket_pos = torch.nan_to_num(bucket_pos, nan=0.0, posinf=0.0, neginf=0.0)
+        # rare: a non-finite or runaway state; zero its reward, end the episode. Done without asking the device
+        # whether any env faulted (a host sync that would idle the GPU while this step's torch work is queued);
+        # nan_to_num leaves the finite state of the other envs as it is
+        reward = torch.where(fault, torch.zeros_like(reward), reward)
+        raw = {k: torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) for k, t in raw.items()}
+        bucket_pos = torch.nan_to_num(v["bucket_centre_base"], nan=0.0, posinf=0.0, neginf=0.0)
         self.prev_action = action.clone()
         self.step_count += 1
         self.ep_return += reward
