@@ -57,6 +57,7 @@ from rockrl.randomization import (RandomizationParams, initial_q_from_table, sam
 from rockrl.realism import Actuation, PumpLimit, RealismParams, RockEstimate, observation_noise
 from rockrl.reward import TERM_NAMES, RewardParams, failure_term, paper_reward
 from rockrl.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
+from rockrl.torchutil import assign_rows_
 
 WORKSPACE_X = (-14.0, -2.0)  # m, base frame
 WORKSPACE_Z = (-2.5, 4.5)  # m
@@ -247,23 +248,17 @@ class RockCaptureEnv(EnvBase):
         v["reset_bed_index"].copy_(bed)
         if self.rand.contact.enabled:  # drawn last: the paper's draws above stay the same stream
             v["reset_contact_scale"].copy_(sample_contact_scales(n, self.rand.contact, self.gen, dev))
-        v["q_speed_cmd"][mask] = 0.0
+        assign_rows_(v["q_speed_cmd"], mask, 0.0)
         self.actuation.reset(mask)
         self.world.reset()
 
         m = mask
-        self.goal[m] = goal[m]
-        self.prev_action[m] = 0.0
-        self.step_count[m] = 0
-        self.ep_return[m] = 0.0
-        self.ep_ever[m] = False
-        self.ep_time_to_goal[m] = float("nan")
-        self.ep_max_tilt[m] = 0.0
-        self.ep_max_rock_speed[m] = 0.0
-        self.ep_energy[m] = 0.0
-        self.ep_max_force_ratio[m] = 0.0
-        self.ep_max_bucket_speed_near_cabin[m] = 0.0
-        self.prev_bucket_pos[m] = v["bucket_centre_base"][m]
+        assign_rows_(self.goal, m, goal)
+        for t in (self.prev_action, self.step_count, self.ep_return, self.ep_ever, self.ep_max_tilt,
+                  self.ep_max_rock_speed, self.ep_energy, self.ep_max_force_ratio, self.ep_max_bucket_speed_near_cabin):
+            assign_rows_(t, m, 0)
+        assign_rows_(self.ep_time_to_goal, m, float("nan"))
+        assign_rows_(self.prev_bucket_pos, m, v["bucket_centre_base"])
         raw = self.raw_state()
         out = TensorDict({
             "observation": self.policy_observation(raw, reset_mask=mask),

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from rockrl.errors import require
+from rockrl.torchutil import assign_rows_
 
 
 def _pair(section, name: str, cast):
@@ -154,10 +155,10 @@ class Actuation:
         t_lo, t_hi = self.p.time_constant
         tau = t_lo + (t_hi - t_lo) * torch.rand(n, generator=self.gen, device=self.device)
         alpha = torch.where(tau > 0, 1.0 - torch.exp(-self.dt / tau.clamp_min(1e-9)), torch.ones_like(tau))
-        self.delay[mask] = delay[mask]
-        self.alpha[mask] = alpha[mask].unsqueeze(-1)
-        self.buffer[mask] = 0.0
-        self.speed[mask] = 0.0
+        assign_rows_(self.delay, mask, delay)
+        assign_rows_(self.alpha, mask, alpha.unsqueeze(-1))
+        assign_rows_(self.buffer, mask, 0.0)
+        assign_rows_(self.speed, mask, 0.0)
 
     def __call__(self, command: torch.Tensor) -> torch.Tensor:
         """Push this step's command (m/s, [N, 3]); return the speed the valves execute now."""
@@ -177,7 +178,7 @@ class RockEstimate:
 
     def reset(self, mask: torch.Tensor, rock_xz: torch.Tensor):
         noisy = rock_xz + self.p.rock_noise_std * torch.randn(rock_xz.shape, generator=self.gen, device=self.device)
-        self.estimate[mask] = noisy[mask]
+        assign_rows_(self.estimate, mask, noisy)
 
     def __call__(self, rock_xz: torch.Tensor) -> torch.Tensor:
         n = rock_xz.shape[0]
