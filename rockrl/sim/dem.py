@@ -28,7 +28,9 @@ awake neighbours (they gather its position). A wake reaches the neighbours in th
 change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. With
 ``sleep.compact`` (default when sleeping) the sleep check runs first and the awake grains are listed in index order
 (``sleep_flag_kernel``, a scan, ``awake_scatter_kernel``), and the force, integrate and soil-body kernels run over
-that list, so that GPU warps are full of awake grains; bitwise the same motion.
+that list, so that GPU warps are full of awake grains; bitwise the same motion. The wake by a list neighbour is
+pushed (``wake_neighbours_kernel``: the grains that moved wake their sleeping neighbours; the lists are symmetric),
+so a sleeper's check reads no list.
 
 The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
 the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
@@ -336,41 +338,41 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
         r_spring[i] = wp.vec3(0.0)
 
 
+@wp.kernel
+def wake_neighbours_kernel(nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32),
+                           sleep_after: int, quiet_steps: wp.array(dtype=wp.int32)):
+    """sim.sleep, first of a substep's sleep kernels, one thread per grain: a grain that moved in the last substep
+    (quiet_steps == 0: faster than sim.sleep.speed) wakes its sleeping list neighbours (quiet_steps = 1: awake again
+    for sleep_after substeps at least). The lists are symmetric (built together, cut-off symmetric in i and j), so
+    that is each sleeper's "a list neighbour moved", asked by the few grains that move instead of by every sleeper.
+    The writes cannot race: each writes 1 where it found a sleeper, and no thread reads a sleeper's quiet_steps but
+    to compare it with 0 (its own) or with sleep_after (a sleeper's, which ends as 1 whoever writes it)."""
+    j = wp.tid()
+    if quiet_steps[j] != 0:
+        return
+    for s in range(nbr_count[j]):
+        k = nbr_index[s, j]
+        if quiet_steps[k] >= sleep_after:
+            quiet_steps[k] = 1
+
+
 @wp.func
-def stays_asleep(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
-                 nbr_count: wp.array(dtype=wp.int32), quiet_steps: wp.array(dtype=wp.int32),
-                 wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
-    """Whether sleeping grain i stays asleep this substep: no list neighbour moved in the last substep
-    (quiet_steps == 0 marks a grain faster than sim.sleep.speed) and it overlaps none of its env's wake zones
-    (boxes around the bodies, which must never touch a sleeping grain). Reads 4 B per neighbour, not the 60 B of
-    state a contact gathers."""
+def sleep_check(x: wp.vec3, r: float, env: int, sleep_after: int, quiet_steps: wp.array(dtype=wp.int32), i: int,
+                wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
+    """The sleep check of grain i for this substep, after :func:`wake_neighbours_kernel`; True = it sleeps on (its
+    force and torque stay the zeros that ``integrate_kernel`` wrote when it fell asleep, so a sleeper costs no write
+    here). A sleeper that overlaps one of its env's wake zones (boxes around the bodies, which must never touch a
+    sleeping grain) is awake again for sleep_after substeps at least (quiet_steps = 1)."""
+    if quiet_steps[i] < sleep_after:
+        return False
     for k in range(zones_per_env):
         z = env * zones_per_env + k
         local = wp.transform_point(wp.transform_inverse(wake_frame[z]), x)
         h = wake_half[z]
         if wp.abs(local[0]) <= h[0] + r and wp.abs(local[1]) <= h[1] + r and wp.abs(local[2]) <= h[2] + r:
-            return False
-    for s in range(nbr_count[i]):
-        if quiet_steps[nbr_index[s, i]] == 0:
+            quiet_steps[i] = 1
             return False
     return True
-
-
-@wp.func
-def sleep_check(i: int, x: wp.vec3, r: float, env: int, nbr_index: wp.array2d(dtype=wp.int32),
-                nbr_count: wp.array(dtype=wp.int32), sleep_after: int, quiet_steps: wp.array(dtype=wp.int32),
-                wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
-    """The sleep check of grain i for this substep; True = it sleeps on (its force and torque stay the zeros that
-    ``integrate_kernel`` wrote when it fell asleep, so a sleeper costs no write here). A
-    sleeping grain that :func:`stays_asleep` says must wake is awake again for sleep_after substeps at least
-    (quiet_steps = 1): other threads read quiet_steps[i] in the same launch, but only to compare it with 0, which
-    neither the old value nor 1 is, so the write cannot race."""
-    if quiet_steps[i] < sleep_after:
-        return False
-    if stays_asleep(i, x, r, env, nbr_index, nbr_count, quiet_steps, wake_frame, wake_half, zones_per_env):
-        return True
-    quiet_steps[i] = 1
-    return False
 
 
 def _soil_forces_kernel(implicit: bool, compact: bool = False):
@@ -431,8 +433,7 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
         env = i // particles_per_env
         if wp.static(not compact):  # (compact: sleep_flag_kernel made this check)
             if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
-                if sleep_check(i, xi, ri, env, nbr_index, nbr_count, sleep_after, quiet_steps, wake_frame, wake_half,
-                               zones_per_env):
+                if sleep_check(xi, ri, env, sleep_after, quiet_steps, i, wake_frame, wake_half, zones_per_env):
                     return
         vi = vel[i]
         wi = omega[i]
@@ -528,23 +529,21 @@ BODY_HIST_ROCK = wp.constant(2)
 
 @wp.kernel
 def sleep_flag_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
-                      nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32), sleep_after: int,
-                      quiet_steps: wp.array(dtype=wp.int32), wake_frame: wp.array(dtype=wp.transform),
+                      sleep_after: int, quiet_steps: wp.array(dtype=wp.int32), wake_frame: wp.array(dtype=wp.transform),
                       wake_half: wp.array(dtype=wp.vec3), zones_per_env: int,
                       body_hist_active: wp.array(dtype=wp.int32), bucket_hist_t: wp.array(dtype=wp.vec3),
                       bucket_hist_r: wp.array(dtype=wp.vec3), rock_hist_t: wp.array(dtype=wp.vec3),
                       rock_hist_r: wp.array(dtype=wp.vec3), awake_flag: wp.array(dtype=wp.int32)):
     """sim.sleep.compact, first of the partition's three steps (flag, scan, scatter; SoilDEM.compute_forces), one
-    thread per grain: each sleeping grain makes its :func:`sleep_check`; ``awake_flag[i]`` = 1 if grain i is awake
-    for this substep, else 0. A grain that sleeps on has its body-contact histories retired (it is out of every wake
-    zone, so out of both bodies' reach: it wakes with none; ``body_hist_active`` as set_body_histories gave it, a
-    single 0 = none registered). The wake check's write (quiet_steps = 1) cannot race with the neighbours' reads of
-    it (see sleep_check)."""
+    thread per grain, after wake_neighbours_kernel: each sleeping grain makes its :func:`sleep_check`;
+    ``awake_flag[i]`` = 1 if grain i is awake for this substep, else 0. A grain that sleeps on has its body-contact
+    histories retired (it is out of every wake zone, so out of both bodies' reach: it wakes with none;
+    ``body_hist_active`` as set_body_histories gave it, a single 0 = none registered)."""
     i = wp.tid()
     awake = int(1)
     if quiet_steps[i] >= sleep_after:
-        if sleep_check(i, pos[i], radius[i], i // particles_per_env, nbr_index, nbr_count, sleep_after, quiet_steps,
-                       wake_frame, wake_half, zones_per_env):
+        if sleep_check(pos[i], radius[i], i // particles_per_env, sleep_after, quiet_steps, i, wake_frame, wake_half,
+                       zones_per_env):
             awake = 0
             if body_hist_active.shape[0] == awake_flag.shape[0]:
                 bits = body_hist_active[i]
@@ -1063,12 +1062,14 @@ class SoilDEM:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
         sim.sleep.compact, the sleep check first, then the list of awake grains, then the forces of those only."""
         n, d = self.num_particles, self.device
+        if self.sleep_after > 0:  # the grains that moved wake their sleeping list neighbours
+            wp.launch(wake_neighbours_kernel, n, inputs=[self.nbr_index, self.nbr_count, self.sleep_after,
+                                                         self.quiet_steps], device=d)
         if self.sleep_compact:  # the partition: flag (with the sleep check), exclusive scan, scatter
             h = self._body_hist
             wp.launch(sleep_flag_kernel, n, inputs=[
-                self.pos, self.radius, self.particles_per_env, self.nbr_index, self.nbr_count, self.sleep_after,
-                self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4],
-                self.awake_flag], device=d)
+                self.pos, self.radius, self.particles_per_env, self.sleep_after, self.quiet_steps, self.wake_frame,
+                self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4], self.awake_flag], device=d)
             # CUB's device scan; under CUDA-graph capture its scratch becomes a graph allocation (timed so, session 17)
             wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
             wp.launch(awake_scatter_kernel, n, inputs=[self.awake_flag, self.awake_rank, self.awake_ids,
