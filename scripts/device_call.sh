@@ -9,7 +9,7 @@
 #   bash scripts/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the
 #                                        # default row (sleep + awake list) and the sleep-off row (same call: comparable;
 #                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
-#   bash scripts/device_call.sh min      # the default row (150 policy steps), then the soil GPU tests in
+#   bash scripts/device_call.sh min      # the default row (150 policy steps; TRAIN=1: its train figure), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
 #   bash scripts/device_call.sh compare  # the GPU tests (TESTS_S, 120 s at most), the default row of each base commit
 #                                        # (.device/c/bases/, staged by BASE="<commit> ..." device_prepare.sh), then this
@@ -77,7 +77,7 @@ case $plan in
     done
     TRAIN=${TRAIN:-0} bench_rows "${BENCH_ROWS:-"default|"}" ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
-    TRAIN=0 POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
+    TRAIN=${TRAIN:-0} POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
   sweep)  # the num_envs sweep with the naive reference, of SWEEP (overrides; default: none)
     python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
