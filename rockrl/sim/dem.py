@@ -527,6 +527,19 @@ BODY_HIST_BUCKET = wp.constant(1)
 BODY_HIST_ROCK = wp.constant(2)
 
 
+@wp.func
+def retire_body_histories(i: int, active: wp.array(dtype=wp.int32), bucket_t: wp.array(dtype=wp.vec3),
+                          bucket_r: wp.array(dtype=wp.vec3), rock_t: wp.array(dtype=wp.vec3),
+                          rock_r: wp.array(dtype=wp.vec3)):
+    """Grain i is out of both bodies' reach: zero the bucket and rock contact histories its BODY_HIST_* bits in
+    ``active`` still flag, and clear the bits (no traffic when none is set)."""
+    bits = active[i]
+    if bits != 0:
+        retire_history(bits & BODY_HIST_BUCKET, bucket_t, bucket_r, i)
+        retire_history(bits & BODY_HIST_ROCK, rock_t, rock_r, i)
+        active[i] = 0
+
+
 @wp.kernel
 def sleep_flag_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
                       sleep_after: int, quiet_steps: wp.array(dtype=wp.int32), wake_frame: wp.array(dtype=wp.transform),
@@ -546,11 +559,7 @@ def sleep_flag_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float
                        zones_per_env):
             awake = 0
             if body_hist_active.shape[0] == awake_flag.shape[0]:
-                bits = body_hist_active[i]
-                if bits != 0:
-                    retire_history(bits & BODY_HIST_BUCKET, bucket_hist_t, bucket_hist_r, i)
-                    retire_history(bits & BODY_HIST_ROCK, rock_hist_t, rock_hist_r, i)
-                    body_hist_active[i] = 0
+                retire_body_histories(i, body_hist_active, bucket_hist_t, bucket_hist_r, rock_hist_t, rock_hist_r)
     awake_flag[i] = awake
 
 

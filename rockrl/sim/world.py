@@ -50,7 +50,8 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.dem import BODY_HIST_BUCKET, BODY_HIST_ROCK, NUM_WALLS, active_history, bed_plane, retire_history
+from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, NUM_WALLS, active_history, bed_plane,
+                             retire_body_histories, retire_history)
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
@@ -122,9 +123,13 @@ class BucketShape:
 
 
 @wp.func
-def bucket_clearance_at(shape: BucketShape, local: wp.vec3):
-    """The clearance grid's value at a point of the bucket frame (m): a lower bound of its distance to the plates,
-    positive = outside the steel; -1 off the grid (no bound, the side of the steel unknown)."""
+def bucket_clearance(shape: BucketShape, local: wp.vec3, reach: float):
+    """The broad phase of a sphere of ``reach`` (its radius + the plates' half thickness) against the bucket, at a
+    centre of the bucket frame (m): a lower bound of its distance to the plates, so no contact where it exceeds the
+    reach. Beyond the bounding sphere + reach 1e30; else the clearance grid's value, positive = outside the steel;
+    -1 off the grid (no bound, the side of the steel unknown)."""
+    if wp.length(local - shape.bound_centre) > shape.bound_radius + reach:
+        return 1.0e30
     g = (local - shape.grid_origin) * shape.inv_cell
     ix, iy, iz = int(wp.floor(g[0])), int(wp.floor(g[1])), int(wp.floor(g[2]))
     if ix >= 0 and iy >= 0 and iz >= 0:
@@ -149,9 +154,7 @@ def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, r
     h.hit = 0
     local = wp.transform_point(wp.transform_inverse(xform), centre)
     reach = radius + half_thickness
-    if wp.length(local - shape.bound_centre) > shape.bound_radius + reach:
-        return h
-    clear = bucket_clearance_at(shape, local)
+    clear = bucket_clearance(shape, local, reach)
     if clear > reach:
         return h
     # a cell of positive clearance lies wholly outside the steel: the closest point alone, without the signed
@@ -394,32 +397,25 @@ def _soil_body_broadphase_kernel(compact: bool):
             i = awake_ids[i]
         if inv_mass[i] <= 0.0:
             return
-        was = hist_active[i]
         if wp.static(not compact):  # (compact: the sleepers are not in this launch)
             if sleep_after > 0:
                 if quiet_steps[i] >= sleep_after:
                     # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
                     # zero the body-contact histories its active bits still flag: it wakes with none
-                    retire_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
-                    retire_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
-                    hist_active[i] = 0
+                    retire_body_histories(i, hist_active, hist_bucket_t, hist_bucket_r, hist_rock_t, hist_rock_r)
                     return
         e = i // particles_per_env
         x = pos[i]
         r = radius[i]
         local = wp.transform_point(wp.transform_inverse(bucket_xform[e]), x)
         reach = r + bucket.half_thickness
-        near = wp.length(local - bucket.bound_centre) <= bucket.bound_radius + reach
-        if near:
-            near = bucket_clearance_at(bucket, local) <= reach
+        near = bucket_clearance(bucket, local, reach) <= reach  # sphere_vs_bucket's own broad phase
         if not near:
             near = wp.length(x - rock_pos[e]) <= rock_bound_radius[e] + r
         if near:
             body_ids[wp.atomic_add(body_count, 0, 1)] = i
-        elif was != 0:
-            retire_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
-            retire_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
-            hist_active[i] = 0
+        else:
+            retire_body_histories(i, hist_active, hist_bucket_t, hist_bucket_r, hist_rock_t, hist_rock_r)
 
     return soil_body_broadphase
 
