@@ -17,10 +17,15 @@ git rev-parse --short HEAD > .device/c/commit.txt
 # changed (rockrl/sim, rockrl/calibrate.py: scripts/warp_cache.py MODULES); KCACHE=0 skips it (the GPU machine then
 # compiles, ~2-4 min of device time)
 src=$(cat rockrl/sim/*.py rockrl/calibrate.py | sha1sum | cut -c1-12)
+# Every cache built is kept by source hash in .device/kcache_by_src, so a tree that becomes a base (or comes back)
+# is not compiled again.
 if [ "${KCACHE:-1}" = 1 ] && [ "$(cat .device/c/kcache.src 2>/dev/null)" != "$src" ]; then
   [ -x .device/py312/bin/python ] || { python3.12 -m venv .device/py312 && \
     .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
-  PYTHONPATH=$PWD .device/py312/bin/python scripts/warp_cache.py .device/c/kcache.tar.xz && echo "$src" > .device/c/kcache.src
+  mkdir -p .device/kcache_by_src
+  [ -f .device/kcache_by_src/$src.tar.xz ] || \
+    PYTHONPATH=$PWD .device/py312/bin/python scripts/warp_cache.py .device/kcache_by_src/$src.tar.xz
+  cp .device/kcache_by_src/$src.tar.xz .device/c/kcache.tar.xz && echo "$src" > .device/c/kcache.src
 fi
 # BASE="<commit> ...": also stage each commit's tree (.device/c/bases/<commit>/tree.tar.gz) and its kernel cache
 # (kcache.tar.xz there, unless its kernels are this tree's), for device_call.sh's compare plan (the base rows and this

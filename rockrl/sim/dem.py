@@ -141,13 +141,19 @@ def grid_offsets_kernel(cell_count: wp.array(dtype=wp.int32), particles_per_env:
 
 
 @wp.kernel
-def grid_scatter_kernel(particles_per_env: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
-                        cell_key: wp.array(dtype=wp.int32), cell_rank: wp.array(dtype=wp.int32),
-                        cell_first: wp.array(dtype=wp.int32), sorted_index: wp.array(dtype=wp.int32)):
+def grid_scatter_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
+                        only_due: int, rebuild_due: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
+                        cell_rank: wp.array(dtype=wp.int32), cell_first: wp.array(dtype=wp.int32),
+                        sorted_index: wp.array(dtype=wp.int32), sorted_sphere: wp.array(dtype=wp.vec4)):
+    """Grain i to its sorted slot, with a copy of its centre and radius (x, y, z, r) there: the list build reads each
+    cell's candidates from consecutive addresses instead of gathering pos and radius by index."""
     i = wp.tid()
     if env_kept(only_due, rebuild_due, i // particles_per_env):
         return
-    sorted_index[cell_first[cell_key[i]] + cell_rank[i]] = i
+    slot = cell_first[cell_key[i]] + cell_rank[i]
+    sorted_index[slot] = i
+    x = pos[i]
+    sorted_sphere[slot] = wp.vec4(x[0], x[1], x[2], radius[i])
 
 
 # Verlet lists are collected per thread in a local fixed-size vector (written to the slot-major global
@@ -170,6 +176,7 @@ def build_neighbors_kernel(
     cell_stride: int,
     cell_first: wp.array(dtype=wp.int32),
     sorted_index: wp.array(dtype=wp.int32),
+    sorted_sphere: wp.array(dtype=wp.vec4),
     cutoff_extra: float,
     max_neighbors: int,
     nbr_index: wp.array2d(dtype=wp.int32),
@@ -203,10 +210,11 @@ def build_neighbors_kernel(
             continue
         base = env * cell_stride + (z * ny + y) * nx
         for s in range(cell_first[base + x_lo], cell_first[base + x_hi + 1]):
-            j = sorted_index[s]
-            if j == i:
-                continue
-            if wp.length(xi - pos[j]) < ri + radius[j] + cutoff_extra:
+            q = sorted_sphere[s]  # pos[j], radius[j] of j = sorted_index[s], from consecutive addresses
+            if wp.length(xi - wp.vec3(q[0], q[1], q[2])) < ri + q[3] + cutoff_extra:
+                j = sorted_index[s]
+                if j == i:
+                    continue
                 # insertion by neighbour index; when full, the max_neighbors lowest indices stay: the list does
                 # not depend on the order in which the cells' grains are visited
                 k = count
@@ -930,6 +938,7 @@ class SoilDEM:
         self._cell_count = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._cell_first = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._sorted_index = wp.zeros(n, dtype=wp.int32, device=d)
+        self._sorted_sphere = wp.zeros(n, dtype=wp.vec4, device=d)  # (x, y, z, r) of the grain in each sorted slot
         e = self.num_envs
         self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
         self.overflow_count = wp.zeros(e, dtype=wp.int32, device=d)
@@ -1046,12 +1055,12 @@ class SoilDEM:
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
         wp.launch(grid_scatter_kernel, n, inputs=[
-            self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank, self._cell_first,
-            self._sorted_index], max_blocks=blocks, device=d)
+            self.pos, self.radius, self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank,
+            self._cell_first, self._sorted_index, self._sorted_sphere], max_blocks=blocks, device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
-            self.cell_stride, self._cell_first, self._sorted_index, self.cutoff_extra, self.max_neighbors,
-            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
+            self.cell_stride, self._cell_first, self._sorted_index, self._sorted_sphere, self.cutoff_extra,
+            self.max_neighbors, self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
             max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
