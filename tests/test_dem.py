@@ -109,6 +109,50 @@ def test_neighbor_lists_match_brute_force_with_clamped_grid():
     assert int(dem.overflow_count.numpy().sum()) == 0
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_list_build_finds_pairs_just_inside_the_cut_off_in_every_direction(device):
+    """The list build visits only the cells within its reach (rows pruned by their (y, z) distance, x runs cut to
+    the chord): pairs 30 um inside the cut-off, the partner of the largest radius (the reach is then tight), along
+    axes, face and space diagonals and random directions, from centres near cell edges, above the clamped grid top
+    and beyond the bed's walls, are all in each other's lists, and every list is the brute-force one."""
+    mat = dirt(polydispersity=0.1)
+    sim_cfg = {"neighbor": {"skin": 0.5, "max_neighbors": 24, "grid_height": 0.3}}  # the top cells are clamped
+    box = dict(BOX, x_min=-2.0, x_max=2.0, y_half_width=1.5)  # room for 48 pairs without full lists
+    dem = SoilDEM(1, 2 * 48, mat, box, sim_cfg, device=device)
+    rng = np.random.default_rng(3)
+    dirs = [np.array(d, float) for d in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 1, 1], [1, 0, 1],
+                                         [1, 1, 1], [1, -1, 1], [-1, 1, 1], [1, 1, -1])]
+    dirs += [rng.standard_normal(3) for _ in range(48 - len(dirs))]
+    u = np.stack([d / np.linalg.norm(d) * rng.choice([-1.0, 1.0]) for d in dirs])
+    ra = rng.uniform(mat.min_radius, mat.max_radius, 48)
+    ra[16:] = mat.min_radius  # reach short by up to 2 polydispersity r if it took ri for the partner's radius
+    rb = np.full(48, mat.max_radius)
+    d = (ra + rb + dem.cutoff_extra - 3e-5)[:, None]
+    origin, h = np.array(dem.grid_origin), dem.cell_size
+    # 16 pairs from anywhere, some beyond the walls and above the grid top (clamped cells); 32 with the partner 1 mm
+    # past a grid node, so that a row or an x run cut one cell short loses it
+    a = np.stack([rng.uniform(box["x_min"] - 0.15, box["x_max"] + 0.15, 16), rng.uniform(-1.6, 1.6, 16),
+                  rng.uniform(-0.95, 0.2, 16)], axis=1)
+    b = a + u[:16] * d[:16]
+    node = origin + h * np.stack([rng.integers(1, dem.nx, 32), rng.integers(1, dem.ny, 32),
+                                  rng.integers(1, dem.nz, 32)], axis=1)
+    b = np.concatenate([b, node + 1e-3 * np.sign(u[16:])])
+    a = np.concatenate([a, b[16:] - u[16:] * d[16:]])
+    dem.set_state(np.concatenate([a, b]), radius=np.concatenate([ra, rb]))
+    idx, cnt = dem.nbr_index.numpy(), dem.nbr_count.numpy()
+    for k in range(48):
+        assert k + 48 in idx[: cnt[k], k] and k in idx[: cnt[k + 48], k + 48], k
+    assert_brute_force_lists(dem, [0])
+    assert int(dem.overflow_count.numpy().sum()) == 0
+
+
+def test_radius_above_the_materials_largest_is_an_error():
+    mat = dirt(polydispersity=0.1)
+    dem = SoilDEM(1, 2, mat, BOX, {"neighbor": {"skin": 0.5, "max_neighbors": 24}})
+    with pytest.raises(ValueError, match="soil.radius"):
+        dem.set_state(np.array([[0.0, 0.0, -0.5], [0.3, 0.0, -0.5]]), radius=np.array([R, 1.2 * R]))
+
+
 def assert_brute_force_lists(dem, envs):
     """The lists of ``envs`` hold exactly the pairs of their env within the cut-off (1e-5 m either side of it
     undecided), sorted by index, never the grain itself."""

@@ -161,6 +161,20 @@ def grid_scatter_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=flo
 MAX_NEIGHBORS_LIMIT = 32
 nbr_vec = wp.types.vector(length=MAX_NEIGHBORS_LIMIT, dtype=wp.int32)
 INT32_MAX = wp.constant(2147483647)
+# m: added to the list build's reach, so that the rounding of cell edges (float32, ~1e-6 m at 10 m) never cuts off
+# a cell holding a grain within the cut-off; it only adds candidates, which the distance test then rejects
+GRID_MARGIN = wp.constant(1.0e-4)
+
+
+@wp.func
+def band_gap(p: float, origin: float, cell_size: float, k: int, k_of_p: int):
+    """Distance along one axis (m) from coordinate p, in (clamped) cell k_of_p, to the grains of cell k: 0 in its own
+    cell, else to the near edge of cell k. A clamped end cell extends outward, and its near edge is still this one."""
+    if k < k_of_p:
+        return wp.max(p - (origin + float(k + 1) * cell_size), 0.0)
+    if k > k_of_p:
+        return wp.max((origin + float(k) * cell_size) - p, 0.0)
+    return 0.0
 
 
 @wp.kernel
@@ -177,6 +191,8 @@ def build_neighbors_kernel(
     cell_first: wp.array(dtype=wp.int32),
     sorted_index: wp.array(dtype=wp.int32),
     sorted_sphere: wp.array(dtype=wp.vec4),
+    cell_size: float,
+    r_max: float,
     cutoff_extra: float,
     max_neighbors: int,
     nbr_index: wp.array2d(dtype=wp.int32),
@@ -196,43 +212,54 @@ def build_neighbors_kernel(
     xi = pos[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
-    x_lo = wp.max(c[0] - 1, 0)
-    x_hi = wp.min(c[0] + 1, nx - 1)
     lst = nbr_vec()  # the list, sorted by neighbour index (max_neighbors <= MAX_NEIGHBORS_LIMIT)
     count = int(0)
     dropped = int(0)
-    # 9 rows (dz, dy) of 3 x-adjacent cells; their keys are consecutive, so each row is one contiguous
-    # run of the sorted array. A dynamic loop (9 > max_unroll) keeps the kernel small on GPU.
-    for row in range(9):
-        z = c[2] + row // 3 - 1
-        y = c[1] + row % 3 - 1
-        if z < 0 or z >= nz or y < 0 or y >= ny:
-            continue
-        base = env * cell_stride + (z * ny + y) * nx
-        for s in range(cell_first[base + x_lo], cell_first[base + x_hi + 1]):
-            q = sorted_sphere[s]  # pos[j], radius[j] of j = sorted_index[s], from consecutive addresses
-            if wp.length(xi - wp.vec3(q[0], q[1], q[2])) < ri + q[3] + cutoff_extra:
-                j = sorted_index[s]
-                if j == i:
-                    continue
-                # insertion by neighbour index; when full, the max_neighbors lowest indices stay: the list does
-                # not depend on the order in which the cells' grains are visited
-                k = count
-                if count == max_neighbors:
-                    dropped += 1
-                    k = count - 1
-                    if lst[k] < j:
-                        k = -1  # j is the highest: it is the one dropped
-                if k >= 0:
-                    while k > 0:
-                        prev = lst[k - 1]
-                        if prev < j:
-                            break
-                        lst[k] = prev
-                        k -= 1
-                    lst[k] = j
-                    if count < max_neighbors:
-                        count += 1
+    # The cells that can hold a grain within the cut-off: rows (z, y) of x-adjacent cells, whose keys are
+    # consecutive, so each row is one contiguous run of the sorted array. Every j with |xi - xj| < ri + rj +
+    # cutoff_extra is within `reach` (radius[j] <= r_max, set_state checks it); a row whose (y, z) band lies farther
+    # than reach is skipped, and a row's x run is cut to the chord |dx| < sqrt(reach^2 - gap^2). Grid cells clamp
+    # monotonically, so those bounds keep every such j (GRID_MARGIN absorbs the rounding of the cell edges), and the
+    # distance test still decides: the same lists. On a settled dirt bed: 39 candidates per grain instead of the
+    # 3 x 3 x 3 cells' 49 (9.2 in the list).
+    reach = ri + r_max + cutoff_extra + GRID_MARGIN
+    lo = grid_cell(xi - wp.vec3(reach), origin, inv_cell, nx, ny, nz)
+    hi = grid_cell(xi + wp.vec3(reach), origin, inv_cell, nx, ny, nz)
+    for z in range(lo[2], hi[2] + 1):
+        gz = band_gap(xi[2], origin[2], cell_size, z, c[2])
+        for y in range(lo[1], hi[1] + 1):
+            gy = band_gap(xi[1], origin[1], cell_size, y, c[1])
+            g2 = gy * gy + gz * gz
+            if g2 >= reach * reach:
+                continue
+            w = wp.sqrt(reach * reach - g2)
+            x_lo = wp.clamp(int(wp.floor((xi[0] - w - origin[0]) * inv_cell)), 0, nx - 1)
+            x_hi = wp.clamp(int(wp.floor((xi[0] + w - origin[0]) * inv_cell)), 0, nx - 1)
+            base = env * cell_stride + (z * ny + y) * nx
+            for s in range(cell_first[base + x_lo], cell_first[base + x_hi + 1]):
+                q = sorted_sphere[s]  # pos[j], radius[j] of j = sorted_index[s], from consecutive addresses
+                if wp.length(xi - wp.vec3(q[0], q[1], q[2])) < ri + q[3] + cutoff_extra:
+                    j = sorted_index[s]
+                    if j == i:
+                        continue
+                    # insertion by neighbour index; when full, the max_neighbors lowest indices stay: the list does
+                    # not depend on the order in which the cells' grains are visited
+                    k = count
+                    if count == max_neighbors:
+                        dropped += 1
+                        k = count - 1
+                        if lst[k] < j:
+                            k = -1  # j is the highest: it is the one dropped
+                    if k >= 0:
+                        while k > 0:
+                            prev = lst[k - 1]
+                            if prev < j:
+                                break
+                            lst[k] = prev
+                            k -= 1
+                        lst[k] = j
+                        if count < max_neighbors:
+                            count += 1
     if dropped > 0:
         wp.atomic_add(overflow_count, env, dropped)
     # history carried over by neighbour index, IN PLACE (thread i owns column i of the list arrays):
@@ -1059,7 +1086,8 @@ class SoilDEM:
             self._cell_first, self._sorted_index, self._sorted_sphere], max_blocks=blocks, device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
             self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
-            self.cell_stride, self._cell_first, self._sorted_index, self._sorted_sphere, self.cutoff_extra,
+            self.cell_stride, self._cell_first, self._sorted_index, self._sorted_sphere, self.cell_size,
+            self.material.max_radius, self.cutoff_extra,
             self.max_neighbors, self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
             max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
@@ -1138,6 +1166,10 @@ class SoilDEM:
             radius = np.full(n, self.material.particle_radius, np.float32)
         radius = np.asarray(radius, dtype=np.float64).reshape(n)
         require(bool(np.all(radius > 0)), "soil.radius", "must be > 0")
+        # the grid's cells and the list build's reach hold for radii up to the material's largest
+        require(float(radius.max()) <= self.material.max_radius * (1.0 + 1e-6), "soil.radius",
+                f"must be <= the material's largest radius {self.material.max_radius:.6g} m (radius x (1 + "
+                "polydispersity))", float(radius.max()))
         mass = self.material.particle_density * 4.0 / 3.0 * np.pi * radius**3
         self.pos.assign(pos)
         self.vel.assign(vel)
