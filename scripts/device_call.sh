@@ -11,10 +11,10 @@
 #                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
 #   bash scripts/device_call.sh min      # the default row (150 policy steps; TRAIN=1: its train figure), then the soil GPU tests in
 #                                        # what is left of LIMIT_S: the last few minutes of a budget
-#   bash scripts/device_call.sh compare  # the GPU tests (TESTS_S, 120 s at most), the default row of each base commit
-#                                        # (.device/c/bases/, staged by BASE="<commit> ..." device_prepare.sh), then this
-#                                        # tree's rows (BENCH_ROWS; TRAIN=1 adds their train figure), same call, with
-#                                        # the policy's profile
+#   bash scripts/device_call.sh compare  # the GPU tests (TESTS_S, 120 s at most), this tree's rows (BENCH_ROWS; TRAIN=1
+#                                        # adds their train figure), then the default row of each base commit
+#                                        # (.device/c/bases/, staged by BASE="<commit> ..." device_prepare.sh), same
+#                                        # call, with the policy's profile
 # Env: FT_S (fine-tune seconds, 330), LIMIT_S (this call's limit, 570: the GPU tests get what is left), BENCH_ROWS
 # (device_bench.sh's ROWS), TRAIN_ITERS (4), TRAIN (1; 0 skips the train figure) and POLICY_STEPS (300: the shipped
 # policy acting) for a shorter bench, GPU_TESTS (the test files of the GPU tests).
@@ -62,20 +62,25 @@ case $plan in
   quick)
     LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests
     TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}" ;;
-  compare)  # the GPU tests (TESTS_S, 120 s at most), each base commit's default row (its tree in /tmp/base_<commit>,
-    # the beds shared), then this tree's rows; all rows of one call, so comparable
+  compare)  # the GPU tests (TESTS_S, 120 s at most), this tree's rows, then each base commit's default row (its tree
+    # in /tmp/base_<commit>, the beds shared); all rows of one call, so comparable
     ls .device/c/bases/*/tree.tar.gz > /dev/null 2>&1 || { echo "no base: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
     LIMIT_S=$(( $(el) + ${TESTS_S:-120} )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
       tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists"} gpu_tests
     export DEADLINE=$(( T0 + ${LIMIT_S:-570} ))  # device_bench.sh skips the rows that would not finish
+    # this tree's rows first: where the time runs out, a base row is the one skipped
+    TRAIN=${TRAIN:-0} bench_rows "${BENCH_ROWS:-"default|"}"
     for dir in .device/c/bases/*/; do
       c=$(basename "$dir") && b=/tmp/base_$c
       rm -rf "$b" && mkdir -p "$b" && tar xzf "$dir/tree.tar.gz" -C "$b" && ln -s $PWD/outputs "$b/"
       (cd "$b" && PYTHONPATH=$b:/tmp/site ROCKRL_COMMIT=$c ROWS="base_$c|" EXTRA=$(policy_extra) TRAIN=0 \
         bash scripts/device_bench.sh)
       echo "base $c row at $(el) s" >> $OUT/times.txt
+      python3 -c "
+import json; r = json.load(open('$OUT/bench_base_$c.json'))['runs'][0]
+print('base $c', {k: r.get(k) for k in ('env_steps_per_s', 'policy_env_steps_per_s', 'policy_world_env_steps_per_s')})" || true
     done
-    TRAIN=${TRAIN:-0} bench_rows "${BENCH_ROWS:-"default|"}" ;;
+    (cd $OUT && tar czf bench_base.tar.gz bench_base_* && rm -f bench_base_*.json bench_base_*.log) ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
     TRAIN=${TRAIN:-0} POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
