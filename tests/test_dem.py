@@ -147,10 +147,17 @@ def test_list_build_finds_pairs_just_inside_the_cut_off_in_every_direction(devic
 
 
 def test_radius_above_the_materials_largest_is_an_error():
+    """The grid's cells and the list build's reach assume radii up to the material's largest (r (1 + p)): a larger
+    one, from set_state or from a bed of the bank, is a clear error, not a silently missed contact."""
     mat = dirt(polydispersity=0.1)
     dem = SoilDEM(1, 2, mat, BOX, {"neighbor": {"skin": 0.5, "max_neighbors": 24}})
+    pos = np.array([[[0.0, 0.0, -0.5], [0.3, 0.0, -0.5]]])
+    dem.set_state(pos, radius=np.array([R, mat.max_radius]))  # the largest itself is fine
     with pytest.raises(ValueError, match="soil.radius"):
-        dem.set_state(np.array([[0.0, 0.0, -0.5], [0.3, 0.0, -0.5]]), radius=np.array([R, 1.2 * R]))
+        dem.set_state(pos, radius=np.array([R, 1.2 * R]))
+    bank = BedBank(pos, np.zeros_like(pos), np.zeros_like(pos), np.array([[R, 1.2 * R]]))
+    with pytest.raises(ValueError, match="bed_bank"):
+        dem.restore_envs(wp.array(np.ones(1, np.int32), dtype=wp.int32), bank, wp.zeros(1, dtype=wp.int32))
 
 
 def assert_brute_force_lists(dem, envs):

@@ -1213,6 +1213,9 @@ class SoilDEM:
         """
         require(bank.particles_per_env == self.particles_per_env, "bed_bank", "particles_per_env differs "
                 f"from the soil's ({self.particles_per_env})", bank.particles_per_env)
+        require(float(bank.radius.max()) <= self.material.max_radius * (1.0 + 1e-6), "bed_bank", "a bed's radius "
+                f"exceeds the material's largest {self.material.max_radius:.6g} m (made for another material?)",
+                float(bank.radius.max()))
         mask = self._as_int_mask(env_mask)
         wp.launch(restore_particles_kernel, self.num_particles, inputs=[
             mask, bank_index, bank.size, bank.pos_wp, bank.vel_wp, bank.omega_wp, bank.radius_wp,
