@@ -42,14 +42,17 @@ gpu_tests() {
 # what every bench row adds: the shipped policy acting, and its train figure unless TRAIN=0 (read at each call: a plan
 # may set POLICY_STEPS or TRAIN_ITERS for its rows only)
 policy_extra() { echo "policy=assets/policies/rockrl_ppo.pt train_iters=${TRAIN_ITERS:-4} policy_steps=${POLICY_STEPS:-300}"; }
-bench_rows() {  # device_bench.sh's rows $1; a summary line per row (and any base row before), JSON + logs in one tar
-  ROWS=$1 EXTRA=$(policy_extra) bash scripts/device_bench.sh
-  echo "bench at $(el) s" >> $OUT/times.txt
-  for f in $OUT/bench_*.json; do python3 -c "
+row_summary() {  # a summary line per bench JSON $@
+  for f in "$@"; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
 print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
                                    'asleep_share', 'policy_asleep_share', 'asleep_warp_share', 'gpu_mem_gb',
-                                   'policy_world_env_steps_per_s', 'list_overflows', 'skin_violations')})"; done
+                                   'policy_world_env_steps_per_s', 'list_overflows', 'skin_violations')})" || true; done
+}
+bench_rows() {  # device_bench.sh's rows $1; a summary line per row, JSON + logs in one tar
+  ROWS=$1 EXTRA=$(policy_extra) bash scripts/device_bench.sh
+  echo "bench at $(el) s" >> $OUT/times.txt
+  row_summary $OUT/bench_*.json
   (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
 }
 case $plan in
@@ -76,9 +79,7 @@ case $plan in
       (cd "$b" && PYTHONPATH=$b:/tmp/site ROCKRL_COMMIT=$c ROWS="base_$c|" EXTRA=$(policy_extra) TRAIN=0 \
         bash scripts/device_bench.sh)
       echo "base $c row at $(el) s" >> $OUT/times.txt
-      python3 -c "
-import json; r = json.load(open('$OUT/bench_base_$c.json'))['runs'][0]
-print('base $c', {k: r.get(k) for k in ('env_steps_per_s', 'policy_env_steps_per_s', 'policy_world_env_steps_per_s')})" || true
+      row_summary $OUT/bench_base_$c.json
     done
     (cd $OUT && tar czf bench_base.tar.gz bench_base_* && rm -f bench_base_*.json bench_base_*.log) ;;
   min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests

@@ -17,15 +17,19 @@ git rev-parse --short HEAD > .device/c/commit.txt
 # changed (rockrl/sim, rockrl/calibrate.py: scripts/warp_cache.py MODULES); KCACHE=0 skips it (the GPU machine then
 # compiles, ~2-4 min of device time)
 src=$(cat rockrl/sim/*.py rockrl/calibrate.py | sha1sum | cut -c1-12)
-# Every cache built is kept by source hash in .device/kcache_by_src, so a tree that becomes a base (or comes back)
-# is not compiled again.
+# kcache_of TREE HASH: the path of the cache of the tree at TREE, whose sources hash to HASH. Every cache built is kept
+# by source hash in .device/kcache_by_src, so a tree that becomes a base (or comes back) is not compiled again.
+kcache_of() {
+  local cached=.device/kcache_by_src/$2.tar.xz
+  if [ ! -f "$cached" ]; then
+    [ -x .device/py312/bin/python ] || { python3.12 -m venv .device/py312 && \
+      .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
+    mkdir -p .device/kcache_by_src && PYTHONPATH=$1 .device/py312/bin/python scripts/warp_cache.py "$cached" >&2
+  fi
+  echo "$cached"
+}
 if [ "${KCACHE:-1}" = 1 ] && [ "$(cat .device/c/kcache.src 2>/dev/null)" != "$src" ]; then
-  [ -x .device/py312/bin/python ] || { python3.12 -m venv .device/py312 && \
-    .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
-  mkdir -p .device/kcache_by_src
-  [ -f .device/kcache_by_src/$src.tar.xz ] || \
-    PYTHONPATH=$PWD .device/py312/bin/python scripts/warp_cache.py .device/kcache_by_src/$src.tar.xz
-  cp .device/kcache_by_src/$src.tar.xz .device/c/kcache.tar.xz && echo "$src" > .device/c/kcache.src
+  cp "$(kcache_of "$PWD" "$src")" .device/c/kcache.tar.xz && echo "$src" > .device/c/kcache.src
 fi
 # BASE="<commit> ...": also stage each commit's tree (.device/c/bases/<commit>/tree.tar.gz) and its kernel cache
 # (kcache.tar.xz there, unless its kernels are this tree's), for device_call.sh's compare plan (the base rows and this
@@ -36,11 +40,7 @@ for b in ${BASE:-}; do
   git archive "$c" rockrl conf assets scripts pyproject.toml | gzip > "$dir/tree.tar.gz"
   tmp=$(mktemp -d) && tar xzf "$dir/tree.tar.gz" -C "$tmp"
   base_src=$(cd "$tmp" && cat rockrl/sim/*.py rockrl/calibrate.py | sha1sum | cut -c1-12)
-  cached=.device/kcache_by_src/$base_src.tar.xz  # kept across prepares: a base's cache is built once
-  if [ "$base_src" != "$src" ]; then
-    [ -f "$cached" ] || { mkdir -p .device/kcache_by_src && PYTHONPATH=$tmp .device/py312/bin/python scripts/warp_cache.py "$cached"; }
-    cp "$cached" "$dir/kcache.tar.xz"
-  fi
+  [ "$base_src" = "$src" ] || cp "$(kcache_of "$tmp" "$base_src")" "$dir/kcache.tar.xz"
   rm -rf "$tmp"
 done
 [ -z "$(git status --porcelain --untracked-files=no)" ] || echo "note: uncommitted changes; the GPU copy will say $(cat .device/c/commit.txt)"

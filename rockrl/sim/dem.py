@@ -1166,10 +1166,7 @@ class SoilDEM:
             radius = np.full(n, self.material.particle_radius, np.float32)
         radius = np.asarray(radius, dtype=np.float64).reshape(n)
         require(bool(np.all(radius > 0)), "soil.radius", "must be > 0")
-        # the grid's cells and the list build's reach hold for radii up to the material's largest
-        require(float(radius.max()) <= self.material.max_radius * (1.0 + 1e-6), "soil.radius",
-                f"must be <= the material's largest radius {self.material.max_radius:.6g} m (radius x (1 + "
-                "polydispersity))", float(radius.max()))
+        self._require_radii_fit(float(radius.max()), "soil.radius", "a radius")
         mass = self.material.particle_density * 4.0 / 3.0 * np.pi * radius**3
         self.pos.assign(pos)
         self.vel.assign(vel)
@@ -1180,6 +1177,12 @@ class SoilDEM:
         self.clear_history()
         self.rebuild_neighbors()
         self._substep_count = 1  # the list is fresh
+
+    def _require_radii_fit(self, largest: float, key: str, what: str) -> None:
+        """The grid's cell edge (2 r_max + gap + skin) and the list build's reach hold for radii up to the material's
+        largest, r (1 + polydispersity): ``largest`` (m) above it is a ConfigError naming ``key``."""
+        require(largest <= self.material.max_radius * (1.0 + 1e-6), key, f"{what} exceeds the material's largest, "
+                f"{self.material.max_radius:.6g} m (radius x (1 + polydispersity))", largest)
 
     def clear_history(self) -> None:
         """Forget all contact history and health counters."""
@@ -1213,9 +1216,7 @@ class SoilDEM:
         """
         require(bank.particles_per_env == self.particles_per_env, "bed_bank", "particles_per_env differs "
                 f"from the soil's ({self.particles_per_env})", bank.particles_per_env)
-        require(float(bank.radius.max()) <= self.material.max_radius * (1.0 + 1e-6), "bed_bank", "a bed's radius "
-                f"exceeds the material's largest {self.material.max_radius:.6g} m (made for another material?)",
-                float(bank.radius.max()))
+        self._require_radii_fit(float(bank.radius.max()), "bed_bank", "a bed's radius (made for another material?)")
         mask = self._as_int_mask(env_mask)
         wp.launch(restore_particles_kernel, self.num_particles, inputs=[
             mask, bank_index, bank.size, bank.pos_wp, bank.vel_wp, bank.omega_wp, bank.radius_wp,
