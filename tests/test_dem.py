@@ -160,12 +160,13 @@ def test_radius_above_the_materials_largest_is_an_error():
         dem.restore_envs(wp.array(np.ones(1, np.int32), dtype=wp.int32), bank, wp.zeros(1, dtype=wp.int32))
 
 
-def assert_brute_force_lists(dem, envs):
+def assert_brute_force_lists(dem, envs, at="pos"):
     """The lists of ``envs`` hold exactly the pairs of their env within the cut-off (1e-5 m either side of it
-    undecided), sorted by index, never the grain itself."""
+    undecided) at the positions ``at`` (the grains' now, or ``pos_at_rebuild``: the references they were built
+    from), sorted by index, never the grain itself."""
     n = dem.particles_per_env
     idx, cnt = dem.nbr_index.numpy(), dem.nbr_count.numpy()
-    p, r = dem.pos.numpy(), dem.radius.numpy()
+    p, r = getattr(dem, at).numpy(), dem.radius.numpy()
     for env in envs:
         for i in range(env * n, (env + 1) * n):
             lst = idx[: cnt[i], i]
@@ -465,3 +466,110 @@ def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device, che
     with pytest.raises(ConfigError, match="sim.neighbor.check_interval"):
         SoilDEM(1, n, mat, BOX, {"neighbor": {"rebuild": "adaptive", "check_interval": 10 * fixed.rebuild_interval}},
                 device=device)
+
+
+def thrown_grains(device, mode, **neighbor):
+    """Env 0: one layer of 16 grains at rest on the bottom; env 1: 16 grains thrown about (1 m/s)."""
+    rng = np.random.default_rng(11)
+    n = 16
+    pos = random_spheres(2, n, rng)
+    gx, gy = np.meshgrid(np.linspace(-0.36, 0.36, 4), np.linspace(-0.36, 0.36, 4), indexing="ij")
+    pos[0] = np.stack([gx.ravel(), gy.ravel(), np.full(n, -1.0 + R)], axis=1)
+    vel = np.zeros((2, n, 3))
+    vel[1] = rng.normal(0, 1.0, size=(n, 3))
+    dem = SoilDEM(2, n, dirt(), BOX, {"neighbor": {"skin": 0.5, "max_speed": 6.0, "rebuild": mode, **neighbor}},
+                  device=device)
+    dem.set_state(pos, vel)
+    return dem
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_local_rebuild_gives_the_adaptive_motion_with_lists_exact_at_the_references(device):
+    """sim.neighbor.rebuild=local: a due env renews only the references of the grains that moved more than
+    reset_distance, and the lists near them. At every substep each list is the brute-force one over the references
+    and every grain is within skin/2 of its reference, so the lists hold every contact: the motion is the adaptive
+    mode's to the bit (sleep off), with no skin violation; references that stayed put are those of grains that
+    moved less than reset_distance."""
+    adaptive = thrown_grains(device, "adaptive")
+    local = thrown_grains(device, "local")
+    assert 0.0 < local.reset_distance == 0.25 * local.rebuild_trigger
+    kept_some = False
+    builds_at_rest = local.list_builds.numpy()[:16].copy()
+    for _ in range(40 * local.rebuild_interval):
+        ref_before, x = local.pos_at_rebuild.numpy().copy(), local.pos.numpy().copy()  # x: where the forces are taken
+        adaptive.simulate(1)
+        local.simulate(1)  # rebuild (if due), forces at x, move
+        assert_brute_force_lists(local, range(2), at="pos_at_rebuild")
+        ref = local.pos_at_rebuild.numpy()
+        assert np.linalg.norm(x - ref, axis=1).max() <= local.rebuild_trigger + 1e-6  # <= skin/2 at the forces
+        renewed = np.any(ref != ref_before, axis=1)
+        assert np.array_equal(ref[renewed], x[renewed])  # a renewed reference is where its grain was
+        kept_some |= bool(np.any(~renewed[16:] & np.any(x[16:] != ref[16:], axis=1)))
+    assert kept_some  # the thrown env had rebuilds that kept some (moved) grains' references
+    for k in ("pos", "vel", "omega"):
+        assert np.array_equal(getattr(adaptive, k).numpy(), getattr(local, k).numpy()), k
+    assert local.skin_violation_count.numpy().tolist() == [0, 0]
+    assert np.array_equal(local.list_builds.numpy()[:16], builds_at_rest)  # the env at rest rebuilt no list
+    from rockrl.errors import ConfigError
+
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="sim.neighbor.reset_share"):
+            SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"rebuild": "local", "reset_share": bad}}, device=device)
+    with pytest.raises(ConfigError, match="sim.neighbor.rebuild"):
+        SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"rebuild": "nearby"}}, device=device)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_local_rebuild_renews_only_the_lists_within_reach_of_a_moved_reference(device):
+    """120 grains per env in which a few are carried elsewhere (out of one group into another) and many
+    creep less than reset_distance: after each local rebuild the lists are the brute-force ones over the references,
+    the creeping grains keep theirs, every grain with a changed reference within its cut-off (before or after) has
+    a new list, and the grains farther than the reach box from every changed reference keep theirs. An env restored
+    from a bed bank (REBUILD_ALL) renews every reference and list."""
+    r = 0.06
+    mat = dirt(radius=r, polydispersity=0.1)
+    rng = np.random.default_rng(5)
+    n_envs, n = 2, 120
+    dem = SoilDEM(n_envs, n, mat, BOX, {"neighbor": {"skin": 0.5, "rebuild": "local", "max_neighbors": 32}},
+                  device=device)
+    dem.set_state(random_spheres(n_envs, n, rng, r=1.1 * r, z_range=(-0.9, 0.5)))
+    box_reach = (2 * mat.max_radius + dem.cutoff_extra) + 2 * dem.cell_size  # past any cell of the reach box
+    for round_ in range(4):
+        x = dem.pos.numpy().astype(np.float64)
+        ref = dem.pos_at_rebuild.numpy().astype(np.float64)
+        builds = dem.list_builds.numpy().copy()
+        carried = rng.choice(n, 3, replace=False) + n * (round_ % 2)  # 3 grains of one env to a new place
+        x[carried] = random_spheres(1, 3, rng, r=0.0, z_range=(-0.9, 0.5))[0]
+        creep = rng.random(n_envs * n) < 0.5
+        creep[carried] = False
+        step = rng.normal(size=(n_envs * n, 3))
+        x[creep] = ref[creep] + 0.9 * dem.reset_distance * step[creep] / np.linalg.norm(step[creep], axis=1)[:, None]
+        dem.pos.assign(x.astype(np.float32))
+        dem.rebuild_due.assign(np.array([1, 1], np.int32))  # both envs due: one with grains carried, one with creep
+        dem.rebuild_neighbors(only_due=True)
+        new_ref = dem.pos_at_rebuild.numpy().astype(np.float64)
+        assert_brute_force_lists(dem, range(n_envs), at="pos_at_rebuild")
+        assert np.array_equal(new_ref[creep], ref[creep].astype(np.float32))
+        assert np.allclose(new_ref[carried], x[carried], atol=1e-6)
+        rebuilt = dem.list_builds.numpy() != builds
+        r_cut = 2 * mat.max_radius + dem.cutoff_extra
+        near = np.zeros(n_envs * n, bool)
+        far = np.ones(n_envs * n, bool)
+        for j in carried:
+            same = np.arange(n_envs * n) // n == j // n
+            for pj in (ref[j], new_ref[j]):
+                d_old, d_new = np.linalg.norm(ref - pj, axis=1), np.linalg.norm(new_ref - pj, axis=1)
+                near |= same & (np.minimum(d_old, d_new) < r_cut)
+                far &= ~same | (np.minimum(d_old, d_new) > box_reach)
+        assert np.all(rebuilt[near]) and not np.any(rebuilt[far]), round_
+        assert near.sum() >= 6 and far.sum() > n  # both kinds exercised, and the other env rebuilt nothing
+    # an env restored from a bank: every reference moves to its grain, every list is new (brute force at pos), though
+    # its grains are within reset_distance of their references (a local rebuild would keep the lists, now cleared)
+    bed = dem.pos_at_rebuild.numpy().reshape(n_envs, n, 3)[:1] + np.float32([0.0, 0.0, 0.2 * dem.reset_distance])
+    bank = BedBank(bed, np.zeros_like(bed), np.zeros_like(bed), dem.radius.numpy().reshape(n_envs, n)[:1],
+                   device=device)
+    builds = dem.list_builds.numpy().copy()
+    dem.restore_envs(wp.array(np.int32([1, 0]), device=device), bank, wp.zeros(n_envs, dtype=wp.int32, device=device))
+    assert np.all(dem.list_builds.numpy()[:n] == builds[:n] + 1) and np.array_equal(dem.list_builds.numpy()[n:], builds[n:])
+    assert np.array_equal(dem.pos_at_rebuild.numpy()[:n], dem.pos.numpy()[:n])
+    assert_brute_force_lists(dem, [0])

@@ -10,9 +10,13 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    only (``grid_count_kernel``, ``grid_offsets_kernel``, ``grid_scatter_kernel``) -> Verlet lists (cut-off
    r_i + r_j + cohesion_gap + skin, at most ``max_neighbors`` slots, sorted by neighbour index, tangential/rolling
    history carried over by neighbour index, in place: each thread owns its column of the slot-major lists, so no
-   scratch lists and no copies). Adaptive (``sim.neighbor.rebuild``, default): every ``check_interval`` substeps,
-   the grid and lists of the envs flagged by ``integrate``; fixed: every env every ``rebuild_interval`` substeps.
-   The same contacts either way;
+   scratch lists and no copies). The lists are built from each grain's reference position ``pos_at_rebuild`` and
+   hold every pair within the cut-off there; every grain stays within skin/2 of its reference, so they hold every
+   contact. Adaptive (``sim.neighbor.rebuild``, default): every ``check_interval`` substeps, the grid and lists of
+   the envs flagged by ``integrate`` (each reference moved to its grain); local: the same envs, but only the grains
+   that moved more than ``reset_distance`` get a new reference, and only the lists within reach of a changed
+   reference are rebuilt (cells stamped per rebuild generation); fixed: every env every ``rebuild_interval``
+   substeps. The same contacts in every mode;
 2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
    deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``. A history is read and
    written only while its bit in ``nbr_active`` / ``wall_active`` is set (clear = it is zero);
@@ -106,17 +110,59 @@ def env_kept(only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
     return only_due != 0 and rebuild_due[env] == 0
 
 
+# rebuild_due values: an env due (integrate: a grain moved past rebuild_trigger) / an env whose every list is rebuilt
+# (restored from the bank; and every env due in the whole-env modes)
+REBUILD_DUE = wp.constant(1)
+REBUILD_ALL = wp.constant(2)
+
+
+@wp.func
+def rebuild_whole(local: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
+    """Whether this rebuild renews every grain's reference position and list in ``env`` (a full rebuild, the fixed
+    and adaptive modes, a restored env), not only those near the grains that moved (``local``, rebuild=local)."""
+    return local == 0 or only_due == 0 or rebuild_due[env] == REBUILD_ALL
+
+
+@wp.kernel
+def rebuild_generation_kernel(rebuild_due: wp.array(dtype=wp.int32), rebuild_gen: wp.array(dtype=wp.int32)):
+    """rebuild=local: a new stamp value for each env due, so that the cells marked by its earlier rebuilds read as
+    clean without a pass that clears them."""
+    e = wp.tid()
+    if rebuild_due[e] != 0:
+        rebuild_gen[e] = rebuild_gen[e] + 1
+
+
 @wp.kernel
 def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
                       nx: int, ny: int, nz: int, cell_stride: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
+                      local: int, reset_distance: float, pos_at_rebuild: wp.array(dtype=wp.vec3),
+                      rebuild_gen: wp.array(dtype=wp.int32), cell_moved: wp.array(dtype=wp.int32),
                       cell_count: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
                       cell_rank: wp.array(dtype=wp.int32)):
-    """Grain i's cell key and its rank among the grains of that cell (cell_count starts at 0 for the envs due)."""
+    """Grain i's reference position (where its lists are built from, ``pos_at_rebuild``), its cell key there and its
+    rank among the grains of that cell (cell_count starts at 0 for the envs due). A whole rebuild moves every
+    reference to the grain's position; a local one (rebuild=local) only those of the grains that moved more than
+    ``reset_distance`` (m) from theirs, and marks the cell of the old and of the new reference of each with the env's
+    generation in ``cell_moved``: the lists whose reach holds neither cell are unchanged."""
     i = wp.tid()
     env = i // particles_per_env
     if env_kept(only_due, rebuild_due, env):
         return
-    c = grid_cell(pos[i], origin, inv_cell, nx, ny, nz)
+    x = pos[i]
+    if rebuild_whole(local, only_due, rebuild_due, env):
+        pos_at_rebuild[i] = x
+    else:
+        p = pos_at_rebuild[i]
+        if wp.length(x - p) > reset_distance:
+            g = rebuild_gen[env]
+            c_old = grid_cell(p, origin, inv_cell, nx, ny, nz)
+            cell_moved[env * cell_stride + (c_old[2] * ny + c_old[1]) * nx + c_old[0]] = g
+            c_new = grid_cell(x, origin, inv_cell, nx, ny, nz)
+            cell_moved[env * cell_stride + (c_new[2] * ny + c_new[1]) * nx + c_new[0]] = g
+            pos_at_rebuild[i] = x
+        else:
+            x = p
+    c = grid_cell(x, origin, inv_cell, nx, ny, nz)
     key = env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
     cell_key[i] = key
     cell_rank[i] = wp.atomic_add(cell_count, key, 1)
@@ -141,18 +187,18 @@ def grid_offsets_kernel(cell_count: wp.array(dtype=wp.int32), particles_per_env:
 
 
 @wp.kernel
-def grid_scatter_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
+def grid_scatter_kernel(pos_at_rebuild: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
                         only_due: int, rebuild_due: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
                         cell_rank: wp.array(dtype=wp.int32), cell_first: wp.array(dtype=wp.int32),
                         sorted_index: wp.array(dtype=wp.int32), sorted_sphere: wp.array(dtype=wp.vec4)):
-    """Grain i to its sorted slot, with a copy of its centre and radius (x, y, z, r) there: the list build reads each
-    cell's candidates from consecutive addresses instead of gathering pos and radius by index."""
+    """Grain i to its sorted slot, with a copy of its reference centre and radius (x, y, z, r) there: the list build
+    reads each cell's candidates from consecutive addresses instead of gathering them by index."""
     i = wp.tid()
     if env_kept(only_due, rebuild_due, i // particles_per_env):
         return
     slot = cell_first[cell_key[i]] + cell_rank[i]
     sorted_index[slot] = i
-    x = pos[i]
+    x = pos_at_rebuild[i]
     sorted_sphere[slot] = wp.vec4(x[0], x[1], x[2], radius[i])
 
 
@@ -179,7 +225,7 @@ def band_gap(p: float, origin: float, cell_size: float, k: int, k_of_p: int):
 
 @wp.kernel
 def build_neighbors_kernel(
-    pos: wp.array(dtype=wp.vec3),
+    pos_at_rebuild: wp.array(dtype=wp.vec3),
     radius: wp.array(dtype=float),
     particles_per_env: int,
     origin: wp.vec3,
@@ -200,16 +246,23 @@ def build_neighbors_kernel(
     nbr_tspring: wp.array2d(dtype=wp.vec3),
     nbr_rspring: wp.array2d(dtype=wp.vec3),
     nbr_active: wp.array(dtype=wp.int32),
-    pos_at_rebuild: wp.array(dtype=wp.vec3),
     overflow_count: wp.array(dtype=wp.int32),
     only_due: int,
     rebuild_due: wp.array(dtype=wp.int32),
+    local: int,
+    rebuild_gen: wp.array(dtype=wp.int32),
+    cell_moved: wp.array(dtype=wp.int32),
+    list_builds: wp.array(dtype=wp.int32),
 ):
+    """Grain i's list from the reference positions (``pos_at_rebuild``, set by grid_count_kernel): every grain j with
+    |p_i - p_j| < r_i + r_j + cutoff_extra. Every grain is within skin/2 of its reference (the trigger), so no pair
+    within r_i + r_j + cohesion_gap is missing. In a local rebuild a grain whose reach holds no cell marked by a
+    moved reference keeps its list: no reference within reach of its own changed, so it would build the same one."""
     i = wp.tid()
     env = i // particles_per_env
     if env_kept(only_due, rebuild_due, env):
         return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
-    xi = pos[i]
+    xi = pos_at_rebuild[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
     lst = nbr_vec()  # the list, sorted by neighbour index (max_neighbors <= MAX_NEIGHBORS_LIMIT)
@@ -225,6 +278,20 @@ def build_neighbors_kernel(
     reach = ri + r_max + cutoff_extra + GRID_MARGIN
     lo = grid_cell(xi - wp.vec3(reach), origin, inv_cell, nx, ny, nz)
     hi = grid_cell(xi + wp.vec3(reach), origin, inv_cell, nx, ny, nz)
+    if not rebuild_whole(local, only_due, rebuild_due, env):
+        # rebuild=local: any reference that moved into or out of reach marked its cell (old and new) with this
+        # rebuild's generation; the cells of the box about the reach hold every point within it (they clamp
+        # monotonically), so none marked = the same list as before
+        g = rebuild_gen[env]
+        touched = int(0)
+        for z in range(lo[2], hi[2] + 1):
+            for y in range(lo[1], hi[1] + 1):
+                base = env * cell_stride + (z * ny + y) * nx
+                for x in range(lo[0], hi[0] + 1):
+                    if cell_moved[base + x] == g:
+                        touched = 1
+        if touched == 0:
+            return
     for z in range(lo[2], hi[2] + 1):
         gz = band_gap(xi[2], origin[2], cell_size, z, c[2])
         for y in range(lo[1], hi[1] + 1):
@@ -306,7 +373,7 @@ def build_neighbors_kernel(
         nbr_index[s, i] = lst[s]
     nbr_count[i] = count
     nbr_active[i] = active
-    pos_at_rebuild[i] = xi
+    list_builds[i] = list_builds[i] + 1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -706,7 +773,7 @@ def _integrate_kernel(compact: bool):
         if out != 0:
             wp.atomic_add(out_of_bed_count, env, 1)
         if wp.length(x - pos_at_rebuild[i]) > rebuild_trigger:
-            rebuild_due[env] = 1  # adaptive rebuild: this env's lists are rebuilt at the next check
+            rebuild_due[env] = REBUILD_DUE  # adaptive rebuild: this env's lists are rebuilt at the next check
         if sleep_after > 0:
             # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
             # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped) and its force is
@@ -825,7 +892,7 @@ def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_cou
         out_of_bed_count[e] = 0
         overflow_count[e] = 0
         skin_violation_count[e] = 0
-        rebuild_due[e] = 1
+        rebuild_due[e] = REBUILD_ALL
 
 
 # --------------------------------------------------------------------------------------------------
@@ -914,18 +981,27 @@ class SoilDEM:
         # c - 1 more moves at max_speed: rebuild_trigger leaves room for those, so no force sees a grain beyond
         # skin/2 of where its list was built. At c = 1 that is skin/2 itself: the next forces have the new list.
         # The lists hold every contact in both modes, and the contact sums (over index-sorted lists) are the same.
+        # local = adaptive, but a rebuild moves the reference positions of the grains that moved past reset_distance
+        # only, and rebuilds the lists within reach of those (rebuild_neighbors): a sleeping part of a due env
+        # keeps its lists
         self.rebuild_mode = str(cfg_get(nb, "rebuild", "fixed"))
-        require(self.rebuild_mode in ("fixed", "adaptive"), "sim.neighbor.rebuild", "must be fixed or adaptive",
-                self.rebuild_mode)
+        require(self.rebuild_mode in ("fixed", "adaptive", "local"), "sim.neighbor.rebuild",
+                "must be fixed, adaptive or local", self.rebuild_mode)
         self.check_interval = int(cfg_get(nb, "check_interval", 1))
         require(self.check_interval >= 1, "sim.neighbor.check_interval", "must be >= 1", self.check_interval)
         self.rebuild_trigger = 0.5 * self.skin - max_speed * self.dt * (self.check_interval - 1)
-        if self.rebuild_mode == "adaptive":
+        if self.rebuild_mode != "fixed":
             require(self.rebuild_trigger > 0.0, "sim.neighbor.check_interval", "too long: a grain at "
                     f"neighbor.max_speed would pass skin/2 within it (at most {self.rebuild_interval})",
                     self.check_interval)
         else:
             self.rebuild_trigger = 1.0e30  # never due: fixed rebuilds
+        # rebuild=local: a due env renews the reference of each grain that moved more than this share of the trigger
+        # from it (1: only the grains past it; lower also takes the slower ones, which would be due soon)
+        reset_share = float(cfg_get(nb, "reset_share", 0.25))
+        require(0.0 < reset_share <= 1.0, "sim.neighbor.reset_share", "must be in (0, 1]", reset_share)
+        self.local_rebuild = 1 if self.rebuild_mode == "local" else 0
+        self.reset_distance = reset_share * self.rebuild_trigger if self.local_rebuild else 0.0
         self.cell_size = 2.0 * material.max_radius + material.cohesion_gap + self.skin
         self.cutoff_extra = material.cohesion_gap + self.skin
         grid_height = float(cfg_get(nb, "grid_height", self.depth + 1.0))
@@ -966,6 +1042,12 @@ class SoilDEM:
         self._cell_first = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._sorted_index = wp.zeros(n, dtype=wp.int32, device=d)
         self._sorted_sphere = wp.zeros(n, dtype=wp.vec4, device=d)  # (x, y, z, r) of the grain in each sorted slot
+        # rebuild=local: per cell, the generation of the env's last rebuild in which a reference moved into or out of
+        # it; per env, its rebuild generation (a stamp of an earlier one reads as clean)
+        n_stamps = self.num_envs * self.cell_stride if self.local_rebuild else 1
+        self._cell_moved = wp.zeros(n_stamps, dtype=wp.int32, device=d)
+        self._rebuild_gen = wp.zeros(self.num_envs, dtype=wp.int32, device=d)
+        self.list_builds = wp.zeros(n, dtype=wp.int32, device=d)  # per grain, the lists built for it (diagnostics)
         e = self.num_envs
         self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
         self.overflow_count = wp.zeros(e, dtype=wp.int32, device=d)
@@ -1072,24 +1154,27 @@ class SoilDEM:
     def rebuild_neighbors(self, only_due: bool = False) -> None:
         """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index); with ``only_due``
         the grid and lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
-        n, d, due = self.num_particles, self.device, int(only_due)
+        n, d, due, local = self.num_particles, self.device, int(only_due), self.local_rebuild
         inv_cell = 1.0 / self.cell_size
         blocks = self.sparse_max_blocks if only_due else 0  # the threads of the envs not due leave at once
+        if local and only_due:
+            wp.launch(rebuild_generation_kernel, self.num_envs, inputs=[self.rebuild_due, self._rebuild_gen], device=d)
         wp.launch(grid_count_kernel, n, inputs=[
             self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
-            due, self.rebuild_due, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
+            due, self.rebuild_due, local, self.reset_distance, self.pos_at_rebuild, self._rebuild_gen,
+            self._cell_moved, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
         wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
         wp.launch(grid_scatter_kernel, n, inputs=[
-            self.pos, self.radius, self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank,
+            self.pos_at_rebuild, self.radius, self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank,
             self._cell_first, self._sorted_index, self._sorted_sphere], max_blocks=blocks, device=d)
         wp.launch(build_neighbors_kernel, n, inputs=[
-            self.pos, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
+            self.pos_at_rebuild, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
             self.cell_stride, self._cell_first, self._sorted_index, self._sorted_sphere, self.cell_size,
             self.material.max_radius, self.cutoff_extra,
             self.max_neighbors, self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.pos_at_rebuild, self.overflow_count, due, self.rebuild_due],
+            self.overflow_count, due, self.rebuild_due, local, self._rebuild_gen, self._cell_moved, self.list_builds],
             max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
@@ -1097,12 +1182,12 @@ class SoilDEM:
     def rebuild_scheduled(self, substep: int) -> bool:
         """Whether ``substep`` (a host count, so a captured sequence replays it) sorts the grid and rebuilds lists:
         fixed, every ``rebuild_interval``: all envs; adaptive, every ``check_interval``: the envs that are due."""
-        return substep % (self.check_interval if self.rebuild_mode == "adaptive" else self.rebuild_interval) == 0
+        return substep % (self.rebuild_interval if self.rebuild_mode == "fixed" else self.check_interval) == 0
 
     def rebuild_if_scheduled(self, substep: int) -> None:
         """The rebuild of ``substep``, if :meth:`rebuild_scheduled`."""
         if self.rebuild_scheduled(substep):
-            self.rebuild_neighbors(only_due=self.rebuild_mode == "adaptive")
+            self.rebuild_neighbors(only_due=self.rebuild_mode != "fixed")
 
     def compute_forces(self) -> None:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
@@ -1188,7 +1273,7 @@ class SoilDEM:
         """Forget all contact history and health counters."""
         for a in (self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active, self.wall_tspring,
                   self.wall_rspring, self.wall_active, self.out_of_bed_count, self.overflow_count, self.skin_violation_count,
-                  self.quiet_steps):
+                  self.quiet_steps, self.list_builds):
             a.zero_()
 
     def state_numpy(self) -> dict:
