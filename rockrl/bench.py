@@ -294,13 +294,18 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
                 _, td = env.step_and_maybe_reset(actor(td))
 
         run(int(warmup))  # includes the world's CUDA-graph capture
+        soil = base.world.soil
+        builds = int(soil.list_builds.numpy().astype(np.int64).sum())
         wp.synchronize_device(cfg.device)
         t0 = time.perf_counter()
         run(int(steps))
         wp.synchronize_device(cfg.device)
         seconds = time.perf_counter() - t0
+    builds = int(soil.list_builds.numpy().astype(np.int64).sum()) - builds
     out = {"policy_env_steps_per_s": int(num_envs) * int(steps) / seconds, "policy_steps": int(steps),
-           "policy_asleep_share": float(base.world.soil.sleeping_share().mean())}
+           "policy_asleep_share": float(soil.sleeping_share().mean()),
+           # Verlet lists built per grain per control step over the timed steps (resets' rebuilds included)
+           "policy_list_builds_per_grain_step": builds / (soil.num_particles * int(steps))}
     if profile and wp.get_device(cfg.device).is_cuda:
         k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
 
@@ -509,7 +514,8 @@ def _main_world(args) -> int:
               f"{r['skin_violations']} skin violations)")
         if "policy_env_steps_per_s" in r:
             print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} "
-                  f"env-steps/s, {r['policy_asleep_share']:.2f} of the grains asleep")
+                  f"env-steps/s, {r['policy_asleep_share']:.2f} of the grains asleep, "
+                  f"{r['policy_list_builds_per_grain_step']:.3f} lists built per grain and step")
         if "policy_world_env_steps_per_s" in r:
             print(f"      its world alone (graph replay, the bed it left): {r['policy_world_env_steps_per_s']:.1f} "
                   f"env-steps/s; kernel share: {_top_shares(r['policy_kernel_profile'])}")
