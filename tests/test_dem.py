@@ -430,44 +430,6 @@ def test_max_neighbors_above_the_kernel_limit_is_a_config_error():
         SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"max_neighbors": MAX_NEIGHBORS_LIMIT + 1}})
 
 
-@pytest.mark.parametrize("check_interval", [1, 3])
-@pytest.mark.parametrize("device", DEVICES)
-def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device, check_interval):
-    """sim.neighbor.rebuild=adaptive: an env's lists are rebuilt only once one of its grains has moved more than
-    skin/2 - max_speed * dt * (check_interval - 1), so no force uses a list beyond skin/2 and the lists always hold
-    every contact: the motion is the fixed schedule's to the bit (contact sums run over index-sorted lists), no skin
-    violation, and an env at rest keeps its lists while a falling one gets new ones."""
-    mat = dirt()
-    rng = np.random.default_rng(11)
-    n = 16
-    pos = random_spheres(2, n, rng)
-    gx, gy = np.meshgrid(np.linspace(-0.36, 0.36, 4), np.linspace(-0.36, 0.36, 4), indexing="ij")
-    pos[0] = np.stack([gx.ravel(), gy.ravel(), np.full(n, -1.0 + R)], axis=1)  # env 0: one layer at rest on the bottom
-    vel = np.zeros((2, n, 3))
-    vel[1] = rng.normal(0, 1.0, size=(n, 3))  # env 1: grains thrown about
-    nb = lambda mode: {"neighbor": {"skin": 0.5, "max_speed": 6.0, "rebuild": mode,  # noqa: E731
-                                    "check_interval": check_interval}}
-    fixed = SoilDEM(2, n, mat, BOX, nb("fixed"), device=device)
-    adaptive = SoilDEM(2, n, mat, BOX, nb("adaptive"), device=device)
-    for d in (fixed, adaptive):
-        d.set_state(pos, vel)
-    start = adaptive.pos_at_rebuild.numpy().copy()
-    steps = 6 * fixed.rebuild_interval
-    fixed.simulate(steps)
-    adaptive.simulate(steps)
-    for k in ("pos", "vel", "omega"):
-        assert np.array_equal(getattr(fixed, k).numpy(), getattr(adaptive, k).numpy()), k
-    assert adaptive.skin_violation_count.numpy().tolist() == [0, 0]
-    at_rebuild = adaptive.pos_at_rebuild.numpy().reshape(2, n, 3)
-    assert np.array_equal(at_rebuild[0], start.reshape(2, n, 3)[0])  # the quiet env kept its lists
-    assert not np.array_equal(at_rebuild[1], start.reshape(2, n, 3)[1])  # the moving one was rebuilt
-    from rockrl.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="sim.neighbor.check_interval"):
-        SoilDEM(1, n, mat, BOX, {"neighbor": {"rebuild": "adaptive", "check_interval": 10 * fixed.rebuild_interval}},
-                device=device)
-
-
 def thrown_grains(device, mode, **neighbor):
     """Env 0: one layer of 16 grains at rest on the bottom; env 1: 16 grains thrown about (1 m/s)."""
     rng = np.random.default_rng(11)
@@ -481,6 +443,33 @@ def thrown_grains(device, mode, **neighbor):
                   device=device)
     dem.set_state(pos, vel)
     return dem
+
+
+@pytest.mark.parametrize("check_interval", [1, 3])
+@pytest.mark.parametrize("device", DEVICES)
+def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device, check_interval):
+    """sim.neighbor.rebuild=adaptive: an env's lists are rebuilt only once one of its grains has moved more than
+    skin/2 - max_speed * dt * (check_interval - 1), so no force uses a list beyond skin/2 and the lists always hold
+    every contact: the motion is the fixed schedule's to the bit (contact sums run over index-sorted lists), no skin
+    violation, and an env at rest keeps its lists while a falling one gets new ones."""
+    n = 16
+    fixed = thrown_grains(device, "fixed", check_interval=check_interval)
+    adaptive = thrown_grains(device, "adaptive", check_interval=check_interval)
+    start = adaptive.pos_at_rebuild.numpy().copy()
+    steps = 6 * fixed.rebuild_interval
+    fixed.simulate(steps)
+    adaptive.simulate(steps)
+    for k in ("pos", "vel", "omega"):
+        assert np.array_equal(getattr(fixed, k).numpy(), getattr(adaptive, k).numpy()), k
+    assert adaptive.skin_violation_count.numpy().tolist() == [0, 0]
+    at_rebuild = adaptive.pos_at_rebuild.numpy().reshape(2, n, 3)
+    assert np.array_equal(at_rebuild[0], start.reshape(2, n, 3)[0])  # the quiet env kept its lists
+    assert not np.array_equal(at_rebuild[1], start.reshape(2, n, 3)[1])  # the moving one was rebuilt
+    from rockrl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sim.neighbor.check_interval"):
+        SoilDEM(1, n, dirt(), BOX, {"neighbor": {"rebuild": "adaptive", "check_interval": 10 * fixed.rebuild_interval}},
+                device=device)
 
 
 @pytest.mark.parametrize("device", DEVICES)

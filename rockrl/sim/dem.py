@@ -92,6 +92,12 @@ def grid_cell(p: wp.vec3, origin: wp.vec3, inv_cell: float, nx: int, ny: int, nz
     return wp.vec3i(ix, iy, iz)
 
 
+@wp.func
+def env_cell_key(env: int, c: wp.vec3i, nx: int, ny: int, cell_stride: int):
+    """The grid key of cell ``c`` of ``env``: the env's keys are [env * cell_stride, (env + 1) * cell_stride)."""
+    return env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
+
+
 # The grid is a counting sort per env, over the envs being rebuilt only (all of them in a full rebuild): each of
 # their grains takes a rank in its cell (grid_count_kernel), a per-env scan of the cell counts gives each cell's first
 # slot (grid_offsets_kernel, one tile-parallel block per env), and each grain goes to its cell's first slot + rank
@@ -155,15 +161,12 @@ def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, orig
         p = pos_at_rebuild[i]
         if wp.length(x - p) > reset_distance:
             g = rebuild_gen[env]
-            c_old = grid_cell(p, origin, inv_cell, nx, ny, nz)
-            cell_moved[env * cell_stride + (c_old[2] * ny + c_old[1]) * nx + c_old[0]] = g
-            c_new = grid_cell(x, origin, inv_cell, nx, ny, nz)
-            cell_moved[env * cell_stride + (c_new[2] * ny + c_new[1]) * nx + c_new[0]] = g
+            cell_moved[env_cell_key(env, grid_cell(p, origin, inv_cell, nx, ny, nz), nx, ny, cell_stride)] = g
+            cell_moved[env_cell_key(env, grid_cell(x, origin, inv_cell, nx, ny, nz), nx, ny, cell_stride)] = g
             pos_at_rebuild[i] = x
         else:
             x = p
-    c = grid_cell(x, origin, inv_cell, nx, ny, nz)
-    key = env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
+    key = env_cell_key(env, grid_cell(x, origin, inv_cell, nx, ny, nz), nx, ny, cell_stride)
     cell_key[i] = key
     cell_rank[i] = wp.atomic_add(cell_count, key, 1)
 
@@ -1181,7 +1184,8 @@ class SoilDEM:
 
     def rebuild_scheduled(self, substep: int) -> bool:
         """Whether ``substep`` (a host count, so a captured sequence replays it) sorts the grid and rebuilds lists:
-        fixed, every ``rebuild_interval``: all envs; adaptive, every ``check_interval``: the envs that are due."""
+        fixed, every ``rebuild_interval``: all envs; adaptive and local, every ``check_interval``: the envs that are
+        due."""
         return substep % (self.rebuild_interval if self.rebuild_mode == "fixed" else self.check_interval) == 0
 
     def rebuild_if_scheduled(self, substep: int) -> None:
