@@ -274,7 +274,8 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
     the timed steps (``policy_asleep_share``). With ``profile`` on CUDA, on the bed as the policy left it: the
     world's graph replayed alone with the last commands, timed as bench_world times the fixed command
     (``policy_world_env_steps_per_s``: the physics without the env's torch work, TorchRL and the actor), and
-    :func:`kernel_profile` (``policy_kernel_profile``)."""
+    :func:`kernel_profile` (``policy_kernel_profile``); with ``profile`` on any device, that torch work alone
+    (``policy_host_ms_per_step``: the world's step skipped, ms per control step)."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -306,6 +307,14 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
            "policy_asleep_share": float(soil.sleeping_share().mean()),
            # Verlet lists built per grain per control step over the timed steps (resets' rebuilds included)
            "policy_list_builds_per_grain_step": builds / (soil.num_particles * int(steps))}
+    if profile:
+        # the env's torch work, TorchRL and the actor per control step with the world's step skipped (same
+        # state, resets as they fall due): what the policy figure pays on top of the world alone, where it is not
+        # overlapped with the world's graph (TorchRL's done.any() syncs once per step)
+        base.world.step = lambda: None
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
+        del base.world.step  # the method again
     if profile and wp.get_device(cfg.device).is_cuda:
         k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
 
@@ -519,6 +528,8 @@ def _main_world(args) -> int:
         if "policy_world_env_steps_per_s" in r:
             print(f"      its world alone (graph replay, the bed it left): {r['policy_world_env_steps_per_s']:.1f} "
                   f"env-steps/s; kernel share: {_top_shares(r['policy_kernel_profile'])}")
+        if "policy_host_ms_per_step" in r:
+            print(f"      the env, TorchRL and the actor without the world: {r['policy_host_ms_per_step']:.2f} ms per step")
         if r.get("kernel_profile"):
             print(f"      kernel share: {_top_shares(r['kernel_profile'])}")
     if "out" in args:

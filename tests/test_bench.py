@@ -37,11 +37,12 @@ def test_train_figure_from_trained_weights_and_bad_bench_values_are_one_line_err
 
     out = tmp_path / "bench.json"
     assert bench.main(["part=world", "device=cpu", "num_envs=2", "sim=ci", "steps=1", "repeats=1", "naive=0",
-                       "profile=0", "train_iters=3", f"policy={SHIPPED_POLICY}", "policy_steps=2", f"out={out}"]) == 0
+                       "profile=1", "train_iters=3", f"policy={SHIPPED_POLICY}", "policy_steps=2", f"out={out}"]) == 0
     (row,) = json.loads(out.read_text())["runs"]
     assert row["train_steps_per_s"] > 0 and row["train_iterations"] == 3 and row["train_policy"] == str(SHIPPED_POLICY)
     assert row["policy_env_steps_per_s"] > 0 and row["policy_steps"] == 2
     assert row["policy_list_builds_per_grain_step"] >= 0.0, row
+    assert 0.0 < row["policy_host_ms_per_step"] < 1e3, row  # the env's own work, the world skipped
     assert 0.3 < row["policy_asleep_share"] <= 1.0, row  # sleep is the default: the settled bank beds fall asleep
     capsys.readouterr()
     for bad, key in (("steps=ten", "steps"), ("train_iters=1", "train_iters"), ("num_envs=2,x", "num_envs"),
