@@ -189,9 +189,12 @@ def lr_at(ppo: DictConfig, frames_done: int) -> float:
 
 def make_collector(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
                    device) -> Collector:
-    """Synchronous single-process collector over the batched env (one env object, N rows)."""
+    """Synchronous single-process collector over the batched env (one env object, N rows). No trajectory ids:
+    nothing here reads them, and keeping them asks the device whether any env ended at every step (a host sync
+    that idles the GPU while the CPU queues the next step)."""
     return Collector(env, policy, frames_per_batch=int(frames_per_batch), total_frames=int(total_frames),
-                     device=device, storing_device=device, auto_register_policy_transforms=False)
+                     device=device, storing_device=device, auto_register_policy_transforms=False,
+                     track_traj_ids=False)
 
 
 def make_minibatch_buffer(frames_per_batch: int, ppo: DictConfig, device, seq_len: int = 1) -> ReplayBuffer:
