@@ -26,9 +26,11 @@ neighbor:
   # check_interval since their last rebuild get a new grid and new lists; fixed: every env's every
   # rebuild_interval substeps. The same contacts and the same motion either way (rockrl.sim.dem); adaptive builds
   # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
-  # local: as adaptive, but in a due env only the grains that moved more than reset_share * that trigger get a
-  # new reference position, and only the lists within reach of one are rebuilt: a resting part keeps its lists
-  rebuild: adaptive
+  # local (default since session 21): as adaptive, but in a due env only the grains that moved more than
+  # reset_share * that trigger get a new reference position, and only the lists within reach of one are rebuilt:
+  # a resting part keeps its lists. Same contacts; 3.9x fewer lists built under the shipped policy, 1.03x its
+  # env-steps/s on an H200 (BENCHMARKS.md, session 21)
+  rebuild: local
   check_interval: 1
   reset_share: 0.25
 blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
