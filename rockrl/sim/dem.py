@@ -12,8 +12,8 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    history carried over by neighbour index, in place: each thread owns its column of the slot-major lists, so no
    scratch lists and no copies). The lists are built from each grain's reference position ``pos_at_rebuild`` and
    hold every pair within the cut-off there; every grain stays within skin/2 of its reference, so they hold every
-   contact. Adaptive (``sim.neighbor.rebuild``, default): every ``check_interval`` substeps, the grid and lists of
-   the envs flagged by ``integrate`` (each reference moved to its grain); local: the same envs, but only the grains
+   contact. Adaptive (``sim.neighbor.rebuild``): every ``check_interval`` substeps, the grid and lists of
+   the envs flagged by ``integrate`` (each reference moved to its grain); local (conf default): the same envs, but only the grains
    that moved more than ``reset_distance`` get a new reference, and only the lists within reach of a changed
    reference are rebuilt (cells stamped per rebuild generation); fixed: every env every ``rebuild_interval``
    substeps. The same contacts in every mode;
