@@ -312,9 +312,11 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
         # state, resets as they fall due): what the policy figure pays on top of the world alone, where it is not
         # overlapped with the world's graph (TorchRL's done.any() syncs once per step)
         base.world.step = lambda: None
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
-        del base.world.step  # the method again
+        try:
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
+        finally:
+            del base.world.step  # the method again, also when a run fails
     if profile and wp.get_device(cfg.device).is_cuda:
         k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
 

@@ -47,9 +47,8 @@ row_summary() {  # a summary line per bench JSON $@
 import json; r = json.load(open('$f'))['runs'][0]
 print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
                                    'asleep_share', 'policy_asleep_share', 'policy_list_builds_per_grain_step',
-                                   'asleep_warp_share', 'gpu_mem_gb', 'policy_world_env_steps_per_s', 'policy_host_ms_per_step',
-                                   'list_overflows',
-                                   'skin_violations')})" || true; done
+                                   'asleep_warp_share', 'gpu_mem_gb', 'policy_world_env_steps_per_s',
+                                   'policy_host_ms_per_step', 'list_overflows', 'skin_violations')})" || true; done
 }
 bench_rows() {  # device_bench.sh's rows $1; a summary line per row, JSON + logs in one tar
   ROWS=$1 EXTRA=$(policy_extra) bash scripts/device_bench.sh
