@@ -17,8 +17,9 @@ the env-steps/s of that policy acting over N steps, no update), the soil's naive
 and the kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
 world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
 ``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
-particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, policy_env_steps_per_s (with policy_steps; on CUDA
-also policy_world_env_steps_per_s and policy_kernel_profile: the world alone on the bed the policy dug),
+particle_updates_per_s, naive_ratio, gpu_mem_gb, kernel_profile, policy_env_steps_per_s (with policy_steps; with
+profile also policy_run_kernel_profile, the kernels while the policy acts, and policy_host_ms_per_step; on CUDA
+policy_world_env_steps_per_s and policy_kernel_profile: the world alone on the bed the policy dug),
 list_overflows and skin_violations (soil
 particles over max_neighbors / past half the skin between two rebuilds: both
 must stay 0 for the lists to be exact; summed over the warm-up and the timed steps).
@@ -26,6 +27,7 @@ must stay 0 for the lists to be exact; summed over the warm-up and the timed ste
 
 from __future__ import annotations
 
+import contextlib
 import json
 import statistics
 import sys
@@ -217,18 +219,35 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
     return result
 
 
-def kernel_profile(world) -> dict:
-    """Share of GPU time per kernel over one eager (not graph-replayed) control step of ``world``.
+@contextlib.contextmanager
+def _world_step_replaced(world, step):
+    """``world.step`` is ``step`` inside the block, the method again after it (also when the block fails)."""
+    world.step = step
+    try:
+        yield
+    finally:
+        del world.step
 
-    Warp's activity timing (wp.timing_begin) sees the kernels of a graph only as one graph launch, so the
-    step is run once outside the graph. Returns {kernel name: {"ms": total, "share": fraction, "launches": k}}
-    sorted by time (every step of the grid is a Warp kernel, so all are in it); {} on CPU (no CUDA activity timing
-    there)."""
-    if not wp.get_device(world.device).is_cuda:
+
+def kernel_profile(world, run=None, steps: int = 1) -> dict:
+    """Share of GPU time per kernel over ``steps`` eager (not graph-replayed) control steps of ``world``.
+
+    Warp's activity timing (wp.timing_begin) sees the kernels of a graph only as one graph launch, so the world
+    steps outside its graph here. ``run()`` takes one control step (default: the world's own; e.g. a policy's env
+    step, which calls ``world.step`` and resets the envs that ended). Returns {kernel name: {"ms": per control
+    step, "share": fraction, "launches": per control step}} sorted by time (every step of the grid is a Warp
+    kernel, so all are in it); {} on CPU, where there is no CUDA activity timing (the steps run all the same)."""
+    cuda = wp.get_device(world.device).is_cuda
+    if cuda:
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    try:
+        with _world_step_replaced(world, world._control_step):
+            for _ in range(int(steps)):
+                (run or world.step)()
+    finally:
+        results = wp.timing_end() if cuda else None  # timing off again, also when a step fails
+    if not cuda:
         return {}
-    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
-    world._control_step()
-    results = wp.timing_end()
     by_name: dict[str, list] = {}
     for r in results:
         name = str(r.name).split("(")[0]
@@ -237,7 +256,7 @@ def kernel_profile(world) -> dict:
         acc[1] += 1
     total = sum(v[0] for v in by_name.values()) or 1.0
     ranked = sorted(by_name.items(), key=lambda kv: -kv[1][0])
-    return {k: {"ms": v[0], "share": v[0] / total, "launches": v[1]} for k, v in ranked}
+    return {k: {"ms": v[0] / steps, "share": v[0] / total, "launches": v[1] / steps} for k, v in ranked}
 
 
 def train_steps_per_s(device: str, num_envs: int, overrides=(), iterations: int = 2, policy: str | None = None) -> float:
@@ -271,11 +290,12 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
     episodes reset as in collection), timed over ``steps`` control steps after ``warmup``: the rate of evaluation
     and of collection. Unlike the fixed command of bench_world the bucket digs, so with sim.sleep this is the
     env-steps/s to compare (how much of the bed sleeps depends on the work). Also the share of grains asleep after
-    the timed steps (``policy_asleep_share``). With ``profile`` on CUDA, on the bed as the policy left it: the
-    world's graph replayed alone with the last commands, timed as bench_world times the fixed command
-    (``policy_world_env_steps_per_s``: the physics without the env's torch work, TorchRL and the actor), and
-    :func:`kernel_profile` (``policy_kernel_profile``); with ``profile`` on any device, that torch work alone
-    (``policy_host_ms_per_step``: the world's step skipped, ms per control step)."""
+    the timed steps (``policy_asleep_share``). With ``profile``: :func:`kernel_profile` over 5 more steps of the
+    policy acting (``policy_run_kernel_profile``, {} on CPU) and the env's torch work, TorchRL and the actor alone
+    (``policy_host_ms_per_step``: the world's step skipped, ms per control step); on CUDA also, on the bed as the
+    policy left it, the world's graph replayed alone with the last commands, timed as bench_world times the fixed
+    command (``policy_world_env_steps_per_s``: the physics without that torch work), and its
+    :func:`kernel_profile` (``policy_kernel_profile``)."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -308,15 +328,16 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
            # Verlet lists built per grain per control step over the timed steps (resets' rebuilds included)
            "policy_list_builds_per_grain_step": builds / (soil.num_particles * int(steps))}
     if profile:
+        # the kernels of the policy's own steps (episodes reset as they fall due), the world eager: with the world
+        # alone's profile below, it says whether the gap between the two figures is in the world's work
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out["policy_run_kernel_profile"] = kernel_profile(base.world, lambda: run(1), steps=5)
         # the env's torch work, TorchRL and the actor per control step with the world's step skipped (same
         # state, resets as they fall due): what the policy figure pays on top of the world alone, where it is not
         # overlapped with the world's graph (TorchRL's done.any() syncs once per step)
-        base.world.step = lambda: None
-        try:
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
-        finally:
-            del base.world.step  # the method again, also when a run fails
+        with _world_step_replaced(base.world, lambda: None), torch.no_grad(), \
+                set_exploration_type(ExplorationType.DETERMINISTIC):
+            out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
     if profile and wp.get_device(cfg.device).is_cuda:
         k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
 
@@ -487,6 +508,11 @@ def _top_shares(profile: dict, k: int = 6) -> str:
     return ", ".join(f"{name} {v['share']:.0%}" for name, v in list(profile.items())[:k])
 
 
+def _total_ms(profile: dict) -> float:
+    """GPU ms per control step of a :func:`kernel_profile`, all kernels."""
+    return sum(v["ms"] for v in profile.values())
+
+
 def _main_world(args) -> int:
     envs = [_int("num_envs", x) for x in args.get("num_envs", "2").split(",")]
     sim = args.get("sim", "default")
@@ -530,6 +556,11 @@ def _main_world(args) -> int:
         if "policy_world_env_steps_per_s" in r:
             print(f"      its world alone (graph replay, the bed it left): {r['policy_world_env_steps_per_s']:.1f} "
                   f"env-steps/s; kernel share: {_top_shares(r['policy_kernel_profile'])}")
+        if r.get("policy_run_kernel_profile"):
+            print(f"      kernels while it acts: {_total_ms(r['policy_run_kernel_profile']):.1f} ms per step"
+                  + (f" (the world alone: {_total_ms(r['policy_kernel_profile']):.1f})"
+                     if r.get("policy_kernel_profile") else "")
+                  + f"; kernel share: {_top_shares(r['policy_run_kernel_profile'])}")
         if "policy_host_ms_per_step" in r:
             print(f"      the env, TorchRL and the actor without the world: {r['policy_host_ms_per_step']:.2f} ms per step")
         if r.get("kernel_profile"):

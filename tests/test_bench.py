@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from rockrl import bench
 
 
@@ -43,6 +45,7 @@ def test_train_figure_from_trained_weights_and_bad_bench_values_are_one_line_err
     assert row["policy_env_steps_per_s"] > 0 and row["policy_steps"] == 2
     assert row["policy_list_builds_per_grain_step"] >= 0.0, row
     assert 0.0 < row["policy_host_ms_per_step"] < 1e3, row  # the env's own work, the world skipped
+    assert row["policy_run_kernel_profile"] == {}, row  # CUDA activity timing only (its eager steps ran)
     assert 0.3 < row["policy_asleep_share"] <= 1.0, row  # sleep is the default: the settled bank beds fall asleep
     capsys.readouterr()
     for bad, key in (("steps=ten", "steps"), ("train_iters=1", "train_iters"), ("num_envs=2,x", "num_envs"),
@@ -50,3 +53,32 @@ def test_train_figure_from_trained_weights_and_bad_bench_values_are_one_line_err
         assert bench.main(["part=world", "device=cpu", "sim=ci", "naive=0", "profile=0", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:") and key in err[0], err
+
+
+def test_kernel_profile_steps_the_world_eagerly_and_puts_its_step_back():
+    class World:  # records which step ran: the graph replay (``step``) or the eager one
+        device = "cpu"
+
+        def __init__(self):
+            self.ran = []
+
+        def step(self):
+            self.ran.append("graph")
+
+        def _control_step(self):
+            self.ran.append("eager")
+
+    w = World()
+    assert bench.kernel_profile(w) == {} and w.ran == ["eager"]  # no CUDA activity timing on CPU
+    assert bench.kernel_profile(w, lambda: w.step(), steps=3) == {} and w.ran == ["eager"] * 4
+    w.step()
+    assert w.ran[-1] == "graph"
+
+    def failing_run():
+        w.step()
+        raise RuntimeError("a step failed")
+
+    with pytest.raises(RuntimeError, match="a step failed"):
+        bench.kernel_profile(w, failing_run)
+    w.step()
+    assert w.ran[-2:] == ["eager", "graph"]  # the world's own step again after the failure
