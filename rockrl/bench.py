@@ -332,12 +332,6 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
         # alone's profile below, it says whether the gap between the two figures is in the world's work
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             out["policy_run_kernel_profile"] = kernel_profile(base.world, lambda: run(1), steps=5)
-        # the env's torch work, TorchRL and the actor per control step with the world's step skipped (same
-        # state, resets as they fall due): what the policy figure pays on top of the world alone, where it is not
-        # overlapped with the world's graph (TorchRL's done.any() syncs once per step)
-        with _world_step_replaced(base.world, lambda: None), torch.no_grad(), \
-                set_exploration_type(ExplorationType.DETERMINISTIC):
-            out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
     if profile and wp.get_device(cfg.device).is_cuda:
         k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
 
@@ -347,6 +341,14 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
 
         out["policy_world_env_steps_per_s"] = int(num_envs) * k / _time_runs(world_alone, cfg.device, 3)
         out["policy_kernel_profile"] = kernel_profile(base.world)
+    if profile:
+        # the env's torch work, TorchRL and the actor per control step with the world's step skipped (same
+        # state, resets as they fall due): what the policy figure pays on top of the world alone, where it is not
+        # overlapped with the world's graph (TorchRL's done.any() syncs once per step). Timed last: the episodes
+        # it ends get fresh beds, and the world alone above is to step the beds the policy dug
+        with _world_step_replaced(base.world, lambda: None), torch.no_grad(), \
+                set_exploration_type(ExplorationType.DETERMINISTIC):
+            out["policy_host_ms_per_step"] = 1e3 * _time_runs(lambda: run(10), cfg.device, 3) / 10
     env.close()
     return out
 
@@ -562,7 +564,8 @@ def _main_world(args) -> int:
                      if r.get("policy_kernel_profile") else "")
                   + f"; kernel share: {_top_shares(r['policy_run_kernel_profile'])}")
         if "policy_host_ms_per_step" in r:
-            print(f"      the env, TorchRL and the actor without the world: {r['policy_host_ms_per_step']:.2f} ms per step")
+            print(f"      the env, TorchRL and the actor without the world: {r['policy_host_ms_per_step']:.2f} "
+                  "ms per step")
         if r.get("kernel_profile"):
             print(f"      kernel share: {_top_shares(r['kernel_profile'])}")
     if "out" in args:
