@@ -21,12 +21,12 @@ init_from: null        # train: a checkpoint (.pt or run dir) whose policy/value
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
 episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
 baseline: false        # evaluate: also run the scripted controller (baseline_policy) for comparison
-video: false           # evaluate: also save videos/<scenario>.mp4 and .gif of one episode (rockrl.render)
-env_factory: rockrl.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
-baseline_policy: rockrl.scripted:EarlyCurlCapturePolicy  # "module:callable", called as f(env) -> policy: the scripted controller, curling early (RESULTS.md)
+video: false           # evaluate: also save videos/<scenario>.mp4 and .gif of one episode (rockrl.viz.render)
+env_factory: rockrl.task.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
+baseline_policy: rockrl.task.scripted:EarlyCurlCapturePolicy  # "module:callable", called as f(env) -> policy: the scripted controller, curling early (RESULTS.md)
 # train: the controller that demonstrates (ppo.demo_init) and labels the policy's states (ppo.guidance, DAgger); null =
 # baseline_policy. The early-curl strategy with its phase read from the observation alone (RESULTS.md)
-teacher_policy: rockrl.scripted:MemorylessCapturePolicy
+teacher_policy: rockrl.task.scripted:MemorylessCapturePolicy
 
 # Multi-GPU training (rockrl.train): one process per GPU, each with its own World of sim.num_envs envs and
 # its own collector; PPO gradients averaged over ranks every minibatch (NCCL on CUDA, gloo on CPU); rank 0

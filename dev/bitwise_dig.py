@@ -31,7 +31,7 @@ def digest(a) -> str:
 def run() -> dict:
     from rockrl.config import compose, from_container
     from rockrl.evaluate import SHIPPED_POLICY, policy_and_env
-    from rockrl.checkpoint import load_checkpoint
+    from rockrl.util.checkpoint import load_checkpoint
     from rockrl.config import load_callable
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 

@@ -1,7 +1,7 @@
 """rockrl: learn to capture large rocks with a standard excavator bucket on GPU DEM soil.
 
-Pipeline: conf/ (Hydra) -> rockrl.env.RockCaptureEnv (TorchRL) -> rockrl.sim.World (Warp kernels).
-`rockrl.sim` knows nothing of torch or RL; `rockrl.env` knows nothing of PPO; entry points compose.
+Pipeline: conf/ (Hydra) -> rockrl.task.env.RockCaptureEnv (TorchRL) -> rockrl.sim.World (Warp kernels).
+`rockrl.sim` knows nothing of torch or RL; `rockrl.task.env` knows nothing of PPO; entry points compose.
 """
 
 __version__ = "0.1.0"

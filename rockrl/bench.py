@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from rockrl.errors import CheckpointError, ConfigError, RockRLError
+from rockrl.util.errors import CheckpointError, ConfigError, RockRLError
 from rockrl.sim.contact import ContactMaterial, contact_force
 from rockrl.sim.dem import INTEGRATE_KERNELS, SoilDEM, plane_contact_wrench
 from rockrl.sim.warp_utils import resolve_device
@@ -299,9 +299,9 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from rockrl.checkpoint import load_checkpoint
+    from rockrl.util.checkpoint import load_checkpoint
     from rockrl.config import compose, resolve_runtime
-    from rockrl.env import make_env
+    from rockrl.task.env import make_env
     from rockrl.evaluate import policy_and_env
 
     cfg = resolve_runtime(compose(list(overrides) + [f"device={device}", f"sim.num_envs={num_envs}"]))
@@ -531,7 +531,7 @@ def _main_world(args) -> int:
 
     policy = args.get("policy")
     if policy is not None:  # checked before the first row's world bench, not after it
-        from rockrl.checkpoint import load_checkpoint
+        from rockrl.util.checkpoint import load_checkpoint
 
         try:
             load_checkpoint(policy)

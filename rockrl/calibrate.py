@@ -39,7 +39,7 @@ import numpy as np
 import warp as wp
 from omegaconf import DictConfig, OmegaConf
 
-from rockrl.errors import require
+from rockrl.util.errors import require
 from rockrl.sim.bed import generate_beds
 from rockrl.sim.dem import SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial

@@ -24,7 +24,7 @@ from typing import Optional
 from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
-from rockrl.errors import ConfigError, require
+from rockrl.util.errors import ConfigError, require
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 """The repository's conf/ directory (requires a source checkout or an editable install)."""
@@ -184,9 +184,9 @@ class TopLevelConfig:
     episodes: Optional[int] = None
     baseline: bool = False
     video: bool = False
-    env_factory: str = "rockrl.env:make_env"
-    baseline_policy: str = "rockrl.scripted:EarlyCurlCapturePolicy"
-    teacher_policy: Optional[str] = "rockrl.scripted:MemorylessCapturePolicy"
+    env_factory: str = "rockrl.task.env:make_env"
+    baseline_policy: str = "rockrl.task.scripted:EarlyCurlCapturePolicy"
+    teacher_policy: Optional[str] = "rockrl.task.scripted:MemorylessCapturePolicy"
 
 
 SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,
@@ -290,7 +290,7 @@ def validate(cfg: DictConfig) -> DictConfig:
             "must be [low, high] with low <= high", list(r.rock_x_range))
     require(r.drop_height >= 0, "randomization.drop_height", "must be >= 0 m", r.drop_height)
     require(r.geometry == "uniform", "randomization.geometry", "must be uniform", r.geometry)
-    from rockrl.randomization import ContactRandomization
+    from rockrl.task.randomization import ContactRandomization
 
     ContactRandomization.from_cfg(r.contact)  # ranges of the contact multipliers: [low, high], 0 <= low <= high
 
@@ -442,16 +442,22 @@ def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
     return cfg
 
 
+# module paths of rockrl 0.1 before its layers became subpackages, as configs saved with older checkpoints name them
+LEGACY_MODULES = {"rockrl.env": "rockrl.task.env", "rockrl.scripted": "rockrl.task.scripted"}
+
+
 def load_callable(spec: str, key: str):
-    """Import ``"module:callable"``; a missing module or attribute is a ConfigError naming ``key``."""
+    """Import ``"module:callable"``; a missing module or attribute is a ConfigError naming ``key``. A module path of
+    an older layout (``LEGACY_MODULES``, e.g. ``rockrl.env:make_env`` in a saved config) loads from its new place."""
     import importlib
 
     module_name, _, attr = str(spec).partition(":")
+    module_name = LEGACY_MODULES.get(module_name, module_name)
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
         if exc.name and module_name.startswith(exc.name):
-            hint = " (RockCaptureEnv has not landed in this checkout)" if module_name == "rockrl.env" else ""
+            hint = " (RockCaptureEnv has not landed in this checkout)" if module_name == "rockrl.task.env" else ""
             raise ConfigError(f"{key}: module {module_name!r} not found{hint}, got {spec!r}") from None
         raise
     try:
@@ -516,13 +522,13 @@ def user_errors_exit():
 
     Used around Hydra apps and inside their task functions (Hydra would otherwise add its own
     "Error executing job" line): RockRLError, Hydra composition/override errors, OmegaConf errors,
-    and a missing ``rockrl.env``.
+    and a missing ``rockrl.task.env``.
     """
     import sys
 
     from hydra.errors import HydraException
 
-    from rockrl.errors import RockRLError
+    from rockrl.util.errors import RockRLError
 
     try:
         yield

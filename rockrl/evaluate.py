@@ -13,7 +13,7 @@ scenario; every env contributes the same number of episodes, ceil(episodes / num
 - ``eval.json``: per scenario (and per baseline scenario when baseline=true) episodes, success_rate,
   success_ci95 [low, high] (Wilson), reward_mean, reward_std (sample std, ddof=1), ever_success_rate,
   time_to_goal_mean/std (s, over episodes that reached C_goal), max_tilt_mean/max (rad),
-  rock_thrown_rate, energy_mean (kJ), length_mean, figure, and the safety metrics (rockrl.safety):
+  rock_thrown_rate, energy_mean (kJ), length_mean, figure, and the safety metrics (rockrl.task.safety):
   max_bucket_speed_near_cabin_mean/max (m/s, within task.cabin_radius of the swing pin),
   max_force_ratio_mean/max (largest cylinder force / relief capacity), energy_std.
 - ``eval_table.md``: the paper-style table (also printed).
@@ -44,13 +44,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from rockrl import ppo as P
-from rockrl.checkpoint import load_checkpoint
-from rockrl.demos import controller_for
+from rockrl.learn import ppo as P
+from rockrl.util.checkpoint import load_checkpoint
+from rockrl.learn.demos import controller_for
 from rockrl.config import CONF_DIR, compose, from_container, load_callable, resolve_runtime, run_cli, user_errors_exit, validate
-from rockrl.errors import CheckpointError, require
-from rockrl.plots import plot_episode
-from rockrl.stats import mean_std, wilson_interval
+from rockrl.util.errors import CheckpointError, require
+from rockrl.viz.plots import plot_episode
+from rockrl.util.stats import mean_std, wilson_interval
 
 RECORD_ENVS = 4  # envs whose per-step trajectories are recorded for the figures
 # the trained policy shipped with the repo (weights + the config it was trained with): evaluated when no
@@ -220,8 +220,7 @@ def pick_episode(trajectories: list[dict], rng: np.random.Generator) -> dict | N
 
 def human_summary(run_dir: str | Path) -> dict | None:
     """Summary of the episodes ``python -m rockrl.teleop`` recorded under <run_dir>/episodes/human; None if none."""
-    from rockrl.replay import load_rows
-    from rockrl.teleop import HUMAN_EPISODE_DIR
+    from rockrl.replay import HUMAN_EPISODE_DIR, load_rows
 
     rows = load_rows(Path(run_dir) / HUMAN_EPISODE_DIR)
     return summarise(rows) if rows else None
@@ -231,8 +230,8 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
              make_baseline: Callable | None = None) -> dict:
     """Evaluate cfg.checkpoint on each (name, cfg) scenario; writes eval.json, eval_table.md, figures.
 
-    ``make_env(cfg)`` defaults to cfg.env_factory (rockrl.env:make_env); ``make_baseline(env)`` (used
-    when cfg.baseline) to cfg.baseline_policy (rockrl.scripted:EarlyCurlCapturePolicy), called with the env. Returns the eval.json content.
+    ``make_env(cfg)`` defaults to cfg.env_factory (rockrl.task.env:make_env); ``make_baseline(env)`` (used
+    when cfg.baseline) to cfg.baseline_policy (rockrl.task.scripted:EarlyCurlCapturePolicy), called with the env. Returns the eval.json content.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

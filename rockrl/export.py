@@ -4,7 +4,7 @@ The exported graph is the deterministic controller end to end, in the machine's 
 
     input  ``observation``    float32 [B, 17]  raw o_t: cylinder positions (m), speeds (m/s), forces (kN),
                                                 bucket centre, rock CoM, goal (x, z; m, base frame), pitch,
-                                                roll (rad) -- the layout of rockrl.env's table
+                                                roll (rad) -- the layout of rockrl.task.env's table
     output ``action``         float32 [B, 3]   normalised boom/arm/bucket command in [-1, 1]
     output ``cylinder_speed`` float32 [B, 3]   the same in m/s (action x task.action_scale)
 
@@ -29,11 +29,11 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from rockrl import ppo as P
-from rockrl.checkpoint import load_checkpoint
+from rockrl.learn import ppo as P
+from rockrl.util.checkpoint import load_checkpoint
 from rockrl.config import from_container
-from rockrl.env import normalise_observation, observation_bounds
-from rockrl.errors import ConfigError, RockRLError, require
+from rockrl.task.env import normalise_observation, observation_bounds
+from rockrl.util.errors import ConfigError, RockRLError, require
 
 
 class DeployedController(nn.Module):
@@ -47,7 +47,7 @@ class DeployedController(nn.Module):
         self.register_buffer("action_scale", torch.as_tensor(list(action_scale), dtype=torch.float32))
 
     def normalise(self, observation: torch.Tensor) -> torch.Tensor:
-        """Raw o_t -> the policy's [-1, 1] input, as the env computes it (rockrl.env.normalise_observation)."""
+        """Raw o_t -> the policy's [-1, 1] input, as the env computes it (rockrl.task.env.normalise_observation)."""
         return normalise_observation(observation, self.obs_lo, self.obs_hi)
 
     def forward(self, observation: torch.Tensor):
@@ -59,8 +59,8 @@ def mean_network(actor) -> nn.Module:
     """The MLP that maps the normalised observation to the Gaussian's mean (the deterministic action)."""
     for m in actor.modules():
         if isinstance(m, nn.Sequential) and m and isinstance(m[0], nn.Sequential):
-            return m[0]  # Sequential(mlp, AddStateIndependentNormalScale): rockrl.ppo.make_actor
-    raise ConfigError("export: the actor has no MLP mean network (rockrl.ppo.make_actor layout)")
+            return m[0]  # Sequential(mlp, AddStateIndependentNormalScale): rockrl.learn.ppo.make_actor
+    raise ConfigError("export: the actor has no MLP mean network (rockrl.learn.ppo.make_actor layout)")
 
 
 def load_controller(checkpoint: str | Path) -> tuple[DeployedController, object, dict]:

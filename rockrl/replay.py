@@ -1,4 +1,4 @@
-"""Recorded episodes (human or agent): one ``.npz`` per episode, re-rendered to video by ``rockrl.render``.
+"""Recorded episodes (human or agent): one ``.npz`` per episode, re-rendered to video by ``rockrl.viz.render``.
 
     python -m rockrl.replay outputs/run/episodes/human/episode_000.npz [more.npz ...] [--out DIR]
         [--formats mp4,gif] [--colour-by speed|depth]
@@ -15,11 +15,11 @@ Episode file (``np.savez_compressed``; FORMAT_VERSION 1), T control steps, F ren
 | ``step.reward``    | (T,)         | paper reward                                                          |
 | ``step.raw.<k>``   | (T, n)       | every ("raw", k) of the env (SI units, kN): q, rock_pos, goal, ...    |
 | ``frame.step``     | (F,)         | control step of each frame (0 = the reset state)                      |
-| ``frame.<k>``      | (F, ...)     | Scene fields (rockrl.render.Scene): soil_pos float16 (P, 3) world m,  |
+| ``frame.<k>``      | (F, ...)     | Scene fields (rockrl.viz.render.Scene): soil_pos float16 (P, 3) world m,  |
 |                    |              | soil_speed float16 m/s, rock_sphere_pos, bucket_xform, pitch_roll,    |
 |                    |              | goal, t, q; ``frame.links.<name>`` (F, n, 2) base-frame polylines        |
 | ``const.<k>``      |              | soil_radius (P,), rock_sphere_radius (S,)                             |
-| ``stage.<k>``      |              | rockrl.render.Stage (bed box, bucket section/vertices, delta_prox)    |
+| ``stage.<k>``      |              | rockrl.viz.render.Stage (bed box, bucket section/vertices, delta_prox)    |
 
 A frame is kept every ``frame_stride`` control steps and at the last step (60 Hz control, stride 2:
 30 frames/s of simulated time). Soil positions are float16 (about 4 mm resolution at |x| < 16 m).
@@ -35,10 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rockrl.errors import AssetError, ConfigError, require
-from rockrl.render import Layout, Scene, Stage, render_frame, scene_from_world, stage_from_world, write_video
+from rockrl.util.errors import AssetError, ConfigError, require
+from rockrl.viz.render import Layout, Scene, Stage, render_frame, scene_from_world, stage_from_world, write_video
 
 FORMAT_VERSION = 1
+HUMAN_EPISODE_DIR = Path("episodes") / "human"  # under a run dir: the episodes python -m rockrl.teleop recorded
 SCENE_FRAME_KEYS = ("soil_pos", "soil_speed", "rock_sphere_pos", "bucket_xform", "pitch_roll", "goal", "t", "q")
 
 
@@ -58,7 +59,7 @@ class EpisodeRecorder:
         from rockrl.sim.excavator import Excavator
 
         base = getattr(env, "base_env", env)
-        require(hasattr(base, "world"), "env_factory", "recording needs rockrl.env.RockCaptureEnv (a World to snapshot)")
+        require(hasattr(base, "world"), "env_factory", "recording needs rockrl.task.env.RockCaptureEnv (a World to snapshot)")
         require(int(frame_stride) >= 1, "frame_stride", "must be >= 1", frame_stride)
         self.base, self.world = base, base.world
         self.i, self.stride = int(env_index), int(frame_stride)
@@ -153,7 +154,7 @@ def load_episode(path) -> dict:
 
 
 def scenes(episode: dict):
-    """The recorded frames as rockrl.render.Scene objects."""
+    """The recorded frames as rockrl.viz.render.Scene objects."""
     fr, c = episode["frame"], episode["const"]
     for j in range(len(fr["step"])):
         yield Scene(soil_pos=fr["soil_pos"][j].astype(np.float32), soil_speed=fr["soil_speed"][j].astype(np.float32),

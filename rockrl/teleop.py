@@ -13,7 +13,7 @@ cancel. Upper row extends, lower row retracts:
 | bucket | R         (curl)     | F         (dump)    |
 
 Esc or closing the window quits (an unfinished episode is discarded). The window shows the side and top
-views of ``rockrl.render`` (goal square in green, rock in red) at the control rate (60 Hz: real time when
+views of ``rockrl.viz.render`` (goal square in green, rock in red) at the control rate (60 Hz: real time when
 the simulator keeps up; the status line shows the achieved rate).
 
 The scenario defaults to ``+scenario=human`` (training conditions), one env. Each finished episode is
@@ -39,11 +39,10 @@ import torch
 from omegaconf import DictConfig, open_dict
 
 from rockrl.config import CONF_DIR, resolve_runtime, run_cli, user_errors_exit, validate
-from rockrl.errors import require
-from rockrl.render import Layout, render_frame
-from rockrl.replay import EpisodeRecorder, load_rows, save_episode
+from rockrl.util.errors import require
+from rockrl.viz.render import Layout, render_frame
+from rockrl.replay import HUMAN_EPISODE_DIR, EpisodeRecorder, load_rows, save_episode
 
-HUMAN_EPISODE_DIR = Path("episodes") / "human"
 DEFAULT_EPISODES = 10
 STATUS_HEIGHT = 24  # px, status line under the views
 # key name (pygame.key.key_code) -> (joint index, action sign)

@@ -15,7 +15,7 @@ writes into that run dir: the saved config is reused, single-key overrides on th
 applied on top (e.g. a larger ppo.total_steps), group overrides must match the saved choices; the device
 and the distributed block are run-time choices (taken from the command line, not the saved run).
 
-Multi-GPU (rockrl.distributed): ``torchrun --nproc_per_node=K -m rockrl.train ...`` or
+Multi-GPU (rockrl.learn.distributed): ``torchrun --nproc_per_node=K -m rockrl.train ...`` or
 ``python -m rockrl.train distributed=true [distributed.nproc=K]``; one World per GPU, gradients averaged.
 """
 
@@ -36,16 +36,16 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from rockrl import demos
-from rockrl import distributed as D
-from rockrl import ppo as P
-from rockrl.cfgutil import with_num_envs
-from rockrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from rockrl.learn import demos
+from rockrl.learn import distributed as D
+from rockrl.learn import ppo as P
+from rockrl.util.cfg import with_num_envs
+from rockrl.util.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from rockrl.config import (CONF_DIR, _group_names, from_container, load_callable, resolve_runtime, run_cli, to_container,
                            user_errors_exit, validate)
-from rockrl.errors import CheckpointError, ConfigError, require
-from rockrl.reward import CurriculumSchedule
-from rockrl.stats import EpisodeWindow
+from rockrl.util.errors import CheckpointError, ConfigError, require
+from rockrl.task.reward import CurriculumSchedule
+from rockrl.util.stats import EpisodeWindow
 
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy")
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
@@ -169,9 +169,9 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
           overrides: list[str] | None = None, choices: dict | None = None) -> dict:
     """Train PPO with ``cfg``; returns a summary dict (run_dir, frames, iteration, checkpoint, ...).
 
-    ``make_env(cfg) -> EnvBase`` defaults to cfg.env_factory (``rockrl.env:make_env``). ``overrides``/``choices`` are the
+    ``make_env(cfg) -> EnvBase`` defaults to cfg.env_factory (``rockrl.task.env:make_env``). ``overrides``/``choices`` are the
     command line's (Hydra) overrides and group choices, used to resume (``cfg.resume``).
-    With ``distributed.enabled`` (and no torchrun environment) this spawns the ranks (rockrl.distributed.launch)
+    With ``distributed.enabled`` (and no torchrun environment) this spawns the ranks (rockrl.learn.distributed.launch)
     and returns rank 0's summary; under torchrun each rank calls this and only rank 0 writes files.
     """
     validate(cfg)
@@ -179,7 +179,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
     if cfg.get("distributed") is not None and cfg.distributed.enabled and D.launched_ranks() is None \
             and D.nproc_from(cfg) > 1:
-        return D.launch(cfg, run_dir, make_env=make_env, overrides=overrides, choices=choices)
+        return D.launch(train, cfg, run_dir, make_env=make_env, overrides=overrides, choices=choices)
     dist = D.setup(cfg)
     run_dir = Path(D.broadcast_object(dist, str(run_dir)))  # rank 0's (torchrun: Hydra dirs may differ)
     ckpt = None
@@ -238,7 +238,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.get("init_from") else None
     if init is not None:  # fine-tune: the weights of another run (e.g. assets/policies/rockrl_ppo.pt), nothing else
         load_weights(init, cfg.init_from, actor, critic)
-    if ckpt is None and init is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.demos)
+    if ckpt is None and init is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.learn.demos)
         demo_stats = demos.warm_start(actor, critic, cfg, make_env, device)
         if main:
             (run_dir / "demo_init.json").write_text(json.dumps(demo_stats, indent=2))
@@ -372,7 +372,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     env.close()
     D.shutdown(dist)
     if log.plots and metrics_csv and (run_dir / "metrics.csv").is_file():
-        from rockrl.plots import plot_training_curves
+        from rockrl.viz.plots import plot_training_curves
 
         plot_training_curves(run_dir / "metrics.csv", run_dir / "training_curves.png")
     summary = {"run_dir": str(run_dir), "frames": frames, "iteration": iteration, "checkpoint": str(path),

@@ -6,7 +6,7 @@ Examples::
     python -m rockrl.train_sb3 sim=ci sim.num_envs=2 ppo.total_steps=20000 task.failure_penalty=5
 
 Composes conf/config.yaml like rockrl.train; the env is cfg.env_factory (RockCaptureEnv) seen through
-rockrl.gym_adapter.RockCaptureVecEnv (N envs = SB3's n_envs). The ppo group maps onto SB3's PPO (``sb3_ppo_kwargs``):
+rockrl.learn.gym_adapter.RockCaptureVecEnv (N envs = SB3's n_envs). The ppo group maps onto SB3's PPO (``sb3_ppo_kwargs``):
 
 | rockrl ppo.*            | SB3 PPO                                   |
 |-------------------------|-------------------------------------------|
@@ -45,9 +45,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rockrl.config import CONF_DIR, minibatch_size, resolve_runtime, run_cli, user_errors_exit, validate
-from rockrl.errors import ConfigError, require
-from rockrl.reward import CurriculumSchedule
-from rockrl.stats import EpisodeWindow
+from rockrl.util.errors import ConfigError, require
+from rockrl.task.reward import CurriculumSchedule
+from rockrl.util.stats import EpisodeWindow
 from rockrl.train import EPISODE_KEYS, MetricsCSV, seed_everything
 
 MODEL_FILE = "model.zip"
@@ -161,13 +161,13 @@ def _make_callback(run_dir: Path, cfg: DictConfig, vec_env, curriculum, total_it
 def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None) -> dict:
     """Train SB3 PPO with ``cfg``; returns a summary dict (run_dir, frames, iterations, model, success_rate, ...).
 
-    ``make_env(cfg) -> RockCaptureEnv`` defaults to cfg.env_factory (rockrl.env:make_env).
+    ``make_env(cfg) -> RockCaptureEnv`` defaults to cfg.env_factory (rockrl.task.env:make_env).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
 
     from rockrl.config import load_callable
-    from rockrl.gym_adapter import RockCaptureVecEnv
+    from rockrl.learn.gym_adapter import RockCaptureVecEnv
 
     validate(cfg)
     if cfg.scenario.name == "all":
@@ -201,7 +201,7 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
         print(f"interrupted: model {path}", file=sys.stderr)
         raise SystemExit(130)
     if cfg.logger.plots and cfg.logger.csv and (run_dir / "metrics.csv").is_file():
-        from rockrl.plots import plot_training_curves
+        from rockrl.viz.plots import plot_training_curves
 
         plot_training_curves(run_dir / "metrics.csv", run_dir / "training_curves.png")
     w = callback.window

@@ -1,7 +1,7 @@
 """Closed-loop success of the cloned controller:
 ``python scripts/clone_check.py <envs> <dagger rounds> [log_std=a,b,...] [overrides]``.
 
-Runs the warm start of rockrl.train (rockrl.demos.warm_start: clone the scripted controller from one rollout of
+Runs the warm start of rockrl.train (rockrl.learn.demos.warm_start: clone the scripted controller from one rollout of
 <envs> envs, then <dagger rounds> DAgger rounds) and evaluates the cloned policy on <envs> new episodes (other
 seeds): deterministically (the Gaussian's mean, as rockrl.evaluate), and, for each log_std given, sampling the
 Gaussian with that log-std (as PPO explores). Default overrides: sim=ci on the CPU; pass e.g.
@@ -14,11 +14,11 @@ import time
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from rockrl import demos
+from rockrl.learn import demos
 from rockrl import evaluate as E
-from rockrl import ppo as P
+from rockrl.learn import ppo as P
 from rockrl.config import compose, resolve_runtime
-from rockrl.env import make_env
+from rockrl.task.env import make_env
 
 
 def episodes(env, actor, cfg, sampled: bool) -> dict:

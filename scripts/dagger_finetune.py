@@ -3,11 +3,11 @@
 
 Why: PPO with guidance from the early-curl controller is the fine-tune that shipped the policy
 (scripts/device_finetune.sh, GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds
-towards cfg.teacher_policy (default rockrl.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy
+towards cfg.teacher_policy (default rockrl.task.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy
 as teacher, session 14, the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training
 conditions (sand stays unseen), each one rollout of N envs x task.horizon steps in which the policy drives (its
-deterministic mean) and the controller labels every visited state in shadow (rockrl.demos.ShadowLabeller), then the
-actor's mean refitted (MSE, rockrl.demos.fit_actor) on all the labels so far, starting from the current weights, with
+deterministic mean) and the controller labels every visited state in shadow (rockrl.learn.demos.ShadowLabeller), then the
+actor's mean refitted (MSE, rockrl.learn.demos.fit_actor) on all the labels so far, starting from the current weights, with
 the log-std kept. The critic is not touched.
 
 Measured (session 14, CPU, default fidelity, commit 64a8813 + this script: ``... assets/policies/rockrl_ppo.pt
@@ -34,11 +34,11 @@ import time
 import torch
 from tensordict import TensorDict
 
-from rockrl import demos
-from rockrl import ppo as P
-from rockrl.checkpoint import load_checkpoint, save_checkpoint
+from rockrl.learn import demos
+from rockrl.learn import ppo as P
+from rockrl.util.checkpoint import load_checkpoint, save_checkpoint
 from rockrl.config import compose, resolve_runtime, user_errors_exit
-from rockrl.env import make_env
+from rockrl.task.env import make_env
 from rockrl.evaluate import policy_and_env
 
 

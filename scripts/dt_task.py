@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from rockrl.config import compose
-from rockrl.env import ScriptedCapturePolicy, make_env
+from rockrl.task.env import make_env
+from rockrl.task.scripted import ScriptedCapturePolicy
 from rockrl.evaluate import run_episodes, summarise
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from rockrl.config import compose
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 from rockrl.sim.excavator import Excavator, ExcavatorParams
 
 SURFACE_Z = -1.30

@@ -6,8 +6,8 @@ fidelity): the share of (env, check) pairs that rebuild, against the fixed sched
 """
 import sys, time
 from rockrl.config import compose
-from rockrl.env import make_env
-from rockrl.demos import controller_for
+from rockrl.task.env import make_env
+from rockrl.learn.demos import controller_for
 from rockrl.sim.dem import SoilDEM
 from torchrl.envs.utils import step_mdp
 

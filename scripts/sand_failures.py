@@ -3,7 +3,7 @@
     PYTHONPATH=$PWD python scripts/sand_failures.py --scenario sand --batches 6 --envs 4 --seed 0 \
         --out outputs/sand_failures/sand_base.json [--ctrl key=value ...] [hydra overrides ...]
 
-Runs the scripted controller (built as ``rockrl.evaluate baseline=true`` builds it: ``rockrl.demos.controller_for``,
+Runs the scripted controller (built as ``rockrl.evaluate baseline=true`` builds it: ``rockrl.learn.demos.controller_for``,
 or ``ScriptedCapturePolicy(env, **ctrl)`` when ``--ctrl`` gives constructor parameters) on ``batches`` x ``envs``
 episodes at the default simulation fidelity on the CPU. Batch b uses env seed ``seed + b`` (the randomisation
 depends on the seed only, so the same seeds give the same rocks, goals and beds in every material and for every
@@ -30,12 +30,12 @@ import torch
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from rockrl.checkpoint import load_checkpoint
+from rockrl.util.checkpoint import load_checkpoint
 from rockrl.config import compose, resolve_runtime
-from rockrl.demos import controller_for
-from rockrl.env import make_env
+from rockrl.learn.demos import controller_for
+from rockrl.task.env import make_env
 from rockrl.evaluate import policy_and_env
-from rockrl.scripted import PHASES, ScriptedCapturePolicy
+from rockrl.task.scripted import PHASES, ScriptedCapturePolicy
 
 IN_BUCKET_DIST = 0.9  # m, rock CoM to bucket centre
 IN_BUCKET_RISE = 0.25  # m, rock CoM above its resting height before the dig

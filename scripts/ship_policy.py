@@ -13,7 +13,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from rockrl.checkpoint import load_checkpoint, save_checkpoint
+from rockrl.util.checkpoint import load_checkpoint, save_checkpoint
 from rockrl.export import export_onnx
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,8 +15,8 @@ import numpy as np
 from torchrl.envs.utils import step_mdp
 
 from rockrl.config import compose
-from rockrl.demos import controller_for
-from rockrl.env import make_env
+from rockrl.learn.demos import controller_for
+from rockrl.task.env import make_env
 
 scen = sys.argv[1] if len(sys.argv) > 1 else "training"
 steps = int(sys.argv[2]) if len(sys.argv) > 2 else 500

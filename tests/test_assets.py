@@ -1,4 +1,4 @@
-"""Rock meshes, mass properties, sphere clumps, the bucket mesh (rockrl.assets, scripts/make_rocks.py)."""
+"""Rock meshes, mass properties, sphere clumps, the bucket mesh (rockrl.sim.geometry, scripts/make_rocks.py)."""
 
 from pathlib import Path
 
@@ -7,11 +7,11 @@ import pytest
 import trimesh
 from omegaconf import OmegaConf
 
-from rockrl.assets import (
+from rockrl.sim.geometry import (
     ClumpSettings, RockSet, bucket_profile, distance_to_surface, heap_volume_1to1, load_rock_mesh,
     make_bucket_mesh, mass_properties, point_in_cavity, points_inside, rock_shape_from_mesh, winding_number,
 )
-from rockrl.errors import AssetError, ConfigError
+from rockrl.util.errors import AssetError, ConfigError
 from scripts_loader import load_script
 
 REPO = Path(__file__).resolve().parents[1]

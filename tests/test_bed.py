@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from rockrl.errors import AssetError
+from rockrl.util.errors import AssetError
 from rockrl.sim.bed import BedBank, mean_particle_volume, particles_per_env, spatial_order
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial, load_material_cfg

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 from rockrl.sim.contact import (
     damping_ratio_for_restitution,
     damping_ratio_unclamped,

@@ -423,7 +423,7 @@ def test_rebuild_matches_brute_force_lists_and_carries_history_by_neighbour(max_
 
 
 def test_max_neighbors_above_the_kernel_limit_is_a_config_error():
-    from rockrl.errors import ConfigError
+    from rockrl.util.errors import ConfigError
     from rockrl.sim.dem import MAX_NEIGHBORS_LIMIT
 
     with pytest.raises(ConfigError, match="max_neighbors"):
@@ -465,7 +465,7 @@ def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device, che
     at_rebuild = adaptive.pos_at_rebuild.numpy().reshape(2, n, 3)
     assert np.array_equal(at_rebuild[0], start.reshape(2, n, 3)[0])  # the quiet env kept its lists
     assert not np.array_equal(at_rebuild[1], start.reshape(2, n, 3)[1])  # the moving one was rebuilt
-    from rockrl.errors import ConfigError
+    from rockrl.util.errors import ConfigError
 
     with pytest.raises(ConfigError, match="sim.neighbor.check_interval"):
         SoilDEM(1, n, dirt(), BOX, {"neighbor": {"rebuild": "adaptive", "check_interval": 10 * fixed.rebuild_interval}},
@@ -499,7 +499,7 @@ def test_local_rebuild_gives_the_adaptive_motion_with_lists_exact_at_the_referen
         assert np.array_equal(getattr(adaptive, k).numpy(), getattr(local, k).numpy()), k
     assert local.skin_violation_count.numpy().tolist() == [0, 0]
     assert np.array_equal(local.list_builds.numpy()[:16], builds_at_rest)  # the env at rest rebuilt no list
-    from rockrl.errors import ConfigError
+    from rockrl.util.errors import ConfigError
 
     for bad in (0.0, 1.5):
         with pytest.raises(ConfigError, match="sim.neighbor.reset_share"):

@@ -1,4 +1,4 @@
-"""Warm start from demonstrations (rockrl.demos): segmentation, returns, cloning, and the train hook."""
+"""Warm start from demonstrations (rockrl.learn.demos): segmentation, returns, cloning, and the train hook."""
 
 import json
 
@@ -8,10 +8,10 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
-from rockrl import demos
-from rockrl import ppo as P
+from rockrl.learn import demos
+from rockrl.learn import ppo as P
 from rockrl.config import compose
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 from rockrl.train import train
 
 
@@ -83,7 +83,7 @@ def test_train_warm_starts_from_the_scripted_controller(tmp_path):
     seen = {}
 
     def recording_controller(env):  # the configured controller, with its demonstrations recorded
-        from rockrl.env import ScriptedCapturePolicy
+        from rockrl.task.scripted import ScriptedCapturePolicy
 
         pol = ScriptedCapturePolicy(env)
 
@@ -94,7 +94,7 @@ def test_train_warm_starts_from_the_scripted_controller(tmp_path):
             return td
         return call
 
-    import rockrl.demos as D
+    import rockrl.learn.demos as D
     orig = D.load_callable
     D.load_callable = lambda path, key: recording_controller if key == "teacher_policy" else orig(path, key)
     try:
@@ -215,7 +215,7 @@ def test_train_with_guidance_logs_the_term(tmp_path):
 def test_dagger_finetune_script_refits_the_policy_only(tmp_path):
     """scripts/dagger_finetune.py: one DAgger round (the shipped policy drives, the controller labels) refits the
     actor towards the labels (lower MSE after than before), keeps its log-std and leaves the critic as it was."""
-    from rockrl.checkpoint import load_checkpoint
+    from rockrl.util.checkpoint import load_checkpoint
     from rockrl.evaluate import SHIPPED_POLICY
     from scripts_loader import load_script
 
@@ -235,8 +235,8 @@ def test_dagger_finetune_script_refits_the_policy_only(tmp_path):
 def test_teacher_is_the_memoryless_controller_unless_configured_otherwise():
     """ppo.demo_init and ppo.guidance learn from cfg.teacher_policy (default: the memoryless early-curl controller);
     null falls back to baseline_policy; a bad path is a one-line error naming the key."""
-    from rockrl.env import make_env
-    from rockrl.scripted import EarlyCurlCapturePolicy, MemorylessCapturePolicy
+    from rockrl.task.env import make_env
+    from rockrl.task.scripted import EarlyCurlCapturePolicy, MemorylessCapturePolicy
 
     cfg = compose(["sim=ci", "device=cpu"])
     env = make_env(cfg, num_envs=1, device="cpu")
@@ -244,4 +244,4 @@ def test_teacher_is_the_memoryless_controller_unless_configured_otherwise():
     assert type(demos.controller_for(env, cfg)) is EarlyCurlCapturePolicy  # the evaluation's baseline
     assert type(demos.teacher_for(env, compose(["sim=ci", "device=cpu", "teacher_policy=null"]))) is EarlyCurlCapturePolicy
     with pytest.raises(ConfigError, match="teacher_policy"):
-        demos.teacher_for(env, compose(["sim=ci", "device=cpu", "teacher_policy=rockrl.scripted:NoSuchPolicy"]))
+        demos.teacher_for(env, compose(["sim=ci", "device=cpu", "teacher_policy=rockrl.task.scripted:NoSuchPolicy"]))

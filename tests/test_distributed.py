@@ -1,4 +1,4 @@
-"""Multi-process PPO (rockrl.distributed) on CPU with gloo: 2 ranks, 1 env each.
+"""Multi-process PPO (rockrl.learn.distributed) on CPU with gloo: 2 ranks, 1 env each.
 
 The spawn path (``distributed=true``) trains; the torchrun path (``python -m torch.distributed.run``)
 resumes the same run. Both ranks must end with bit-identical weights (the checkpoint stores every rank's
@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from rockrl import distributed as D
+from rockrl.learn import distributed as D
 from rockrl import train as T
-from rockrl.checkpoint import load_checkpoint
+from rockrl.util.checkpoint import load_checkpoint
 from rockrl.config import compose, normalise_overrides
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 
 try:
     from test_config import make_conf_copy

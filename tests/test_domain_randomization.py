@@ -1,4 +1,4 @@
-"""Domain randomisation of the contact parameters (rockrl.randomization, randomization.contact): per-env
+"""Domain randomisation of the contact parameters (rockrl.task.randomization, randomization.contact): per-env
 multipliers of soil-soil friction/cohesion (rockrl.sim.dem) and rock-soil/rock-steel friction (rockrl.sim.world)."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from rockrl.config import compose
-from rockrl.env import make_env
-from rockrl.errors import ConfigError
-from rockrl.randomization import CONTACT_SCALE_NAMES, ContactRandomization, sample_contact_scales
-from rockrl.scripted import level_bucket_angle, wrap_angle
+from rockrl.task.env import make_env
+from rockrl.util.errors import ConfigError
+from rockrl.task.randomization import CONTACT_SCALE_NAMES, ContactRandomization, sample_contact_scales
+from rockrl.task.scripted import level_bucket_angle, wrap_angle
 from rockrl.sim.contact import make_contact_material
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.excavator import Excavator

@@ -11,9 +11,9 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from rockrl.config import compose
-from rockrl.env import RockCaptureEnv, make_env
-from rockrl.randomization import RandomizationParams, initial_q_from_table, project_onto_disc, sample_goal
-from rockrl.reward import RewardParams, goal_condition, paper_reward
+from rockrl.task.env import RockCaptureEnv, make_env
+from rockrl.task.randomization import RandomizationParams, initial_q_from_table, project_onto_disc, sample_goal
+from rockrl.task.reward import RewardParams, goal_condition, paper_reward
 
 
 @pytest.fixture(scope="module")
@@ -151,10 +151,11 @@ def test_random_policy_runs_two_episodes():
 
 
 def test_scripted_controller_captures_and_carries_rocks():
-    """The hand-written baseline (rockrl.scripted) reaches C_goal at the end of some episodes: the env is
+    """The hand-written baseline (rockrl.task.scripted) reaches C_goal at the end of some episodes: the env is
     solvable by a simple strategy (sim=ci, 4 envs, seed 0; 3/4 when written; default fidelity: see the notes)."""
     from rockrl.config import compose
-    from rockrl.env import ScriptedCapturePolicy, make_env
+    from rockrl.task.env import make_env
+    from rockrl.task.scripted import ScriptedCapturePolicy
     from rockrl.evaluate import run_episodes
 
     cfg = compose(["sim=ci"])

@@ -11,7 +11,7 @@ import pytest
 import warp as wp
 from omegaconf import OmegaConf
 
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 from rockrl.sim import excavator as exc
 from rockrl.sim.warp_utils import init_warp
 
@@ -440,8 +440,8 @@ def test_goal_region_reachable_with_a_level_bucket(params, machine):
     """The paper's goal (x, z) ~ (-7.0, 1.5) on a 0.3 m disc, reached within 0.2 m: the bucket's cavity centre
     (where a carried rock sits) must get to x >= -6.5 at z = 1.5 +- 0.15 with the mouth within 0.45 rad of level
     (a rock stays in). The first linkage fit stopped at -8.1 m (arm cylinder too short to fold the arm in)."""
-    from rockrl.assets import make_bucket_mesh
-    from rockrl.scripted import level_bucket_angle
+    from rockrl.sim.geometry import make_bucket_mesh
+    from rockrl.task.scripted import level_bucket_angle
 
     c = make_bucket_mesh(**params.bucket_mesh_kwargs()).cavity_centre
     level = level_bucket_angle(params.tip_radius)

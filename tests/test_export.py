@@ -6,8 +6,8 @@ import torch
 from tensordict import TensorDict
 
 from rockrl import export as X
-from rockrl import ppo as P
-from rockrl.checkpoint import rng_state, save_checkpoint
+from rockrl.learn import ppo as P
+from rockrl.util.checkpoint import rng_state, save_checkpoint
 from rockrl.config import compose, to_container
 
 ort = pytest.importorskip("onnxruntime")
@@ -30,7 +30,7 @@ def test_onnx_controller_matches_the_torch_actor_in_machine_units(tmp_path):
     report = X.export_onnx(tmp_path / "ck.pt", tmp_path / "policy.onnx", samples=512)
     assert report["max_abs_action_diff"] <= 1e-4 and report["samples"] == 515
     # independent check on raw observations in SI units: normalise with the env's bounds by hand
-    from rockrl.env import observation_bounds
+    from rockrl.task.env import observation_bounds
     from rockrl.sim.excavator import ExcavatorParams
 
     lo, hi = observation_bounds(ExcavatorParams.from_cfg(cfg.machine))

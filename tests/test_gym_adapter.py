@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from rockrl.config import compose, resolve_runtime
-from rockrl.env import EPISODE_KEYS, make_env
-from rockrl.errors import ConfigError
-from rockrl.gym_adapter import RockCaptureGymEnv, RockCaptureVecEnv
+from rockrl.task.env import EPISODE_KEYS, make_env
+from rockrl.util.errors import ConfigError
+from rockrl.learn.gym_adapter import RockCaptureGymEnv, RockCaptureVecEnv
 from rockrl.train_sb3 import MODEL_FILE, sb3_ppo_kwargs, train_sb3
 
 HORIZON = 6

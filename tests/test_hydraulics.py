@@ -1,4 +1,4 @@
-"""Flow- and power-limited hydraulic supply (rockrl.realism.PumpLimit, realism.hydraulics)."""
+"""Flow- and power-limited hydraulic supply (rockrl.task.realism.PumpLimit, realism.hydraulics)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from rockrl.config import compose
-from rockrl.env import make_env
-from rockrl.errors import ConfigError
-from rockrl.realism import Actuation, HydraulicParams, PumpLimit, RealismParams
+from rockrl.task.env import make_env
+from rockrl.util.errors import ConfigError
+from rockrl.task.realism import Actuation, HydraulicParams, PumpLimit, RealismParams
 from rockrl.sim.excavator import ExcavatorParams
 
 P_RELIEF = 35.0e6  # Pa, conf/machine/cat365.yaml

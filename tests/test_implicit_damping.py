@@ -9,7 +9,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from rockrl.config import CONF_DIR
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 from rockrl.sim.bed import BedBank
 from rockrl.sim.contact import implicit_damping_ratio_host
 from rockrl.sim.dem import SoilDEM

@@ -14,11 +14,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import set_recurrent_mode
 
 from rockrl import evaluate as E
-from rockrl import ppo as P
+from rockrl.learn import ppo as P
 from rockrl import train as T
-from rockrl.checkpoint import load_checkpoint
+from rockrl.util.checkpoint import load_checkpoint
 from rockrl.config import compose, resolve_runtime
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 
 try:
     from test_config import make_conf_copy

@@ -1,4 +1,4 @@
-"""Sim-to-real features (rockrl.realism): dead time, first-order lag, observation noise, rock estimate."""
+"""Sim-to-real features (rockrl.task.realism): dead time, first-order lag, observation noise, rock estimate."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from rockrl.config import compose
-from rockrl.env import make_env
-from rockrl.errors import ConfigError
-from rockrl.realism import Actuation, RealismParams, RockEstimate, observation_noise
+from rockrl.task.env import make_env
+from rockrl.util.errors import ConfigError
+from rockrl.task.realism import Actuation, RealismParams, RockEstimate, observation_noise
 
 DT = 1.0 / 60.0
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from rockrl.config import compose
-from rockrl.env import make_env
-from rockrl.render import (BUCKET_RGB, GOAL_RGB, ROCK_RGB, TRACK_RGB, Layout, Scene, base_xz_to_world,
+from rockrl.task.env import make_env
+from rockrl.viz.render import (BUCKET_RGB, GOAL_RGB, ROCK_RGB, TRACK_RGB, Layout, Scene, base_xz_to_world,
                            bucket_xform_from_kinematics, fill_discs, render_frame, rock_spheres_from_pose, scene_from_world,
                            stage_from_world, write_video)
 from rockrl.replay import load_episode, main as replay_main, record_policy_episode, save_episode, scenes

@@ -10,11 +10,11 @@ import torch
 
 from rockrl import train as T
 from rockrl.config import compose
-from rockrl.env import make_env
-from rockrl.errors import ConfigError
+from rockrl.task.env import make_env
+from rockrl.util.errors import ConfigError
 from rockrl.evaluate import format_table, summarise
-from rockrl.reward import CurriculumSchedule, RewardParams, failure_term
-from rockrl.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
+from rockrl.task.reward import CurriculumSchedule, RewardParams, failure_term
+from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
 
 try:
     from test_train_pipeline import SMALL, PointMassCaptureEnv

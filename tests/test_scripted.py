@@ -1,4 +1,4 @@
-"""The scripted controller's batched form (rockrl.scripted: all envs at once) against the per-env loop it
+"""The scripted controller's batched form (rockrl.task.scripted: all envs at once) against the per-env loop it
 replaced, and the batched linkage kinematics against the scalar numpy reference."""
 
 import numpy as np
@@ -6,12 +6,12 @@ import pytest
 import torch
 
 from rockrl.config import compose
-from rockrl.scripted import APPROACH, CARRY, CURL, DESCEND, DLS_DAMPING, DRAG, ScriptedCapturePolicy, track_tip
+from rockrl.task.scripted import APPROACH, CARRY, CURL, DESCEND, DLS_DAMPING, DRAG, ScriptedCapturePolicy, track_tip
 from rockrl.sim.excavator import Excavator, ExcavatorParams
 
 
 # ------------------------------------------------------------------------------------------------------
-# reference: the per-env loop of rockrl.scripted before it was batched (copied verbatim, scalar helpers
+# reference: the per-env loop of rockrl.task.scripted before it was batched (copied verbatim, scalar helpers
 # included), driven by the policy's own parameters and kept state of its own
 # ------------------------------------------------------------------------------------------------------
 
@@ -185,7 +185,7 @@ def test_batched_controller_matches_the_per_env_loop_on_a_recorded_rollout():
     """300 steps of the controller on sim=ci (4 envs, 250-step episodes: every env restarts once): the recorded
     observations (and episode starts) replayed through the batched act_numpy and the old per-env loop give the
     same phase at every step and the same actions to 1e-9."""
-    from rockrl.env import make_env
+    from rockrl.task.env import make_env
 
     cfg = compose(["sim=ci", "device=cpu", "task.horizon=250"])
     env = make_env(cfg, num_envs=4, device="cpu")
@@ -224,7 +224,7 @@ def _stub_env(params, surface_z=-1.30):
     pivot), without a simulation."""
     from types import SimpleNamespace
 
-    from rockrl.env import observation_bounds
+    from rockrl.task.env import observation_bounds
 
     lo, hi = observation_bounds(params)
     world = SimpleNamespace(machine=params, surface_z=surface_z, pivot=(0.0, 0.0, surface_z))
@@ -234,10 +234,10 @@ def _stub_env(params, surface_z=-1.30):
 
 def test_negative_curl_at_starts_the_curl_before_the_tip_passes_a_pushed_rock(machine):
     """Sand pushes the rock ahead of the cutting edge during the drag (scripts/sand_failures.py), so the tip
-    reaches the rock's centre late. curl_at < 0 (rockrl.scripted.EarlyCurlCapturePolicy: -0.25 m) switches DRAG
+    reaches the rock's centre late. curl_at < 0 (rockrl.task.scripted.EarlyCurlCapturePolicy: -0.25 m) switches DRAG
     to CURL once the tip is within |curl_at| of the rock's x; the default (0) keeps dragging."""
-    from rockrl.env import observation_bounds
-    from rockrl.scripted import EarlyCurlCapturePolicy
+    from rockrl.task.env import observation_bounds
+    from rockrl.task.scripted import EarlyCurlCapturePolicy
 
     p = machine.p
     env = _stub_env(p)
@@ -263,8 +263,8 @@ def test_negative_curl_at_starts_the_curl_before_the_tip_passes_a_pushed_rock(ma
 def _record_early_curl(steps=300):
     """(env, [(observation, episode starts)] of the early-curl controller on sim=ci, 4 envs, 250-step episodes,
     [the phase each step acted in])."""
-    from rockrl.env import make_env
-    from rockrl.scripted import EarlyCurlCapturePolicy
+    from rockrl.task.env import make_env
+    from rockrl.task.scripted import EarlyCurlCapturePolicy
 
     env = make_env(compose(["sim=ci", "device=cpu", "task.horizon=250"]), num_envs=4, device="cpu")
     env.set_seed(0)
@@ -289,7 +289,7 @@ def test_memoryless_controller_is_a_function_of_the_observation_and_follows_the_
     instance. And its phase is the stateful controller's at most steps of those episodes, with all five phases met
     (0.90 of the steps here, 0.97 at the default fidelity: they differ around a switch, mostly where the memoryless
     one starts descending a few steps earlier, RESULTS.md)."""
-    from rockrl.scripted import MemorylessCapturePolicy
+    from rockrl.task.scripted import MemorylessCapturePolicy
 
     env, record, acting = _record_early_curl()
     obs = np.concatenate(record)  # (steps * 4, 17)
@@ -312,9 +312,9 @@ def test_memoryless_controller_captures_and_carries_rocks():
     """Driving (not only labelling), the memoryless controller solves episodes as the stateful one does (sim=ci,
     4 envs, seed 0; both 4/4 when written; at the default fidelity 8/8 in training conditions and 7/8 in sand,
     CPU, RESULTS.md)."""
-    from rockrl.env import make_env
+    from rockrl.task.env import make_env
     from rockrl.evaluate import run_episodes
-    from rockrl.scripted import MemorylessCapturePolicy
+    from rockrl.task.scripted import MemorylessCapturePolicy
 
     cfg = compose(["sim=ci"])
     env = make_env(cfg, num_envs=4, device="cpu")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rockrl.config import compose
-from rockrl.errors import ConfigError
+from rockrl.util.errors import ConfigError
 from rockrl.sim.bed import BedBank
 from rockrl.sim.dem import SoilDEM
 from rockrl.sim.materials import SoilMaterial

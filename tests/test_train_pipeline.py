@@ -3,7 +3,7 @@
 The real RockCaptureEnv is slow on CPU, so these tests drive the pipeline through its env_factory
 hook with a stand-in (PointMassCaptureEnv, defined here and nowhere in rockrl/) that has the same
 keys, shapes and per-episode info as the env contract. ``test_real_env_smoke`` runs the real env
-with sim=ci once rockrl.env and its configs are present.
+with sim=ci once rockrl.task.env and its configs are present.
 """
 
 from __future__ import annotations
@@ -23,11 +23,11 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from rockrl import evaluate as E
-from rockrl import ppo as P
+from rockrl.learn import ppo as P
 from rockrl import train as T
-from rockrl.checkpoint import load_checkpoint, save_checkpoint
+from rockrl.util.checkpoint import load_checkpoint, save_checkpoint
 from rockrl.config import compose, load_callable, resolve_runtime
-from rockrl.errors import CheckpointError, ConfigError
+from rockrl.util.errors import CheckpointError, ConfigError
 
 try:  # tests/ is on sys.path under pytest; imported as tests.test_train_pipeline by env_factory otherwise
     from test_config import make_conf_copy

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rockrl.config import compose
-from rockrl.scripted import level_bucket_angle, track_tip, wrap_angle
+from rockrl.task.scripted import level_bucket_angle, track_tip, wrap_angle
 from rockrl.sim.excavator import Excavator
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.world import BucketShape, MeshHit, World, sphere_vs_bucket
@@ -130,7 +130,7 @@ def _assert_bucket_carries_the_rock_weight(w):
 
 @pytest.mark.parametrize("value", [0, 1.5, "two"])
 def test_bad_rock_substeps_is_a_config_error_naming_the_key(value):
-    from rockrl.errors import ConfigError
+    from rockrl.util.errors import ConfigError
 
     with pytest.raises(ConfigError, match="sim.contact.rock_substeps"):
         World(compose(["sim=ci", f"sim.contact.rock_substeps={value}"]), device="cpu", num_envs=1)
@@ -138,7 +138,7 @@ def test_bad_rock_substeps_is_a_config_error_naming_the_key(value):
 
 @pytest.mark.parametrize("key,value", [("steel_friction", "rough"), ("rock_restitution", -0.1), ("rock_stiffness", True)])
 def test_bad_contact_coefficient_is_a_config_error_naming_the_key(key, value):
-    from rockrl.errors import ConfigError
+    from rockrl.util.errors import ConfigError
     from rockrl.sim.world import ContactSettings
 
     with pytest.raises(ConfigError, match=f"sim.contact.{key}"):
@@ -357,7 +357,7 @@ def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_que
     import trimesh
     import warp as wp
 
-    from rockrl.assets import make_bucket_mesh
+    from rockrl.sim.geometry import make_bucket_mesh
     from rockrl.sim.world import make_bucket_shape
 
     bucket = world.bucket if plates == "world" else make_bucket_mesh(plate_thickness=0.12, lip_thickness=0.16)

@@ -5,7 +5,7 @@
 # Link-local points are written [along, height]: the link laid horizontal, pointing at the work area (-x),
 # "along" measured from the link's proximal pin toward its distal pin, "height" upward. For the bucket this is
 # frame B with x_B = along, z_B = -height (pin at the origin, tip at [tip_radius, 0]; the mouth faces +z_B, i.e.
-# down when the bucket is laid tip-forward, and the shell bulges to -z_B, see rockrl/assets.py).
+# down when the bucket is laid tip-forward, and the shell bulges to -z_B, see rockrl/sim/geometry.py).
 #
 # Where the numbers come from: spec-sheet class figures of CAT 365/374-class machines (operating weight
 # 65,960 kg from the paper; boom 7.0-7.8 m, stick 3.3-3.9 m, 3.8 m^3 bucket with ~2.0 m tip radius, reach at

@@ -15,7 +15,7 @@ minibatch_size: null
 num_minibatches: 4
 steps_per_env: 32
 reward_scale: 0.1
-# Warm start (rockrl.demos): clone the scripted controller from 256 demonstration episodes before the first
+# Warm start (rockrl.learn.demos): clone the scripted controller from 256 demonstration episodes before the first
 # iteration, then 6 DAgger rounds (the cloned policy drives, the controller labels; each round one rollout of
 # the 256 demo envs, ~12 s of sim on an H100), then PPO. Plain cloning reached 0.02 closed-loop success at default fidelity (H100, RESULTS.md) against
 # the controller's 0.96; 6 DAgger rounds raised a sim=ci clone from 0/16 to 11/16 on new episodes (controller
@@ -25,7 +25,7 @@ demo_init:
   enabled: true
   dagger_rounds: 6
   log_std: -2.5
-# Expert guidance during PPO (rockrl.demos.ExpertLabels): the controller keeps labelling the policy's states and PPO
+# Expert guidance during PPO (rockrl.learn.demos.ExpertLabels): the controller keeps labelling the policy's states and PPO
 # adds their Gaussian log-likelihood (coef 1, constant; the lr anneals to 0). Without it PPO unlearned the clone
 # (training success 0.69 -> 0.33 in 41k steps, sim=ci CPU, RESULTS.md); with an MSE term of weight 1 (~78x weaker
 # at std 0.08) the first 48 training episodes succeeded 0.23, with this term 0.56 (34 episodes), same clone

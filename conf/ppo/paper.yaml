@@ -31,20 +31,20 @@ frame_stack: 1                # k > 1: the nets see the last k observations conc
 policy: mlp                   # mlp | lstm (sb3-contrib RecurrentPPO layout: separate actor/critic LSTMs before the MLPs)
 lstm_hidden_size: 256         # LSTM width (RecurrentPPO's default lstm_hidden_size)
 lstm_seq_len: 32              # BPTT chunk length in steps (0.53 s at 60 Hz); must divide the rollout length per env
-# Beyond the paper (rockrl.demos): start PPO from a behaviour-cloned copy of the scripted controller
+# Beyond the paper (rockrl.learn.demos): start PPO from a behaviour-cloned copy of the scripted controller
 # (cfg.teacher_policy), rolled in an env of its own before the first iteration. Off = the paper.
 demo_init:
   enabled: false
   num_envs: 256                # envs of the demonstration rollout (the training config otherwise)
   rollouts: 1                  # rollouts of task.horizon steps each, all demo envs together (per round)
-  dagger_rounds: 0             # then k DAgger rounds: the cloned policy drives, the controller labels (rockrl.demos)
+  dagger_rounds: 0             # then k DAgger rounds: the cloned policy drives, the controller labels (rockrl.learn.demos)
   success_only: true           # clone only the episodes that ended in success (filtered BC)
   epochs: 30                   # passes over the demonstrations (actor and critic alike)
   batch_size: 4096
   lr: 1.0e-3                   # Adam, for the cloning only
   log_std: -1.0                # policy log-std after cloning (std 0.37 of the [-1,1] action range)
   critic: true                 # also fit the critic to the controller's discounted returns
-# Beyond the paper (rockrl.demos.ExpertLabels): expert guidance during PPO. The scripted controller runs in shadow
+# Beyond the paper (rockrl.learn.demos.ExpertLabels): expert guidance during PPO. The scripted controller runs in shadow
 # in the collector and labels every visited state; the loss adds coef x the Gaussian negative log-likelihood of its
 # action (std held fixed: (mu - a_e)^2 / (2 std^2)), the weight falling linearly to 0 over decay_steps env steps
 # (0 = constant). A DAgger term inside PPO, as DAPG's decaying demonstration term (Rajeswaran et al. 2018) but on

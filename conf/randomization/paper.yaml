@@ -9,7 +9,7 @@ rock_x_range: [-11.5, -8.0]   # m, rock CoM x ~ U(low, high)
 rock_y: 0.0                   # m
 drop_height: 0.5              # m above the soil surface (appendix A), avoids initial soil contact
 geometry: uniform             # rock geometry ~ U{cfg.rocks entries}
-# Domain randomisation of contact parameters (beyond the paper; rockrl/randomization.py). Per episode and per
+# Domain randomisation of contact parameters (beyond the paper; rockrl/task/randomization.py). Per episode and per
 # env each multiplier ~ U(low, high) scales the configured material's value; enabled: false = the paper's fixed
 # material (bitwise). `randomization=material` switches it on with these ranges. Bulk effect on dirt (CALIBRATION.md):
 # friction x [0.8, 1.2] -> phi 0.69-0.74 rad; cohesion x [0.5, 1.5] -> c 1250-3000 Pa (direct shear, size=small).

@@ -9,7 +9,7 @@ observation:
   noise_std: 0.01            # 1 % of each observation's range (half-width)
   rock_noise_std: 0.05       # m
   rock_dropout: 0.1
-hydraulics:                  # pump limits shared by the cylinders (rockrl/realism.py PumpLimit); off = ideal supply
+hydraulics:                  # pump limits shared by the cylinders (rockrl/task/realism.py PumpLimit); off = ideal supply
   enabled: false
   max_flow_lpm: 860.0        # L/min, two main pumps ~2 x 430 (65-70 t class: 2 x 400-450 L/min)
   max_power_kw: 320.0        # kW, net engine power (class: 300-350 kW)

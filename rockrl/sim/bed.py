@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from rockrl.cfgutil import cfg_get
-from rockrl.errors import AssetError, require
+from rockrl.util.cfg import cfg_get
+from rockrl.util.errors import AssetError, require
 from rockrl.sim.contact import make_contact_material
 from rockrl.sim.dem import SoilDEM
 

@@ -68,7 +68,7 @@ def copy_material(mat: ContactMaterial):
 @wp.func
 def scaled_material(mat: ContactMaterial, friction_scale: float, cohesion_scale: float):
     """``mat`` with its Coulomb friction and cohesion force multiplied by per-env factors (domain
-    randomisation, rockrl.randomization; 1.0 = unchanged, exactly: x * 1.0 is x in IEEE arithmetic)."""
+    randomisation, rockrl.task.randomization; 1.0 = unchanged, exactly: x * 1.0 is x in IEEE arithmetic)."""
     m = copy_material(mat)
     m.friction = mat.friction * friction_scale
     m.cohesion_force = mat.cohesion_force * cohesion_scale

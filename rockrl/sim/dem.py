@@ -55,8 +55,8 @@ import math
 import numpy as np
 import warp as wp
 
-from rockrl.cfgutil import cfg_get
-from rockrl.errors import require
+from rockrl.util.cfg import cfg_get
+from rockrl.util.errors import require
 from rockrl.sim.contact import (
     CONTACT_DAMPING_MODES,
     ContactMaterial,
@@ -1060,7 +1060,7 @@ class SoilDEM:
         self._all_envs = wp.ones(e, dtype=wp.int32, device=d)
         self.rebuild_due = wp.zeros(e, dtype=wp.int32, device=d)  # adaptive rebuild: env flagged by integrate
         # per-env multipliers of the soil-soil Coulomb friction and cohesion force (domain randomisation,
-        # rockrl.randomization); 1.0 = the material as configured, bitwise
+        # rockrl.task.randomization); 1.0 = the material as configured, bitwise
         self.friction_scale = wp.ones(e, dtype=float, device=d)
         self.cohesion_scale = wp.ones(e, dtype=float, device=d)
         # sim.contact_damping (the material carries it, so every SoilDEM of it agrees): explicit (default) |

@@ -46,7 +46,7 @@ from typing import Any, Mapping
 import numpy as np
 import warp as wp
 
-from rockrl.errors import ConfigError, require
+from rockrl.util.errors import ConfigError, require
 
 CYLINDERS = ("boom", "arm", "bucket")
 # Relief-valve band: a cylinder loaded beyond its capacity stalls, and is driven back by the load at a speed
@@ -257,7 +257,7 @@ class ExcavatorParams:
         return self.table_q[idx].copy()
 
     def bucket_mesh_kwargs(self) -> dict:
-        """Arguments for ``rockrl.assets.make_bucket_mesh`` so the mesh matches this machine's bucket."""
+        """Arguments for ``rockrl.sim.geometry.make_bucket_mesh`` so the mesh matches this machine's bucket."""
         return {"width": self.bucket_width, "tip_radius": self.tip_radius}
 
     def to_warp(self) -> "ExcavatorModel":

@@ -37,8 +37,8 @@ import json
 import math
 from dataclasses import asdict, dataclass
 
-from rockrl.cfgutil import cfg_get
-from rockrl.errors import require
+from rockrl.util.cfg import cfg_get
+from rockrl.util.errors import require
 from rockrl.sim.contact import (
     CONTACT_DAMPING_MODES,
     MIN_RESTITUTION,
@@ -316,7 +316,7 @@ def load_material_cfg(name: str, conf_dir: str | None = None):
     root = Path(conf_dir) if conf_dir else Path(__file__).resolve().parents[2] / "conf"
     path = root / "material" / f"{name}.yaml"
     if not path.exists():
-        from rockrl.errors import ConfigError
+        from rockrl.util.errors import ConfigError
 
         raise ConfigError(f"material: unknown material {name!r} (no file {path})")
     return OmegaConf.load(path)

@@ -26,7 +26,7 @@ def resolve_device(device: str = "auto") -> str:
     try:
         wp.get_device(device)
     except Exception as exc:  # noqa: BLE001 - Warp raises several types here
-        from rockrl.errors import ConfigError
+        from rockrl.util.errors import ConfigError
 
         raise ConfigError(f"sim.device: unknown or unavailable device {device!r} ({exc})") from None
     return device

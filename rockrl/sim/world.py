@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from rockrl.cfgutil import cfg_get
-from rockrl.errors import require
+from rockrl.util.cfg import cfg_get
+from rockrl.util.errors import require
 from rockrl.sim import excavator as exc
 from rockrl.sim.contact import (
     ContactMaterial,
@@ -143,7 +143,7 @@ def sphere_vs_bucket(shape: BucketShape, xform: wp.transform, centre: wp.vec3, r
                      half_thickness: float):
     """Closest-point contact of a sphere with the bucket plates (mesh surfaces of ``half_thickness``).
 
-    The plates are closed slabs of steel (rockrl.assets): contact while the centre is within radius +
+    The plates are closed slabs of steel (rockrl.sim.geometry): contact while the centre is within radius +
     half_thickness of their surface, normal from the closest surface point to the centre, reversed when the
     centre is inside a slab (winding-number sign), so a deep penetration is resolved outward. The bounding sphere
     and then the clearance grid reject a centre farther than that from every plate before the mesh query, which
@@ -231,7 +231,7 @@ def bucket_clearance_grid(mesh: wp.Mesh, vertices: np.ndarray, faces: np.ndarray
 
 
 def make_bucket_shape(mesh: wp.Mesh, bucket, device) -> BucketShape:
-    """The :class:`BucketShape` of ``bucket`` (rockrl.assets.make_bucket_mesh) and its warp ``mesh`` (which the
+    """The :class:`BucketShape` of ``bucket`` (rockrl.sim.geometry.make_bucket_mesh) and its warp ``mesh`` (which the
     caller keeps alive: the struct holds its id)."""
     shape = BucketShape()
     shape.mesh = mesh.id
@@ -1004,7 +1004,7 @@ class World:
     FATAL_FLAGS = 1 | 2 | (1 << 12)  # soil non-finite | soil runaway | rock fault
 
     def __init__(self, cfg, device: str | None = None, num_envs: int | None = None, bed_bank=None):
-        from rockrl.assets import RockSet, make_bucket_mesh
+        from rockrl.sim.geometry import RockSet, make_bucket_mesh
         from rockrl.sim.bed import BedBank
         from rockrl.sim.dem import SoilDEM
         from rockrl.sim.materials import SoilMaterial
@@ -1169,7 +1169,7 @@ class World:
         self.reset_rock_rot = wp.array([wp.quat_identity()] * N, dtype=wp.quat, device=d)
         self.reset_q0 = z(N, wp.vec3)
         self.reset_bed_index = z(N, wp.int32)
-        # per-env contact multipliers (domain randomisation, rockrl.randomization.CONTACT_SCALE_NAMES order):
+        # per-env contact multipliers (domain randomisation, rockrl.task.randomization.CONTACT_SCALE_NAMES order):
         # soil-soil friction, soil-soil cohesion, rock-soil friction, rock-steel friction; 1.0 = as configured
         self.reset_contact_scale = wp.full(N, wp.vec4(1.0), dtype=wp.vec4, device=d)
         self.rock_soil_friction_scale = wp.ones(N, dtype=float, device=d)

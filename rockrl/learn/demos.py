@@ -2,7 +2,7 @@
 
 PPO from a random Gaussian policy spends most of the paper's 15M env steps discovering the capture motion
 (approach beyond the rock, dig under it, curl, lift). The scripted controller (``cfg.teacher_policy``,
-rockrl.scripted) already solves most episodes, so with ``ppo.demo_init.enabled`` training starts from it:
+rockrl.task.scripted) already solves most episodes, so with ``ppo.demo_init.enabled`` training starts from it:
 
 1. roll the controller in an env of its own (``demo_init.num_envs`` envs, the training config otherwise:
    same scenario, randomisation, fidelity) for ``demo_init.rollouts`` x task.horizon steps;
@@ -37,10 +37,10 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from rockrl import ppo as P
-from rockrl.cfgutil import cfg_get, with_num_envs
+from rockrl.learn import ppo as P
+from rockrl.util.cfg import cfg_get, with_num_envs
 from rockrl.config import load_callable
-from rockrl.errors import require
+from rockrl.util.errors import require
 
 
 def demo_config(cfg: DictConfig) -> DictConfig:
@@ -63,7 +63,7 @@ def controller_for(env, cfg: DictConfig, make_controller=None):
 def teacher_for(env, cfg: DictConfig, make_controller=None):
     """The controller that demonstrates and labels (ppo.demo_init, ppo.guidance, scripts/dagger_finetune.py):
     ``make_controller``, else cfg.teacher_policy, else (null) cfg.baseline_policy. The default teacher,
-    rockrl.scripted.MemorylessCapturePolicy, is the evaluation baseline's strategy with its phase read from o_t, so
+    rockrl.task.scripted.MemorylessCapturePolicy, is the evaluation baseline's strategy with its phase read from o_t, so
     that the label of a state visited by the policy does not depend on the controller's own history in shadow."""
     if make_controller is None and cfg_get(cfg, "teacher_policy", None):
         make_controller = load_callable(cfg.teacher_policy, "teacher_policy")

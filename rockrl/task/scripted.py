@@ -122,7 +122,7 @@ def _norm(v: np.ndarray) -> np.ndarray:
 
 def level_bucket_angle(tip_radius: float) -> float:
     """Bucket angle alpha (rad, frame B about +y) at which the mouth (strike plane) faces straight up."""
-    from rockrl.assets import bucket_profile
+    from rockrl.sim.geometry import bucket_profile
 
     prof = bucket_profile(tip_radius)
     strike = np.asarray(prof.mouth_top, float) - np.asarray(prof.tip, float)  # (x_B, z_B)
@@ -324,7 +324,7 @@ class EarlyCurlCapturePolicy(ScriptedCapturePolicy):
     rock's x instead of past it. In sand the drag pushes the rock 0.6-0.9 m ahead of the cutting edge, so the tip
     reaches the rock's centre late and rocks far from the machine run out of time in the carry
     (scripts/sand_failures.py). Select it with
-    ``baseline_policy=rockrl.scripted:EarlyCurlCapturePolicy``."""
+    ``baseline_policy=rockrl.task.scripted:EarlyCurlCapturePolicy``."""
 
     def __init__(self, env, **kw):
         kw.setdefault("curl_at", -0.25)

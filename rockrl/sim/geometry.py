@@ -31,9 +31,9 @@ import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import cdist
 
-from rockrl.errors import AssetError, require
+from rockrl.util.errors import AssetError, require
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 # Largest extent accepted for a rock mesh, m. Outside this the file is almost surely in the wrong unit
 # (mm or cm) or not a rock: the bucket opening is ~2 m, the soil bed 8.5 m x 3.2 m.

@@ -42,9 +42,9 @@ from torchrl.modules import IndependentNormal, LSTMModule, ProbabilisticActor, V
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rockrl.cfgutil import cfg_get
+from rockrl.util.cfg import cfg_get
 from rockrl.config import minibatch_size
-from rockrl.errors import require
+from rockrl.util.errors import require
 
 OBS_KEY = "observation"
 STACK_KEY = "observation_stack"  # the last ppo.frame_stack observations, oldest first (CatFrames)

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import torch
 
-from rockrl.errors import require
-from rockrl.torchutil import assign_rows_
+from rockrl.util.errors import require
+from rockrl.util.tensors import assign_rows_
 
 
 def _pair(section, name: str, cast):

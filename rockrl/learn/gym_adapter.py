@@ -1,11 +1,11 @@
-"""Gymnasium / Stable-Baselines3 views of the batched :class:`rockrl.env.RockCaptureEnv` (the paper's own stack).
+"""Gymnasium / Stable-Baselines3 views of the batched :class:`rockrl.task.env.RockCaptureEnv` (the paper's own stack).
 
 - :class:`RockCaptureVecEnv`: an SB3 ``VecEnv`` over the N rows of one batched env (SB3's ``n_envs`` = N).
   SB3's auto-reset semantics: ``step`` returns, for an env whose episode ended, the first observation of
   its next episode; the last one is in ``infos[i]["terminal_observation"]``, ``infos[i]["TimeLimit.truncated"]``
   says the episode was cut rather than terminated (so PPO bootstraps its value: RockCaptureEnv only
   truncates), ``infos[i]["episode_info"]`` holds the env's per-episode info (success, return, length,
-  energy, ...: rockrl.env.EPISODE_KEYS), ``infos[i]["episode"]`` = {r, l, t} (SB3's Monitor format, for its
+  energy, ...: rockrl.task.env.EPISODE_KEYS), ``infos[i]["episode"]`` = {r, l, t} (SB3's Monitor format, for its
   ep_rew_mean / ep_len_mean logs) and ``infos[i]["is_success"]`` (its rollout/success_rate). Rewards are float32; ``reward_scale`` multiplies what SB3 sees
   (the episode infos stay unscaled). The underlying env steps exactly as TorchRL's rollout
   (``step`` -> ``step_mdp`` -> ``maybe_reset``), so the same seed and actions give the same numbers.
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import VecEnv
 
-from rockrl.errors import require
+from rockrl.util.errors import require
 
 
 def box_from_spec(spec) -> gym.spaces.Box:
@@ -62,7 +62,7 @@ class RockCaptureVecEnv(VecEnv):
 
     @classmethod
     def from_cfg(cls, cfg, num_envs: int | None = None, device: str | None = None) -> "RockCaptureVecEnv":
-        """Build the env from a composed config (cfg.env_factory, rockrl.env:make_env by default)."""
+        """Build the env from a composed config (cfg.env_factory, rockrl.task.env:make_env by default)."""
         from rockrl.config import load_callable
 
         make = load_callable(cfg.env_factory, "env_factory")
@@ -138,7 +138,7 @@ class RockCaptureVecEnv(VecEnv):
 class RockCaptureGymEnv(gym.Env):
     """Single-env ``gymnasium.Env`` view of RockCaptureEnv (batch size 1): ``RockCaptureGymEnv(cfg)`` or
     ``RockCaptureGymEnv(env=batched_env_of_one)``. ``info`` is {} except on the last step of an episode,
-    where it holds ``episode_info`` (rockrl.env.EPISODE_KEYS)."""
+    where it holds ``episode_info`` (rockrl.task.env.EPISODE_KEYS)."""
 
     metadata = {"render_modes": []}
     render_mode = None

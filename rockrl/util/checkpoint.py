@@ -4,7 +4,7 @@ A checkpoint is a dict: ``policy`` and ``value`` (state dicts), ``optimizer``, `
 collected), ``iteration``, ``rng`` (torch, cuda, numpy, python states), ``episode_window`` (rolling
 training statistics), ``config`` (the resolved config as a plain dict) and ``format`` (version).
 Multi-GPU runs add ``world_size``, ``rng_ranks`` (every rank's RNG states, rank order) and
-``rank_param_digests`` (every rank's weight digest, rockrl.distributed.parameter_digest: all equal).
+``rank_param_digests`` (every rank's weight digest, rockrl.learn.distributed.parameter_digest: all equal).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rockrl.errors import CheckpointError
+from rockrl.util.errors import CheckpointError
 
 FORMAT = 1
 REQUIRED = ("policy", "value", "optimizer", "frames", "iteration", "rng", "config")

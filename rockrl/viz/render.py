@@ -28,7 +28,7 @@ from matplotlib.path import Path as MplPath
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from rockrl.errors import ConfigError, require
+from rockrl.util.errors import ConfigError, require
 
 BACKGROUND_RGB = (236, 240, 245)
 BED_RGB = (120, 120, 120)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from rockrl.errors import require
+from rockrl.util.errors import require
 
 
 CONTACT_SCALE_NAMES = ("soil_friction", "soil_cohesion", "rock_soil_friction", "rock_steel_friction")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from rockrl.errors import ConfigError, require
+from rockrl.util.errors import ConfigError, require
 
 TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
 
@@ -229,24 +229,24 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _worker(local_rank: int, world_size: int, port: int, cfg_container: dict, run_dir: str, make_env,
+def _worker(local_rank: int, world_size: int, port: int, train_fn, cfg_container: dict, run_dir: str, make_env,
             overrides: list, choices: dict, results) -> None:
     os.environ.update(RANK=str(local_rank), LOCAL_RANK=str(local_rank), WORLD_SIZE=str(world_size),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), ROCKRL_SPAWNED="1")
     from rockrl.config import from_container, user_errors_exit
-    from rockrl.train import train
 
     if str(cfg_container.get("device")) == "cpu":  # the ranks share the cores (torchrun sets OMP_NUM_THREADS=1)
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // world_size))
 
     with user_errors_exit():
-        summary = train(from_container(cfg_container), run_dir, make_env=make_env, overrides=overrides, choices=choices)
+        summary = train_fn(from_container(cfg_container), run_dir, make_env=make_env, overrides=overrides, choices=choices)
     if local_rank == 0:
         results.put(summary)
 
 
-def launch(cfg, run_dir, make_env=None, overrides=None, choices=None) -> dict:
-    """Run :func:`rockrl.train.train` on distributed.nproc spawned ranks; returns rank 0's summary."""
+def launch(train_fn, cfg, run_dir, make_env=None, overrides=None, choices=None) -> dict:
+    """Run ``train_fn`` (:func:`rockrl.train.train`, handed in: the learning layer does not import the entry points)
+    on distributed.nproc spawned ranks; returns rank 0's summary."""
     import torch.multiprocessing as mp
 
     from rockrl.config import to_container
@@ -256,7 +256,7 @@ def launch(cfg, run_dir, make_env=None, overrides=None, choices=None) -> dict:
     ctx = mp.get_context("spawn")
     results = ctx.SimpleQueue()
     try:
-        mp.start_processes(_worker, args=(nproc, port, to_container(cfg), str(run_dir), make_env, list(overrides or []),
+        mp.start_processes(_worker, args=(nproc, port, train_fn, to_container(cfg), str(run_dir), make_env, list(overrides or []),
                                           dict(choices or {}), results), nprocs=nproc, join=True, start_method="spawn")
     except mp.ProcessExitedException as exc:  # a rank exited: 2 = a user error it printed, 130 = Ctrl-C
         raise SystemExit(exc.exit_code if exc.exit_code in (2, 130) else 1) from None

@@ -1,6 +1,6 @@
 """Safety and effort metrics of an episode (evaluation diagnostics, not in the reward), small pure torch functions.
 
-Per control step (the env accumulates them per episode, rockrl.env; evaluate reports them):
+Per control step (the env accumulates them per episode, rockrl.task.env; evaluate reports them):
 
 | function                    | quantity                                                              | unit |
 |-----------------------------|-----------------------------------------------------------------------|------|

@@ -24,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rockrl.stats import ema_smooth  # noqa: E402
+from rockrl.util.stats import ema_smooth  # noqa: E402
 
 JOINTS = ("boom", "arm", "bucket")
 

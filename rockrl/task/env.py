@@ -4,7 +4,7 @@
 |----------------------------------|-------|-----------------------------------------------------------------|
 | ``observation``                  | 17    | the paper's o_t, each entry mapped to [-1, 1] (table below)     |
 | ``action``                       | 3     | boom, arm, bucket cylinder speed in [-1, 1] x (0.3, 0.3, 0.2) m/s|
-| ``reward``                       | 1     | paper reward r_guidance + r_goal (rockrl.reward)                |
+| ``reward``                       | 1     | paper reward r_guidance + r_goal (rockrl.task.reward)                |
 | ``terminated``/``truncated``     | 1     | never terminates; truncates on |y_rock|>1, x_rock<-13, t=H, fault|
 | ``("raw", k)``                   |       | the same quantities unnormalised (SI, kN), for logs and plots   |
 | ``("reward_terms", k)``          | 1     | each reward term (distance_x, distance_z, energy, ...)          |
@@ -24,20 +24,20 @@ Observation layout and normalisation (x_norm = 2 (x - lo) / (hi - lo) - 1, clipp
 
 All positions are in the (tilted) base frame: origin at the swing pin, x to the rear, z up. With
 ``realism=sim2real`` the commands reach the cylinders after a dead time and a lag, and the observation is noisy
-with a noisy, intermittent rock estimate (rockrl.realism); the ``raw`` keys stay exact. With
+with a noisy, intermittent rock estimate (rockrl.task.realism); the ``raw`` keys stay exact. With
 ``realism.hydraulics.enabled`` the valves' demand is then limited by the pump's flow and the engine's power
-(rockrl.realism.PumpLimit). With ``randomization.contact.enabled`` each reset draws the env's soil and rock
-contact multipliers (rockrl.randomization.sample_contact_scales; the world applies them in its kernels).
+(rockrl.task.realism.PumpLimit). With ``randomization.contact.enabled`` each reset draws the env's soil and rock
+contact multipliers (rockrl.task.randomization.sample_contact_scales; the world applies them in its kernels).
 Success (``("episode","success")``) is C_goal at the episode's last step (the paper's "goal condition
 satisfied" read at the end of the episode); ``ever_success`` is C_goal at any step.
 
-Safety and effort in ``("episode", k)`` (rockrl.safety): ``energy`` (kJ, sum of abs(F v) dt over the cylinders),
+Safety and effort in ``("episode", k)`` (rockrl.task.safety): ``energy`` (kJ, sum of abs(F v) dt over the cylinders),
 ``max_force_ratio`` (largest cylinder force / its relief capacity), ``max_bucket_speed_near_cabin`` (m/s, peak
 bucket-centre speed while within task.cabin_radius of the swing pin; 0 if it never came that close),
 ``rock_thrown`` (rock speed above task.rock_thrown_speed).
 
-Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failure``, rockrl.reward) and
-``set_goal_tolerance(delta_prox)``, which a training loop calls with rockrl.reward.CurriculumSchedule.
+Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failure``, rockrl.task.reward) and
+``set_goal_tolerance(delta_prox)``, which a training loop calls with rockrl.task.reward.CurriculumSchedule.
 """
 
 from __future__ import annotations
@@ -50,14 +50,14 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rockrl.cfgutil import cfg_get
-from rockrl.errors import require
-from rockrl.randomization import (RandomizationParams, initial_q_from_table, sample_contact_scales, sample_goal,
+from rockrl.util.cfg import cfg_get
+from rockrl.util.errors import require
+from rockrl.task.randomization import (RandomizationParams, initial_q_from_table, sample_contact_scales, sample_goal,
                                   sample_rock)
-from rockrl.realism import Actuation, PumpLimit, RealismParams, RockEstimate, observation_noise
-from rockrl.reward import TERM_NAMES, RewardParams, failure_term, paper_reward
-from rockrl.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
-from rockrl.torchutil import assign_rows_
+from rockrl.task.realism import Actuation, PumpLimit, RealismParams, RockEstimate, observation_noise
+from rockrl.task.reward import TERM_NAMES, RewardParams, failure_term, paper_reward
+from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
+from rockrl.util.tensors import assign_rows_
 
 WORKSPACE_X = (-14.0, -2.0)  # m, base frame
 WORKSPACE_Z = (-2.5, 4.5)  # m
@@ -358,4 +358,3 @@ def make_env(cfg, world=None, num_envs: int | None = None, device: str | None = 
     return RockCaptureEnv(cfg, world=world, num_envs=num_envs, device=device)
 
 
-from rockrl.scripted import ScriptedCapturePolicy  # noqa: E402  (re-exported: rockrl.env.ScriptedCapturePolicy)

@@ -26,11 +26,11 @@ from dataclasses import dataclass
 
 import torch
 
-from rockrl.cfgutil import cfg_get
-from rockrl.errors import require
+from rockrl.util.cfg import cfg_get
+from rockrl.util.errors import require
 
 PAPER_TERM_NAMES = ("distance_x", "distance_z", "energy", "action_rate", "tilt", "goal")
-TERM_NAMES = PAPER_TERM_NAMES + ("failure",)  # the env's ("reward_terms", k); failure: rockrl.reward.failure_term
+TERM_NAMES = PAPER_TERM_NAMES + ("failure",)  # the env's ("reward_terms", k); failure: rockrl.task.reward.failure_term
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Plumbing shared by every layer: one-line user errors, config reads, atomic checkpoints, statistics."""
