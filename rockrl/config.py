@@ -191,7 +191,7 @@ class TopLevelConfig:
 
 SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,
            "logger": LoggerConfig, "scenario": ScenarioConfig, "distributed": DistributedConfig}
-SCENARIOS = ("training", "unseen_rocks", "sand", "human")
+SCENARIOS = ("training", "unseen_rocks", "sand", "human")  # the paper's; conf/scenario/ may hold more
 
 
 def _group_names() -> set[str]:
@@ -312,10 +312,14 @@ def validate(cfg: DictConfig) -> DictConfig:
 
     if "scenario" in typed:
         s = typed["scenario"]
-        require(s.name in SCENARIOS + ("all",), "scenario.name", f"must be one of {SCENARIOS + ('all',)}", s.name)
+        # open: a scenario is any file of the scenario group (conf/scenario/ or a hydra.searchpath entry); its name
+        # labels the results, and each member of a list (scenario=all) is composed as +scenario=<member>
+        require(re.fullmatch(r"[A-Za-z0-9_.-]+", str(s.name)) is not None, "scenario.name",
+                "must be a name of letters, digits, '_', '-' or '.'", s.name)
         require(s.mode in ("policy", "human"), "scenario.mode", "must be policy or human", s.mode)
         for m in s.members:
-            require(m in SCENARIOS, "scenario.members", f"entries must be among {SCENARIOS}", m)
+            require(re.fullmatch(r"[A-Za-z0-9_.-]+", str(m)) is not None and m != "all", "scenario.members",
+                    "entries must be scenario names (not 'all')", m)
 
     sim = cfg.sim
     n = sim.get("num_envs", None)

@@ -1,4 +1,4 @@
-"""Config composition, validation and run-time resolution (rockrl.config), statistics (rockrl.stats)."""
+"""Config composition, validation and run-time resolution (rockrl.config), statistics (rockrl.util.stats)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
 
 from rockrl.config import CONF_DIR, compose, resolve_runtime
-from rockrl.errors import ConfigError
-from rockrl.stats import EpisodeWindow, ema_smooth, mean_std, wilson_interval
+from rockrl.util.errors import ConfigError
+from rockrl.util.stats import EpisodeWindow, ema_smooth, mean_std, wilson_interval
 
 def make_conf_copy(dst: Path) -> Path:
     """A copy of conf/ at ``dst``, for tests that add or break config files without touching the real one."""
@@ -155,3 +155,20 @@ def test_fast_preset_halves_the_soil_substeps_and_keeps_the_default_rock_step(co
     assert fast.sim.contact_damping == "implicit" and default.sim.contact_damping == "explicit"
     assert n_fast == 14 and n_default == 28
     assert rock_dt_fast == pytest.approx(rock_dt_default, rel=1e-9)
+
+
+def test_a_users_scenario_file_from_a_search_path_composes(tmp_path):
+    """Scenarios are an open group: a file of the user's own, found through hydra.searchpath, composes and its
+    defaults list picks the groups (here sand and the unseen rocks); a bad name is a one-line error."""
+    from rockrl.config import compose
+    from rockrl.util.errors import ConfigError
+
+    (tmp_path / "scenario").mkdir()
+    (tmp_path / "scenario" / "my_site.yaml").write_text(
+        "# @package _global_\ndefaults:\n  - override /material: sand\n  - override /rocks: unseen\n"
+        "scenario:\n  name: my_site\n  mode: policy\n  members: []\n")
+    cfg = compose([f"hydra.searchpath=[file://{tmp_path}]", "+scenario=my_site", "sim=ci"])
+    assert cfg.scenario.name == "my_site"
+    assert cfg.material.name == "sand" and cfg.rocks == compose(["rocks=unseen", "sim=ci"]).rocks
+    with pytest.raises(ConfigError, match="scenario.name"):
+        compose([f"hydra.searchpath=[file://{tmp_path}]", "+scenario=my_site", "scenario.name=my site"])
