@@ -39,7 +39,7 @@ import torch
 from omegaconf import DictConfig, open_dict
 
 from rockrl.config import CONF_DIR, resolve_runtime, run_cli, user_errors_exit, validate
-from rockrl.util.errors import require
+from rockrl.util.errors import ConfigError, require
 from rockrl.viz.render import Layout, render_frame
 from rockrl.replay import HUMAN_EPISODE_DIR, EpisodeRecorder, load_rows, save_episode
 
@@ -99,7 +99,10 @@ def run_teleop(cfg: DictConfig, run_dir, episodes: int | None = None, key_script
     ``realtime``: pace control steps to 1/control_hz (a human needs it; scripted runs may skip it).
     """
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-    import pygame
+    try:
+        import pygame
+    except ModuleNotFoundError:
+        raise ConfigError("teleop: needs pygame, which the teleop extra installs: pip install -e \".[teleop]\"") from None
 
     from rockrl.config import load_callable
 
