@@ -87,6 +87,10 @@ class PPOConfig:
     policy: str = "mlp"
     lstm_hidden_size: int = 256
     lstm_seq_len: int = 32
+    clip_grad: str = "joint"
+    desired_kl: float = 0.01
+    clip_value: bool = False
+    stagger_episodes: bool = False
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
@@ -233,7 +237,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(0.0 < p.gamma <= 1.0, "ppo.gamma", "must be in (0, 1]", p.gamma)
     require(0.0 <= p.gae_lambda <= 1.0, "ppo.gae_lambda", "must be in [0, 1]", p.gae_lambda)
     require(p.lr > 0 and math.isfinite(p.lr), "ppo.lr", "must be > 0", p.lr)
-    require(p.lr_schedule in ("constant", "linear"), "ppo.lr_schedule", "must be constant or linear", p.lr_schedule)
+    require(p.lr_schedule in LR_SCHEDULES, "ppo.lr_schedule", f"must be one of {', '.join(LR_SCHEDULES)}", p.lr_schedule)
+    require(p.clip_grad in ("joint", "separate"), "ppo.clip_grad", "must be joint or separate", p.clip_grad)
+    require(0.0 < p.desired_kl < math.inf, "ppo.desired_kl", "must be > 0 (the KL target of lr_schedule=adaptive_kl)",
+            p.desired_kl)
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
     require(p.value_coef > 0, "ppo.value_coef", "must be > 0", p.value_coef)
     require(p.max_grad_norm > 0, "ppo.max_grad_norm", "must be > 0", p.max_grad_norm)
@@ -331,7 +338,8 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 
 ACTIVATIONS = {"tanh", "relu", "elu"}
-POLICIES = ("mlp", "lstm")  # ppo.policy: the paper's MLP, or an LSTM before it
+POLICIES = ("mlp", "lstm")
+LR_SCHEDULES = ("constant", "linear", "adaptive_kl")  # ppo.lr_schedule  # ppo.policy: the paper's MLP, or an LSTM before it
 
 
 # --- composition ------------------------------------------------------------------------------

@@ -23,6 +23,14 @@ Options beyond the paper (off by default, issue 9):
   ``TensorDictPrimer`` and reset by ``InitTracker``'s ``is_init``. The collector runs actor and critic
   so both recurrent states are stored; the loss and GAE replay them in recurrent mode over chunks of
   ``ppo.lstm_seq_len`` consecutive steps of one env (truncated BPTT from the stored state).
+
+Options for learning from scratch at GPU scale (issue 33; defaults = the paper's):
+
+- ``ppo.clip_grad: separate``: the actor's and the critic's gradients each clipped to ``max_grad_norm``
+  (``joint``: one norm over both, SB3). With one clip, a critic regressing large returns dominates the joint norm
+  and every step of the actor is shrunk with it. Both pre-clip norms are logged (grad_norm_actor, grad_norm_critic).
+- ``ppo.lr_schedule: adaptive_kl``: rsl_rl's KL-adaptive learning rate towards ``ppo.desired_kl`` (``_adapt_lr``).
+- ``ppo.clip_value: true``: PPO's clipped value loss (rsl_rl, SB3's clip_range_vf = clip_epsilon).
 """
 
 from __future__ import annotations
@@ -169,6 +177,9 @@ def make_loss(actor: ProbabilisticActor, critic: ValueOperator, ppo: DictConfig)
         critic_coeff=float(ppo.value_coef),
         loss_critic_type="l2",
         normalize_advantage=bool(ppo.normalize_advantage),
+        # ppo.clip_value (beyond the paper, off = SB3's default): the value prediction clipped to the rollout's
+        # value +- clip_epsilon (max of the clipped and unclipped errors), as rsl_rl does
+        clip_value=float(ppo.clip_epsilon) if bool(cfg_get(ppo, "clip_value", False)) else None,
     )
     # LSTM critic: one value-net pass over [o_0..o_T-1, o'_T-1] per env (shifted), so the states stay in order
     advantage = GAE(gamma=float(ppo.gamma), lmbda=float(ppo.gae_lambda), value_network=critic, average_gae=False,
@@ -181,7 +192,8 @@ def make_optimizer(loss: ClipPPOLoss, ppo: DictConfig) -> torch.optim.Optimizer:
 
 
 def lr_at(ppo: DictConfig, frames_done: int) -> float:
-    """Learning rate for the next update: constant, or linear to 0 over ppo.total_steps (SB3 style)."""
+    """Learning rate for the next update: constant, or linear to 0 over ppo.total_steps (SB3 style). With
+    ``adaptive_kl`` the update keeps the optimizer's own lr (started at ppo.lr) and adapts it (``_adapt_lr``)."""
     if ppo.lr_schedule == "linear":
         return float(ppo.lr) * max(0.0, 1.0 - frames_done / float(ppo.total_steps))
     return float(ppo.lr)
@@ -213,7 +225,8 @@ def ppo_update(data: TensorDictBase, loss: ClipPPOLoss, advantage: GAE, optimize
     ``grad_sync(params)`` (multi-GPU) averages the gradients over ranks before clipping and the step.
     ``aux_loss(minibatch)`` (weighted, e.g. the expert term of ppo.guidance) is added to every minibatch's loss
     and reported as ``loss_aux``.
-    Returns mean losses and diagnostics (kl_approx, clip_fraction, grad_norm, explained_variance).
+    Returns mean losses and diagnostics (kl_approx, clip_fraction, grad_norm and its parts grad_norm_actor /
+    grad_norm_critic before clipping, explained_variance; with ppo.lr_schedule=adaptive_kl the lr it ended at).
     """
     with set_recurrent_mode(is_recurrent(ppo)):
         return _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync, aux_loss)
@@ -221,8 +234,10 @@ def ppo_update(data: TensorDictBase, loss: ClipPPOLoss, advantage: GAE, optimize
 
 def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync,
                 aux_loss) -> dict[str, float]:
-    for group in optimizer.param_groups:
-        group["lr"] = lr
+    adaptive = str(cfg_get(ppo, "lr_schedule", "constant")) == "adaptive_kl"
+    if not adaptive:  # adaptive_kl: the optimizer keeps the lr it adapted to (saved with its state)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
     scale = float(ppo.reward_scale)
     if scale != 1.0:
         data.set(("next", "reward"), data.get(("next", "reward")) * scale)
@@ -231,7 +246,15 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
     n, t = data.shape[0], data.shape[-1]
     flat = data.reshape(n * (t // seq_len), seq_len) if is_recurrent(ppo) else data.reshape(-1)
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    sums: dict[str, float] = {}
+    actor_params = list(loss.actor_network_params.values(True, True))
+    critic_params = list(loss.critic_network_params.values(True, True))
+    separate = str(cfg_get(ppo, "clip_grad", "joint")) == "separate"
+    max_norm = float(ppo.max_grad_norm)
+    desired_kl = float(cfg_get(ppo, "desired_kl", 0.01))
+    kl_holder = torch.zeros(1, device=params[0].device) if adaptive and grad_sync is not None else None
+    # diagnostics stay on the device as tensors (summed per minibatch) and are read once at the end: a float()
+    # per statistic per minibatch would make the host wait for the device after every optimizer step
+    sums: dict[str, torch.Tensor] = {}
     count = 0
     for _ in range(int(ppo.epochs)):
         buffer.empty()
@@ -246,20 +269,88 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
                 total = total + out["loss_aux"]
             optimizer.zero_grad(set_to_none=True)
             total.backward()
+            kl = _gaussian_kl(loss.actor_network, batch) if adaptive else None
             if grad_sync is not None:
-                grad_sync(params)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, float(ppo.max_grad_norm))
+                if kl_holder is not None and kl is not None:  # the KL rides on the gradients' all-reduce
+                    kl_holder.grad = kl.reshape(1).clone()
+                    grad_sync(params + [kl_holder])
+                    kl = kl_holder.grad.reshape(())
+                else:
+                    grad_sync(params)
+            # pre-clip norms of each network (the global norm is their root sum of squares)
+            norm_actor = _grad_norm(actor_params)
+            norm_critic = _grad_norm(critic_params)
+            if separate:  # each network to max_grad_norm: a large critic gradient no longer shrinks the actor's step
+                _clip_to(actor_params, norm_actor, max_norm)
+                _clip_to(critic_params, norm_critic, max_norm)
+                grad_norm = torch.sqrt(norm_actor**2 + norm_critic**2)
+            else:  # one clip over both (SB3, the paper)
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+            if kl is not None:
+                _adapt_lr(optimizer, float(kl), desired_kl)  # rsl_rl: one host read per minibatch, by design
             optimizer.step()
             stats = {k: out[k] for k in ("loss_objective", "loss_critic", "loss_entropy", "loss_aux", "entropy",
                                          "kl_approx", "clip_fraction", "explained_variance") if k in out.keys()}
             stats["grad_norm"] = grad_norm
+            stats["grad_norm_actor"] = norm_actor
+            stats["grad_norm_critic"] = norm_critic
             for k, v in stats.items():
                 # (TorchRL reports explained_variance per chunk position for [B, L] LSTM minibatches: averaged)
-                sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
+                v = v.detach().float().mean()
+                sums[k] = sums[k] + v if k in sums else v
             count += 1
-    metrics = {k: v / max(count, 1) for k, v in sums.items()}
+    keys = list(sums)
+    values = torch.stack([sums[k] for k in keys]).cpu().tolist() if keys else []  # the one host read
+    metrics = {k: v / max(count, 1) for k, v in zip(keys, values)}
     metrics["minibatch_updates"] = count
+    if adaptive:
+        metrics["lr"] = float(optimizer.param_groups[0]["lr"])
     return metrics
+
+
+def _gaussian_kl(actor, batch: TensorDictBase) -> torch.Tensor | None:
+    """Mean closed-form KL(pi_rollout || pi) of the diagonal Gaussians over a minibatch (rsl_rl's adaptive-lr
+    measure), from the rollout's stored ``loc``/``scale`` and the actor now; None where the rollout lacks them."""
+    if "loc" not in batch.keys() or "scale" not in batch.keys():
+        return None
+    with torch.no_grad():
+        dist = actor.get_dist(batch.copy())  # a shallow copy: the rollout's loc/scale stay in the batch
+        mu, sigma = dist.mean, dist.stddev
+        mu0, sigma0 = batch.get("loc"), batch.get("scale")
+        kl = (torch.log(sigma / sigma0) + (sigma0**2 + (mu0 - mu) ** 2) / (2.0 * sigma**2) - 0.5).sum(-1)
+    return kl.mean()
+
+
+def _grad_norm(params: list[torch.Tensor]) -> torch.Tensor:
+    """L2 norm of the gradients of ``params`` (0 where none), as a device tensor (no host sync)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros((), device=params[0].device if params else None)
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.detach().float()) for g in grads]))
+
+
+def _clip_to(params: list[torch.Tensor], norm: torch.Tensor, max_norm: float) -> None:
+    """Scale the gradients of ``params`` by min(1, max_norm / norm), as clip_grad_norm_ (no host sync)."""
+    coef = torch.clamp(max_norm / (norm + 1e-6), max=1.0)
+    for p in params:
+        if p.grad is not None:
+            p.grad.detach().mul_(coef.to(p.grad.dtype))
+
+
+LR_BOUNDS = (1e-5, 1e-2)  # rsl_rl's bounds of the adaptive learning rate
+
+
+def _adapt_lr(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float) -> None:
+    """rsl_rl's adaptive learning rate (Rudin et al. 2021): lr / 1.5 where KL > 2 desired_kl, lr x 1.5 where
+    0 < KL < desired_kl / 2, within LR_BOUNDS; KL measured as rsl_rl does (``_gaussian_kl``), once per minibatch
+    before its step (reading it is this option's one host sync per minibatch)."""
+    lr = float(optimizer.param_groups[0]["lr"])
+    if kl > 2.0 * desired_kl:
+        lr = max(LR_BOUNDS[0], lr / 1.5)
+    elif 0.0 < kl < 0.5 * desired_kl:
+        lr = min(LR_BOUNDS[1], lr * 1.5)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
 
 
 def set_log_std(actor: ProbabilisticActor, value: float) -> None:

@@ -9,7 +9,7 @@ activation: tanh
 gamma: 0.99
 gae_lambda: 0.95
 lr: 3.0e-4
-lr_schedule: constant         # constant | linear (anneal to 0 over total_steps)
+lr_schedule: constant         # constant | linear (anneal to 0 over total_steps) | adaptive_kl (rsl_rl, see below)
 entropy_coef: 3.0e-4
 value_coef: 0.5
 max_grad_norm: 0.5
@@ -31,6 +31,11 @@ frame_stack: 1                # k > 1: the nets see the last k observations conc
 policy: mlp                   # mlp | lstm (sb3-contrib RecurrentPPO layout: separate actor/critic LSTMs before the MLPs)
 lstm_hidden_size: 256         # LSTM width (RecurrentPPO's default lstm_hidden_size)
 lstm_seq_len: 32              # BPTT chunk length in steps (0.53 s at 60 Hz); must divide the rollout length per env
+# Issue 33 options beyond the paper (defaults = the paper / SB3; conf/ppo/scratch.yaml turns them on):
+clip_grad: joint              # joint: one clip_grad_norm_ over actor+critic (SB3) | separate: each net to max_grad_norm
+desired_kl: 0.01              # KL target of lr_schedule=adaptive_kl: lr/1.5 above 2x, x1.5 below 1/2 (rsl_rl)
+clip_value: false             # true: clipped value loss (value within clip_epsilon of the rollout's, rsl_rl)
+stagger_episodes: false       # true: training envs' first episodes end at random steps in [1, horizon] (desynchronised)
 # Beyond the paper (rockrl.demos): start PPO from a behaviour-cloned copy of the scripted controller
 # (cfg.teacher_policy), rolled in an env of its own before the first iteration. Off = the paper.
 demo_init:
