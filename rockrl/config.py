@@ -103,6 +103,14 @@ class CurriculumConfig:
 
 
 @dataclass
+class ShapingConfig:
+    enabled: bool = False
+    bucket_coef: float = 1.0
+    goal_coef: float = 0.0
+    gamma: Optional[float] = None
+
+
+@dataclass
 class TaskConfig:
     name: str = "paper"
     horizon: int = 500
@@ -120,7 +128,9 @@ class TaskConfig:
     action_scale: list[float] = field(default_factory=lambda: [0.3, 0.3, 0.2])
     failure_penalty: float = 0.0
     cabin_radius: float = 4.0
+    energy: str = "literal"
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    shaping: ShapingConfig = field(default_factory=ShapingConfig)
 
 
 @dataclass
@@ -286,6 +296,14 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(t.curriculum.start_delta_prox >= t.delta_prox, "task.curriculum.start_delta_prox",
             f"must be >= task.delta_prox={t.delta_prox} m (it shrinks)", t.curriculum.start_delta_prox)
     require(t.curriculum.steps >= 1, "task.curriculum.steps", "must be >= 1 (env steps)", t.curriculum.steps)
+    require(t.energy in ("literal", "power"), "task.energy", "must be literal (the paper's formula, a normalised) or "
+            "power (a in m/s)", t.energy)
+    sh = t.shaping
+    for k in ("bucket_coef", "goal_coef"):
+        require(getattr(sh, k) >= 0 and math.isfinite(getattr(sh, k)), f"task.shaping.{k}", "must be >= 0",
+                getattr(sh, k))
+    require(sh.gamma is None or 0.0 < sh.gamma <= 1.0, "task.shaping.gamma", "must be in (0, 1] (null = ppo.gamma)",
+            sh.gamma)
 
     r = typed["randomization"]
     require(len(r.goal_mean) == 2, "randomization.goal_mean", "must be (x, z)", list(r.goal_mean))

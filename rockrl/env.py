@@ -36,8 +36,17 @@ Safety and effort in ``("episode", k)`` (rockrl.safety): ``energy`` (kJ, sum of 
 bucket-centre speed while within task.cabin_radius of the swing pin; 0 if it never came that close),
 ``rock_thrown`` (rock speed above task.rock_thrown_speed).
 
-Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failure``, rockrl.reward) and
-``set_goal_tolerance(delta_prox)``, which a training loop calls with rockrl.reward.CurriculumSchedule.
+Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failure``, rockrl.reward),
+``task.energy: power`` (the energy term with a in m/s), ``task.shaping`` (reward term ``shaping``, potential-based),
+``set_goal_tolerance(delta_prox)``, which a training loop calls with rockrl.reward.CurriculumSchedule, and
+``stagger_first_episodes()`` (training: desynchronised first episodes).
+
+The reward term by term, per episode (in ``("episode", k)``): ``term_<name>`` is the episode's sum of each reward
+term (distance_x, distance_z, energy, action_rate, tilt, goal, failure, shaping: they add up to ``return``), plus
+``term_energy_literal`` / ``term_energy_power``, the energy term's two readings (rockrl.reward) whichever one the
+reward uses. ``return_paper`` is the paper's five terms plus goal with the energy read as power (no failure, no
+shaping term), ``return_paper_literal`` the same with the literal reading (= ``return`` under task=paper).
+``staggered`` = 1 for a first episode cut short by ``stagger_first_episodes`` (not a task outcome).
 """
 
 from __future__ import annotations
@@ -55,15 +64,19 @@ from rockrl.errors import require
 from rockrl.randomization import (RandomizationParams, initial_q_from_table, sample_contact_scales, sample_goal,
                                   sample_rock)
 from rockrl.realism import Actuation, PumpLimit, RealismParams, RockEstimate, observation_noise
-from rockrl.reward import TERM_NAMES, RewardParams, failure_term, paper_reward
+from rockrl.reward import (PAPER_TERM_NAMES, TERM_NAMES, RewardParams, ShapingParams, energy_readings, failure_term,
+                           paper_reward)
 from rockrl.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
 from rockrl.torchutil import assign_rows_
 
 WORKSPACE_X = (-14.0, -2.0)  # m, base frame
 WORKSPACE_Z = (-2.5, 4.5)  # m
 TILT_RANGE = 0.25  # rad
+# per-episode sums of the reward terms (term_<name>), both readings of the energy term, and the paper's return
+EPISODE_TERM_SUMS = TERM_NAMES + ("energy_literal", "energy_power")
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown",
-                "max_rock_speed", "energy", "sim_fault", "max_force_ratio", "max_bucket_speed_near_cabin")
+                "max_rock_speed", "energy", "sim_fault", "max_force_ratio", "max_bucket_speed_near_cabin",
+                *(f"term_{k}" for k in EPISODE_TERM_SUMS), "return_paper", "return_paper_literal", "staggered")
 RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket_pos": 2, "rock_pos": 2,
             "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1}
 
@@ -93,6 +106,7 @@ class RockCaptureEnv(EnvBase):
         scale = list(cfg_get(task, "action_scale", [0.3, 0.3, 0.2]))
         require(len(scale) == 3 and all(float(s) > 0 for s in scale), "task.action_scale",
                 "must be three positive speeds (m/s)", scale)
+        self.shaping = ShapingParams.from_cfg(task, cfg_get(cfg, "ppo"))  # None = off (the paper)
         self.rand = RandomizationParams.from_cfg(cfg.randomization)
         world.drop_height = self.rand.drop_height
 
@@ -126,6 +140,11 @@ class RockCaptureEnv(EnvBase):
         self.ep_energy = z()
         self.ep_max_force_ratio = z()
         self.ep_max_bucket_speed_near_cabin = z()
+        self.ep_terms = z(len(EPISODE_TERM_SUMS))  # per-episode sums, columns in EPISODE_TERM_SUMS order
+        self.potential = z()  # Phi(s_t) of the shaping term (task.shaping)
+        # step at which the episode is cut: the horizon, or a shorter one for staggered first episodes
+        self.step_limit = torch.full((N,), self.horizon, device=dev, dtype=torch.int64)
+        self._stagger_gen = None  # set by stagger_first_episodes: applied at the next reset
         self.prev_bucket_pos = z(3)  # bucket centre at the previous control step (base frame, m)
         # sim-to-real features (config group realism; paper = exact, the default)
         self.realism = RealismParams.from_cfg(cfg.get("realism") if hasattr(cfg, "get") else None)
@@ -201,7 +220,14 @@ class RockCaptureEnv(EnvBase):
         N, dev = self.num_envs, self.device
         f = lambda x: x.to(torch.float32).reshape(N, 1).clone()  # noqa: E731  (a copy: counters reset later)
         zeros = torch.zeros(N, device=dev)
+        sums = {f"term_{k}": self.ep_terms[:, i:i + 1].clone() for i, k in enumerate(EPISODE_TERM_SUMS)}
+        paper = [self.ep_terms[:, EPISODE_TERM_SUMS.index(k)] for k in PAPER_TERM_NAMES if k != "energy"]
+        paper = sum(paper)
         return TensorDict({
+            **sums,
+            "return_paper": f(paper + self.ep_terms[:, EPISODE_TERM_SUMS.index("energy_power")]),
+            "return_paper_literal": f(paper + self.ep_terms[:, EPISODE_TERM_SUMS.index("energy_literal")]),
+            "staggered": f(self.step_limit != self.horizon),
             "success": f(success if success is not None else zeros),
             "ever_success": f(self.ep_ever),
             "return": f(self.ep_return),
@@ -225,6 +251,16 @@ class RockCaptureEnv(EnvBase):
     def goal_tolerance(self) -> float:
         """The delta_prox (m) C_goal uses now."""
         return self.reward_params.delta_prox
+
+    def stagger_first_episodes(self, generator: torch.Generator | None = None) -> None:
+        """Desynchronise the envs (training only; ppo.stagger_episodes): at the next reset each env's episode is
+        cut at a step drawn uniformly from [1, horizon] (its own generator: the paper's randomisation stream and its
+        draws stay as they are); every episode after it is full length. Without it all N envs reset on the same
+        step, so each rollout holds one phase of the task. Such a cut-short episode reports ``staggered`` = 1 in its
+        episode info (training leaves it out of the success statistics) and pays no failure penalty at its cut."""
+        if generator is None:
+            generator = torch.Generator().manual_seed(0)
+        self._stagger_gen = generator
 
     # ------------------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -259,7 +295,16 @@ class RockCaptureEnv(EnvBase):
             assign_rows_(t, m, 0)
         assign_rows_(self.ep_time_to_goal, m, float("nan"))
         assign_rows_(self.prev_bucket_pos, m, v["bucket_centre_base"])
+        assign_rows_(self.ep_terms, m, 0.0)
+        limit = torch.full((N,), self.horizon, device=dev, dtype=torch.int64)
+        if self._stagger_gen is not None:  # once: the first episodes end at uniform steps in [1, horizon]
+            g = self._stagger_gen
+            limit = torch.randint(1, self.horizon + 1, (N,), generator=g, device=g.device).to(dev)
+            self._stagger_gen = None
+        assign_rows_(self.step_limit, m, limit)
         raw = self.raw_state()
+        if self.shaping is not None:
+            assign_rows_(self.potential, m, self._potential(raw))
         out = TensorDict({
             "observation": self.policy_observation(raw, reset_mask=mask),
             "raw": TensorDict(raw, batch_size=[N], device=dev),
@@ -270,6 +315,10 @@ class RockCaptureEnv(EnvBase):
             "truncated": torch.zeros(N, 1, dtype=torch.bool, device=dev),
         }, batch_size=[N], device=dev)
         return out
+
+    def _potential(self, raw: dict) -> torch.Tensor:
+        """Phi(s) [N] of the shaping term from a raw state (rockrl.reward.ShapingParams)."""
+        return self.shaping.potential(raw["bucket_pos"], raw["rock_pos"], self.goal)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         N, dev = self.num_envs, self.device
@@ -285,13 +334,24 @@ class RockCaptureEnv(EnvBase):
         raw = self.raw_state()
         pitch, roll = raw["pitch"][:, 0], raw["roll"][:, 0]
         reward, terms, c_goal = paper_reward(raw["rock_pos"], self.goal, action, self.prev_action,
-                                             raw["cylinder_force"], pitch, roll, self.reward_params)
+                                             raw["cylinder_force"], pitch, roll, self.reward_params, self.action_scale)
+        energy_literal, energy_power = energy_readings(action, raw["cylinder_force"], self.action_scale,
+                                                       self.reward_params.w3)
         fault = (v["health"] & self.world.FATAL_FLAGS) != 0
         # rare: a non-finite or runaway state; zero its reward, end the episode. Done without asking the device
         # whether any env faulted (a host sync that would idle the GPU while this step's torch work is queued);
         # nan_to_num leaves the finite state of the other envs as it is
         reward = torch.where(fault, torch.zeros_like(reward), reward)
+        zero_at_fault = lambda t: torch.where(fault, torch.zeros_like(t), t)  # noqa: E731  (terms add up to the reward)
+        terms = {k: zero_at_fault(t) for k, t in terms.items()}
+        energy_literal, energy_power = zero_at_fault(energy_literal), zero_at_fault(energy_power)
         raw = {k: torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) for k, t in raw.items()}
+        if self.shaping is not None:  # gamma Phi(s') - Phi(s), the standard form also where the episode is cut
+            phi_next = self._potential(raw)
+            terms["shaping"] = zero_at_fault(self.shaping.term(phi_next, self.potential))
+            self.potential = phi_next
+        else:
+            terms["shaping"] = torch.zeros_like(reward)
         bucket_pos = torch.nan_to_num(v["bucket_centre_base"], nan=0.0, posinf=0.0, neginf=0.0)
         self.prev_action = action.clone()
         self.step_count += 1
@@ -311,12 +371,16 @@ class RockCaptureEnv(EnvBase):
         self.prev_bucket_pos = bucket_pos
         rock_x, rock_y = raw["rock_pos"][:, 0], raw["rock_y"][:, 0]
         out_of_reach = (rock_y.abs() > self.y_truncate) | (rock_x < self.x_truncate)
-        time_up = self.step_count >= self.horizon
+        time_up = self.step_count >= self.step_limit
         truncated = out_of_reach | time_up | fault
-        # beyond the paper (0 by default): a one-off penalty where the episode ends without success
-        terms["failure"] = failure_term(out_of_reach | fault | (time_up & ~c_goal), self.reward_params.failure_penalty)
-        reward = reward + terms["failure"]
-        self.ep_return += terms["failure"]
+        # beyond the paper (0 by default): a one-off penalty where the episode ends without success (not where a
+        # staggered first episode is cut: that is no outcome of the task)
+        full = self.step_limit == self.horizon
+        terms["failure"] = failure_term(out_of_reach | fault | (time_up & full & ~c_goal),
+                                        self.reward_params.failure_penalty)
+        reward = reward + terms["failure"] + terms["shaping"]
+        self.ep_return += terms["failure"] + terms["shaping"]
+        self.ep_terms += torch.stack([terms[k] for k in TERM_NAMES] + [energy_literal, energy_power], dim=-1)
         terminated = torch.zeros_like(truncated)
         out = TensorDict({
             "observation": self.policy_observation(raw),

@@ -12,12 +12,36 @@ a is the normalised action in [-1, 1], f the cylinder forces in kN, positions in
 rad. Paper values (conf/task/paper.yaml): w = (13, 8, 3*200^2, 12, 1), goal_reward 5, delta_prox 0.2 m,
 delta_tilt 0.1 rad.
 
-Beyond the paper (both off by default, so the paper's reward is unchanged):
+The energy term, two readings (``task.energy``):
+
+- ``literal`` (task=paper, the default): ||a (.) f||^2 / w3 with a the normalised action, the formula as printed.
+- ``power``: ||a (.) v_max (.) f||^2 / w3 with v_max = task.action_scale (m/s), i.e. a_t read as the joint speed in
+  m/s: each entry is a cylinder's commanded power in kW. The paper's text supports this reading: section 3.7 defines
+  the action as "a_t = [v_boom, v_arm, v_bucket]^T, ... the joint speed of the boom, arm, and bucket" (normalised
+  commands "are then scaled by the maximum speed limits"), and says the third term "penalizes energy usage by
+  minimizing the product of joint forces and speeds" — force times speed is power, which needs the speed, not a
+  unitless fraction of its limit. The weights "normalize the associated penalty terms": w4 = 12 = 3 * 2^2 is the
+  largest ||a_t - a_{t-1}||^2 of three actions in [-1, 1], and w3 = 3 * 200^2 is the same normaliser for three
+  powers of ~200 kW (the scripted controller's peak per cylinder on the CAT 365). Read literally, a full boom
+  command holding the ~880 kN boom load costs 880^2 / 1.2e5 = 6.5 per step, more than the goal pays (5), so standing
+  still is a strong local optimum; read as power it costs (0.3 * 880)^2 / 1.2e5 = 0.58. The per-episode sums of
+  both readings are reported whichever one the reward uses (rockrl.env: term_energy_literal, term_energy_power).
+
+Beyond the paper (all off by default, so the paper's reward is unchanged):
 
 - ``failure_penalty`` P >= 0: the term ``failure`` = -P, once, on the step where an episode fails (the rock
   left the workspace, the sim faulted, or the time limit came without C_goal); 0 on every other step.
 - ``CurriculumSchedule``: delta_prox shrinks linearly with training env steps from a loose start to the
   paper's value (a shaped C_goal that a fresh policy can hit); evaluation always uses ``task.delta_prox``.
+- ``ShapingParams`` (``task.shaping``): potential-based shaping (Ng, Harada & Russell 1999), the separate term
+  ``shaping`` = gamma Phi(s') - Phi(s) with Phi(s) = -bucket_coef |bucket centre - rock CoM| - goal_coef
+  |rock CoM - goal| (x-z plane, m), from the simulated state only. Why: the paper's distance terms depend on the
+  rock alone, so a fresh policy's bucket can wander a whole episode without any change in its reward; Phi pays for
+  approaching the rock first. Potential-based, it leaves the optimal policies of the paper's reward unchanged
+  (gamma is PPO's discount). Episode ends: the env only truncates (time limit, workspace, fault) and PPO bootstraps
+  V(s') there, so the standard form with the actual s' is the one that keeps that invariance (Phi(terminal) = 0
+  would be right for a true termination, which this task has none of). The discounted sum of the shaping terms of
+  an episode of T steps telescopes to gamma^T Phi(s_T) - Phi(s_0).
 """
 
 from __future__ import annotations
@@ -30,7 +54,8 @@ from rockrl.cfgutil import cfg_get
 from rockrl.errors import require
 
 PAPER_TERM_NAMES = ("distance_x", "distance_z", "energy", "action_rate", "tilt", "goal")
-TERM_NAMES = PAPER_TERM_NAMES + ("failure",)  # the env's ("reward_terms", k); failure: rockrl.reward.failure_term
+TERM_NAMES = PAPER_TERM_NAMES + ("failure", "shaping")  # the env's ("reward_terms", k): they sum to the reward
+ENERGY_READINGS = ("literal", "power")  # task.energy
 
 
 @dataclass(frozen=True)
@@ -44,11 +69,16 @@ class RewardParams:
     delta_prox: float = 0.2
     delta_tilt: float = 0.1
     failure_penalty: float = 0.0  # beyond the paper (0 = paper): subtracted once when an episode fails
+    energy: str = "literal"  # the energy term's reading: literal (paper, a normalised) | power (a in m/s)
 
     @classmethod
     def from_cfg(cls, task) -> "RewardParams":
         kw = {}
+        energy = cfg_get(task, "energy", cls.energy)  # configs saved before the option existed: the paper's
+        require(energy in ENERGY_READINGS, "task.energy", f"must be one of {', '.join(ENERGY_READINGS)}", energy)
         for name in cls.__dataclass_fields__:
+            if name == "energy":
+                continue
             val = task.get(name) if hasattr(task, "get") else getattr(task, name, None)
             if val is None and name == "failure_penalty":  # configs saved before the option existed
                 val = cls.failure_penalty
@@ -64,7 +94,7 @@ class RewardParams:
         require(kw["delta_tilt"] > 0.0, "task.delta_tilt", "must be > 0", kw["delta_tilt"])
         require(kw["failure_penalty"] >= 0.0, "task.failure_penalty", "must be >= 0 (a magnitude; it is subtracted)",
                 kw["failure_penalty"])
-        return cls(**kw)
+        return cls(**kw, energy=str(energy))
 
 
 def goal_condition(rock_xz: torch.Tensor, goal_xz: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor,
@@ -75,18 +105,32 @@ def goal_condition(rock_xz: torch.Tensor, goal_xz: torch.Tensor, pitch: torch.Te
     return close & level
 
 
+def energy_readings(action: torch.Tensor, force_kN: torch.Tensor, action_scale: torch.Tensor | None,
+                    w3: float) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The energy term [N] in both readings (module docstring): (literal -||a (.) f||^2 / w3, power
+    -||a (.) v_max (.) f||^2 / w3 with v_max = ``action_scale`` in m/s [3]; None without it)."""
+    literal = -((action * force_kN) ** 2).sum(-1) / w3
+    power = None if action_scale is None else -((action * action_scale * force_kN) ** 2).sum(-1) / w3
+    return literal, power
+
+
 def paper_reward(rock_xz: torch.Tensor, goal_xz: torch.Tensor, action: torch.Tensor, prev_action: torch.Tensor,
-                 force_kN: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor, p: RewardParams):
+                 force_kN: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor, p: RewardParams,
+                 action_scale: torch.Tensor | None = None):
     """Per-step reward of the paper. Returns (reward [N], terms {name: [N]}, c_goal [N] bool).
 
-    The terms are signed contributions (penalties negative) and sum exactly to the reward.
+    The terms are signed contributions (penalties negative) and sum exactly to the reward. ``action_scale``
+    (m/s per unit action, [3]) is needed for ``p.energy == "power"``.
     """
     d = rock_xz - goal_xz
     c_goal = goal_condition(rock_xz, goal_xz, pitch, roll, p.delta_prox, p.delta_tilt)
+    literal, power = energy_readings(action, force_kN, action_scale, p.w3)
+    if p.energy == "power":
+        require(power is not None, "task.energy", "power needs the action scale (task.action_scale, m/s)", p.energy)
     terms = {
         "distance_x": -(d[..., 0] ** 2) / p.w1,
         "distance_z": -(d[..., 1] ** 2) / p.w2,
-        "energy": -((action * force_kN) ** 2).sum(-1) / p.w3,
+        "energy": power if p.energy == "power" else literal,
         "action_rate": -((action - prev_action) ** 2).sum(-1) / p.w4,
         "tilt": -(pitch**2 + roll**2) / p.w5,
         "goal": c_goal.to(rock_xz.dtype) * p.goal_reward,
@@ -130,3 +174,43 @@ class CurriculumSchedule:
         require(isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1, "task.curriculum.steps",
                 "must be an integer >= 1 (env steps)", steps)
         return cls(start_delta_prox=start, end_delta_prox=end, steps=int(steps))
+
+
+@dataclass(frozen=True)
+class ShapingParams:
+    """Potential-based shaping (``task.shaping``; module docstring): Phi(s) = -bucket_coef |bucket - rock|
+    - goal_coef |rock - goal| (x-z, m); the term is gamma Phi(s') - Phi(s)."""
+
+    bucket_coef: float = 1.0  # per m of bucket centre to rock CoM
+    goal_coef: float = 0.0  # per m of rock CoM to goal
+    gamma: float = 0.99  # PPO's discount (task.shaping.gamma: null = ppo.gamma)
+
+    def potential(self, bucket_xz: torch.Tensor, rock_xz: torch.Tensor, goal_xz: torch.Tensor) -> torch.Tensor:
+        """Phi(s) [N] from positions [N, 2] (base frame x, z; m)."""
+        phi = -self.bucket_coef * (bucket_xz - rock_xz).norm(dim=-1)
+        if self.goal_coef:
+            phi = phi - self.goal_coef * (rock_xz - goal_xz).norm(dim=-1)
+        return phi
+
+    def term(self, phi_next: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        """The ``shaping`` reward term [N]: gamma Phi(s') - Phi(s)."""
+        return self.gamma * phi_next - phi
+
+    @classmethod
+    def from_cfg(cls, task, ppo=None) -> "ShapingParams | None":
+        """From ``task.shaping`` (enabled, bucket_coef, goal_coef, gamma; gamma null = ``ppo.gamma``); None when off."""
+        sh = cfg_get(task, "shaping")
+        if sh is None or not bool(cfg_get(sh, "enabled", False)):
+            return None
+        kw = {}
+        for name in ("bucket_coef", "goal_coef"):
+            val = cfg_get(sh, name, getattr(cls, name))
+            require(isinstance(val, (int, float)) and not isinstance(val, bool) and val >= 0, f"task.shaping.{name}",
+                    "must be a number >= 0", val)
+            kw[name] = float(val)
+        gamma = cfg_get(sh, "gamma", None)
+        if gamma is None:
+            gamma = cfg_get(ppo, "gamma", cls.gamma) if ppo is not None else cls.gamma
+        require(isinstance(gamma, (int, float)) and 0.0 < float(gamma) <= 1.0, "task.shaping.gamma",
+                "must be in (0, 1] (null = ppo.gamma)", gamma)
+        return cls(gamma=float(gamma), **kw)

@@ -7,7 +7,7 @@ name: paper
 horizon: 500              # control steps per episode (500 @ 60 Hz = 8.3 s)
 w1: 13.0                  # x distance rock CoM - goal, m^2
 w2: 8.0                   # z distance rock CoM - goal, m^2
-w3: 120000.0              # 3 * 200^2: energy-like term ||a (.) f||^2, f in kN
+w3: 120000.0              # 3 * 200^2: energy-like term ||a (.) f||^2, f in kN (see `energy` below)
 w4: 12.0                  # action rate ||a_t - a_{t-1}||^2
 w5: 1.0                   # cabin tilt theta^2 + phi^2, rad^2
 goal_reward: 5.0          # bonus per step while C_goal holds
@@ -39,3 +39,15 @@ curriculum:
   enabled: false
   start_delta_prox: 0.6   # m
   steps: 5000000          # env steps to reach delta_prox (a third of the paper's 15M)
+# Reading of the energy term (rockrl.reward): literal = ||a (.) f||^2 / w3 with a normalised in [-1, 1], the formula
+# as printed (the paper); power = ||a (.) v_max (.) f||^2 / w3 with v_max = action_scale (m/s): a cylinder's power
+# in kW, normalised by w3 = 3 * 200^2 (~200 kW per cylinder). Episode info reports both readings' sums either way.
+energy: literal
+# Potential-based shaping (rockrl.reward.ShapingParams), the separate reward term "shaping" = gamma Phi(s') - Phi(s),
+# Phi(s) = -bucket_coef |bucket centre - rock CoM| - goal_coef |rock CoM - goal| (x-z plane, m). It keeps the
+# optimal policy; it adds a signal before the rock moves. Off = the paper.
+shaping:
+  enabled: false
+  bucket_coef: 1.0        # per m
+  goal_coef: 0.0          # per m
+  gamma: null             # the discount in gamma Phi(s'); null = ppo.gamma (as it must be for the invariance)
