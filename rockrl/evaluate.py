@@ -15,7 +15,10 @@ scenario; every env contributes the same number of episodes, ceil(episodes / num
   time_to_goal_mean/std (s, over episodes that reached C_goal), max_tilt_mean/max (rad),
   rock_thrown_rate, energy_mean (kJ), length_mean, figure, and the safety metrics (rockrl.safety):
   max_bucket_speed_near_cabin_mean/max (m/s, within task.cabin_radius of the swing pin),
-  max_force_ratio_mean/max (largest cylinder force / relief capacity), energy_std.
+  max_force_ratio_mean/max (largest cylinder force / relief capacity), energy_std, and the reward term by term
+  where the env reports it (rockrl.env): term_<name>_mean/std of each term's per-episode sum (distance_x,
+  distance_z, energy, action_rate, tilt, goal, failure, shaping, energy_literal, energy_power) and
+  return_paper_mean/std (the paper's five terms + goal, energy read as power, no shaping), return_paper_literal_*.
 - ``eval_table.md``: the paper-style table (also printed).
 - ``episode_<scenario>.png``: the paper's three figures for one randomly sampled successful episode
   among the recorded envs (the first ``RECORD_ENVS``); if none succeeded, the highest-return one, titled so.
@@ -175,7 +178,11 @@ def summarise(rows: list[dict]) -> dict:
     nanmean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else math.nan  # noqa: E731
     nanmax = lambda x: float(np.nanmax(x)) if np.isfinite(x).any() else math.nan  # noqa: E731
     cabin, force = col("max_bucket_speed_near_cabin"), col("max_force_ratio")
-    return {"episodes": n, "successes": k, "success_rate": k / n if n else math.nan, "success_ci95": [low, high],
+    # the reward term by term (the env's per-episode sums term_<name>, return_paper[_literal]): mean and std each
+    terms = {}
+    for key in sorted({k for r in rows for k in r if k.startswith("term_") or k.startswith("return_paper")}):
+        terms[f"{key}_mean"], terms[f"{key}_std"] = mean_std(col(key))
+    return {**terms, "episodes": n, "successes": k, "success_rate": k / n if n else math.nan, "success_ci95": [low, high],
             "reward_mean": rmean, "reward_std": rstd, "ever_success_rate": nanmean(col("ever_success") > 0.5),
             "time_to_goal_mean": tmean, "time_to_goal_std": tstd, "max_tilt_mean": nanmean(tilt),
             "max_tilt_max": nanmax(tilt),

@@ -47,11 +47,18 @@ from rockrl.errors import CheckpointError, ConfigError, require
 from rockrl.reward import CurriculumSchedule
 from rockrl.stats import EpisodeWindow
 
-EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy")
+# the reward term by term (rockrl.env: per-episode sums term_<name>, the paper's return with the energy read as power
+# and literally), averaged over the episode window as ep_<key> in metrics.csv and TensorBoard
+TERM_KEYS = ("term_distance_x", "term_distance_z", "term_energy", "term_action_rate", "term_tilt", "term_goal",
+             "term_failure", "term_shaping", "term_energy_literal", "term_energy_power", "return_paper",
+             "return_paper_literal")
+EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy",
+                *TERM_KEYS)
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx",
-               "clip_fraction", "explained_variance", "grad_norm", "lr", "action_std", "val_success", "val_return")
+               "clip_fraction", "explained_variance", "grad_norm", "grad_norm_actor", "grad_norm_critic", "lr",
+               "action_std", "val_success", "val_return", *(f"ep_{k}" for k in TERM_KEYS))
 
 
 def seed_everything(seed: int) -> None:
@@ -157,12 +164,17 @@ class Validation:
 
 
 def episodes_in(data) -> dict[str, np.ndarray]:
-    """Per-episode info of the episodes that ended in this rollout (("next","episode",...) at done)."""
+    """Per-episode info of the episodes that ended in this rollout (("next","episode",...) at done), less the first
+    episodes that ppo.stagger_episodes cut short (episode info ``staggered``): they are no outcome of the task."""
     done = data.get(("next", "done")).reshape(data.shape)
     if not bool(done.any()) or ("next", "episode") not in data.keys(include_nested=True):
         return {}
     ep = data.get(("next", "episode"))[done]
-    return {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS if k in ep.keys()}
+    out = {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS if k in ep.keys()}
+    if "staggered" in ep.keys():
+        keep = ep.get("staggered").reshape(-1).cpu().numpy() < 0.5
+        out = {k: v[keep] for k, v in out.items()}
+    return out
 
 
 def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None,
@@ -225,6 +237,11 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
 
     env = P.make_policy_env(make_env(cfg), ppo)
     env.set_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration)  # fresh episodes after a resume, per rank
+    if bool(ppo.get("stagger_episodes", False)):  # desynchronised first episodes (also after a resume: it resets all)
+        require(callable(getattr(env.base_env, "stagger_first_episodes", None)), "ppo.stagger_episodes",
+                f"the env ({type(env.base_env).__name__}) has no stagger_first_episodes(generator) method")
+        env.base_env.stagger_first_episodes(
+            torch.Generator().manual_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration + 7_777))
     # --- goal-tolerance curriculum (task.curriculum, off by default): set once per batch ---
     curriculum = CurriculumSchedule.from_cfg(cfg.task)
     if curriculum is not None:
@@ -333,7 +350,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                    "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
                    "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                    "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
-                   "action_std": P.action_std(actor), **stats}
+                   "action_std": P.action_std(actor), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
+                   **stats}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
             if validation is not None and validation.due(iteration):
                 row["val_success"], row["val_return"], best = validation(iteration)
                 if best:
