@@ -87,3 +87,193 @@ def test_adaptive_kl_lowers_the_lr_when_the_kl_overshoots_and_raises_it_when_it_
     assert lrs["big"][0] == lrs["big"][1] < 5e-2 / 1.5  # lowered (the first minibatch has KL 0: no raise)
     # raised after (nearly) every one of the 8 minibatches but the first (KL exactly 0 there: no raise, as rsl_rl)
     assert lrs["small"][0] == lrs["small"][1] >= 1e-4 * 1.5**5
+
+
+# ---- the energy term's two readings ---------------------------------------------------------------------------
+
+
+def test_energy_power_and_literal_readings_match_hand_calculation():
+    from rockrl.reward import RewardParams, paper_reward
+
+    rock, goal = torch.tensor([[-7.1, 1.45]]), torch.tensor([[-7.0, 1.5]])
+    a, a_prev = torch.tensor([[0.5, -0.2, 1.0]]), torch.zeros(1, 3)
+    f = torch.tensor([[880.0, -150.0, 40.0]])  # kN
+    v_max = torch.tensor([0.3, 0.3, 0.2])  # m/s
+    z = torch.zeros(1)
+    literal = -((0.5 * 880) ** 2 + (0.2 * 150) ** 2 + (1.0 * 40) ** 2) / 120000.0
+    power = -((0.5 * 0.3 * 880) ** 2 + (0.2 * 0.3 * 150) ** 2 + (1.0 * 0.2 * 40) ** 2) / 120000.0  # kW^2 / w3
+    r_lit, t_lit, _ = paper_reward(rock, goal, a, a_prev, f, z, z, RewardParams(), v_max)
+    r_pow, t_pow, _ = paper_reward(rock, goal, a, a_prev, f, z, z, RewardParams(energy="power"), v_max)
+    assert t_lit["energy"].item() == pytest.approx(literal, rel=1e-6)
+    assert t_pow["energy"].item() == pytest.approx(power, rel=1e-6)
+    assert (r_pow - r_lit).item() == pytest.approx(power - literal, rel=1e-5)  # only the energy term differs
+    # a full boom command holding ~880 kN: 6.5 per step literally, 0.58 as power (rockrl.reward's docstring)
+    full = torch.tensor([[1.0, 0.0, 0.0]])
+    assert -paper_reward(rock, goal, full, a_prev, f, z, z, RewardParams(), v_max)[1]["energy"].item() == \
+        pytest.approx(880**2 / 120000.0)
+    with pytest.raises(ConfigError, match="^task.energy:"):
+        paper_reward(rock, goal, a, a_prev, f, z, z, RewardParams(energy="power"))  # power needs the speed limits
+
+
+def test_shaping_term_telescopes_with_discount():
+    from rockrl.reward import ShapingParams
+
+    g = torch.Generator().manual_seed(0)
+    sh = ShapingParams(bucket_coef=1.5, goal_coef=0.5, gamma=0.9)
+    pos = [(torch.rand(4, 2, generator=g) * 5, torch.rand(4, 2, generator=g) * 5) for _ in range(11)]  # (bucket, rock)
+    goal = torch.tensor([[-7.0, 1.5]] * 4)
+    phi = [sh.potential(b, r, goal) for b, r in pos]
+    disc = sum(sh.gamma**t * sh.term(phi[t + 1], phi[t]) for t in range(10))
+    torch.testing.assert_close(disc, sh.gamma**10 * phi[10] - phi[0])
+    b, r = pos[0]
+    torch.testing.assert_close(phi[0], -1.5 * (b - r).norm(dim=-1) - 0.5 * (r - goal).norm(dim=-1))
+
+
+# ---- the real env: per-term sums, shaping, staggered first episodes ---------------------------------------------
+
+
+def _real_env(overrides, n=3):
+    from rockrl.env import make_env
+
+    env = make_env(compose(["sim=ci", *overrides]), num_envs=n, device="cpu")
+    env.set_seed(3)
+    return env
+
+
+PAPER_TERMS = ("distance_x", "distance_z", "energy", "action_rate", "tilt", "goal")
+
+
+def test_episode_term_sums_add_up_to_the_return_and_the_shaping_telescopes():
+    """task.energy=power, shaping with gamma 1 (its sum over an episode is Phi(s_T) - Phi(s_0)), a failure penalty;
+    two episodes per env (the potential restarts at each reset)."""
+    env = _real_env(["task.horizon=5", "task.energy=power", "task.shaping.enabled=true", "task.shaping.goal_coef=0.5",
+                     "task.shaping.gamma=1.0", "task.failure_penalty=2.0"])
+    g = torch.Generator().manual_seed(1)
+    td = env.reset()
+    phi0 = env.shaping.potential(td["raw", "bucket_pos"], td["raw", "rock_pos"], td["raw", "goal"])
+    rewards, shaping = torch.zeros(3), torch.zeros(3)
+    episodes = 0
+    for _ in range(10):
+        td["action"] = torch.rand(3, 3, generator=g) * 2 - 1
+        td = env.step(td)
+        nxt = td["next"]
+        rewards += nxt["reward"].reshape(3)
+        shaping += nxt["reward_terms", "shaping"].reshape(3)
+        done = nxt["done"].reshape(3)
+        if done.any():
+            assert done.all()  # horizon 5, no stagger: all envs together
+            ep = nxt["episode"]
+            col = lambda k: ep[k].reshape(3)  # noqa: E731
+            terms = sum(col(f"term_{k}") for k in (*PAPER_TERMS, "failure", "shaping"))
+            torch.testing.assert_close(terms, col("return"), rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(rewards, col("return"), rtol=1e-5, atol=1e-4)
+            phi_T = env.shaping.potential(nxt["raw", "bucket_pos"], nxt["raw", "rock_pos"], nxt["raw", "goal"])
+            torch.testing.assert_close(col("term_shaping"), phi_T - phi0, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(col("term_shaping"), shaping, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(col("term_energy"), col("term_energy_power"))  # the reward reads power
+            assert (col("term_energy_literal") < col("term_energy_power")).all()  # v_max < 1 m/s: power costs less
+            paper = col("return") - col("term_shaping") - col("term_failure")
+            torch.testing.assert_close(col("return_paper"), paper, rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(col("return_paper_literal"), paper - col("term_energy_power")
+                                       + col("term_energy_literal"), rtol=1e-5, atol=1e-4)
+            assert (col("term_shaping") != 0).all() and (col("term_failure") <= 0).all()
+            assert (col("staggered") == 0).all()
+            episodes += 1
+            rewards.zero_(), shaping.zero_()
+        td = env.maybe_reset(env.step_mdp(td))
+        if done.any():
+            phi0 = env.shaping.potential(td["raw", "bucket_pos"], td["raw", "rock_pos"], td["raw", "goal"])
+    assert episodes == 2
+
+
+def test_staggered_first_episodes_end_at_different_steps_then_run_full_length():
+    H, n = 6, 4
+    env = _real_env([f"task.horizon={H}"], n=n)
+    env.reset()
+    draws = (env.goal.clone(), env.views["reset_rock_xy"].clone(), env.views["reset_bed_index"].clone())
+    env.set_seed(3)
+    env.stagger_first_episodes(torch.Generator().manual_seed(5))
+    td = env.reset()
+    # the paper's randomisation is untouched: the same first episodes (goals, rocks, beds) as without staggering
+    for before, after in zip(draws, (env.goal, env.views["reset_rock_xy"], env.views["reset_bed_index"])):
+        assert torch.equal(before, after)
+    ends = {i: [] for i in range(n)}
+    for t in range(1, 2 * H + 1):
+        td["action"] = torch.zeros(n, 3)
+        td = env.step(td)
+        nxt = td["next"]
+        for i in torch.nonzero(nxt["done"].reshape(n)).reshape(-1).tolist():
+            ends[i].append((t, int(nxt["episode", "length"][i]), int(nxt["episode", "staggered"][i])))
+        td = env.maybe_reset(env.step_mdp(td))
+    first = [ends[i][0] for i in range(n)]
+    assert len({t for t, _, _ in first}) > 1  # desynchronised
+    for i in range(n):
+        t1, length1, stag1 = ends[i][0]
+        assert 1 <= t1 <= H and length1 == t1 and stag1 == (t1 != H)
+        t2, length2, stag2 = ends[i][1]  # the next episode: full length, not flagged
+        assert (t2 - t1, length2, stag2) == (H, H, 0)
+
+
+# ---- the preset and its config keys ------------------------------------------------------------------------------
+
+
+def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_dir):
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    cfg = compose(["ppo=scratch"], conf_dir)
+    p, t = cfg.ppo, cfg.task
+    assert (p.name, t.name, t.energy, t.shaping.enabled) == ("scratch", "power", "power", True)
+    assert not p.demo_init.enabled and not p.guidance.enabled  # nothing of the scripted controller
+    assert (p.clip_grad, p.stagger_episodes, p.lr_schedule, p.desired_kl) == ("separate", True, "adaptive_kl", 0.01)
+    assert (p.steps_per_env, p.num_minibatches, p.epochs, p.gamma, p.gae_lambda) == (24, 4, 5, 0.995, 0.95)
+    assert (p.log_std_init, p.max_grad_norm, list(p.hidden_sizes)) == (0.0, 1.0, [128, 128])
+    with initialize_config_dir(str(conf_dir), version_base="1.3"):  # the run records task=power as its choice
+        choices = hydra_compose("config", overrides=["ppo=scratch"], return_hydra_config=True).hydra.runtime.choices
+    assert (choices["ppo"], choices["task"]) == ("scratch", "power")
+    assert compose(["ppo=scratch", "task=paper"], conf_dir).task.energy == "literal"  # the command line wins
+    for overrides in ([], ["ppo=gpu"], ["task=paper", "ppo=paper"]):
+        c = compose(overrides, conf_dir)
+        assert (c.task.name, c.task.energy, c.task.shaping.enabled) == ("paper", "literal", False)
+        assert (c.ppo.clip_grad, c.ppo.stagger_episodes, c.ppo.clip_value) == ("joint", False, False)
+    assert compose([], conf_dir).ppo.lr_schedule == "constant"
+
+
+@pytest.mark.parametrize("override,key", [
+    ("ppo.clip_grad=both", "ppo.clip_grad"), ("ppo.lr_schedule=cosine", "ppo.lr_schedule"),
+    ("ppo.desired_kl=0", "ppo.desired_kl"), ("ppo.stagger_episodes=maybe", "ppo.stagger_episodes"),
+    ("ppo.clip_value=abc", "ppo.clip_value"), ("task.energy=kinetic", "task.energy"),
+    ("task.shaping.bucket_coef=-1", "task.shaping.bucket_coef"), ("task.shaping.gamma=1.5", "task.shaping.gamma"),
+    ("+task.shaping.foo=1", "task.shaping.foo")])
+def test_new_keys_bad_values_are_one_line_errors_naming_the_key(conf_dir, override, key):
+    with pytest.raises(ConfigError) as err:
+        compose([override], conf_dir)
+    msg = str(err.value)
+    assert msg.startswith(key) and "\n" not in msg, msg
+
+
+def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path):
+    """ppo=scratch (adaptive-KL lr, separate clipping, staggered first episodes) on the point-mass stand-in, 40
+    iterations of 32 envs x 20 steps: the window's return and success rise; the staggered first episodes are not in
+    the window; both networks' gradient norms are logged."""
+    import csv
+
+    from rockrl import train as T
+
+    torch.manual_seed(0)
+    cfg = compose(["ppo=scratch", "sim=ci", "device=cpu", "sim.num_envs=32", "task.horizon=20", "ppo.steps_per_env=20",
+                   "ppo.total_steps=25600", "logger.progress_bar=false", "logger.plots=false",
+                   "logger.tensorboard=false", "logger.episode_window=64", f"env_factory={STANDIN}"], conf_dir)
+    T.train(cfg, tmp_path / "run")
+    with open(tmp_path / "run" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 40
+    # iteration 1 (20 steps = one horizon): the 32 first episodes all ended, but only unstaggered ones count
+    assert int(rows[0]["episodes"]) < 8
+    ret = [float(r["return_mean"]) for r in rows]
+    success = [float(r["success_rate"]) for r in rows]
+    assert sum(ret[-5:]) / 5 > sum(ret[2:7]) / 5 + 20.0, ret  # ~12 -> ~70 when written (+5 per step at the goal)
+    assert success[-1] > success[4] + 0.3, success
+    for r in rows:
+        assert float(r["grad_norm_actor"]) > 0 and float(r["grad_norm_critic"]) > 0
+        assert 1e-5 <= float(r["lr"]) <= 1e-2  # adaptive_kl's bounds

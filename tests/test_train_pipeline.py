@@ -70,9 +70,11 @@ class PointMassCaptureEnv(EnvBase):
         self.ever = torch.zeros(n, dtype=torch.bool, device=dev)
         self.first_goal_t = torch.full((n,), float("nan"), device=dev)
         self.prev_action = torch.zeros(n, 3, device=dev)
+        self.limit = torch.full((n,), self.horizon, dtype=torch.long, device=dev)  # step at which an episode is cut
+        self.stagger_gen = None
         ep = Composite(
             success=Binary(n=1, shape=(n, 1), dtype=torch.bool), ever_success=Binary(n=1, shape=(n, 1), dtype=torch.bool),
-            rock_thrown=Binary(n=1, shape=(n, 1), dtype=torch.bool),
+            rock_thrown=Binary(n=1, shape=(n, 1), dtype=torch.bool), staggered=Binary(n=1, shape=(n, 1), dtype=torch.bool),
             **{k: Unbounded(shape=(n, 1)) for k in ("return", "length", "time_to_goal", "max_tilt", "energy")},
             shape=(n,))
         raw = Composite(rock_pos=Unbounded(shape=(n, 2)), bucket_pos=Unbounded(shape=(n, 2)), goal=Unbounded(shape=(n, 2)),
@@ -88,6 +90,10 @@ class PointMassCaptureEnv(EnvBase):
     def _set_seed(self, seed):
         self.rng.manual_seed(int(seed))
 
+    def stagger_first_episodes(self, generator=None):
+        """As RockCaptureEnv's: the next reset cuts each env's episode at a uniform step in [1, horizon]."""
+        self.stagger_gen = generator if generator is not None else torch.Generator().manual_seed(0)
+
     def _obs(self, episode=None):
         dev = self.device
         obs = torch.zeros(self.n, 17, device=dev)
@@ -101,7 +107,8 @@ class PointMassCaptureEnv(EnvBase):
                     "goal": self.goal.clone(), "q_speed": self.prev_action * self.action_scale,
                     "pitch": z1.clone(), "roll": z1.clone()},
             "episode": episode if episode is not None else {
-                "success": z1.bool(), "ever_success": z1.bool(), "rock_thrown": z1.bool(), "return": z1.clone(),
+                "success": z1.bool(), "ever_success": z1.bool(), "rock_thrown": z1.bool(), "staggered": z1.bool(),
+                "return": z1.clone(),
                 "length": z1.clone(), "time_to_goal": z1.clone(), "max_tilt": z1.clone(), "energy": z1.clone()},
         }, batch_size=[self.n], device=dev)
         return td
@@ -119,6 +126,11 @@ class PointMassCaptureEnv(EnvBase):
         self.ever[mask] = False
         self.first_goal_t[mask] = float("nan")
         self.prev_action[mask] = 0
+        self.limit[mask] = self.horizon
+        if self.stagger_gen is not None:
+            limit = torch.randint(1, self.horizon + 1, (self.n,), generator=self.stagger_gen)
+            self.limit[mask] = limit.to(dev)[mask]
+            self.stagger_gen = None
         td = self._obs()
         false = torch.zeros(self.n, 1, dtype=torch.bool, device=dev)
         td.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
@@ -139,9 +151,10 @@ class PointMassCaptureEnv(EnvBase):
         newly = c_goal & ~self.ever
         self.first_goal_t[newly] = self.t[newly].float() * self.dt
         self.ever |= c_goal
-        truncated = (self.t >= self.horizon) | (self.pos[:, 0] < task.x_truncate)
+        truncated = (self.t >= self.limit) | (self.pos[:, 0] < task.x_truncate)
         episode = {"success": (c_goal & truncated)[:, None], "ever_success": self.ever[:, None].clone(),
-                   "rock_thrown": torch.zeros_like(c_goal)[:, None], "return": self.ret[:, None].clone(),
+                   "rock_thrown": torch.zeros_like(c_goal)[:, None], "staggered": (self.limit != self.horizon)[:, None],
+                   "return": self.ret[:, None].clone(),
                    "length": self.t[:, None].float(), "time_to_goal": self.first_goal_t[:, None].clone(),
                    "max_tilt": torch.zeros_like(reward)[:, None], "energy": torch.zeros_like(reward)[:, None]}
         td = self._obs(episode)
@@ -383,6 +396,13 @@ def test_real_env_train_resume_evaluate_smoke(tmp_path):
     s = json.loads((out / "eval.json").read_text())["scenarios"]["unseen_rocks"]
     assert s["episodes"] == 2 and len(s["success_ci95"]) == 2 and math.isfinite(s["reward_mean"])
     assert Path(s["figure"]).is_file()
+    # the reward term by term (issue 33): per iteration in metrics.csv, per scenario in eval.json
+    row = read_csv(run / "metrics.csv")[-1]
+    assert math.isfinite(float(row["ep_term_distance_x"])) and math.isfinite(float(row["ep_return_paper"]))
+    assert math.isfinite(float(row["grad_norm_actor"])) and math.isfinite(float(row["grad_norm_critic"]))
+    assert s["return_paper_literal_mean"] == pytest.approx(s["reward_mean"], rel=1e-4)  # task=paper: the return
+    assert all(math.isfinite(s[f"term_{k}_mean"]) for k in ("distance_x", "distance_z", "energy", "action_rate",
+                                                            "tilt", "goal", "energy_literal", "energy_power"))
 
 
 @pytest.mark.parametrize("use_real_env", [False, True])
