@@ -277,3 +277,21 @@ def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path):
     for r in rows:
         assert float(r["grad_norm_actor"]) > 0 and float(r["grad_norm_critic"]) > 0
         assert 1e-5 <= float(r["lr"]) <= 1e-2  # adaptive_kl's bounds
+
+
+def test_two_ranks_stay_in_sync_with_adaptive_kl_and_separate_clipping(tmp_path, conf_dir):
+    """The adaptive lr reads a KL averaged over ranks (it rides on the gradients' all-reduce): the ranks keep one lr
+    and bit-identical weights (gloo, CPU)."""
+    from rockrl import distributed as D
+    from rockrl import train as T
+    from rockrl.checkpoint import load_checkpoint
+
+    run = tmp_path / "run"
+    T.main(["--config-dir", str(conf_dir), "ppo=scratch", "sim=ci", "device=cpu", "sim.num_envs=4", "task.horizon=10",
+            "ppo.steps_per_env=10", "ppo.total_steps=240", "logger.progress_bar=false", "logger.plots=false",
+            f"env_factory={STANDIN}", "distributed=true", "distributed.nproc=2", f"hydra.run.dir={run}"])
+    ck = load_checkpoint(run)
+    assert (ck["iteration"], ck["world_size"]) == (3, 2)
+    digests = ck["rank_param_digests"]
+    assert digests[0] == digests[1] == D.parameter_digest(ck["policy"], ck["value"])
+    assert ck["optimizer"]["param_groups"][0]["lr"] != 1e-3  # it did adapt
