@@ -87,6 +87,10 @@ class PPOConfig:
     policy: str = "mlp"
     lstm_hidden_size: int = 256
     lstm_seq_len: int = 32
+    clip_grad: str = "joint"
+    desired_kl: float = 0.01
+    clip_value: bool = False
+    stagger_episodes: bool = False
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
@@ -96,6 +100,14 @@ class CurriculumConfig:
     enabled: bool = False
     start_delta_prox: float = 0.6
     steps: int = 5_000_000
+
+
+@dataclass
+class ShapingConfig:
+    enabled: bool = False
+    bucket_coef: float = 1.0
+    goal_coef: float = 0.0
+    gamma: Optional[float] = None
 
 
 @dataclass
@@ -116,7 +128,9 @@ class TaskConfig:
     action_scale: list[float] = field(default_factory=lambda: [0.3, 0.3, 0.2])
     failure_penalty: float = 0.0
     cabin_radius: float = 4.0
+    energy: str = "literal"
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    shaping: ShapingConfig = field(default_factory=ShapingConfig)
 
 
 @dataclass
@@ -233,7 +247,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(0.0 < p.gamma <= 1.0, "ppo.gamma", "must be in (0, 1]", p.gamma)
     require(0.0 <= p.gae_lambda <= 1.0, "ppo.gae_lambda", "must be in [0, 1]", p.gae_lambda)
     require(p.lr > 0 and math.isfinite(p.lr), "ppo.lr", "must be > 0", p.lr)
-    require(p.lr_schedule in ("constant", "linear"), "ppo.lr_schedule", "must be constant or linear", p.lr_schedule)
+    require(p.lr_schedule in LR_SCHEDULES, "ppo.lr_schedule", f"must be one of {', '.join(LR_SCHEDULES)}", p.lr_schedule)
+    require(p.clip_grad in ("joint", "separate"), "ppo.clip_grad", "must be joint or separate", p.clip_grad)
+    require(0.0 < p.desired_kl < math.inf, "ppo.desired_kl", "must be > 0 (the KL target of lr_schedule=adaptive_kl)",
+            p.desired_kl)
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
     require(p.value_coef > 0, "ppo.value_coef", "must be > 0", p.value_coef)
     require(p.max_grad_norm > 0, "ppo.max_grad_norm", "must be > 0", p.max_grad_norm)
@@ -279,6 +296,14 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(t.curriculum.start_delta_prox >= t.delta_prox, "task.curriculum.start_delta_prox",
             f"must be >= task.delta_prox={t.delta_prox} m (it shrinks)", t.curriculum.start_delta_prox)
     require(t.curriculum.steps >= 1, "task.curriculum.steps", "must be >= 1 (env steps)", t.curriculum.steps)
+    require(t.energy in ("literal", "power"), "task.energy", "must be literal (the paper's formula, a normalised) or "
+            "power (a in m/s)", t.energy)
+    sh = t.shaping
+    for k in ("bucket_coef", "goal_coef"):
+        require(getattr(sh, k) >= 0 and math.isfinite(getattr(sh, k)), f"task.shaping.{k}", "must be >= 0",
+                getattr(sh, k))
+    require(sh.gamma is None or 0.0 < sh.gamma <= 1.0, "task.shaping.gamma", "must be in (0, 1] (null = ppo.gamma)",
+            sh.gamma)
 
     r = typed["randomization"]
     require(len(r.goal_mean) == 2, "randomization.goal_mean", "must be (x, z)", list(r.goal_mean))
@@ -335,7 +360,8 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 
 ACTIVATIONS = {"tanh", "relu", "elu"}
-POLICIES = ("mlp", "lstm")  # ppo.policy: the paper's MLP, or an LSTM before it
+POLICIES = ("mlp", "lstm")
+LR_SCHEDULES = ("constant", "linear", "adaptive_kl")  # ppo.lr_schedule  # ppo.policy: the paper's MLP, or an LSTM before it
 
 
 # --- composition ------------------------------------------------------------------------------
@@ -447,12 +473,12 @@ def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
 
 
 # module paths of rockrl 0.1 before its layers became subpackages, as configs saved with older checkpoints name them
-LEGACY_MODULES = {"rockrl.env": "rockrl.task.env", "rockrl.scripted": "rockrl.task.scripted"}
+LEGACY_MODULES = {"rockrl.task.env": "rockrl.task.env", "rockrl.task.scripted": "rockrl.task.scripted"}
 
 
 def load_callable(spec: str, key: str):
     """Import ``"module:callable"``; a missing module or attribute is a ConfigError naming ``key``. A module path of
-    an older layout (``LEGACY_MODULES``, e.g. ``rockrl.env:make_env`` in a saved config) loads from its new place."""
+    an older layout (``LEGACY_MODULES``, e.g. ``rockrl.task.env:make_env`` in a saved config) loads from its new place."""
     import importlib
 
     module_name, _, attr = str(spec).partition(":")
