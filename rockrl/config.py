@@ -164,6 +164,7 @@ class LoggerConfig:
     tensorboard: bool = True
     log_interval: int = 1
     checkpoint_interval: int = 10
+    checkpoint_wall_s: list[int] = field(default_factory=list)
     episode_window: int = 100
     progress_bar: bool = True
     plots: bool = True
@@ -329,6 +330,9 @@ def validate(cfg: DictConfig) -> DictConfig:
     lg = typed["logger"]
     for k in ("log_interval", "checkpoint_interval", "episode_window", "validate_envs", "validate_episodes"):
         require(getattr(lg, k) >= 1, f"logger.{k}", "must be >= 1", getattr(lg, k))
+    for mark in lg.checkpoint_wall_s:
+        require(isinstance(mark, int) and not isinstance(mark, bool) and mark >= 1, "logger.checkpoint_wall_s",
+                "must be a list of whole seconds >= 1", list(lg.checkpoint_wall_s))
     require(lg.validate_interval >= 0, "logger.validate_interval", "must be >= 0 (0 = no validation)",
             lg.validate_interval)
     require(lg.validate_episodes % lg.validate_envs == 0, "logger.validate_episodes",

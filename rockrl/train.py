@@ -292,6 +292,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             "config": to_container(cfg), "choices": run_choices, "world_size": dist.world_size, **extra,
             "obs_dim": obs_dim, "action_dim": action_dim, "wall_s": wall0 + time.perf_counter() - start})
 
+    wall_marks = sorted(int(m) for m in (log.get("checkpoint_wall_s") or []))
     metrics_csv = MetricsCSV(run_dir / "metrics.csv", iteration if ckpt is not None else None) if log.csv and main else None
     writer = None
     if log.tensorboard and main:
@@ -357,6 +358,10 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                 if best:
                     checkpoint(collective=False, path=ckpt_path.with_name("best.pt"))
                     (run_dir / "best.json").write_text(json.dumps({**validation.best, "frames": frames}, indent=2))
+            for mark in wall_marks:  # logger.checkpoint_wall_s: a snapshot once the run's wall clock passes each mark
+                snapshot = ckpt_path.with_name(f"wall_{mark}s.pt")
+                if row["wall_s"] >= mark and not snapshot.exists():
+                    checkpoint(collective=False, path=snapshot)
             if iteration % int(log.log_interval) == 0 or iteration == total_iterations:
                 if metrics_csv:
                     metrics_csv.write(row)

@@ -484,3 +484,16 @@ def test_validation_keeps_the_best_checkpoint_across_a_resume(conf_dir, tmp_path
         T.main(["--config-dir", str(conf_dir), *SMALL, "logger.validate_interval=1", "logger.validate_envs=2",
                 "logger.validate_episodes=3", f"hydra.run.dir={tmp_path / 'bad'}"])
     assert exc.value.code == 2
+
+
+def test_wall_clock_snapshots_are_written_once_each_mark_is_passed(conf_dir, tmp_path, monkeypatch):
+    """logger.checkpoint_wall_s: checkpoints/wall_<s>s.pt once the run's wall clock passes each mark, with the
+    weights of that iteration (a fake clock: 10 s per perf_counter call, so the marks fall between iterations)."""
+    clock = iter(range(0, 10**6, 10))
+    monkeypatch.setattr(T.time, "perf_counter", lambda: float(next(clock)))
+    run = tmp_path / "run"
+    T.train(compose([*SMALL, "logger.checkpoint_wall_s=[15,100000]"], conf_dir), run, make_env=make_standin_env)
+    ck_dir = run / "checkpoints"
+    snap = load_checkpoint(ck_dir / "wall_15s.pt")
+    assert 15 <= snap["wall_s"] and snap["iteration"] < load_checkpoint(ck_dir / "last.pt")["iteration"]
+    assert not (ck_dir / "wall_100000s.pt").exists()

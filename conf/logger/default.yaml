@@ -4,6 +4,8 @@ csv: true                 # metrics.csv, one row per logged iteration (appended 
 tensorboard: true         # tb/ event files: tensorboard --logdir outputs
 log_interval: 1           # iterations between log rows
 checkpoint_interval: 10   # iterations between checkpoints/last.pt (also written at the end and on Ctrl-C)
+checkpoint_wall_s: []     # wall-clock marks (s, cumulative over resumes): checkpoints/wall_<s>s.pt once each is passed,
+                          # e.g. [600, 1200] for the policy after 10 and 20 minutes of training
 episode_window: 100       # success rate / mean return over the last this-many episodes (paper: 100)
 progress_bar: true        # tqdm with env steps/s, success rate, mean episode return
 plots: true               # training_curves.png at the end (smoothed as the paper, w_s = 0.9)
