@@ -65,7 +65,7 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.warp_utils import init_warp
+from rockrl.sim.warp_utils import compile_notice, init_warp
 
 # per-env health bits (``SoilDEM.health()``)
 HEALTH_NONFINITE = wp.constant(1)  # a NaN/inf in pos, vel or omega
@@ -934,6 +934,7 @@ class SoilDEM:
     def __init__(self, num_envs: int, particles_per_env: int, material, bed_cfg, sim_cfg=None,
                  device: str = "cpu", dt: float | None = None, gravity=(0.0, 0.0, -9.81), allow_sleep: bool = True):
         init_warp()
+        compile_notice(device)
         require(int(num_envs) >= 1, "sim.num_envs", "must be >= 1", num_envs)
         require(int(particles_per_env) >= 1, "particles_per_env", "must be >= 1", particles_per_env)
         self.device = device

@@ -2,18 +2,55 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import warp as wp
 
 _initialised = False
+_compile_noticed = False
+# the Warp modules whose kernels a World (or a SoilDEM alone) launches
+SIM_MODULES = ("rockrl.sim.dem", "rockrl.sim.excavator", "rockrl.sim.world")
 
 
 def init_warp(quiet: bool = True) -> None:
-    """Initialise Warp once (quiet by default so kernels' cache messages do not flood logs)."""
+    """Initialise Warp once (quiet by default: no banner, no per-module load lines; warnings still show)."""
     global _initialised
     if not _initialised:
-        wp.config.quiet = quiet
+        if hasattr(wp, "LOG_WARNING") and hasattr(wp.config, "log_level"):  # Warp >= 1.20
+            wp.config.log_level = wp.LOG_WARNING if quiet else wp.LOG_INFO
+        wp.config.quiet = quiet  # Warp < 1.20
         wp.init()
         _initialised = True
+
+
+def _module_cached(name: str, device: str) -> bool:
+    """Whether Warp's kernel cache holds a binary of module ``name`` (its current source) for ``device``."""
+    cpu = str(device).startswith("cpu")
+    ident = wp.get_module(name).get_module_identifier(block_dim=1 if cpu else None)  # CPU launches use block_dim 1
+    folder = os.path.join(wp.config.kernel_cache_dir, ident)
+    suffixes = (".o",) if cpu else (".cubin", ".ptx")
+    return os.path.isdir(folder) and any(f.endswith(suffixes) for f in os.listdir(folder))
+
+
+def compile_notice(device: str, modules=SIM_MODULES) -> bool:
+    """One line on stderr, once per process, when the simulation's kernels are not yet compiled for ``device``
+    (a fresh install, a new Warp or a changed kernel): the first launch then compiles them, silently, for about a
+    minute. Returns whether it printed. Never fails: if Warp's cache layout is not the expected one, it says
+    nothing."""
+    global _compile_noticed
+    if _compile_noticed:
+        return False
+    try:
+        missing = [m for m in modules if m in sys.modules and not _module_cached(m, device)]
+    except Exception:  # noqa: BLE001 - a private layout of Warp's; the notice is a courtesy
+        return False
+    if not missing:
+        return False
+    _compile_noticed = True
+    print(f"rockrl: compiling simulation kernels for {device} on first use (about a minute; cached in "
+          f"{wp.config.kernel_cache_dir})...", file=sys.stderr, flush=True)
+    return True
 
 
 def resolve_device(device: str = "auto") -> str:

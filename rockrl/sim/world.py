@@ -52,7 +52,7 @@ from rockrl.sim.contact import (
 )
 from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, NUM_WALLS, active_history, bed_plane,
                              retire_body_histories, retire_history)
-from rockrl.sim.warp_utils import init_warp, resolve_device
+from rockrl.sim.warp_utils import compile_notice, init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
 NUM_PLANES = NUM_WALLS  # rock contact slots per sphere: the bed box planes (rockrl.sim.dem.bed_plane)
@@ -1012,6 +1012,7 @@ class World:
         init_warp()
         sim = cfg.sim
         self.device = resolve_device(device if device is not None else cfg_get(sim, "device", "auto"))
+        compile_notice(self.device)
         n = num_envs if num_envs is not None else cfg_get(sim, "num_envs", None)
         require(n is not None and int(n) >= 1, "sim.num_envs", "must be an integer >= 1", n)
         self.num_envs = int(n)
