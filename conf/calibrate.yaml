@@ -5,6 +5,7 @@
 defaults:
   - material: dirt
   - sim: default
+  - override hydra/job_logging: rockrl
   - _self_
 
 size: small            # small (2-core CPU, minutes) | default (larger specimens, for the GPU machine)

@@ -38,6 +38,7 @@ import numpy as np
 import warp as wp
 
 from rockrl.util.errors import CheckpointError, ConfigError, RockRLError
+from rockrl.util.jsonio import write_json
 from rockrl.sim.contact import ContactMaterial, contact_force
 from rockrl.sim.dem import INTEGRATE_KERNELS, SoilDEM, plane_contact_wrench
 from rockrl.sim.warp_utils import resolve_device
@@ -473,7 +474,7 @@ def main(argv=None) -> int:
         print(f"  ratio                     {res['ratio']:.1f}x")
     if "out" in args:
         Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
-        Path(args["out"]).write_text(json.dumps(res, indent=2))
+        write_json(args["out"], res)
         print(f"  wrote {args['out']}")
     return 0
 
@@ -525,9 +526,8 @@ def _main_world(args) -> int:
     def write(rows):
         if "out" in args:
             Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
-            Path(args["out"]).write_text(json.dumps({"device": dev, "device_name": wp.get_device(dev).name,
-                                                     "commit": commit, "sim": sim, "overrides": overrides[1:],
-                                                     "runs": rows}, indent=2))
+            write_json(args["out"], {"device": dev, "device_name": wp.get_device(dev).name, "commit": commit,
+                                     "sim": sim, "overrides": overrides[1:], "runs": rows})
 
     policy = args.get("policy")
     if policy is not None:  # checked before the first row's world bench, not after it

@@ -29,7 +29,6 @@ unchanged (atomics for the sums, no host sync inside a substep).
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -39,7 +38,9 @@ import numpy as np
 import warp as wp
 from omegaconf import DictConfig, OmegaConf
 
+from rockrl.util.console import say
 from rockrl.util.errors import require
+from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
 from rockrl.sim.dem import SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
@@ -672,12 +673,13 @@ def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     res = run_calibration(cfg, material, device, tests)
     res["command"] = " ".join(["python -m rockrl.calibrate"] + list(cfg.get("_overrides", [])))
-    (run_dir / "calibration.json").write_text(json.dumps(res, indent=1))
+    write_json(run_dir / "calibration.json", res, indent=1)
     txt = table(res)
     (run_dir / "calibration.md").write_text(txt + "\n")
     plot(res, run_dir / "calibration.png")
-    print(txt)
-    print(f"rockrl.calibrate: wrote {run_dir / 'calibration.json'}", file=sys.stderr)
+    say(txt, file=sys.stdout)
+    say(f"rockrl.calibrate: wrote {run_dir / 'calibration.json'}, {run_dir / 'calibration.md'}, "
+        f"{run_dir / 'calibration.png'}")
     return res
 
 

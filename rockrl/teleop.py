@@ -39,6 +39,7 @@ import torch
 from omegaconf import DictConfig, open_dict
 
 from rockrl.config import CONF_DIR, resolve_runtime, run_cli, user_errors_exit, validate
+from rockrl.util.console import quiet_libraries, say
 from rockrl.util.errors import require
 from rockrl.viz.render import Layout, render_frame
 from rockrl.replay import HUMAN_EPISODE_DIR, EpisodeRecorder, load_rows, save_episode
@@ -175,8 +176,8 @@ def run_teleop(cfg: DictConfig, run_dir, episodes: int | None = None, key_script
                 if episode is not None:
                     path = save_episode(episode, out_dir / f"episode_{_next_index(out_dir):03d}.npz")
                     saved.append(path)
-                    print(f"{path}: success={episode['info']['success'] > 0.5} "
-                          f"return={episode['info']['return']:.2f} length={int(episode['info']['length'])}")
+                    say(f"{path}: success={episode['info']['success'] > 0.5} "
+                        f"return={episode['info']['return']:.2f} length={int(episode['info']['length'])}", file=sys.stdout)
                     break
                 td = env.step_mdp(td)
             if quit_requested:
@@ -199,12 +200,13 @@ def human_table(run_dir, scenario: str = "human") -> str:
 def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    quiet_libraries()
     with user_errors_exit():
         validate(cfg)
         run_dir = Path(HydraConfig.get().runtime.output_dir)
         saved = run_teleop(cfg, run_dir)
         if saved or list((run_dir / HUMAN_EPISODE_DIR).glob("*.npz")):
-            print(human_table(run_dir, str(cfg.scenario.name)))
+            say(human_table(run_dir, str(cfg.scenario.name)), file=sys.stdout)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -45,6 +45,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rockrl.config import CONF_DIR, minibatch_size, resolve_runtime, run_cli, user_errors_exit, validate
+from rockrl.util.console import quiet_libraries, say
 from rockrl.util.errors import ConfigError, require
 from rockrl.task.reward import CurriculumSchedule
 from rockrl.util.stats import EpisodeWindow
@@ -187,8 +188,8 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
                 stats_window_size=int(cfg.logger.episode_window), **sb3_ppo_kwargs(cfg.ppo, n))
     tb = str(run_dir / "tb")
     model.set_logger(Logger(tb, [TensorBoardOutputFormat(tb)] if cfg.logger.tensorboard else []))
-    print(f"rockrl.train_sb3: run dir {run_dir} | device {cfg.device} | {n} envs | {fpb} frames/iteration | "
-          f"{total_iterations} iterations | scenario {cfg.scenario.name}", file=sys.stderr)
+    say(f"rockrl.train_sb3: run dir {run_dir} | device {cfg.device} | {n} envs | {fpb} frames/iteration | "
+        f"{total_iterations} iterations | scenario {cfg.scenario.name}")
     callback = _make_callback(run_dir, cfg, vec_env, curriculum, total_iterations)
     interrupted = False
     try:
@@ -198,7 +199,7 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
     path = save_model_atomic(model, run_dir / MODEL_FILE)
     vec_env.close()
     if interrupted:
-        print(f"interrupted: model {path}", file=sys.stderr)
+        say(f"interrupted: model {path}")
         raise SystemExit(130)
     if cfg.logger.plots and cfg.logger.csv and (run_dir / "metrics.csv").is_file():
         from rockrl.viz.plots import plot_training_curves
@@ -208,8 +209,8 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
     summary = {"run_dir": str(run_dir), "frames": int(model.num_timesteps), "iterations": callback.iteration,
                "model": str(path), "success_rate": w.mean("success"), "return_mean": w.mean("return"),
                "episodes": w.total}
-    print(f"done: {summary['frames']} frames, {summary['iterations']} iterations, success "
-          f"{summary['success_rate']:.3f} (last {w.size} episodes), model {path}", file=sys.stderr)
+    say(f"done: {summary['frames']} frames, {summary['iterations']} iterations, success "
+        f"{summary['success_rate']:.3f} (last {w.size} episodes), model {path}")
     return summary
 
 
@@ -217,6 +218,7 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
 def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    quiet_libraries()
     with user_errors_exit():
         train_sb3(cfg, Path(HydraConfig.get().runtime.output_dir))
 

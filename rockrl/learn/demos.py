@@ -27,7 +27,6 @@ reads the paper's 17-d observation, the cloned network sees the same.
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
@@ -37,6 +36,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from rockrl.util.console import say
 from rockrl.learn import ppo as P
 from rockrl.util.cfg import cfg_get, with_num_envs
 from rockrl.config import load_callable
@@ -239,9 +239,9 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
             bc_obs, bc_act = torch.cat([bc_obs, obs.to(device)]), torch.cat([bc_act, label.to(device)])
             rounds.append({"policy_success_rate": success_rate(data), "labelled_steps": int(obs.shape[0])})
             mse = fit(bc_obs, bc_act)
-            print(f"rockrl.train: demo_init: DAgger round {len(rounds)}: the cloned policy succeeded in "
-                  f"{rounds[-1]['policy_success_rate']:.2f} of its episodes; refitted on {bc_obs.shape[0]} steps "
-                  f"(MSE {mse:.4f})", file=sys.stderr)
+            say(f"rockrl.train: demo_init: DAgger round {len(rounds)}: the cloned policy succeeded in "
+                f"{rounds[-1]['policy_success_rate']:.2f} of its episodes; refitted on {bc_obs.shape[0]} steps "
+                f"(MSE {mse:.4f})")
     finally:
         env.close()
     ev = None
@@ -254,11 +254,11 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
              "bc_from_successes": ds["bc_from_successes"], "bc_mse": mse, "dagger_rounds": rounds,
              "critic_explained_variance": ev, "collect_s": t_collect, "total_s": time.perf_counter() - t0}
     if bool(di.success_only) and not ds["bc_from_successes"]:
-        print("rockrl.train: demo_init: no demonstration succeeded; cloned all complete episodes", file=sys.stderr)
+        say("rockrl.train: demo_init: no demonstration succeeded; cloned all complete episodes")
     ev_txt = "-" if ev is None else f"{ev:.2f}"
-    print(f"rockrl.train: demo_init: {ds['successes']}/{ds['episodes']} scripted episodes succeeded; cloned "
-          f"{stats['bc_transitions']} steps (MSE {mse:.4f}, {len(rounds)} DAgger rounds), critic explained "
-          f"variance {ev_txt}, {stats['total_s']:.0f} s", file=sys.stderr)
+    say(f"rockrl.train: demo_init: {ds['successes']}/{ds['episodes']} scripted episodes succeeded; cloned "
+        f"{stats['bc_transitions']} steps (MSE {mse:.4f}, {len(rounds)} DAgger rounds), critic explained "
+        f"variance {ev_txt}, {stats['total_s']:.0f} s")
     return stats
 
 
