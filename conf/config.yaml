@@ -11,11 +11,13 @@ defaults:
   - ppo: paper               # the paper's PPO table (gpu = tuned for thousands of envs)
   - logger: default          # csv + tensorboard, checkpoint interval
   - realism: paper           # paper = exact; sim2real = actuation delay/lag, sensor noise, rock estimate
+  - override hydra/job_logging: rockrl   # <run dir>/train.log (evaluate.log, ...) holds what the console showed
   - _self_
 
 seed: 0                # seeds torch/numpy/python RNGs and the env
 device: auto           # auto | cpu | cuda | cuda:N ; wins over sim.device when not auto
 resume: null           # train: a previous run dir; continues from <dir>/checkpoints/last.pt
+overwrite: false       # train: start over in a run dir that holds another run's checkpoint (else refused)
 init_from: null        # train: a checkpoint (.pt or run dir) whose policy/value weights start a new run (fine-tuning;
                        # fresh optimizer, counters and lr schedule; the run's own config, not the checkpoint's)
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train

@@ -179,6 +179,7 @@ class TopLevelConfig:
     seed: int = 0
     device: str = "auto"
     resume: Optional[str] = None
+    overwrite: bool = False
     init_from: Optional[str] = None
     checkpoint: Optional[str] = None
     episodes: Optional[int] = None
@@ -490,6 +491,7 @@ def from_container(data: dict) -> DictConfig:
 
 
 __all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "user_errors_exit", "load_callable",
+           "discard_empty_run_dir", "hydra_run_dir",
            "to_container", "from_container", "PPOConfig", "TaskConfig", "RandomizationConfig",
            "LoggerConfig", "ScenarioConfig"]
 
@@ -510,7 +512,7 @@ def run_cli(hydra_app, argv: list[str] | None = None) -> None:
     sys.argv = [saved_argv[0] if saved_argv else "rockrl"] + args
     os.environ["HYDRA_FULL_ERROR"] = "1"  # let Hydra raise instead of printing its multi-line report
     try:
-        with user_errors_exit():
+        with user_errors_exit(discard_run_dir=False):  # (the task functions' own user_errors_exit() discards)
             hydra_app()
     finally:
         sys.argv = saved_argv
@@ -521,24 +523,76 @@ def run_cli(hydra_app, argv: list[str] | None = None) -> None:
 
 
 @contextlib.contextmanager
-def user_errors_exit():
+def user_errors_exit(discard_run_dir: bool = True):
     """Turn user errors into one line ``error: ...`` on stderr and exit status 2 (no traceback).
 
     Used around Hydra apps and inside their task functions (Hydra would otherwise add its own
     "Error executing job" line): RockRLError, Hydra composition/override errors, OmegaConf errors,
-    and a missing ``rockrl.task.env``.
+    and a missing ``rockrl.task.env``. Inside a task function (``discard_run_dir``), a command that fails
+    leaves no run dir behind that holds only what Hydra wrote before it started (``discard_empty_run_dir``).
     """
-    import sys
-
     from hydra.errors import HydraException
 
+    from rockrl.util.console import say
     from rockrl.util.errors import RockRLError
 
     try:
         yield
     except RockRLError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        say(f"error: {exc}")
+        _discard_current_run_dir(discard_run_dir)
         raise SystemExit(2) from None
     except (HydraException, OmegaConfBaseException) as exc:
-        print(f"error: {_one_line_hydra_error(exc)}", file=sys.stderr)
+        say(f"error: {_one_line_hydra_error(exc)}")
+        _discard_current_run_dir(discard_run_dir)
         raise SystemExit(2) from None
+    except BaseException:
+        _discard_current_run_dir(discard_run_dir)
+        raise
+
+
+HYDRA_RUN_FILES = {"config.yaml", "hydra.yaml", "overrides.yaml"}  # what Hydra writes under <run dir>/.hydra/
+
+
+def discard_empty_run_dir(run_dir: str | os.PathLike) -> bool:
+    """Remove ``run_dir`` if it holds nothing but what Hydra writes before a tool starts (``.hydra/`` with its
+    three files, ``*.log``), and its date folder (Hydra's ``outputs/<date>/``) if that is then empty. A dir with
+    anything else in it is kept untouched. Returns whether it removed it."""
+    import shutil
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        return False
+    entries = list(d.iterdir())
+    logs = [e for e in entries if e.name.endswith(".log") and e.is_file()]
+    hydra_dir = d / ".hydra"
+    if any(e not in logs and e != hydra_dir for e in entries):
+        return False
+    if hydra_dir.exists() and not (hydra_dir.is_dir() and
+                                   all(f.is_file() and f.name in HYDRA_RUN_FILES for f in hydra_dir.iterdir())):
+        return False
+    shutil.rmtree(hydra_dir, ignore_errors=True)
+    for log in logs:
+        log.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        d.rmdir()
+        if re.fullmatch(r"\d{4}-\d{2}-\d{2}", d.parent.name) and not any(d.parent.iterdir()):
+            d.parent.rmdir()
+            if d.parent.parent.name == "outputs" and not any(d.parent.parent.iterdir()):
+                d.parent.parent.rmdir()
+    return not d.exists()
+
+
+def hydra_run_dir() -> Path | None:
+    """The output dir of the Hydra job running now (None outside one)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    out = OmegaConf.select(HydraConfig.get(), "runtime.output_dir")
+    return Path(out) if out else None
+
+
+def _discard_current_run_dir(enabled: bool) -> None:
+    if enabled and (d := hydra_run_dir()) is not None:
+        discard_empty_run_dir(d)

@@ -32,7 +32,6 @@ configured task.delta_prox (the paper's 0.2 m): a training curriculum (task.curr
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -48,7 +47,9 @@ from rockrl.learn import ppo as P
 from rockrl.util.checkpoint import load_checkpoint
 from rockrl.learn.demos import controller_for
 from rockrl.config import CONF_DIR, compose, from_container, load_callable, resolve_runtime, run_cli, user_errors_exit, validate
+from rockrl.util.console import quiet_libraries, say
 from rockrl.util.errors import CheckpointError, require
+from rockrl.util.jsonio import write_json
 from rockrl.viz.plots import plot_episode
 from rockrl.util.stats import mean_std, wilson_interval
 
@@ -71,7 +72,7 @@ def load_policy(checkpoint: str | Path, obs_dim: int, action_dim: int, device, c
     try:
         actor.load_state_dict(ckpt["policy"])
     except (RuntimeError, KeyError) as exc:
-        raise CheckpointError(f"{checkpoint}: policy weights do not fit ({str(exc).splitlines()[0][:120]})") from None
+        raise CheckpointError(f"{checkpoint}: policy weights do not fit ({(str(exc).splitlines() or [''])[0]})") from None
     return actor.eval()
 
 
@@ -260,6 +261,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         if cfg.baseline:
             controllers.append(("scripted", controller_for(env.base_env, cfg, make_baseline)))
         results[name] = {}
+        say_episode_count(name, int(cfg.episodes), int(env.batch_size[0]))
         for ctrl, policy in controllers:
             env.set_seed(int(cfg.seed))  # same episode randomisation for every controller
             rows, trajs = run_episodes(env, policy, int(cfg.episodes), cfg.task, dt)
@@ -282,10 +284,29 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         report.setdefault("human", {})["human"] = human
     table = format_table(results)
     (run_dir / "eval_table.md").write_text(table + "\n")
-    (run_dir / "eval.json").write_text(json.dumps(report, indent=2, allow_nan=True))
-    print(table)
-    print(f"wrote {run_dir / 'eval.json'}", file=sys.stderr)
+    write_json(run_dir / "eval.json", report)  # strict JSON: null where a figure has no value (NaN)
+    say(table, file=sys.stdout)
+    say(f"wrote {', '.join(written_artefacts(report, run_dir))}")
     return report
+
+
+def say_episode_count(name: str, episodes: int, num_envs: int) -> None:
+    """Every env plays the same number of episodes: ``episodes`` rounds up to whole batches of num_envs; say so."""
+    runs = math.ceil(episodes / num_envs) * num_envs
+    if runs != episodes:
+        say(f"rockrl.evaluate: {name}: episodes={episodes} runs {runs} episodes ({runs // num_envs} per env x "
+            f"sim.num_envs={num_envs}: every env plays as many)")
+
+
+def written_artefacts(report: dict, run_dir: Path) -> list[str]:
+    """eval.json, eval_table.md and every figure, video and recorded episode the report names."""
+    paths = [str(run_dir / "eval.json"), str(run_dir / "eval_table.md")]
+    for part in ("scenarios", "baseline"):
+        for summary in report.get(part, {}).values():
+            paths += [summary["figure"]] if "figure" in summary else []
+            video = summary.get("video") or {}
+            paths += [video[k] for k in ("mp4", "gif", "episode") if k in video]
+    return paths
 
 
 def resolve_eval_runtime(cfg: DictConfig) -> DictConfig:
@@ -317,6 +338,7 @@ def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     hc = HydraConfig.get()
+    quiet_libraries()
     with user_errors_exit():
         evaluate(scenario_configs(cfg, list(hc.overrides.task)), Path(hc.runtime.output_dir))
 

@@ -22,7 +22,6 @@ Multi-GPU (rockrl.learn.distributed): ``torchrun --nproc_per_node=K -m rockrl.tr
 from __future__ import annotations
 
 import csv
-import json
 import math
 import random
 import shutil
@@ -43,7 +42,9 @@ from rockrl.util.cfg import with_num_envs
 from rockrl.util.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from rockrl.config import (CONF_DIR, _group_names, from_container, load_callable, resolve_runtime, run_cli, to_container,
                            user_errors_exit, validate)
+from rockrl.util.console import quiet_libraries, say
 from rockrl.util.errors import CheckpointError, ConfigError, require
+from rockrl.util.jsonio import write_json
 from rockrl.task.reward import CurriculumSchedule
 from rockrl.util.stats import EpisodeWindow
 
@@ -69,7 +70,28 @@ def load_weights(state: dict, source, actor, critic, optimizer=None) -> None:
         if optimizer is not None:
             optimizer.load_state_dict(state["optimizer"])
     except (RuntimeError, ValueError, KeyError) as exc:
-        raise CheckpointError(f"{source}: networks do not match the config ({str(exc).splitlines()[0][:120]})") from None
+        raise CheckpointError(f"{source}: networks do not match the config ({(str(exc).splitlines() or [''])[0]})") from None
+
+
+def refuse_overwrite(cfg: DictConfig, run_dir: str | Path, remove: bool = False) -> None:
+    """A new run (no ``resume=``) does not replace another run's checkpoint unless ``overwrite=true``; with it (and
+    ``remove``: the rank that writes), the old run's checkpoints/ and tb/ are removed (metrics.csv and config.yaml
+    are rewritten)."""
+    run_dir = Path(run_dir)
+    last = run_dir / "checkpoints" / "last.pt"
+    if cfg.get("resume") or not last.is_file():
+        return
+    if not cfg.get("overwrite"):
+        raise ConfigError(f"{run_dir}: holds another run's checkpoint ({last}); continue that run with "
+                          f"resume={run_dir}, or start over in this dir with overwrite=true")
+    for sub in ("checkpoints", "tb") if remove else ():
+        shutil.rmtree(run_dir / sub, ignore_errors=True)
+
+
+def resumed_run_dir(resume: str | Path) -> Path:
+    """The run dir a ``resume=`` value names (a run dir, or a checkpoint file in its checkpoints/)."""
+    resume = Path(str(resume))
+    return resume.parent.parent if resume.suffix == ".pt" else resume
 
 
 def merge_resumed_config(saved: dict, composed: DictConfig, overrides: list[str], saved_choices: dict) -> DictConfig:
@@ -156,6 +178,20 @@ class Validation:
         self.env.close()
 
 
+def count_env_steps(env, on_step: Callable[[], None]) -> None:
+    """Call ``on_step()`` after every step of ``env``'s base env (the progress bar moves while a batch is collected,
+    not only when it is complete)."""
+    base = getattr(env, "base_env", env)
+    inner = base._step
+
+    def _step(tensordict):
+        out = inner(tensordict)
+        on_step()
+        return out
+
+    base._step = _step
+
+
 def episodes_in(data) -> dict[str, np.ndarray]:
     """Per-episode info of the episodes that ended in this rollout (("next","episode",...) at done)."""
     done = data.get(("next", "done")).reshape(data.shape)
@@ -177,11 +213,14 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     validate(cfg)
     if cfg.scenario.name == "all":
         raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
+    if D.launched_ranks() is None:
+        refuse_overwrite(cfg, run_dir)  # before spawning ranks or building anything
     if cfg.get("distributed") is not None and cfg.distributed.enabled and D.launched_ranks() is None \
             and D.nproc_from(cfg) > 1:
         return D.launch(train, cfg, run_dir, make_env=make_env, overrides=overrides, choices=choices)
     dist = D.setup(cfg)
     run_dir = Path(D.broadcast_object(dist, str(run_dir)))  # rank 0's (torchrun: Hydra dirs may differ)
+    refuse_overwrite(cfg, run_dir, remove=dist.is_main)  # every rank sees the same files: all stop, or none
     ckpt = None
     if cfg.get("resume"):
         # (checked on the command line's config: a resumed fine-tuning run carries its init_from in the saved one)
@@ -189,13 +228,14 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                 "from its own checkpoint)", cfg.get("init_from"))
         resume = Path(str(cfg.resume))
         ckpt = load_checkpoint(resume)
-        run_dir = resume.parent.parent if resume.suffix == ".pt" else resume
+        run_dir = resumed_run_dir(resume)
         cfg = merge_resumed_config(ckpt["config"], cfg, list(overrides or []), ckpt.get("choices") or {})
     if dist.active:
         with open_dict(cfg):
             cfg.device = D.rank_device(cfg.get("device"), dist.local_rank, dist.world_size)
     cfg = resolve_runtime(cfg, world_size=dist.world_size)
     make_env = make_env or load_callable(cfg.env_factory, "env_factory")
+    init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.get("init_from") else None  # (before any write)
     main = dist.is_main
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -235,13 +275,12 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     critic = P.make_critic(obs_dim, ppo, device)
     P.add_recurrent_primers(env, actor, critic)
     demo_stats = None
-    init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.get("init_from") else None
     if init is not None:  # fine-tune: the weights of another run (e.g. assets/policies/rockrl_ppo.pt), nothing else
         load_weights(init, cfg.init_from, actor, critic)
     if ckpt is None and init is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.learn.demos)
         demo_stats = demos.warm_start(actor, critic, cfg, make_env, device)
         if main:
-            (run_dir / "demo_init.json").write_text(json.dumps(demo_stats, indent=2))
+            write_json(run_dir / "demo_init.json", demo_stats)
     D.broadcast_parameters(dist, actor, critic)  # one initial policy for all ranks
     loss, advantage = P.make_loss(actor, critic, ppo)
     optimizer = P.make_optimizer(loss, ppo)
@@ -285,9 +324,9 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     remaining = total_iterations - iteration
     if main:
         ranks = f" x {dist.world_size} ranks ({dist.backend})" if dist.active else ""
-        print(f"rockrl.train: run dir {run_dir} | device {cfg.device} | {cfg.sim.num_envs} envs{ranks} | "
-              f"{fpb * dist.world_size} frames/iteration | iteration {iteration}/{total_iterations} | "
-              f"scenario {cfg.scenario.name}", file=sys.stderr)
+        say(f"rockrl.train: run dir {run_dir} | device {cfg.device} | {cfg.sim.num_envs} envs{ranks} | "
+            f"{fpb * dist.world_size} frames/iteration | iteration {iteration}/{total_iterations} | "
+            f"scenario {cfg.scenario.name}")
     buffer = P.make_minibatch_buffer(fpb, ppo, device, seq_len)
     grad_sync = D.make_grad_sync(dist)
     policy = P.collection_policy(actor, critic, ppo)
@@ -297,7 +336,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     from tqdm import tqdm
 
     bar = tqdm(total=total_iterations * fpb * dist.world_size, initial=frames, unit="step", dynamic_ncols=True,
-               disable=not (log.progress_bar and main), file=sys.stderr)
+               disable=not (log.progress_bar and main), file=sys.stderr, desc="collecting")
+    count_env_steps(env, lambda: bar.update(int(cfg.sim.num_envs) * dist.world_size))  # moves within an iteration
     start = time.perf_counter()
     # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
     wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
@@ -317,6 +357,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             eps = D.gather_episodes(dist, episodes_in(data))
             if eps:
                 window.add(**eps)
+            bar.n = frames
+            bar.set_description_str("PPO update")
             coef = demos.guidance_coef(ppo, frames - batch_frames)
             aux = (lambda b, c=coef: c * demos.expert_loss(actor, b)) if coef > 0 else None
             stats = P.ppo_update(data, loss, advantage, optimizer, buffer, ppo, P.lr_at(ppo, frames - batch_frames),
@@ -338,7 +380,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                 row["val_success"], row["val_return"], best = validation(iteration)
                 if best:
                     checkpoint(collective=False, path=ckpt_path.with_name("best.pt"))
-                    (run_dir / "best.json").write_text(json.dumps({**validation.best, "frames": frames}, indent=2))
+                    write_json(run_dir / "best.json", {**validation.best, "frames": frames})
             if iteration % int(log.log_interval) == 0 or iteration == total_iterations:
                 if metrics_csv:
                     metrics_csv.write(row)
@@ -346,7 +388,8 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                     for k, v in row.items():
                         if k not in ("iteration", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
                             writer.add_scalar(f"train/{k}", v, frames)
-            bar.update(batch_frames)
+            bar.n = frames  # (the per-step updates counted this rank's steps x ranks)
+            bar.set_description_str("collecting", refresh=False)
             val = {"val": f"{validation.best['success']:.2f}@{validation.best['iteration']}"} if validation else {}
             bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}",
                             **val)
@@ -365,8 +408,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     path = checkpoint(collective=not interrupted)  # after Ctrl-C the other ranks may be gone
     if interrupted:
         if main:
-            print(f"interrupted at iteration {iteration}: checkpoint {path} (continue with resume={run_dir})",
-                  file=sys.stderr)
+            say(f"interrupted at iteration {iteration}: checkpoint {path} (continue with resume={run_dir})")
         env.close()
         raise SystemExit(130)
     env.close()
@@ -379,9 +421,31 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                "success_rate": window.mean("success"), "return_mean": window.mean("return"),
                "episodes": window.total}
     if main:
-        print(f"done: {frames} frames, {iteration} iterations, success {summary['success_rate']:.3f} "
-              f"(last {window.size} episodes), checkpoint {path}", file=sys.stderr)
+        say(f"done: {frames} frames, {iteration} iterations, success {summary['success_rate']:.3f} "
+            f"(last {window.size} episodes), checkpoint {path}")
+        say(f"wrote {', '.join(str(run_dir / a) for a in written_artefacts(run_dir))}")
     return summary
+
+
+def written_artefacts(run_dir: Path) -> list[str]:
+    """The files and dirs a training run wrote into ``run_dir`` (for the closing line)."""
+    names = ("config.yaml", "metrics.csv", "tb", "checkpoints/last.pt", "checkpoints/best.pt", "best.json",
+             "checkpoints/warm_start.pt", "demo_init.json", "training_curves.png")
+    return [n for n in names if (run_dir / n).exists()]
+
+
+def fold_hydra_dir_into(run_dir: Path, hydra_dir: Path, log_name: str = "train.log") -> None:
+    """A resumed run writes into its own run dir: the log of Hydra's new dir is appended to that run's log, and the
+    new dir (then holding only Hydra's files) removed."""
+    from rockrl.config import discard_empty_run_dir
+
+    if not run_dir.is_dir() or run_dir.resolve() == hydra_dir.resolve():
+        return
+    log = hydra_dir / log_name
+    if log.is_file() and log.stat().st_size:
+        with open(run_dir / log_name, "a") as f:
+            f.write(log.read_text())
+    discard_empty_run_dir(hydra_dir)
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
@@ -389,9 +453,14 @@ def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     hc = HydraConfig.get()
+    quiet_libraries()
     with user_errors_exit():
-        train(cfg, Path(hc.runtime.output_dir), overrides=list(hc.overrides.task),
-              choices={k: v for k, v in hc.runtime.choices.items() if not k.startswith("hydra")})
+        try:
+            train(cfg, Path(hc.runtime.output_dir), overrides=list(hc.overrides.task),
+                  choices={k: v for k, v in hc.runtime.choices.items() if not k.startswith("hydra")})
+        finally:
+            if cfg.get("resume"):
+                fold_hydra_dir_into(resumed_run_dir(cfg.resume), Path(hc.runtime.output_dir))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -399,8 +468,7 @@ def main(argv: list[str] | None = None) -> None:
     ranks = D.launched_ranks()
     if ranks is not None and ranks[1] > 1:  # torchrun: one Hydra app per rank
         if any(a in ("-m", "--multirun") for a in args):
-            print("error: multirun (-m): not supported under torchrun; sweep with distributed=true instead",
-                  file=sys.stderr)
+            say("error: multirun (-m): not supported under torchrun; sweep with distributed=true instead")
             raise SystemExit(2)
         if ranks[0] != 0:  # rank 0 owns the run dir (train() takes its path); the others write nothing there
             args += ["hydra.run.dir=.", "hydra.output_subdir=null", "hydra/job_logging=disabled",
