@@ -110,7 +110,7 @@ def test_restitution_over_contact_phases_at_production_time_step(restitution_ove
     """The explicit step resolves a damped contact in ~10 steps at 0.1 t_c, so one collision's restitution
     depends on where within a step the contact starts. Over 8 onset phases (gaps spread over one step of
     approach) at the default dt: measured 0.237 .. 0.327 for 0.30 at 0.1 t_c; 0.204 .. 0.359 at 0.15 and
-    0.172 .. 0.386 at 0.2 (issue 6, scripts/dt_check.py). Bound: every phase within -25 % / +10 %."""
+    0.172 .. 0.386 at 0.2 (issue 6, dev/dt_check.py). Bound: every phase within -25 % / +10 %."""
     mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
     rel = restitution_over_contact_phases(mat, R) / mat.restitution - 1.0
     assert rel.min() > -0.25 and rel.max() < 0.10, rel

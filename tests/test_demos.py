@@ -213,13 +213,13 @@ def test_train_with_guidance_logs_the_term(tmp_path):
 
 
 def test_dagger_finetune_script_refits_the_policy_only(tmp_path):
-    """scripts/dagger_finetune.py: one DAgger round (the shipped policy drives, the controller labels) refits the
+    """dev/dagger_finetune.py: one DAgger round (the shipped policy drives, the controller labels) refits the
     actor towards the labels (lower MSE after than before), keeps its log-std and leaves the critic as it was."""
     from rockrl.util.checkpoint import load_checkpoint
     from rockrl.evaluate import SHIPPED_POLICY
     from scripts_loader import load_script
 
-    mod = load_script("dagger_finetune")
+    mod = load_script("dagger_finetune", "dev")
     src = SHIPPED_POLICY
     out = tmp_path / "dagger.pt"
     assert mod.main([str(src), str(out), "--rounds", "1", "--envs", "1", "--epochs", "30", "--lr", "1e-3",

@@ -62,7 +62,7 @@ def test_implicit_damping_ratio_solves_its_relation():
 @pytest.mark.parametrize("name", ["dirt", "sand"])
 def test_implicit_restitution_over_contact_phases_at_large_time_step(name, restitution_over_contact_phases):
     """Binary head-on collision of two lightest spheres at dt = 0.2 t_c with the option on, 8 contact-onset
-    phases. Measured (scripts/dt_check.py): dirt 0.275 mean (0.193 .. 0.377) for 0.30, sand 0.484 (0.415 .. 0.574)
+    phases. Measured (dev/dt_check.py): dirt 0.275 mean (0.193 .. 0.377) for 0.30, sand 0.484 (0.415 .. 0.574)
     for 0.50 -- the same accuracy as the explicit law at this dt (0.272, 0.481). Without the zeta' correction
     (zeta' = zeta) the implicit dashpot under-damps: dirt 0.316 (0.237 .. 0.414), caught by the phase bound.
     Bound: mean within -12 % / +8 %, every phase within -40 % / +30 %."""

@@ -233,7 +233,7 @@ def _stub_env(params, surface_z=-1.30):
 
 
 def test_negative_curl_at_starts_the_curl_before_the_tip_passes_a_pushed_rock(machine):
-    """Sand pushes the rock ahead of the cutting edge during the drag (scripts/sand_failures.py), so the tip
+    """Sand pushes the rock ahead of the cutting edge during the drag (dev/sand_failures.py), so the tip
     reaches the rock's centre late. curl_at < 0 (rockrl.task.scripted.EarlyCurlCapturePolicy: -0.25 m) switches DRAG
     to CURL once the tip is within |curl_at| of the rock's x; the default (0) keeps dragging."""
     from rockrl.task.env import observation_bounds

@@ -19,7 +19,7 @@ reward_scale: 0.1
 # iteration, then 6 DAgger rounds (the cloned policy drives, the controller labels; each round one rollout of
 # the 256 demo envs, ~12 s of sim on an H100), then PPO. Plain cloning reached 0.02 closed-loop success at default fidelity (H100, RESULTS.md) against
 # the controller's 0.96; 6 DAgger rounds raised a sim=ci clone from 0/16 to 11/16 on new episodes (controller
-# 12/16; scripts/clone_check.py, RESULTS.md). PPO then explores with std 0.08 (log_std -2.5): sampling the
+# 12/16; dev/clone_check.py, RESULTS.md). PPO then explores with std 0.08 (log_std -2.5): sampling the
 # clone at std 0.37 cut its success from 0.88 to 0.38, at 0.05 only to 0.75 (sim=ci, RESULTS.md).
 demo_init:
   enabled: true

@@ -61,7 +61,7 @@ def controller_for(env, cfg: DictConfig, make_controller=None):
 
 
 def teacher_for(env, cfg: DictConfig, make_controller=None):
-    """The controller that demonstrates and labels (ppo.demo_init, ppo.guidance, scripts/dagger_finetune.py):
+    """The controller that demonstrates and labels (ppo.demo_init, ppo.guidance, dev/dagger_finetune.py):
     ``make_controller``, else cfg.teacher_policy, else (null) cfg.baseline_policy. The default teacher,
     rockrl.task.scripted.MemorylessCapturePolicy, is the evaluation baseline's strategy with its phase read from o_t, so
     that the label of a state visited by the policy does not depend on the controller's own history in shadow."""

@@ -213,7 +213,7 @@ def rolling_resistance_torque(
 # (beta = 2 m_eff^2 (1/m_i^2 + 1/m_j^2): 1 for equal spheres, 2 for a fixed wall), so the damping ratio it acts
 # with is zeta' / sqrt(1 + beta zeta' omega0 h). The contact is therefore run with zeta' solving
 # zeta' / sqrt(1 + beta zeta' omega0 h) = zeta (the material's zeta from its restitution), which keeps the
-# binary restitution (measured: scripts/dt_check.py --contact-damping implicit).
+# binary restitution (measured: dev/dt_check.py --contact-damping implicit).
 
 
 @wp.func

@@ -323,7 +323,7 @@ class EarlyCurlCapturePolicy(ScriptedCapturePolicy):
     """The scripted controller with ``curl_at=-0.25``: DRAG turns to CURL once the tip is within 0.25 m of the
     rock's x instead of past it. In sand the drag pushes the rock 0.6-0.9 m ahead of the cutting edge, so the tip
     reaches the rock's centre late and rocks far from the machine run out of time in the carry
-    (scripts/sand_failures.py). Select it with
+    (dev/sand_failures.py). Select it with
     ``baseline_policy=rockrl.task.scripted:EarlyCurlCapturePolicy``."""
 
     def __init__(self, env, **kw):

@@ -1,8 +1,8 @@
 """DAgger fine-tune of a trained policy towards the scripted controller, on the CPU or a GPU:
-``python scripts/dagger_finetune.py <checkpoint> <out.pt> [--rounds K] [--envs N] [hydra overrides ...]``.
+``python dev/dagger_finetune.py <checkpoint> <out.pt> [--rounds K] [--envs N] [hydra overrides ...]``.
 
 Why: PPO with guidance from the early-curl controller is the fine-tune that shipped the policy
-(scripts/device_finetune.sh, GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds
+(dev/device_finetune.sh, GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds
 towards cfg.teacher_policy (default rockrl.task.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy
 as teacher, session 14, the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training
 conditions (sand stays unseen), each one rollout of N envs x task.horizon steps in which the policy drives (its
@@ -16,13 +16,13 @@ was then the stateful EarlyCurlCapturePolicy): the driving policy's success over
 1.00, 0.12, 0.00, 0.25, the label MSE before each refit 0.08, 0.47, 0.30, 0.13, 0.08. The supervised pull alone breaks
 the policy. From round 2 on the refit no longer fits the labels (MSE 0.045-0.064 after it), as expected where the
 controller's phase (approach, drag, curl, ...), which the observation does not hold, gives one observation different
-labels: the refit averages them. PPO's advantages next to the guidance term (ppo.guidance, scripts/device_finetune.sh)
+labels: the refit averages them. PPO's advantages next to the guidance term (ppo.guidance, dev/device_finetune.sh)
 are what choose among them. (That run set the mean log-std in all three dims, fixed since; its rollouts drive with the
 mean, so its figures do not depend on it.)
 
 Writes <out.pt>: the input checkpoint with the refitted policy weights and a ``dagger`` record (rounds, per-round
 success of the driving policy, labelled steps, MSE, overrides). Evaluate it like any checkpoint, e.g.
-``scripts/sand_failures.py --policy <out.pt>`` or ``python -m rockrl.evaluate checkpoint=<out.pt>``.
+``dev/sand_failures.py --policy <out.pt>`` or ``python -m rockrl.evaluate checkpoint=<out.pt>``.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 # domain randomisation, sand stays unseen: its cohesion 0 and E 4.5 MPa lie outside the ranges) go to the
 # training only. The teacher is cfg.teacher_policy (the memoryless early-curl one).
 # Every 15 iterations the policy is validated on 256 fixed episodes (logger.validate_*, seed 1e6: none of the
-# evaluation's); the evaluation then runs on checkpoints/best.pt, the best validated weights (session 15: the same
+# evaluation's); the evaluation then runs on checkpoints/best.pt, the best validated weights (the same
 # fine-tune 44 iterations longer scored 0.84 in sand instead of 0.91, RESULTS.md).
 # The run (weights, config, metrics) in $OUT/ft_ckpt.tar.gz, its evaluation in $OUT/ft_eval.tar.gz
 set -u

@@ -1,6 +1,6 @@
 """Task-level check of a DEM time step: the scripted controller at sim=default on CPU (issue 6).
 
-    PYTHONPATH=. python scripts/dt_task.py --fraction 0.1 [--episodes 8] [--envs 4] [--seed 0] [--out f.json]
+    PYTHONPATH=. python dev/dt_task.py --fraction 0.1 [--episodes 8] [--envs 4] [--seed 0] [--out f.json]
 
 Runs rockrl.evaluate.run_episodes with the scripted baseline (ScriptedCapturePolicy) on 4 envs, 8 episodes
 (2 per env), the same seed for every dt_fraction; reports success, the mean / max peak cylinder force ratio

@@ -1,12 +1,12 @@
-"""The GPU machine's scripts (scripts/device_*.sh) are run only there, on a scarce budget: check here that they
-parse and that device_call.sh refuses an unknown plan before it spends device time on the install."""
+"""The GPU host's scripts (dev/device_*.sh) run only on that host: check here, on any machine, that they parse and
+that device_call.sh refuses an unknown plan before it installs anything. ``python -m pytest dev``"""
 
 import subprocess
 from pathlib import Path
 
 import pytest
 
-SCRIPTS = sorted((Path(__file__).resolve().parents[1] / "scripts").glob("*.sh"))
+SCRIPTS = sorted(Path(__file__).resolve().parent.glob("*.sh"))
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=[p.name for p in SCRIPTS])

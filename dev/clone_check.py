@@ -1,5 +1,5 @@
 """Closed-loop success of the cloned controller:
-``python scripts/clone_check.py <envs> <dagger rounds> [log_std=a,b,...] [overrides]``.
+``python dev/clone_check.py <envs> <dagger rounds> [log_std=a,b,...] [overrides]``.
 
 Runs the warm start of rockrl.train (rockrl.learn.demos.warm_start: clone the scripted controller from one rollout of
 <envs> envs, then <dagger rounds> DAgger rounds) and evaluates the cloned policy on <envs> new episodes (other

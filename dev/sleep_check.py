@@ -5,8 +5,8 @@ over the control steps) and of warps of 32 consecutive grains all asleep (what a
 first done, the rock's final position and the mean |cylinder force| (kN) per joint; then the largest difference of
 the rock trajectory between the modes.
 
-    PYTHONPATH=. python scripts/sleep_check.py [scenario] [steps] [overrides ...]
-    PYTHONPATH=. python scripts/sleep_check.py sand 500 sim.sleep.speed=0.03
+    PYTHONPATH=. python dev/sleep_check.py [scenario] [steps] [overrides ...]
+    PYTHONPATH=. python dev/sleep_check.py sand 500 sim.sleep.speed=0.03
 """
 import sys
 import time

@@ -3,9 +3,9 @@ GPU machine's Warp (1.19.0, not this machine's) for sm_90 (H100 and H200), both 
 runtime picks one by its driver version. The result is a tarball that device_call.sh unpacks into WARP_CACHE_PATH.
 Warp keys a module by a hash of its kernels' source and options, not by the file's path, so the GPU machine
 finds these entries and skips NVRTC. That compile takes ~4 min on this machine's CPU, and a fresh GPU machine
-would pay it out of the device budget.
+would spend it on the GPU host.
 
-    .device/py312/bin/python scripts/warp_cache.py OUT.tar.xz    # run by scripts/device_prepare.sh
+    .device/py312/bin/python dev/warp_cache.py OUT.tar.xz    # run by dev/device_prepare.sh
 
 The venv holds Python 3.12 (the GPU machine's), warp-lang 1.19.0, numpy, omegaconf and trimesh.
 """

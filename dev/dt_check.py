@@ -1,6 +1,6 @@
 """Time-step fidelity check of the soil DEM at several dt_fraction values (issue 6).
 
-    PYTHONPATH=. python scripts/dt_check.py [--fractions 0.1,0.15,0.2,0.25] [--out dt_check.json] [--no-bed]
+    PYTHONPATH=. python dev/dt_check.py [--fractions 0.1,0.15,0.2,0.25] [--out dt_check.json] [--no-bed]
 
 Per material (dirt, sand) at the default fidelity's radius (0.08 m, polydispersity 0.10), dt = f * t_c of the
 lightest pair (material.stable_dt):

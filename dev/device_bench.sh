@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # On the GPU machine, after ../shared/device/README.md's calls A and B (PYTHONPATH=$PWD:/tmp/site): the world bench
 # of each row below in ONE call (same machine: comparable), 4096 envs, with train-steps/s, JSON and log under $OUT.
-#   bash scripts/device_bench.sh                       # the rows below
-#   ROWS="default|;sleep_off|sim.sleep.enabled=false" bash scripts/device_bench.sh
+#   bash dev/device_bench.sh                       # the rows below
+#   ROWS="default|;sleep_off|sim.sleep.enabled=false" bash dev/device_bench.sh
 #   EXTRA="policy=assets/policies/rockrl_ppo.pt train_iters=4" bash ...   # appended to every row: the train figure
 #                                                                          # of a policy that digs (rockrl.bench)
 # ROCKRL_COMMIT names the commit in the JSON (the GPU machine's copy has no usable git history).

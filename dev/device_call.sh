@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
-# On the GPU machine, as call B (after call A; see scripts/device_prepare.sh) or any later call on the same warm machine:
-# installs the stack if the machine is fresh, then runs one plan. Times in $OUT/times.txt, results under $OUT.
-#   bash scripts/device_call.sh ft       # fine-tune the shipped policy + 256-episode evaluation (device_finetune.sh), ~9 min
-#   bash scripts/device_call.sh bench    # world bench, the default (sleep + awake list) / sleep off / sleep without the
+# On the GPU host (no network), in a copy of the tree that carries .device/ (staged by dev/device_prepare.sh):
+# installs the staged stack if the host is fresh, then runs one plan. Times in $OUT/times.txt, results under $OUT.
+#   bash dev/device_call.sh ft       # fine-tune the shipped policy + 256-episode evaluation (device_finetune.sh), ~9 min
+#   bash dev/device_call.sh bench    # world bench, the default (sleep + awake list) / sleep off / sleep without the
 #                                        # list: fixed command, the shipped policy acting, its train figure; GPU tests, ~8 min
-#   bash scripts/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
-#   bash scripts/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
-#   bash scripts/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the
+#   bash dev/device_call.sh tests    # the GPU tests of the soil engine and of sleeping only, ~3 min
+#   bash dev/device_call.sh sweep    # the bench over num_envs with the naive reference (SWEEP: overrides), ~3 min
+#   bash dev/device_call.sh quick    # the GPU tests of the soil engine and of sleeping (200 s at most), then the
 #                                        # default row (sleep + awake list) and the sleep-off row (same call: comparable;
-#                                        # no train figure; with the policy's profile): 4.4 min on an H200 (session 15)
-#   bash scripts/device_call.sh min      # the default row (150 policy steps; TRAIN=1: its train figure), then the soil GPU tests in
-#                                        # what is left of LIMIT_S: the last few minutes of a budget
-#   bash scripts/device_call.sh compare  # the GPU tests (TESTS_S, 120 s at most), this tree's rows (BENCH_ROWS; TRAIN=1
+#                                        # no train figure; with the policy's profile): 4.4 min on an H200
+#   bash dev/device_call.sh min      # the default row (150 policy steps; TRAIN=1: its train figure), then the soil GPU tests in
+#                                        # what is left of LIMIT_S
+#   bash dev/device_call.sh compare  # the GPU tests (TESTS_S, 120 s at most), this tree's rows (BENCH_ROWS; TRAIN=1
 #                                        # adds their train figure), then the default row of each base commit
 #                                        # (.device/c/bases/, staged by BASE="<commit> ..." device_prepare.sh), same
 #                                        # call, with the policy's profile
@@ -23,12 +23,12 @@ export T0=$(date +%s)
 el() { echo $(( $(date +%s) - T0 )); }
 PLANS="ft bench tests sweep quick min compare"
 plan=${1:?"plan: $PLANS"}
-# an unknown plan fails here, before the install spends device time
+# an unknown plan fails here, before anything is installed
 case " $PLANS " in *" $plan "*) ;; *) echo "unknown plan '$plan' ($PLANS)"; exit 2 ;; esac
-bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (call A first?)"; exit 3; }
+bash .device/b/install.sh > $OUT/install.log 2>&1 || { tail -3 $OUT/install.log; echo "install failed (stage .device/ with dev/device_prepare.sh first)"; exit 3; }
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .device/c/wheels/*.whl
 export PYTHONPATH=$PWD:/tmp/site ROCKRL_COMMIT=$(cat .device/c/commit.txt)
-if [ -f .device/c/kcache.tar.xz ]; then  # the kernels compiled here for sm_90 (scripts/warp_cache.py): no NVRTC run
+if [ -f .device/c/kcache.tar.xz ]; then  # the kernels compiled here for sm_90 (dev/warp_cache.py): no NVRTC run
   mkdir -p /tmp/kcache && tar xJf .device/c/kcache.tar.xz -C /tmp/kcache && export WARP_CACHE_PATH=/tmp/kcache
   for k in .device/c/bases/*/kcache.tar.xz; do [ -f "$k" ] && tar xJf "$k" -C /tmp/kcache; done
 fi
@@ -51,14 +51,14 @@ print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_st
                                    'policy_host_ms_per_step', 'list_overflows', 'skin_violations')})" || true; done
 }
 bench_rows() {  # device_bench.sh's rows $1; a summary line per row, JSON + logs in one tar
-  ROWS=$1 EXTRA=$(policy_extra) bash scripts/device_bench.sh
+  ROWS=$1 EXTRA=$(policy_extra) bash dev/device_bench.sh
   echo "bench at $(el) s" >> $OUT/times.txt
   row_summary $OUT/bench_*.json
   (cd $OUT && tar czf bench.tar.gz bench_*.json bench_*.log && rm -f bench_*.json bench_*.log)  # <= 8 files back
 }
 case $plan in
   ft)
-    FT_S=${FT_S:-330} bash scripts/device_finetune.sh
+    FT_S=${FT_S:-330} bash dev/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
     bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false;sleep_plain|sim.sleep.compact=false"}"
@@ -68,7 +68,7 @@ case $plan in
     TRAIN=0 bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}" ;;
   compare)  # the GPU tests (TESTS_S, 120 s at most), this tree's rows, then each base commit's default row (its tree
     # in /tmp/base_<commit>, the beds shared); all rows of one call, so comparable
-    ls .device/c/bases/*/tree.tar.gz > /dev/null 2>&1 || { echo "no base: BASE=<commit> scripts/device_prepare.sh"; exit 2; }
+    ls .device/c/bases/*/tree.tar.gz > /dev/null 2>&1 || { echo "no base: BASE=<commit> dev/device_prepare.sh"; exit 2; }
     LIMIT_S=$(( $(el) + ${TESTS_S:-120} )) GPU_TESTS=${GPU_TESTS:-"tests/test_sleep.py \
       tests/test_dem.py::test_grid_of_the_due_envs_only_gives_their_brute_force_lists"} gpu_tests
     export DEADLINE=$(( T0 + ${LIMIT_S:-570} ))  # device_bench.sh skips the rows that would not finish
@@ -78,12 +78,12 @@ case $plan in
       c=$(basename "$dir") && b=/tmp/base_$c
       rm -rf "$b" && mkdir -p "$b" && tar xzf "$dir/tree.tar.gz" -C "$b" && ln -s $PWD/outputs "$b/"
       (cd "$b" && PYTHONPATH=$b:/tmp/site ROCKRL_COMMIT=$c ROWS="base_$c|" EXTRA=$(policy_extra) TRAIN=0 \
-        bash scripts/device_bench.sh)
+        bash dev/device_bench.sh)
       echo "base $c row at $(el) s" >> $OUT/times.txt
       row_summary $OUT/bench_base_$c.json
     done
     (cd $OUT && tar czf bench_base.tar.gz bench_base_* && rm -f bench_base_*.json bench_base_*.log) ;;
-  min)  # a budget of ~5 min: the default row first (the issue-6 figure), then the soil engine's GPU tests
+  min)  # ~5 min: the default row first (the headline figure), then the soil engine's GPU tests
     TRAIN=${TRAIN:-0} POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
   sweep)  # the num_envs sweep with the naive reference, of SWEEP (overrides; default: none)

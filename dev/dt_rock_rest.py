@@ -1,7 +1,7 @@
 """Disentangle dt from bed: tests/test_world.py::test_rock_comes_to_rest_on_the_soil at sim=ci with a given
 dt_fraction (which also picks the bed bank, settled at that dt) and substep count.
 
-    PYTHONPATH=. python scripts/dt_rock_rest.py 0.1:16 0.1:11 0.15:16 0.15:11 ...
+    PYTHONPATH=. python dev/dt_rock_rest.py 0.1:16 0.1:11 0.15:16 0.15:11 ...
 """
 import json
 import sys

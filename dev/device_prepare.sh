@@ -1,21 +1,21 @@
 #!/usr/bin/env bash
-# Here (the CPU machine), once per checkout and again after each commit: stage the GPU machine's packages
-# (../shared/device/stage.sh -> .device/a, .device/b) unless present, and .device/c: the pytest + xdist wheels
-# (the GPU machine has no pytest), the commit the GPU copy reports (it has no usable git history) and the GPU
-# machine's Warp kernel cache (scripts/warp_cache.py). All git-ignored.
-# Then, on the GPU machine (../shared/device/README.md), two calls back to back:
-#   A: carry [".device/a"]                                   mkdir -p /root/stage && cp .device/a/* /root/stage/
-#   B: carry [".device/b", ".device/c", "outputs/cache/beds"] bash scripts/device_call.sh <plan>
+# On a machine with network, once per checkout and again after each commit: stage what a GPU host without network
+# needs under .device/ (git-ignored): .device/a and .device/b, the GPU stack's packages and its install.sh, from a
+# site-specific staging script (STAGE, default ../shared/device/stage.sh: not part of this repository; it must
+# leave .device/a/ and .device/b/install.sh), and .device/c: the pytest + xdist wheels, the commit (the copy on
+# the host may have no git history) and the host's Warp kernel cache for sm_90 (dev/warp_cache.py).
+# Then copy the tree with .device/ (and outputs/cache/beds, to skip building beds) to the GPU host, unpack
+# .device/a/* into /root/stage/ there, and run: bash dev/device_call.sh <plan>
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
-[ -f .device/a/warp-gpu.tar.xz.part-a ] && [ -f .device/b/install.sh ] || bash ../shared/device/stage.sh
+[ -f .device/a/warp-gpu.tar.xz.part-a ] && [ -f .device/b/install.sh ] || bash "${STAGE:-../shared/device/stage.sh}"
 mkdir -p .device/c/wheels
 ls .device/c/wheels/pytest-*.whl > /dev/null 2>&1 || \
   pip download -q --no-deps -d .device/c/wheels pytest iniconfig pluggy packaging pytest-xdist execnet
 git rev-parse --short HEAD > .device/c/commit.txt
-# the GPU machine's Warp kernel cache, built here (scripts/warp_cache.py, ~6 min) when the sources of its modules
-# changed (rockrl/sim, rockrl/calibrate.py: scripts/warp_cache.py MODULES); KCACHE=0 skips it (the GPU machine then
-# compiles, ~2-4 min of device time)
+# the GPU machine's Warp kernel cache, built here (dev/warp_cache.py, ~6 min) when the sources of its modules
+# changed (rockrl/sim, rockrl/calibrate.py: dev/warp_cache.py MODULES); KCACHE=0 skips it (the GPU machine then
+# compiles, ~2-4 min)
 src=$(cat rockrl/sim/*.py rockrl/calibrate.py | sha1sum | cut -c1-12)
 # kcache_of TREE HASH: the path of the cache of the tree at TREE, whose sources hash to HASH. Every cache built is kept
 # by source hash in .device/kcache_by_src, so a tree that becomes a base (or comes back) is not compiled again.
@@ -24,7 +24,7 @@ kcache_of() {
   if [ ! -f "$cached" ]; then
     [ -x .device/py312/bin/python ] || { python3.12 -m venv .device/py312 && \
       .device/py312/bin/pip install -q warp-lang==1.19.0 numpy omegaconf trimesh; }
-    mkdir -p .device/kcache_by_src && PYTHONPATH=$1 .device/py312/bin/python scripts/warp_cache.py "$cached" >&2
+    mkdir -p .device/kcache_by_src && PYTHONPATH=$1 .device/py312/bin/python dev/warp_cache.py "$cached" >&2
   fi
   echo "$cached"
 }

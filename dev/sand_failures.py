@@ -1,6 +1,6 @@
 """Why does the scripted controller fail? Per-step traces and a failure classification, per episode.
 
-    PYTHONPATH=$PWD python scripts/sand_failures.py --scenario sand --batches 6 --envs 4 --seed 0 \
+    PYTHONPATH=$PWD python dev/sand_failures.py --scenario sand --batches 6 --envs 4 --seed 0 \
         --out outputs/sand_failures/sand_base.json [--ctrl key=value ...] [hydra overrides ...]
 
 Runs the scripted controller (built as ``rockrl.evaluate baseline=true`` builds it: ``rockrl.learn.demos.controller_for``,
