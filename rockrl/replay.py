@@ -36,7 +36,8 @@ import numpy as np
 import torch
 
 from rockrl.util.errors import AssetError, ConfigError, require
-from rockrl.viz.render import Layout, Scene, Stage, render_frame, scene_from_world, stage_from_world, write_video
+from rockrl.viz.render import (Layout, Scene, Stage, label_frame, render_frame, scene_from_world, stage_from_world,
+                                write_video)
 
 FORMAT_VERSION = 1
 HUMAN_EPISODE_DIR = Path("episodes") / "human"  # under a run dir: the episodes python -m rockrl.teleop recorded
@@ -171,7 +172,8 @@ def episode_fps(episode: dict) -> float:
 
 def render_episode(episode: dict, paths, layout: Layout | None = None, fps: float | None = None) -> list[Path]:
     """Render every recorded frame and write each of ``paths`` (.mp4 / .gif). Real time by default."""
-    frames = [render_frame(episode["stage"], s, layout) for s in scenes(episode)]
+    title = " / ".join(str(episode["meta"][k]) for k in ("scenario", "controller") if episode["meta"].get(k))
+    frames = [label_frame(render_frame(episode["stage"], s, layout), s, layout, title) for s in scenes(episode)]
     fps = fps or episode_fps(episode)
     return [write_video(frames, p, fps) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
 

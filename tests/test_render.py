@@ -242,3 +242,21 @@ def test_evaluate_video_true_writes_scenario_videos(tmp_path):
     assert len(gif) == 4 and _mask(gif[-1][..., :3], ROCK_RGB).sum() > 50  # the rock is in the picture
     ep = load_episode(out / "episodes" / "sand.npz")
     assert ep["meta"]["controller"] == "ppo" and ep["meta"]["scenario"] == "sand" and ep["info"]["length"] == 6
+
+
+def test_label_frame_writes_title_time_and_legend():
+    """Frames of a video carry the scenario, the time and a colour legend (drawn with matplotlib's bundled font)."""
+    from rockrl.viz.render import label_frame
+
+    L = Layout()
+    blank = np.full((L.height, L.width, 3), 236, np.uint8)
+    class _T:  # label_frame reads only scene.t
+        t = 2.5
+
+    img = label_frame(blank.copy(), _T(), L, "sand / ppo")
+    changed = np.any(img != blank, axis=-1)
+    assert changed[:20, :200].sum() > 100  # title and time, top left
+    assert changed[:80, L.width - 190:].sum() > 500  # legend, top right
+    assert not changed[100:].any()  # nothing below the label area
+    legend_rock = img[9:19, L.width - 190:L.width - 180]
+    assert np.all(legend_rock == np.array(ROCK_RGB, np.uint8))

@@ -376,6 +376,59 @@ def render_frame(stage: Stage, scene: Scene, layout: Layout | None = None) -> np
     return img
 
 
+_FONT = None
+LABEL_RGB = (25, 25, 25)
+
+
+def text_mask(text: str, size_pt: float = 11.0) -> np.ndarray:
+    """(h, w) float alpha in [0, 1] of ``text`` in DejaVu Sans (matplotlib's bundled font; no display needed)."""
+    global _FONT
+    from matplotlib import font_manager, ft2font
+
+    if _FONT is None:
+        _FONT = ft2font.FT2Font(font_manager.findfont("DejaVu Sans"))
+    _FONT.clear()
+    _FONT.set_size(size_pt, 72)
+    _FONT.set_text(text)
+    _FONT.draw_glyphs_to_bitmap(antialiased=True)
+    return np.asarray(_FONT.get_image(), np.float32) / 255.0
+
+
+def draw_text(img, text: str, row: int, col: int, rgb=LABEL_RGB, size_pt: float = 11.0) -> int:
+    """Blend ``text`` into ``img`` with its top-left corner at (row, col); returns its width in px."""
+    a = text_mask(text, size_pt)
+    h, w = min(a.shape[0], img.shape[0] - row), min(a.shape[1], img.shape[1] - col)
+    if h > 0 and w > 0:
+        region = img[row:row + h, col:col + w].astype(np.float32)
+        alpha = a[:h, :w, None]
+        img[row:row + h, col:col + w] = (alpha * np.asarray(rgb, np.float32) + (1 - alpha) * region).astype(np.uint8)
+    return a.shape[1]
+
+
+def label_frame(img: np.ndarray, scene: Scene, layout: Layout | None = None, title: str = "") -> np.ndarray:
+    """Labels on a rendered frame (in place; returns it): ``title`` (e.g. the scenario) and the time at the top left
+    of the side view, and a colour legend at the top right: rock, bucket, goal, and the soil's colour scale."""
+    L = layout or Layout()
+    draw_text(img, f"{title}   t = {float(scene.t):5.2f} s".strip(), 6, 8, size_pt=12)
+    row, col = 6, L.width - 190
+    for name, rgb in (("rock", ROCK_RGB), ("bucket", BUCKET_RGB), ("goal (2 x delta_prox)", GOAL_RGB)):
+        img[row + 3:row + 13, col:col + 10] = rgb
+        draw_text(img, name, row, col + 16)
+        row += 18
+    ramp = np.linspace(0.0, 1.0, 100)
+    if L.colour_by == "speed":
+        colours = (colormaps["viridis"](ramp)[:, :3] * 255).astype(np.uint8)
+        name, lo, hi = "soil speed", "0", f"{L.speed_max:g} m/s"
+    else:
+        colours = ((1 - ramp[:, None]) * DEPTH_TOP_RGB + ramp[:, None] * DEPTH_BOTTOM_RGB).astype(np.uint8)
+        name, lo, hi = "soil depth", "surface", "bottom"
+    img[row + 3:row + 13, col:col + 100] = colours[None, :, :]
+    draw_text(img, name, row, col + 106)
+    draw_text(img, lo, row + 15, col, size_pt=9)
+    draw_text(img, hi, row + 15, col + 100 - text_mask(hi, 9).shape[1], size_pt=9)
+    return img
+
+
 # ------------------------------------------------------------------------------------------------------
 
 
