@@ -1,4 +1,4 @@
-# Soil calibration (issue 7): `python -m rockrl.calibrate material=dirt size=small`.
+# Soil calibration: `python -m rockrl.calibrate material=dirt size=small`.
 # Config of the calibrate entry point only (the training config stays clean). All lengths in m,
 # stresses in Pa, speeds in m/s, times in s of simulated time. The particle radius is the fidelity's
 # (sim.particle.radius, 0.08 m for sim=default): sizes change specimen dimensions, never the radius.
@@ -13,7 +13,7 @@ device: cpu            # auto | cpu | cuda | cuda:N
 seed: 0                # specimen k of a test uses seed + k
 tests: [shear, density, repose, cut]
 
-tolerance:             # acceptance windows (issue 7)
+tolerance:             # acceptance windows (CALIBRATION.md)
   friction_angle_rad: 0.05
   cohesion_fraction: 0.25      # cohesive soils: +-25 % of the table
   cohesionless_pa: 500.0       # "near zero" for a table cohesion of 0 Pa

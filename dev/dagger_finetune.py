@@ -4,13 +4,13 @@
 Why: PPO with guidance from the early-curl controller is the fine-tune that shipped the policy
 (dev/device_finetune.sh, GPU); this is its supervised part alone, cheap enough for the CPU: K DAgger rounds
 towards cfg.teacher_policy (default rockrl.task.scripted.MemorylessCapturePolicy; with the stateful EarlyCurlCapturePolicy
-as teacher, session 14, the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training
+as teacher, the policy collapsed within 3 rounds: RESULTS.md) (Ross et al. 2011) in the training
 conditions (sand stays unseen), each one rollout of N envs x task.horizon steps in which the policy drives (its
 deterministic mean) and the controller labels every visited state in shadow (rockrl.learn.demos.ShadowLabeller), then the
 actor's mean refitted (MSE, rockrl.learn.demos.fit_actor) on all the labels so far, starting from the current weights, with
 the log-std kept. The critic is not touched.
 
-Measured (session 14, CPU, default fidelity, commit 64a8813 + this script: ``... assets/policies/rockrl_ppo.pt
+Measured (CPU, default fidelity, commit 64a8813 + this script: ``... assets/policies/rockrl_ppo.pt
 outputs/dagger/dagger5.pt --rounds 5 --envs 8 randomization=material sim.sleep.enabled=true``, 9.5 min; the teacher
 was then the stateful EarlyCurlCapturePolicy): the driving policy's success over each round's 8 episodes was 0.75,
 1.00, 0.12, 0.00, 0.25, the label MSE before each refit 0.08, 0.47, 0.30, 0.13, 0.08. The supervised pull alone breaks

@@ -1,4 +1,4 @@
-"""Time-step fidelity check of the soil DEM at several dt_fraction values (issue 6).
+"""Time-step fidelity check of the soil DEM at several dt_fraction values (docs/dt_study.md).
 
     PYTHONPATH=. python dev/dt_check.py [--fractions 0.1,0.15,0.2,0.25] [--out dt_check.json] [--no-bed]
 

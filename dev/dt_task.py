@@ -1,4 +1,4 @@
-"""Task-level check of a DEM time step: the scripted controller at sim=default on CPU (issue 6).
+"""Task-level check of a DEM time step: the scripted controller at sim=default on CPU (docs/dt_study.md).
 
     PYTHONPATH=. python dev/dt_task.py --fraction 0.1 [--episodes 8] [--envs 4] [--seed 0] [--out f.json]
 

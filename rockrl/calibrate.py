@@ -1,4 +1,4 @@
-"""Soil calibration: virtual lab tests on a material's DEM particles (issue 7).
+"""Soil calibration: virtual lab tests on a material's DEM particles (CALIBRATION.md).
 
 ``python -m rockrl.calibrate material=dirt size=small`` (``size=small`` fits a 2-core CPU in minutes;
 ``size=default`` has larger specimens, meant for the GPU machine). The run dir receives
@@ -523,7 +523,7 @@ def rankine_critical_height(material: SoilMaterial) -> float:
 # report
 # --------------------------------------------------------------------------------------------------
 def targets(material: SoilMaterial, tol: dict) -> dict:
-    """Acceptance windows from the material's macro table (issue 7)."""
+    """Acceptance windows from the material's macro table."""
     c = material.bulk_cohesion_pa
     return {
         "friction_angle_rad": (material.internal_friction_angle - tol["friction_angle_rad"],

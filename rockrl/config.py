@@ -33,7 +33,7 @@ CPU_NUM_ENVS = 4
 CUDA_NUM_ENVS = 4096
 CPU_EPISODES = 4  # a quick look on a CPU (~1 min per scenario at default fidelity); pass episodes=N
 CPU_TORCH_THREADS = 1  # torch intra-op threads on a CPU device (resolve_runtime)
-CUDA_EPISODES = 200  # the full table (issue 11: >= 200 episodes per scenario)
+CUDA_EPISODES = 200  # the full table (>= 200 episodes per scenario)
 
 
 # --- typed schema of the groups owned by the pipeline -------------------------------------------

@@ -1,4 +1,4 @@
-"""Soil calibration (issue 7): rig kernels against analytic statics, measurement helpers against exact
+"""Soil calibration: rig kernels against analytic statics, measurement helpers against exact
 geometry, and the calibrated presets against their tables at a reduced size (CI).
 
 Reduced-size bounds (the full ``size=small`` run meets the issue's windows, see CALIBRATION.md): a

@@ -96,7 +96,7 @@ def _default_contact_damping():
 def test_restitution_at_production_time_step():
     """At the default dt (sim.dt_fraction of conf/sim/default.yaml, 0.1 t_c of the lightest pair) explicit time
     stepping of the strongly damped dashpot (zeta ~0.5) costs a few % of restitution (measured 0.284 for 0.30 at
-    0.1): bound it at 8 %. Follows the configured default (issue 6). One contact phase only: 0.307 at 0.15 t_c
+    0.1): bound it at 8 %. Follows the configured default. One contact phase only: 0.307 at 0.15 t_c
     and 0.327 at 0.2 with this start, so the phase test below is the stricter check."""
     mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
     cm = mat.soil_soil
@@ -110,7 +110,7 @@ def test_restitution_over_contact_phases_at_production_time_step(restitution_ove
     """The explicit step resolves a damped contact in ~10 steps at 0.1 t_c, so one collision's restitution
     depends on where within a step the contact starts. Over 8 onset phases (gaps spread over one step of
     approach) at the default dt: measured 0.237 .. 0.327 for 0.30 at 0.1 t_c; 0.204 .. 0.359 at 0.15 and
-    0.172 .. 0.386 at 0.2 (issue 6, dev/dt_check.py). Bound: every phase within -25 % / +10 %."""
+    0.172 .. 0.386 at 0.2 (dev/dt_check.py). Bound: every phase within -25 % / +10 %."""
     mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
     rel = restitution_over_contact_phases(mat, R) / mat.restitution - 1.0
     assert rel.min() > -0.25 and rel.max() < 0.10, rel

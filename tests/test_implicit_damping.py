@@ -1,4 +1,4 @@
-"""The opt-in linearly implicit dashpots (sim.contact_damping: implicit, issue 6): default bitwise unchanged,
+"""The opt-in linearly implicit dashpots (sim.contact_damping: implicit): default bitwise unchanged,
 binary restitution kept at a large time step, a settled bed at rest at the candidate time step."""
 
 import hashlib
@@ -74,7 +74,7 @@ def test_implicit_restitution_over_contact_phases_at_large_time_step(name, resti
 
 def test_settled_bed_at_rest_at_candidate_time_step_with_implicit_damping(tmp_path):
     """The CI bed (dirt) settled and run at dt = 0.2 t_c with the option on comes to rest (the explicit law
-    keeps a 0.045 m/s jitter there, issue 6)."""
+    keeps a 0.045 m/s jitter there, docs/dt_study.md)."""
     cfg = OmegaConf.merge(OmegaConf.load(f"{CONF_DIR}/sim/default.yaml"), OmegaConf.load(f"{CONF_DIR}/sim/ci.yaml"))
     cfg.pop("defaults", None)
     cfg.bed_bank.cache_dir = str(tmp_path)

@@ -1,4 +1,4 @@
-"""Observation history (ppo.frame_stack) and the LSTM policy (ppo.policy=lstm), issue 9.
+"""Observation history (ppo.frame_stack) and the LSTM policy (ppo.policy=lstm).
 
 Driven by the stand-in env of test_train_pipeline (same keys and shapes as RockCaptureEnv, fast on CPU).
 """

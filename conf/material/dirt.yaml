@@ -5,7 +5,7 @@
 #   cohesion force F = cohesion_scale * c pi d^2 / (solid_fraction * coordination_number * tan(phi_int))
 #                                                        (Rumpf tensile strength + Mohr-Coulomb cut-off)
 #   damping ratio from restitution (exact relation of the clamped dashpot), dt = dt_fraction * t_c
-# Particle values checked by virtual lab tests (issue 7): see CALIBRATION.md (python -m rockrl.calibrate).
+# Particle values checked by virtual lab tests: see CALIBRATION.md (python -m rockrl.calibrate).
 name: dirt
 macro:
   cohesion_pa: 2100.0            # bulk cohesion, Pa

@@ -1,4 +1,4 @@
-# Loose sandy gravel: a third preset, made with the same machinery as dirt/sand (issue 7) to show how
+# Loose sandy gravel: a third preset, made with the same machinery as dirt/sand to show how
 # to add a soil. How to add your own:
 #   1. write `macro:` from a lab/field table (SI units; the four continuum-only keys are carried, not mapped);
 #   2. start `particle:` from the closest preset; keep solid_fraction at the bed generator's measured

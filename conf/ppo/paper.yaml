@@ -26,7 +26,7 @@ normalize_advantage: true
 reward_scale: 1.0             # rewards multiplied by this before GAE (1 = the paper)
 log_std_init: 0.0             # initial log std of the Gaussian policy (SB3 default)
 ortho_init: true
-# Issue 9 options beyond the paper (defaults = the paper's memoryless MLP policy):
+# Options beyond the paper (defaults = the paper's memoryless MLP policy):
 frame_stack: 1                # k > 1: the nets see the last k observations concatenated (TorchRL CatFrames)
 policy: mlp                   # mlp | lstm (sb3-contrib RecurrentPPO layout: separate actor/critic LSTMs before the MLPs)
 lstm_hidden_size: 256         # LSTM width (RecurrentPPO's default lstm_hidden_size)

@@ -6,7 +6,7 @@ num_envs: null          # null = auto (cpu: 4, cuda: 4096); the entry points res
 control_hz: 60.0        # policy rate (paper: 60 Hz)
 substeps: auto          # DEM substeps per control step; auto = ceil(control_dt / material stable dt)
 dt_fraction: 0.1        # DEM dt as a fraction of the binary contact duration t_c (stable, accurate)
-contact_damping: explicit  # explicit | implicit: linearly implicit dashpots (rockrl.sim.contact, issue 6; opt-in)
+contact_damping: explicit  # explicit | implicit: linearly implicit dashpots (rockrl.sim.contact; opt-in, sim=fast uses it)
 bed:                    # the work area in front of the machine (soil bed), metres, base frame
   x_min: -13.5
   x_max: -5.0
@@ -26,18 +26,18 @@ neighbor:
   # check_interval since their last rebuild get a new grid and new lists; fixed: every env's every
   # rebuild_interval substeps. The same contacts and the same motion either way (rockrl.sim.dem); adaptive builds
   # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
-  # local (default since session 21): as adaptive, but in a due env only the grains that moved more than
+  # local (the default): as adaptive, but in a due env only the grains that moved more than
   # reset_share * that trigger get a new reference position, and only the lists within reach of one are rebuilt:
   # a resting part keeps its lists. Same contacts; 3.9x fewer lists built under the shipped policy, 1.03x its
-  # env-steps/s on an H200 (BENCHMARKS.md, session 21)
+  # env-steps/s on an H200 (commit eb7d727)
   rebuild: local
   check_interval: 1
   reset_share: 0.25
 blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
                         # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the
                         # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain
-sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem, issue 6; default since
-  enabled: true         # session 15: 1.36x env-steps/s with a policy digging, same physics tests, BENCHMARKS.md)
+sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem; BENCHMARKS.md:
+  enabled: true         # 1.5-1.6x faster scripted episodes on a CPU, the same task outcomes within their noise)
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once

@@ -1,6 +1,6 @@
 # Faster fidelity: the default soil at twice the time step, with the linearly implicit contact dashpots that make
 # that step stable (rockrl.sim.contact, docs/implicit_damping.md) and the rock sub-stepped to the default's own
-# step. 14 soil substeps per 60 Hz control step instead of 28. A fidelity trade, measured (BENCHMARKS.md):
+# step. 14 soil substeps per 60 Hz control step instead of 28. A fidelity trade, measured (docs/implicit_damping.md):
 # - passes: the dirt and sand calibrations (size=small: dirt 0.709 rad / 2232 Pa / 1485 kg/m^3, the 0.4 m cut
 #   stands; sand 0.697 rad / -237 Pa), a settled bed at rest, the rock resting in a tilted bucket;
 # - worse (4 physics tests fail with it as the default): one binary collision's restitution is 0.325 for 0.30 and

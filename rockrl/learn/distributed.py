@@ -1,4 +1,4 @@
-"""Multi-GPU PPO: one process (rank) per GPU, each with its own World/env and collector (issue 10).
+"""Multi-GPU PPO: one process (rank) per GPU, each with its own World/env and collector.
 
 Two ways to start K ranks, both landing in :func:`rockrl.train.train` with the same config:
 

@@ -202,7 +202,7 @@ def rolling_resistance_torque(
 
 
 # --------------------------------------------------------------------------------------------------
-# opt-in linearly implicit dashpots (sim.contact_damping: implicit; issue 6)
+# opt-in linearly implicit dashpots (sim.contact_damping: implicit; sim=fast)
 # --------------------------------------------------------------------------------------------------
 # The explicit step limits a strongly damped packing: a grain with Z contacts sees a damping rate ~Z c / m, and
 # symplectic Euler needs h * (that rate) below ~2. The implicit option treats the dashpots of a grain with

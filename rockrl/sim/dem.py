@@ -104,7 +104,7 @@ def env_cell_key(env: int, c: wp.vec3i, nx: int, ny: int, cell_stride: int):
 # (grid_scatter_kernel). An env's grains fill sorted slots [env * P, (env + 1) * P), its cells the keys
 # [env * cell_stride, (env + 1) * cell_stride): cell_stride > cells_per_env, so cell c's slots end where cell c + 1's
 # begin, also for the last cell. The work is proportional to the grains of the envs due: an adaptive check where 5 %
-# of the envs are due does 5 % of a full sort's work (a global radix sort of all keys, until session 11). The order
+# of the envs are due does 5 % of a full sort's work (rather than a global radix sort of all keys). The order
 # within a cell is the atomics' (any, on GPU); the lists do not depend on it (sorted by neighbour index, and on
 # overflow the lowest indices are kept).
 GRID_TILE = wp.constant(256)  # cells per step of the per-env scan (a CUDA block of 256 threads, one cell each)
@@ -1206,7 +1206,7 @@ class SoilDEM:
             wp.launch(sleep_flag_kernel, n, inputs=[
                 self.pos, self.radius, self.particles_per_env, self.sleep_after, self.quiet_steps, self.wake_frame,
                 self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4], self.awake_flag], device=d)
-            # CUB's device scan; under CUDA-graph capture its scratch becomes a graph allocation (timed so, session 17)
+            # CUB's device scan; under CUDA-graph capture its scratch becomes a graph allocation
             wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
             wp.launch(awake_scatter_kernel, n, inputs=[self.awake_flag, self.awake_rank, self.awake_ids,
                                                         self.awake_count], device=d)

@@ -3,7 +3,7 @@
 Mapping (``SoilMaterial.from_cfg``), SI units throughout:
 
 * particle density  rho_p = rho_bulk / phi, phi = ``particle.solid_fraction`` of the settled packing,
-  so a bed packed at phi has the table's bulk density (checked by calibration, issue 7).
+  so a bed packed at phi has the table's bulk density (checked by calibration, CALIBRATION.md).
 * normal stiffness: linear, chosen so that the *packing* has the table's bulk Young's modulus. The
   affine (Voigt) micromechanical estimate for a random packing of spheres of radius R with linear contacts
   (normal k_n, tangential alpha k_n, solid fraction phi, coordination Z; Walton 1987, Cambou et al.) is
@@ -19,7 +19,7 @@ Mapping (``SoilMaterial.from_cfg``), SI units throughout:
   ``particle.cohesion_scale`` (calibration knob, 1.0 = raw mapping). Dirt: ~56 N at r = 0.08 m, about one
   particle weight (Bond number ~1, a moist cohesive soil); sand: 0.
 * friction, rolling friction, restitution, wall/ground friction: particle-level values stored in the YAML
-  (initial values, calibrated against the internal friction angle by issue 7's virtual shear test).
+  (initial values, calibrated against the internal friction angle by the virtual shear test of rockrl.calibrate).
 * damping ratio zeta from restitution e with the exact relation of the clamped dashpot
   (:func:`rockrl.sim.contact.damping_ratio_for_restitution`).
 * stable time step dt = dt_fraction * t_c with t_c = pi sqrt(m_eff / k) for the lightest pair
