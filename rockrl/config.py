@@ -557,12 +557,13 @@ HYDRA_RUN_FILES = {"config.yaml", "hydra.yaml", "overrides.yaml"}  # what Hydra 
 def discard_empty_run_dir(run_dir: str | os.PathLike) -> bool:
     """Remove ``run_dir`` if it holds nothing but what Hydra writes before a tool starts (``.hydra/`` with its
     three files, ``*.log``), and its date folder (Hydra's ``outputs/<date>/``) if that is then empty. A dir with
-    anything else in it is kept untouched. Returns whether it removed it."""
+    anything else in it, a dir without ``.hydra/`` and the working dir are kept untouched. Returns whether it
+    removed it."""
     import shutil
 
     d = Path(run_dir)
-    if not d.is_dir():
-        return False
+    if not d.is_dir() or not (d / ".hydra").is_dir() or d.resolve() == Path.cwd().resolve():
+        return False  # not a dir Hydra wrote its files into (e.g. hydra.output_subdir=null), or the working dir
     entries = list(d.iterdir())
     logs = [e for e in entries if e.name.endswith(".log") and e.is_file()]
     hydra_dir = d / ".hydra"
