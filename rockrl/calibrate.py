@@ -1,4 +1,4 @@
-"""Soil calibration: virtual lab tests on a material's DEM particles (issue 7).
+"""Soil calibration: virtual lab tests on a material's DEM particles (CALIBRATION.md).
 
 ``python -m rockrl.calibrate material=dirt size=small`` (``size=small`` fits a 2-core CPU in minutes;
 ``size=default`` has larger specimens, meant for the GPU machine). The run dir receives
@@ -29,7 +29,6 @@ unchanged (atomics for the sums, no host sync inside a substep).
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -39,7 +38,9 @@ import numpy as np
 import warp as wp
 from omegaconf import DictConfig, OmegaConf
 
+from rockrl.util.console import say
 from rockrl.util.errors import require
+from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
 from rockrl.sim.dem import SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
@@ -522,7 +523,7 @@ def rankine_critical_height(material: SoilMaterial) -> float:
 # report
 # --------------------------------------------------------------------------------------------------
 def targets(material: SoilMaterial, tol: dict) -> dict:
-    """Acceptance windows from the material's macro table (issue 7)."""
+    """Acceptance windows from the material's macro table."""
     c = material.bulk_cohesion_pa
     return {
         "friction_angle_rad": (material.internal_friction_angle - tol["friction_angle_rad"],
@@ -672,12 +673,13 @@ def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     res = run_calibration(cfg, material, device, tests)
     res["command"] = " ".join(["python -m rockrl.calibrate"] + list(cfg.get("_overrides", [])))
-    (run_dir / "calibration.json").write_text(json.dumps(res, indent=1))
+    write_json(run_dir / "calibration.json", res, indent=1)
     txt = table(res)
     (run_dir / "calibration.md").write_text(txt + "\n")
     plot(res, run_dir / "calibration.png")
-    print(txt)
-    print(f"rockrl.calibrate: wrote {run_dir / 'calibration.json'}", file=sys.stderr)
+    say(txt, file=sys.stdout)
+    say(f"rockrl.calibrate: wrote {run_dir / 'calibration.json'}, {run_dir / 'calibration.md'}, "
+        f"{run_dir / 'calibration.png'}")
     return res
 
 

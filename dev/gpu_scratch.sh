@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# On the offline GPU host (dev/README.md): PPO from scratch (ppo=scratch), one seed, for TRAIN_S seconds of this call,
+# stopped by SIGINT (atomic last.pt); a second call with the same RUN resumes it (wall_s in metrics.csv adds up).
+# Before the training, optionally (PRE="tests soak") the GPU tests of TESTS and a short soak of SOAK_STEPS env steps per
+# driver. After it, EVAL="ck1 ck2 ..." (paths under the run's checkpoints/) are evaluated on EVAL_EPISODES fresh episodes
+# per scenario of EVAL_SCENARIO. Results under $OUT: times.txt, the run (metrics, config, checkpoints) as run.tar.gz,
+# logs, the soak and eval JSON.
+#   PRE="tests soak" TRAIN_S=300 bash dev/gpu_scratch.sh            # first call (after the stack is installed)
+#   TRAIN_S=480 EVAL="wall_600s.pt last.pt" bash dev/gpu_scratch.sh  # a later call: resume, then evaluate
+set -u
+T0=$(date +%s); el() { echo $(( $(date +%s) - T0 )); }
+SEED=${SEED:-0}; RUN=${RUN:-$PWD/outputs/scratch_seed$SEED}
+if [ -f .device/c/kcache.tar.xz ] && [ -z "${WARP_CACHE_PATH:-}" ]; then
+  mkdir -p /tmp/kcache && tar xJf .device/c/kcache.tar.xz -C /tmp/kcache && export WARP_CACHE_PATH=/tmp/kcache
+fi
+echo "start $(nvidia-smi --query-gpu=name --format=csv,noheader) commit ${ROCKRL_COMMIT:-?}" >> $OUT/times.txt
+for step in ${PRE:-}; do case $step in
+  tests)
+    timeout ${TESTS_S:-150} python3 -m pytest -q -n 0 -m gpu -p no:cacheprovider ${TESTS:-tests/test_faults.py tests/test_dem.py} \
+      > $OUT/pytest_gpu.log 2>&1; echo "gpu tests rc $? at $(el) s: $(tail -1 $OUT/pytest_gpu.log)" >> $OUT/times.txt ;;
+  soak)
+    timeout ${SOAK_TO:-240} python3 -m rockrl.bench part=soak device=cuda:0 num_envs=${SOAK_ENVS:-4096} steps=${SOAK_STEPS:-250000} \
+      out=$OUT/soak.json > $OUT/soak.log 2>&1; echo "soak rc $? at $(el) s" >> $OUT/times.txt ;;
+esac; done
+if [ "${TRAIN_S:-0}" -gt 0 ]; then
+  if [ -f $RUN/checkpoints/last.pt ]; then args="resume=$RUN"; else args="ppo=scratch seed=$SEED"; fi
+  timeout -s INT ${TRAIN_S} python3 -m rockrl.train $args device=cuda:0 logger.progress_bar=false logger.plots=false \
+    logger.validate_interval=${VAL_IT:-20} logger.validate_envs=256 logger.validate_episodes=256 \
+    'logger.checkpoint_wall_s=[300,600,900,1200]' ${TRAIN_EXTRA:-} hydra.run.dir=$RUN >> $OUT/train.log 2>&1
+  echo "train rc $? at $(el) s" >> $OUT/times.txt
+  tail -2 $RUN/metrics.csv | cut -c1-400 >> $OUT/times.txt
+fi
+for ck in ${EVAL:-}; do
+  [ -f $RUN/checkpoints/$ck ] || { echo "no $ck" >> $OUT/times.txt; continue; }
+  timeout ${EVAL_TO:-120} python3 -m rockrl.evaluate checkpoint=$RUN/checkpoints/$ck ${EVAL_SCENARIO:-+scenario=training} \
+    episodes=${EVAL_EPISODES:-256} sim.num_envs=256 seed=${EVAL_SEED:-12345} baseline=${BASELINE:-false} device=cuda:0 \
+    hydra.run.dir=$RUN/eval_${ck%.pt} > $OUT/eval_${ck%.pt}.log 2>&1
+  echo "eval $ck rc $? at $(el) s: $(grep -iE 'success' $OUT/eval_${ck%.pt}.log | tail -3 | tr '\n' ' ')" >> $OUT/times.txt
+done
+tar czf $OUT/run.tar.gz --exclude='*.tfevents*' -C $(dirname $RUN) $(basename $RUN) 2>/dev/null
+cat $OUT/times.txt
