@@ -22,7 +22,8 @@ profile also policy_run_kernel_profile, the kernels while the policy acts, and p
 policy_world_env_steps_per_s and policy_kernel_profile: the world alone on the bed the policy dug),
 list_overflows and skin_violations (soil
 particles over max_neighbors / past half the skin between two rebuilds: both
-must stay 0 for the lists to be exact; summed over the warm-up and the timed steps).
+must stay 0 for the lists to be exact; summed over the warm-up and the timed steps), fault_envs ({kind: envs with a
+simulator fault of that kind, rockrl.sim.world.FAULT_KINDS; any}).
 """
 
 from __future__ import annotations
@@ -368,7 +369,7 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
     ``on_row(rows so far)`` is called after each num_envs (so a sweep cut short keeps what it measured).
     """
     from rockrl.config import compose
-    from rockrl.sim.world import World
+    from rockrl.sim.world import World, fault_kind_counts
 
     if train and int(train_iterations) < 2:
         raise ConfigError(f"bench: train_iters must be >= 2 (the first iteration is not timed), got {train_iterations}")
@@ -405,6 +406,8 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             # so with sleep on it runs faster than episodes do (train_steps_per_s is the honest figure then)
             "asleep_share": float(w.soil.sleeping_share().mean()),
             "asleep_warp_share": w.soil.sleeping_warp_share(),
+            # envs with a fault of each kind since their reset (rockrl.sim.world.FAULT_KINDS; "any": of any kind)
+            "fault_envs": fault_kind_counts(w.episode_flags.numpy()),
         }
         if profile:
             row["kernel_profile"] = kernel_profile(w)

@@ -36,6 +36,11 @@ Safety and effort in ``("episode", k)`` (rockrl.safety): ``energy`` (kJ, sum of 
 bucket-centre speed while within task.cabin_radius of the swing pin; 0 if it never came that close),
 ``rock_thrown`` (rock speed above task.rock_thrown_speed).
 
+Simulator faults in ``("episode", k)``: ``sim_fault`` (1 where the episode ended on a fatal fault, World.FATAL_FLAGS:
+its last step's reward is zeroed), ``fault_flags`` (the health bits of every kind seen in the episode, OR-ed on the
+device: rockrl.sim.world.FAULT_KINDS, decoded by fault_kind_counts; an integer below 2^15, exact in float32) and
+``grains_put_back`` (soil grains that crossed a wall or the bottom and were put back in the box).
+
 Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failure``, rockrl.reward) and
 ``set_goal_tolerance(delta_prox)``, which a training loop calls with rockrl.reward.CurriculumSchedule.
 """
@@ -63,7 +68,8 @@ WORKSPACE_X = (-14.0, -2.0)  # m, base frame
 WORKSPACE_Z = (-2.5, 4.5)  # m
 TILT_RANGE = 0.25  # rad
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown",
-                "max_rock_speed", "energy", "sim_fault", "max_force_ratio", "max_bucket_speed_near_cabin")
+                "max_rock_speed", "energy", "sim_fault", "max_force_ratio", "max_bucket_speed_near_cabin",
+                "fault_flags", "grains_put_back")
 RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket_pos": 2, "rock_pos": 2,
             "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1}
 
@@ -214,6 +220,8 @@ class RockCaptureEnv(EnvBase):
             "sim_fault": f(fault if fault is not None else zeros),
             "max_force_ratio": f(self.ep_max_force_ratio),
             "max_bucket_speed_near_cabin": f(self.ep_max_bucket_speed_near_cabin),
+            "fault_flags": f(self.views["episode_flags"]),
+            "grains_put_back": f(self.views["grains_put_back"]),
         }, batch_size=[N], device=dev)
 
     def set_goal_tolerance(self, delta_prox: float) -> None:

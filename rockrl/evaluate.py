@@ -15,7 +15,9 @@ scenario; every env contributes the same number of episodes, ceil(episodes / num
   time_to_goal_mean/std (s, over episodes that reached C_goal), max_tilt_mean/max (rad),
   rock_thrown_rate, energy_mean (kJ), length_mean, figure, and the safety metrics (rockrl.safety):
   max_bucket_speed_near_cabin_mean/max (m/s, within task.cabin_radius of the swing pin),
-  max_force_ratio_mean/max (largest cylinder force / relief capacity), energy_std.
+  max_force_ratio_mean/max (largest cylinder force / relief capacity), energy_std; simulator faults:
+  fault_episodes {kind: episodes with a fault of that kind (rockrl.sim.world.FAULT_KINDS), any: of any kind},
+  sim_fault_episodes (ended by a fatal fault), grains_put_back.
 - ``eval_table.md``: the paper-style table (also printed).
 - ``episode_<scenario>.png``: the paper's three figures for one randomly sampled successful episode
   among the recorded envs (the first ``RECORD_ENVS``); if none succeeded, the highest-return one, titled so.
@@ -183,7 +185,21 @@ def summarise(rows: list[dict]) -> dict:
             "energy_mean": nanmean(col("energy")), "energy_std": mean_std(col("energy"))[1],
             "max_bucket_speed_near_cabin_mean": nanmean(cabin), "max_bucket_speed_near_cabin_max": nanmax(cabin),
             "max_force_ratio_mean": nanmean(force), "max_force_ratio_max": nanmax(force),
-            "length_mean": nanmean(col("length"))}
+            "length_mean": nanmean(col("length")), **fault_summary(rows)}
+
+
+def fault_summary(rows: list[dict]) -> dict:
+    """Simulator faults of the episodes (their ``fault_flags``, rockrl.sim.world.FAULT_KINDS): ``fault_episodes``
+    {kind: episodes with a fault of that kind, "any": with one of any kind}, ``sim_fault_episodes`` (ended by a
+    fatal one) and ``grains_put_back`` (summed); {} for rows without the record (teleop episodes)."""
+    from rockrl.sim.world import fault_kind_counts
+
+    flags = [r["fault_flags"] for r in rows if math.isfinite(r.get("fault_flags", math.nan))]
+    if not flags:
+        return {}
+    return {"fault_episodes": fault_kind_counts(np.asarray(flags)),
+            "sim_fault_episodes": int(sum(r.get("sim_fault", 0.0) > 0.5 for r in rows)),
+            "grains_put_back": int(sum(r.get("grains_put_back", 0.0) for r in rows))}
 
 
 def format_table(results: dict[str, dict[str, dict]]) -> str:

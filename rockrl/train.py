@@ -45,13 +45,32 @@ from rockrl.config import (CONF_DIR, _group_names, from_container, load_callable
                            user_errors_exit, validate)
 from rockrl.errors import CheckpointError, ConfigError, require
 from rockrl.reward import CurriculumSchedule
+from rockrl.sim.world import FAULT_KINDS, fault_kind_counts
 from rockrl.stats import EpisodeWindow
 
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown", "energy")
+# simulator faults (rockrl.sim.world.FAULT_KINDS): per iteration, the episodes that ended in it with a fault of each
+# kind (fault_episodes: of any kind), read from the episode record (its fault_flags, OR-ed on the device)
+FAULT_COLUMNS = ("fault_episodes",) + tuple(f"fault_episodes_{k}" for k in FAULT_KINDS)
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx",
-               "clip_fraction", "explained_variance", "grad_norm", "lr", "action_std", "val_success", "val_return")
+               "clip_fraction", "explained_variance", "grad_norm", "lr", "action_std", "val_success",
+               "val_return") + FAULT_COLUMNS
+
+
+def fault_columns(fault_flags) -> dict[str, int]:
+    """The FAULT_COLUMNS of the episodes whose ``fault_flags`` (episode record) are given."""
+    c = fault_kind_counts(np.asarray(fault_flags) if fault_flags is not None else np.zeros(0))
+    return {"fault_episodes": c["any"], **{f"fault_episodes_{k}": c[k] for k in FAULT_KINDS}}
+
+
+def fault_postfix(totals: dict[str, int]) -> dict[str, str]:
+    """The progress bar's fault entry: {} while the run has none, else {"faults": "N (kind n, ...)"}."""
+    if not totals.get("fault_episodes"):
+        return {}
+    kinds = ", ".join(f"{k} {totals[f'fault_episodes_{k}']}" for k in FAULT_KINDS if totals.get(f"fault_episodes_{k}"))
+    return {"faults": f"{totals['fault_episodes']} ({kinds})"}
 
 
 def seed_everything(seed: int) -> None:
@@ -162,7 +181,7 @@ def episodes_in(data) -> dict[str, np.ndarray]:
     if not bool(done.any()) or ("next", "episode") not in data.keys(include_nested=True):
         return {}
     ep = data.get(("next", "episode"))[done]
-    return {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS if k in ep.keys()}
+    return {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS + ("fault_flags",) if k in ep.keys()}
 
 
 def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None,
@@ -302,6 +321,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
     wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     interrupted = False
+    fault_totals: dict[str, int] = {}  # fault episodes of this process's run so far, by column (the progress bar)
     if demo_stats is not None:  # the warm start took minutes: keep it (resume from iteration 0), and a copy of
         path = checkpoint()     # the cloned policy before PPO (checkpoints/warm_start.pt, to evaluate it alone)
         if main:
@@ -315,6 +335,9 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             if curriculum is not None:  # --- curriculum: the next batch uses the tolerance at `frames` ---
                 env.base_env.set_goal_tolerance(curriculum(frames))
             eps = D.gather_episodes(dist, episodes_in(data))
+            faults = fault_columns(eps.pop("fault_flags", None))
+            for k, v in faults.items():
+                fault_totals[k] = fault_totals.get(k, 0) + v
             if eps:
                 window.add(**eps)
             coef = demos.guidance_coef(ppo, frames - batch_frames)
@@ -333,7 +356,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                    "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
                    "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                    "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
-                   "action_std": P.action_std(actor), **stats}
+                   "action_std": P.action_std(actor), **stats, **faults}
             if validation is not None and validation.due(iteration):
                 row["val_success"], row["val_return"], best = validation(iteration)
                 if best:
@@ -349,7 +372,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             bar.update(batch_frames)
             val = {"val": f"{validation.best['success']:.2f}@{validation.best['iteration']}"} if validation else {}
             bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}",
-                            **val)
+                            **val, **fault_postfix(fault_totals))
             if iteration % int(log.checkpoint_interval) == 0:
                 checkpoint()
     except KeyboardInterrupt:
@@ -377,7 +400,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         plot_training_curves(run_dir / "metrics.csv", run_dir / "training_curves.png")
     summary = {"run_dir": str(run_dir), "frames": frames, "iteration": iteration, "checkpoint": str(path),
                "success_rate": window.mean("success"), "return_mean": window.mean("return"),
-               "episodes": window.total}
+               "episodes": window.total, "fault_episodes": fault_totals.get("fault_episodes", 0)}
     if main:
         print(f"done: {frames} frames, {iteration} iterations, success {summary['success_rate']:.3f} "
               f"(last {window.size} episodes), checkpoint {path}", file=sys.stderr)

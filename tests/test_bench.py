@@ -18,7 +18,7 @@ def test_world_bench_writes_every_key_per_num_envs(tmp_path, capsys):
         for key in ("env_steps_per_s", "train_steps_per_s", "particle_updates_per_s", "naive_ratio"):
             assert r[key] > 0, key
         assert r["gpu_mem_gb"] is None and r["kernel_profile"] == {}  # CUDA-only figures
-        assert r["unhealthy_envs"] == 0
+        assert r["unhealthy_envs"] == 0 and r["fault_envs"]["any"] == 0 and "rock_through_bucket" in r["fault_envs"]
         # particle updates = env steps x particles x substeps
         assert abs(r["particle_updates_per_s"] / (r["env_steps_per_s"] * r["particles_per_env"] * r["substeps"]) - 1) < 1e-9
     assert "train-steps/s" in capsys.readouterr().out

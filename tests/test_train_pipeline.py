@@ -220,6 +220,8 @@ def test_train_writes_checkpoint_metrics_config_and_plots(trained_run):
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
     assert [int(r["frames"]) for r in rows] == [40, 80, 120]
     assert int(rows[-1]["episodes"]) == 12  # 2 envs x 60 steps / horizon 10
+    # simulator faults per iteration, by kind (the stand-in env records none: 0, not blank)
+    assert all(int(r["fault_episodes"]) == 0 and int(r["fault_episodes_grain_put_back"]) == 0 for r in rows)
     ck = load_checkpoint(trained_run / "checkpoints" / "last.pt")
     assert (ck["iteration"], ck["frames"]) == (3, 120)
     assert ck["config"]["scenario"]["name"] == "sand" and ck["choices"]["material"] == "sand"

@@ -57,6 +57,14 @@ from rockrl.sim.warp_utils import init_warp, resolve_device
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
 NUM_PLANES = NUM_WALLS  # rock contact slots per sphere: the bed box planes (rockrl.sim.dem.bed_plane)
 ROCK_FAULT = wp.constant(1 << 12)  # health bit: rock state non-finite or runaway (soil uses the low bits)
+# health bit: the rock went through the rigid bed bottom: its CoM, or a clump sphere's centre (an overlap with the
+# bottom deeper than the sphere's radius), below it. Nothing is left to hold the rock: fatal (World.FATAL_FLAGS)
+ROCK_BELOW_BED = wp.constant(1 << 13)
+# health bit: a rock clump sphere's centre inside the bucket's steel (the closed plate slabs, winding-number sign of
+# the mesh query: an overlap with a plate deeper than the sphere's radius), seen by any substep's contact query. The
+# contact pushes it back out through the nearest face, which past a plate's mid-plane is the far one: the rock
+# passing through the shell. A diagnostic (counted, logged), not fatal
+ROCK_THROUGH_BUCKET = wp.constant(1 << 14)
 
 # --------------------------------------------------------------------------------------------------
 # helpers (wp.func)
@@ -610,10 +618,13 @@ def rock_contacts(
     bucket_force: wp.array(dtype=wp.vec3),
     bucket_moment: wp.array(dtype=wp.vec3),
     bucket_weight: float,
+    rock_flags: wp.array(dtype=wp.int32),
 ):
     """Rock clump spheres vs the bucket plates and the rigid bed box. Rolling resistance stands in for the
     corners the clump rounds off (a clump of spheres would otherwise roll like a ball). ``bucket_weight``: the
-    share of the soil substep this rock substep covers (1 / rock_substeps), so the bucket's load is the mean."""
+    share of the soil substep this rock substep covers (1 / rock_substeps), so the bucket's load is the mean.
+    ``rock_flags`` (per env, OR-ed; rock_health merges and clears them once per control step): ROCK_THROUGH_BUCKET
+    where a sphere's centre is inside the steel, ROCK_BELOW_BED where it is below the bed bottom."""
     s = wp.tid()
     rs = sphere_radius[s]
     if rs <= 0.0:
@@ -625,9 +636,14 @@ def rock_contacts(
     inv_I = rock_inv_inertia_world[e]
     zero = wp.vec3(0.0)
 
+    if x[2] < z_floor:
+        wp.atomic_or(rock_flags, e, ROCK_BELOW_BED)
     xf = bucket_xform[e]
     hit = sphere_vs_bucket(bucket, xf, x, rs, bucket.half_thickness + rock_bucket_margin)
     if hit.hit == 1:
+        # overlap = reach + d only where the signed query put the centre inside the steel, else reach - d
+        if hit.overlap > rs + bucket.half_thickness + rock_bucket_margin:
+            wp.atomic_or(rock_flags, e, ROCK_THROUGH_BUCKET)
         pin = wp.transform_get_translation(xf)
         v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
         v_self = sphere_vel[s] + wp.cross(rock_omega[e], hit.point - x)
@@ -864,6 +880,7 @@ def reset_envs(
     base_heave: wp.array(dtype=float),
     bucket_centre_base: wp.array(dtype=wp.vec3),
     rock_pos_base: wp.array(dtype=wp.vec3),
+    episode_flags: wp.array(dtype=wp.int32),
 ):
     """Masked reset: new rock (shape, density, pose: lowest point ``drop_height`` above the soil surface),
     manipulator at q0, machine body at rest in its static equilibrium for q0 (unloaded). The soil is restored
@@ -915,6 +932,7 @@ def reset_envs(
     base_heave[e] = rest[0] - model.heave_reference
     bucket_centre_base[e] = wp.transform_point(exc.bucket_pose(model, q0[e]), cavity_centre_local)
     rock_pos_base[e] = world_to_base(tilt_rotation(pr), pivot + wp.vec3(0.0, 0.0, base_heave[e]), pos)
+    episode_flags[e] = 0
 
 
 @wp.kernel
@@ -922,20 +940,185 @@ def rock_health(
     rock_pos: wp.array(dtype=wp.vec3),
     rock_vel: wp.array(dtype=wp.vec3),
     max_speed: float,
+    z_floor: float,
+    rock_flags: wp.array(dtype=wp.int32),
     flags: wp.array(dtype=wp.int32),
+    episode_flags: wp.array(dtype=wp.int32),
 ):
-    """Per-env guard: ROCK_FAULT bit = rock state non-finite or faster than ``max_speed`` (m/s)."""
+    """Per-env guard, after the soil's bits: ROCK_FAULT = rock state non-finite or faster than ``max_speed`` (m/s);
+    ROCK_BELOW_BED = its CoM below the bed bottom ``z_floor`` now, or a clump sphere's centre in any substep of the
+    step (``rock_flags``, from rock_contacts, as ROCK_THROUGH_BUCKET; cleared here for the next step). The step's
+    flags are OR-ed into ``episode_flags`` (cleared by a masked reset): every kind seen since the episode began."""
     e = wp.tid()
     x = rock_pos[e]
     v = rock_vel[e]
+    f = flags[e] | rock_flags[e]
     bad = not (wp.isfinite(x) and wp.isfinite(v))
     if bad or wp.length(v) > max_speed:
-        flags[e] = flags[e] | ROCK_FAULT
+        f = f | ROCK_FAULT
+    if x[2] < z_floor:
+        f = f | ROCK_BELOW_BED
+    flags[e] = f
+    rock_flags[e] = 0
+    episode_flags[e] = episode_flags[e] | f
+
+
+# --------------------------------------------------------------------------------------------------
+# probes (World.enable_probes: the soak's device-side maxima, rockrl.bench part=soak)
+# --------------------------------------------------------------------------------------------------
+# columns of World.probe_max (per env, the largest value seen in any substep since World.reset_probes); overlaps as a
+# fraction of a radius (soil-soil: the smaller grain's; soil-body and walls: the grain's; rock: the clump sphere's)
+PROBE_KEYS = ("overlap_soil_soil", "overlap_soil_wall", "overlap_soil_bucket", "overlap_soil_rock",
+              "overlap_rock_bucket", "overlap_rock_ground", "grain_speed", "rock_speed", "rock_point_speed",
+              "cylinder_load_ratio")
+PROBE_OVERLAP_SOIL_SOIL = wp.constant(0)
+PROBE_OVERLAP_SOIL_WALL = wp.constant(1)
+PROBE_OVERLAP_SOIL_BUCKET = wp.constant(2)
+PROBE_OVERLAP_SOIL_ROCK = wp.constant(3)
+PROBE_OVERLAP_ROCK_BUCKET = wp.constant(4)
+PROBE_OVERLAP_ROCK_GROUND = wp.constant(5)
+PROBE_GRAIN_SPEED = wp.constant(6)
+PROBE_ROCK_SPEED = wp.constant(7)
+PROBE_ROCK_POINT_SPEED = wp.constant(8)
+PROBE_CYLINDER_LOAD = wp.constant(9)
+
+
+@wp.func
+def probe_raise(probe: wp.array2d(dtype=float), e: int, k: int, value: float):
+    """probe[e, k] = max(probe[e, k], value); the plain read first spares the atomic where it cannot raise the max
+    (most threads: the max only grows), so thousands of grains of one env do not serialise on its cell."""
+    if value > probe[e, k]:
+        wp.atomic_max(probe, e, k, value)
+
+
+@wp.kernel
+def soil_probe_kernel(
+    particles_per_env: int,
+    pos: wp.array(dtype=wp.vec3),
+    vel: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    nbr_index: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
+    x_min: float,
+    x_max: float,
+    y_half: float,
+    z_floor: float,
+    bucket: BucketShape,
+    bucket_xform: wp.array(dtype=wp.transform),
+    spheres_per_env: int,
+    rock_pos: wp.array(dtype=wp.vec3),
+    rock_bound_radius: wp.array(dtype=float),
+    sphere_pos: wp.array(dtype=wp.vec3),
+    sphere_radius: wp.array(dtype=float),
+    probe: wp.array2d(dtype=float),
+):
+    """Per grain, at the positions this substep's forces saw: its deepest overlap with a list neighbour, a bed
+    wall, the bucket plates (the contact query's own) and a rock clump sphere, and its speed, into ``probe``."""
+    i = wp.tid()
+    if inv_mass[i] <= 0.0:
+        return
+    e = i // particles_per_env
+    x = pos[i]
+    r = radius[i]
+    w_soil = float(0.0)
+    for slot in range(nbr_count[i]):
+        j = nbr_index[slot, i]
+        rj = radius[j]
+        w_soil = wp.max(w_soil, (r + rj - wp.length(x - pos[j])) / wp.min(r, rj))
+    probe_raise(probe, e, PROBE_OVERLAP_SOIL_SOIL, w_soil)
+    w_wall = float(0.0)
+    for k in range(NUM_PLANES):
+        n, dist = bed_plane(x, k, x_min, x_max, y_half, z_floor)
+        w_wall = wp.max(w_wall, (r - dist) / r)
+    probe_raise(probe, e, PROBE_OVERLAP_SOIL_WALL, w_wall)
+    probe_raise(probe, e, PROBE_GRAIN_SPEED, wp.length(vel[i]))
+    hit = sphere_vs_bucket(bucket, bucket_xform[e], x, r, bucket.half_thickness)
+    if hit.hit == 1:
+        probe_raise(probe, e, PROBE_OVERLAP_SOIL_BUCKET, hit.overlap / r)
+    if wp.length(x - rock_pos[e]) <= rock_bound_radius[e] + r:
+        w_rock = float(0.0)
+        for k in range(spheres_per_env):
+            si = e * spheres_per_env + k
+            rs = sphere_radius[si]
+            if rs > 0.0:
+                w_rock = wp.max(w_rock, (r + rs - wp.length(x - sphere_pos[si])) / r)
+        probe_raise(probe, e, PROBE_OVERLAP_SOIL_ROCK, w_rock)
+
+
+@wp.kernel
+def body_probe_kernel(
+    model: exc.ExcavatorModel,
+    spheres_per_env: int,
+    sphere_pos: wp.array(dtype=wp.vec3),
+    sphere_vel: wp.array(dtype=wp.vec3),
+    sphere_radius: wp.array(dtype=float),
+    bucket: BucketShape,
+    rock_bucket_margin: float,
+    bucket_xform: wp.array(dtype=wp.transform),
+    x_min: float,
+    x_max: float,
+    y_half: float,
+    z_floor: float,
+    rock_vel: wp.array(dtype=wp.vec3),
+    q_cur: wp.array(dtype=wp.vec3),
+    pitch_roll: wp.array(dtype=wp.vec2),
+    bucket_force: wp.array(dtype=wp.vec3),
+    bucket_moment: wp.array(dtype=wp.vec3),
+    probe: wp.array2d(dtype=float),
+):
+    """Per rock clump sphere: its deepest overlap with the bucket plates (rock_contacts' query) and the bed box, its
+    speed; per env (its first sphere's thread) the rock's CoM speed and the cylinder loads of this substep's bucket
+    wrench (the load the next substep's relief check reads, bucket_kinematics) over their relief limits."""
+    s = wp.tid()
+    e = s // spheres_per_env
+    if s == e * spheres_per_env:
+        probe_raise(probe, e, PROBE_ROCK_SPEED, wp.length(rock_vel[e]))
+        tilt = tilt_rotation(pitch_roll[e])
+        load = exc.cylinder_forces_kN(model, q_cur[e], wp.quat_rotate_inv(tilt, bucket_force[e]),
+                                      wp.quat_rotate_inv(tilt, bucket_moment[e]))
+        w_load = float(0.0)
+        for c in range(3):
+            if load[c] > 0.0:
+                w_load = wp.max(w_load, load[c] / model.push_limit_kN[c])
+            else:
+                w_load = wp.max(w_load, -load[c] / model.pull_limit_kN[c])
+        probe_raise(probe, e, PROBE_CYLINDER_LOAD, w_load)
+    rs = sphere_radius[s]
+    if rs <= 0.0:
+        return
+    x = sphere_pos[s]
+    probe_raise(probe, e, PROBE_ROCK_POINT_SPEED, wp.length(sphere_vel[s]))
+    hit = sphere_vs_bucket(bucket, bucket_xform[e], x, rs, bucket.half_thickness + rock_bucket_margin)
+    if hit.hit == 1:
+        probe_raise(probe, e, PROBE_OVERLAP_ROCK_BUCKET, hit.overlap / rs)
+    w_ground = float(0.0)
+    for k in range(NUM_PLANES):
+        n, dist = bed_plane(x, k, x_min, x_max, y_half, z_floor)
+        w_ground = wp.max(w_ground, (rs - dist) / rs)
+    probe_raise(probe, e, PROBE_OVERLAP_ROCK_GROUND, w_ground)
 
 
 # --------------------------------------------------------------------------------------------------
 # host side
 # --------------------------------------------------------------------------------------------------
+
+
+# fault kinds by health bit (World.health, World.episode_flags): the soil's (rockrl.sim.dem HEALTH_*) and the
+# rock's. grain_put_back: a grain's centre beyond a wall or the bottom (through it by more than its radius), put back
+# in the box; neighbor_overflow: a Verlet list full (contacts dropped); skin_violation: forces at a grain more than
+# skin/2 from its list's reference (a contact may be missed). World.FATAL_FLAGS end the episode
+FAULT_KINDS = {"soil_nonfinite": 1, "soil_runaway": 2, "grain_put_back": 4, "neighbor_overflow": 8,
+               "skin_violation": 16, "rock_fault": 1 << 12, "rock_below_bed": 1 << 13, "rock_through_bucket": 1 << 14}
+
+
+def fault_kind_counts(flags) -> dict:
+    """{kind: how many of ``flags`` (int bit masks, e.g. per-episode ``fault_flags``) carry its bit} for every kind of
+    FAULT_KINDS, and "any": how many carry at least one."""
+    f = np.asarray(flags).astype(np.int64).reshape(-1)
+    out = {k: int(np.count_nonzero(f & bit)) for k, bit in FAULT_KINDS.items()}
+    out["any"] = int(np.count_nonzero(f & sum(FAULT_KINDS.values())))
+    return out
 
 
 @dataclass(frozen=True)
@@ -994,14 +1177,15 @@ class World:
     Inputs per control step: ``q_speed_cmd`` (N, vec3, m/s; the env writes it). Outputs (all wp arrays,
     N rows): ``q`` (m), ``q_speed`` (m/s, executed), ``cylinder_force_kN``, ``pitch_roll`` (rad),
     ``bucket_centre_base``, ``rock_pos_base`` (m, base frame), ``rock_pos``/``rock_vel``/``rock_rot`` (world),
-    ``health`` (int flags, 0 = fine). ``torch_views()`` gives zero-copy torch tensors of them.
+    ``health`` (int flags, 0 = fine: FAULT_KINDS), ``episode_flags`` (health OR-ed since the env's last reset).
+    ``torch_views()`` gives zero-copy torch tensors of them (and ``grains_put_back``, the soil's per-env count).
     Contact domain randomisation: ``reset_contact_scale`` (N, vec4; soil-soil friction, soil-soil cohesion,
     rock-soil friction, rock-steel friction multipliers) is copied on masked reset into ``soil.friction_scale``,
     ``soil.cohesion_scale``, ``rock_soil_friction_scale``, ``rock_steel_friction_scale`` (1.0 = as configured).
     """
 
     # health bits that end an episode (the others are diagnostics: counted, logged)
-    FATAL_FLAGS = 1 | 2 | (1 << 12)  # soil non-finite | soil runaway | rock fault
+    FATAL_FLAGS = 1 | 2 | (1 << 12) | (1 << 13)  # soil non-finite | soil runaway | rock fault | rock below the bed
 
     def __init__(self, cfg, device: str | None = None, num_envs: int | None = None, bed_bank=None):
         from rockrl.assets import RockSet, make_bucket_mesh
@@ -1160,7 +1344,10 @@ class World:
             self.soil.set_wake_zones(self.wake_frame, self.wake_half, 2)
             self.soil.set_body_histories(self.hist_soil_active, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
                                          self.hist_soil_rock_t, self.hist_soil_rock_r)
-        self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_FAULT
+        self.health = self.soil._health  # per-env flags: soil bits (rockrl.sim.dem HEALTH_*) | ROCK_* bits
+        self.rock_flags = z(N, wp.int32)  # ROCK_THROUGH_BUCKET / ROCK_BELOW_BED seen by this step's rock substeps
+        self.episode_flags = z(N, wp.int32)  # health bits OR-ed over the episode so far (FAULT_KINDS); reset clears
+        self.probe_max = None  # enable_probes: (N, len(PROBE_KEYS)) maxima over the substeps
         # reset inputs (written by the env, then reset() launches)
         self.reset_mask = z(N, wp.int32)
         self.reset_geometry = z(N, wp.int32)
@@ -1191,9 +1378,11 @@ class World:
         """Zero-copy torch views of the per-env state (shared memory with the Warp arrays)."""
         names = ("q", "q_speed", "q_speed_cmd", "cylinder_force_kN", "pitch_roll", "bucket_centre_base",
                  "rock_pos_base", "rock_pos", "rock_vel", "rock_omega", "rock_rot", "rock_mass", "rock_geometry",
-                 "bucket_wrench_mean", "health", "reset_mask", "reset_geometry", "reset_density", "reset_rock_xy",
+                 "bucket_wrench_mean", "health", "episode_flags", "reset_mask", "reset_geometry", "reset_density", "reset_rock_xy",
                  "reset_rock_rot", "reset_q0", "reset_bed_index", "reset_contact_scale")
-        return {k: wp.to_torch(getattr(self, k)) for k in names}
+        views = {k: wp.to_torch(getattr(self, k)) for k in names}
+        views["grains_put_back"] = wp.to_torch(self.soil.out_of_bed_count)  # per env, since its last reset
+        return views
 
     # ------------------------------------------------------------------------------------------
     def reset(self):
@@ -1209,7 +1398,7 @@ class World:
             self.hist_rock_bucket, self.hist_rock_planes, self.hist_rock_bucket_roll, self.hist_rock_planes_roll,
             self.q, self.q_cur, self.q_speed, self.bucket_force,
             self.bucket_moment, self.cylinder_force_kN, self.pitch_roll, self.base_u, self.base_u_dot, self.base_heave,
-            self.bucket_centre_base, self.rock_pos_base])
+            self.bucket_centre_base, self.rock_pos_base, self.episode_flags])
         wp.launch(clear_masked_particle_history, self.num_envs * self.particles_per_env, device=self.device, inputs=[
             self.reset_mask, self.particles_per_env, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
             self.hist_soil_rock_t, self.hist_soil_rock_r])
@@ -1313,7 +1502,8 @@ class World:
                     self.rock_steel_friction_scale, self.hist_rock_bucket,
                     self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
                     self.hist_rock_planes, self.hist_rock_planes_roll,
-                    self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment, 1.0 / k])
+                    self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment, 1.0 / k,
+                    self.rock_flags])
                 if j == 0:
                     wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
                         self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping, self.z_floor,
@@ -1323,6 +1513,8 @@ class World:
                     self.rock_dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
                     self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_force, self.rock_torque,
                     self.rock_inv_inertia_world, int(j < k - 1), self.rock_soil_force, self.rock_soil_torque])
+            if self.probe_max is not None:
+                self._launch_probes()
             soil.integrate()
         wp.launch(excavator_control_end, N, device=d, inputs=[
             self.model, self.substeps, self.control_dt, self.pivot, self.cavity_centre_local,
@@ -1331,7 +1523,32 @@ class World:
             self.cylinder_force_kN, self.bucket_wrench_mean, self.bucket_centre_base, self.rock_pos_base])
         soil.health()  # writes self.health (the soil's flag array), then the rock's bit is OR-ed in
         wp.launch(rock_health, N, device=d, inputs=[self.rock_pos, self.rock_vel, self.contact.rock_max_speed,
-                                                    self.health])
+                                                    self.z_floor, self.rock_flags, self.health, self.episode_flags])
+
+    # ------------------------------------------------------------------------------------------
+    def enable_probes(self) -> None:
+        """Track, on the device, per env the largest overlaps, speeds and cylinder load of every substep
+        (``probe_max``, columns PROBE_KEYS; rockrl.bench part=soak): two more launches per substep, none in a world
+        that does not call this. A CUDA graph captured before is dropped (the next step captures the probes too)."""
+        if self.probe_max is None:
+            self.probe_max = wp.zeros((self.num_envs, len(PROBE_KEYS)), dtype=float, device=self.device)
+            self.graph = None
+
+    def reset_probes(self) -> None:
+        self.probe_max.zero_()
+
+    def _launch_probes(self):
+        d, N, soil = self.device, self.num_envs, self.soil
+        wp.launch(soil_probe_kernel, N * self.particles_per_env, device=d, inputs=[
+            self.particles_per_env, soil.pos, soil.vel, soil.radius, soil.inv_mass, soil.nbr_index, soil.nbr_count,
+            self.x_min, self.x_max, self.y_half, self.z_floor, self.bucket_shape, self.bucket_xform,
+            self.spheres_per_env, self.rock_pos, self.rock_bound_radius, self.sphere_pos, self.sphere_radius,
+            self.probe_max])
+        wp.launch(body_probe_kernel, N * self.spheres_per_env, device=d, inputs=[
+            self.model, self.spheres_per_env, self.sphere_pos, self.sphere_vel, self.sphere_radius,
+            self.bucket_shape, self.contact.rock_bucket_margin, self.bucket_xform, self.x_min, self.x_max,
+            self.y_half, self.z_floor, self.rock_vel, self.q_cur, self.pitch_roll, self.bucket_force,
+            self.bucket_moment, self.probe_max])
 
     # ------------------------------------------------------------------------------------------
     def snapshot(self, env: int = 0) -> dict:
