@@ -9,6 +9,14 @@ with the same contact law, no history, no grid) + the same integrator.
 Args (all optional): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50  sim=default|ci
 material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
 
+Soak (``part=soak``): ``drivers=uniform,bang_bang,policy`` (default all three: uniform random commands, bang-bang
++-1 on every cylinder flipping with probability ``switch_prob`` (0.05) per step, a freshly initialised PPO actor of
+the ppo config sampling at std 1), each for ``steps`` control steps per env (default 100) or ``env_steps`` over all
+envs, ``num_envs`` envs (cpu 4, cuda 4096) at ``sim`` (default), episodes reset as they end; ``seed`` (0). It reports
+per driver the fault episodes by kind, grains put back, list overflows, skin violations, the largest overlaps (a
+fraction of a radius), grain and rock speeds (against sim.neighbor.max_speed), cylinder load over relief, whether the
+rock went through the bucket or the bed bottom (:func:`bench_soak`); prints a table, ``out=FILE.json`` the report.
+
 World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps/s of the whole World (soil +
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
 steps/s with the PPO update (``train=0`` skips; ``train_iters=N`` iterations of 32 steps per env, default 2, the
@@ -428,6 +436,153 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
     return out
 
 
+# --------------------------------------------------------------------------------------------------
+# soak (part=soak): the hardest inputs, and every fault counted
+# --------------------------------------------------------------------------------------------------
+SOAK_DRIVERS = ("uniform", "bang_bang", "policy")
+
+
+def soak_driver(name: str, num_envs: int, device, gen, switch_prob: float = 0.05, ppo_cfg=None):
+    """``f(td) -> action`` (N, 3) in [-1, 1] for one soak driver: ``uniform`` (each step a fresh uniform command per
+    cylinder), ``bang_bang`` (every cylinder at -1 or +1, each flipping with probability ``switch_prob`` per step:
+    full-speed reversals at random), ``policy`` (a freshly initialised PPO actor, rockrl.ppo.make_actor with
+    ``ppo_cfg``, sampling with its std set to 1; clipped to [-1, 1] as the env does)."""
+    import torch
+
+    N = int(num_envs)
+    if name == "uniform":
+        return lambda td: torch.rand((N, 3), generator=gen, device=device) * 2.0 - 1.0
+    if name == "bang_bang":
+        sign = torch.where(torch.rand((N, 3), generator=gen, device=device) < 0.5, -1.0, 1.0)
+
+        def bang_bang(td):
+            flip = torch.rand((N, 3), generator=gen, device=device) < switch_prob
+            sign.copy_(torch.where(flip, -sign, sign))
+            return sign.clone()
+
+        return bang_bang
+    if name == "policy":
+        from rockrl import ppo as P
+
+        actor = P.make_actor(17, 3, ppo_cfg, device)
+        for m in actor.modules():
+            if isinstance(m, P.AddStateIndependentNormalScale):
+                m.state_independent_scale.data.zero_()  # std exp(0) = 1 on every cylinder
+
+        def policy(td):  # (loc, scale) from the observation, sampled with the soak's generator
+            with torch.no_grad():
+                out = actor.get_dist_params(td.select("observation").clone())
+                noise = torch.randn(out["loc"].shape, generator=gen, device=device)
+                return (out["loc"] + out["scale"] * noise).clamp(-1.0, 1.0)
+
+        return policy
+    raise ConfigError(f"bench: drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
+
+
+def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 100, sim: str = "default",
+               drivers=SOAK_DRIVERS, overrides=(), seed: int = 0, switch_prob: float = 0.05, on_driver=None,
+               env_steps: int | None = None) -> dict:
+    """``steps`` control steps (or ``env_steps`` over all envs, rounded up to whole steps) of ``num_envs`` envs (RockCaptureEnv, episodes reset as they end, the paper's
+    randomisation) per driver (:func:`soak_driver`), with the world's probes on (World.enable_probes). Everything is
+    accumulated on the device (torch / Warp) and read once per driver, at its end: no host sync per step, and the
+    world's step stays the graph replay on CUDA. Per driver: episodes (ended + the ones still running at the end),
+    fault_episodes {kind: episodes with a fault of that kind, any}, grains_put_back, list_overflows and
+    skin_violations (summed over the episodes), max_overlap {pair: the largest overlap in any substep as a fraction
+    of a radius, World.PROBE_KEYS}, max_grain_speed, max_rock_speed (CoM) and max_rock_point_speed (a clump sphere)
+    in m/s and as a share of sim.neighbor.max_speed, max_cylinder_load_ratio (the largest contact load on a cylinder
+    over its relief limit, per substep: above 1 the relief valve stalls it), rock_through_bucket / rock_below_bed
+    (whether any episode had one), clean (no fault, grain put back, overflow or skin violation). ``on_driver(report)``
+    after each driver (so a long soak cut short keeps what it measured)."""
+    import torch
+    from tensordict import TensorDict
+
+    from rockrl.config import compose, resolve_runtime
+    from rockrl.env import make_env
+    from rockrl.sim.world import FAULT_KINDS, PROBE_KEYS
+
+    for name in drivers:
+        if name not in SOAK_DRIVERS:
+            raise ConfigError(f"bench: drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
+    if int(steps) < 1 or (env_steps is not None and int(env_steps) < 1):
+        raise ConfigError(f"bench: steps must be >= 1, got {env_steps if env_steps is not None else steps}")
+    if not 0.0 <= float(switch_prob) <= 1.0:
+        raise ConfigError(f"bench: switch_prob must be in [0, 1], got {switch_prob}")
+    device = resolve_device(device)
+    ov = [f"sim={sim}", f"device={device}", f"seed={int(seed)}"] + list(overrides)
+    if num_envs is not None:
+        ov.append(f"sim.num_envs={int(num_envs)}")
+    cfg = resolve_runtime(compose(ov))
+    env = make_env(cfg)
+    w = env.world
+    w.enable_probes()
+    N, dev = env.num_envs, env.device
+    if env_steps is not None:
+        steps = -(-int(env_steps) // N)
+    names = list(FAULT_KINDS)
+    bits = torch.tensor([FAULT_KINDS[k] for k in names] + [sum(FAULT_KINDS.values())], dtype=torch.int64, device=dev)
+    views = w.torch_views()
+    overflow = wp.to_torch(w.soil.overflow_count)
+    skin = wp.to_torch(w.soil.skin_violation_count)
+    max_speed = float(cfg.sim.neighbor.max_speed)
+    report = {"device": device, "device_name": wp.get_device(device).name, "commit": current_commit(), "sim": sim,
+              "overrides": list(overrides), "num_envs": N, "steps": int(steps), "env_steps_per_driver": N * int(steps),
+              "seed": int(seed), "switch_prob": float(switch_prob), "particles_per_env": w.particles_per_env,
+              "substeps": w.substeps, "max_speed_bar": max_speed, "runaway_speed_soil": 50.0,
+              "runaway_speed_rock": float(w.contact.rock_max_speed), "fault_kinds": FAULT_KINDS, "drivers": []}
+    for k, name in enumerate(drivers):
+        gen = torch.Generator(device=dev)
+        gen.manual_seed(int(seed) * 1000 + k)
+        act = soak_driver(name, N, dev, gen, float(switch_prob), cfg.ppo)
+        env.set_seed(int(seed) * 1000 + k)
+        td = env.reset()
+        w.reset_probes()
+        z = lambda: torch.zeros((), dtype=torch.int64, device=dev)  # noqa: E731
+        faults = torch.zeros(len(names) + 1, dtype=torch.int64, device=dev)  # per kind, then any
+        episodes, put_back, overflows, skins = z(), z(), z(), z()
+
+        def count(mask):
+            """Add the episodes of ``mask`` (their flags and counters since their reset) to the sums."""
+            nonlocal episodes, put_back, overflows, skins
+            flags = views["episode_flags"].to(torch.int64)
+            faults.add_((((flags[:, None] & bits) != 0) & mask[:, None]).sum(0))
+            episodes = episodes + mask.sum()
+            put_back = put_back + torch.where(mask, views["grains_put_back"], 0).sum()
+            overflows = overflows + torch.where(mask, overflow, 0).sum()
+            skins = skins + torch.where(mask, skin, 0).sum()
+
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(int(steps)):
+            td.set("action", act(td))
+            nxt = env._step(td)
+            done = nxt.get("done").reshape(N)
+            count(done)  # before the reset below clears their flags and counters
+            # every step, whatever ended (none: a no-op on the device): no host sync asks whether any did
+            td = env._reset(TensorDict({"_reset": done.reshape(N, 1)}, batch_size=[N], device=dev))
+        count(env.step_count > 0)  # the episodes still running
+        wp.synchronize_device(device)
+        seconds = time.perf_counter() - t0
+        probe = dict(zip(PROBE_KEYS, wp.to_torch(w.probe_max).amax(0).cpu().tolist()))
+        fe = dict(zip(names, faults[:-1].cpu().tolist()))
+        fe_any = int(faults[-1])
+        row = {"driver": name, "env_steps": N * int(steps), "wall_s": seconds, "env_steps_per_s": N * int(steps) / seconds,
+               "episodes": int(episodes), "fault_episodes": {**fe, "any": fe_any},
+               "grains_put_back": int(put_back), "list_overflows": int(overflows), "skin_violations": int(skins),
+               "max_overlap": {k[len("overlap_"):]: probe[k] for k in PROBE_KEYS if k.startswith("overlap_")},
+               "max_grain_speed": probe["grain_speed"], "max_rock_speed": probe["rock_speed"],
+               "max_rock_point_speed": probe["rock_point_speed"],
+               "grain_speed_ratio": probe["grain_speed"] / max_speed, "rock_speed_ratio": probe["rock_speed"] / max_speed,
+               "max_cylinder_load_ratio": probe["cylinder_load_ratio"],
+               "rock_through_bucket": fe["rock_through_bucket"] > 0, "rock_below_bed": fe["rock_below_bed"] > 0}
+        row["clean"] = (fe_any == 0 and row["grains_put_back"] == 0 and row["list_overflows"] == 0
+                        and row["skin_violations"] == 0)
+        report["drivers"].append(row)
+        if on_driver is not None:
+            on_driver(report)
+    env.close()
+    return report
+
+
 def parse_args(argv) -> dict:
     out = {}
     for a in argv:
@@ -444,17 +599,19 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
-             "profile", "train_iters", "policy", "policy_steps"}
+             "profile", "train_iters", "policy", "policy_steps", "drivers", "env_steps", "seed", "switch_prob"}
     try:
         args = parse_args(argv)
         unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
         if unknown:
             raise ConfigError(f"bench: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
         part = args.get("part", "soil")
-        if part not in ("soil", "world"):
-            raise ConfigError(f"bench: part must be soil or world, got {part!r}")
+        if part not in ("soil", "world", "soak"):
+            raise ConfigError(f"bench: part must be soil, world or soak, got {part!r}")
         if part == "world":
             return _main_world(args)
+        if part == "soak":
+            return _main_soak(args)
         res = bench_soil(
             device=args.get("device", "auto"),
             num_envs=_int("num_envs", args["num_envs"]) if "num_envs" in args else None,
@@ -574,6 +731,71 @@ def _main_world(args) -> int:
     if "out" in args:
         print(f"  wrote {args['out']}")
     return 0
+
+
+def _float(key: str, value) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise ConfigError(f"bench: {key} must be a number, got {value!r}") from None
+
+
+def _main_soak(args) -> int:
+    sim = args.get("sim", "default")
+    dev = resolve_device(args.get("device", "auto"))
+    num_envs = _int("num_envs", args["num_envs"]) if "num_envs" in args else None
+    if "env_steps" in args and "steps" in args:
+        raise ConfigError("bench: give steps (control steps per env) or env_steps (over all envs), not both")
+    drivers = [d.strip() for d in args.get("drivers", ",".join(SOAK_DRIVERS)).split(",") if d.strip()]
+    overrides = [f"{k}={v}" for k, v in args.items() if "." in k]
+    steps = _int("steps", args.get("steps", 100))
+    env_steps = _int("env_steps", args["env_steps"]) if "env_steps" in args else None
+
+    def write(report):
+        if "out" in args:
+            Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
+            Path(args["out"]).write_text(json.dumps(report, indent=2))
+
+    rep = bench_soak(device=dev, num_envs=num_envs, steps=steps, env_steps=env_steps, sim=sim, drivers=drivers,
+                     overrides=overrides,
+                     seed=_int("seed", args.get("seed", 0)), switch_prob=_float("switch_prob", args.get("switch_prob", 0.05)),
+                     on_driver=write)
+    print(format_soak(rep))
+    if "out" in args:
+        print(f"  wrote {args['out']}")
+    return 0
+
+
+def format_soak(rep: dict) -> str:
+    """The soak's table: one column per driver."""
+    rows = rep["drivers"]
+    bar = rep["max_speed_bar"]
+    lines = [f"soak on {rep['device']} ({rep['device_name']}), sim={rep['sim']} {' '.join(rep['overrides'])}, "
+             f"{rep['num_envs']} envs x {rep['steps']} steps per driver, commit {rep['commit']}",
+             "  " + f"{'':34}" + "".join(f"{r['driver']:>14}" for r in rows)]
+
+    def line(label, fn):
+        lines.append("  " + f"{label:34}" + "".join(f"{fn(r):>14}" for r in rows))
+
+    line("env steps", lambda r: f"{r['env_steps']}")
+    line("env-steps/s", lambda r: f"{r['env_steps_per_s']:.0f}")
+    line("episodes", lambda r: f"{r['episodes']}")
+    line("fault episodes (any kind)", lambda r: f"{r['fault_episodes']['any']}")
+    for k in rep["fault_kinds"]:
+        line(f"  {k}", lambda r, k=k: f"{r['fault_episodes'][k]}")
+    line("grains put back", lambda r: f"{r['grains_put_back']}")
+    line("list overflows", lambda r: f"{r['list_overflows']}")
+    line("skin violations", lambda r: f"{r['skin_violations']}")
+    for k in rows[0]["max_overlap"] if rows else ():
+        line(f"max overlap {k} [r]", lambda r, k=k: f"{r['max_overlap'][k]:.4f}")
+    line(f"max grain speed [m/s] (bar {bar:g})", lambda r: f"{r['max_grain_speed']:.2f}")
+    line("max rock speed [m/s] CoM", lambda r: f"{r['max_rock_speed']:.2f}")
+    line("max rock point speed [m/s]", lambda r: f"{r['max_rock_point_speed']:.2f}")
+    line("max cylinder load / relief", lambda r: f"{r['max_cylinder_load_ratio']:.2f}")
+    line("rock through bucket / bed bottom", lambda r: f"{'yes' if r['rock_through_bucket'] else 'no'} / "
+                                                       f"{'yes' if r['rock_below_bed'] else 'no'}")
+    line("clean", lambda r: "yes" if r["clean"] else "NO")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ def test_bench_rejects_unknown_keys_and_parts(capsys):
     assert bench.main(["part=fluid"]) == 2
     assert bench.main(["world"]) == 2  # not key=value: one line, no traceback
     err = capsys.readouterr().err
-    assert "unknown key(s) ['num_env']" in err and "part must be soil or world" in err
+    assert "unknown key(s) ['num_env']" in err and "part must be soil, world or soak" in err
     assert "arguments are key=value" in err and len(err.strip().splitlines()) == 3, err
     assert bench.main(["--help"]) == 0 and "part=world" in capsys.readouterr().out
 
@@ -82,3 +82,35 @@ def test_kernel_profile_steps_the_world_eagerly_and_puts_its_step_back():
         bench.kernel_profile(w, failing_run)
     w.step()
     assert w.ran[-2:] == ["eager", "graph"]  # the world's own step again after the failure
+
+
+def test_soak_runs_every_driver_at_sim_ci_and_writes_its_keys(tmp_path, capsys):
+    out = tmp_path / "soak.json"
+    assert bench.main(["part=soak", "device=cpu", "sim=ci", "num_envs=2", "env_steps=8", "seed=3", f"out={out}"]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["device"] == "cpu" and "commit" in rep and rep["num_envs"] == 2 and rep["steps"] == 4
+    assert rep["max_speed_bar"] == 6.0 and set(rep["fault_kinds"]) >= {"rock_through_bucket", "rock_below_bed"}
+    assert [r["driver"] for r in rep["drivers"]] == ["uniform", "bang_bang", "policy"]
+    for r in rep["drivers"]:
+        assert r["env_steps"] == 8 and r["episodes"] == 2  # none ended in 4 steps: the two running ones
+        assert set(r["fault_episodes"]) == set(rep["fault_kinds"]) | {"any"}
+        assert r["clean"] and r["fault_episodes"]["any"] == 0, r
+        for key in ("grains_put_back", "list_overflows", "skin_violations"):
+            assert r[key] == 0, key
+        assert set(r["max_overlap"]) == {"soil_soil", "soil_wall", "soil_bucket", "soil_rock", "rock_bucket",
+                                         "rock_ground"}
+        assert 0.0 < r["max_overlap"]["soil_soil"] < 0.5 and r["max_grain_speed"] > 0.0
+        assert r["max_rock_speed"] > 0.5  # the rock falls from 0.5 m after the reset
+        assert abs(r["rock_speed_ratio"] - r["max_rock_speed"] / 6.0) < 1e-9
+        assert 0.0 < r["max_cylinder_load_ratio"] and r["rock_through_bucket"] is False and r["rock_below_bed"] is False
+    table = capsys.readouterr().out
+    assert "bang_bang" in table and "max cylinder load / relief" in table and "rock through bucket" in table
+
+
+def test_soak_argument_errors_are_one_line(capsys):
+    for bad, key in (("drivers=uniform,wild", "drivers"), ("switch_prob=2", "switch_prob"), ("steps=0", "steps")):
+        assert bench.main(["part=soak", "device=cpu", "sim=ci", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and key in err[0], err
+    assert bench.main(["part=soak", "device=cpu", "steps=2", "env_steps=4"]) == 2
+    assert "not both" in capsys.readouterr().err
