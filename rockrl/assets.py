@@ -435,6 +435,27 @@ class RockSet:
         return len(self.shapes)
 
 
+def check_rocks_fit(shapes, bucket, grain_diameter: float) -> None:
+    """Reject a rock the task cannot use, with a one-line AssetError naming its file: one larger than the bucket can
+    hold (its volume above the bucket's heaped capacity, or its smallest extent wider than the bucket's mouth, the
+    opening from the cutting edge to the top plate, or its internal width: it cannot go in), or one smaller than a
+    soil grain (its largest extent below ``grain_diameter``, m, the largest grain's: it would sink between the grains
+    and the clump-soil contact, which takes the rock for the larger body, no longer holds)."""
+    mouth = float(np.linalg.norm(np.asarray(bucket.profile.mouth_top) - np.asarray(bucket.profile.tip)))
+    opening = min(mouth, float(bucket.width))
+    for s in shapes:
+        ext = np.sort(np.asarray(s.extents, float))
+        if s.volume > bucket.heaped_volume:
+            raise AssetError(f"{s.path}: rock {s.name!r} of {s.volume:.3g} m^3 is larger than the bucket can hold "
+                             f"(heaped capacity {bucket.heaped_volume:.3g} m^3)")
+        if ext[0] > opening:
+            raise AssetError(f"{s.path}: rock {s.name!r} is larger than the bucket can hold: its smallest extent "
+                             f"{ext[0]:.3g} m exceeds the bucket's opening {opening:.3g} m")
+        if ext[-1] < grain_diameter:
+            raise AssetError(f"{s.path}: rock {s.name!r} is smaller than a soil grain: largest extent {ext[-1]:.3g} m "
+                             f"< grain diameter {grain_diameter:.3g} m")
+
+
 # ----------------------------------------------------------------------------------------------------
 # Bucket
 # ----------------------------------------------------------------------------------------------------

@@ -272,3 +272,28 @@ def test_heap_formula_and_scaling():
     assert outline.shape[1] == 2 and len(outline) == 2 * len(prof.inner)
     with pytest.raises(ConfigError, match="bucket.width"):
         make_bucket_mesh(width=0.0)
+
+
+def test_rock_larger_than_the_bucket_or_smaller_than_a_grain_is_a_one_line_error(tmp_path):
+    from rockrl.assets import check_rocks_fit, make_bucket_mesh, rock_shape_from_mesh
+    from rockrl.config import compose
+    from rockrl.sim.world import World
+
+    bucket = make_bucket_mesh()  # 3.81 m^3 heaped, 1.80 m mouth, 2.0 m wide
+    paths = {"boulder": trimesh.creation.box((2.5, 2.5, 2.5)),  # 15.6 m^3: more than the bucket holds
+             "ball": trimesh.creation.icosphere(subdivisions=3, radius=0.93),  # 3.3 m^3, but 1.86 m across the mouth
+             "pebble": trimesh.creation.box((0.2, 0.15, 0.1))}  # below a sim=ci grain (0.28-0.31 m)
+    shapes = {}
+    for name, mesh in paths.items():
+        _write(mesh, tmp_path / f"{name}.obj")
+        shapes[name] = rock_shape_from_mesh(tmp_path / f"{name}.obj")
+    for name, match in (("boulder", "larger than the bucket can hold .heaped capacity 3.81"),
+                        ("ball", "smallest extent 1.8. m exceeds the bucket's opening 1.8 m"),
+                        ("pebble", "smaller than a soil grain")):
+        with pytest.raises(AssetError, match=match) as e:
+            check_rocks_fit([shapes[name]], bucket, grain_diameter=0.308)
+        assert "\n" not in str(e.value) and f"{name}.obj" in str(e.value)
+    check_rocks_fit([rock_shape_from_mesh("assets/rocks/rock_I.obj")], bucket, 0.308)  # a shipped rock fits
+    # the world checks its rocks against its bucket and its soil's largest grain
+    with pytest.raises(AssetError, match="smaller than a soil grain"):
+        World(compose(["sim=ci", f"rocks.paths=[{tmp_path / 'pebble.obj'}]", "rocks.names=[pebble]"]), device="cpu")

@@ -1188,7 +1188,7 @@ class World:
     FATAL_FLAGS = 1 | 2 | (1 << 12) | (1 << 13)  # soil non-finite | soil runaway | rock fault | rock below the bed
 
     def __init__(self, cfg, device: str | None = None, num_envs: int | None = None, bed_bank=None):
-        from rockrl.assets import RockSet, make_bucket_mesh
+        from rockrl.assets import RockSet, check_rocks_fit, make_bucket_mesh
         from rockrl.sim.bed import BedBank
         from rockrl.sim.dem import SoilDEM
         from rockrl.sim.materials import SoilMaterial
@@ -1244,6 +1244,7 @@ class World:
         self.bucket_probes = wp.array(probes, dtype=wp.vec3, device=self.device)
 
         self.rocks = RockSet.from_cfg(cfg.rocks)
+        check_rocks_fit(self.rocks.shapes, bucket, 2.0 * self.material.max_radius)
         self.spheres_per_env = int(self.rocks.sphere_local.shape[1])
         self.contact = ContactSettings.from_cfg(cfg_get(sim, "contact", None))
         c = self.contact
