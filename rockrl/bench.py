@@ -529,11 +529,11 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
               "seed": int(seed), "switch_prob": float(switch_prob), "particles_per_env": w.particles_per_env,
               "substeps": w.substeps, "max_speed_bar": max_speed, "runaway_speed_soil": 50.0,
               "runaway_speed_rock": float(w.contact.rock_max_speed), "fault_kinds": FAULT_KINDS, "drivers": []}
-    for k, name in enumerate(drivers):
+    for name in drivers:
         gen = torch.Generator(device=dev)
-        gen.manual_seed(int(seed) * 1000 + k)
+        gen.manual_seed(int(seed) * 1000 + SOAK_DRIVERS.index(name))  # a driver alone (drivers=x) replays
         act = soak_driver(name, N, dev, gen, float(switch_prob), cfg.ppo)
-        env.set_seed(int(seed) * 1000 + k)
+        env.set_seed(int(seed) * 1000 + SOAK_DRIVERS.index(name))
         td = env.reset()
         w.reset_probes()
         z = lambda: torch.zeros((), dtype=torch.int64, device=dev)  # noqa: E731

@@ -179,3 +179,40 @@ def test_eval_summary_counts_fault_episodes_by_kind():
     assert s["fault_episodes"]["skin_violation"] == 1 and s["fault_episodes"]["grain_put_back"] == 1
     assert s["sim_fault_episodes"] == 1 and s["grains_put_back"] == 3
     assert "fault_episodes" not in summarise([base])  # rows without the record (teleop): no fault keys
+
+
+# The first 110 steps of the soak's bang-bang driver (python -m rockrl.bench part=soak sim=ci num_envs=4 seed=0;
+# every cylinder at +-1, as packed sign bits, step x env x cylinder) on which env 1 put a grain back at step 106:
+# the bucket pressed onto the bed bottom crushed a grain pinched under it through the bottom (issue 38). Fixed by the
+# bucket's ground one largest grain above the bottom (World.bucket_floor_z).
+BANG_BANG_PUT_BACK = (
+    "95b9dd9ddbddbddbfdbfdbfdbfdbddbddbdfbdfbdfbdfbdfbdfbdfbdfbffbffbffbffbffbdf2df2df2dfadfefdefdefdef9e"
+    "f9ef9efbefbefbef3ef3ef3ef2e72e72e72e72e72e72e72e32e32e32c32c3253ad3a93b93b93b83b83b83b83b8bb8b98b983"
+    "983987d87f87f85f85f85f057055455455455755655651651651e59e59e49e616616616e16c12c1241a41a41a41ac1ac1a81"
+    "a81a81a81a81a81a81a81281281291")
+
+
+def test_the_bang_bang_input_that_crushed_a_grain_through_the_bed_bottom_puts_none_back():
+    import torch
+    from tensordict import TensorDict
+
+    from rockrl.config import resolve_runtime
+    from rockrl.env import make_env
+
+    bits = np.unpackbits(np.frombuffer(bytes.fromhex(BANG_BANG_PUT_BACK), np.uint8))[:110 * 4 * 3]
+    actions = (2.0 * bits.astype(np.float32) - 1.0).reshape(110, 4, 3)
+    env = make_env(resolve_runtime(compose(["sim=ci", "device=cpu", "seed=0", "sim.num_envs=4"])))
+    w = env.world
+    assert w.bucket_floor_z == pytest.approx(w.z_floor + 2.0 * w.material.max_radius)
+    w.enable_probes()
+    env.set_seed(1)  # the soak's seed for bang_bang at seed=0
+    td = env.reset()
+    for a in actions:
+        td.set("action", torch.from_numpy(a))
+        nxt = env._step(td)
+        done = nxt["done"].reshape(4)
+        td = env._reset(TensorDict({"_reset": done.reshape(4, 1)}, batch_size=[4]))
+    assert w.soil.out_of_bed_count.numpy().tolist() == [0, 0, 0, 0]
+    assert w.episode_flags.numpy().tolist() == [0, 0, 0, 0]
+    probe = dict(zip(PROBE_KEYS, w.probe_max.numpy()[1]))
+    assert probe["overlap_soil_wall"] < 0.8 and probe["overlap_soil_bucket"] < 0.8, probe  # were 1.0 and 1.04

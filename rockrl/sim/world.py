@@ -1258,6 +1258,10 @@ class World:
         self.rock_ground = make_contact_material(self.rock_stiffness, c.rock_restitution, kt, c.rock_ground_friction,
                                                  c.rock_rolling_friction)
         self.probe_stiffness = c.floor_stiffness / self.num_probes
+        # the ground the bucket meets lies one largest grain's diameter above the bed bottom (the grains' rigid floor):
+        # steel and bottom never close on a grain to a gap narrower than it. At the bottom itself the bucket, held
+        # only at its relief force, crushed a grain pinched under it through the bottom (put back, soak issue 38)
+        self.bucket_floor_z = self.z_floor + 2.0 * self.material.max_radius
         # critically damped per probe for the bucket-linkage mass scale (~5 t at the tool)
         self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
         self._allocate()
@@ -1507,7 +1511,8 @@ class World:
                     self.rock_flags])
                 if j == 0:
                     wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
-                        self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping, self.z_floor,
+                        self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping,
+                        self.bucket_floor_z,
                         self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force,
                         self.bucket_moment])
                 wp.launch(rock_integrate, N, device=d, inputs=[
