@@ -136,9 +136,10 @@ def test_a_persisting_flag_counts_once_per_episode():
     assert cols["fault_episodes_rock_fault"] == 0
 
 
+@pytest.mark.parametrize("sleep", [False, True], ids=["awake", "sleep"])
 @pytest.mark.parametrize("device", DEVICES)
-def test_probes_match_a_brute_force_check(device):
-    w = World(compose(["sim=ci"]), device=device, num_envs=2)
+def test_probes_match_a_brute_force_check(device, sleep):
+    w = World(compose(["sim=ci", f"sim.sleep.enabled={str(sleep).lower()}"]), device=device, num_envs=2)
     w.enable_probes()
     w.q_speed_cmd.assign(np.tile([[-0.3, 0.3, 0.2]], (2, 1)).astype(np.float32))
     for _ in range(4):
@@ -150,17 +151,26 @@ def test_probes_match_a_brute_force_check(device):
     pos = w.soil.pos.numpy().astype(np.float64).reshape(2, P, 3)
     rad = w.soil.radius.numpy().astype(np.float64).reshape(2, P)
     vel = w.soil.vel.numpy().astype(np.float64).reshape(2, P, 3)
+    # with sleep the probe runs over the force kernel's awake list (the sleepers are at rest)
+    awake = np.zeros(2 * P, bool)
+    if sleep:
+        awake[w.soil.awake_ids.numpy()[:int(w.soil.awake_count.numpy()[0])]] = True
+        assert 0 < awake.sum() < 2 * P  # some of the bed asleep, the grains the bucket moves awake
+    else:
+        awake[:] = True
+    awake = awake.reshape(2, P)
     for e in range(2):
-        d = np.linalg.norm(pos[e][:, None] - pos[e][None], axis=-1)
-        ov = (rad[e][:, None] + rad[e][None] - d) / np.minimum(rad[e][:, None], rad[e][None])
-        np.fill_diagonal(ov, -np.inf)
+        a = awake[e]
+        d = np.linalg.norm(pos[e][a][:, None] - pos[e][None], axis=-1)
+        ov = (rad[e][a][:, None] + rad[e][None] - d) / np.minimum(rad[e][a][:, None], rad[e][None])
+        ov[np.arange(a.sum()), np.flatnonzero(a)] = -np.inf
         assert got["overlap_soil_soil"][e] == pytest.approx(max(ov.max(), 0.0), abs=1e-4)
-        x = pos[e]
+        x = pos[e][a]
         walls = np.stack([x[:, 2] - w.z_floor, x[:, 0] - w.x_min, w.x_max - x[:, 0], x[:, 1] + w.y_half,
                           w.y_half - x[:, 1]], 1)
-        assert got["overlap_soil_wall"][e] == pytest.approx(max(((rad[e][:, None] - walls) / rad[e][:, None]).max(), 0),
-                                                            abs=1e-4)
-        assert got["grain_speed"][e] == pytest.approx(np.linalg.norm(vel[e], axis=1).max(), rel=1e-5)
+        assert got["overlap_soil_wall"][e] == pytest.approx(
+            max(((rad[e][a][:, None] - walls) / rad[e][a][:, None]).max(), 0), abs=1e-4)
+        assert got["grain_speed"][e] == pytest.approx(np.linalg.norm(vel[e][a], axis=1).max(), rel=1e-5)
         assert got["rock_speed"][e] == pytest.approx(np.linalg.norm(w.rock_vel.numpy()[e]), rel=1e-5)
     assert np.all(got["cylinder_load_ratio"] > 0.05)  # the linkage's own weight on the boom at least
     assert np.all(got["cylinder_load_ratio"] < 5.0)
@@ -184,7 +194,7 @@ def test_eval_summary_counts_fault_episodes_by_kind():
 # The first 110 steps of the soak's bang-bang driver (python -m rockrl.bench part=soak sim=ci num_envs=4 seed=0;
 # every cylinder at +-1, as packed sign bits, step x env x cylinder) on which env 1 put a grain back at step 106:
 # the bucket pressed onto the bed bottom crushed a grain pinched under it through the bottom (issue 38). Fixed by the
-# bucket's ground one largest grain above the bottom (World.bucket_floor_z).
+# bucket's ground one largest grain radius above the bottom (World.bucket_floor_z).
 BANG_BANG_PUT_BACK = (
     "95b9dd9ddbddbddbfdbfdbfdbfdbddbddbdfbdfbdfbdfbdfbdfbdfbdfbffbffbffbffbffbdf2df2df2dfadfefdefdefdef9e"
     "f9ef9efbefbefbef3ef3ef3ef2e72e72e72e72e72e72e72e32e32e32c32c3253ad3a93b93b93b83b83b83b83b8bb8b98b983"
@@ -203,7 +213,7 @@ def test_the_bang_bang_input_that_crushed_a_grain_through_the_bed_bottom_puts_no
     actions = (2.0 * bits.astype(np.float32) - 1.0).reshape(110, 4, 3)
     env = make_env(resolve_runtime(compose(["sim=ci", "device=cpu", "seed=0", "sim.num_envs=4"])))
     w = env.world
-    assert w.bucket_floor_z == pytest.approx(w.z_floor + 2.0 * w.material.max_radius)
+    assert w.bucket_floor_z == pytest.approx(w.z_floor + w.material.max_radius)
     w.enable_probes()
     env.set_seed(1)  # the soak's seed for bang_bang at seed=0
     td = env.reset()

@@ -1011,11 +1011,21 @@ def soil_probe_kernel(
     rock_bound_radius: wp.array(dtype=float),
     sphere_pos: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
+    compact: int,
+    awake_ids: wp.array(dtype=wp.int32),
+    awake_count: wp.array(dtype=wp.int32),
     probe: wp.array2d(dtype=float),
 ):
     """Per grain, at the positions this substep's forces saw: its deepest overlap with a list neighbour, a bed
-    wall, the bucket plates (the contact query's own) and a rock clump sphere, and its speed, into ``probe``."""
+    wall, the bucket plates (the contact query's own) and a rock clump sphere, and its speed, into ``probe``. With
+    ``compact`` (sim.sleep.compact) over the awake grains only, as the force kernel: a sleeper is at rest, so its
+    overlaps are those it had when it fell asleep (probed then), a pair with a moving grain is that grain's (the lists
+    are symmetric), and the wake zones keep every grain within a body's reach awake."""
     i = wp.tid()
+    if compact != 0:
+        if i >= awake_count[0]:
+            return
+        i = awake_ids[i]
     if inv_mass[i] <= 0.0:
         return
     e = i // particles_per_env
@@ -1258,10 +1268,11 @@ class World:
         self.rock_ground = make_contact_material(self.rock_stiffness, c.rock_restitution, kt, c.rock_ground_friction,
                                                  c.rock_rolling_friction)
         self.probe_stiffness = c.floor_stiffness / self.num_probes
-        # the ground the bucket meets lies one largest grain's diameter above the bed bottom (the grains' rigid floor):
-        # steel and bottom never close on a grain to a gap narrower than it. At the bottom itself the bucket, held
-        # only at its relief force, crushed a grain pinched under it through the bottom (put back, soak issue 38)
-        self.bucket_floor_z = self.z_floor + 2.0 * self.material.max_radius
+        # the ground the bucket meets lies one largest grain's radius above the bed bottom (the grains' rigid floor):
+        # a grain pinched between steel and bottom then overlaps the two by at most its radius in sum, so its centre
+        # crosses neither. At the bottom itself the bucket, held only at its relief force (hundreds of kN, against
+        # ~1e6 N/m grain springs), crushed a grain pinched under it through the bottom (put back; soak, issue 38)
+        self.bucket_floor_z = self.z_floor + self.material.max_radius
         # critically damped per probe for the bucket-linkage mass scale (~5 t at the tool)
         self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
         self._allocate()
@@ -1549,7 +1560,7 @@ class World:
             self.particles_per_env, soil.pos, soil.vel, soil.radius, soil.inv_mass, soil.nbr_index, soil.nbr_count,
             self.x_min, self.x_max, self.y_half, self.z_floor, self.bucket_shape, self.bucket_xform,
             self.spheres_per_env, self.rock_pos, self.rock_bound_radius, self.sphere_pos, self.sphere_radius,
-            self.probe_max])
+            soil.sleep_compact, soil.awake_ids, soil.awake_count, self.probe_max], max_blocks=soil.compact_max_blocks)
         wp.launch(body_probe_kernel, N * self.spheres_per_env, device=d, inputs=[
             self.model, self.spheres_per_env, self.sphere_pos, self.sphere_vel, self.sphere_radius,
             self.bucket_shape, self.contact.rock_bucket_margin, self.bucket_xform, self.x_min, self.x_max,
