@@ -47,6 +47,11 @@ from rockrl.util.errors import CheckpointError, ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.task.reward import CurriculumSchedule
 from rockrl.util.stats import EpisodeWindow
+from rockrl.sim.world import FAULT_KINDS, fault_kind_counts
+
+# simulator faults (rockrl.sim.world.FAULT_KINDS): per iteration, the episodes that ended in it with a fault of each
+# kind (fault_episodes: of any kind), read from the episode record (its fault_flags, OR-ed on the device)
+FAULT_COLUMNS = ("fault_episodes",) + tuple(f"fault_episodes_{k}" for k in FAULT_KINDS)
 
 # the reward term by term (rockrl.task.env: per-episode sums term_<name>, the paper's return with the energy read as power
 # and literally), averaged over the episode window as ep_<key> in metrics.csv and TensorBoard
@@ -59,7 +64,21 @@ CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx",
                "clip_fraction", "explained_variance", "grad_norm", "grad_norm_actor", "grad_norm_critic", "lr",
-               "action_std", "val_success", "val_return", *(f"ep_{k}" for k in TERM_KEYS))
+               "action_std", "val_success", "val_return", *(f"ep_{k}" for k in TERM_KEYS)) + FAULT_COLUMNS
+
+
+def fault_columns(fault_flags) -> dict[str, int]:
+    """The FAULT_COLUMNS of the episodes whose ``fault_flags`` (episode record) are given."""
+    c = fault_kind_counts(np.asarray(fault_flags) if fault_flags is not None else np.zeros(0))
+    return {"fault_episodes": c["any"], **{f"fault_episodes_{k}": c[k] for k in FAULT_KINDS}}
+
+
+def fault_postfix(totals: dict[str, int]) -> dict[str, str]:
+    """The progress bar's fault entry: {} while the run has none, else {"faults": "N (kind n, ...)"}."""
+    if not totals.get("fault_episodes"):
+        return {}
+    kinds = ", ".join(f"{k} {totals[f'fault_episodes_{k}']}" for k in FAULT_KINDS if totals.get(f"fault_episodes_{k}"))
+    return {"faults": f"{totals['fault_episodes']} ({kinds})"}
 
 
 def seed_everything(seed: int) -> None:
@@ -206,10 +225,10 @@ def episodes_in(data) -> dict[str, np.ndarray]:
     if not bool(done.any()) or ("next", "episode") not in data.keys(include_nested=True):
         return {}
     ep = data.get(("next", "episode"))[done]
-    out = {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS if k in ep.keys()}
-    if "staggered" in ep.keys():
+    out = {k: ep.get(k).float().reshape(-1).cpu().numpy() for k in EPISODE_KEYS + ("fault_flags",) if k in ep.keys()}
+    if "staggered" in ep.keys():  # a staggered first episode is no outcome of the task (its faults still count)
         keep = ep.get("staggered").reshape(-1).cpu().numpy() < 0.5
-        out = {k: v[keep] for k, v in out.items()}
+        out = {k: (v if k == "fault_flags" else v[keep]) for k, v in out.items()}
     return out
 
 
@@ -360,6 +379,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
     wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     interrupted = False
+    fault_totals: dict[str, int] = {}  # fault episodes of this process's run so far, by column (the progress bar)
     if demo_stats is not None:  # the warm start took minutes: keep it (resume from iteration 0), and a copy of
         path = checkpoint()     # the cloned policy before PPO (checkpoints/warm_start.pt, to evaluate it alone)
         if main:
@@ -373,6 +393,9 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             if curriculum is not None:  # --- curriculum: the next batch uses the tolerance at `frames` ---
                 env.base_env.set_goal_tolerance(curriculum(frames))
             eps = D.gather_episodes(dist, episodes_in(data))
+            faults = fault_columns(eps.pop("fault_flags", None))
+            for k, v in faults.items():
+                fault_totals[k] = fault_totals.get(k, 0) + v
             if eps:
                 window.add(**eps)
             bar.n = frames
@@ -394,7 +417,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
                    "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                    "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
                    "action_std": P.action_std(actor), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
-                   **stats}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
+                   **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
             if validation is not None and validation.due(iteration):
                 row["val_success"], row["val_return"], best = validation(iteration)
                 if best:
@@ -415,7 +438,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
             bar.set_description_str("collecting", refresh=False)
             val = {"val": f"{validation.best['success']:.2f}@{validation.best['iteration']}"} if validation else {}
             bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}",
-                            **val)
+                            **val, **fault_postfix(fault_totals))
             if iteration % int(log.checkpoint_interval) == 0:
                 checkpoint()
     except KeyboardInterrupt:
@@ -442,7 +465,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         plot_training_curves(run_dir / "metrics.csv", run_dir / "training_curves.png")
     summary = {"run_dir": str(run_dir), "frames": frames, "iteration": iteration, "checkpoint": str(path),
                "success_rate": window.mean("success"), "return_mean": window.mean("return"),
-               "episodes": window.total}
+               "episodes": window.total, "fault_episodes": fault_totals.get("fault_episodes", 0)}
     if main:
         say(f"done: {frames} frames, {iteration} iterations, success {summary['success_rate']:.3f} "
             f"(last {window.size} episodes), checkpoint {path}")
