@@ -19,7 +19,7 @@ for step in ${PRE:-}; do case $step in
     timeout ${TESTS_S:-150} python3 -m pytest -q -n 0 -m gpu -p no:cacheprovider ${TESTS:-tests/test_faults.py tests/test_dem.py} \
       > $OUT/pytest_gpu.log 2>&1; echo "gpu tests rc $? at $(el) s: $(tail -1 $OUT/pytest_gpu.log)" >> $OUT/times.txt ;;
   soak)
-    timeout ${SOAK_TO:-240} python3 -m rockrl.bench part=soak device=cuda:0 num_envs=${SOAK_ENVS:-4096} steps=${SOAK_STEPS:-250000} \
+    timeout ${SOAK_TO:-240} python3 -m rockrl.bench part=soak device=cuda:0 num_envs=${SOAK_ENVS:-4096} env_steps=${SOAK_STEPS:-250000} \
       out=$OUT/soak.json > $OUT/soak.log 2>&1; echo "soak rc $? at $(el) s" >> $OUT/times.txt ;;
 esac; done
 if [ "${TRAIN_S:-0}" -gt 0 ]; then
