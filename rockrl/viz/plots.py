@@ -93,7 +93,8 @@ def read_metrics(csv_path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, weight: float = 0.9) -> Path:
     """Mean episode return and success rate (raw and EMA-smoothed) against env steps (top row) and against
-    the run's wall-clock time in minutes (bottom row), from a run's metrics.csv."""
+    the run's wall-clock time in minutes (bottom row), from a run's metrics.csv; with the validation columns
+    (logger.validate_interval) also the deterministic policy's validation return and success."""
     m = read_metrics(csv_path)
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     wall_min = m.get("wall_s", np.zeros(0)) / 60.0
@@ -103,6 +104,10 @@ def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, w
             y = m.get(key, np.zeros(0))
             ax.plot(x, y, alpha=0.3, color="tab:blue")
             ax.plot(x, ema_smooth(y, weight), color="tab:blue", label=f"smoothed (w_s={weight:g})")
+            val = m.get("val_" + key.split("_")[0], np.zeros(0))  # val_return / val_success (logger.validate_*)
+            if val.size == x.size and np.isfinite(val).any():
+                ok = np.isfinite(val)
+                ax.plot(x[ok], val[ok], "o-", color="tab:orange", ms=3, label="validation (deterministic)")
             ax.set_xlabel(xlabel)
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
