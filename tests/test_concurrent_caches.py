@@ -1,4 +1,4 @@
-"""Two runs started at once on fresh caches (issue 38: a Hydra multirun on a parallel launcher, two users on one
+"""Two runs started at once on fresh caches (a Hydra multirun on a parallel launcher, two users on one
 machine): both build or read the same bed bank (sim.bed_bank.cache_dir) and the same Warp kernel cache
 (WARP_CACHE_PATH), and both finish with the same bed. CPU, sim=ci: a world of one env and a few steps each."""
 

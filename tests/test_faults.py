@@ -1,4 +1,4 @@
-"""Simulator faults by kind (issue 38): the detectors flag a constructed faulty state and stay quiet on a normal bed,
+"""Simulator faults by kind: the detectors flag a constructed faulty state and stay quiet on a normal bed,
 the episode record counts a persisting flag once per episode, and the soak's device-side probes agree with a
 brute-force numpy check (CPU, sim=ci; the probe check also on CUDA)."""
 
@@ -193,7 +193,7 @@ def test_eval_summary_counts_fault_episodes_by_kind():
 
 # The first 110 steps of the soak's bang-bang driver (python -m rockrl.bench part=soak sim=ci num_envs=4 seed=0;
 # every cylinder at +-1, as packed sign bits, step x env x cylinder) on which env 1 put a grain back at step 106:
-# the bucket pressed onto the bed bottom crushed a grain pinched under it through the bottom (issue 38). Fixed by the
+# the bucket pressed onto the bed bottom crushed a grain pinched under it through the bottom. Fixed by the
 # bucket's ground one largest grain radius above the bottom (World.bucket_floor_z).
 BANG_BANG_PUT_BACK = (
     "95b9dd9ddbddbddbfdbfdbfdbfdbddbddbdfbdfbdfbdfbdfbdfbdfbdfbffbffbffbffbffbdf2df2df2dfadfefdefdefdef9e"

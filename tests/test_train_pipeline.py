@@ -398,7 +398,7 @@ def test_real_env_train_resume_evaluate_smoke(tmp_path):
     s = json.loads((out / "eval.json").read_text())["scenarios"]["unseen_rocks"]
     assert s["episodes"] == 2 and len(s["success_ci95"]) == 2 and math.isfinite(s["reward_mean"])
     assert Path(s["figure"]).is_file()
-    # the reward term by term (issue 33): per iteration in metrics.csv, per scenario in eval.json
+    # the reward term by term: per iteration in metrics.csv, per scenario in eval.json
     row = read_csv(run / "metrics.csv")[-1]
     assert math.isfinite(float(row["ep_term_distance_x"])) and math.isfinite(float(row["ep_return_paper"]))
     assert math.isfinite(float(row["grad_norm_actor"])) and math.isfinite(float(row["grad_norm_critic"]))

@@ -1272,7 +1272,7 @@ class World:
         # the ground the bucket meets lies one largest grain's radius above the bed bottom (the grains' rigid floor):
         # a grain pinched between steel and bottom then overlaps the two by at most its radius in sum, so its centre
         # crosses neither. At the bottom itself the bucket, held only at its relief force (hundreds of kN, against
-        # ~1e6 N/m grain springs), crushed a grain pinched under it through the bottom (put back; soak, issue 38)
+        # ~1e6 N/m grain springs), crushed a grain pinched under it through the bottom (put back; found by the soak)
         self.bucket_floor_z = self.z_floor + self.material.max_radius
         # critically damped per probe for the bucket-linkage mass scale (~5 t at the tool)
         self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
