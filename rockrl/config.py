@@ -89,6 +89,7 @@ class PPOConfig:
     lstm_seq_len: int = 32
     clip_grad: str = "joint"
     desired_kl: float = 0.01
+    lr_bounds: list[float] = field(default_factory=lambda: [1e-5, 1e-2])
     clip_value: bool = False
     stagger_episodes: bool = False
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
@@ -251,6 +252,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(p.lr > 0 and math.isfinite(p.lr), "ppo.lr", "must be > 0", p.lr)
     require(p.lr_schedule in LR_SCHEDULES, "ppo.lr_schedule", f"must be one of {', '.join(LR_SCHEDULES)}", p.lr_schedule)
     require(p.clip_grad in ("joint", "separate"), "ppo.clip_grad", "must be joint or separate", p.clip_grad)
+    require(len(p.lr_bounds) == 2 and 0.0 < p.lr_bounds[0] <= p.lr_bounds[1], "ppo.lr_bounds",
+            "must be [low, high] with 0 < low <= high (the adaptive_kl learning rate's range)", list(p.lr_bounds))
     require(0.0 < p.desired_kl < math.inf, "ppo.desired_kl", "must be > 0 (the KL target of lr_schedule=adaptive_kl)",
             p.desired_kl)
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)

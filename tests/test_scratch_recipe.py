@@ -87,6 +87,14 @@ def test_adaptive_kl_lowers_the_lr_when_the_kl_overshoots_and_raises_it_when_it_
     assert lrs["big"][0] == lrs["big"][1] < 5e-2 / 1.5  # lowered (the first minibatch has KL 0: no raise)
     # raised after (nearly) every one of the 8 minibatches but the first (KL exactly 0 there: no raise, as rsl_rl)
     assert lrs["small"][0] == lrs["small"][1] >= 1e-4 * 1.5**5
+    # ppo.lr_bounds caps it: the same undershooting KL cannot raise the lr past the ceiling
+    cfg = resolve_runtime(compose([*base, "ppo.lr=1e-4", "ppo.desired_kl=1.0", "ppo.lr_bounds=[1e-5,2e-4]"], conf_dir))
+    actor, critic = P.make_actor(17, 3, cfg.ppo, "cpu"), P.make_critic(17, cfg.ppo, "cpu")
+    loss, adv = P.make_loss(actor, critic, cfg.ppo)
+    opt = P.make_optimizer(loss, cfg.ppo)
+    stats = P.ppo_update(_bandit_batch(actor, 512), loss, adv, opt, P.make_minibatch_buffer(512, cfg.ppo, "cpu"),
+                         cfg.ppo, 123.0)
+    assert stats["lr"] == pytest.approx(2e-4)
 
 
 # ---- the energy term's two readings ---------------------------------------------------------------------------
@@ -241,7 +249,7 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
 
 @pytest.mark.parametrize("override,key", [
     ("ppo.clip_grad=both", "ppo.clip_grad"), ("ppo.lr_schedule=cosine", "ppo.lr_schedule"),
-    ("ppo.desired_kl=0", "ppo.desired_kl"), ("ppo.stagger_episodes=maybe", "ppo.stagger_episodes"),
+    ("ppo.desired_kl=0", "ppo.desired_kl"), ("ppo.lr_bounds=[1e-3,1e-4]", "ppo.lr_bounds"), ("ppo.stagger_episodes=maybe", "ppo.stagger_episodes"),
     ("ppo.clip_value=abc", "ppo.clip_value"), ("task.energy=kinetic", "task.energy"),
     ("task.shaping.bucket_coef=-1", "task.shaping.bucket_coef"), ("task.shaping.gamma=1.5", "task.shaping.gamma"),
     ("+task.shaping.foo=1", "task.shaping.foo")])

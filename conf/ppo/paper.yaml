@@ -34,6 +34,7 @@ lstm_seq_len: 32              # BPTT chunk length in steps (0.53 s at 60 Hz); mu
 # Options beyond the paper (defaults = the paper / SB3; conf/ppo/scratch.yaml turns them on):
 clip_grad: joint              # joint: one clip_grad_norm_ over actor+critic (SB3) | separate: each net to max_grad_norm
 desired_kl: 0.01              # KL target of lr_schedule=adaptive_kl: lr/1.5 above 2x, x1.5 below 1/2 (rsl_rl)
+lr_bounds: [1.0e-5, 1.0e-2]   # the range adaptive_kl keeps the lr in (rsl_rl's)
 clip_value: false             # true: clipped value loss (value within clip_epsilon of the rollout's, rsl_rl)
 stagger_episodes: false       # true: training envs' first episodes end at random steps in [1, horizon] (desynchronised)
 # Beyond the paper (rockrl.learn.demos): start PPO from a behaviour-cloned copy of the scripted controller

@@ -14,6 +14,9 @@ gae_lambda: 0.95
 lr: 1.0e-3                    # the start: adaptive_kl moves it within [1e-5, 1e-2]
 lr_schedule: adaptive_kl      # rsl_rl: lr / 1.5 when KL > 2 desired_kl, x 1.5 when KL < desired_kl / 2
 desired_kl: 0.01
+# rsl_rl's range. On the H100 run of RESULTS.md the lr sat at the 1e-2 ceiling for much of the run and the validation
+# success fell from 0.53 to 0 in 4 minutes: a lower ceiling ('ppo.lr_bounds=[1e-5,1e-3]') is the first thing to try
+lr_bounds: [1.0e-5, 1.0e-2]
 entropy_coef: 0.005
 value_coef: 1.0
 max_grad_norm: 1.0

@@ -251,6 +251,7 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
     separate = str(cfg_get(ppo, "clip_grad", "joint")) == "separate"
     max_norm = float(ppo.max_grad_norm)
     desired_kl = float(cfg_get(ppo, "desired_kl", 0.01))
+    lr_bounds = tuple(float(b) for b in cfg_get(ppo, "lr_bounds", LR_BOUNDS))
     kl_holder = torch.zeros(1, device=params[0].device) if adaptive and grad_sync is not None else None
     # diagnostics stay on the device as tensors (summed per minibatch) and are read once at the end: a float()
     # per statistic per minibatch would make the host wait for the device after every optimizer step
@@ -287,7 +288,7 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
             else:  # one clip over both (SB3, the paper)
                 grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
             if kl is not None:
-                _adapt_lr(optimizer, float(kl), desired_kl)  # rsl_rl: one host read per minibatch, by design
+                _adapt_lr(optimizer, float(kl), desired_kl, lr_bounds)  # rsl_rl: one host read per minibatch, by design
             optimizer.step()
             stats = {k: out[k] for k in ("loss_objective", "loss_critic", "loss_entropy", "loss_aux", "entropy",
                                          "kl_approx", "clip_fraction", "explained_variance") if k in out.keys()}
@@ -337,18 +338,19 @@ def _clip_to(params: list[torch.Tensor], norm: torch.Tensor, max_norm: float) ->
             p.grad.detach().mul_(coef.to(p.grad.dtype))
 
 
-LR_BOUNDS = (1e-5, 1e-2)  # rsl_rl's bounds of the adaptive learning rate
+LR_BOUNDS = (1e-5, 1e-2)  # rsl_rl's bounds of the adaptive learning rate (ppo.lr_bounds)
 
 
-def _adapt_lr(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float) -> None:
+def _adapt_lr(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
+              lr_bounds: tuple[float, float] = LR_BOUNDS) -> None:
     """rsl_rl's adaptive learning rate (Rudin et al. 2021): lr / 1.5 where KL > 2 desired_kl, lr x 1.5 where
-    0 < KL < desired_kl / 2, within LR_BOUNDS; KL measured as rsl_rl does (``_gaussian_kl``), once per minibatch
+    0 < KL < desired_kl / 2, within ``lr_bounds`` (ppo.lr_bounds); KL measured as rsl_rl does (``_gaussian_kl``), once per minibatch
     before its step (reading it is this option's one host sync per minibatch)."""
     lr = float(optimizer.param_groups[0]["lr"])
     if kl > 2.0 * desired_kl:
-        lr = max(LR_BOUNDS[0], lr / 1.5)
+        lr = max(lr_bounds[0], lr / 1.5)
     elif 0.0 < kl < 0.5 * desired_kl:
-        lr = min(LR_BOUNDS[1], lr * 1.5)
+        lr = min(lr_bounds[1], lr * 1.5)
     for group in optimizer.param_groups:
         group["lr"] = lr
 
