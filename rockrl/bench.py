@@ -1,4 +1,4 @@
-"""Benchmarks. ``python -m rockrl.bench key=value ...`` (sim part: soil DEM throughput).
+"""Benchmarks. ``python -m rockrl.bench [overrides]``, a Hydra app of conf/bench.yaml (soil part: soil DEM throughput).
 
 Soil part: particle-updates/s (particles x substeps / s) of :class:`rockrl.sim.dem.SoilDEM` on a settled
 bed (bed bank, cached) of ``num_envs`` envs, median of ``repeats`` timed runs after a warm-up, with device
@@ -6,10 +6,11 @@ synchronisation; on CUDA the substep loop is captured once in a CUDA graph and g
 Baseline measured in the same run: a naive all-pairs kernel (each particle tests every particle of its env
 with the same contact law, no history, no grid) + the same integrator.
 
-Args (all optional): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50  sim=default|ci
-material=dirt|sand  repeats=5  naive=1|0  out=FILE.json
+Keys (all optional; conf/bench.yaml): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50
+sim=default|ci  material=dirt|sand  repeats=5  naive=1|0  out=FILE.json; any group or dotted override of conf/config.yaml
+(``sim.neighbor.skin=0.4``). Lists are Hydra lists, quoted in the shell: ``'num_envs=[256,1024]'``.
 
-Soak (``part=soak``): ``drivers=uniform,bang_bang,policy`` (default all three: uniform random commands, bang-bang
+Soak (``part=soak``): ``'drivers=[uniform,bang_bang,policy]'`` (default all three: uniform random commands, bang-bang
 +-1 on every cylinder flipping with probability ``switch_prob`` (0.05) per step, a freshly initialised PPO actor of
 the ppo config sampling at std 1), each for ``steps`` control steps per env (default 100) or ``env_steps`` over all
 envs, ``num_envs`` envs (cpu 4, cuda 4096) at ``sim`` (default), episodes reset as they end; ``seed`` (0). It reports
@@ -17,7 +18,7 @@ per driver the fault episodes by kind, grains put back, list overflows, skin vio
 fraction of a radius), grain and rock speeds (against sim.neighbor.max_speed), cylinder load over relief, whether the
 rock went through the bucket or the bed bottom (:func:`bench_soak`); prints a table, ``out=FILE.json`` the report.
 
-World part (``part=world``): for a list ``num_envs=256,1024,...``: control steps/s of the whole World (soil +
+World part (``part=world``): for a list ``'num_envs=[256,1024,...]'``: control steps/s of the whole World (soil +
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
 steps/s with the PPO update (``train=0`` skips; ``train_iters=N`` iterations of 32 steps per env, default 2, the
 first not timed; ``policy=CKPT`` starts it from trained weights, a policy that digs; with ``policy_steps=N`` also
@@ -167,15 +168,16 @@ def _settled_soil(material, sim_cfg, num_envs: int, device: str):
 
 
 def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int = 50, sim: str = "default",
-               material: str = "dirt", repeats: int = 5, naive: bool = True, sim_cfg=None) -> dict:
-    """Particle-updates/s of the soil substep on a settled bed, and of the naive baseline (same run)."""
+               material: str = "dirt", repeats: int = 5, naive: bool = True, sim_cfg=None, material_cfg=None) -> dict:
+    """Particle-updates/s of the soil substep on a settled bed, and of the naive baseline (same run). ``sim_cfg`` and
+    ``material_cfg`` (composed configs, e.g. the bench's) replace conf/sim/<sim>.yaml and conf/material/<material>.yaml."""
     from rockrl.sim.materials import SoilMaterial, load_material_cfg
 
     device = resolve_device(device)
     cfg = sim_cfg if sim_cfg is not None else load_sim_cfg(sim)
     if num_envs is None:
         num_envs = 2 if device == "cpu" else 4096
-    mat = SoilMaterial.for_sim(load_material_cfg(material), cfg)
+    mat = SoilMaterial.for_sim(material_cfg if material_cfg is not None else load_material_cfg(material), cfg)
     dem = _settled_soil(mat, cfg, int(num_envs), device)
     substeps = int(substeps)
     n = dem.num_particles
@@ -381,7 +383,7 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
     from rockrl.sim.world import World, fault_kind_counts
 
     if train and int(train_iterations) < 2:
-        raise ConfigError(f"bench: train_iters must be >= 2 (the first iteration is not timed), got {train_iterations}")
+        raise ConfigError(f"train_iters: must be >= 2 (the first iteration is not timed), got {train_iterations}")
     device = resolve_device(device)
     cfg = compose(list(overrides) + [f"device={device}"])
     out = []
@@ -477,7 +479,7 @@ def soak_driver(name: str, num_envs: int, device, gen, switch_prob: float = 0.05
                 return (out["loc"] + out["scale"] * noise).clamp(-1.0, 1.0)
 
         return policy
-    raise ConfigError(f"bench: drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
+    raise ConfigError(f"drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
 
 
 def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 100, sim: str = "default",
@@ -503,11 +505,11 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
 
     for name in drivers:
         if name not in SOAK_DRIVERS:
-            raise ConfigError(f"bench: drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
+            raise ConfigError(f"drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
     if int(steps) < 1 or (env_steps is not None and int(env_steps) < 1):
-        raise ConfigError(f"bench: steps must be >= 1, got {env_steps if env_steps is not None else steps}")
+        raise ConfigError(f"steps: must be >= 1, got {env_steps if env_steps is not None else steps}")
     if not 0.0 <= float(switch_prob) <= 1.0:
-        raise ConfigError(f"bench: switch_prob must be in [0, 1], got {switch_prob}")
+        raise ConfigError(f"switch_prob: must be in [0, 1], got {switch_prob}")
     device = resolve_device(device)
     ov = [f"sim={sim}", f"device={device}", f"seed={int(seed)}"] + list(overrides)
     if num_envs is not None:
@@ -584,47 +586,46 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
     return report
 
 
-def parse_args(argv) -> dict:
-    out = {}
-    for a in argv:
-        if "=" not in a:
-            raise ConfigError(f"bench: arguments are key=value (--help for the keys), got {a!r}")
-        k, v = a.split("=", 1)
-        out[k.strip()] = v.strip()
+BENCH_KEYS = ("part", "device", "num_envs", "substeps", "repeats", "naive", "steps", "train", "train_iters", "profile",
+              "policy", "policy_steps", "drivers", "env_steps", "switch_prob", "seed", "out")
+"""The bench's own keys (conf/bench.yaml); every other override (a group such as ``material=sand``, a dotted key such
+as ``sim.neighbor.skin=0.4``) also composes the world's config in the world and soak parts."""
+
+
+def world_overrides(task_overrides) -> list[str]:
+    """The command line's overrides that are not the bench's own keys, nor ``sim=`` (passed on its own) nor Hydra's:
+    what the world and soak parts add to the world's config."""
+    out = []
+    for o in task_overrides:
+        key = o.lstrip("+~").partition("=")[0]
+        if key not in BENCH_KEYS and key != "sim" and not key.startswith("hydra"):
+            out.append(o)
     return out
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(__doc__)
-        return 0
-    known = {"device", "num_envs", "substeps", "sim", "material", "repeats", "naive", "out", "part", "steps", "train",
-             "profile", "train_iters", "policy", "policy_steps", "drivers", "env_steps", "seed", "switch_prob"}
-    try:
-        args = parse_args(argv)
-        unknown = {k for k in set(args) - known if "." not in k}  # dotted keys: config overrides (world part)
-        if unknown:
-            raise ConfigError(f"bench: unknown key(s) {sorted(unknown)} (known: {sorted(known)})")
-        part = args.get("part", "soil")
-        if part not in ("soil", "world", "soak"):
-            raise ConfigError(f"bench: part must be soil, world or soak, got {part!r}")
-        if part == "world":
-            return _main_world(args)
-        if part == "soak":
-            return _main_soak(args)
-        res = bench_soil(
-            device=args.get("device", "auto"),
-            num_envs=_int("num_envs", args["num_envs"]) if "num_envs" in args else None,
-            substeps=_int("substeps", args.get("substeps", 50)),
-            sim=args.get("sim", "default"),
-            material=args.get("material", "dirt"),
-            repeats=_int("repeats", args.get("repeats", 5)),
-            naive=_flag(args, "naive"),
-        )
-    except RockRLError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+def run_bench(cfg, task_overrides=(), choices=None) -> int:
+    """The bench of the composed conf/bench.yaml ``cfg`` (``task_overrides``: the command line's, ``choices``: the
+    group options picked, Hydra's runtime.choices)."""
+    choices = dict(choices or {})
+    sim = str(choices.get("sim", "default"))
+    part = cfg.part
+    if part not in ("soil", "world", "soak"):
+        raise ConfigError(f"part: must be soil, world or soak, got {part!r}")
+    if part == "world":
+        return _main_world(cfg, sim, world_overrides(task_overrides))
+    if part == "soak":
+        return _main_soak(cfg, sim, world_overrides(task_overrides))
+    res = bench_soil(
+        device=str(cfg.device),
+        num_envs=_one_count(cfg.num_envs, part),
+        substeps=_int("substeps", cfg.substeps),
+        sim=sim,
+        material=str(choices.get("material", cfg.material.get("name", "dirt"))),
+        repeats=_int("repeats", 5 if cfg.repeats is None else cfg.repeats),
+        naive=_flag(cfg.naive),
+        sim_cfg=cfg.sim,
+        material_cfg=cfg.material,
+    )
     print(f"soil DEM on {res['device']} ({res['device_name']}): {res['num_envs']} envs x "
           f"{res['particles_per_env']} particles, {res['substeps']} substeps (dt {res['dt']:.3e} s, "
           f"rebuild every {res['rebuild_interval']}, cuda graph {res['cuda_graph']})")
@@ -632,22 +633,75 @@ def main(argv=None) -> int:
     if "naive_particle_updates_per_s" in res:
         print(f"  naive all-pairs updates/s {res['naive_particle_updates_per_s']:.3e}")
         print(f"  ratio                     {res['ratio']:.1f}x")
-    if "out" in args:
-        Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
-        write_json(args["out"], res)
-        print(f"  wrote {args['out']}")
+    if cfg.out is not None:
+        Path(str(cfg.out)).parent.mkdir(parents=True, exist_ok=True)
+        write_json(str(cfg.out), res)
+        print(f"  wrote {cfg.out}")
     return 0
 
 
+def _hydra_entry():
+    import hydra
+
+    from rockrl.config import CONF_DIR, user_errors_exit
+
+    @hydra.main(config_path=str(CONF_DIR), config_name="bench", version_base="1.3")
+    def _main(cfg) -> None:
+        from hydra.core.hydra_config import HydraConfig
+
+        hc = HydraConfig.get()
+        with user_errors_exit():
+            run_bench(cfg, list(hc.overrides.task), dict(hc.runtime.choices))
+
+    return _main
+
+
+def main(argv=None) -> int:
+    """``python -m rockrl.bench [overrides]``: a Hydra app of conf/bench.yaml; returns the exit status (2 and one line
+    ``error: ...`` for a bad key or value). ``--help`` prints the keys."""
+    from rockrl.config import cli_status
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(__doc__)
+        return 0
+    return cli_status(_hydra_entry(), argv)
+
+
 def _int(key: str, value) -> int:
+    if isinstance(value, bool):
+        raise ConfigError(f"{key}: must be an integer, got {value!r}")
     try:
         return int(value)
-    except ValueError:
-        raise ConfigError(f"bench: {key} must be an integer, got {value!r}") from None
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: must be an integer, got {value!r}") from None
 
 
-def _flag(args, key: str, default: bool = True) -> bool:
-    return args.get(key, "1" if default else "0") not in ("0", "false", "False")
+def _flag(value) -> bool:
+    """A yes/no key: false, 0, no, off are no (Hydra reads naive=0 as 0, naive=false as False)."""
+    return str(value).strip().lower() not in ("0", "false", "no", "off")
+
+
+def _counts(value, default=(2,)) -> list[int]:
+    """``num_envs`` as a list of env counts: a Hydra list ``[256,1024]`` or one count."""
+    from omegaconf import ListConfig
+
+    if value is None:
+        return list(default)
+    items = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
+    if not items:
+        raise ConfigError("num_envs: must list at least one env count, got []")
+    return [_int("num_envs", x) for x in items]
+
+
+def _one_count(value, part: str) -> int | None:
+    """``num_envs`` of the soil and soak parts: one count (or a list of one), null = the device's default."""
+    if value is None:
+        return None
+    counts = _counts(value)
+    if len(counts) != 1:
+        raise ConfigError(f"num_envs: part={part} takes one env count (a list is for part=world), got {counts}")
+    return counts[0]
 
 
 def current_commit() -> str | None:
@@ -676,32 +730,32 @@ def _total_ms(profile: dict) -> float:
     return sum(v["ms"] for v in profile.values())
 
 
-def _main_world(args) -> int:
-    envs = [_int("num_envs", x) for x in args.get("num_envs", "2").split(",")]
-    sim = args.get("sim", "default")
-    dev = resolve_device(args.get("device", "auto"))
+def _main_world(cfg, sim: str, forwarded) -> int:
+    envs = _counts(cfg.num_envs)
+    dev = resolve_device(str(cfg.device))
     commit = current_commit()
-    overrides = [f"sim={sim}"] + [f"{k}={v}" for k, v in args.items() if "." in k]
+    overrides = [f"sim={sim}"] + list(forwarded)
+    out = None if cfg.out is None else str(cfg.out)
 
     def write(rows):
-        if "out" in args:
-            Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
-            write_json(args["out"], {"device": dev, "device_name": wp.get_device(dev).name, "commit": commit,
-                                     "sim": sim, "overrides": overrides[1:], "runs": rows})
+        if out is not None:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            write_json(out, {"device": dev, "device_name": wp.get_device(dev).name, "commit": commit,
+                             "sim": sim, "overrides": overrides[1:], "runs": rows})
 
-    policy = args.get("policy")
+    policy = None if cfg.policy is None else str(cfg.policy)
     if policy is not None:  # checked before the first row's world bench, not after it
         from rockrl.util.checkpoint import load_checkpoint
 
         try:
             load_checkpoint(policy)
         except CheckpointError as exc:
-            raise ConfigError(f"bench: policy={policy}: {exc}") from None
-    rows = bench_world(device=dev, num_envs_list=envs, steps=_int("steps", args.get("steps", 30)), overrides=overrides,
-                       repeats=_int("repeats", args.get("repeats", 3)), naive=_flag(args, "naive"),
-                       train=_flag(args, "train"), profile=_flag(args, "profile"), on_row=write,
-                       train_iterations=_int("train_iters", args.get("train_iters", 2)), policy=policy,
-                       policy_steps=_int("policy_steps", args.get("policy_steps", 0)))
+            raise ConfigError(f"policy: {policy}: {exc}") from None
+    rows = bench_world(device=dev, num_envs_list=envs, steps=_int("steps", 30 if cfg.steps is None else cfg.steps),
+                       overrides=overrides, repeats=_int("repeats", 3 if cfg.repeats is None else cfg.repeats),
+                       naive=_flag(cfg.naive), train=_flag(cfg.train), profile=_flag(cfg.profile), on_row=write,
+                       train_iterations=_int("train_iters", cfg.train_iters), policy=policy,
+                       policy_steps=_int("policy_steps", cfg.policy_steps))
     print(f"world on {dev} ({wp.get_device(dev).name}), {' '.join(overrides)}, commit {commit}")
     print("  num_envs  env-steps/s  train-steps/s  particle-updates/s  naive ratio  substeps  gpu_mem_gb")
     for r in rows:
@@ -728,41 +782,40 @@ def _main_world(args) -> int:
                   "ms per step")
         if r.get("kernel_profile"):
             print(f"      kernel share: {_top_shares(r['kernel_profile'])}")
-    if "out" in args:
-        print(f"  wrote {args['out']}")
+    if out is not None:
+        print(f"  wrote {out}")
     return 0
 
 
 def _float(key: str, value) -> float:
     try:
         return float(value)
-    except ValueError:
-        raise ConfigError(f"bench: {key} must be a number, got {value!r}") from None
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: must be a number, got {value!r}") from None
 
 
-def _main_soak(args) -> int:
-    sim = args.get("sim", "default")
-    dev = resolve_device(args.get("device", "auto"))
-    num_envs = _int("num_envs", args["num_envs"]) if "num_envs" in args else None
-    if "env_steps" in args and "steps" in args:
-        raise ConfigError("bench: give steps (control steps per env) or env_steps (over all envs), not both")
-    drivers = [d.strip() for d in args.get("drivers", ",".join(SOAK_DRIVERS)).split(",") if d.strip()]
-    overrides = [f"{k}={v}" for k, v in args.items() if "." in k]
-    steps = _int("steps", args.get("steps", 100))
-    env_steps = _int("env_steps", args["env_steps"]) if "env_steps" in args else None
+def _main_soak(cfg, sim: str, forwarded) -> int:
+    dev = resolve_device(str(cfg.device))
+    num_envs = _one_count(cfg.num_envs, "soak")
+    if cfg.env_steps is not None and cfg.steps is not None:
+        raise ConfigError("steps: give steps (control steps per env) or env_steps (over all envs), not both")
+    drivers = cfg.drivers if cfg.drivers is not None else list(SOAK_DRIVERS)
+    drivers = [str(d).strip() for d in (drivers if not isinstance(drivers, str) else [drivers]) if str(d).strip()]
+    steps = _int("steps", 100 if cfg.steps is None else cfg.steps)
+    env_steps = None if cfg.env_steps is None else _int("env_steps", cfg.env_steps)
+    out = None if cfg.out is None else str(cfg.out)
 
     def write(report):
-        if "out" in args:
-            Path(args["out"]).parent.mkdir(parents=True, exist_ok=True)
-            Path(args["out"]).write_text(json.dumps(report, indent=2))
+        if out is not None:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            Path(out).write_text(json.dumps(report, indent=2))
 
     rep = bench_soak(device=dev, num_envs=num_envs, steps=steps, env_steps=env_steps, sim=sim, drivers=drivers,
-                     overrides=overrides,
-                     seed=_int("seed", args.get("seed", 0)), switch_prob=_float("switch_prob", args.get("switch_prob", 0.05)),
-                     on_driver=write)
+                     overrides=list(forwarded), seed=_int("seed", cfg.seed),
+                     switch_prob=_float("switch_prob", cfg.switch_prob), on_driver=write)
     print(format_soak(rep))
-    if "out" in args:
-        print(f"  wrote {args['out']}")
+    if out is not None:
+        print(f"  wrote {out}")
     return 0
 
 

@@ -387,6 +387,12 @@ def _one_line_hydra_error(exc: Exception) -> str:
             options.append(ln.strip())
     if options:
         first += f" (available: {', '.join(options)})"
+    if first.startswith("Error parsing override"):
+        first += " (arguments are key=value Hydra overrides)"
+    m = re.match(r"^Ambiguous value for argument '([^'=]+)=", first)
+    if m:  # a comma-separated value outside --multirun
+        first = (f"{m.group(1)}: {first} (a list is {m.group(1)}=[a,b], quoted in the shell: '{m.group(1)}=[a,b]'; "
+                 "a sweep needs --multirun)")
     cause = str(getattr(exc, "__cause__", None) or "")
     m = re.match(r"^Could not override '([^']+)'", first)
     if m and "not in struct" in cause:
@@ -520,7 +526,7 @@ def from_container(data: dict) -> DictConfig:
     return OmegaConf.create(data)
 
 
-__all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "user_errors_exit", "load_callable",
+__all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "cli_status", "user_errors_exit", "load_callable",
            "discard_empty_run_dir", "hydra_run_dir",
            "to_container", "from_container", "PPOConfig", "TaskConfig", "RandomizationConfig",
            "LoggerConfig", "ScenarioConfig"]
@@ -550,6 +556,17 @@ def run_cli(hydra_app, argv: list[str] | None = None) -> None:
             os.environ.pop("HYDRA_FULL_ERROR", None)
         else:
             os.environ["HYDRA_FULL_ERROR"] = saved_env
+
+
+def cli_status(hydra_app, argv: list[str] | None = None) -> int:
+    """:func:`run_cli`, returning the exit status instead of raising SystemExit (0; 2 after a one-line
+    ``error: ...``): for the tools whose ``main()`` returns it (bench, export, replay)."""
+    try:
+        run_cli(hydra_app, argv)
+    except SystemExit as exc:
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    return 0
 
 
 @contextlib.contextmanager

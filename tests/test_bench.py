@@ -9,7 +9,7 @@ from rockrl import bench
 
 def test_world_bench_writes_every_key_per_num_envs(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    assert bench.main(["part=world", "device=cpu", "num_envs=1,2", "sim=ci", "steps=2", "repeats=1",
+    assert bench.main(["part=world", "device=cpu", "num_envs=[1,2]", "sim=ci", "steps=2", "repeats=1",
                        f"out={out}"]) == 0
     rep = json.loads(out.read_text())
     assert rep["device"] == "cpu" and "commit" in rep
@@ -29,8 +29,8 @@ def test_bench_rejects_unknown_keys_and_parts(capsys):
     assert bench.main(["part=fluid"]) == 2
     assert bench.main(["world"]) == 2  # not key=value: one line, no traceback
     err = capsys.readouterr().err
-    assert "unknown key(s) ['num_env']" in err and "part must be soil, world or soak" in err
-    assert "arguments are key=value" in err and len(err.strip().splitlines()) == 3, err
+    assert "error: num_env: unknown key" in err and "error: part: must be soil, world or soak" in err
+    assert "key=value" in err and len(err.strip().splitlines()) == 3, err
     assert bench.main(["--help"]) == 0 and "part=world" in capsys.readouterr().out
 
 
@@ -48,11 +48,42 @@ def test_train_figure_from_trained_weights_and_bad_bench_values_are_one_line_err
     assert row["policy_run_kernel_profile"] == {}, row  # CUDA activity timing only (its eager steps ran)
     assert 0.3 < row["policy_asleep_share"] <= 1.0, row  # sleep is the default: the settled bank beds fall asleep
     capsys.readouterr()
-    for bad, key in (("steps=ten", "steps"), ("train_iters=1", "train_iters"), ("num_envs=2,x", "num_envs"),
+    for bad, key in (("steps=ten", "steps"), ("train_iters=1", "train_iters"), ("num_envs=[2,x]", "num_envs"), ("num_envs=2,4", "num_envs"),
                      ("policy=nowhere.pt", "policy"), ("policy_steps=many", "policy_steps")):
         assert bench.main(["part=world", "device=cpu", "sim=ci", "naive=0", "profile=0", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:") and key in err[0], err
+
+
+def test_bench_reads_hydra_lists_and_forwards_other_overrides_to_the_world(monkeypatch, tmp_path):
+    """'num_envs=[1,2]' reaches the world part as [1, 2]; group and dotted overrides that are not bench keys go to the
+    world's config (sim= on its own); Hydra writes no run dir and leaves the working dir."""
+    import os
+
+    seen = {}
+
+    def fake_bench_world(**kw):
+        seen.update(kw)
+        return []
+
+    monkeypatch.setattr(bench, "bench_world", fake_bench_world)
+    monkeypatch.chdir(tmp_path)
+    assert bench.main(["part=world", "device=cpu", "num_envs=[1,2]", "sim=ci", "material=sand",
+                       "sim.neighbor.skin=0.4", "steps=3", "train=false", "profile=0"]) == 0
+    assert seen["num_envs_list"] == [1, 2] and seen["steps"] == 3 and seen["repeats"] == 3
+    assert seen["train"] is False and seen["profile"] is False and seen["naive"] is True
+    assert seen["overrides"] == ["sim=ci", "material=sand", "sim.neighbor.skin=0.4"]
+    assert os.getcwd() == str(tmp_path) and list(tmp_path.iterdir()) == []  # no outputs/, no .hydra/
+    assert bench.main(["part=world", "device=cpu", "num_envs=4"]) == 0 and seen["num_envs_list"] == [4]
+    assert bench.world_overrides(["+foo=1", "~bar", "seed=2", "hydra.verbose=true", "ppo=gpu"]) == ["+foo=1", "~bar",
+                                                                                                   "ppo=gpu"]
+
+
+def test_bench_soil_and_soak_take_one_env_count(capsys):
+    for part in ("soil", "soak"):
+        assert bench.main([f"part={part}", "device=cpu", "sim=ci", "num_envs=[1,2]"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: num_envs: part={part} takes one env count"), err
 
 
 def test_kernel_profile_steps_the_world_eagerly_and_puts_its_step_back():
@@ -108,7 +139,7 @@ def test_soak_runs_every_driver_at_sim_ci_and_writes_its_keys(tmp_path, capsys):
 
 
 def test_soak_argument_errors_are_one_line(capsys):
-    for bad, key in (("drivers=uniform,wild", "drivers"), ("switch_prob=2", "switch_prob"), ("steps=0", "steps")):
+    for bad, key in (("drivers=[uniform,wild]", "drivers"), ("drivers=uniform,bang_bang", "drivers"), ("switch_prob=2", "switch_prob"), ("steps=0", "steps")):
         assert bench.main(["part=soak", "device=cpu", "sim=ci", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:") and key in err[0], err
