@@ -13,7 +13,7 @@ the model's metadata), the policy MLP and the clip: what rockrl.evaluate runs. A
 is run with onnxruntime on sample observations (uniform over the observation box, plus its corners) and
 compared with the torch actor; a difference above ``atol`` is an error.
 
-Args (key=value, all optional): checkpoint=PATH (default: the shipped policy, rockrl.evaluate.SHIPPED_POLICY)
+Keys (Hydra overrides of conf/export.yaml, all optional): checkpoint=PATH (default: the shipped policy, rockrl.evaluate.SHIPPED_POLICY)
 out=FILE.onnx (default outputs/export/<checkpoint name>.onnx) samples=4096 atol=1e-4 (of the [-1, 1] command).
 Only the memoryless MLP policy is exported (ppo.policy=mlp, ppo.frame_stack=1).
 """
@@ -21,7 +21,6 @@ Only the memoryless MLP policy is exported (ppo.policy=mlp, ppo.frame_stack=1).
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -134,24 +133,47 @@ def export_onnx(checkpoint: str | Path, out: str | Path, samples: int = 4096, at
     return report
 
 
-def main(argv: list[str] | None = None) -> int:
-    from rockrl.bench import parse_args
+def run_export(cfg) -> dict:
+    """The export of the composed conf/export.yaml ``cfg``; prints and returns the check's report."""
     from rockrl.evaluate import SHIPPED_POLICY
 
+    ckpt = Path(str(cfg.checkpoint)) if cfg.checkpoint is not None else Path(SHIPPED_POLICY)
+    out = Path(str(cfg.out)) if cfg.out is not None else Path("outputs") / "export" / f"{ckpt.stem}.onnx"
     try:
-        args = parse_args(sys.argv[1:] if argv is None else argv)
-        unknown = set(args) - {"checkpoint", "out", "samples", "atol"}
-        if unknown:
-            raise ConfigError(f"export: unknown key(s) {sorted(unknown)} (known: checkpoint, out, samples, atol)")
-        ckpt = Path(args.get("checkpoint", SHIPPED_POLICY))
-        out = Path(args.get("out", Path("outputs") / "export" / f"{ckpt.stem}.onnx"))
-        report = export_onnx(ckpt, out, samples=int(args.get("samples", 4096)), atol=float(args.get("atol", 1e-4)))
-    except (RockRLError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        samples = int(cfg.samples)
+    except (TypeError, ValueError):
+        raise ConfigError(f"samples: must be an integer, got {cfg.samples!r}") from None
+    require(samples >= 1, "samples", "must be >= 1", samples)
+    try:
+        atol = float(cfg.atol)
+    except (TypeError, ValueError):
+        raise ConfigError(f"atol: must be a number, got {cfg.atol!r}") from None
+    require(atol >= 0, "atol", "must be >= 0", atol)
+    report = export_onnx(ckpt, out, samples=samples, atol=atol)
     print(f"wrote {report['onnx']}: ONNX vs torch actor on {report['samples']} observations, max |diff| "
           f"{report['max_abs_action_diff']:.2e} (action), {report['max_abs_speed_diff_m_s']:.2e} m/s (speed)")
-    return 0
+    return report
+
+
+def _hydra_entry():
+    import hydra
+
+    from rockrl.config import CONF_DIR, user_errors_exit
+
+    @hydra.main(config_path=str(CONF_DIR), config_name="export", version_base="1.3")
+    def _main(cfg) -> None:
+        with user_errors_exit():
+            run_export(cfg)
+
+    return _main
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rockrl.export [overrides]``: a Hydra app of conf/export.yaml; returns the exit status (2 and one
+    line ``error: ...`` for a bad key, value or checkpoint)."""
+    from rockrl.config import cli_status
+
+    return cli_status(_hydra_entry(), argv)
 
 
 if __name__ == "__main__":

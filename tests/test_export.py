@@ -1,5 +1,7 @@
 """rockrl.export: the ONNX controller equals the torch actor (normalisation, MLP mean, clip, m/s scale)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -52,6 +54,33 @@ def test_export_cli_errors_are_one_line(tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
     assert len(err) == 3
     assert "missing.pt: checkpoint not found" in err[0] and "ppo.policy" in err[1] and "unknown key" in err[2]
+
+
+def test_export_cli_parses_hydra_overrides(tmp_path, monkeypatch, capsys):
+    """conf/export.yaml's keys reach export_onnx (defaults: the shipped policy, outputs/export/<name>.onnx); bad values
+    are one line; Hydra writes no run dir and leaves the working dir."""
+    import os
+
+    from rockrl.evaluate import SHIPPED_POLICY
+
+    calls = []
+
+    def fake_export(ckpt, out, samples, atol):
+        calls.append((ckpt, out, samples, atol))
+        return {"onnx": str(out), "samples": samples, "max_abs_action_diff": 0.0, "max_abs_speed_diff_m_s": 0.0}
+
+    monkeypatch.setattr(X, "export_onnx", fake_export)
+    monkeypatch.chdir(tmp_path)
+    assert X.main([]) == 0
+    assert calls[-1] == (Path(SHIPPED_POLICY), Path("outputs") / "export" / f"{Path(SHIPPED_POLICY).stem}.onnx", 4096, 1e-4)
+    assert X.main(["checkpoint=a/b.pt", "out=c.onnx", "samples=8", "atol=0.01"]) == 0
+    assert calls[-1] == (Path("a/b.pt"), Path("c.onnx"), 8, 0.01)
+    assert os.getcwd() == str(tmp_path) and list(tmp_path.iterdir()) == []
+    capsys.readouterr()
+    for bad, key in (("samples=many", "samples"), ("atol=big", "atol"), ("samples=0", "samples")):
+        assert X.main([bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: {key}:"), err
 
 
 def test_evaluate_without_checkpoint_takes_the_shipped_policy(tmp_path, monkeypatch):
