@@ -1,7 +1,7 @@
 """Recorded episodes (human or agent): one ``.npz`` per episode, re-rendered to video by ``rockrl.viz.render``.
 
-    python -m rockrl.replay outputs/run/episodes/human/episode_000.npz [more.npz ...] [--out DIR]
-        [--formats mp4,gif] [--colour-by speed|depth]
+    python -m rockrl.replay episode=outputs/run/episodes/human/episode_000.npz [out=DIR] ['formats=[mp4,gif]']
+        [colour_by=speed|depth] [fps=N]          # several: 'episode=[a.npz,b.npz]'; a bare PATH is read as episode=PATH
 
 Episode file (``np.savez_compressed``; FORMAT_VERSION 1), T control steps, F rendered frames:
 
@@ -27,7 +27,6 @@ A frame is kept every ``frame_stride`` control steps and at the last step (60 Hz
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -223,29 +222,107 @@ def record_scenario_video(env, policy, run_dir, scenario: str, seed: int, contro
     return {"episode": str(npz), "mp4": str(mp4), "gif": str(gif), "success": bool(ep["info"].get("success", 0) > 0.5)}
 
 
+LEGACY_FLAGS = {"--out": "out", "--formats": "formats", "--colour-by": "colour_by", "--fps": "fps"}
+HYDRA_VALUE_FLAGS = {"-c", "--cfg", "-p", "--package", "-cp", "--config-path", "-cn", "--config-name", "-cd",
+                     "--config-dir", "--experimental-rerun"}  # Hydra's flags that take the next argument
+
+
+def _quoted(value: str) -> str:
+    """``value`` as a quoted Hydra string (a path may hold ',', '=', spaces or brackets)."""
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def legacy_argv(argv: list[str]) -> list[str]:
+    """The argparse spelling of rockrl 0.1 as Hydra overrides: bare episode files become ``episode=...`` (a list when
+    several), ``--out DIR`` ``--formats mp4,gif`` ``--colour-by depth`` ``--fps N`` become out=, formats=[...],
+    colour_by=, fps=. Overrides (``key=value``, Hydra's own ``-``/``--`` flags) pass unchanged."""
+    episodes, out, i = [], [], 0
+    while i < len(argv):
+        a = argv[i]
+        flag, eq, val = a.partition("=")
+        if flag in LEGACY_FLAGS:
+            if not eq:
+                if i + 1 >= len(argv):
+                    raise ConfigError(f"{LEGACY_FLAGS[flag]}: {flag} needs a value")
+                i, val = i + 1, argv[i + 1]
+            key = LEGACY_FLAGS[flag]
+            if key == "formats":
+                out.append(f"formats=[{','.join(_quoted(f.strip()) for f in val.split(',') if f.strip())}]")
+            else:
+                out.append(f"{key}={_quoted(val) if key == 'out' else val}")
+        elif a in HYDRA_VALUE_FLAGS and i + 1 < len(argv):
+            out += [a, argv[i + 1]]
+            i += 1
+        elif not a.startswith("-") and "=" not in a:
+            episodes.append(a)
+        else:
+            out.append(a)
+        i += 1
+    if episodes:
+        value = _quoted(episodes[0]) if len(episodes) == 1 else "[" + ",".join(map(_quoted, episodes)) + "]"
+        out.insert(0, f"episode={value}")
+    return out
+
+
+def run_replay(cfg) -> list[Path]:
+    """Render the episodes of the composed conf/replay.yaml ``cfg``; returns the files written."""
+    from omegaconf import ListConfig
+
+    episodes = cfg.episode
+    require(episodes is not None, "episode", "give an episode file: episode=PATH.npz (or a list, 'episode=[a,b]')")
+    episodes = [str(e) for e in episodes] if isinstance(episodes, (list, ListConfig)) else [str(episodes)]
+    require(len(episodes) >= 1, "episode", "must list at least one episode file", [])
+    formats = cfg.formats
+    formats = [str(f) for f in formats] if isinstance(formats, (list, ListConfig)) else str(formats).split(",")
+    formats = [f.strip().lower() for f in formats if f.strip()]
+    bad = [f for f in formats if f not in ("mp4", "gif")]
+    require(formats and not bad, "formats", "must list mp4 and/or gif", formats)
+    require(cfg.colour_by in ("speed", "depth"), "colour_by", "must be speed or depth", cfg.colour_by)
+    fps = cfg.fps
+    if fps is not None:
+        try:
+            fps = float(fps)
+        except (TypeError, ValueError):
+            raise ConfigError(f"fps: must be a number, got {fps!r}") from None
+        require(fps > 0, "fps", "must be > 0 (or null = real time)", fps)
+    written_all = []
+    for name in episodes:
+        ep = load_episode(name)
+        out = Path(str(cfg.out)) if cfg.out is not None else Path(name).parent
+        written = render_episode(ep, [out / f"{Path(name).stem}.{f}" for f in formats],
+                                 Layout(colour_by=str(cfg.colour_by)), fps)
+        ok = "success" if ep["info"].get("success", 0.0) > 0.5 else "no success"
+        print(f"{name}: {len(ep['frame']['step'])} frames ({ok}) -> {', '.join(map(str, written))}")
+        written_all += [Path(w) for w in written]
+    return written_all
+
+
+def _hydra_entry():
+    import hydra
+
+    from rockrl.config import CONF_DIR, user_errors_exit
+
+    @hydra.main(config_path=str(CONF_DIR), config_name="replay", version_base="1.3")
+    def _main(cfg) -> None:
+        with user_errors_exit():
+            run_replay(cfg)
+
+    return _main
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rockrl.replay", description="Re-render recorded episodes to video.")
-    ap.add_argument("episodes", nargs="+", help="episode .npz files (rockrl.teleop or evaluate video=true)")
-    ap.add_argument("--out", default=None, help="output folder (default: next to each episode)")
-    ap.add_argument("--formats", default="mp4,gif", help="comma-separated: mp4, gif")
-    ap.add_argument("--colour-by", default="speed", choices=("speed", "depth"))
-    ap.add_argument("--fps", type=float, default=None, help="frames per second (default: real time)")
-    args = ap.parse_args(argv)
+    """``python -m rockrl.replay episode=PATH.npz [overrides]`` (a Hydra app of conf/replay.yaml; ``python -m
+    rockrl.replay PATH.npz ... [--out DIR]`` is read as that, :func:`legacy_argv`); returns the exit status (2 and one
+    line ``error: ...`` for a bad key, value or file)."""
+    from rockrl.config import cli_status
+    from rockrl.util.console import say
+
     try:
-        formats = [f.strip().lower() for f in args.formats.split(",") if f.strip()]
-        bad = [f for f in formats if f not in ("mp4", "gif")]
-        require(formats and not bad, "--formats", "must list mp4 and/or gif", args.formats)
-        for name in args.episodes:
-            ep = load_episode(name)
-            out = Path(args.out) if args.out else Path(name).parent
-            written = render_episode(ep, [out / f"{Path(name).stem}.{f}" for f in formats],
-                                     Layout(colour_by=args.colour_by), args.fps)
-            ok = "success" if ep["info"].get("success", 0.0) > 0.5 else "no success"
-            print(f"{name}: {len(ep['frame']['step'])} frames ({ok}) -> {', '.join(map(str, written))}")
-    except (ConfigError, AssetError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        args = legacy_argv(list(sys.argv[1:] if argv is None else argv))
+    except ConfigError as exc:
+        say(f"error: {exc}")
         return 2
-    return 0
+    return cli_status(_hydra_entry(), args)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,9 +217,44 @@ def test_recorded_episode_replays(tmp_path, env):
     # rock drop: the last frame's rock is lower than the first (the reset places it 0.5 m above the soil)
     z = back["frame"]["rock_sphere_pos"][:, :, 2].mean(1)
     assert z[-1] < z[0] - 0.1
-    assert replay_main([str(path), "--out", str(tmp_path / "v"), "--formats", "mp4,gif"]) == 0
+    assert replay_main([f"episode={path}", f"out={tmp_path / 'v'}", "formats=[mp4,gif]"]) == 0
     assert (tmp_path / "v" / "ep.mp4").stat().st_size > 1000 and (tmp_path / "v" / "ep.gif").stat().st_size > 1000
+    (tmp_path / "v" / "ep.mp4").unlink()
+    assert replay_main([str(path), "--out", str(tmp_path / "v"), "--formats", "mp4"]) == 0  # the 0.1 spelling
+    assert (tmp_path / "v" / "ep.mp4").stat().st_size > 1000
     assert replay_main([str(tmp_path / "v" / "ep.gif")]) == 2  # not an episode: one-line error
+
+
+def test_replay_cli_parsing(tmp_path, monkeypatch, capsys):
+    """rockrl.replay is a Hydra app of conf/replay.yaml: episode=PATH or a list; the 0.1 argparse spelling (bare files,
+    --out/--formats/--colour-by/--fps) maps to it; bad values are one-line errors; no run dir, no chdir."""
+    import os
+
+    from rockrl import replay as R
+
+    assert R.legacy_argv(["a/b,c.npz"]) == ["episode='a/b,c.npz'"]
+    assert R.legacy_argv(["x.npz", "y.npz", "--out", "o", "--formats", "mp4,gif", "--colour-by=depth", "--fps", "10",
+                          "seed=1"]) == ["episode=['x.npz','y.npz']", "out='o'", "formats=['mp4','gif']",
+                                         "colour_by=depth", "fps=10", "seed=1"]
+    assert R.legacy_argv(["episode=e.npz", "-c", "job"]) == ["episode=e.npz", "-c", "job"]
+    seen = []
+    monkeypatch.setattr(R, "load_episode", lambda name: {"frame": {"step": [0]}, "info": {"success": 1.0}, "name": name})
+    monkeypatch.setattr(R, "render_episode", lambda ep, paths, layout, fps: seen.append((ep["name"], paths,
+                                                                                          layout.colour_by, fps)) or paths)
+    monkeypatch.chdir(tmp_path)
+    assert R.main(["d/a b,1.npz", "--formats", "gif"]) == 0
+    assert seen[-1] == ("d/a b,1.npz", [Path("d/a b,1.gif")], "speed", None)
+    assert R.main(["episode=[e1.npz,e2.npz]", "out=v", "colour_by=depth", "fps=12"]) == 0
+    assert seen[-2:] == [("e1.npz", [Path("v/e1.mp4"), Path("v/e1.gif")], "depth", 12.0),
+                         ("e2.npz", [Path("v/e2.mp4"), Path("v/e2.gif")], "depth", 12.0)]
+    assert os.getcwd() == str(tmp_path) and list(tmp_path.iterdir()) == []
+    capsys.readouterr()
+    for bad, key in ((["out=v"], "episode"), (["e.npz", "formats=[avi]"], "formats"), (["e.npz", "colour_by=red"],
+                     "colour_by"), (["e.npz", "fps=fast"], "fps"), (["e.npz", "--out"], "out"),
+                     (["e.npz", "outdir=v"], "outdir")):
+        assert R.main(bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: {key}:"), (bad, err)
 
 
 def test_evaluate_video_true_writes_scenario_videos(tmp_path):
