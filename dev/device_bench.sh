@@ -17,7 +17,7 @@ for row in "${rows[@]}"; do
   if [ -n "${DEADLINE:-}" ] && [ $(( $(date +%s) + ${ROW_S:-120} )) -gt "$DEADLINE" ]; then
     echo "$name skipped: past DEADLINE" >> "$OUT/gpu.txt"; continue
   fi
-  python3 -m rockrl.bench part=world device=cuda:0 num_envs=$N steps=10 naive=0 train=${TRAIN:-1} profile=1 $over ${EXTRA:-} \
+  python3 -m rockrl.bench part=world device=cuda:0 "num_envs=[$N]" steps=10 naive=0 train=${TRAIN:-1} profile=1 $over ${EXTRA:-} \
     out="$OUT/bench_$name.json" > "$OUT/bench_$name.log" 2>&1
   echo "$name rc $? ${T0:+at $(( $(date +%s) - T0 )) s}" >> "$OUT/gpu.txt"
 done

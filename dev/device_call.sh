@@ -86,8 +86,8 @@ case $plan in
   min)  # ~5 min: the default row first (the headline figure), then the soil engine's GPU tests
     TRAIN=${TRAIN:-0} POLICY_STEPS=${POLICY_STEPS:-150} bench_rows "${BENCH_ROWS:-"default|"}"
     GPU_TESTS=tests/test_dem.py gpu_tests ;;
-  sweep)  # the num_envs sweep with the naive reference, of SWEEP (overrides; default: none)
-    python3 -m rockrl.bench part=world device=cuda:0 num_envs=${SWEEP_ENVS:-1024,4096,8192} steps=10 naive=1 train=0 \
+  sweep)  # the num_envs sweep with the naive reference (SWEEP_ENVS: counts, comma-separated), of SWEEP (overrides; default: none)
+    python3 -m rockrl.bench part=world device=cuda:0 "num_envs=[${SWEEP_ENVS:-1024,4096,8192}]" steps=10 naive=1 train=0 \
       profile=1 ${SWEEP-} out=$OUT/bench_sweep.json > $OUT/bench_sweep.log 2>&1
     echo "sweep rc $? at $(el) s" >> $OUT/times.txt; tail -8 $OUT/bench_sweep.log ;;
   tests) gpu_tests ;;

@@ -1,8 +1,8 @@
 """The README's commands still compose: every ``python -m rockrl.<tool>`` line of the fenced bash blocks under
-"Quick start" and "Commands" whose tool is a Hydra app (train, evaluate, teleop, train_sb3, calibrate) is composed
-with its overrides through rockrl.config.compose and validated, as the tool would before it starts. No simulation.
-bench, replay and export take their own arguments (not Hydra); they are skipped. Also: the documents cite no path
-outside the repository and no dev/ tool for a user command."""
+"Quick start" and "Commands" (every tool is a Hydra app: train, evaluate, teleop, train_sb3 of conf/config.yaml; calibrate, bench, export, replay
+of their own conf/<tool>.yaml) is composed with its overrides through rockrl.config.compose (and validated where the
+tool validates conf/config.yaml), as the tool would before it starts. No simulation. So are the bench commands of
+BENCHMARKS.md. Also: the documents cite no path outside the repository and no dev/ tool for a user command."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ from rockrl.config import compose
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 HYDRA_TOOLS = {"train": "config", "evaluate": "config", "teleop": "config", "train_sb3": "config",
-               "calibrate": "calibrate"}
+               "calibrate": "calibrate", "bench": "bench", "export": "export", "replay": "replay"}
+VALIDATED = {"train", "evaluate", "teleop", "train_sb3"}  # composed from conf/config.yaml: rockrl.config.validate
 SECTIONS = ("Quick start", "Commands")
 
 
@@ -67,11 +68,54 @@ def test_readme_command_composes(tool, args):
         overrides.append("scenario=all")  # as rockrl.evaluate.main adds it
     if tool == "teleop" and "scenario" not in keys:
         overrides.insert(0, "+scenario=human")
-    cfg = compose(overrides, config_name=HYDRA_TOOLS[tool], check=tool != "calibrate")
+    if tool == "replay":
+        from rockrl.replay import legacy_argv
+
+        overrides = legacy_argv(overrides)  # a bare PATH is episode=PATH
+    cfg = compose(overrides, config_name=HYDRA_TOOLS[tool], check=tool in VALIDATED)
+    if tool == "bench":
+        from rockrl.bench import world_overrides
+
+        assert cfg.part in ("soil", "world", "soak"), cfg.part
+        if cfg.part in ("world", "soak"):  # what the bench composes for the world
+            sim = ([o.partition("=")[2] for o in overrides if o.startswith("sim=")] or ["default"])[-1]
+            compose([f"sim={sim}"] + world_overrides(overrides))
     if tool == "evaluate" and cfg.scenario.name == "all":
         rest = [o for o in overrides if not o.lstrip("+~").startswith("scenario=")]
         for member in cfg.scenario.members:
             compose(rest + [f"+scenario={member}"])
+
+
+def benchmarks_commands() -> list[tuple[str, list[str]]]:
+    """(tool, arguments) of every ``python -m rockrl.bench`` command of BENCHMARKS.md (inline or in a block; a
+    trailing backslash continues a line; $VARIABLES or ... mark a template, not a command)."""
+    text = (ROOT / "BENCHMARKS.md").read_text().replace("\\\n", " ")
+    out = []
+    for m in re.finditer(r"python3? -m rockrl\.(bench)\b([^`\n]*)", text):
+        args = m.group(2).split(" #")[0]
+        if "$" in args or "..." in args:
+            continue
+        out.append((m.group(1), shlex.split(args)))
+    return out
+
+
+BENCH_COMMANDS = benchmarks_commands()
+
+
+def test_benchmarks_bench_commands_compose():
+    assert len(BENCH_COMMANDS) >= 8, BENCH_COMMANDS
+    for tool, args in BENCH_COMMANDS:
+        test_readme_command_composes(tool, args)
+
+
+def test_no_documented_command_uses_a_comma_list_outside_multirun():
+    """Lists are Hydra lists ('num_envs=[1,2]'): a bare comma value is a sweep, refused outside -m."""
+    for tool, args in COMMANDS + BENCH_COMMANDS:
+        if "-m" in args or "--multirun" in args:
+            continue
+        for a in args:
+            key, eq, value = a.partition("=")
+            assert not (eq and "," in value and not value.startswith(("[", "'", '"'))), (tool, a)
 
 
 @pytest.mark.parametrize("doc", ["README.md", "RESULTS.md", "BENCHMARKS.md", "CALIBRATION.md", "docs/dt_study.md",
