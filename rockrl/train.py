@@ -27,6 +27,7 @@ import random
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -232,24 +233,137 @@ def episodes_in(data) -> dict[str, np.ndarray]:
     return out
 
 
-def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None,
-          overrides: list[str] | None = None, choices: dict | None = None) -> dict:
-    """Train PPO with ``cfg``; returns a summary dict (run_dir, frames, iteration, checkpoint, ...).
+# ---------------------------------------------------------------------------------------------------------------
+# The parts of a training run, in the order train() uses them:
+#   open_run          the run-dir contract, the resumed config, the run-time config, config.yaml
+#   restore_progress  counters, episode window and RNG streams of a resumed run (seeding of a fresh one)
+#   setup_run         env, networks (init_from / demonstrations / resumed weights), optimizer, validation, RunLog,
+#                     Checkpointer and collector: a TrainingRun
+#   TrainingRun.iterate   one iteration on a collected batch (PPO update): the metrics row
+#   TrainingRun.record    validation, wall-clock snapshots, the row logged, the periodic checkpoint
+#   finish            the last checkpoint (or the Ctrl-C one, exit 130), plots, the summary
+# ---------------------------------------------------------------------------------------------------------------
 
-    ``make_env(cfg) -> EnvBase`` defaults to cfg.env_factory (``rockrl.task.env:make_env``). ``overrides``/``choices`` are the
-    command line's (Hydra) overrides and group choices, used to resume (``cfg.resume``).
-    With ``distributed.enabled`` (and no torchrun environment) this spawns the ranks (rockrl.learn.distributed.launch)
-    and returns rank 0's summary; under torchrun each rank calls this and only rank 0 writes files.
-    """
-    validate(cfg)
-    if cfg.scenario.name == "all":
-        raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
-    if D.launched_ranks() is None:
-        refuse_overwrite(cfg, run_dir)  # before spawning ranks or building anything
-    if cfg.get("distributed") is not None and cfg.distributed.enabled and D.launched_ranks() is None \
-            and D.nproc_from(cfg) > 1:
-        return D.launch(train, cfg, run_dir, make_env=make_env, overrides=overrides, choices=choices)
-    dist = D.setup(cfg)
+
+class RunLog:
+    """What a run reports: metrics.csv, TensorBoard (tb/, steps are frames; finite numbers only), the progress bar
+    and the run's fault totals (this process's, for the bar and the summary). Rank 0 writes files; ``log(row)``
+    every iteration (the files get every logger.log_interval-th row and the last)."""
+
+    def __init__(self, run_dir: Path, log: DictConfig, main: bool, resumed_at: int | None, frames: int,
+                 total_iterations: int):
+        self.interval, self.total_iterations = int(log.log_interval), total_iterations
+        self.show_bar = bool(log.progress_bar and main)
+        self.csv = MetricsCSV(run_dir / "metrics.csv", resumed_at) if log.csv and main else None
+        self.writer = None
+        if log.tensorboard and main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=frames + 1 if resumed_at is not None else None)
+        self.bar = None
+        self.fault_totals: dict[str, int] = {}  # fault episodes of this process's run so far, by column
+
+    def open_bar(self, env, total_frames: int, frames: int, frames_per_step: int) -> None:
+        """The progress bar (stderr), moved by every step of ``env`` (``frames_per_step``: its envs x ranks)."""
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total_frames, initial=frames, unit="step", dynamic_ncols=True,
+                        disable=not self.show_bar, file=sys.stderr, desc="collecting")
+        count_env_steps(env, lambda: self.bar.update(frames_per_step))  # moves within an iteration
+
+    def updating(self, frames: int) -> None:
+        """The batch is collected (``frames`` so far): the bar shows the PPO update."""
+        self.bar.n = frames
+        self.bar.set_description_str("PPO update")
+
+    def log(self, row: dict, val_best: dict | None = None) -> None:
+        """One iteration's metrics row (CSV_COLUMNS): fault totals, metrics.csv and TensorBoard when due, the bar."""
+        for k in FAULT_COLUMNS:
+            if k in row:
+                self.fault_totals[k] = self.fault_totals.get(k, 0) + row[k]
+        iteration, frames = row["iteration"], row["frames"]
+        if iteration % self.interval == 0 or iteration == self.total_iterations:
+            if self.csv:
+                self.csv.write(row)
+            if self.writer:
+                for k, v in row.items():
+                    if k not in ("iteration", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
+                        self.writer.add_scalar(f"train/{k}", v, frames)
+        if self.bar is None:
+            return
+        self.bar.n = frames  # (the per-step updates counted this rank's steps x ranks)
+        self.bar.set_description_str("collecting", refresh=False)
+        val = {"val": f"{val_best['success']:.2f}@{val_best['iteration']}"} if val_best else {}
+        self.bar.set_postfix(sps=f"{row['env_steps_per_s']:.0f}", success=f"{row['success_rate']:.2f}",
+                             ret=f"{row['return_mean']:.1f}", **val, **fault_postfix(self.fault_totals))
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.writer:
+            self.writer.close()
+
+
+class Checkpointer:
+    """checkpoints/ of the run dir: last.pt, best.pt (and best.json) after a best validation, wall_<s>s.pt once the
+    run's wall clock passes each logger.checkpoint_wall_s mark, warm_start.pt. Rank 0 writes (atomically:
+    rockrl.util.checkpoint.save_checkpoint); with K ranks a collective save (all ranks call) also stores every
+    rank's RNG state and weight digest (equal digests = the ranks hold the same weights).
+
+    ``weights()`` gives {"policy", "value"} state dicts, ``contents()`` the rest of a checkpoint (rank 0 only),
+    ``val_best()`` the best validation so far (None without validation)."""
+
+    def __init__(self, run_dir: Path, dist: D.DistContext, weights: Callable[[], dict], contents: Callable[[], dict],
+                 val_best: Callable[[], dict | None] = lambda: None, wall_marks=()):
+        self.run_dir, self.dist = run_dir, dist
+        self.weights, self.contents, self.val_best = weights, contents, val_best
+        self.last = run_dir / "checkpoints" / "last.pt"
+        self.wall_marks = sorted(int(m) for m in (wall_marks or []))
+
+    def save(self, collective: bool = True, path: Path | None = None) -> Path:
+        """Write ``path`` (default last.pt) on rank 0; returns the path (on every rank)."""
+        path = self.last if path is None else path
+        state = self.weights()
+        extra = {}
+        if self.dist.active and collective:
+            extra["rng_ranks"] = D.gather_objects(self.dist, rng_state())
+            extra["rank_param_digests"] = D.gather_objects(self.dist, D.parameter_digest(state["policy"],
+                                                                                         state["value"]))
+        best = self.val_best()
+        if best is not None:
+            extra["val_best"] = best
+        if not self.dist.is_main:
+            return path
+        return save_checkpoint(path, {**state, **self.contents(), **extra})
+
+    def save_best(self, best: dict, frames: int) -> None:
+        """After a validation that beat the best so far: best.pt and best.json."""
+        self.save(collective=False, path=self.last.with_name("best.pt"))
+        if self.dist.is_main:
+            write_json(self.run_dir / "best.json", {**best, "frames": frames})
+
+    def save_wall_snapshots(self, wall_s: float) -> None:
+        """wall_<mark>s.pt for each mark that ``wall_s`` has passed and that has none yet."""
+        for mark in self.wall_marks:
+            snapshot = self.last.with_name(f"wall_{mark}s.pt")
+            if wall_s >= mark and not snapshot.exists():
+                self.save(collective=False, path=snapshot)
+
+    def save_warm_start(self) -> None:
+        """After the demonstration warm start (minutes): last.pt (resume from iteration 0) and a copy of it,
+        warm_start.pt (the cloned policy before PPO, to evaluate it alone)."""
+        path = self.save()
+        if self.dist.is_main:
+            shutil.copy2(path, path.with_name("warm_start.pt"))
+
+
+def open_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, overrides: list[str] | None
+             ) -> tuple[DictConfig, Path, dict | None, dict | None]:
+    """The run-dir contract and the run's config: (cfg, run_dir, resumed checkpoint, init_from checkpoint).
+
+    Rank 0's run dir for all ranks; a new run refuses another run's dir (overwrite=true: clears it); ``resume=``
+    reads the checkpoint and merges its saved config with the command line's; the run-time config (device per
+    rank); ``init_from=`` read (before any write); rank 0 writes config.yaml."""
     run_dir = Path(D.broadcast_object(dist, str(run_dir)))  # rank 0's (torchrun: Hydra dirs may differ)
     refuse_overwrite(cfg, run_dir, remove=dist.is_main)  # every rank sees the same files: all stop, or none
     ckpt = None
@@ -265,34 +379,153 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         with open_dict(cfg):
             cfg.device = D.rank_device(cfg.get("device"), dist.local_rank, dist.world_size)
     cfg = resolve_runtime(cfg, world_size=dist.world_size)
-    make_env = make_env or load_callable(cfg.env_factory, "env_factory")
     init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.get("init_from") else None  # (before any write)
-    main = dist.is_main
-    if main:
+    if dist.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    return cfg, run_dir, ckpt, init
+
+
+def restore_progress(cfg: DictConfig, dist: D.DistContext, ckpt: dict | None, window: EpisodeWindow
+                     ) -> tuple[int, int]:
+    """(iteration, frames) of the run so far: a resumed run's counters, episode window and RNG streams (per rank
+    where the checkpoint has this many; fresh streams for ranks it lacks); a fresh run is seeded (cfg.seed + rank)."""
+    if ckpt is None:
+        seed_everything(int(cfg.seed) + dist.rank)
+        return 0, 0
+    iteration, frames = int(ckpt["iteration"]), int(ckpt["frames"])
+    if "episode_window" in ckpt:
+        window.load_state_dict(ckpt["episode_window"])
+    per_rank = ckpt.get("rng_ranks")
+    if per_rank is not None and len(per_rank) == dist.world_size:
+        set_rng_state(per_rank[dist.rank])
+    elif dist.is_main:
+        set_rng_state(ckpt["rng"])
+    else:  # resumed with more ranks than saved: fresh streams for the new ones
+        seed_everything(int(cfg.seed) + dist.rank + 1_000_003 * iteration)
+    return iteration, frames
+
+
+@dataclass
+class TrainingRun:
+    """One training process's run, set up by :func:`setup_run`: what the loop reads and updates."""
+
+    cfg: DictConfig
+    run_dir: Path
+    dist: D.DistContext
+    choices: dict  # config-group choices of the run (a resumed run keeps those it was started with)
+    iteration: int
+    frames: int
+    total_iterations: int
+    window: EpisodeWindow
+    env: object
+    actor: object
+    critic: object
+    loss: object
+    advantage: object
+    optimizer: object
+    obs_dim: int
+    action_dim: int
+    curriculum: CurriculumSchedule | None
+    validation: Validation | None
+    demo_stats: dict | None
+    log: RunLog | None = None
+    checkpoints: Checkpointer | None = None
+    collector: object = None
+    buffer: object = None
+    grad_sync: object = None
+    seq_len: int | None = None
+    wall0: float = 0.0  # wall clock of the run before this process: the resumed run's, or the warm start's
+    start: float = 0.0  # perf_counter() at the start of this process's loop
+    t_iter: float = 0.0  # perf_counter() at the end of the last iteration
+
+    def wall_s(self) -> float:
+        return self.wall0 + time.perf_counter() - self.start
+
+    def weights(self) -> dict:
+        return {"policy": self.actor.state_dict(), "value": self.critic.state_dict()}
+
+    def contents(self) -> dict:
+        """A checkpoint's entries besides the weights (and the per-rank ones, :class:`Checkpointer`)."""
+        return {"optimizer": self.optimizer.state_dict(), "frames": self.frames, "iteration": self.iteration,
+                "rng": rng_state(), "episode_window": self.window.state_dict(), "config": to_container(self.cfg),
+                "choices": self.choices, "world_size": self.dist.world_size, "obs_dim": self.obs_dim,
+                "action_dim": self.action_dim, "wall_s": self.wall_s()}
+
+    def iterate(self, data) -> dict:
+        """One iteration on the collected batch ``data``: counters, curriculum, the batch's episodes into the window,
+        the PPO update (all ranks: gradients averaged); returns the metrics row (CSV_COLUMNS, less validation)."""
+        ppo, dist, window = self.cfg.ppo, self.dist, self.window
+        batch_frames = D.sum_over_ranks(dist, int(data.numel()))  # env steps of all ranks
+        self.frames += batch_frames
+        self.iteration += 1
+        frames = self.frames
+        if self.curriculum is not None:  # --- curriculum: the next batch uses the tolerance at `frames` ---
+            self.env.base_env.set_goal_tolerance(self.curriculum(frames))
+        eps = D.gather_episodes(dist, episodes_in(data))
+        faults = fault_columns(eps.pop("fault_flags", None))
+        if eps:
+            window.add(**eps)
+        self.log.updating(frames)
+        coef = demos.guidance_coef(ppo, frames - batch_frames)
+        aux = (lambda b, c=coef: c * demos.expert_loss(self.actor, b)) if coef > 0 else None
+        stats = P.ppo_update(data, self.loss, self.advantage, self.optimizer, self.buffer, ppo,
+                             P.lr_at(ppo, frames - batch_frames), seq_len=self.seq_len, grad_sync=self.grad_sync,
+                             aux_loss=aux)
+        stats["guidance_coef"] = coef
+        stats = D.mean_over_ranks(dist, stats)
+        self.collector.update_policy_weights_()
+        now = time.perf_counter()
+        sps = batch_frames / max(now - self.t_iter, 1e-9)
+        self.t_iter = now
+        return {"iteration": self.iteration, "frames": frames, "wall_s": self.wall0 + now - self.start,
+                "env_steps_per_s": sps, "episodes": window.total, "success_rate": window.mean("success"),
+                "ever_success_rate": window.mean("ever_success"), "return_mean": window.mean("return"),
+                "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
+                "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
+                "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
+                "action_std": P.action_std(self.actor), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
+                **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
+
+    def record(self, row: dict) -> None:
+        """After an iteration: validation when due (best.pt on a better one), wall-clock snapshots, the row logged,
+        last.pt every logger.checkpoint_interval iterations (collective)."""
+        v = self.validation
+        if v is not None and v.due(self.iteration):
+            row["val_success"], row["val_return"], best = v(self.iteration)
+            if best:
+                self.checkpoints.save_best(v.best, self.frames)
+        self.checkpoints.save_wall_snapshots(row["wall_s"])
+        self.log.log(row, v.best if v is not None else None)
+        if self.iteration % int(self.cfg.logger.checkpoint_interval) == 0:
+            self.checkpoints.save()
+
+    def stop(self) -> None:
+        """The loop is over (done or interrupted): bar, collector, validation env, TensorBoard closed."""
+        if self.log is not None:
+            self.log.close()
+        if self.collector is not None:
+            self.collector.shutdown()
+        if self.validation is not None:
+            self.validation.close()
+
+
+def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_env: Callable | None = None,
+              overrides: list[str] | None = None, choices: dict | None = None) -> TrainingRun:
+    """Everything the loop needs, in this order (the RNG streams depend on it): the run dir and config
+    (:func:`open_run`), the progress so far (:func:`restore_progress`), the env (seeded per rank and iteration,
+    staggered, curriculum), the networks (init_from weights, or the demonstration warm start; broadcast from rank 0),
+    loss and optimizer (a resumed run's weights and optimizer state), validation (rank 0), RunLog, the start line,
+    the collector, the progress bar, and after a warm start its checkpoint."""
+    cfg, run_dir, ckpt, init = open_run(cfg, run_dir, dist, overrides)
+    make_env = make_env or load_callable(cfg.env_factory, "env_factory")
+    main = dist.is_main
     ppo, log = cfg.ppo, cfg.logger
     device = torch.device(cfg.device)
     fpb = int(ppo.frames_per_batch)  # per rank
     total_iterations = math.ceil(int(ppo.total_steps) / (fpb * dist.world_size))
-    rollout_steps = fpb // int(cfg.sim.num_envs)
-    seq_len = P.sequence_length(ppo, rollout_steps)
-
-    iteration, frames = 0, 0
     window = EpisodeWindow(int(log.episode_window))
-    if ckpt is not None:
-        iteration, frames = int(ckpt["iteration"]), int(ckpt["frames"])
-        if "episode_window" in ckpt:
-            window.load_state_dict(ckpt["episode_window"])
-        per_rank = ckpt.get("rng_ranks")
-        if per_rank is not None and len(per_rank) == dist.world_size:
-            set_rng_state(per_rank[dist.rank])
-        elif dist.is_main:
-            set_rng_state(ckpt["rng"])
-        else:  # resumed with more ranks than saved: fresh streams for the new ones
-            seed_everything(int(cfg.seed) + dist.rank + 1_000_003 * iteration)
-    else:
-        seed_everything(int(cfg.seed) + dist.rank)
+    iteration, frames = restore_progress(cfg, dist, ckpt, window)
 
     env = P.make_policy_env(make_env(cfg), ppo)
     env.set_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration)  # fresh episodes after a resume, per rank
@@ -305,6 +538,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     curriculum = CurriculumSchedule.from_cfg(cfg.task)
     if curriculum is not None:
         env.base_env.set_goal_tolerance(curriculum(frames))
+
     obs_dim = int(env.observation_spec[P.policy_in_key(ppo)].shape[-1])
     action_dim = int(env.action_spec.shape[-1])
     actor = P.make_actor(obs_dim, action_dim, ppo, device)
@@ -323,40 +557,19 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     if ckpt is not None:
         load_weights(ckpt, cfg.resume, actor, critic, optimizer)
 
-    # config-group choices of the run (a resumed run keeps those it was started with)
-    run_choices = dict(ckpt.get("choices") or {}) if ckpt is not None else dict(choices or {})
-
-    ckpt_path = run_dir / "checkpoints" / "last.pt"
     # validation (logger.validate_interval): rank 0 only; the other ranks wait for it at the next gradient sync
     validation = (Validation(cfg, make_env, actor, (ckpt or {}).get("val_best"))
                   if int(log.validate_interval) > 0 and main else None)
-
-    def checkpoint(collective: bool = True, path: Path = ckpt_path) -> Path:
-        """Rank 0 writes ``path`` (last.pt; best.pt after a best validation); with K ranks (collective: all ranks
-        call) it also stores every rank's RNG state and weight digest (equal digests = the ranks hold the same
-        weights)."""
-        state = {"policy": actor.state_dict(), "value": critic.state_dict()}
-        extra = {}
-        if dist.active and collective:
-            extra["rng_ranks"] = D.gather_objects(dist, rng_state())
-            extra["rank_param_digests"] = D.gather_objects(dist, D.parameter_digest(state["policy"], state["value"]))
-        if validation is not None:
-            extra["val_best"] = validation.best
-        if not main:
-            return path
-        return save_checkpoint(path, {
-            **state, "optimizer": optimizer.state_dict(),
-            "frames": frames, "iteration": iteration, "rng": rng_state(), "episode_window": window.state_dict(),
-            "config": to_container(cfg), "choices": run_choices, "world_size": dist.world_size, **extra,
-            "obs_dim": obs_dim, "action_dim": action_dim, "wall_s": wall0 + time.perf_counter() - start})
-
-    wall_marks = sorted(int(m) for m in (log.get("checkpoint_wall_s") or []))
-    metrics_csv = MetricsCSV(run_dir / "metrics.csv", iteration if ckpt is not None else None) if log.csv and main else None
-    writer = None
-    if log.tensorboard and main:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(run_dir / "tb"), purge_step=frames + 1 if ckpt is not None else None)  # steps are frames
+    run = TrainingRun(cfg=cfg, run_dir=run_dir, dist=dist,
+                      choices=dict(ckpt.get("choices") or {}) if ckpt is not None else dict(choices or {}),
+                      iteration=iteration, frames=frames, total_iterations=total_iterations, window=window, env=env,
+                      actor=actor, critic=critic, loss=loss, advantage=advantage, optimizer=optimizer,
+                      obs_dim=obs_dim, action_dim=action_dim, curriculum=curriculum, validation=validation,
+                      demo_stats=demo_stats)
+    run.checkpoints = Checkpointer(run_dir, dist, run.weights, run.contents,
+                                   lambda: validation.best if validation is not None else None,
+                                   log.get("checkpoint_wall_s"))
+    run.log = RunLog(run_dir, log, main, iteration if ckpt is not None else None, frames, total_iterations)
 
     remaining = total_iterations - iteration
     if main:
@@ -364,113 +577,76 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         say(f"rockrl.train: run dir {run_dir} | device {cfg.device} | {cfg.sim.num_envs} envs{ranks} | "
             f"{fpb * dist.world_size} frames/iteration | iteration {iteration}/{total_iterations} | "
             f"scenario {cfg.scenario.name}")
-    buffer = P.make_minibatch_buffer(fpb, ppo, device, seq_len)
-    grad_sync = D.make_grad_sync(dist)
+    run.seq_len = P.sequence_length(ppo, fpb // int(cfg.sim.num_envs))
+    run.buffer = P.make_minibatch_buffer(fpb, ppo, device, run.seq_len)
+    run.grad_sync = D.make_grad_sync(dist)
     policy = P.collection_policy(actor, critic, ppo)
     if demos.guidance_enabled(ppo):  # the controller labels the visited states in shadow (ppo.guidance)
         policy = demos.guided_policy(policy, env.base_env, cfg)
-    collector = P.make_collector(env, policy, fpb, max(remaining, 1) * fpb, device) if remaining > 0 else None
-    from tqdm import tqdm
+    run.collector = P.make_collector(env, policy, fpb, max(remaining, 1) * fpb, device) if remaining > 0 else None
 
-    bar = tqdm(total=total_iterations * fpb * dist.world_size, initial=frames, unit="step", dynamic_ncols=True,
-               disable=not (log.progress_bar and main), file=sys.stderr, desc="collecting")
-    count_env_steps(env, lambda: bar.update(int(cfg.sim.num_envs) * dist.world_size))  # moves within an iteration
-    start = time.perf_counter()
-    # wall-clock of the run so far: the resumed run's, or the demonstration warm start's
-    wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
-    interrupted = False
-    fault_totals: dict[str, int] = {}  # fault episodes of this process's run so far, by column (the progress bar)
-    if demo_stats is not None:  # the warm start took minutes: keep it (resume from iteration 0), and a copy of
-        path = checkpoint()     # the cloned policy before PPO (checkpoints/warm_start.pt, to evaluate it alone)
-        if main:
-            shutil.copy2(path, path.with_name("warm_start.pt"))
-    try:
-        t_iter = time.perf_counter()
-        for data in collector or ():
-            batch_frames = D.sum_over_ranks(dist, int(data.numel()))  # env steps of all ranks
-            frames += batch_frames
-            iteration += 1
-            if curriculum is not None:  # --- curriculum: the next batch uses the tolerance at `frames` ---
-                env.base_env.set_goal_tolerance(curriculum(frames))
-            eps = D.gather_episodes(dist, episodes_in(data))
-            faults = fault_columns(eps.pop("fault_flags", None))
-            for k, v in faults.items():
-                fault_totals[k] = fault_totals.get(k, 0) + v
-            if eps:
-                window.add(**eps)
-            bar.n = frames
-            bar.set_description_str("PPO update")
-            coef = demos.guidance_coef(ppo, frames - batch_frames)
-            aux = (lambda b, c=coef: c * demos.expert_loss(actor, b)) if coef > 0 else None
-            stats = P.ppo_update(data, loss, advantage, optimizer, buffer, ppo, P.lr_at(ppo, frames - batch_frames),
-                                 seq_len=seq_len, grad_sync=grad_sync, aux_loss=aux)
-            stats["guidance_coef"] = coef
-            stats = D.mean_over_ranks(dist, stats)
-            collector.update_policy_weights_()
-            now = time.perf_counter()
-            sps = batch_frames / max(now - t_iter, 1e-9)
-            t_iter = now
-            row = {"iteration": iteration, "frames": frames, "wall_s": wall0 + now - start, "env_steps_per_s": sps,
-                   "episodes": window.total, "success_rate": window.mean("success"),
-                   "ever_success_rate": window.mean("ever_success"), "return_mean": window.mean("return"),
-                   "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
-                   "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
-                   "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
-                   "action_std": P.action_std(actor), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
-                   **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
-            if validation is not None and validation.due(iteration):
-                row["val_success"], row["val_return"], best = validation(iteration)
-                if best:
-                    checkpoint(collective=False, path=ckpt_path.with_name("best.pt"))
-                    write_json(run_dir / "best.json", {**validation.best, "frames": frames})
-            for mark in wall_marks:  # logger.checkpoint_wall_s: a snapshot once the run's wall clock passes each mark
-                snapshot = ckpt_path.with_name(f"wall_{mark}s.pt")
-                if row["wall_s"] >= mark and not snapshot.exists():
-                    checkpoint(collective=False, path=snapshot)
-            if iteration % int(log.log_interval) == 0 or iteration == total_iterations:
-                if metrics_csv:
-                    metrics_csv.write(row)
-                if writer:
-                    for k, v in row.items():
-                        if k not in ("iteration", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
-                            writer.add_scalar(f"train/{k}", v, frames)
-            bar.n = frames  # (the per-step updates counted this rank's steps x ranks)
-            bar.set_description_str("collecting", refresh=False)
-            val = {"val": f"{validation.best['success']:.2f}@{validation.best['iteration']}"} if validation else {}
-            bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}",
-                            **val, **fault_postfix(fault_totals))
-            if iteration % int(log.checkpoint_interval) == 0:
-                checkpoint()
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        bar.close()
-        if collector is not None:
-            collector.shutdown()
-        if validation is not None:
-            validation.close()
-        if writer:
-            writer.close()
-    path = checkpoint(collective=not interrupted)  # after Ctrl-C the other ranks may be gone
+    run.log.open_bar(env, total_iterations * fpb * dist.world_size, frames, int(cfg.sim.num_envs) * dist.world_size)
+    run.start = time.perf_counter()
+    run.wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
+    if demo_stats is not None:
+        run.checkpoints.save_warm_start()
+    run.t_iter = time.perf_counter()
+    return run
+
+
+def finish(run: TrainingRun, interrupted: bool) -> dict:
+    """The last checkpoint (after Ctrl-C: rank 0's alone, then exit 130), plots, the closing lines; the summary."""
+    path = run.checkpoints.save(collective=not interrupted)  # after Ctrl-C the other ranks may be gone
+    main, run_dir, window = run.dist.is_main, run.run_dir, run.window
     if interrupted:
         if main:
-            say(f"interrupted at iteration {iteration}: checkpoint {path} (continue with resume={run_dir})")
-        env.close()
+            say(f"interrupted at iteration {run.iteration}: checkpoint {path} (continue with resume={run_dir})")
+        run.env.close()
         raise SystemExit(130)
-    env.close()
-    D.shutdown(dist)
-    if log.plots and metrics_csv and (run_dir / "metrics.csv").is_file():
+    run.env.close()
+    D.shutdown(run.dist)
+    if run.cfg.logger.plots and run.log.csv and (run_dir / "metrics.csv").is_file():
         from rockrl.viz.plots import plot_training_curves
 
         plot_training_curves(run_dir / "metrics.csv", run_dir / "training_curves.png")
-    summary = {"run_dir": str(run_dir), "frames": frames, "iteration": iteration, "checkpoint": str(path),
+    summary = {"run_dir": str(run_dir), "frames": run.frames, "iteration": run.iteration, "checkpoint": str(path),
                "success_rate": window.mean("success"), "return_mean": window.mean("return"),
-               "episodes": window.total, "fault_episodes": fault_totals.get("fault_episodes", 0)}
+               "episodes": window.total, "fault_episodes": run.log.fault_totals.get("fault_episodes", 0)}
     if main:
-        say(f"done: {frames} frames, {iteration} iterations, success {summary['success_rate']:.3f} "
+        say(f"done: {run.frames} frames, {run.iteration} iterations, success {summary['success_rate']:.3f} "
             f"(last {window.size} episodes), checkpoint {path}")
         say(f"wrote {', '.join(str(run_dir / a) for a in written_artefacts(run_dir))}")
     return summary
+
+
+def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None,
+          overrides: list[str] | None = None, choices: dict | None = None) -> dict:
+    """Train PPO with ``cfg``; returns a summary dict (run_dir, frames, iteration, checkpoint, ...).
+
+    ``make_env(cfg) -> EnvBase`` defaults to cfg.env_factory (``rockrl.task.env:make_env``). ``overrides``/``choices`` are the
+    command line's (Hydra) overrides and group choices, used to resume (``cfg.resume``).
+    With ``distributed.enabled`` (and no torchrun environment) this spawns the ranks (rockrl.learn.distributed.launch)
+    and returns rank 0's summary; under torchrun each rank calls this and only rank 0 writes files.
+    Ctrl-C: a checkpoint, then SystemExit(130).
+    """
+    validate(cfg)
+    if cfg.scenario.name == "all":
+        raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
+    if D.launched_ranks() is None:
+        refuse_overwrite(cfg, run_dir)  # before spawning ranks or building anything
+    if cfg.get("distributed") is not None and cfg.distributed.enabled and D.launched_ranks() is None \
+            and D.nproc_from(cfg) > 1:
+        return D.launch(train, cfg, run_dir, make_env=make_env, overrides=overrides, choices=choices)
+    run = setup_run(cfg, run_dir, D.setup(cfg), make_env, overrides, choices)
+    interrupted = False
+    try:
+        for data in run.collector or ():
+            run.record(run.iterate(data))
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        run.stop()
+    return finish(run, interrupted)
 
 
 def written_artefacts(run_dir: Path) -> list[str]:
