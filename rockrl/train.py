@@ -237,8 +237,9 @@ def episodes_in(data) -> dict[str, np.ndarray]:
 # The parts of a training run, in the order train() uses them:
 #   open_run          the run-dir contract, the resumed config, the run-time config, config.yaml
 #   restore_progress  counters, episode window and RNG streams of a resumed run (seeding of a fresh one)
-#   setup_run         env, networks (init_from / demonstrations / resumed weights), optimizer, validation, RunLog,
-#                     Checkpointer and collector: a TrainingRun
+#   make_training_env the env (seeded, staggered, curriculum)
+#   make_networks     actor, critic (init_from / demonstrations / resumed weights), loss, optimizer
+#   setup_run         all of these, validation, RunLog, Checkpointer and collector: a TrainingRun
 #   TrainingRun.iterate   one iteration on a collected batch (PPO update): the metrics row
 #   TrainingRun.record    validation, wall-clock snapshots, the row logged, the periodic checkpoint
 #   finish            the last checkpoint (or the Ctrl-C one, exit 130), plots, the summary
@@ -406,6 +407,48 @@ def restore_progress(cfg: DictConfig, dist: D.DistContext, ckpt: dict | None, wi
     return iteration, frames
 
 
+def make_training_env(cfg: DictConfig, dist: D.DistContext, make_env: Callable, iteration: int, frames: int):
+    """(env, curriculum): the policy env, seeded per rank and iteration (fresh episodes after a resume), its first
+    episodes staggered (ppo.stagger_episodes), the goal tolerance of the curriculum at ``frames`` (task.curriculum)."""
+    ppo = cfg.ppo
+    env = P.make_policy_env(make_env(cfg), ppo)
+    env.set_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration)  # fresh episodes after a resume, per rank
+    if bool(ppo.get("stagger_episodes", False)):  # desynchronised first episodes (also after a resume: it resets all)
+        require(callable(getattr(env.base_env, "stagger_first_episodes", None)), "ppo.stagger_episodes",
+                f"the env ({type(env.base_env).__name__}) has no stagger_first_episodes(generator) method")
+        env.base_env.stagger_first_episodes(
+            torch.Generator().manual_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration + 7_777))
+    # --- goal-tolerance curriculum (task.curriculum, off by default): set once per batch ---
+    curriculum = CurriculumSchedule.from_cfg(cfg.task)
+    if curriculum is not None:
+        env.base_env.set_goal_tolerance(curriculum(frames))
+    return env, curriculum
+
+
+def make_networks(cfg: DictConfig, run_dir: Path, dist: D.DistContext, make_env: Callable, env, obs_dim: int,
+                  action_dim: int, ckpt: dict | None, init: dict | None):
+    """(actor, critic, loss, advantage, optimizer, demo_stats): the networks for ``env``, with their first weights
+    (in this order): init_from's (fine-tuning), or the demonstration warm start (rank 0 writes demo_init.json),
+    broadcast from rank 0; the loss and optimizer; a resumed run's weights and optimizer state."""
+    ppo, device = cfg.ppo, torch.device(cfg.device)
+    actor = P.make_actor(obs_dim, action_dim, ppo, device)
+    critic = P.make_critic(obs_dim, ppo, device)
+    P.add_recurrent_primers(env, actor, critic)
+    demo_stats = None
+    if init is not None:  # fine-tune: the weights of another run (e.g. assets/policies/rockrl_ppo.pt), nothing else
+        load_weights(init, cfg.init_from, actor, critic)
+    if ckpt is None and init is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.learn.demos)
+        demo_stats = demos.warm_start(actor, critic, cfg, make_env, device)
+        if dist.is_main:
+            write_json(run_dir / "demo_init.json", demo_stats)
+    D.broadcast_parameters(dist, actor, critic)  # one initial policy for all ranks
+    loss, advantage = P.make_loss(actor, critic, ppo)
+    optimizer = P.make_optimizer(loss, ppo)
+    if ckpt is not None:
+        load_weights(ckpt, cfg.resume, actor, critic, optimizer)
+    return actor, critic, loss, advantage, optimizer, demo_stats
+
+
 @dataclass
 class TrainingRun:
     """One training process's run, set up by :func:`setup_run`: what the loop reads and updates."""
@@ -521,41 +564,16 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
     make_env = make_env or load_callable(cfg.env_factory, "env_factory")
     main = dist.is_main
     ppo, log = cfg.ppo, cfg.logger
-    device = torch.device(cfg.device)
     fpb = int(ppo.frames_per_batch)  # per rank
     total_iterations = math.ceil(int(ppo.total_steps) / (fpb * dist.world_size))
     window = EpisodeWindow(int(log.episode_window))
     iteration, frames = restore_progress(cfg, dist, ckpt, window)
 
-    env = P.make_policy_env(make_env(cfg), ppo)
-    env.set_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration)  # fresh episodes after a resume, per rank
-    if bool(ppo.get("stagger_episodes", False)):  # desynchronised first episodes (also after a resume: it resets all)
-        require(callable(getattr(env.base_env, "stagger_first_episodes", None)), "ppo.stagger_episodes",
-                f"the env ({type(env.base_env).__name__}) has no stagger_first_episodes(generator) method")
-        env.base_env.stagger_first_episodes(
-            torch.Generator().manual_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration + 7_777))
-    # --- goal-tolerance curriculum (task.curriculum, off by default): set once per batch ---
-    curriculum = CurriculumSchedule.from_cfg(cfg.task)
-    if curriculum is not None:
-        env.base_env.set_goal_tolerance(curriculum(frames))
-
+    env, curriculum = make_training_env(cfg, dist, make_env, iteration, frames)
     obs_dim = int(env.observation_spec[P.policy_in_key(ppo)].shape[-1])
     action_dim = int(env.action_spec.shape[-1])
-    actor = P.make_actor(obs_dim, action_dim, ppo, device)
-    critic = P.make_critic(obs_dim, ppo, device)
-    P.add_recurrent_primers(env, actor, critic)
-    demo_stats = None
-    if init is not None:  # fine-tune: the weights of another run (e.g. assets/policies/rockrl_ppo.pt), nothing else
-        load_weights(init, cfg.init_from, actor, critic)
-    if ckpt is None and init is None and demos.enabled(ppo):  # warm start from the scripted controller (rockrl.learn.demos)
-        demo_stats = demos.warm_start(actor, critic, cfg, make_env, device)
-        if main:
-            write_json(run_dir / "demo_init.json", demo_stats)
-    D.broadcast_parameters(dist, actor, critic)  # one initial policy for all ranks
-    loss, advantage = P.make_loss(actor, critic, ppo)
-    optimizer = P.make_optimizer(loss, ppo)
-    if ckpt is not None:
-        load_weights(ckpt, cfg.resume, actor, critic, optimizer)
+    actor, critic, loss, advantage, optimizer, demo_stats = make_networks(cfg, run_dir, dist, make_env, env, obs_dim,
+                                                                          action_dim, ckpt, init)
 
     # validation (logger.validate_interval): rank 0 only; the other ranks wait for it at the next gradient sync
     validation = (Validation(cfg, make_env, actor, (ckpt or {}).get("val_best"))
@@ -578,6 +596,7 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
             f"{fpb * dist.world_size} frames/iteration | iteration {iteration}/{total_iterations} | "
             f"scenario {cfg.scenario.name}")
     run.seq_len = P.sequence_length(ppo, fpb // int(cfg.sim.num_envs))
+    device = torch.device(cfg.device)
     run.buffer = P.make_minibatch_buffer(fpb, ppo, device, run.seq_len)
     run.grad_sync = D.make_grad_sync(dist)
     policy = P.collection_policy(actor, critic, ppo)
