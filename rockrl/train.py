@@ -311,10 +311,12 @@ class Checkpointer:
     rockrl.util.checkpoint.save_checkpoint); with K ranks a collective save (all ranks call) also stores every
     rank's RNG state and weight digest (equal digests = the ranks hold the same weights).
 
-    ``weights()`` gives {"policy", "value"} state dicts, ``contents()`` the rest of a checkpoint (rank 0 only),
-    ``val_best()`` the best validation so far (None without validation)."""
+    ``weights()`` gives {"policy", "value"} state dicts, ``contents(extra)`` the rest of a checkpoint with the
+    entries ``extra`` (per rank, best validation) in it (rank 0 only), ``val_best()`` the best validation so far
+    (None without validation)."""
 
-    def __init__(self, run_dir: Path, dist: D.DistContext, weights: Callable[[], dict], contents: Callable[[], dict],
+    def __init__(self, run_dir: Path, dist: D.DistContext, weights: Callable[[], dict],
+                 contents: Callable[[dict], dict],
                  val_best: Callable[[], dict | None] = lambda: None, wall_marks=()):
         self.run_dir, self.dist = run_dir, dist
         self.weights, self.contents, self.val_best = weights, contents, val_best
@@ -335,7 +337,7 @@ class Checkpointer:
             extra["val_best"] = best
         if not self.dist.is_main:
             return path
-        return save_checkpoint(path, {**state, **self.contents(), **extra})
+        return save_checkpoint(path, {**state, **self.contents(extra)})
 
     def save_best(self, best: dict, frames: int) -> None:
         """After a validation that beat the best so far: best.pt and best.json."""
@@ -488,11 +490,11 @@ class TrainingRun:
     def weights(self) -> dict:
         return {"policy": self.actor.state_dict(), "value": self.critic.state_dict()}
 
-    def contents(self) -> dict:
-        """A checkpoint's entries besides the weights (and the per-rank ones, :class:`Checkpointer`)."""
+    def contents(self, extra: dict) -> dict:
+        """A checkpoint's entries besides the weights, ``extra`` (:class:`Checkpointer`) among them."""
         return {"optimizer": self.optimizer.state_dict(), "frames": self.frames, "iteration": self.iteration,
                 "rng": rng_state(), "episode_window": self.window.state_dict(), "config": to_container(self.cfg),
-                "choices": self.choices, "world_size": self.dist.world_size, "obs_dim": self.obs_dim,
+                "choices": self.choices, "world_size": self.dist.world_size, **extra, "obs_dim": self.obs_dim,
                 "action_dim": self.action_dim, "wall_s": self.wall_s()}
 
     def iterate(self, data) -> dict:

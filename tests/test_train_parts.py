@@ -70,9 +70,10 @@ def checkpointer(tmp_path, dist=DistContext(), marks=(), best=None):
     net = torch.nn.Linear(2, 1)
     calls = []
 
-    def contents():
+    def contents(extra):
         calls.append(1)
-        return {"optimizer": {}, "frames": 0, "iteration": len(calls), "rng": rng_state(), "config": {}, "wall_s": 0.0}
+        return {"optimizer": {}, "frames": 0, "iteration": len(calls), "rng": rng_state(), "config": {}, **extra,
+                "wall_s": 0.0}
 
     ck = T.Checkpointer(tmp_path, dist, lambda: {"policy": net.state_dict(), "value": net.state_dict()}, contents,
                         lambda: best, marks)
