@@ -412,3 +412,27 @@ def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_que
     for k in ("hit", "normal", "overlap", "point"):
         assert np.array_equal(hits[k][hits["hit"] == 1], bare_hits[k][hits["hit"] == 1]), k
     assert np.array_equal(hits["hit"], bare_hits["hit"])
+
+
+@pytest.mark.xfail(strict=True, reason="open: the relief check is a stall-or-drive-back switch evaluated per substep, "
+                   "which under a hard push limit-cycles between ~0.4x and 3-12x relief on alternate substeps; the load "
+                   "the soil then carries presses grains through the rigid bed bottom (BENCHMARKS.md, soak)")
+def test_relief_valves_hold_the_per_substep_load_of_a_bucket_driven_into_the_ground(cfg):
+    """Boom and arm at full speed down into the bed for 4 s: in no substep may a cylinder's load (probe_max, the load
+    each substep's relief check reads) go far past its relief setting. Measured at this commit: 2.95x relief, 138 of
+    240 control steps with a substep above 1.3x."""
+    from rockrl.sim.world import PROBE_KEYS
+    w = World(cfg, device="cpu", num_envs=1)
+    w.enable_probes()
+    w.reset_all_default(rock_x=-6.0)
+    k = PROBE_KEYS.index("cylinder_load_ratio")
+    down = np.array([[-1.0, -1.0, 0.0]], np.float32) * w.machine.speed_limits.astype(np.float32)
+    worst = []
+    for _ in range(240):
+        w.q_speed_cmd.assign(down)
+        w.reset_probes()
+        w.step()
+        worst.append(float(w.probe_max.numpy()[0, k]))
+    worst = np.array(worst)
+    assert worst.max() > 0.9  # the bucket does press at relief
+    assert worst.max() < 1.3, worst.max()
