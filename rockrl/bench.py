@@ -641,19 +641,9 @@ def run_bench(cfg, task_overrides=(), choices=None) -> int:
 
 
 def _hydra_entry():
-    import hydra
+    from rockrl.config import tool_app
 
-    from rockrl.config import CONF_DIR, user_errors_exit
-
-    @hydra.main(config_path=str(CONF_DIR), config_name="bench", version_base="1.3")
-    def _main(cfg) -> None:
-        from hydra.core.hydra_config import HydraConfig
-
-        hc = HydraConfig.get()
-        with user_errors_exit():
-            run_bench(cfg, list(hc.overrides.task), dict(hc.runtime.choices))
-
-    return _main
+    return tool_app("bench", lambda cfg, hc: run_bench(cfg, list(hc.overrides.task), dict(hc.runtime.choices)))
 
 
 def main(argv=None) -> int:

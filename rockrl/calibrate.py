@@ -684,22 +684,16 @@ def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
 
 
 def _hydra_entry():
-    import hydra
+    from rockrl.config import tool_app
 
-    from rockrl.config import CONF_DIR, user_errors_exit
-
-    @hydra.main(config_path=str(CONF_DIR), config_name="calibrate", version_base="1.3")
-    def _main(cfg: DictConfig) -> None:
-        from hydra.core.hydra_config import HydraConfig
+    def run(cfg: DictConfig, hc) -> None:
         from omegaconf import open_dict
 
-        hc = HydraConfig.get()
-        with user_errors_exit():
-            with open_dict(cfg):
-                cfg._overrides = list(hc.overrides.task)
-            calibrate(cfg, Path(hc.runtime.output_dir))
+        with open_dict(cfg):
+            cfg._overrides = list(hc.overrides.task)
+        calibrate(cfg, Path(hc.runtime.output_dir))
 
-    return _main
+    return tool_app("calibrate", run)
 
 
 def main(argv: list[str] | None = None) -> None:

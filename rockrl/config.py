@@ -538,6 +538,22 @@ __all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size
 # --- command-line entry points ------------------------------------------------------------------
 
 
+def tool_app(config_name: str, run):
+    """The ``@hydra.main`` of a tool with a primary config of its own (conf/<config_name>.yaml): calls
+    ``run(cfg, hydra_config)`` (Hydra's runtime config: the task overrides, group choices, output dir) under the
+    tools' one-line user errors. Run it with ``run_cli`` or ``cli_status``."""
+    import hydra
+
+    @hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")
+    def _main(cfg) -> None:
+        from hydra.core.hydra_config import HydraConfig
+
+        with user_errors_exit():
+            run(cfg, HydraConfig.get())
+
+    return _main
+
+
 def run_cli(hydra_app, argv: list[str] | None = None) -> None:
     """Run a ``@hydra.main`` app with rockrl's error contract: user errors (bad overrides, unknown
     group options, ConfigError/AssetError/CheckpointError) print one line ``error: ...`` and exit 2.

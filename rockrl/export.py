@@ -156,16 +156,9 @@ def run_export(cfg) -> dict:
 
 
 def _hydra_entry():
-    import hydra
+    from rockrl.config import tool_app
 
-    from rockrl.config import CONF_DIR, user_errors_exit
-
-    @hydra.main(config_path=str(CONF_DIR), config_name="export", version_base="1.3")
-    def _main(cfg) -> None:
-        with user_errors_exit():
-            run_export(cfg)
-
-    return _main
+    return tool_app("export", lambda cfg, hc: run_export(cfg))
 
 
 def main(argv: list[str] | None = None) -> int:

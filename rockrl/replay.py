@@ -298,16 +298,9 @@ def run_replay(cfg) -> list[Path]:
 
 
 def _hydra_entry():
-    import hydra
+    from rockrl.config import tool_app
 
-    from rockrl.config import CONF_DIR, user_errors_exit
-
-    @hydra.main(config_path=str(CONF_DIR), config_name="replay", version_base="1.3")
-    def _main(cfg) -> None:
-        with user_errors_exit():
-            run_replay(cfg)
-
-    return _main
+    return tool_app("replay", lambda cfg, hc: run_replay(cfg))
 
 
 def main(argv: list[str] | None = None) -> int:
