@@ -50,8 +50,9 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, NUM_WALLS, active_history, bed_plane,
-                             retire_body_histories, retire_history)
+from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, HEALTH_NEIGHBOR_OVERFLOW, HEALTH_NONFINITE,
+                             HEALTH_OUT_OF_BED, HEALTH_RUNAWAY, HEALTH_SKIN_VIOLATION, NUM_WALLS, active_history,
+                             bed_plane, retire_body_histories, retire_history)
 from rockrl.sim.warp_utils import compile_notice, init_warp, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
@@ -1118,8 +1119,10 @@ def body_probe_kernel(
 # rock's. grain_put_back: a grain's centre beyond a wall or the bottom (through it by more than its radius), put back
 # in the box; neighbor_overflow: a Verlet list full (contacts dropped); skin_violation: forces at a grain more than
 # skin/2 from its list's reference (a contact may be missed). World.FATAL_FLAGS end the episode
-FAULT_KINDS = {"soil_nonfinite": 1, "soil_runaway": 2, "grain_put_back": 4, "neighbor_overflow": 8,
-               "skin_violation": 16, "rock_fault": 1 << 12, "rock_below_bed": 1 << 13, "rock_through_bucket": 1 << 14}
+FAULT_KINDS = {"soil_nonfinite": int(HEALTH_NONFINITE), "soil_runaway": int(HEALTH_RUNAWAY),
+               "grain_put_back": int(HEALTH_OUT_OF_BED), "neighbor_overflow": int(HEALTH_NEIGHBOR_OVERFLOW),
+               "skin_violation": int(HEALTH_SKIN_VIOLATION), "rock_fault": int(ROCK_FAULT),
+               "rock_below_bed": int(ROCK_BELOW_BED), "rock_through_bucket": int(ROCK_THROUGH_BUCKET)}
 
 
 def fault_kind_counts(flags) -> dict:
@@ -1195,7 +1198,7 @@ class World:
     """
 
     # health bits that end an episode (the others are diagnostics: counted, logged)
-    FATAL_FLAGS = 1 | 2 | (1 << 12) | (1 << 13)  # soil non-finite | soil runaway | rock fault | rock below the bed
+    FATAL_FLAGS = int(HEALTH_NONFINITE | HEALTH_RUNAWAY | ROCK_FAULT | ROCK_BELOW_BED)
 
     def __init__(self, cfg, device: str | None = None, num_envs: int | None = None, bed_bank=None):
         from rockrl.sim.geometry import RockSet, check_rocks_fit, make_bucket_mesh
