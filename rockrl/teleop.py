@@ -19,7 +19,7 @@ the simulator keeps up; the status line shows the achieved rate).
 The scenario defaults to ``+scenario=human`` (training conditions), one env. Each finished episode is
 written to ``<run dir>/episodes/human/episode_NNN.npz`` (``rockrl.replay`` format: per-step raw
 trajectories and the env's episode info, the same rows as agent evaluation); numbering continues after
-the files already there, so several sessions (participants) can share one run dir. At the end the
+the files already there, so several operators (one teleop run each) can share one run dir. At the end the
 human row of the scenario table is printed; ``python -m rockrl.evaluate +scenario=human`` with the same
 ``hydra.run.dir`` prints it too. ``episodes`` defaults to 10 (the paper's evaluation trials per participant).
 

@@ -1,4 +1,4 @@
-"""Test-session settings and shared measurements."""
+"""Pytest settings for the whole suite and measurements shared by its files."""
 
 import numpy as np
 import pytest

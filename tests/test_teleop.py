@@ -53,7 +53,7 @@ def test_scripted_episode_records_and_summarises(tmp_path, cfg):
     np.testing.assert_allclose(q[-1], q[17], atol=2e-3)  # released: the machine holds still
     # the recorded return is the summed reward, as agent evaluation's episode info
     assert info["return"] == pytest.approx(float(ep["step"]["reward"].sum()), rel=1e-4, abs=1e-3)
-    # a second session continues the numbering; the human row counts both episodes
+    # a second teleop run in the same dir continues the numbering; the human row counts both episodes
     saved2 = run_teleop(cfg.copy(), tmp_path, episodes=1, key_script=KeyScript([(HORIZON, {"w"})]), realtime=False)
     assert saved2[0].name == "episode_001.npz"
     rows = load_rows(tmp_path / HUMAN_EPISODE_DIR)
