@@ -92,6 +92,7 @@ class PPOConfig:
     lr_bounds: list[float] = field(default_factory=lambda: [1e-5, 1e-2])
     clip_value: bool = False
     stagger_episodes: bool = False
+    resume_burn_in: bool = False
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 

@@ -27,7 +27,7 @@ import random
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -427,6 +427,23 @@ def make_training_env(cfg: DictConfig, dist: D.DistContext, make_env: Callable, 
     return env, curriculum
 
 
+def burn_in_batches(cfg: DictConfig, env, frames_per_batch: int) -> int:
+    """Batches a resumed run collects before its first update (ppo.resume_burn_in with ppo.stagger_episodes): one
+    horizon of steps, rounded up to whole batches.
+
+    Why: a resume resets every env at once, so without it the first updates would see only the first steps of the
+    episodes, then only the next ones, ... (a policy that has learned the late phases of the task forgets them: on a
+    from-scratch H100 run the success fell from 0.3-0.5 to ~0 after each resume and took ~20 iterations to recover).
+    The staggered first episodes end at uniform steps in [1, horizon], so after one horizon every env is at a uniform
+    phase of its episode again, as in an uninterrupted run."""
+    ppo = cfg.ppo
+    if not (bool(ppo.get("resume_burn_in", False)) and bool(ppo.get("stagger_episodes", False))):
+        return 0
+    horizon = int(getattr(env.base_env, "horizon", cfg.task.horizon))
+    steps_per_env = max(1, int(frames_per_batch) // int(cfg.sim.num_envs))
+    return math.ceil(horizon / steps_per_env)
+
+
 def make_networks(cfg: DictConfig, run_dir: Path, dist: D.DistContext, make_env: Callable, env, obs_dim: int,
                   action_dim: int, ckpt: dict | None, init: dict | None):
     """(actor, critic, loss, advantage, optimizer, demo_stats): the networks for ``env``, with their first weights
@@ -483,6 +500,8 @@ class TrainingRun:
     wall0: float = 0.0  # wall clock of the run before this process: the resumed run's, or the warm start's
     start: float = 0.0  # perf_counter() at the start of this process's loop
     t_iter: float = 0.0  # perf_counter() at the end of the last iteration
+    burn_in_batches: int = 0  # batches a resumed run still collects without an update (ppo.resume_burn_in)
+    burn_in_faults: list = field(default_factory=list)  # their episodes' fault flags, for the next row
 
     def wall_s(self) -> float:
         return self.wall0 + time.perf_counter() - self.start
@@ -507,7 +526,11 @@ class TrainingRun:
         frames = self.frames
         if self.curriculum is not None:  # --- curriculum: the next batch uses the tolerance at `frames` ---
             self.env.base_env.set_goal_tolerance(self.curriculum(frames))
-        eps = D.gather_episodes(dist, episodes_in(data))
+        local = episodes_in(data)
+        if self.burn_in_faults:  # the burn-in's fault episodes are counted in the first row after it
+            local["fault_flags"] = np.concatenate([*self.burn_in_faults, local.get("fault_flags", np.zeros(0))])
+            self.burn_in_faults = []
+        eps = D.gather_episodes(dist, local)
         faults = fault_columns(eps.pop("fault_flags", None))
         if eps:
             window.add(**eps)
@@ -531,6 +554,16 @@ class TrainingRun:
                 "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
                 "action_std": P.action_std(self.actor), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
                 **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
+
+    def burn_in(self, data) -> None:
+        """A burn-in batch of a resumed run (:func:`burn_in_batches`): collected with the restored policy and not
+        trained on; its episodes are left out of the statistics (they are the early ends of the first episodes after
+        the reset, mostly failures), their faults are kept for the next row."""
+        flags = episodes_in(data).get("fault_flags")
+        if flags is not None and len(flags):
+            self.burn_in_faults.append(flags)
+        self.burn_in_batches -= 1
+        self.t_iter = time.perf_counter()  # the first update's env_steps_per_s measures its own batch
 
     def record(self, row: dict) -> None:
         """After an iteration: validation when due (best.pt on a better one), wall-clock snapshots, the row logged,
@@ -604,9 +637,14 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
     policy = P.collection_policy(actor, critic, ppo)
     if demos.guidance_enabled(ppo):  # the controller labels the visited states in shadow (ppo.guidance)
         policy = demos.guided_policy(policy, env.base_env, cfg)
-    run.collector = P.make_collector(env, policy, fpb, max(remaining, 1) * fpb, device) if remaining > 0 else None
+    run.burn_in_batches = burn_in_batches(cfg, env, fpb) if ckpt is not None and remaining > 0 else 0
+    run.collector = (P.make_collector(env, policy, fpb, (max(remaining, 1) + run.burn_in_batches) * fpb, device)
+                     if remaining > 0 else None)
 
     run.log.open_bar(env, total_iterations * fpb * dist.world_size, frames, int(cfg.sim.num_envs) * dist.world_size)
+    if run.burn_in_batches and main:
+        say(f"resumed: {run.burn_in_batches} batches of burn-in with the restored policy before the first update "
+            f"(ppo.resume_burn_in; they are not trained on)")
     run.start = time.perf_counter()
     run.wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     if demo_stats is not None:
@@ -662,6 +700,9 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
     interrupted = False
     try:
         for data in run.collector or ():
+            if run.burn_in_batches:  # a resumed run's first batches: spread the episode phases, no update
+                run.burn_in(data)
+                continue
             run.record(run.iterate(data))
     except KeyboardInterrupt:
         interrupted = True

@@ -384,6 +384,43 @@ def test_evaluate_cli_errors_are_one_line(conf_dir, tmp_path, capsys, monkeypatc
         assert exc.value.code == 2 and len(err) == 1 and err[0].startswith(expected), err
 
 
+@pytest.mark.parametrize("burn_in", [True, False])
+def test_resumed_staggered_run_burns_in_one_horizon_before_its_first_update(conf_dir, tmp_path, monkeypatch, burn_in):
+    """A resume resets every env at once; with ppo.resume_burn_in the restored policy first collects one horizon
+    (not trained on), so the first update after the resume sees episodes at spread phases again, as before it."""
+    run = tmp_path / "run"
+    small = [a for a in SMALL if not a.startswith(("task.horizon", "ppo.steps_per_env", "ppo.minibatch_size"))]
+    args = [*small, "task.horizon=40", "ppo.steps_per_env=10", "ppo.minibatch_size=10", "ppo.stagger_episodes=true",
+            f"ppo.resume_burn_in={str(burn_in).lower()}"]
+    T.main(["--config-dir", str(conf_dir), *args, "ppo.total_steps=120", f"hydra.run.dir={run}"])
+    phases, updates = [], []
+    real_update = P.ppo_update
+
+    def spy(data, *a, **kw):  # the env's step counters (episode phases) when the update runs
+        phases.append(spy.env.t.clone())
+        updates.append(int(data.numel()))
+        return real_update(data, *a, **kw)
+
+    real_make = T.make_training_env
+
+    def make(*a, **kw):
+        env, cur = real_make(*a, **kw)
+        spy.env = env.base_env
+        return env, cur
+
+    monkeypatch.setattr(P, "ppo_update", spy)
+    monkeypatch.setattr(T, "make_training_env", make)
+    T.main(["--config-dir", str(conf_dir), f"resume={run}", "ppo.total_steps=160", f"hydra.run.dir={tmp_path / 'o'}"])
+    assert load_checkpoint(run)["frames"] == 160 and len(updates) == 2  # burn-in batches are not training frames
+    first = phases[0]
+    if burn_in:  # 4 batches of 10 steps = one horizon of 40 before the update: phases past the first batch's 10
+        assert int(first.max()) > 10
+    else:  # every env reset at the resume: the first update sees only its first 10 steps
+        assert int(first.max()) <= 10
+    rows = read_csv(run / "metrics.csv")  # 2 envs x 10 steps = 20 frames per iteration: 6, then 2 more
+    assert [int(r["iteration"]) for r in rows] == list(range(1, 9))
+
+
 def test_real_env_train_resume_evaluate_smoke(tmp_path):
     """The README's two commands, shortened: the real RockCaptureEnv with sim=ci on CPU."""
     run = tmp_path / "smoke"

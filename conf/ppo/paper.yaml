@@ -37,6 +37,7 @@ desired_kl: 0.01              # KL target of lr_schedule=adaptive_kl: lr/1.5 abo
 lr_bounds: [1.0e-5, 1.0e-2]   # the range adaptive_kl keeps the lr in (rsl_rl's)
 clip_value: false             # true: clipped value loss (value within clip_epsilon of the rollout's, rsl_rl)
 stagger_episodes: false       # true: training envs' first episodes end at random steps in [1, horizon] (desynchronised)
+resume_burn_in: false         # true (with stagger_episodes): a resumed run first collects one horizon without updates
 # Beyond the paper (rockrl.learn.demos): start PPO from a behaviour-cloned copy of the scripted controller
 # (cfg.teacher_policy), rolled in an env of its own before the first iteration. Off = the paper.
 demo_init:

@@ -29,6 +29,7 @@ minibatch_size: null
 num_minibatches: 4
 steps_per_env: 24             # 0.4 s at 60 Hz; stagger_episodes spreads the episodes' phases over the batch
 stagger_episodes: true        # first episodes end at uniform steps in [1, 500]: no synchronised resets
+resume_burn_in: true          # a resume resets all envs: one horizon (21 batches) without updates spreads them again
 reward_scale: 0.1
 log_std_init: 0.0             # std 1 of the [-1, 1] action range (rsl_rl init_noise_std 1)
 total_steps: 30000000         # ~20-25 min on one H100 at 20-25k env steps/s (stop earlier with Ctrl-C: last.pt)
