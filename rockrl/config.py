@@ -24,6 +24,7 @@ from typing import Optional
 from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
+from rockrl.util.tracking import tracker_names
 from rockrl.util.errors import ConfigError, require
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
@@ -160,6 +161,18 @@ class RandomizationConfig:
 
 
 @dataclass
+class WandbConfig:
+    project: str = "rockrl"
+    entity: Optional[str] = None
+    offline: bool = False
+
+
+@dataclass
+class MLflowConfig:
+    tracking_uri: Optional[str] = None
+
+
+@dataclass
 class LoggerConfig:
     name: str = "default"
     csv: bool = True
@@ -174,6 +187,9 @@ class LoggerConfig:
     validate_envs: int = 16
     validate_episodes: int = 16
     validate_seed: int = 1_000_000
+    trackers: list[str] = field(default_factory=list)
+    wandb: WandbConfig = field(default_factory=WandbConfig)
+    mlflow: MLflowConfig = field(default_factory=MLflowConfig)
 
 
 @dataclass
@@ -343,6 +359,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(lg.validate_episodes % lg.validate_envs == 0, "logger.validate_episodes",
             f"must be a multiple of logger.validate_envs={lg.validate_envs} (whole batches of episodes)",
             lg.validate_episodes)
+    tracker_names(cfg.logger)  # W&B / MLflow: known, installed, MLflow's store named
 
     if "scenario" in typed:
         s = typed["scenario"]

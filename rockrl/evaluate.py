@@ -57,6 +57,7 @@ from rockrl.util.errors import CheckpointError, require
 from rockrl.util.jsonio import write_json
 from rockrl.viz.plots import plot_episode
 from rockrl.util.stats import mean_std, wilson_interval
+from rockrl.util.tracking import Trackers
 
 RECORD_ENVS = 4  # envs whose per-step trajectories are recorded for the figures
 # the trained policy shipped with the repo (weights + the config it was trained with): evaluated when no
@@ -308,9 +309,33 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
     table = format_table(results)
     (run_dir / "eval_table.md").write_text(table + "\n")
     write_json(run_dir / "eval.json", report)  # strict JSON: null where a figure has no value (NaN)
+    if scenarios:
+        send_to_trackers(scenarios[0][1].logger, run_dir, report, results)
     say(table, file=sys.stdout)
     say(f"wrote {', '.join(written_artefacts(report, run_dir))}")
     return report
+
+
+def send_to_trackers(log_cfg, run_dir: Path, report: dict, results: dict) -> None:
+    """logger.trackers (W&B, MLflow; rockrl.util.tracking): each scenario's figures as ``eval/<scenario>/<controller>/
+    <figure>``, the report's config, and each scenario's video (video=true) as ``video/<scenario>``."""
+    trackers = Trackers(log_cfg, run_dir, run_dir.name)
+    if not trackers:
+        return
+    trackers.log_config({"checkpoint": report.get("checkpoint"), **report.get("config", {})})
+    for name, by_ctrl in results.items():
+        for ctrl, summary in by_ctrl.items():
+            trackers.log_row(summary, step=0, prefix=f"eval/{name}/{ctrl}")
+            video = summary.get("video") or {}
+            if video.get("gif"):
+                import imageio.v3 as iio
+
+                frames = iio.imread(video["gif"], index=None)[..., :3]
+                try:
+                    trackers.log_video(f"video/{name}", frames, fps=30)
+                except ImportError as exc:  # W&B encodes videos with moviepy (the rockrl[tracking] extra has it)
+                    say(f"rockrl.evaluate: video/{name} not sent to the trackers: {str(exc).splitlines()[0]}")
+    trackers.close()
 
 
 def say_episode_count(name: str, episodes: int, num_envs: int) -> None:

@@ -48,6 +48,7 @@ from rockrl.util.errors import CheckpointError, ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.task.reward import CurriculumSchedule
 from rockrl.util.stats import EpisodeWindow
+from rockrl.util.tracking import Trackers
 from rockrl.sim.world import FAULT_KINDS, fault_kind_counts
 
 # simulator faults (rockrl.sim.world.FAULT_KINDS): per iteration, the episodes that ended in it with a fault of each
@@ -252,8 +253,10 @@ class RunLog:
     every iteration (the files get every logger.log_interval-th row and the last)."""
 
     def __init__(self, run_dir: Path, log: DictConfig, main: bool, resumed_at: int | None, frames: int,
-                 total_iterations: int):
+                 total_iterations: int, tracker_state: dict | None = None):
         self.interval, self.total_iterations = int(log.log_interval), total_iterations
+        # W&B / MLflow beside the files (logger.trackers; rank 0): the same rows, the config once per run
+        self.trackers = Trackers(log, run_dir, run_dir.name, tracker_state) if main else None
         self.show_bar = bool(log.progress_bar and main)
         self.csv = MetricsCSV(run_dir / "metrics.csv", resumed_at) if log.csv and main else None
         self.writer = None
@@ -290,6 +293,8 @@ class RunLog:
                 for k, v in row.items():
                     if k not in ("iteration", "frames") and isinstance(v, (int, float)) and math.isfinite(v):
                         self.writer.add_scalar(f"train/{k}", v, frames)
+            if self.trackers:
+                self.trackers.log_row(row, frames)
         if self.bar is None:
             return
         self.bar.n = frames  # (the per-step updates counted this rank's steps x ranks)
@@ -303,6 +308,8 @@ class RunLog:
             self.bar.close()
         if self.writer:
             self.writer.close()
+        if self.trackers:
+            self.trackers.close()
 
 
 class Checkpointer:
@@ -514,7 +521,9 @@ class TrainingRun:
         return {"optimizer": self.optimizer.state_dict(), "frames": self.frames, "iteration": self.iteration,
                 "rng": rng_state(), "episode_window": self.window.state_dict(), "config": to_container(self.cfg),
                 "choices": self.choices, "world_size": self.dist.world_size, **extra, "obs_dim": self.obs_dim,
-                "action_dim": self.action_dim, "wall_s": self.wall_s()}
+                "action_dim": self.action_dim, "wall_s": self.wall_s(),
+                "trackers": self.log.trackers.state_dict() if self.log is not None and self.log.trackers is not None
+                else {}}
 
     def iterate(self, data) -> dict:
         """One iteration on the collected batch ``data``: counters, curriculum, the batch's episodes into the window,
@@ -622,7 +631,10 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
     run.checkpoints = Checkpointer(run_dir, dist, run.weights, run.contents,
                                    lambda: validation.best if validation is not None else None,
                                    log.get("checkpoint_wall_s"))
-    run.log = RunLog(run_dir, log, main, iteration if ckpt is not None else None, frames, total_iterations)
+    run.log = RunLog(run_dir, log, main, iteration if ckpt is not None else None, frames, total_iterations,
+                     (ckpt or {}).get("trackers"))
+    if run.log.trackers and ckpt is None:
+        run.log.trackers.log_config(to_container(cfg))
 
     remaining = total_iterations - iteration
     if main:

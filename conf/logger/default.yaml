@@ -2,6 +2,15 @@
 name: default
 csv: true                 # metrics.csv, one row per logged iteration (appended on resume)
 tensorboard: true         # tb/ event files: tensorboard --logdir outputs
+# Experiment trackers beside them (rockrl.util.tracking, TorchRL's loggers; pip install rockrl[tracking]): [wandb],
+# [mlflow] or both. They get the same rows, the config, and from rockrl.evaluate the scenario table and videos.
+trackers: []
+wandb:
+  project: rockrl
+  entity: null            # your W&B team or user (null: your default)
+  offline: false          # true: no network; `wandb sync <run dir>/wandb/offline-run-*` later
+mlflow:
+  tracking_uri: null      # an MLflow server (http://host:5000) or database (sqlite:///mlflow.db); null: $MLFLOW_TRACKING_URI
 log_interval: 1           # iterations between log rows
 checkpoint_interval: 10   # iterations between checkpoints/last.pt (also written at the end and on Ctrl-C)
 checkpoint_wall_s: []     # wall-clock marks (s, cumulative over resumes): checkpoints/wall_<s>s.pt once each is passed,
