@@ -130,6 +130,7 @@ class TaskConfig:
     rock_thrown_speed: float = 4.0
     action_scale: list[float] = field(default_factory=lambda: [0.3, 0.3, 0.2])
     failure_penalty: float = 0.0
+    observation: str = "paper"
     cabin_radius: float = 4.0
     energy: str = "literal"
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)

@@ -38,16 +38,17 @@ from rockrl.util.errors import ConfigError, RockRLError, require
 class DeployedController(nn.Module):
     """raw observation -> (action in [-1, 1], cylinder speed in m/s): normalise, MLP mean, clip, scale."""
 
-    def __init__(self, mlp: nn.Module, obs_lo: np.ndarray, obs_hi: np.ndarray, action_scale):
+    def __init__(self, mlp: nn.Module, obs_lo: np.ndarray, obs_hi: np.ndarray, action_scale, relative: bool = False):
         super().__init__()
         self.mlp = mlp
+        self.relative = bool(relative)  # task.observation=relative: the relative positions appended
         self.register_buffer("obs_lo", torch.as_tensor(obs_lo, dtype=torch.float32))
         self.register_buffer("obs_hi", torch.as_tensor(obs_hi, dtype=torch.float32))
         self.register_buffer("action_scale", torch.as_tensor(list(action_scale), dtype=torch.float32))
 
     def normalise(self, observation: torch.Tensor) -> torch.Tensor:
         """Raw o_t -> the policy's [-1, 1] input, as the env computes it (rockrl.task.env.normalise_observation)."""
-        return normalise_observation(observation, self.obs_lo, self.obs_hi)
+        return normalise_observation(observation, self.obs_lo, self.obs_hi, self.relative)
 
     def forward(self, observation: torch.Tensor):
         action = self.mlp(self.normalise(observation)).clamp(-1.0, 1.0)
@@ -76,7 +77,8 @@ def load_controller(checkpoint: str | Path) -> tuple[DeployedController, object,
     actor = load_policy(checkpoint, int(ckpt.get("obs_dim") or 17), int(ckpt.get("action_dim") or 3), "cpu", ckpt)
     lo, hi = observation_bounds(ExcavatorParams.from_cfg(from_container(cfg["machine"])))
     scale = cfg["task"].get("action_scale", [0.3, 0.3, 0.2])
-    return DeployedController(mean_network(actor), lo, hi, scale).eval(), actor, ckpt
+    relative = cfg["task"].get("observation", "paper") == "relative"
+    return DeployedController(mean_network(actor), lo, hi, scale, relative).eval(), actor, ckpt
 
 
 def sample_observations(lo: np.ndarray, hi: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
@@ -109,7 +111,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path, samples: int = 4096, at
                       dynamo=True, external_data=False, verbose=False)
     model = onnx.load(str(tmp))
     meta = {"obs_lo": controller.obs_lo.tolist(), "obs_hi": controller.obs_hi.tolist(),
-            "action_scale": controller.action_scale.tolist(), "frames": int(ckpt.get("frames", 0)),
+            "action_scale": controller.action_scale.tolist(), "relative_observation": controller.relative, "frames": int(ckpt.get("frames", 0)),
             "source": str(checkpoint)}
     for k, v in meta.items():
         model.metadata_props.add(key=k, value=json.dumps(v))

@@ -303,3 +303,41 @@ def test_two_ranks_stay_in_sync_with_adaptive_kl_and_separate_clipping(tmp_path,
     digests = ck["rank_param_digests"]
     assert digests[0] == digests[1] == D.parameter_digest(ck["policy"], ck["value"])
     assert ck["optimizer"]["param_groups"][0]["lr"] != 1e-3  # it did adapt
+
+
+# ---- task.observation=relative --------------------------------------------------------------------------------
+
+
+def test_relative_observation_appends_rock_to_goal_and_bucket_to_rock_in_metres():
+    from rockrl.task.env import RELATIVE_RANGE, normalise_observation
+
+    lo, hi = torch.zeros(17), torch.ones(17) * 10.0
+    x = torch.full((2, 17), 5.0)
+    x[0, 9:15] = torch.tensor([3.0, 2.0, 4.0, 1.0, 4.5, 0.2])  # bucket, rock, goal (x, z)
+    x[1, 11] = 9.0  # rock 4 m from the goal in x: clipped
+    out = normalise_observation(x, lo, hi, relative=True)
+    assert out.shape == (2, 21)
+    torch.testing.assert_close(out[:, :17], normalise_observation(x, lo, hi))  # the paper's entries unchanged
+    torch.testing.assert_close(out[0, 17:], torch.tensor([-0.5, 0.8, -1.0, 1.0]) / RELATIVE_RANGE)
+    assert out[1, 17] == 1.0  # (9 - 5) / 2 clipped to 1
+
+
+def test_real_env_with_relative_observation_has_21_entries_the_controller_and_export_agree():
+    from rockrl.export import DeployedController
+    from rockrl.task.scripted import ScriptedCapturePolicy
+
+    env = _real_env(["task.horizon=5", "task.observation=relative"], n=2)
+    assert env.observation_spec["observation"].shape[-1] == 21
+    td = env.reset()
+    raw = td["raw"]
+    torch.testing.assert_close(td["observation"][:, 17:19], ((raw["rock_pos"] - raw["goal"]) / 2.0).clamp(-1, 1))
+    torch.testing.assert_close(td["observation"][:, 19:21], ((raw["bucket_pos"] - raw["rock_pos"]) / 2.0).clamp(-1, 1))
+    x = torch.cat([raw[k] for k in ("q", "q_speed", "cylinder_force", "bucket_pos", "rock_pos", "goal", "pitch",
+                                    "roll")], dim=-1)
+    deployed = DeployedController(torch.nn.Identity(), env.obs_lo.numpy(), env.obs_hi.numpy(), [0.3, 0.3, 0.2],
+                                  relative=True)
+    torch.testing.assert_close(deployed.normalise(x), td["observation"])
+    policy = ScriptedCapturePolicy(env)  # reads the paper's 17 entries of the longer observation
+    assert policy(td)["action"].shape == (2, 3)
+    with pytest.raises(ConfigError, match="task.observation"):
+        _real_env(["task.observation=absolute"], n=1)

@@ -119,6 +119,10 @@ class RockCaptureEnv(EnvBase):
         dev = self.device
         m = world.machine
         self.action_scale = torch.tensor([float(s) for s in scale], device=dev)
+        observation = str(cfg_get(task, "observation", "paper"))  # (configs saved before the option: the paper's)
+        require(observation in OBSERVATIONS, "task.observation", f"must be one of {', '.join(OBSERVATIONS)}",
+                observation)
+        self.relative_obs = observation == "relative"
         lo, hi = observation_bounds(m)
         self.obs_lo = torch.tensor(lo, dtype=torch.float32, device=dev)
         self.obs_hi = torch.tensor(hi, dtype=torch.float32, device=dev)
@@ -167,7 +171,7 @@ class RockCaptureEnv(EnvBase):
         shape = (N,)
         unb = lambda k=1: Unbounded(shape=(N, k), device=dev)  # noqa: E731
         self.observation_spec = Composite(
-            observation=Bounded(-1.0, 1.0, shape=(N, 17), device=dev),
+            observation=Bounded(-1.0, 1.0, shape=(N, observation_size(self.relative_obs)), device=dev),
             raw=Composite({k: unb(n) for k, n in RAW_KEYS.items()}, shape=shape, device=dev),
             reward_terms=Composite({k: unb() for k in TERM_NAMES}, shape=shape, device=dev),
             episode=Composite({k: unb() for k in EPISODE_KEYS}, shape=shape, device=dev),
@@ -220,7 +224,7 @@ class RockCaptureEnv(EnvBase):
     def normalise(self, raw: dict) -> torch.Tensor:
         x = torch.cat([raw["q"], raw["q_speed"], raw["cylinder_force"], raw["bucket_pos"], raw["rock_pos"],
                        raw["goal"], raw["pitch"], raw["roll"]], dim=-1)
-        return normalise_observation(x, self.obs_lo, self.obs_hi)
+        return normalise_observation(x, self.obs_lo, self.obs_hi, self.relative_obs)
 
     def _episode_td(self, success=None, done=None, fault=None) -> TensorDict:
         N, dev = self.num_envs, self.device
@@ -403,10 +407,25 @@ class RockCaptureEnv(EnvBase):
         return out
 
 
-def normalise_observation(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """Raw o_t (SI units, the module table) -> the policy's input: 2 (x - lo) / (hi - lo) - 1, clipped to [-1, 1].
-    The env and the exported controller (rockrl.export) both use it."""
-    return (2.0 * (x - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0)
+OBSERVATIONS = ("paper", "relative")  # task.observation
+RELATIVE_RANGE = 2.0  # m: task.observation=relative maps the relative positions' +-2 m to +-1 (clipped)
+
+
+def observation_size(relative: bool) -> int:
+    """Entries of the policy's observation: the paper's 17, plus 4 with task.observation=relative."""
+    return 21 if relative else 17
+
+
+def normalise_observation(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, relative: bool = False) -> torch.Tensor:
+    """Raw o_t (SI units, the module table: 17 entries) -> the policy's input: 2 (x - lo) / (hi - lo) - 1, clipped to
+    [-1, 1]. ``relative`` (task.observation=relative) appends rock CoM - goal and bucket centre - rock CoM (x, z; m)
+    over +-RELATIVE_RANGE, clipped: the box of the paper's normalisation is 12 m wide, so the goal tolerance of 0.2 m
+    is 0.03 of the input range there and 0.1 here. The env and the exported controller (rockrl.export) both use it."""
+    out = (2.0 * (x - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0)
+    if not relative:
+        return out
+    rel = torch.cat([x[..., 11:13] - x[..., 13:15], x[..., 9:11] - x[..., 11:13]], dim=-1) / RELATIVE_RANGE
+    return torch.cat([out, rel.clamp(-1.0, 1.0)], dim=-1)
 
 
 def observation_bounds(machine) -> tuple[np.ndarray, np.ndarray]:

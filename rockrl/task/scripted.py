@@ -224,6 +224,7 @@ class ScriptedCapturePolicy:
             self.phase[np.asarray(mask, dtype=bool).reshape(-1)] = APPROACH
 
     def denormalise(self, obs: np.ndarray) -> np.ndarray:
+        obs = obs[..., :len(self.lo)]  # the paper's 17 entries (task.observation=relative appends 4)
         return self.lo + (obs + 1.0) * 0.5 * (self.hi - self.lo)
 
     def _track(self, q, tip_w, alpha_w, pitch, **kw) -> np.ndarray:
@@ -245,10 +246,11 @@ class ScriptedCapturePolicy:
         replaces it from the pose)."""
 
     def act_numpy(self, obs: np.ndarray) -> np.ndarray:
-        """Actions (n, 3) for observations (n, 17), all envs at once: each env's phase picks its tracking
+        """Actions (n, 3) for observations (n, 17 or more: the paper's entries come first), all envs at once: each env's phase picks its tracking
         command (tip target, bucket angle, gains) and its transition test; an env changes phase at most once
         per call, and runs the new phase's command from the next call on."""
-        raw = self.denormalise(np.asarray(obs, dtype=float).reshape(-1, 17))
+        obs = np.asarray(obs, dtype=float)
+        raw = self.denormalise(obs.reshape(-1, obs.shape[-1]))
         n = raw.shape[0]
         s, r = self.surface_z, self.rock_r
         g = self.pose(raw)
