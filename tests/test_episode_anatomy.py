@@ -1,0 +1,33 @@
+"""scripts/episode_anatomy.py: one row per env of a deterministic episode, consistent with the env's own episode
+info (CPU, sim=ci, the shipped policy, 5 steps)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from scripts_loader import load_script
+
+
+def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, capsys):
+    anatomy = load_script("episode_anatomy")
+    out = tmp_path / "anatomy.json"
+    rows = anatomy.main(["sim=ci", "device=cpu", "sim.num_envs=2", "task.horizon=5", "task.delta_prox=50.0",
+                         "task.curriculum.start_delta_prox=50.0",
+                         f"out={out}"])
+    assert [r["env"] for r in rows] == [0, 1]
+    for r in rows:  # a 50 m tolerance: the rock is "near the goal" on every step, and succeeds
+        assert r["success"] and (r["first_near_goal"], r["last_near_goal"], r["steps_near_goal"]) == (1, 5, 5)
+        assert r["thrown_at"] is None and len(r["rock_offset_xz"]) == 2 and r["rock_to_bucket"] >= 0
+        assert all(0.0 <= f <= 1.0 for f in r["saturated"])
+    assert json.loads(out.read_text())["rows"] == rows
+    assert "success 2/2" in capsys.readouterr().out
+
+
+def test_anatomy_bad_checkpoint_is_one_line(tmp_path, capsys):
+    anatomy = load_script("episode_anatomy")
+    with pytest.raises(SystemExit) as exc:
+        anatomy.main(["sim=ci", "device=cpu", f"checkpoint={tmp_path / 'none.pt'}"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert exc.value.code == 2 and len(err) == 1 and "none.pt" in err[0]
