@@ -38,8 +38,9 @@ import numpy as np
 import warp as wp
 from omegaconf import DictConfig, OmegaConf
 
+from rockrl.config import CONF_DIR
 from rockrl.util.console import say
-from rockrl.util.errors import require
+from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
 from rockrl.sim.dem import SoilDEM, velocity_update
@@ -276,17 +277,34 @@ def slab_sphere_volume(z_centre, radius, z_lo: float, z_hi: float) -> np.ndarray
 # --------------------------------------------------------------------------------------------------
 # tests
 # --------------------------------------------------------------------------------------------------
-def direct_shear(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 0) -> dict:
-    """Direct shear at each of ``cfg.normal_stresses_pa`` (one env each); Mohr-Coulomb fit of the peaks."""
-    L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
+def shear_levels(cfg) -> list[float]:
+    """The normal stresses (Pa) of a direct-shear config, checked."""
     levels = [float(s) for s in cfg.normal_stresses_pa]
     require(len(levels) >= 3, "shear.normal_stresses_pa", "needs >= 3 values for a Mohr-Coulomb fit", levels)
     require(min(levels) > 0, "shear.normal_stresses_pa", "must be > 0", levels)
-    replicates = int(cfg.get("replicates", 1))
-    require(replicates >= 1, "shear.replicates", "must be >= 1", replicates)
-    stresses = levels * replicates  # one env (own specimen, own seed) per normal stress and replicate
+    return levels
+
+
+def mohr_coulomb(sigma, tau) -> tuple[float, float, float]:
+    """Least-squares line tau = c + sigma tan(phi) (Pa): returns (phi rad, c Pa, r^2)."""
+    sigma, tau = np.asarray(sigma, float), np.asarray(tau, float)
+    slope, intercept = np.polyfit(sigma, tau, 1)
+    ss_res = float(((tau - (slope * sigma + intercept)) ** 2).sum())
+    ss_tot = float(((tau - tau.mean()) ** 2).sum())
+    return float(math.atan(slope)), float(intercept), 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
+
+
+def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str,
+              friction_scale=None, cohesion_scale=None) -> dict:
+    """Shear the prepared specimens ``spec`` (one env each, normal stress ``stresses[k]`` Pa for env k).
+
+    ``friction_scale`` / ``cohesion_scale`` (num_envs,): SoilDEM's per-env multipliers of the soil-soil
+    friction and cohesion force (the split box and lid are soil spheres, so they scale too, as when the
+    particle value itself changes); None = 1. Returns per-env peak and residual stresses (Pa) and curves.
+    """
+    L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
     e = len(stresses)
-    spec = prepare_specimen(material, sim_cfg, L, W, H, [seed + k for k in range(e)], device)
+    require(spec["pos"].shape[0] == e, "shear", "one specimen per normal stress", spec["pos"].shape[0])
     r = material.particle_radius
     gap = 0.5 * r  # between lower and upper frame: no frame-frame contact, no grain escapes
     clear = max(0.25 * r, 2.0 * material.cohesion_gap)  # lid to frame
@@ -307,6 +325,10 @@ def direct_shear(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 
     box = {"x_min": -1.0, "x_max": L + u_max + 1.0, "y_half_width": 0.5 * W + 1.0, "z_bottom": -1.0,
            "height": 2.0 * H + 2.0}
     rig = Rig(material, pos, rad, group, box, sim_cfg, device, gravity=(0.0, 0.0, 0.0))
+    if friction_scale is not None:
+        rig.dem.friction_scale.assign(np.asarray(friction_scale, np.float32))
+    if cohesion_scale is not None:
+        rig.dem.cohesion_scale.assign(np.asarray(cohesion_scale, np.float32))
     area0 = L * W
     k_specimen = material.youngs_modulus * area0 / H
     rig.servo_time = float(cfg.servo_time)
@@ -357,32 +379,42 @@ def direct_shear(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 
     tau_s = np.stack([np.convolve(tau[:, j], kern, mode="valid") for j in range(e)], axis=1)
     sig_s = np.stack([np.convolve(sigma[:, j], kern, mode="valid") for j in range(e)], axis=1)
     ipk = tau_s.argmax(axis=0)
-    tau_peak = tau_s[ipk, np.arange(e)]
-    sigma_peak = sig_s[ipk, np.arange(e)]
     tail = max(1, n_samples // 5)
-    tau_res = tau[-tail:].mean(axis=0)
-    sigma_res = sigma[-tail:].mean(axis=0)
-    slope, intercept = np.polyfit(sigma_peak, tau_peak, 1)
-    slope_r, intercept_r = np.polyfit(sigma_res, tau_res, 1)
-    fit = slope * sigma_peak + intercept
-    ss_res = float(((tau_peak - fit) ** 2).sum())
-    ss_tot = float(((tau_peak - tau_peak.mean()) ** 2).sum())
     return {
-        "friction_angle_rad": float(math.atan(slope)),
-        "cohesion_pa": float(intercept),
-        "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0,
-        "residual_friction_angle_rad": float(math.atan(slope_r)),
-        "residual_cohesion_pa": float(intercept_r),
-        "target_normal_stress_pa": stresses,
-        "normal_stress_at_peak_pa": sigma_peak.tolist(),
-        "peak_shear_stress_pa": tau_peak.tolist(),
-        "residual_shear_stress_pa": tau_res.tolist(),
+        "tau_peak": tau_s[ipk, np.arange(e)], "sigma_peak": sig_s[ipk, np.arange(e)],
+        "tau_res": tau[-tail:].mean(axis=0), "sigma_res": sigma[-tail:].mean(axis=0),
         "curves": {"displacement_m": disp.tolist(), "shear_stress_pa": tau.T.tolist(),
                    "normal_stress_pa": sigma.T.tolist(), "lid_rise_m": dil.T.tolist()},
+        "wall_particles": int(len(walls)), "consolidation_s": consolidation_s, "healthy": rig.health() == 0,
+    }
+
+
+def direct_shear(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 0) -> dict:
+    """Direct shear at each of ``cfg.normal_stresses_pa`` (one env each); Mohr-Coulomb fit of the peaks."""
+    L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
+    levels = shear_levels(cfg)
+    replicates = int(cfg.get("replicates", 1))
+    require(replicates >= 1, "shear.replicates", "must be >= 1", replicates)
+    stresses = levels * replicates  # one env (own specimen, own seed) per normal stress and replicate
+    spec = prepare_specimen(material, sim_cfg, L, W, H, [seed + k for k in range(len(stresses))], device)
+    sh = shear_box(material, sim_cfg, cfg, spec, stresses, device)
+    phi, c, r2 = mohr_coulomb(sh["sigma_peak"], sh["tau_peak"])
+    phi_r, c_r, _ = mohr_coulomb(sh["sigma_res"], sh["tau_res"])
+    return {
+        "friction_angle_rad": phi,
+        "cohesion_pa": c,
+        "r2": r2,
+        "residual_friction_angle_rad": phi_r,
+        "residual_cohesion_pa": c_r,
+        "target_normal_stress_pa": stresses,
+        "normal_stress_at_peak_pa": sh["sigma_peak"].tolist(),
+        "peak_shear_stress_pa": sh["tau_peak"].tolist(),
+        "residual_shear_stress_pa": sh["tau_res"].tolist(),
+        "curves": sh["curves"],
         "specimen": {"length_m": L, "width_m": W, "height_m": H,
-                     "particles": int(spec["pos"].shape[1]), "wall_particles": int(len(walls))},
-        "consolidation_s": consolidation_s,
-        "healthy": rig.health() == 0,
+                     "particles": int(spec["pos"].shape[1]), "wall_particles": sh["wall_particles"]},
+        "consolidation_s": sh["consolidation_s"],
+        "healthy": sh["healthy"],
     }
 
 
@@ -508,22 +540,39 @@ def vertical_cut(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 
         "displaced_fraction": frac,
         "height_retained": float((top_after + material.particle_radius) / (top_before + material.particle_radius)),
         "cut_height_m": height,
-        "rankine_critical_height_m": rankine_critical_height(material),
+        "critical_height_m": critical_cut_height(material),
         "healthy": rig.health() == 0,
     }
 
 
-def rankine_critical_height(material: SoilMaterial) -> float:
-    """Critical height (m) of an unsupported vertical cut with tension cracks: 2 c / gamma tan(45 + phi/2)."""
+def critical_cut_height(material: SoilMaterial) -> float:
+    """Critical height (m) of an unsupported vertical cut, H_c = 4 c / gamma tan(45 deg + phi/2), gamma = rho g
+    (Rankine active pressure integrated over the face, Terzaghi): a cut lower than H_c stands. Half of it,
+    2 c / gamma tan(45 deg + phi/2), is the tension-crack depth, not a stability limit."""
     gamma = material.bulk_density * 9.81
-    return 2.0 * material.bulk_cohesion_pa / gamma * math.tan(0.25 * math.pi + 0.5 * material.internal_friction_angle)
+    return 4.0 * material.bulk_cohesion_pa / gamma * math.tan(0.25 * math.pi + 0.5 * material.internal_friction_angle)
+
+
+CUT_VERDICTS = ("stands", "collapses", "no verdict")
+
+
+def cut_expectation(cut_height: float, critical_height: float, band: float) -> str:
+    """What the table predicts for a vertical cut of ``cut_height`` (m): "stands" below (1 - band) H_c,
+    "collapses" above (1 + band) H_c, "no verdict" in between (the band covers the uncertainty of H_c
+    that the calibration's seed scatter of c and phi leaves, CALIBRATION.md)."""
+    require(0.0 <= band < 1.0, "tolerance.cut_band_fraction", "must be in [0, 1)", band)
+    if cut_height < (1.0 - band) * critical_height:
+        return "stands"
+    if cut_height > (1.0 + band) * critical_height:
+        return "collapses"
+    return "no verdict"
 
 
 # --------------------------------------------------------------------------------------------------
 # report
 # --------------------------------------------------------------------------------------------------
-def targets(material: SoilMaterial, tol: dict) -> dict:
-    """Acceptance windows from the material's macro table."""
+def targets(material: SoilMaterial, tol: dict, cut_height: float) -> dict:
+    """Acceptance windows from the material's macro table; the cut's expected verdict for ``cut_height`` (m)."""
     c = material.bulk_cohesion_pa
     return {
         "friction_angle_rad": (material.internal_friction_angle - tol["friction_angle_rad"],
@@ -532,7 +581,7 @@ def targets(material: SoilMaterial, tol: dict) -> dict:
         else (-tol["cohesionless_pa"], tol["cohesionless_pa"]),
         "bulk_density_kg_m3": ((1 - tol["density_fraction"]) * material.bulk_density,
                                (1 + tol["density_fraction"]) * material.bulk_density),
-        "vertical_cut_stands": c > 0,
+        "vertical_cut": cut_expectation(cut_height, critical_cut_height(material), tol["cut_band_fraction"]),
     }
 
 
@@ -564,12 +613,14 @@ def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=
         out["angle_of_repose_rad"] = out["repose"]["angle_of_repose_rad"]
     if "cut" in out:
         out["vertical_cut_stands"] = out["cut"]["vertical_cut_stands"]
-    tgt = targets(material, OmegaConf.to_container(cfg.tolerance, resolve=True))
+        out["vertical_cut"] = "stands" if out["vertical_cut_stands"] else "collapses"
+    tgt = targets(material, OmegaConf.to_container(cfg.tolerance, resolve=True), float(sz.cut.height))
+    out["cut_band_fraction"] = float(cfg.tolerance.cut_band_fraction)
     out["targets"] = {k: list(v) if isinstance(v, tuple) else v for k, v in tgt.items()}
     passed = {}
     for k, v in tgt.items():
-        if k in out:
-            passed[k] = bool(out[k] == v) if isinstance(v, bool) else bool(v[0] <= out[k] <= v[1])
+        if k in out and v != "no verdict":  # a borderline cut is not judged
+            passed[k] = bool(out[k] == v) if isinstance(v, str) else bool(v[0] <= out[k] <= v[1])
     out["pass"] = passed
     return out
 
@@ -580,7 +631,7 @@ def table(res: dict) -> str:
             ("cohesion_pa", "cohesion", "Pa", "{:.0f}"),
             ("bulk_density_kg_m3", "settled bulk density", "kg/m^3", "{:.0f}"),
             ("angle_of_repose_rad", "angle of repose", "rad", "{:.3f}"),
-            ("vertical_cut_stands", "vertical cut stands", "-", "{}")]
+            ("vertical_cut", "vertical cut", "-", "{}")]
     lines = [f"material {res['material']}, size {res['size']}, radius {res['particle_radius_m']} m, "
              f"device {res['device']}", "",
              "| quantity | measured | target | unit | pass |", "|---|---|---|---|---|"]
@@ -588,7 +639,7 @@ def table(res: dict) -> str:
         if key not in res:
             continue
         t = res["targets"].get(key)
-        t_txt = "-" if t is None else (str(t) if isinstance(t, bool) else f"{fmt.format(t[0])} .. {fmt.format(t[1])}")
+        t_txt = "-" if t is None else (t if isinstance(t, str) else f"{fmt.format(t[0])} .. {fmt.format(t[1])}")
         ok = res["pass"].get(key)
         lines.append(f"| {label} | {fmt.format(res[key])} | {t_txt} | {unit} | "
                      f"{'-' if ok is None else ('yes' if ok else 'NO')} |")
@@ -602,8 +653,9 @@ def table(res: dict) -> str:
     if "cut" in res:
         c = res["cut"]
         lines.append(f"vertical cut {c['cut_height_m']} m: displaced fraction {c['displaced_fraction']:.3f}, "
-                     f"height retained {c['height_retained']:.2f} (Rankine critical height "
-                     f"{c['rankine_critical_height_m']:.2f} m)")
+                     f"height retained {c['height_retained']:.2f}; critical height of an unsupported cut "
+                     f"H_c = 4c/gamma tan(45 deg + phi/2) = {c['critical_height_m']:.2f} m, no verdict within "
+                     f"+-{100 * res['cut_band_fraction']:.0f} % of it")
     if "density" in res:
         dd = res["density"]
         lines.append(f"density: solid fraction {dd['solid_fraction']:.3f}, whole-bed {dd['bed_density_kg_m3']:.0f} kg/m^3, "
@@ -660,13 +712,26 @@ def plot(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def load_material(cfg: DictConfig) -> SoilMaterial:
+    """The material at the fidelity's radius; a bad table stops with one line naming the field and the file."""
+    try:
+        return SoilMaterial.for_sim(cfg.material, cfg.sim)
+    except ConfigError as exc:
+        source = cfg.get("_material_file") or str(CONF_DIR / "material" / f"{cfg.material.get('name')}.yaml")
+        raise ConfigError(f"{source}: {exc}") from None
+
+
 def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
     """Entry-point body: build the material at the fidelity's radius, run the tests, write the report."""
     require(str(cfg.size) in cfg.sizes, "size", f"must be one of {sorted(cfg.sizes)}", str(cfg.size))
     init_warp()
     device = resolve_device(str(cfg.device))
-    sim = cfg.sim
-    material = SoilMaterial.for_sim(cfg.material, sim)
+    material = load_material(cfg)
+    if bool(cfg.get("fit", False)):
+        from rockrl.calibration_fit import run_fit
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        return run_fit(cfg, material, device, run_dir)
     tests = [str(t) for t in cfg.tests]
     for t in tests:
         require(t in ("shear", "density", "repose", "cut"), "tests", "entries must be shear|density|repose|cut", t)
@@ -691,6 +756,7 @@ def _hydra_entry():
 
         with open_dict(cfg):
             cfg._overrides = list(hc.overrides.task)
+            cfg._material_file = str(CONF_DIR / "material" / f"{hc.runtime.choices['material']}.yaml")
         calibrate(cfg, Path(hc.runtime.output_dir))
 
     return tool_app("calibrate", run)

@@ -24,6 +24,7 @@ from omegaconf import OmegaConf
 from rockrl import calibrate as C
 from rockrl.config import compose
 from rockrl.sim.materials import SoilMaterial, load_material_cfg
+from rockrl.util.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = OmegaConf.load(ROOT / "conf" / "sim" / "default.yaml")
@@ -65,12 +66,43 @@ def test_wall_lattices_hold_the_smallest_grain():
     assert len(disk) > 0.7 * math.pi * (0.79 - r) ** 2 / (2 * r) ** 2
 
 
-def test_rankine_critical_height():
-    m = material("dirt")
-    gamma = m.bulk_density * 9.81
-    expected = 2 * 2100.0 / gamma * math.tan(math.radians(45) + 0.35)
-    assert C.rankine_critical_height(m) == pytest.approx(expected)
-    assert C.rankine_critical_height(material("sand")) == 0.0
+def test_critical_cut_height_of_a_known_table():
+    """H_c = 4c/gamma tan(45 deg + phi/2): the loam of the issue's example (c 800 Pa, rho 1600 kg/m^3,
+    phi 0.60 rad) has H_c = 4 * 800 / (1600 * 9.81) * tan(62.19 deg) = 0.2039 * 1.8958 = 0.3865 m; dirt's table 1.2488 m."""
+    cfg = load_material_cfg("dirt")
+    cfg.macro.cohesion_pa, cfg.macro.density_kg_m3, cfg.macro.internal_friction_rad = 800.0, 1600.0, 0.60
+    loam = SoilMaterial.from_cfg(cfg, 0.08, 0.1, 0.1)
+    assert C.critical_cut_height(loam) == pytest.approx(0.3865, abs=2e-4)
+    assert C.critical_cut_height(material("dirt")) == pytest.approx(1.2488, abs=2e-4)
+    assert C.critical_cut_height(material("sand")) == 0.0
+
+
+def test_cut_expectation_has_a_no_verdict_band():
+    assert C.cut_expectation(0.4, 1.2488, 0.25) == "stands"  # dirt's 0.4 m bed wall
+    assert C.cut_expectation(0.4, 0.3865, 0.25) == "no verdict"  # the loam: borderline
+    assert C.cut_expectation(0.4, 0.0, 0.25) == "collapses"  # cohesionless
+    assert C.cut_expectation(0.28, 0.3865, 0.25) == "stands"
+    assert C.cut_expectation(0.49, 0.3865, 0.25) == "collapses"
+    tol = {"friction_angle_rad": 0.05, "cohesion_fraction": 0.25, "cohesionless_pa": 500.0, "density_fraction": 0.05,
+           "cut_band_fraction": 0.25}
+    assert C.targets(material("dirt"), tol, 0.4)["vertical_cut"] == "stands"
+    assert C.targets(material("sand"), tol, 0.4)["vertical_cut"] == "collapses"
+
+
+@pytest.mark.parametrize("override, field", [
+    ("material.macro.cohesion_pa=-10.0", "material.macro.cohesion_pa"),
+    ("material.macro.internal_friction_rad=0.0", "material.macro.internal_friction_rad"),
+    ("material.macro.internal_friction_rad=1.5708", "material.macro.internal_friction_rad"),
+    ("material.macro.density_kg_m3=0.0", "material.macro.density_kg_m3"),
+    # the particle density is density / solid_fraction: a bulk density above it is a solid fraction > 1
+    ("material.particle.solid_fraction=1.2", "material.particle.solid_fraction"),
+    ("material.macro.youngs_modulus_pa=0.0", "material.macro.youngs_modulus_pa"),
+])
+def test_bad_macro_table_names_field_and_file(override, field):
+    with pytest.raises(ConfigError) as exc:
+        C.load_material(_composed("dirt", [override]))
+    msg = str(exc.value)
+    assert "\n" not in msg and field in msg and str(ROOT / "conf" / "material" / "dirt.yaml") in msg
 
 
 # --- rig kernels -------------------------------------------------------------------------------------
@@ -153,7 +185,7 @@ def test_calibrated_preset_stays_within_bounds(name, tmp_path):
     res = C.calibrate(_composed(name), tmp_path)
     saved = json.loads((tmp_path / "calibration.json").read_text())
     for key in ("material", "friction_angle_rad", "cohesion_pa", "bulk_density_kg_m3", "angle_of_repose_rad",
-                "vertical_cut_stands"):
+                "vertical_cut_stands", "vertical_cut"):
         assert key in saved
     assert (tmp_path / "calibration.png").stat().st_size > 0
     table = {"dirt": (0.70, 2100.0), "sand": (0.68, 0.0)}[name]
@@ -164,8 +196,18 @@ def test_calibrated_preset_stays_within_bounds(name, tmp_path):
         assert abs(res["cohesion_pa"]) < 2500.0
     assert abs(res["bulk_density_kg_m3"] / 1474.0 - 1.0) <= 0.07
     assert res["vertical_cut_stands"] is (name == "dirt")
+    assert res["targets"]["vertical_cut"] == ("stands" if name == "dirt" else "collapses")
+    assert res["pass"]["vertical_cut"]
     assert 0.3 < res["angle_of_repose_rad"] < 1.2
     assert res["shear"]["healthy"] and res["repose"]["healthy"] and res["cut"]["healthy"]
+
+
+def test_cli_bad_table_is_one_line_error_naming_the_file(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "rockrl.calibrate", "material=sand", "material.macro.cohesion_pa=-1.0",
+                          f"hydra.run.dir={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    err = [ln for ln in out.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "material.macro.cohesion_pa" in err[0] and "conf/material/sand.yaml" in err[0]
 
 
 def test_cli_bad_input_is_one_line_error(tmp_path):
