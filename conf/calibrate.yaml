@@ -12,12 +12,32 @@ size: small            # small (2-core CPU, minutes) | default (larger specimens
 device: cpu            # auto | cpu | cuda | cuda:N
 seed: 0                # specimen k of a test uses seed + k
 tests: [shear, density, repose, cut]
+fit: false             # true: fit the particle block to the macro table instead (see `fitting`, CALIBRATION.md)
 
 tolerance:             # acceptance windows (CALIBRATION.md)
   friction_angle_rad: 0.05
   cohesion_fraction: 0.25      # cohesive soils: +-25 % of the table
   cohesionless_pa: 500.0       # "near zero" for a table cohesion of 0 Pa
   density_fraction: 0.05
+  # vertical cut: no verdict within +-25 % of the critical height H_c = 4c/gamma tan(45 deg + phi/2); one
+  # size=small fit scatters by ~+-450 Pa in c (~+-21 % for dirt) and +-0.03 rad in phi (~+-3 % in H_c)
+  cut_band_fraction: 0.25
+
+fitting:               # fit=true: CMA-ES (the `cma` package) over the particle block
+  params: [friction, cohesion_scale]   # particle keys fitted; cohesion_scale is dropped where the table's c is 0
+  match: [friction_angle_rad, cohesion_pa]   # table quantities in the objective
+  seeds: 4             # specimen seeds per normal stress; phi and c are the means of the per-seed fits
+  popsize: 4           # candidates per generation (each its own specimens, all in one batched SoilDEM)
+  max_generations: 8
+  sigma0: 0.3          # initial CMA step in log(value): x1.35
+  cma_seed: 1
+  bounds:              # search range of each parameter
+    friction: [0.05, 1.5]
+    cohesion_scale: [0.05, 10.0]
+  tolerance:           # the fit is done when the best candidate's means are within these
+    friction_angle_rad: 0.03
+    cohesion_fraction: 0.15
+    cohesion_pa_below_1kpa: 150.0   # absolute tolerance where the table's c < 1 kPa
 
 sizes:
   small:
@@ -34,6 +54,12 @@ sizes:
       shear_speed: 0.05        # quasi-static: inertial number ~1e-2 at 3 kPa
       max_displacement_fraction: 0.12
       samples: 40
+    fit_shear:                 # the fit's specimens: the differences from `shear` (CPU: many candidates)
+      length: 1.28
+      width: 1.28
+      normal_stresses_pa: [3000.0, 9000.0, 15000.0]
+      shear_speed: 0.08
+      samples: 24
     density:
       length: 2.4
       width: 2.4
@@ -62,6 +88,7 @@ sizes:
       shear_speed: 0.05
       max_displacement_fraction: 0.12
       samples: 60
+    fit_shear: {}              # the fit shears the full specimens
     density:
       length: 3.2
       width: 3.2
