@@ -3,6 +3,7 @@
 ``python -m rockrl.calibrate material=dirt size=small`` (``size=small`` fits a 2-core CPU in minutes;
 ``size=default`` has larger specimens, meant for the GPU machine). The run dir receives
 ``calibration.json``, ``calibration.md`` (the printed table) and ``calibration.png`` (plots).
+``fit=true`` fits the particle block to the macro table instead (rockrl.calibration_fit).
 
 Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units):
 
@@ -19,7 +20,8 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
   raised disk of frozen spheres; the tube is taken away at once, the column collapses, the overflow
   falls off the disk; angle = atan(apex height / disk radius) of the cone left on the disk.
 * **Vertical cut**: a short block (height ``cut.height``, default the bed depth 0.4 m) freed the same
-  way; it *stands* when fewer than 5 % of its particles move more than one mean radius.
+  way; it *stands* when fewer than 5 % of its particles move more than one mean radius. Expected verdict
+  from the table's critical height (:func:`critical_cut_height`, :func:`cut_expectation`).
 
 The rig reuses :class:`rockrl.sim.dem.SoilDEM` unchanged (its own rebuild and force kernels); the
 kernels here only (a) sum the contact reactions on each kinematic group and (b) integrate free particles
