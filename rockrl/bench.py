@@ -493,9 +493,9 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
     skin_violations (summed over the episodes), max_overlap {pair: the largest overlap in any substep as a fraction
     of a radius, World.PROBE_KEYS}, max_grain_speed, max_rock_speed (CoM) and max_rock_point_speed (a clump sphere)
     in m/s and as a share of sim.neighbor.max_speed, max_cylinder_load_ratio (the largest contact load on a cylinder
-    over its relief limit, per substep: above 1 the relief valve stalls it), rock_through_bucket / rock_below_bed
-    (whether any episode had one), clean (no fault, grain put back, overflow or skin violation). ``on_driver(report)``
-    after each driver (so a long soak cut short keeps what it measured)."""
+    over its relief setting, per substep: a stalled cylinder holds 1, beyond it the valve drives the cylinder back),
+    rock_through_bucket / rock_below_bed (whether any episode had one), clean (no fault, grain put back, overflow or
+    skin violation). ``on_driver(report)`` after each driver (so a long soak cut short keeps what it measured)."""
     import torch
     from tensordict import TensorDict
 

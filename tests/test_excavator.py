@@ -180,14 +180,14 @@ def test_reach_at_ground_and_digging_depth(machine):
     assert 8.0 < depth < 9.7, depth
 
 
-def _control_step(params, q, cmd, force_kN, dt):
+def _control_step(params, q, cmd, force_kN, dt, spring_rate_kN=None, damper_rate_kN=None, prev_speed=None):
     n = len(q)
-    arrays = dict(q=wp.array(np.asarray(q, np.float32), dtype=wp.vec3),
-                  speed=wp.zeros(n, wp.vec3), p0=wp.zeros(n, wp.transform), p1=wp.zeros(n, wp.transform),
+    v3 = lambda a: wp.array(np.asarray(np.zeros((n, 3)) if a is None else a, np.float32).reshape(n, 3),  # noqa: E731
+                            dtype=wp.vec3)
+    arrays = dict(q=v3(q), speed=wp.zeros(n, wp.vec3), p0=wp.zeros(n, wp.transform), p1=wp.zeros(n, wp.transform),
                   twist=wp.zeros(n, wp.spatial_vector))
     wp.launch(exc.excavator_control_step, n, inputs=[
-        params.to_warp(), wp.array(np.asarray(cmd, np.float32), dtype=wp.vec3),
-        wp.array(np.asarray(force_kN, np.float32), dtype=wp.vec3), float(dt)],
+        params.to_warp(), v3(cmd), v3(force_kN), v3(spring_rate_kN), v3(damper_rate_kN), v3(prev_speed), float(dt)],
         outputs=[arrays["q"], arrays["speed"], arrays["p0"], arrays["p1"], arrays["twist"]])
     return {k: v.numpy() for k, v in arrays.items()}
 
@@ -223,26 +223,113 @@ def test_speed_and_stroke_limits(params, machine):
     np.testing.assert_allclose((pin1 - pin0) / dt, lin, rtol=0.02, atol=1e-3)
 
 
-def test_stall_when_load_exceeds_force_limit(params):
+def _relief_lines(params):
+    """(cracking push, cracking pull, G push, G pull): the valve characteristic v = v_cmd - G (F - F_c) of the
+    module docstring, from the YAML numbers (35 MPa at full flow, 10 % override)."""
+    o = 0.10
     push, pull = params.force_limits_kN, params.pull_force_limits_kN
-    q = np.zeros((4, 3))
-    cmd = np.array([[0.3, 0.3, 0.2], [-0.3, -0.3, -0.2], [-0.3, -0.3, -0.2], [0.3, 0.3, 0.2]])
-    force = np.array([push * 1.01,     # extending against more than the push capacity: relief, driven back
-                      push * 1.01,     # retracting with that load: the load helps, moves
-                      -pull * 1.01,    # retracting against more than the pull capacity: relief, pulled out
-                      push * 0.99])    # just within capacity: moves
+    c_push, c_pull = push / (1 + o), pull / (1 + o)
+    return c_push, c_pull, params.speed_limits / (push - c_push), params.speed_limits / (pull - c_pull)
+
+
+def test_relief_valve_characteristic_without_a_load_response(params, machine):
+    """S_i = 0: the valve's linear pressure-flow line, each cylinder on its own. Full command against the setting
+    (35 MPa x area) stalls; at cracking the commanded speed; halfway through the override band half the speed; an
+    overload drives the cylinder back (at its speed limit at most); a load that helps the motion (pushed while
+    retracting) moves it on, faster once its port relief opens; a pull load mirrors it on the annulus."""
+    push, pull = params.force_limits_kN, params.pull_force_limits_kN
+    c_push, c_pull, g_push, g_pull = _relief_lines(params)
+    vmax = params.speed_limits
+    assert params.relief_override == pytest.approx(0.10)
+    np.testing.assert_allclose(c_push * 1.1, push, rtol=1e-12)
+    q = np.zeros((8, 3))
+    cmd = np.array([vmax, vmax, vmax, vmax, -vmax, -vmax, 0.5 * vmax, -vmax])
+    force = np.array([push,                       # at the setting: stalled
+                      c_push,                     # at cracking: the commanded speed
+                      0.5 * (c_push + push),      # half the override band: half the speed
+                      3.0 * push,                 # far beyond: driven back at the speed limit
+                      0.9 * c_push,               # retracting, a push load below cracking: commanded
+                      push * 1.05,                # retracting with the load beyond cracking: faster, capped
+                      push,                       # half command against the setting: driven back a little
+                      -pull])                     # pulling against the annulus setting: stalled
     out = _control_step(params, q, cmd, force, 1.0 / 60.0)
-    limits = params.speed_limits
-    band = 1.0  # exc.RELIEF_BAND; 1 % overload: driven back at 1 % of the speed limit
-    np.testing.assert_allclose(out["speed"][0], -limits * 0.01 / band, atol=1e-5)
-    np.testing.assert_allclose(out["speed"][1], cmd[1], atol=1e-5)
-    np.testing.assert_allclose(out["speed"][2], limits * 0.01 / band, atol=1e-5)
-    np.testing.assert_allclose(out["speed"][3], cmd[3], atol=1e-5)
-    # twice the band of overload: driven back at the speed limit, never faster
-    out = _control_step(params, q[:1], cmd[:1], (push * 3.0)[None], 1.0 / 60.0)
-    np.testing.assert_allclose(out["speed"][0], -limits, atol=1e-5)
+    expect = np.array([np.zeros(3), vmax, 0.5 * vmax, -vmax, -vmax, -vmax, 0.5 * vmax - g_push * (push - c_push),
+                       np.zeros(3)])
+    np.testing.assert_allclose(out["speed"], expect, atol=2e-5)
+    for i in range(len(q)):
+        q_ref, v_ref = machine.actuate(q[i], cmd[i], force[i], 1.0 / 60.0)
+        np.testing.assert_allclose(v_ref, expect[i], atol=1e-9)
+        np.testing.assert_allclose(out["q"][i], q_ref, atol=1e-6)
     # capacities: 35 MPa on the class bores (2 x 190 mm boom, 215 mm arm, 190 mm bucket)
     np.testing.assert_allclose(push, 35e6 * np.pi / 4 * np.array([2 * 0.19**2, 0.215**2, 0.19**2]) / 1e3, rtol=1e-9)
+
+
+def test_relief_valve_solved_with_the_load_response_and_per_cylinder(params, machine):
+    """With the load's response S_i (kN s/m) to the cylinder's own speed the speed is the implicit solution
+    v = v_cmd - G (F_prev + S_i (v - v_prev) - F_c): its load F(v) then lies on the valve line. A load below cracking
+    whose prediction stays below is the flow source, to the bit; a predicted overload of one cylinder leaves the other
+    two at their commanded speeds (a relief valve sees its own chamber only)."""
+    c_push, c_pull, g_push, g_pull = _relief_lines(params)
+    vmax = params.speed_limits
+    dt = 1.0 / 60.0 / 28.0
+    rate = 30.0 * params.force_limits_kN / vmax  # a stiff contact: S v_max = 30 x the setting
+    cmd = np.array([[0.3, -0.2, 0.15], [0.3, 0.3, 0.2], [0.3, 0.3, 0.2]])
+    force = np.array([0.5 * c_push,                          # far below: flow source
+                      [0.99 * c_push[0], 10.0, -20.0],        # boom at 99 % of cracking, accelerating from rest
+                      [5.0 * c_push[0], 10.0, -20.0]])        # boom grossly overloaded, the others free
+    rates = np.array([rate, [rate[0], 0.0, 0.0], [rate[0], 0.0, 0.0]])
+    prev = np.array([cmd[0], np.zeros(3), np.zeros(3)])
+    out = _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, rates, prev)  # a pure dashpot
+    v = out["speed"]
+    clamp = np.clip(cmd.astype(np.float32), -vmax.astype(np.float32), vmax.astype(np.float32))
+    assert np.array_equal(out["q"][0], (np.zeros(3, np.float32) + clamp[0] * np.float32(dt)))  # flow source, bitwise
+    np.testing.assert_allclose(v[0], cmd[0], atol=1e-4)
+    for row in (1, 2):
+        np.testing.assert_allclose(v[row, 1:], cmd[row, 1:], atol=1e-4)  # arm, bucket: not slowed by the boom
+        f_v = force[row, 0] + rates[row, 0] * (v[row, 0] - prev[row, 0])  # the boom's load at the solved speed
+        on_line = cmd[row, 0] - g_push[0] * (f_v - c_push[0])
+        np.testing.assert_allclose(v[row, 0], on_line, atol=1e-4)  # on the valve's line, within the speed limits
+    assert 0.0 < v[1, 0] < 0.05 * cmd[1, 0]  # would meet 30 x the setting at full speed: barely starts
+    f_1 = force[1, 0] + rates[1, 0] * v[1, 0]
+    assert c_push[0] < f_1 < params.force_limits_kN[0]  # at about the setting
+    # the gross overload: driven back, just fast enough that the stiff contact lets go to the valve's line (beyond
+    # the setting: the valve passes the pump's flow and the rod's), not at the speed limit
+    assert -0.5 * vmax[0] < v[2, 0] < 0.0
+    for i in range(3):
+        q_ref, v_ref = machine.actuate(np.zeros(3), cmd[i], force[i], dt, None, rates[i], prev[i])
+        np.testing.assert_allclose(v[i], v_ref, atol=1e-4)
+
+
+@pytest.mark.parametrize("misjudged", [1.0, 0.6, 1.8])
+def test_cylinder_pressed_against_a_rigid_wall_holds_its_relief_force(params, machine, misjudged):
+    """Every cylinder at full command against a spring-dashpot wall touched at rest (load F = K x + C v, x the rod's
+    travel into it, S v_max = 40 x the setting, mostly dashpot as the soil's and the bed bottom's contacts are),
+    substep by substep: the load climbs onto the valve line and stays at the setting (stalled at full command, within
+    the override band), without the limit cycle of an explicit valve, also when the S the contacts report is off by
+    ``misjudged`` (the true one 0.6-1.8 x it: a residual shrinks by |1 - S_true/S| per substep)."""
+    push, pull = params.force_limits_kN, params.pull_force_limits_kN
+    vmax, dt = params.speed_limits, 1.0 / 60.0 / 28.0
+    s_true = 40.0 * push / vmax
+    damper = 0.9 * s_true
+    spring = (s_true - damper) / dt
+    for sign, limit in ((1.0, push), (-1.0, pull)):
+        x, v, f, loads = np.zeros(3), np.zeros(3), np.zeros(3), []
+        for _ in range(2000):  # 71 ms
+            x, v = machine.actuate(x, sign * vmax, f, dt, spring * dt / misjudged, damper / misjudged, v)
+            f = spring * x + damper * v
+            loads.append(sign * f / limit)
+        loads = np.array(loads)
+        # never beyond the setting where the response is known or over-estimated (the grains recede); under-estimated
+        # 1.8 x, the first step overshoots 1.8 x and the residual then shrinks by 0.8 per substep
+        assert loads.max() < max(misjudged, 1.0) + 1e-6, loads.max()
+        np.testing.assert_allclose(loads[-500:], 1.0, atol=1e-3)  # held at the setting, no cycle
+    # the old explicit valve (S unknown: 0) at the same wall limit-cycles far beyond the setting
+    x, v, f, worst = np.zeros(3), np.zeros(3), np.zeros(3), 0.0
+    for _ in range(2000):
+        x, v = machine.actuate(x, vmax, f, dt)
+        f = spring * x + damper * v
+        worst = max(worst, float((f / push).max()))
+    assert worst > 5.0
 
 
 def _line_distance(p, a, b):

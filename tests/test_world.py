@@ -1,5 +1,5 @@
 """World coupling tests (CPU, sim=ci): rock rigid body on soil and in the bucket, bucket-soil resistance,
-cylinder loads, stall and tilt, masked reset isolation."""
+cylinder loads, relief valves and tilt, masked reset isolation."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ import pytest
 
 from rockrl.config import compose
 from rockrl.task.scripted import level_bucket_angle, track_tip, wrap_angle
+from rockrl.sim.contact import ContactMaterial, normal_load_rate
 from rockrl.sim.excavator import Excavator
 from rockrl.sim.materials import SoilMaterial
-from rockrl.sim.world import BucketShape, MeshHit, World, sphere_vs_bucket
+from rockrl.sim.world import BucketShape, MeshHit, World, cylinder_load_rate, sphere_vs_bucket
 
 G = 9.81
 
@@ -414,13 +415,12 @@ def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_que
     assert np.array_equal(hits["hit"], bare_hits["hit"])
 
 
-@pytest.mark.xfail(strict=True, reason="open: the relief check is a stall-or-drive-back switch evaluated per substep, "
-                   "which under a hard push limit-cycles between ~0.4x and 3-12x relief on alternate substeps; the load "
-                   "the soil then carries presses grains through the rigid bed bottom (BENCHMARKS.md, soak)")
 def test_relief_valves_hold_the_per_substep_load_of_a_bucket_driven_into_the_ground(cfg):
     """Boom and arm at full speed down into the bed for 4 s: in no substep may a cylinder's load (probe_max, the load
-    each substep's relief check reads) go far past its relief setting. Measured at this commit: 2.95x relief, 138 of
-    240 control steps with a substep above 1.3x."""
+    each substep's relief valves read) go far past its relief setting, and pressed into the ground the bucket holds
+    about that setting, not a limit cycle. The relief valves as a stall switch (a cylinder moved at full speed while
+    the last substep's load was below relief) reached 2.95 x here, 138 of the 240 control steps above 1.3 x; solved
+    with the load's response to the normal force alone (no friction in it), 1.56 x (the boom cycling 0.4 <-> 1.4 x)."""
     from rockrl.sim.world import PROBE_KEYS
     w = World(cfg, device="cpu", num_envs=1)
     w.enable_probes()
@@ -434,5 +434,57 @@ def test_relief_valves_hold_the_per_substep_load_of_a_bucket_driven_into_the_gro
         w.step()
         worst.append(float(w.probe_max.numpy()[0, k]))
     worst = np.array(worst)
-    assert worst.max() > 0.9  # the bucket does press at relief
-    assert worst.max() < 1.3, worst.max()
+    assert worst.max() < 1.15, worst.max()
+    assert (worst > 1.1).sum() <= 1, np.round(worst, 2)
+    pressed = worst[60:]  # the bucket on the ground from ~0.5 s on: held at the relief setting
+    assert np.median(pressed) > 0.8 and pressed.min() > 0.6, np.round(pressed, 2)
+
+
+def test_the_load_response_the_relief_valves_solve_with_is_the_contacts_normal_springs_and_dashpots(world):
+    """The relief valves' load response (rockrl.sim.excavator, "Relief valves"): a contact's normal law gives
+    (k_n dt, c_n = 2 zeta sqrt(k_n m)), nothing out of contact and no spring beyond the crush limit; the bucket's twist
+    per unit speed of each cylinder (bucket_kinematics) is the host Jacobian's column in the tilted machine; a contact
+    point's share per cylinder is its rate times (n . u_i) (d . u_i), u_i that twist's velocity at the point and d the
+    contact's force per unit normal force (n + mu t sliding)."""
+    import warp as wp
+
+    @wp.kernel
+    def probe(mat: ContactMaterial, twist: wp.array(dtype=wp.spatial_vector), pin: wp.vec3, point: wp.vec3,
+              normal: wp.vec3, direction: wp.vec3, overlaps: wp.array(dtype=float), m: float, dt: float,
+              rates: wp.array(dtype=wp.vec2), shares: wp.array(dtype=wp.spatial_vector)):
+        i = wp.tid()
+        rates[i] = normal_load_rate(mat, overlaps[i], m, dt)
+        shares[i] = cylinder_load_rate(twist, 0, pin, point, normal, direction, rates[i])
+
+    w = world
+    w.reset_all_default(rock_x=-9.5)
+    w.q_speed_cmd.assign(np.array([[0.2, -0.3, 0.1]], np.float32))
+    for _ in range(3):
+        w.step()
+    q = w.q.numpy()[0].astype(float)
+    jac = Excavator(w.machine).jacobian(q)
+    pr = w.pitch_roll.numpy()[0].astype(float)
+    c, s = math.cos, math.sin
+    r_pitch = np.array([[c(pr[0]), 0, s(pr[0])], [0, 1, 0], [-s(pr[0]), 0, c(pr[0])]])
+    r_roll = np.array([[1, 0, 0], [0, c(pr[1]), -s(pr[1])], [0, s(pr[1]), c(pr[1])]])
+    rot = r_roll @ r_pitch
+    twist = w.cylinder_twist.numpy().reshape(3, 6)
+    for i in range(3):
+        np.testing.assert_allclose(twist[i, :3], rot @ np.array([0.0, jac[2, i], 0.0]), atol=1e-5)
+        np.testing.assert_allclose(twist[i, 3:], rot @ np.array([jac[0, i], 0.0, jac[1, i]]), atol=1e-5)
+    mat = w.soil_bucket
+    m, dt = 5.0, w.dt
+    crush = float(mat.crush_overlap)
+    overlaps = np.array([-0.01, 0.0, 0.5 * crush, 1.5 * crush], np.float32)
+    pin = w.bucket_xform.numpy()[0][:3].astype(float)
+    point, normal = pin + np.array([-1.5, 0.3, -0.8]), np.array([0.6, 0.0, 0.8])
+    direction = normal + 0.5 * np.array([0.8, 0.0, -0.6])  # sliding at mu = 0.5 along the plate
+    rates, shares = wp.zeros(4, dtype=wp.vec2), wp.zeros(4, dtype=wp.spatial_vector)
+    wp.launch(probe, 4, inputs=[mat, w.cylinder_twist, wp.vec3(*pin), wp.vec3(*point), wp.vec3(*normal),
+                                wp.vec3(*direction), wp.array(overlaps, dtype=float), m, dt, rates, shares])
+    rates, shares = rates.numpy(), shares.numpy()
+    c_n = 2.0 * float(mat.damping_ratio) * math.sqrt(float(mat.k_normal) * m)
+    np.testing.assert_allclose(rates, [[0, 0], [0, 0], [float(mat.k_normal) * dt, c_n], [0, c_n]], rtol=1e-5)
+    u = [twist[i, 3:] + np.cross(twist[i, :3], point - pin) for i in range(3)]
+    g = np.array([np.dot(normal, ui) * np.dot(direction, ui) for ui in u])
+    np.testing.assert_allclose(shares[2], np.concatenate([rates[2, 0] * g, rates[2, 1] * g]), rtol=1e-4)

@@ -33,7 +33,13 @@
 gravity: 9.81                     # m/s^2
 
 speed_limits: [0.3, 0.3, 0.2]     # m/s, boom, arm, bucket cylinder (paper sec. 3.5)
-relief_pressure: 35.0e6           # Pa, main relief class figure (CAT 365: 35 MPa; heavy lift 37 MPa not used)
+relief_pressure: 35.0e6           # Pa, main relief class figure (CAT 365: 35 MPa; heavy lift 37 MPa not used): the
+                                  # setting, i.e. the pressure at full flow (a stalled cylinder holds it)
+# Pressure override of the relief valves: (full-flow - cracking) / cracking pressure. Direct-acting relief valves
+# rise ~5-15 % from cracking to their setting at rated flow (Esposito, Fluid Power with Applications, ch. 8, on
+# cracking pressure vs the full-flow setting); 10 %, the middle, so they crack at 31.8 MPa. The valve's flow is linear
+# over that band (rockrl.sim.excavator, "Relief valves"): a narrower band only steepens the speed-load line.
+relief_override: 0.10
 
 # Pin-to-pin cylinder lengths (m). q = length - reference_length (+ = extension); stroke limits follow as
 # [retracted - reference, extended - reference]. Bores/rods: class figures for 60-70 t machines

@@ -99,6 +99,20 @@ def rolling_dashpot(mat: ContactMaterial, k_r: float, m_eff: float, r_eff: float
     return 2.0 * mat.damping_ratio * wp.sqrt(k_r * 1.4 * m_eff * r_eff * r_eff)
 
 
+@wp.func
+def normal_load_rate(mat: ContactMaterial, overlap: float, m_eff: float, dt: float):
+    """(k_n dt, c_n) (N s/m): the normal force's response over one step of ``dt`` to the normal speed of the law of
+    :func:`contact_force` with the other side held still, its spring (none beyond the crush limit) and its dashpot
+    part; 0 out of contact. After one more step at speed v from v_prev: dF_n = k_n dt v + c_n (v - v_prev). What a
+    kinematic body pressing on the contact meets (the relief valves of rockrl.sim.excavator solve with it)."""
+    if overlap <= 0.0:
+        return wp.vec2(0.0, 0.0)
+    k = mat.k_normal
+    if mat.crush_overlap > 0.0 and overlap >= mat.crush_overlap:
+        k = 0.0
+    return wp.vec2(k * dt, normal_dashpot(mat, m_eff))
+
+
 @wp.struct
 class ContactResult:
     force: wp.vec3  # N, on self

@@ -25,6 +25,50 @@ centripetal terms are < 1 % of the link weights, and the only large acceleration
 speed steps the paper's actuator model itself idealises (a 0.3 m/s step in one 1/60 s step would put a
 ~1000 kN inertial spike on the boom cylinder, an artefact of the idealisation, not a load).
 
+Relief valves (``actuate``): below its relief valve's cracking pressure a cylinder is a flow source, at the
+commanded speed clamped to its speed limit (rigid oil: the paper's actuator idealisation). Each cylinder function has
+its own relief valve on each chamber (cap end: push loads, annulus: pull loads), a direct-acting valve with a linear
+pressure-flow characteristic over its pressure override o = ``relief_override`` (Esposito, *Fluid Power with
+Applications*, ch. 8: a relief valve's pressure setting is the pressure at which it passes the full pump flow; it
+cracks below it, the difference being the override):
+
+    Q_r = 0  (p <= p_c),   Q_r = Q_max (p - p_c) / (p_set - p_c)  (p > p_c),   p_c = p_set / (1 + o)
+
+with p_set = ``relief_pressure`` and Q_max = A v_max, the cylinder's flow at its speed limit. The flow balance at the
+piston (A v = A v_cmd - Q_r) written for the load F = p A (kN; F_set = p_set A is the capacity force_limits_kN, or
+pull_force_limits_kN with the annulus area):
+
+    v = v_cmd - G (F - F_c),   G = v_max / (F_set - F_c)  (m/s per kN; push side, pull mirrored)
+
+so a cylinder stalled (v = 0) at full command holds F_set, at a smaller command a little less (down to F_c), and a
+load beyond that drives it back (the valve passes more than the pump's flow), at its speed limit at most.
+
+The load is the bucket's contact wrench (+ link gravity), whose penalty springs and dashpots respond to the bucket's
+motion within one substep dt. Per cylinder i, over the bucket's contacts (normal n, spring k_n, dashpot c_n; u_i the
+contact point's velocity per unit speed of cylinder i; d the contact's force per unit repulsive normal force, n plus
+the friction that follows the normal force, mu t on a sliding contact), K_i = sum k_n dt (n . u_i) (d . u_i) and
+C_i = sum c_n (n . u_i) (d . u_i) (N s/m, summed by the world's contact kernels with the wrench, rockrl.sim.world): one
+more substep at speed v after v_prev changes the load by K_i v + C_i (v - v_prev). Against soil and the bed bottom
+S_i v_max = (K_i + C_i) v_max is 3-30 x F_set, so the characteristic cannot be applied explicitly (the last substep's
+load setting this one's speed): any characteristic steeper than F_set / (S_i v_max) limit-cycles, as a stall switch
+did (0.4 <-> 3-12 x relief on alternate substeps). It is solved implicitly with that linearised load, per cylinder (its
+own load, K_i, C_i and last speed: the valves do not couple the cylinders):
+
+    F_p = F_prev + K_i v_prev + S_i (v_cmd - v_prev)     (the load after this substep at the commanded speed)
+    v = v_cmd                      if -F_c,pull <= F_p <= F_c,push   (valve closed: the flow source, bitwise)
+    v = v_cmd - G (F_p - F_c) / (1 + G S_i)         otherwise (push; pull mirrored), clamped to +-v_max
+
+so that the load after the substep lies on the valve's line. S_i -> 0 is the explicit characteristic, S_i -> infinity
+force control at F = F_c + (v_cmd - v) / G. A true response S_true other than S_i leaves a residual that shrinks by
+~(1 - S_true / S_i) per substep (stable for S_true < 2 S_i): the sums hold the grains still for the substep (they
+recede: an over-estimate) and leave out the tangential springs of sticking contacts. Without the friction term (d = n)
+a bucket pressed into the ground at relief met ~2 x S_i and its boom cycled between 0.4 and 1.4 x relief on
+alternate substeps. Left out on purpose: the oil's compressibility (beta A^2 / V ~ 7e7 N/m for the boom pair, 2.6 cm
+of rod under its relief load), which would lag every loaded motion behind its command, so below cracking the
+cylinders stay rigid; and a contact that appears within a substep (the sums come from the last one) loads the
+cylinder once at the speed it had; and the other cylinders' motion, which loads this one through the linkage a substep
+before its valve sees it.
+
 Base tilt: the manipulator's link weights and the bucket contact wrench act on the upper structure; with
 the rest of the machine they stand on one-sided vertical springs over both track footprints (2 rows per
 shoe x ``springs_along``). The machine body moves in heave, pitch and roll on these springs (damped, never
@@ -49,11 +93,6 @@ import warp as wp
 from rockrl.util.errors import ConfigError, require
 
 CYLINDERS = ("boom", "arm", "bucket")
-# Relief-valve band: a cylinder loaded beyond its capacity stalls, and is driven back by the load at a speed
-# growing linearly to its speed limit at RELIEF_BAND x capacity of overload (a relief valve's flow rises with
-# the overpressure; a narrow band makes the tool hammer on what it presses). This bounds the force that a
-# kinematic bucket can exert (pressed into the ground or squeezing a rock) at what the hydraulics can hold.
-RELIEF_BAND = wp.constant(1.0)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -108,6 +147,7 @@ class ExcavatorParams:
     stroke_max: np.ndarray            # (3,) m, q at full extension
     force_limits_kN: np.ndarray       # (3,) kN, push (extension) capacity: relief pressure x bore area x count
     pull_force_limits_kN: np.ndarray  # (3,) kN, pull capacity: relief pressure x annulus area x count
+    relief_override: float            # -, (full-flow - cracking) / cracking pressure of the relief valves (actuate)
     boom_foot: np.ndarray             # (2,) base
     boom_cylinder_base: np.ndarray    # (2,) base
     boom_cylinder_rod: np.ndarray     # (2,) boom-local
@@ -168,6 +208,9 @@ class ExcavatorParams:
         speed = _vec(d, "speed_limits", 3)
         require(np.all(speed > 0), "machine.speed_limits", "must be > 0 m/s", speed.tolist())
         p_relief = _num(d, "relief_pressure")
+        override = _num(d, "relief_override")
+        require(override <= 1.0, "machine.relief_override", "must be in (0, 1] (a fraction of the cracking pressure)",
+                override)
         ref, smin, smax, push, pull = (np.zeros(3) for _ in range(5))
         for i, name in enumerate(CYLINDERS):
             k = f"cylinders.{name}"
@@ -214,7 +257,7 @@ class ExcavatorParams:
                 "must lie inside the stroke limits", ref_q.tolist())
         params = cls(
             gravity=_num(d, "gravity"), speed_limits=speed, reference_length=ref, stroke_min=smin, stroke_max=smax,
-            force_limits_kN=push, pull_force_limits_kN=pull,
+            force_limits_kN=push, pull_force_limits_kN=pull, relief_override=override,
             boom_foot=_vec(d, f"{g}.boom_foot", 2), boom_cylinder_base=_vec(d, f"{g}.boom_cylinder_base", 2),
             boom_cylinder_rod=_local(_vec(d, f"{g}.boom.cylinder_rod_pin", 2)), boom_arm_pin=np.array([lb, 0.0]),
             boom_arm_cylinder_base=_local(_vec(d, f"{g}.boom.arm_cylinder_base_pin", 2)),
@@ -269,6 +312,7 @@ class ExcavatorParams:
         m.reference_length = v3(self.reference_length)
         m.stroke_min, m.stroke_max = v3(self.stroke_min), v3(self.stroke_max)
         m.push_limit_kN, m.pull_limit_kN = v3(self.force_limits_kN), v3(self.pull_force_limits_kN)
+        m.relief_override = float(self.relief_override)
         m.boom_foot, m.boom_cylinder_base = v2(self.boom_foot), v2(self.boom_cylinder_base)
         m.boom_cylinder_rod, m.boom_arm_pin = v2(self.boom_cylinder_rod), v2(self.boom_arm_pin)
         m.boom_arm_cylinder_base = v2(self.boom_arm_cylinder_base)
@@ -438,20 +482,32 @@ class Excavator:
                 + _moment_y(k["bucket_cog"] - foot, grav[2]) + _moment_y(p_pin - foot, f) + my)
         return -np.array([tau1, tau2, tau3]) * k["dtheta_dq"] / 1e3
 
-    def actuate(self, q, q_speed_cmd, prev_force_kN, dt) -> tuple[np.ndarray, np.ndarray]:
-        """(q_new, actual speed): speed-limited, stalled where the last loads exceed the force capacity in the
-        direction of motion, stopped at the stroke ends."""
+    def actuate(self, q, q_speed_cmd, prev_force_kN, dt, spring_rate_kN=None, damper_rate_kN=None,
+                prev_speed=None) -> tuple[np.ndarray, np.ndarray]:
+        """(q_new, executed speed) of one step of the cylinders: speed limits, relief valves (module docstring),
+        stroke ends. ``prev_force_kN``: each cylinder's load of the last step (kN); ``spring_rate_kN``,
+        ``damper_rate_kN``: its response to the cylinder's own speed over one step, spring part K dt and dashpot part
+        C (kN s/m; None: 0, the explicit characteristic); ``prev_speed``: the speed (m/s) that load was met at
+        (None: 0)."""
         p = self.p
         q = np.asarray(q, dtype=np.float64)
         v = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
         f = np.asarray(prev_force_kN, dtype=np.float64)
-        # relief valves: beyond its capacity a cylinder first stalls, then is driven back by the load
-        # (at full speed once the overload reaches RELIEF_BAND of the capacity)
+        zero = np.zeros(3)
+        k_dt = zero if spring_rate_kN is None else np.asarray(spring_rate_kN, dtype=np.float64)
+        rate = k_dt + (zero if damper_rate_kN is None else np.asarray(damper_rate_kN, dtype=np.float64))
+        k_dt = np.maximum(k_dt, 0.0)  # >= 0, so 1 + G S > 0 (the Warp actuate says why)
+        rate = np.maximum(rate, k_dt)
+        v_prev = zero if prev_speed is None else np.asarray(prev_speed, dtype=np.float64)
+        o = p.relief_override
         push, pull = p.force_limits_kN, p.pull_force_limits_kN
-        yield_push = p.speed_limits * np.clip((f - push) / (RELIEF_BAND * push), 0.0, 1.0)
-        yield_pull = p.speed_limits * np.clip((-pull - f) / (RELIEF_BAND * pull), 0.0, 1.0)
-        v = np.where(f > push, np.minimum(v, -yield_push), v)
-        v = np.where(f < -pull, np.maximum(v, yield_pull), v)
+        crack_push, crack_pull = push / (1.0 + o), pull / (1.0 + o)
+        g_push, g_pull = p.speed_limits / (push - crack_push), p.speed_limits / (pull - crack_pull)
+        f_cmd = f + k_dt * v_prev + rate * (v - v_prev)  # the load after this step at the commanded speed
+        v = np.where(f_cmd > crack_push, np.clip(v - g_push * (f_cmd - crack_push) / (1.0 + g_push * rate),
+                                                 -p.speed_limits, p.speed_limits), v)
+        v = np.where(f_cmd < -crack_pull, np.clip(v + g_pull * (-crack_pull - f_cmd) / (1.0 + g_pull * rate),
+                                                  -p.speed_limits, p.speed_limits), v)
         q_new = np.clip(q + v * dt, p.stroke_min, p.stroke_max)
         return q_new, (q_new - q) / dt
 
@@ -584,6 +640,7 @@ class ExcavatorModel:
     stroke_max: wp.vec3
     push_limit_kN: wp.vec3
     pull_limit_kN: wp.vec3
+    relief_override: float
     boom_foot: wp.vec2
     boom_cylinder_base: wp.vec2
     boom_cylinder_rod: wp.vec2
@@ -754,19 +811,32 @@ def cylinder_forces_kN(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, buc
 
 
 @wp.func
-def actuate(m: ExcavatorModel, q: wp.vec3, q_speed_cmd: wp.vec3, prev_force_kN: wp.vec3, dt: float):
-    """One step of the cylinders: speed limits, relief valves (a load beyond the push/pull capacity stalls the
-    cylinder and, past it, drives it back, full speed at RELIEF_BAND overload), stroke ends."""
+def actuate(m: ExcavatorModel, q: wp.vec3, q_speed_cmd: wp.vec3, prev_force_kN: wp.vec3, spring_rate_kN: wp.vec3,
+            damper_rate_kN: wp.vec3, prev_speed: wp.vec3, dt: float):
+    """One step of the cylinders (Excavator.actuate; module docstring): speed limits, relief valves solved with the
+    load's response to each cylinder's own speed (spring part K dt, dashpot part C; kN s/m), from ``prev_force_kN``
+    (kN) met at ``prev_speed`` (m/s), stroke ends."""
     q_new = wp.vec3(0.0)
     for i in range(3):
-        v = wp.clamp(q_speed_cmd[i], -m.speed_limit[i], m.speed_limit[i])
-        f = prev_force_kN[i]
+        vmax = m.speed_limit[i]
+        v = wp.clamp(q_speed_cmd[i], -vmax, vmax)
+        v_prev = prev_speed[i]
+        # a contact's share is negative where its friction eases this cylinder's motion: the sum is kept >= 0 so
+        # that the solve below never divides by (1 + G S) <= 0
+        spring = wp.max(spring_rate_kN[i], 0.0)
+        rate = wp.max(spring_rate_kN[i] + damper_rate_kN[i], spring)
+        # the load after this step at the commanded speed
+        f_cmd = prev_force_kN[i] + spring * v_prev + rate * (v - v_prev)
         push = m.push_limit_kN[i]
         pull = m.pull_limit_kN[i]
-        if f > push:  # relief valve: stall, then driven back by the overload
-            v = wp.min(v, -m.speed_limit[i] * wp.min((f - push) / (RELIEF_BAND * push), 1.0))
-        if f < -pull:
-            v = wp.max(v, m.speed_limit[i] * wp.min((-pull - f) / (RELIEF_BAND * pull), 1.0))
+        crack_push = push / (1.0 + m.relief_override)
+        crack_pull = pull / (1.0 + m.relief_override)
+        if f_cmd > crack_push:  # cap-end relief open
+            g = vmax / (push - crack_push)
+            v = wp.clamp(v - g * (f_cmd - crack_push) / (1.0 + g * rate), -vmax, vmax)
+        elif f_cmd < -crack_pull:  # annulus relief open
+            g = vmax / (pull - crack_pull)
+            v = wp.clamp(v + g * (-crack_pull - f_cmd) / (1.0 + g * rate), -vmax, vmax)
         q_new[i] = wp.clamp(q[i] + v * dt, m.stroke_min[i], m.stroke_max[i])
     res = ActuatorResult()
     res.q = q_new
@@ -936,7 +1006,10 @@ def base_tilt(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, bucket_momen
 def excavator_control_step(
     model: ExcavatorModel,
     q_speed_cmd: wp.array(dtype=wp.vec3),      # m/s, commanded cylinder speeds
-    cylinder_force_kN: wp.array(dtype=wp.vec3),  # kN, required forces of the previous step (stall check)
+    cylinder_force_kN: wp.array(dtype=wp.vec3),  # kN, required forces of the previous step (relief valves)
+    spring_rate_kN: wp.array(dtype=wp.vec3),   # kN s/m, their response to each cylinder's own speed: spring part,
+    damper_rate_kN: wp.array(dtype=wp.vec3),   # and dashpot part (actuate)
+    prev_speed: wp.array(dtype=wp.vec3),       # m/s, the speeds those forces were met at
     control_dt: float,
     q: wp.array(dtype=wp.vec3),                # in: q at step start; out: q at step end
     q_speed: wp.array(dtype=wp.vec3),          # out: executed speeds
@@ -947,7 +1020,8 @@ def excavator_control_step(
     """Per env: actuate one control step and give the bucket motion the contact substeps need."""
     e = wp.tid()
     q0 = q[e]
-    res = actuate(model, q0, q_speed_cmd[e], cylinder_force_kN[e], control_dt)
+    res = actuate(model, q0, q_speed_cmd[e], cylinder_force_kN[e], spring_rate_kN[e], damper_rate_kN[e],
+                  prev_speed[e], control_dt)
     q[e] = res.q
     q_speed[e] = res.q_speed
     bucket_pose_start[e] = bucket_pose(model, q0)

@@ -5,9 +5,10 @@ One :meth:`World.step` is one control step (1/60 s) made of ``substeps`` DEM sub
 ```
 remember q, clear wrench sums                                      excavator_control_begin   N threads
 per substep s = 1..n:
-    cylinders: speed limits, strokes, stall on the last substep's  bucket_kinematics         N
-    load; machine body (heave/pitch/roll) under that load; bucket
-    pose, velocity by finite difference
+    cylinders: speed limits, strokes, relief valves solved on the  bucket_kinematics         N
+    last substep's load and its response to each cylinder's speed;
+    machine body (heave/pitch/roll) under that load; bucket pose,
+    velocity by finite difference
     rock clump spheres to world                                   rock_spheres_to_world     N*S
     soil-soil + ground/walls + gravity (overwrites soil.force)     SoilDEM.compute_forces    N*P
     the grains near a body (awake ones within the bucket's reach,  soil_body_broadphase      N*P
@@ -47,6 +48,7 @@ from rockrl.sim.contact import (
     implicit_beta,
     implicit_contact,
     make_contact_material,
+    normal_load_rate,
     scaled_material,
     sphere_contact_wrench,
 )
@@ -104,6 +106,31 @@ def rigid_point_mass(inv_mass: float, inv_inertia_world: wp.mat33, lever: wp.vec
     or an explicit dashpot on a body touching at several points becomes unstable."""
     rn = wp.cross(lever, normal)
     return 1.0 / (inv_mass + wp.dot(rn, inv_inertia_world * rn))
+
+
+@wp.func
+def cylinder_load_rate(cylinder_twist: wp.array(dtype=wp.spatial_vector), e: int, pin: wp.vec3, point: wp.vec3,
+                       normal: wp.vec3, direction: wp.vec3, rate: wp.vec2):
+    """A bucket contact's share of the cylinders' load response (rockrl.sim.excavator, "Relief valves"): its normal
+    ``rate`` (spring k dt, dashpot c; N s/m, contact.normal_load_rate) times (n . u_i) (d . u_i) per cylinder i, u_i the
+    velocity of ``point`` per unit speed of cylinder i from env e's twists (bucket_kinematics; angular, linear about
+    the pin at ``pin``), d = ``direction``, the contact's force per unit repulsive normal force (n, plus the friction
+    that follows the normal force: mu t on a sliding contact). Returned as (spring part, dashpot part) per cylinder,
+    the layout of World.load_rate."""
+    g = wp.vec3(0.0)
+    for i in range(3):
+        tw = cylinder_twist[3 * e + i]
+        u = wp.spatial_bottom(tw) + wp.cross(wp.spatial_top(tw), point - pin)
+        g[i] = wp.dot(normal, u) * wp.dot(direction, u)
+    return wp.spatial_vector(rate[0] * g, rate[1] * g)
+
+
+@wp.func
+def force_direction(force: wp.vec3, normal_force: float, normal: wp.vec3):
+    """A contact's force per unit repulsive normal force (cylinder_load_rate's direction); the normal without one."""
+    if normal_force > 0.0:
+        return force / normal_force
+    return normal
 
 
 @wp.struct
@@ -268,6 +295,8 @@ def bucket_kinematics(
     bucket_moment: wp.array(dtype=wp.vec3),
     bucket_force_sum: wp.array(dtype=wp.vec3),
     bucket_moment_sum: wp.array(dtype=wp.vec3),
+    load_rate: wp.array(dtype=wp.spatial_vector),
+    cylinder_speed: wp.array(dtype=wp.vec3),
     base_u: wp.array(dtype=wp.vec3),
     base_u_dot: wp.array(dtype=wp.vec3),
     pitch_roll: wp.array(dtype=wp.vec2),
@@ -275,15 +304,20 @@ def bucket_kinematics(
     bucket_xform: wp.array(dtype=wp.transform),
     bucket_lin_vel: wp.array(dtype=wp.vec3),
     bucket_ang_vel: wp.array(dtype=wp.vec3),
+    cylinder_twist: wp.array(dtype=wp.spatial_vector),
 ):
     """Advance the cylinders and the machine body one substep and pose the bucket (world frame), velocity over
     the substep.
 
-    The cylinders execute the commanded speeds unless the load of the last substep (link gravity + the
-    contact wrench on the bucket) exceeds a cylinder's force limit in the direction of motion: then that
-    cylinder stalls for this substep (a relief valve opening). Checking every substep keeps a kinematic
-    bucket from crushing what it presses against the rigid ground with unbounded force. The same load moves
-    the machine body on its track springs (heave, pitch, roll: exc.base_state_step), which carries the bucket.
+    The cylinders execute the commanded speeds unless a relief valve opens (exc.actuate): from the load of the last
+    substep (link gravity + the contact wrench on the bucket), that load's response ``load_rate`` to each cylinder's
+    own speed (N s/m per cylinder, spring part then dashpot part, summed by the contact kernels) and the speed it was
+    met at (``cylinder_speed``, this substep's
+    executed speed on return), each cylinder's speed is solved so that its load stays on its valve's characteristic,
+    at most the relief setting: a kinematic bucket cannot crush what it presses against the rigid ground with more
+    than the hydraulics hold. The same load moves the machine body on its track springs (heave, pitch, roll:
+    exc.base_state_step), which carries the bucket. ``cylinder_twist`` (3 per env, world frame, about the pin): the
+    bucket's twist per unit speed of each cylinder at the new pose, for the contacts' ``load_rate``.
     """
     e = wp.tid()
     tilt = tilt_rotation(pitch_roll[e])
@@ -294,11 +328,15 @@ def bucket_kinematics(
     bucket_moment_sum[e] = bucket_moment_sum[e] + bucket_moment[e]
     bucket_force[e] = wp.vec3(0.0)
     bucket_moment[e] = wp.vec3(0.0)
+    rate = load_rate[e]
+    load_rate[e] = wp.spatial_vector()
     qp = q_cur[e]
     load_kN = exc.cylinder_forces_kN(model, qp, f, mom)
-    res = exc.actuate(model, qp, q_speed_cmd[e], load_kN, dt)
+    res = exc.actuate(model, qp, q_speed_cmd[e], load_kN, wp.spatial_top(rate) * 1.0e-3,
+                      wp.spatial_bottom(rate) * 1.0e-3, cylinder_speed[e], dt)
     qs = res.q
     q_cur[e] = qs
+    cylinder_speed[e] = res.q_speed
     # machine body: heave, pitch, roll under the same load
     st = exc.base_state_step(model, exc.support_loads(model, qp, f, mom), base_u[e], base_u_dot[e], dt)
     un = wp.spatial_top(st)
@@ -323,6 +361,11 @@ def bucket_kinematics(
     if rel[3] < 0.0:
         sgn = -1.0
     bucket_ang_vel[e] = wp.vec3(rel[0], rel[1], rel[2]) * (2.0 * sgn / dt)
+    jac = exc.bucket_jacobian(model, qs)
+    for i in range(3):
+        w_i = wp.quat_rotate(tilt_new, wp.vec3(0.0, jac[2, i], 0.0))
+        v_i = wp.quat_rotate(tilt_new, wp.vec3(jac[0, i], 0.0, jac[1, i]))
+        cylinder_twist[3 * e + i] = wp.spatial_vector(w_i, v_i)
 
 
 @wp.kernel
@@ -462,6 +505,8 @@ def _soil_body_contacts_kernel(implicit: bool):
         hist_bucket_r: wp.array(dtype=wp.vec3),
         bucket_force: wp.array(dtype=wp.vec3),
         bucket_moment: wp.array(dtype=wp.vec3),
+        cylinder_twist: wp.array(dtype=wp.spatial_vector),
+        load_rate: wp.array(dtype=wp.spatial_vector),
         # rock
         rock_pos: wp.array(dtype=wp.vec3),
         rock_omega: wp.array(dtype=wp.vec3),
@@ -519,6 +564,9 @@ def _soil_body_contacts_kernel(implicit: bool):
             rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
             wp.atomic_add(bucket_force, e, -w.force)
             wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
+            wp.atomic_add(load_rate, e, cylinder_load_rate(
+                cylinder_twist, e, pin, hit.point, hit.normal, force_direction(w.force, w.normal_force, hit.normal),
+                normal_load_rate(mat_b, hit.overlap, m_p, dt)))
             hist_bucket_t[i] = w.tangential_spring
             hist_bucket_r[i] = w.rolling_spring
             now = BODY_HIST_BUCKET
@@ -619,6 +667,8 @@ def rock_contacts(
     bucket_force: wp.array(dtype=wp.vec3),
     bucket_moment: wp.array(dtype=wp.vec3),
     bucket_weight: float,
+    cylinder_twist: wp.array(dtype=wp.spatial_vector),
+    load_rate: wp.array(dtype=wp.spatial_vector),
     rock_flags: wp.array(dtype=wp.int32),
 ):
     """Rock clump spheres vs the bucket plates and the rigid bed box. Rolling resistance stands in for the
@@ -658,6 +708,10 @@ def rock_contacts(
         wp.atomic_add(rock_torque, e, wp.cross(hit.point - com, w.force) + rolling)
         wp.atomic_add(bucket_force, e, -w.force * bucket_weight)
         wp.atomic_add(bucket_moment, e, (wp.cross(hit.point - pin, -w.force) - rolling) * bucket_weight)
+        # the bucket moves over the whole soil substep (dt / bucket_weight); this rock substep's share of S_i
+        wp.atomic_add(load_rate, e, cylinder_load_rate(
+            cylinder_twist, e, pin, hit.point, hit.normal, force_direction(w.force, w.normal_force, hit.normal),
+            normal_load_rate(rock_bucket_env, hit.overlap, m, dt / bucket_weight) * bucket_weight))
         hist_bucket[s] = w.tangential_spring
         hist_bucket_roll[s] = w.rolling_spring
     else:
@@ -697,8 +751,12 @@ def bucket_floor_contacts(
     bucket_ang_vel: wp.array(dtype=wp.vec3),
     bucket_force: wp.array(dtype=wp.vec3),
     bucket_moment: wp.array(dtype=wp.vec3),
+    probe_rate: wp.vec2,
+    cylinder_twist: wp.array(dtype=wp.spatial_vector),
+    load_rate: wp.array(dtype=wp.spatial_vector),
 ):
-    """The rigid ground under the bed pushes back on bucket probe points (penalty, no friction)."""
+    """The rigid ground under the bed pushes back on bucket probe points (penalty, no friction); ``probe_rate``
+    (N s/m): a pressed probe's (k dt, c), its share of the relief valves' load response (cylinder_load_rate)."""
     i = wp.tid()
     e = i // verts_per_env
     v = i - e * verts_per_env
@@ -712,6 +770,8 @@ def bucket_floor_contacts(
         f = wp.vec3(0.0, 0.0, fz)
         wp.atomic_add(bucket_force, e, f)
         wp.atomic_add(bucket_moment, e, wp.cross(p - pin, f))
+        up = wp.vec3(0.0, 0.0, 1.0)  # frictionless: the force is normal
+        wp.atomic_add(load_rate, e, cylinder_load_rate(cylinder_twist, e, pin, p, up, up, probe_rate))
 
 
 @wp.kernel
@@ -874,6 +934,8 @@ def reset_envs(
     q_speed: wp.array(dtype=wp.vec3),
     bucket_force: wp.array(dtype=wp.vec3),
     bucket_moment: wp.array(dtype=wp.vec3),
+    load_rate: wp.array(dtype=wp.spatial_vector),
+    cylinder_speed: wp.array(dtype=wp.vec3),
     cylinder_force_kN: wp.array(dtype=wp.vec3),
     pitch_roll: wp.array(dtype=wp.vec2),
     base_u: wp.array(dtype=wp.vec3),
@@ -924,6 +986,8 @@ def reset_envs(
     q_speed[e] = wp.vec3(0.0)
     bucket_force[e] = wp.vec3(0.0)
     bucket_moment[e] = wp.vec3(0.0)
+    load_rate[e] = wp.spatial_vector()
+    cylinder_speed[e] = wp.vec3(0.0)
     cylinder_force_kN[e] = exc.cylinder_forces_kN(model, q0[e], wp.vec3(0.0), wp.vec3(0.0))
     rest = exc.support_equilibrium(model, exc.support_loads(model, q0[e], wp.vec3(0.0), wp.vec3(0.0)))
     base_u[e] = wp.vec3(rest[0], rest[1], rest[2])
@@ -1279,6 +1343,7 @@ class World:
         self.bucket_floor_z = self.z_floor + self.material.max_radius
         # critically damped per probe for the bucket-linkage mass scale (~5 t at the tool)
         self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
+        self.probe_rate = wp.vec2(self.probe_stiffness * self.dt, self.probe_damping)  # N s/m, bucket_floor_contacts
         self._allocate()
         self.graph = None
         self.use_graph = wp.get_device(self.device).is_cuda and bool(cfg_get(sim, "cuda_graph", True))
@@ -1324,6 +1389,12 @@ class World:
         self.bucket_ang_vel = z(N, wp.vec3)
         self.bucket_force = z(N, wp.vec3)
         self.bucket_moment = z(N, wp.vec3)
+        # the relief valves' state (exc.actuate): the load's response to each cylinder's speed (N s/m, spring part then
+        # dashpot part, summed by the contacts of the last substep), that substep's executed speeds, the bucket's twist
+        # per unit cylinder speed
+        self.load_rate = z(N, wp.spatial_vector)
+        self.cylinder_speed = z(N, wp.vec3)
+        self.cylinder_twist = z(3 * N, wp.spatial_vector)
         self.bucket_wrench_mean = z(N, wp.spatial_vector)
         self.bucket_centre_base = z(N, wp.vec3)
         self.rock_pos = z(N, wp.vec3)
@@ -1417,7 +1488,8 @@ class World:
             self.rock_geometry, self.sphere_local, self.sphere_radius,
             self.hist_rock_bucket, self.hist_rock_planes, self.hist_rock_bucket_roll, self.hist_rock_planes_roll,
             self.q, self.q_cur, self.q_speed, self.bucket_force,
-            self.bucket_moment, self.cylinder_force_kN, self.pitch_roll, self.base_u, self.base_u_dot, self.base_heave,
+            self.bucket_moment, self.load_rate, self.cylinder_speed, self.cylinder_force_kN, self.pitch_roll,
+            self.base_u, self.base_u_dot, self.base_heave,
             self.bucket_centre_base, self.rock_pos_base, self.episode_flags])
         wp.launch(clear_masked_particle_history, self.num_envs * self.particles_per_env, device=self.device, inputs=[
             self.reset_mask, self.particles_per_env, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
@@ -1482,8 +1554,8 @@ class World:
             wp.launch(bucket_kinematics, N, device=d, inputs=[
                 self.model, self.q_speed_cmd, self.pivot, self.dt, self.q_cur,
                 self.bucket_force, self.bucket_moment, self.bucket_force_sum, self.bucket_moment_sum,
-                self.base_u, self.base_u_dot, self.pitch_roll, self.base_heave,
-                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel])
+                self.load_rate, self.cylinder_speed, self.base_u, self.base_u_dot, self.pitch_roll, self.base_heave,
+                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.cylinder_twist])
             self._pose_rock_spheres()
             if soil.sleep_enabled:
                 wp.launch(body_wake_zones, N, device=d, inputs=[
@@ -1502,7 +1574,8 @@ class World:
                 soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
                 self.bucket_shape, self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
                 self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
-                self.rock_pos, self.rock_omega, self.rock_bound_radius, self.rock_inv_mass,
+                self.cylinder_twist, self.load_rate, self.rock_pos, self.rock_omega, self.rock_bound_radius,
+                self.rock_inv_mass,
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
                 self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, self.body_ids, self.body_count],
@@ -1523,13 +1596,13 @@ class World:
                     self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
                     self.hist_rock_planes, self.hist_rock_planes_roll,
                     self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment, 1.0 / k,
-                    self.rock_flags])
+                    self.cylinder_twist, self.load_rate, self.rock_flags])
                 if j == 0:
                     wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
                         self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping,
                         self.bucket_floor_z,
                         self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force,
-                        self.bucket_moment])
+                        self.bucket_moment, self.probe_rate, self.cylinder_twist, self.load_rate])
                 wp.launch(rock_integrate, N, device=d, inputs=[
                     self.rock_dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
                     self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_force, self.rock_torque,

@@ -11,7 +11,8 @@ Per control step (the env accumulates them per episode, rockrl.task.env; evaluat
 Energy used = sum of ``cylinder_power_kW`` x control dt (kJ): the rectangle rule at the control rate on the
 executed cylinder speeds and forces. Negative work (a load lowered on a cylinder) counts as used, not
 recovered: in a conventional (non-regenerative) valve circuit it is throttled to heat across the meter-out
-orifice. A ratio > 1 means the relief valve opened (the cylinder stalls and is driven back, rockrl.sim.excavator).
+orifice. The relief valves crack at a ratio of 1 / (1 + machine.relief_override) and a stalled cylinder holds 1, the
+setting (rockrl.sim.excavator, "Relief valves"); the observed forces are capped there, so the ratio never exceeds 1.
 """
 
 from __future__ import annotations
