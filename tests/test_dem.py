@@ -562,3 +562,26 @@ def test_local_rebuild_renews_only_the_lists_within_reach_of_a_moved_reference(d
     assert np.all(dem.list_builds.numpy()[:n] == builds[:n] + 1) and np.array_equal(dem.list_builds.numpy()[n:], builds[n:])
     assert np.array_equal(dem.pos_at_rebuild.numpy()[:n], dem.pos.numpy()[:n])
     assert_brute_force_lists(dem, [0])
+
+
+@pytest.mark.parametrize("plane", ["bottom", "wall"])
+def test_a_grain_pressed_onto_the_bed_box_by_three_crushed_contacts_worth_stays_in_it(plane):
+    """The bed box's planes do not yield as a grain does: a grain pushed onto the bottom (or a side wall) with the
+    force of three grain contacts at their crush limit (3 k_n crush_overlap, what a grain under a force chain
+    carries; here a body force along the plane's outward normal) rests at the overlap F / k_n = 3 x crush_overlap
+    (0.9 r), inside the box. With the grains' crush limit on the plane too, it held k_n crush_overlap and the grain
+    sank through and was put back."""
+    mat = dirt()
+    force = 3.0 * mat.k_normal * mat.crush_overlap
+    g = force / mat.mass_of(R)  # ~580 g: the body force that presses it
+    depth = R - 3.0 * mat.crush_overlap  # the centre's distance from the plane in equilibrium, started there at rest
+    if plane == "bottom":
+        gravity, start, axis, face = (0.0, 0.0, -g), [0.0, 0.0, -1.0 + depth], 2, -1.0
+    else:
+        gravity, start, axis, face = (-g, 0.0, 0.0), [BOX["x_min"] + depth, 0.0, -0.5], 0, BOX["x_min"]
+    dem = SoilDEM(1, 1, mat, BOX, {"neighbor": {"max_speed": 10.0}}, gravity=gravity, allow_sleep=False)
+    dem.set_state(np.array([start]))
+    dem.simulate(int(20 * mat.contact_time / dem.dt))  # the dashpot settles it in a few contact times
+    overlap = R - abs(float(dem.state_numpy()["pos"][0, 0, axis]) - face)
+    assert overlap == pytest.approx(3.0 * mat.crush_overlap, rel=0.02)
+    assert overlap < R and int(dem.out_of_bed_count.numpy()[0]) == 0

@@ -251,7 +251,7 @@ class SoilMaterial:
         return self.dt_fraction * self.contact_time / tangential_speedup
 
     # --- contact materials ----------------------------------------------------------------------
-    def _contact(self, friction, restitution, rolling, cohesion_force) -> ContactMaterial:
+    def _contact(self, friction, restitution, rolling, cohesion_force, crush: bool = True) -> ContactMaterial:
         return make_contact_material(
             k_normal=self.k_normal,
             restitution=restitution,
@@ -260,7 +260,7 @@ class SoilMaterial:
             rolling_friction=rolling,
             cohesion_force=cohesion_force,
             cohesion_gap=self.cohesion_gap if cohesion_force > 0 else 0.0,
-            crush_overlap=self.crush_overlap,
+            crush_overlap=self.crush_overlap if crush else 0.0,
         )
 
     @property
@@ -269,14 +269,19 @@ class SoilMaterial:
 
     @property
     def soil_ground(self) -> ContactMaterial:
-        """Rigid bed bottom: rough, cohesive like the soil it stands for (scaled)."""
+        """Rigid bed bottom: rough, cohesive like the soil it stands for (scaled). No crush limit (nor on the walls):
+        a grain yields at each of its contacts with other grains and the tools (the spring stops growing at
+        ``crush_overlap``), but a rigid plane does not, so it pushes back in proportion to the overlap. A grain under
+        a force chain carries up to ~3 grains above it, each at most k_n x crush_overlap: the bottom holds that at 3 x
+        crush_overlap (0.8 r) of overlap, while with the cap it held one grain's share and let the rest sink the
+        grain's centre through it (put back; found by the soak: rockrl.bench part=soak)."""
         return self._contact(self.ground_friction, self.restitution, self.rolling_friction,
-                             self.ground_cohesion_scale * self.cohesion_force)
+                             self.ground_cohesion_scale * self.cohesion_force, crush=False)
 
     @property
     def soil_wall(self) -> ContactMaterial:
         """Side walls of the bed: own friction, no cohesion, no rolling resistance."""
-        return self._contact(self.wall_friction, self.restitution, 0.0, 0.0)
+        return self._contact(self.wall_friction, self.restitution, 0.0, 0.0, crush=False)
 
     def contact_with(self, body_friction: float, restitution: float | None = None,
                      rolling_friction: float | None = None, adhesion_scale: float = 0.0) -> ContactMaterial:
