@@ -16,7 +16,7 @@ Observation layout and normalisation (x_norm = 2 (x - lo) / (hi - lo) - 1, clipp
 |-------|-------------------------------|------|--------------------------------------------|
 | 0-2   | cylinder positions q          | m    | machine stroke_min .. stroke_max           |
 | 3-5   | cylinder speeds (executed)    | m/s  | -speed limit .. +speed limit               |
-| 6-8   | cylinder forces               | kN   | -pull limit .. +push limit (stall limits)  |
+| 6-8   | cylinder forces               | kN   | -pull limit .. +push limit (relief)        |
 | 9-10  | bucket centre (x, z)          | m    | x -14 .. -2, z -2.5 .. 4.5 (workspace box) |
 | 11-12 | rock CoM (x, z)               | m    | same box                                   |
 | 13-14 | goal (x, z)                   | m    | same box                                   |
