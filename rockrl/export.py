@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch import nn
 
 from rockrl.learn import ppo as P
 from rockrl.util.checkpoint import load_checkpoint
-from rockrl.config import from_container
+from rockrl.config import compose, from_container
 from rockrl.task.env import normalise_observation, observation_bounds
 from rockrl.util.errors import ConfigError, RockRLError, require
 
@@ -74,7 +75,11 @@ def load_controller(checkpoint: str | Path) -> tuple[DeployedController, object,
     from rockrl.evaluate import load_policy
 
     actor = load_policy(checkpoint, int(ckpt.get("obs_dim") or 17), int(ckpt.get("action_dim") or 3), "cpu", ckpt)
-    lo, hi = observation_bounds(ExcavatorParams.from_cfg(from_container(cfg["machine"])))
+    # a key added to the machine group since the checkpoint was written (machine.relief_override) comes from its YAML
+    # as it is now; the saved values win
+    current = compose([f"machine={(ckpt.get('choices') or {}).get('machine', 'cat365')}"]).machine
+    machine = OmegaConf.merge(current, from_container(cfg["machine"]))
+    lo, hi = observation_bounds(ExcavatorParams.from_cfg(machine))
     scale = cfg["task"].get("action_scale", [0.3, 0.3, 0.2])
     return DeployedController(mean_network(actor), lo, hi, scale).eval(), actor, ckpt
 

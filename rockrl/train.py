@@ -124,6 +124,8 @@ def resumed_run_dir(resume: str | Path) -> Path:
 def merge_resumed_config(saved: dict, composed: DictConfig, overrides: list[str], saved_choices: dict) -> DictConfig:
     """The saved run config with the command line's single-key overrides applied on top."""
     cfg = from_container(saved)
+    with open_dict(cfg):  # a machine key added since the run was saved (machine.relief_override): today's YAML's
+        cfg.machine = OmegaConf.merge(composed.machine, cfg.machine)
     groups = _group_names() | {"scenario"}
     device_overridden = False
     for raw in overrides:
