@@ -63,11 +63,11 @@ force control at F = F_c + (v_cmd - v) / G. A true response S_true other than S_
 ~(1 - S_true / S_i) per substep (stable for S_true < 2 S_i): the sums hold the grains still for the substep (they
 recede: an over-estimate) and leave out the tangential springs of sticking contacts. Without the friction term (d = n)
 a bucket pressed into the ground at relief met ~2 x S_i and its boom cycled between 0.4 and 1.4 x relief on
-alternate substeps. Left out on purpose: the oil's compressibility (beta A^2 / V ~ 7e7 N/m for the boom pair, 2.6 cm
-of rod under its relief load), which would lag every loaded motion behind its command, so below cracking the
-cylinders stay rigid; and a contact that appears within a substep (the sums come from the last one) loads the
-cylinder once at the speed it had; and the other cylinders' motion, which loads this one through the linkage a substep
-before its valve sees it.
+alternate substeps. Left out on purpose: the oil's compressibility (beta A^2 / V ~ 7.5e7 N/m for the boom pair with
+a mineral oil's beta ~ 1.4 GPa and V ~ 0.03 m^3 per cap chamber at mid stroke: 2.6 cm of rod under its relief load),
+which would lag every loaded motion behind its command, so below cracking the cylinders stay rigid. Not caught: a
+contact that appears within a substep (the sums come from the last one) loads the cylinder once at the speed it had,
+and the other cylinders' motion loads this one through the linkage a substep before its valve sees it.
 
 Base tilt: the manipulator's link weights and the bucket contact wrench act on the upper structure; with
 the rest of the machine they stand on one-sided vertical springs over both track footprints (2 rows per
