@@ -21,7 +21,7 @@ overwrite: false       # train: start over in a run dir that holds another run's
 init_from: null        # train: a checkpoint (.pt or run dir) whose policy/value weights start a new run (fine-tuning;
                        # fresh optimizer, counters and lr schedule; the run's own config, not the checkpoint's)
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
-episodes: null         # evaluate: episodes per scenario; null = 100 on cuda, 10 on cpu
+episodes: null         # evaluate: episodes per scenario; null = by_device.<cuda|cpu>.episodes
 baseline: false        # evaluate: also run the scripted controller (baseline_policy) for comparison
 video: false           # evaluate: also save videos/<scenario>.mp4 and .gif of one episode (rockrl.viz.render)
 env_factory: rockrl.task.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
@@ -29,6 +29,14 @@ baseline_policy: rockrl.task.scripted:EarlyCurlCapturePolicy  # "module:callable
 # train: the controller that demonstrates (ppo.demo_init) and labels the policy's states (ppo.guidance, DAgger); null =
 # baseline_policy. The early-curl strategy with its phase read from the observation alone (RESULTS.md)
 teacher_policy: rockrl.task.scripted:MemorylessCapturePolicy
+# What null means in sim.num_envs and episodes, by the device the run resolves to (rockrl.config.resolve_runtime)
+by_device:
+  cuda:
+    num_envs: 4096     # envs of one World
+    episodes: 200      # evaluate: the full table (>= 200 episodes per scenario)
+  cpu:
+    num_envs: 4
+    episodes: 4        # evaluate: a quick look (~1 min per scenario at default fidelity); pass episodes=N
 
 # Multi-GPU training (rockrl.train): one process per GPU, each with its own World of sim.num_envs envs and
 # its own collector; PPO gradients averaged over ranks every minibatch (NCCL on CUDA, gloo on CPU); rank 0

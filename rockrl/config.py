@@ -1,19 +1,28 @@
 """Composing, validating and resolving the Hydra config (conf/ at the repository root).
 
+The YAML under conf/ holds every default; the schema dataclasses below only type it (their fields are MISSING),
+and code reads a fully composed config rather than inventing a fallback.
+
 - ``compose(overrides)``: the same composition as ``python -m rockrl.train overrides...``, for tests,
   notebooks and tools; errors become one-line ``ConfigError`` s.
+- ``default_config(overrides)``: ``compose`` cached: a fresh copy of what ships (an engine built without a
+  config uses it); ``complete(node, group)`` merges a partial group (e.g. a sim dict) onto its composed default.
+- ``upgrade_saved(saved)``: a config saved with an older checkpoint merged onto the composed defaults (the
+  saved values win), so it holds every key the code reads.
 - ``validate(cfg)``: typed schema for the groups this module owns (ppo, task, randomization, logger,
-  scenario and the top-level keys) plus range checks; unknown keys are rejected. Every failure raises
-  ``ConfigError("<key>: <what>, got <value>")``.
-- ``resolve_runtime(cfg)``: fills run-time choices in place: device (auto -> cuda:0 | cpu),
-  sim.num_envs (null -> 4096 on cuda, 4 on cpu), episodes (null -> 200 on cuda, 4 on cpu) and
-  ppo.frames_per_batch (null -> steps_per_env * num_envs, capped at total_steps).
+  scenario and the top-level keys) plus range checks; unknown and missing keys are rejected. Every failure
+  raises ``ConfigError("<key>: <what>, got <value>")``.
+- ``resolve_runtime(cfg)``: fills run-time choices in place: device (auto -> cuda:0 | cpu), and, where they
+  are null, sim.num_envs and episodes from ``by_device.<cuda|cpu>`` and ppo.frames_per_batch
+  (steps_per_env * num_envs, capped at total_steps).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
+import functools
 import math
 import os
 import re
@@ -21,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from rockrl.util.errors import ConfigError, require
@@ -29,11 +38,7 @@ from rockrl.util.errors import ConfigError, require
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 """The repository's conf/ directory (requires a source checkout or an editable install)."""
 
-CPU_NUM_ENVS = 4
-CUDA_NUM_ENVS = 4096
-CPU_EPISODES = 4  # a quick look on a CPU (~1 min per scenario at default fidelity); pass episodes=N
 CPU_TORCH_THREADS = 1  # torch intra-op threads on a CPU device (resolve_runtime)
-CUDA_EPISODES = 200  # the full table (>= 200 episodes per scenario)
 
 
 # --- typed schema of the groups owned by the pipeline -------------------------------------------
@@ -41,169 +46,183 @@ CUDA_EPISODES = 200  # the full table (>= 200 episodes per scenario)
 
 @dataclass
 class DemoInitConfig:
-    enabled: bool = False
-    num_envs: int = 256
-    rollouts: int = 1
-    dagger_rounds: int = 0
-    success_only: bool = True
-    epochs: int = 30
-    batch_size: int = 4096
-    lr: float = 1e-3
-    log_std: float = -1.0
-    critic: bool = True
+    enabled: bool = MISSING
+    num_envs: int = MISSING
+    rollouts: int = MISSING
+    dagger_rounds: int = MISSING
+    success_only: bool = MISSING
+    epochs: int = MISSING
+    batch_size: int = MISSING
+    lr: float = MISSING
+    log_std: float = MISSING
+    critic: bool = MISSING
 
 
 @dataclass
 class GuidanceConfig:
-    enabled: bool = False
-    coef: float = 1.0
-    decay_steps: int = 0
+    enabled: bool = MISSING
+    coef: float = MISSING
+    decay_steps: int = MISSING
 
 
 @dataclass
 class PPOConfig:
-    name: str = "paper"
-    hidden_sizes: list[int] = field(default_factory=lambda: [128, 128])
-    activation: str = "tanh"
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    lr: float = 3e-4
-    lr_schedule: str = "constant"
-    entropy_coef: float = 3e-4
-    value_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    clip_epsilon: float = 0.2
-    epochs: int = 4
-    minibatch_size: Optional[int] = 128
-    num_minibatches: Optional[int] = None
-    total_steps: int = 15_000_000
-    steps_per_env: int = 2048
-    frames_per_batch: Optional[int] = None
-    normalize_advantage: bool = True
-    reward_scale: float = 1.0
-    log_std_init: float = 0.0
-    ortho_init: bool = True
-    frame_stack: int = 1
-    policy: str = "mlp"
-    lstm_hidden_size: int = 256
-    lstm_seq_len: int = 32
-    clip_grad: str = "joint"
-    desired_kl: float = 0.01
-    lr_bounds: list[float] = field(default_factory=lambda: [1e-5, 1e-2])
-    clip_value: bool = False
-    stagger_episodes: bool = False
+    name: str = MISSING
+    hidden_sizes: list[int] = MISSING
+    activation: str = MISSING
+    gamma: float = MISSING
+    gae_lambda: float = MISSING
+    lr: float = MISSING
+    lr_schedule: str = MISSING
+    entropy_coef: float = MISSING
+    value_coef: float = MISSING
+    max_grad_norm: float = MISSING
+    clip_epsilon: float = MISSING
+    epochs: int = MISSING
+    minibatch_size: Optional[int] = MISSING
+    num_minibatches: Optional[int] = MISSING
+    total_steps: int = MISSING
+    steps_per_env: int = MISSING
+    frames_per_batch: Optional[int] = MISSING
+    normalize_advantage: bool = MISSING
+    reward_scale: float = MISSING
+    log_std_init: float = MISSING
+    ortho_init: bool = MISSING
+    frame_stack: int = MISSING
+    policy: str = MISSING
+    lstm_hidden_size: int = MISSING
+    lstm_seq_len: int = MISSING
+    clip_grad: str = MISSING
+    desired_kl: float = MISSING
+    lr_bounds: list[float] = MISSING
+    clip_value: bool = MISSING
+    stagger_episodes: bool = MISSING
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
 
 @dataclass
 class CurriculumConfig:
-    enabled: bool = False
-    start_delta_prox: float = 0.6
-    steps: int = 5_000_000
+    enabled: bool = MISSING
+    start_delta_prox: float = MISSING
+    steps: int = MISSING
 
 
 @dataclass
 class ShapingConfig:
-    enabled: bool = False
-    bucket_coef: float = 1.0
-    goal_coef: float = 0.0
-    gamma: Optional[float] = None
+    enabled: bool = MISSING
+    bucket_coef: float = MISSING
+    goal_coef: float = MISSING
+    gamma: Optional[float] = MISSING
 
 
 @dataclass
 class TaskConfig:
-    name: str = "paper"
-    horizon: int = 500
-    w1: float = 13.0
-    w2: float = 8.0
-    w3: float = 120000.0
-    w4: float = 12.0
-    w5: float = 1.0
-    goal_reward: float = 5.0
-    delta_prox: float = 0.2
-    delta_tilt: float = 0.1
-    x_truncate: float = -13.0
-    y_truncate: float = 1.0
-    rock_thrown_speed: float = 4.0
-    action_scale: list[float] = field(default_factory=lambda: [0.3, 0.3, 0.2])
-    failure_penalty: float = 0.0
-    cabin_radius: float = 4.0
-    energy: str = "literal"
+    name: str = MISSING
+    horizon: int = MISSING
+    w1: float = MISSING
+    w2: float = MISSING
+    w3: float = MISSING
+    w4: float = MISSING
+    w5: float = MISSING
+    goal_reward: float = MISSING
+    delta_prox: float = MISSING
+    delta_tilt: float = MISSING
+    x_truncate: float = MISSING
+    y_truncate: float = MISSING
+    rock_thrown_speed: float = MISSING
+    action_scale: list[float] = MISSING
+    failure_penalty: float = MISSING
+    cabin_radius: float = MISSING
+    energy: str = MISSING
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     shaping: ShapingConfig = field(default_factory=ShapingConfig)
 
 
 @dataclass
 class ContactRandomizationConfig:
-    enabled: bool = False
-    soil_friction: list[float] = field(default_factory=lambda: [0.8, 1.2])
-    soil_cohesion: list[float] = field(default_factory=lambda: [0.5, 1.5])
-    rock_soil_friction: list[float] = field(default_factory=lambda: [0.8, 1.2])
-    rock_steel_friction: list[float] = field(default_factory=lambda: [0.8, 1.2])
+    enabled: bool = MISSING
+    soil_friction: list[float] = MISSING
+    soil_cohesion: list[float] = MISSING
+    rock_soil_friction: list[float] = MISSING
+    rock_steel_friction: list[float] = MISSING
 
 
 @dataclass
 class RandomizationConfig:
-    name: str = "paper"
-    goal_mean: list[float] = field(default_factory=lambda: [-7.0, 1.5])
-    goal_std: float = 0.1
-    goal_disc_radius: float = 0.3
-    rock_density_mean: float = 2000.0
-    rock_density_std: float = 85.0
-    rock_x_range: list[float] = field(default_factory=lambda: [-11.5, -8.0])
-    rock_y: float = 0.0
-    drop_height: float = 0.5
-    geometry: str = "uniform"
+    name: str = MISSING
+    goal_mean: list[float] = MISSING
+    goal_std: float = MISSING
+    goal_disc_radius: float = MISSING
+    rock_density_mean: float = MISSING
+    rock_density_std: float = MISSING
+    rock_x_range: list[float] = MISSING
+    rock_y: float = MISSING
+    drop_height: float = MISSING
+    geometry: str = MISSING
+    random_yaw: bool = MISSING
     contact: ContactRandomizationConfig = field(default_factory=ContactRandomizationConfig)
 
 
 @dataclass
 class LoggerConfig:
-    name: str = "default"
-    csv: bool = True
-    tensorboard: bool = True
-    log_interval: int = 1
-    checkpoint_interval: int = 10
-    checkpoint_wall_s: list[int] = field(default_factory=list)
-    episode_window: int = 100
-    progress_bar: bool = True
-    plots: bool = True
-    validate_interval: int = 0
-    validate_envs: int = 16
-    validate_episodes: int = 16
-    validate_seed: int = 1_000_000
+    name: str = MISSING
+    csv: bool = MISSING
+    tensorboard: bool = MISSING
+    log_interval: int = MISSING
+    checkpoint_interval: int = MISSING
+    checkpoint_wall_s: list[int] = MISSING
+    episode_window: int = MISSING
+    progress_bar: bool = MISSING
+    plots: bool = MISSING
+    validate_interval: int = MISSING
+    validate_envs: int = MISSING
+    validate_episodes: int = MISSING
+    validate_seed: int = MISSING
 
 
 @dataclass
 class ScenarioConfig:
-    name: str = "training"
-    mode: str = "policy"
-    members: list[str] = field(default_factory=list)
+    name: str = MISSING
+    mode: str = MISSING
+    members: list[str] = MISSING
 
 
 @dataclass
 class DistributedConfig:
-    enabled: bool = False
-    nproc: Optional[int] = None
-    backend: str = "auto"
-    master_port: Optional[int] = None
+    enabled: bool = MISSING
+    nproc: Optional[int] = MISSING
+    backend: str = MISSING
+    master_port: Optional[int] = MISSING
+
+
+@dataclass
+class DeviceSizes:
+    num_envs: int = MISSING
+    episodes: int = MISSING
+
+
+@dataclass
+class ByDeviceConfig:
+    cuda: DeviceSizes = field(default_factory=DeviceSizes)
+    cpu: DeviceSizes = field(default_factory=DeviceSizes)
 
 
 @dataclass
 class TopLevelConfig:
-    seed: int = 0
-    device: str = "auto"
-    resume: Optional[str] = None
-    overwrite: bool = False
-    init_from: Optional[str] = None
-    checkpoint: Optional[str] = None
-    episodes: Optional[int] = None
-    baseline: bool = False
-    video: bool = False
-    env_factory: str = "rockrl.task.env:make_env"
-    baseline_policy: str = "rockrl.task.scripted:EarlyCurlCapturePolicy"
-    teacher_policy: Optional[str] = "rockrl.task.scripted:MemorylessCapturePolicy"
+    seed: int = MISSING
+    device: str = MISSING
+    resume: Optional[str] = MISSING
+    overwrite: bool = MISSING
+    init_from: Optional[str] = MISSING
+    checkpoint: Optional[str] = MISSING
+    episodes: Optional[int] = MISSING
+    baseline: bool = MISSING
+    video: bool = MISSING
+    env_factory: str = MISSING
+    baseline_policy: str = MISSING
+    teacher_policy: Optional[str] = MISSING
+    by_device: ByDeviceConfig = field(default_factory=ByDeviceConfig)
 
 
 SCHEMAS = {"ppo": PPOConfig, "task": TaskConfig, "randomization": RandomizationConfig,
@@ -217,22 +236,29 @@ def _group_names() -> set[str]:
 
 
 def _typed(schema, node, key: str):
-    """Merge ``node`` into the dataclass schema: unknown keys and wrong types raise ConfigError."""
+    """Merge ``node`` into the dataclass schema: unknown keys, missing keys and wrong types raise ConfigError
+    (``key`` prefixes the names; "" for the top level)."""
     base = OmegaConf.structured(schema)
+    dotted = (lambda k: f"{key}.{k}" if key else k)  # noqa: E731
     try:
         merged = OmegaConf.merge(base, node)
     except OmegaConfBaseException as exc:
         full_key = getattr(exc, "full_key", None) or ""
-        bad = f"{key}.{full_key}" if full_key else key
+        bad = dotted(full_key) if full_key else (key or "config")
         msg = str(exc).splitlines()[0]
         if "not in struct" in msg or "Key '" in msg and "not" in msg:
             raise ConfigError(f"{bad}: unknown key (allowed: {', '.join(f.name for f in dataclasses.fields(schema))})") from None
         raise ConfigError(f"{bad}: {msg}") from None
+    missing = sorted(OmegaConf.missing_keys(merged))
+    require(not missing, dotted(missing[0]) if missing else "", "missing (conf/ holds every key; a config saved "
+            "with an older checkpoint is read through rockrl.config.upgrade_saved)")
     return merged
 
 
 def validate(cfg: DictConfig) -> DictConfig:
     """Check the composed config; raise ConfigError naming the first bad key. Returns ``cfg``."""
+    from rockrl.task.randomization import RandomizationParams
+
     require(isinstance(cfg, DictConfig), "config", "must be a mapping")
     allowed_top = {f.name for f in dataclasses.fields(TopLevelConfig)} | set(SCHEMAS) | _group_names()
     for key in cfg.keys():
@@ -240,7 +266,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     for key in ("sim", "ppo", "task", "randomization", "logger", "material", "machine", "rocks"):
         require(key in cfg and isinstance(cfg[key], DictConfig), key, "missing config group")
     top = {k: cfg[k] for k in (f.name for f in dataclasses.fields(TopLevelConfig)) if k in cfg}
-    _typed(TopLevelConfig, OmegaConf.create(top), "config")
+    _typed(TopLevelConfig, OmegaConf.create(top), "")
     typed = {name: _typed(schema, cfg[name], name) for name, schema in SCHEMAS.items() if name in cfg}
 
     p = typed["ppo"]
@@ -310,19 +336,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(sh.gamma is None or 0.0 < sh.gamma <= 1.0, "task.shaping.gamma", "must be in (0, 1] (null = ppo.gamma)",
             sh.gamma)
 
-    r = typed["randomization"]
-    require(len(r.goal_mean) == 2, "randomization.goal_mean", "must be (x, z)", list(r.goal_mean))
-    require(r.goal_std >= 0, "randomization.goal_std", "must be >= 0", r.goal_std)
-    require(r.goal_disc_radius >= 0, "randomization.goal_disc_radius", "must be >= 0", r.goal_disc_radius)
-    require(r.rock_density_mean > 0, "randomization.rock_density_mean", "must be > 0", r.rock_density_mean)
-    require(r.rock_density_std >= 0, "randomization.rock_density_std", "must be >= 0", r.rock_density_std)
-    require(len(r.rock_x_range) == 2 and r.rock_x_range[0] <= r.rock_x_range[1], "randomization.rock_x_range",
-            "must be [low, high] with low <= high", list(r.rock_x_range))
-    require(r.drop_height >= 0, "randomization.drop_height", "must be >= 0 m", r.drop_height)
-    require(r.geometry == "uniform", "randomization.geometry", "must be uniform", r.geometry)
-    from rockrl.task.randomization import ContactRandomization
-
-    ContactRandomization.from_cfg(r.contact)  # ranges of the contact multipliers: [low, high], 0 <= low <= high
+    RandomizationParams.from_cfg(typed["randomization"])  # its ranges, one rule with the env's
 
     if "distributed" in typed:
         d = typed["distributed"]
@@ -444,11 +458,66 @@ def compose(overrides: list[str] | None = None, config_dir: str | os.PathLike | 
     return cfg
 
 
+@functools.lru_cache(maxsize=None)
+def _composed_default(overrides: tuple[str, ...]) -> DictConfig:
+    """The repository's conf/ composed with ``overrides``, also inside a Hydra app (whose search path, e.g. a
+    --config-dir, is set aside meanwhile and restored)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    hydra = GlobalHydra.instance()
+    outer = hydra.hydra if hydra.is_initialized() else None
+    hydra.clear()
+    try:
+        cfg = compose(list(overrides), config_dir=CONF_DIR)
+    finally:
+        hydra.clear()
+        if outer is not None:
+            hydra.initialize(outer)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def default_config(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
+    """The repository's conf/ composed with ``overrides`` (cached per override list): a fresh, writable copy each
+    call. What an engine (SoilDEM, World, the env) built without a config runs: the shipped defaults."""
+    cfg = copy.deepcopy(_composed_default(tuple(overrides)))
+    OmegaConf.set_readonly(cfg, False)
+    return cfg
+
+
+def complete(node, group: str) -> DictConfig:
+    """``node`` (a DictConfig, a dict or None; e.g. ``{"neighbor": {"rebuild": "fixed"}}`` for ``group="sim"``)
+    merged onto the composed default of ``group``: every key the default has, ``node``'s values winning."""
+    out = OmegaConf.select(default_config(), group)
+    OmegaConf.set_struct(out, False)
+    return OmegaConf.merge(out, node) if node is not None else out
+
+
+# module paths of rockrl 0.1 before its layers became subpackages, as configs saved with older checkpoints name them
+LEGACY_MODULES = {"rockrl.env": "rockrl.task.env", "rockrl.scripted": "rockrl.task.scripted"}
+CALLABLE_KEYS = ("env_factory", "baseline_policy", "teacher_policy")  # top-level "module:callable" values
+
+
+def upgrade_saved(saved: dict) -> dict:
+    """A config saved with a checkpoint (a plain dict) merged onto the composed defaults, the saved values winning:
+    the keys added since the checkpoint was written take their defaults (what the code did before they existed),
+    and a module path of an older layout (``LEGACY_MODULES``, e.g. ``rockrl.env:make_env``) names its new place."""
+    base = default_config()
+    OmegaConf.set_struct(base, False)
+    out = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.create(saved)), resolve=True)
+    for key in CALLABLE_KEYS:
+        if out.get(key):
+            module_name, sep, attr = str(out[key]).partition(":")
+            out[key] = LEGACY_MODULES.get(module_name, module_name) + sep + attr
+    return out
+
+
 # --- run-time resolution ----------------------------------------------------------------------
 
 
 def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
-    """Fill run-time choices in place (device, num_envs, episodes, frames_per_batch); returns cfg.
+    """Fill run-time choices in place (device; num_envs and episodes from by_device where null;
+    frames_per_batch); returns cfg.
 
     On a CPU device it also limits torch to CPU_TORCH_THREADS intra-op threads: the networks are small MLPs,
     and while Warp's CPU kernels keep the main thread busy, torch's pool spin-waits (a 1024-sample Adam step of
@@ -458,7 +527,7 @@ def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
     per rank and is capped so that all ranks together collect about ppo.total_steps."""
     from rockrl.sim.warp_utils import resolve_device
 
-    wanted = cfg.device if cfg.device not in (None, "", "auto") else cfg.sim.get("device", "auto")
+    wanted = cfg.device if cfg.device not in (None, "", "auto") else cfg.sim.device
     try:
         device = resolve_device(wanted)
     except ConfigError as exc:
@@ -471,10 +540,11 @@ def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
     with open_dict(cfg):
         cfg.device = device
         cfg.sim.device = device
-        if cfg.sim.get("num_envs", None) is None:
-            cfg.sim.num_envs = CUDA_NUM_ENVS if on_cuda else CPU_NUM_ENVS
-        if cfg.get("episodes", None) is None:
-            cfg.episodes = CUDA_EPISODES if on_cuda else CPU_EPISODES
+        sizes = cfg.by_device.cuda if on_cuda else cfg.by_device.cpu
+        if cfg.sim.num_envs is None:
+            cfg.sim.num_envs = sizes.num_envs
+        if cfg.episodes is None:
+            cfg.episodes = sizes.episodes
         p = cfg.ppo
         if p.frames_per_batch is None:
             n = int(cfg.sim.num_envs)
@@ -486,17 +556,11 @@ def resolve_runtime(cfg: DictConfig, world_size: int = 1) -> DictConfig:
     return cfg
 
 
-# module paths of rockrl 0.1 before its layers became subpackages, as configs saved with older checkpoints name them
-LEGACY_MODULES = {"rockrl.task.env": "rockrl.task.env", "rockrl.task.scripted": "rockrl.task.scripted"}
-
-
 def load_callable(spec: str, key: str):
-    """Import ``"module:callable"``; a missing module or attribute is a ConfigError naming ``key``. A module path of
-    an older layout (``LEGACY_MODULES``, e.g. ``rockrl.task.env:make_env`` in a saved config) loads from its new place."""
+    """Import ``"module:callable"``; a missing module or attribute is a ConfigError naming ``key``."""
     import importlib
 
     module_name, _, attr = str(spec).partition(":")
-    module_name = LEGACY_MODULES.get(module_name, module_name)
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
@@ -530,7 +594,7 @@ def from_container(data: dict) -> DictConfig:
 
 
 __all__ = ["CONF_DIR", "compose", "validate", "resolve_runtime", "minibatch_size", "normalise_overrides", "run_cli", "cli_status", "user_errors_exit", "load_callable",
-           "discard_empty_run_dir", "hydra_run_dir",
+           "discard_empty_run_dir", "hydra_run_dir", "default_config", "complete", "upgrade_saved",
            "to_container", "from_container", "PPOConfig", "TaskConfig", "RandomizationConfig",
            "LoggerConfig", "ScenarioConfig"]
 

@@ -9,6 +9,7 @@ rock_x_range: [-11.5, -8.0]   # m, rock CoM x ~ U(low, high)
 rock_y: 0.0                   # m
 drop_height: 0.5              # m above the soil surface (appendix A), avoids initial soil contact
 geometry: uniform             # rock geometry ~ U{cfg.rocks entries}
+random_yaw: false             # true: each rock enters at a uniform random yaw; false = the paper (its mesh orientation)
 # Domain randomisation of contact parameters (beyond the paper; rockrl/task/randomization.py). Per episode and per
 # env each multiplier ~ U(low, high) scales the configured material's value; enabled: false = the paper's fixed
 # material (bitwise). `randomization=material` switches it on with these ranges. Bulk effect on dirt (CALIBRATION.md):

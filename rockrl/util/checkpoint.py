@@ -2,7 +2,9 @@
 
 A checkpoint is a dict: ``policy`` and ``value`` (state dicts), ``optimizer``, ``frames`` (env steps
 collected), ``iteration``, ``rng`` (torch, cuda, numpy, python states), ``episode_window`` (rolling
-training statistics), ``config`` (the resolved config as a plain dict) and ``format`` (version).
+training statistics), ``config`` (the resolved config as a plain dict; ``load_checkpoint`` merges it onto the composed
+defaults, so a checkpoint written before an option existed reads as if it held the option's default) and ``format``
+(version).
 Multi-GPU runs add ``world_size``, ``rng_ranks`` (every rank's RNG states, rank order) and
 ``rank_param_digests`` (every rank's weight digest, rockrl.learn.distributed.parameter_digest: all equal).
 """
@@ -67,4 +69,7 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     missing = [k for k in REQUIRED if not isinstance(state, dict) or k not in state]
     if missing:
         raise CheckpointError(f"{path}: not a rockrl checkpoint (missing {', '.join(missing)})")
+    from rockrl.config import upgrade_saved
+
+    state["config"] = upgrade_saved(state["config"])
     return state
