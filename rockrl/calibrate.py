@@ -148,7 +148,8 @@ class Rig:
                    "depth": box["height"], "surface_z": box["z_bottom"] + box["height"]}
         nb = dict(OmegaConf.to_container(sim_cfg.neighbor, resolve=True)) if "neighbor" in sim_cfg else {}
         nb["grid_height"] = box["height"]
-        self.dem = SoilDEM(e, p, material, bed_cfg, {"neighbor": nb}, device=device, gravity=gravity)
+        # the rig runs without sleeping grains, as it was calibrated (sim.sleep is the env's)
+        self.dem = SoilDEM(e, p, material, bed_cfg, {"neighbor": nb}, device=device, gravity=gravity, allow_sleep=False)
         self.dem.set_state(pos.reshape(-1, 3), radius=np.asarray(radius).reshape(-1))
         self.device = device
         self.num_envs, self.particles_per_env = e, p

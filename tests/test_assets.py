@@ -11,6 +11,7 @@ from rockrl.sim.geometry import (
     ClumpSettings, RockSet, bucket_profile, distance_to_surface, heap_volume_1to1, load_rock_mesh,
     make_bucket_mesh, mass_properties, point_in_cavity, points_inside, rock_shape_from_mesh, winding_number,
 )
+from rockrl.config import default_config
 from rockrl.util.errors import AssetError, ConfigError
 from scripts_loader import load_script
 
@@ -20,6 +21,11 @@ ROCKS = ["rock_I", "rock_II", "rock_III", "rock_IV"]
 
 def _make_rocks_module():
     return load_script("make_rocks")
+
+
+def _clump(**changes) -> ClumpSettings:
+    """The shipped rocks.clump with ``changes``."""
+    return ClumpSettings.from_cfg({**default_config().rocks.clump, **changes})
 
 
 def _write(mesh, path):
@@ -78,7 +84,7 @@ def test_sphere_and_box_inertia_analytic(tmp_path):
     np.testing.assert_allclose(box.inertia(rho), np.diag([m * (b * b + c * c), m * (a * a + c * c), m * (a * a + b * b)]) / 12,
                                rtol=1e-9, atol=1e-9)
     # lowest point below the CoM: the mesh's bottom face, or a clump sphere protruding through it
-    assert c / 2 <= box.half_height <= c / 2 + ClumpSettings().protrusion + 1e-12
+    assert c / 2 <= box.half_height <= c / 2 + _clump().protrusion + 1e-12
 
 
 def test_distance_and_winding_exact_on_a_box():
@@ -95,7 +101,7 @@ def test_distance_and_winding_exact_on_a_box():
 
 @pytest.mark.parametrize("name", ROCKS)
 def test_clump_inside_covering_and_spanning(name):
-    settings = ClumpSettings()
+    settings = _clump()
     shape = rock_shape_from_mesh(f"assets/rocks/{name}.obj", settings=settings)
     mesh = load_rock_mesh(f"assets/rocks/{name}.obj")
     c_mesh = shape.sphere_centres + shape.com
@@ -127,7 +133,7 @@ def test_clump_inside_covering_and_spanning(name):
 
 def test_clump_of_a_ball_is_one_central_sphere(tmp_path):
     r = 0.4
-    settings = ClumpSettings(max_spheres=8, max_radius=0.5, protrusion=0.0)
+    settings = _clump(max_spheres=8, max_radius=0.5, protrusion=0.0)
     shape = rock_shape_from_mesh(_write(trimesh.creation.icosphere(2, radius=r), tmp_path / "ball.obj"), settings=settings)
     h = 2 * r / settings.grid_cells  # candidate grid spacing
     big = np.argmax(shape.sphere_radii)

@@ -30,7 +30,7 @@ SIM = OmegaConf.load(ROOT / "conf" / "sim" / "default.yaml")
 
 
 def material(name="dirt", radius=0.08, poly=0.1):
-    return SoilMaterial.from_cfg(load_material_cfg(name), radius, poly, 0.1)
+    return SoilMaterial.from_cfg(load_material_cfg(name), radius, poly, 0.1, "explicit")
 
 
 # --- measurement helpers ---------------------------------------------------------------------------

@@ -2,7 +2,6 @@
 material mapping (rockrl.sim.materials)."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +25,7 @@ def dirt(radius=R, **particle_overrides):
     cfg = load_material_cfg("dirt")
     for k, v in particle_overrides.items():
         cfg.particle[k] = v
-    return SoilMaterial.from_cfg(cfg, radius)
+    return SoilMaterial.for_sim(cfg, {"particle": {"radius": radius, "polydispersity": 0.0}})
 
 
 def pair_system(mat, e, dt_per_tc=400):
@@ -77,28 +76,12 @@ def test_restitution_from_damping_setting(e):
     assert rel_v[-1] / v0 == pytest.approx(e, rel=0.02)
 
 
-def _default_dt_fraction():
-    from omegaconf import OmegaConf
-
-    from rockrl.config import CONF_DIR
-
-    return float(OmegaConf.load(Path(CONF_DIR) / "sim" / "default.yaml").dt_fraction)
-
-
-def _default_contact_damping():
-    from omegaconf import OmegaConf
-
-    from rockrl.config import CONF_DIR
-
-    return str(OmegaConf.load(Path(CONF_DIR) / "sim" / "default.yaml").get("contact_damping", "explicit"))
-
-
 def test_restitution_at_production_time_step():
     """At the default dt (sim.dt_fraction of conf/sim/default.yaml, 0.1 t_c of the lightest pair) explicit time
     stepping of the strongly damped dashpot (zeta ~0.5) costs a few % of restitution (measured 0.284 for 0.30 at
     0.1): bound it at 8 %. Follows the configured default. One contact phase only: 0.307 at 0.15 t_c
     and 0.327 at 0.2 with this start, so the phase test below is the stricter check."""
-    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
+    mat = SoilMaterial.for_sim(load_material_cfg("dirt"), {"particle": {"radius": R, "polydispersity": 0.0}})
     cm = mat.soil_soil
     dem = SoilDEM(1, 2, mat, BOX, gravity=(0.0, 0.0, 0.0))  # dt = material.stable_dt
     dem.soil_soil = make_contact_material(cm.k_normal, mat.restitution, cm.k_tangential_ratio, 0.0)
@@ -111,7 +94,7 @@ def test_restitution_over_contact_phases_at_production_time_step(restitution_ove
     depends on where within a step the contact starts. Over 8 onset phases (gaps spread over one step of
     approach) at the default dt: measured 0.237 .. 0.327 for 0.30 at 0.1 t_c; 0.204 .. 0.359 at 0.15 and
     0.172 .. 0.386 at 0.2 (dev/dt_check.py). Bound: every phase within -25 % / +10 %."""
-    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), R, 0.0, _default_dt_fraction(), _default_contact_damping())
+    mat = SoilMaterial.for_sim(load_material_cfg("dirt"), {"particle": {"radius": R, "polydispersity": 0.0}})
     rel = restitution_over_contact_phases(mat, R) / mat.restitution - 1.0
     assert rel.min() > -0.25 and rel.max() < 0.10, rel
 
@@ -196,8 +179,8 @@ def test_rolling_resistance_threshold(tan_theta):
 
 # --------------------------------------------------------------------------------------------------
 def test_material_mapping_dirt_and_sand():
-    d = SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.08, 0.1, 0.1)
-    s = SoilMaterial.from_cfg(load_material_cfg("sand"), 0.08, 0.1, 0.1)
+    d = SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.08, 0.1, 0.1, "explicit")
+    s = SoilMaterial.from_cfg(load_material_cfg("sand"), 0.08, 0.1, 0.1, "explicit")
     assert d.bulk_cohesion_pa == 2100.0 and s.bulk_cohesion_pa == 0.0
     assert d.particle_density == pytest.approx(1474.0 / d.solid_fraction)
     assert s.cohesion_force == 0.0 and d.cohesion_force > 0.0
@@ -221,10 +204,10 @@ def test_bad_material_values_raise_config_error_naming_the_key():
     cfg = load_material_cfg("dirt")
     cfg.particle.friction = -1
     with pytest.raises(ConfigError, match=r"material\.particle\.friction: must be >= 0, got -1"):
-        SoilMaterial.from_cfg(cfg, 0.08)
+        SoilMaterial.for_sim(cfg, {"particle": {"radius": 0.08, "polydispersity": 0.0}})
     cfg = load_material_cfg("sand")
     del cfg.macro["youngs_modulus_pa"]
     with pytest.raises(ConfigError, match=r"material\.macro\.youngs_modulus_pa: missing"):
-        SoilMaterial.from_cfg(cfg, 0.08)
+        SoilMaterial.for_sim(cfg, {"particle": {"radius": 0.08, "polydispersity": 0.0}})
     with pytest.raises(ConfigError, match="sim.particle.radius"):
-        SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.0)
+        SoilMaterial.for_sim(load_material_cfg("dirt"), {"particle": {"radius": 0.0, "polydispersity": 0.0}})

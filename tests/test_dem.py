@@ -24,7 +24,7 @@ BOX = dict(x_min=-0.5, x_max=0.5, y_half_width=0.5, depth=1.0, surface_z=0.0)  #
 
 
 def dirt(radius=R, polydispersity=0.0):
-    return SoilMaterial.from_cfg(load_material_cfg("dirt"), radius, polydispersity)
+    return SoilMaterial.for_sim(load_material_cfg("dirt"), {"particle": {"radius": radius, "polydispersity": polydispersity}})
 
 
 def random_spheres(n_envs, n, rng, box=BOX, r=R, z_range=(-0.85, 0.3)):

@@ -27,7 +27,7 @@ DT = 2e-4  # s
 
 
 def _dirt():
-    return SoilMaterial.from_cfg(load_material_cfg("dirt"), R)
+    return SoilMaterial.for_sim(load_material_cfg("dirt"), {"particle": {"radius": R, "polydispersity": 0.0}})
 
 
 def _block_on_sphere(scales_friction, shoulder_angle, mu=0.5, cohesion_scales=None, soil_soil=None, wall_gap=0.0):
@@ -37,7 +37,9 @@ def _block_on_sphere(scales_friction, shoulder_angle, mu=0.5, cohesion_scales=No
     into the wall and the floor, so it stays). Gravity is vertical; soil-soil material: mu, no cohesion/rolling."""
     mat = _dirt()
     n_env = len(scales_friction)
-    dem = SoilDEM(n_env, 2, mat, BOX, dt=DT)
+    # sleep off: a grain at rest sleeps while its dashpot still rings (|v| < sim.sleep.speed), short of the static
+    # overlap these tests read
+    dem = SoilDEM(n_env, 2, mat, BOX, {"sleep": {"enabled": False}}, dt=DT)
     dem.soil_soil = soil_soil or make_contact_material(mat.k_normal, 0.3, 2 / 7, mu)
     m = mat.mass_of(R)
     k = mat.k_normal

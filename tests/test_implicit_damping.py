@@ -21,8 +21,9 @@ CANDIDATE_DT_FRACTION = 0.2  # the time step the option is meant to allow (dirt:
 
 def _column_hash(contact_damping=None):
     """12 polydisperse dirt spheres (friction, rolling, cohesion, walls) from a random start, 400 substeps."""
-    args = () if contact_damping is None else (contact_damping,)
-    mat = SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.08, 0.1, 0.1, *args)
+    sim = {"particle": {"radius": 0.08, "polydispersity": 0.1}, "dt_fraction": 0.1}  # contact_damping: None = shipped
+    mat = SoilMaterial.for_sim(load_material_cfg("dirt"), sim if contact_damping is None else
+                               {**sim, "contact_damping": contact_damping})
     n = 12
     rng = np.random.default_rng(3)
     r = 0.08 * (1 + 0.1 * rng.uniform(-1, 1, n))
@@ -43,7 +44,7 @@ def test_default_is_explicit_and_bitwise_unchanged():
     assert _column_hash("explicit") == ref
     assert _column_hash("implicit") != ref  # the option does act
     # the bed caches of the default keep their pre-option fingerprints
-    a = SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.08, 0.1, 0.1)
+    a = SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.08, 0.1, 0.1, "explicit")
     b = SoilMaterial.from_cfg(load_material_cfg("dirt"), 0.08, 0.1, 0.1, "implicit")
     assert a.fingerprint() != b.fingerprint()
     with pytest.raises(ConfigError):

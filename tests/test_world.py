@@ -138,12 +138,14 @@ def test_bad_rock_substeps_is_a_config_error_naming_the_key(value):
 
 @pytest.mark.parametrize("key,value", [("steel_friction", "rough"), ("rock_restitution", -0.1), ("rock_stiffness", True)])
 def test_bad_contact_coefficient_is_a_config_error_naming_the_key(key, value):
-    from rockrl.util.errors import ConfigError
+    from rockrl.config import complete
     from rockrl.sim.world import ContactSettings
+    from rockrl.util.errors import ConfigError
 
+    contact = lambda val: complete({"contact": {key: val}}, "sim").contact  # noqa: E731  (the shipped rest)
     with pytest.raises(ConfigError, match=f"sim.contact.{key}"):
-        ContactSettings.from_cfg({key: value})
-    assert ContactSettings.from_cfg({key: 1}).__dict__[key] == 1.0  # an integer is a number
+        ContactSettings.from_cfg(contact(value))
+    assert ContactSettings.from_cfg(contact(1)).__dict__[key] == 1.0  # an integer is a number
 
 
 def _default_substeps() -> int:

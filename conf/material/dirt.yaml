@@ -28,3 +28,4 @@ particle:
   ground_friction: 0.80          # rigid bed bottom: rough (it stands for more soil)
   ground_cohesion_scale: 1.0     # bottom holds soil like soil does
   wall_friction: 0.30            # side walls of the bed box
+  crush_overlap_fraction: 0.3     # overlap (fraction of the smaller radius) beyond which a grain yields; settled beds ~0.02

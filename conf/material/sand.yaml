@@ -22,3 +22,4 @@ particle:
   ground_friction: 0.80
   ground_cohesion_scale: 0.0
   wall_friction: 0.30
+  crush_overlap_fraction: 0.3     # overlap (fraction of the smaller radius) beyond which a grain yields; settled beds ~0.02

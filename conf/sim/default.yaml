@@ -2,7 +2,7 @@
 # Frames (see README): env-local world frame = base frame at zero tilt: origin at the swing pin,
 # x to the REAR of the machine (work area at negative x), z up, y by the right-hand rule.
 device: auto            # auto | cpu | cuda | cuda:N
-num_envs: null          # null = auto (cpu: 4, cuda: 4096); the entry points resolve it
+num_envs: null          # null = by_device.<cuda|cpu>.num_envs (conf/config.yaml); the entry points resolve it
 control_hz: 60.0        # policy rate (paper: 60 Hz)
 substeps: auto          # DEM substeps per control step; auto = ceil(control_dt / material stable dt)
 dt_fraction: 0.1        # DEM dt as a fraction of the binary contact duration t_c (stable, accurate)
@@ -33,6 +33,8 @@ neighbor:
   rebuild: local
   check_interval: 1
   reset_share: 0.25
+  rebuild_interval: null  # rebuild=fixed: substeps between rebuilds; null = floor(skin/2 / (max_speed * dt))
+  grid_height: null       # m of cells above the bed bottom; null = bed.depth + 1 m
 blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
                         # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the
                         # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain
@@ -42,8 +44,20 @@ sleep:                  # grains at rest skip the force kernel and integration (
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
   compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
-contact:                # rigid-body contacts; every other field keeps its documented default (rockrl.sim.world.ContactSettings)
-  rock_substeps: 1      # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
+contact:                # rigid-body contacts (rockrl.sim.world.ContactSettings documents each)
+  steel_friction: 0.45          # soil on steel (bucket), wall friction angle ~24 deg
+  rock_soil_friction: 0.6       # rock on soil ~ the soil's own friction
+  rock_steel_friction: 0.5      # rock on a steel bucket (dry, rough rock)
+  rock_ground_friction: 0.6
+  rock_restitution: 0.2         # rock vs steel / the rigid ground
+  rock_rolling_friction: 0.0    # mu_r of the clump spheres on steel / ground (0: the clump shape alone)
+  rock_soil_restitution: 0.15   # rock vs soil grains: stands in for the soil's plastic work
+  rock_stiffness: 0.0           # N/m, rock sphere vs steel/ground; 0 = auto (the stiffest the soil step resolves)
+  floor_stiffness: 2.0e8        # N/m summed over the bucket probes: the ground under the bed
+  rock_max_speed: 30.0          # m/s, beyond that the rock state is flagged as runaway
+  rock_bucket_margin: 0.0       # m, extra thickness of the bucket plates for rock spheres
+  rock_substeps: 1              # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
+cuda_graph: true        # GPU: capture a control step's launches in a CUDA graph and replay it
 bed_bank:
   size: 4               # distinct pre-settled beds per material; resets copy one into the env slot
   settle_time: 2.0      # s of simulated settling when a bed is generated

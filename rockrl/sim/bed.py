@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from rockrl.util.cfg import cfg_get
 from rockrl.util.errors import AssetError, require
 from rockrl.sim.contact import make_contact_material
 from rockrl.sim.dem import SoilDEM
@@ -115,7 +114,7 @@ def _settle(dem: SoilDEM, duration: float, max_duration: float, chunk: float = 0
 def generate_beds(material, sim_cfg, seeds, device: str = "cpu") -> dict:
     """Fill and settle one bed per seed; returns numpy arrays (K, P, ...) and generation stats."""
     bed_cfg = sim_cfg["bed"]
-    settle_time = float(cfg_get(sim_cfg.get("bed_bank"), "settle_time", 2.0))
+    settle_time = float(sim_cfg["bed_bank"]["settle_time"])
     require(settle_time > 0, "sim.bed_bank.settle_time", "must be > 0", settle_time)
     k = len(seeds)
     p_keep = particles_per_env(material, bed_cfg)
@@ -202,21 +201,20 @@ class BedBank:
     # ------------------------------------------------------------------------------------------
     @staticmethod
     def cache_key(material, sim_cfg, seeds) -> str:
-        nb = sim_cfg.get("neighbor") or {}
+        nb = sim_cfg["neighbor"]
         ident = {
             "version": BED_VERSION,
             "material": material.fingerprint(),
             "bed": {k: float(sim_cfg["bed"][k]) for k in ("x_min", "x_max", "y_half_width", "depth", "surface_z")},
-            "settle_time": float(cfg_get(sim_cfg.get("bed_bank"), "settle_time", 2.0)),
-            "neighbor": {k: str(nb.get(k)) for k in ("skin", "max_neighbors", "rebuild_interval", "max_speed")},
+            "settle_time": float(sim_cfg["bed_bank"]["settle_time"]),
+            "neighbor": {k: str(nb[k]) for k in ("skin", "max_neighbors", "rebuild_interval", "max_speed")},
             "seeds": [int(s) for s in seeds],
         }
         return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
     @classmethod
     def build(cls, material, sim_cfg, device: str = "cpu", seeds=None) -> "BedBank":
-        bank_cfg = sim_cfg.get("bed_bank") or {}
-        size = int(cfg_get(bank_cfg, "size", 4))
+        size = int(sim_cfg["bed_bank"]["size"])
         require(size >= 1, "sim.bed_bank.size", "must be >= 1", size)
         seeds = list(range(size)) if seeds is None else list(seeds)
         out = generate_beds(material, sim_cfg, seeds, device)
@@ -227,10 +225,9 @@ class BedBank:
     @classmethod
     def get_or_build(cls, material, sim_cfg, device: str = "cpu", seeds=None, cache_dir=None) -> "BedBank":
         """Load the cached bank for these parameters, or build and cache it (``sim.bed_bank.cache_dir``)."""
-        bank_cfg = sim_cfg.get("bed_bank") or {}
-        size = int(cfg_get(bank_cfg, "size", 4))
-        seeds = list(range(size)) if seeds is None else list(seeds)
-        cache_dir = Path(cache_dir or cfg_get(bank_cfg, "cache_dir", "outputs/cache/beds"))
+        bank_cfg = sim_cfg["bed_bank"]
+        seeds = list(range(int(bank_cfg["size"]))) if seeds is None else list(seeds)
+        cache_dir = Path(cache_dir or bank_cfg["cache_dir"])
         path = cache_dir / f"bed_{material.name}_{cls.cache_key(material, sim_cfg, seeds)}.npz"
         if path.exists():
             return cls.load(path, device)

@@ -55,7 +55,7 @@ import math
 import numpy as np
 import warp as wp
 
-from rockrl.util.cfg import cfg_get
+from rockrl.config import complete
 from rockrl.util.errors import require
 from rockrl.sim.contact import (
     CONTACT_DAMPING_MODES,
@@ -908,12 +908,10 @@ class SoilDEM:
         num_envs, particles_per_env: batch layout.
         material: :class:`rockrl.sim.materials.SoilMaterial` (radius, density, contact materials, dt).
         bed_cfg: ``x_min, x_max, y_half_width, depth, surface_z`` (m); bottom at surface_z - depth.
-        sim_cfg: optional, reads ``neighbor.skin`` (fraction of mean radius, 0.5),
-            ``neighbor.max_neighbors`` (24), ``neighbor.rebuild_interval`` (auto),
-            ``neighbor.max_speed`` (m/s the auto interval is safe for, 2.0), ``neighbor.rebuild`` (fixed | adaptive,
-            fixed when absent), ``neighbor.check_interval`` (substeps between adaptive checks, 1),
-            ``neighbor.grid_height`` (m of grid above the bottom before z cells clamp, depth + 1.0),
-            ``sleep.enabled`` (False), ``sleep.speed`` (m/s, 0.01), ``sleep.after`` (substeps, 28).
+        sim_cfg: the ``sim`` group, whole or in part (a dict such as ``{"neighbor": {"rebuild": "fixed"}}``): merged
+            onto the composed default (rockrl.config.complete), so what it leaves out is what ships. Reads
+            ``neighbor.*`` (skin, max_neighbors, max_speed, rebuild, rebuild_interval, check_interval,
+            reset_share, grid_height), ``sleep.*`` (enabled, speed, after, compact) and ``blocks_per_sm``.
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
         gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
@@ -948,11 +946,11 @@ class SoilDEM:
         self.drag = 0.0  # 1/s, extra viscous drag (settling only)
 
         # bed geometry
-        self.x_min = float(cfg_get(bed_cfg, "x_min"))
-        self.x_max = float(cfg_get(bed_cfg, "x_max"))
-        self.y_half = float(cfg_get(bed_cfg, "y_half_width"))
-        self.depth = float(cfg_get(bed_cfg, "depth"))
-        self.surface_z = float(cfg_get(bed_cfg, "surface_z"))
+        self.x_min = float(bed_cfg["x_min"])
+        self.x_max = float(bed_cfg["x_max"])
+        self.y_half = float(bed_cfg["y_half_width"])
+        self.depth = float(bed_cfg["depth"])
+        self.surface_z = float(bed_cfg["surface_z"])
         require(self.x_max > self.x_min, "sim.bed.x_max", "must be > x_min", self.x_max)
         require(self.y_half > 0, "sim.bed.y_half_width", "must be > 0", self.y_half)
         require(self.depth > 0, "sim.bed.depth", "must be > 0", self.depth)
@@ -964,17 +962,18 @@ class SoilDEM:
         self.soil_wall = material.soil_wall
 
         # neighbour search parameters
-        nb = cfg_get(sim_cfg, "neighbor", {})
-        self.skin = float(cfg_get(nb, "skin", 0.5)) * material.particle_radius
-        self.max_neighbors = int(cfg_get(nb, "max_neighbors", 24))
+        sim = complete(sim_cfg, "sim")
+        nb = sim.neighbor
+        self.skin = float(nb.skin) * material.particle_radius
+        self.max_neighbors = int(nb.max_neighbors)
         require(self.skin > 0, "sim.neighbor.skin", "must be > 0", self.skin)
         require(self.max_neighbors >= 1, "sim.neighbor.max_neighbors", "must be >= 1", self.max_neighbors)
         require(self.max_neighbors <= MAX_NEIGHBORS_LIMIT, "sim.neighbor.max_neighbors",
                 f"must be <= {MAX_NEIGHBORS_LIMIT} (rockrl.sim.dem.MAX_NEIGHBORS_LIMIT, the per-thread list "
                 "of the rebuild kernel)", self.max_neighbors)
-        max_speed = float(cfg_get(nb, "max_speed", 2.0))
-        interval = cfg_get(nb, "rebuild_interval", "auto")
-        if interval in ("auto", None):
+        max_speed = float(nb.max_speed)
+        interval = nb.rebuild_interval
+        if interval is None:
             interval = max(1, int(math.floor(0.5 * self.skin / (max_speed * self.dt))))
         self.rebuild_interval = int(interval)
         require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
@@ -988,10 +987,10 @@ class SoilDEM:
         # local = adaptive, but a rebuild moves the reference positions of the grains that moved past reset_distance
         # only, and rebuilds the lists within reach of those (rebuild_neighbors): a sleeping part of a due env
         # keeps its lists
-        self.rebuild_mode = str(cfg_get(nb, "rebuild", "fixed"))
+        self.rebuild_mode = str(nb.rebuild)
         require(self.rebuild_mode in ("fixed", "adaptive", "local"), "sim.neighbor.rebuild",
                 "must be fixed, adaptive or local", self.rebuild_mode)
-        self.check_interval = int(cfg_get(nb, "check_interval", 1))
+        self.check_interval = int(nb.check_interval)
         require(self.check_interval >= 1, "sim.neighbor.check_interval", "must be >= 1", self.check_interval)
         self.rebuild_trigger = 0.5 * self.skin - max_speed * self.dt * (self.check_interval - 1)
         if self.rebuild_mode != "fixed":
@@ -1002,13 +1001,13 @@ class SoilDEM:
             self.rebuild_trigger = 1.0e30  # never due: fixed rebuilds
         # rebuild=local: a due env renews the reference of each grain that moved more than this share of the trigger
         # from it (1: only the grains past it; lower also takes the slower ones, which would be due soon)
-        reset_share = float(cfg_get(nb, "reset_share", 0.25))
+        reset_share = float(nb.reset_share)
         require(0.0 < reset_share <= 1.0, "sim.neighbor.reset_share", "must be in (0, 1]", reset_share)
         self.local_rebuild = 1 if self.rebuild_mode == "local" else 0
         self.reset_distance = reset_share * self.rebuild_trigger if self.local_rebuild else 0.0
         self.cell_size = 2.0 * material.max_radius + material.cohesion_gap + self.skin
         self.cutoff_extra = material.cohesion_gap + self.skin
-        grid_height = float(cfg_get(nb, "grid_height", self.depth + 1.0))
+        grid_height = float(self.depth + 1.0 if nb.grid_height is None else nb.grid_height)
         self.grid_origin = wp.vec3(self.x_min, -self.y_half, self.z_bottom)
         self.nx = max(1, int(math.ceil((self.x_max - self.x_min) / self.cell_size)))
         self.ny = max(1, int(math.ceil(2.0 * self.y_half / self.cell_size)))
@@ -1075,24 +1074,24 @@ class SoilDEM:
         # sim.sleep: grains quiet (|v| and |omega| r below sleep.speed) for sleep.after consecutive substeps sleep:
         # the force kernel skips them (4 B per neighbour read to check for a moving one) and integrate leaves them
         # at rest, until a list neighbour moves or a wake zone (set_wake_zones: the bodies) reaches them.
-        sl = cfg_get(sim_cfg, "sleep", {})
-        enabled = bool(cfg_get(sl, "enabled", False)) and allow_sleep
-        self.sleep_speed = float(cfg_get(sl, "speed", 0.01))
-        self.sleep_after = int(cfg_get(sl, "after", 28)) if enabled else 0  # 0 = off, what the kernels test
+        sl = sim.sleep
+        enabled = bool(sl.enabled) and allow_sleep
+        self.sleep_speed = float(sl.speed)
+        self.sleep_after = int(sl.after) if enabled else 0  # 0 = off, what the kernels test
         if enabled:
             require(self.sleep_speed > 0.0, "sim.sleep.speed", "must be > 0 (m/s)", self.sleep_speed)
             require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
         self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
         # sim.sleep.compact: the force kernel and the integrator run over the awake grains only
         # (awake_ids[0:awake_count[0]]), the world's soil-body kernel over awake_ids, the awake grains first
-        compact = cfg_get(sl, "compact", True)
+        compact = sl.compact
         require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
         self.sleep_compact = 1 if (enabled and compact) else 0
         # sim.blocks_per_sm: on a GPU the per-grain launches that most threads leave at once (over the awake list:
         # forces, integrate, the world's soil-body contacts; the rebuild of the due envs) as a grid of this many blocks
         # per SM, each thread looping over grains (Warp's grid-stride loop), so a grain skipped costs a loop test, not
         # a share of a block; 0 = one thread per grain. Which thread takes a grain changes, not what it computes
-        per_sm = cfg_get(sim_cfg, "blocks_per_sm", 0)
+        per_sm = sim.blocks_per_sm
         require(isinstance(per_sm, int) and not isinstance(per_sm, bool) and per_sm >= 0, "sim.blocks_per_sm",
                 "must be an integer >= 0", per_sm)
         dev = wp.get_device(d)

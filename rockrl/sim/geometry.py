@@ -179,7 +179,7 @@ def load_rock_mesh(path: str | os.PathLike, repo_root: str | os.PathLike | None 
 
 @dataclass(frozen=True)
 class ClumpSettings:
-    """Sphere-clump generation settings (conf/rocks/*.yaml ``clump:``), lengths in m.
+    """Sphere-clump generation settings (``rocks.clump``; the values are in conf/rocks/*.yaml), lengths in m.
 
     max_spheres: sphere budget per rock. min_radius/max_radius: allowed sphere radii. protrusion: how far
     a sphere may stick out of the mesh (lets the clump reach convex corners). surface_tolerance: a surface
@@ -191,22 +191,24 @@ class ClumpSettings:
     of max_spheres reserved for the corner pass (worst-represented surface points first).
     """
 
-    max_spheres: int = 48
-    min_radius: float = 0.04
-    max_radius: float = 0.30
-    protrusion: float = 0.01
-    surface_tolerance: float = 0.02
-    grid_cells: int = 22
-    surface_samples: int = 1500
-    surface_weight: float = 0.5
-    min_gain: float = 1e-3
-    corner_fraction: float = 0.2
+    max_spheres: int
+    min_radius: float
+    max_radius: float
+    protrusion: float
+    surface_tolerance: float
+    grid_cells: int
+    surface_samples: int
+    surface_weight: float
+    min_gain: float
+    corner_fraction: float
 
     @classmethod
     def from_cfg(cls, cfg, key: str = "rocks.clump") -> "ClumpSettings":
-        cfg = dict(cfg or {})
+        cfg = dict(cfg)
         unknown = set(cfg) - set(cls.__dataclass_fields__)
         require(not unknown, key, f"unknown settings {sorted(unknown)}")
+        missing = sorted(set(cls.__dataclass_fields__) - set(cfg))
+        require(not missing, f"{key}.{missing[0]}" if missing else key, "missing")
         s = cls(**cfg)
         require(isinstance(s.max_spheres, int) and s.max_spheres >= 1, f"{key}.max_spheres", "must be an int >= 1", s.max_spheres)
         require(s.min_radius > 0, f"{key}.min_radius", "must be > 0", s.min_radius)
@@ -231,7 +233,7 @@ class ClumpQuality:
     extent_ratio: np.ndarray  # clump bounding-box extents / mesh extents, per axis (3,)
 
 
-def sphere_clump(mesh: trimesh.Trimesh, settings: ClumpSettings = ClumpSettings(), seed: int = 0):
+def sphere_clump(mesh: trimesh.Trimesh, settings: ClumpSettings, seed: int = 0):
     """Greedy sphere clump for a closed mesh. Returns (centres (S,3) in mesh coords, radii (S,), quality).
 
     Candidates are interior grid points with radius = min(distance to surface + protrusion, max_radius)
@@ -373,9 +375,12 @@ def rock_shape_from_mesh(path: str | os.PathLike, name: str | None = None, repo_
                          settings: ClumpSettings | None = None, **clump_kwargs) -> RockShape:
     """Mass properties and collision clump of a rock mesh file (cached per file content time + settings).
 
-    ``clump_kwargs`` override ClumpSettings fields, e.g. ``max_spheres=32``.
+    ``settings``: None = the shipped ``rocks.clump``; ``clump_kwargs`` override its fields, e.g. ``max_spheres=32``.
     """
-    settings = settings or ClumpSettings()
+    if settings is None:
+        from rockrl.config import default_config
+
+        settings = ClumpSettings.from_cfg(default_config().rocks.clump)
     if clump_kwargs:
         settings = ClumpSettings.from_cfg({**settings.__dict__, **clump_kwargs})
     p = resolve_asset_path(path, repo_root)
@@ -426,7 +431,7 @@ class RockSet:
         require(len(paths) >= 1, "rocks.paths", "needs at least one mesh path", paths)
         require(len(names) == len(paths), "rocks.names", f"must have one name per path ({len(paths)})", names)
         require(len(set(names)) == len(names), "rocks.names", "must be unique", names)
-        settings = ClumpSettings.from_cfg(cfg.get("clump"))
+        settings = ClumpSettings.from_cfg(cfg["clump"])
         shapes = [rock_shape_from_mesh(p, name=n, repo_root=repo_root, settings=settings)
                   for n, p in zip(names, paths)]
         return cls.from_shapes(shapes)

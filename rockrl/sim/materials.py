@@ -37,7 +37,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 
-from rockrl.util.cfg import cfg_get
+from rockrl.config import complete
 from rockrl.util.errors import require
 from rockrl.sim.contact import (
     CONTACT_DAMPING_MODES,
@@ -70,6 +70,7 @@ _PARTICLE_KEYS = (
     "ground_friction",
     "ground_cohesion_scale",
     "wall_friction",
+    "crush_overlap_fraction",
 )
 
 
@@ -124,23 +125,23 @@ class SoilMaterial:
     particle_density: float  # kg/m^3
     k_normal: float  # N/m
     cohesion_force: float  # N
-    # "explicit" (default) | "implicit": linearly implicit dashpots (rockrl.sim.contact; sim.contact_damping)
-    contact_damping: str = "explicit"
+    # "explicit" | "implicit": linearly implicit dashpots (rockrl.sim.contact; sim.contact_damping)
+    contact_damping: str
 
     @classmethod
     def for_sim(cls, material_cfg, sim_cfg) -> "SoilMaterial":
         """The material at a simulation fidelity: ``from_cfg`` with the ``sim`` config's particle.radius,
-        particle.polydispersity (0), dt_fraction (0.1) and contact_damping (explicit)."""
-        part = cfg_get(sim_cfg, "particle", None)
-        require(part is not None, "sim.particle", "missing section")
-        return cls.from_cfg(material_cfg, float(cfg_get(part, "radius", 0.0)),
-                            float(cfg_get(part, "polydispersity", 0.0)), float(cfg_get(sim_cfg, "dt_fraction", 0.1)),
-                            str(cfg_get(sim_cfg, "contact_damping", "explicit")))
+        particle.polydispersity, dt_fraction and contact_damping (``sim_cfg`` whole or in part, merged onto the
+        composed default: rockrl.config.complete)."""
+        sim = complete(sim_cfg, "sim")
+        return cls.from_cfg(material_cfg, float(sim.particle.radius), float(sim.particle.polydispersity),
+                            float(sim.dt_fraction), str(sim.contact_damping))
 
     @classmethod
-    def from_cfg(cls, material_cfg, particle_radius: float, polydispersity: float = 0.0,
-                 dt_fraction: float = 0.1, contact_damping: str = "explicit") -> "SoilMaterial":
-        """Build from ``conf/material/<name>.yaml`` (``macro:`` and ``particle:`` sections)."""
+    def from_cfg(cls, material_cfg, particle_radius: float, polydispersity: float, dt_fraction: float,
+                 contact_damping: str) -> "SoilMaterial":
+        """Build from ``conf/material/<name>.yaml`` (``macro:`` and ``particle:`` sections) at the fidelity the
+        arguments name (``for_sim`` reads them from a ``sim`` config)."""
         require(material_cfg is not None, "material", "missing")
         name = str(_get(material_cfg, "name") or "soil")
         macro = _get(material_cfg, "macro")
@@ -180,9 +181,9 @@ class SoilMaterial:
         require(0.0 < p["tangential_stiffness_ratio"] <= 1.0, "material.particle.tangential_stiffness_ratio",
                 "must be in (0, 1]", p["tangential_stiffness_ratio"])
 
-        # optional: overlap (fraction of the smallest radius) beyond which a grain yields instead of storing
-        # more elastic energy; settled beds overlap ~2 %, so 0.3 never acts there
-        crush_fraction = float(_get(part, "crush_overlap_fraction") or 0.3)
+        # overlap (fraction of the smallest radius) beyond which a grain yields instead of storing more elastic
+        # energy; settled beds overlap ~2 %, so 0.3 never acts there
+        crush_fraction = p["crush_overlap_fraction"]
         require(0.0 < crush_fraction <= 1.0, "material.particle.crush_overlap_fraction", "must be in (0, 1]",
                 crush_fraction)
         phi = p["solid_fraction"]

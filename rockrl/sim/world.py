@@ -39,7 +39,6 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from rockrl.util.cfg import cfg_get
 from rockrl.util.errors import require
 from rockrl.sim import excavator as exc
 from rockrl.sim.contact import (
@@ -1136,48 +1135,48 @@ def fault_kind_counts(flags) -> dict:
 
 @dataclass(frozen=True)
 class ContactSettings:
-    """Contact parameters of the rigid bodies (documented choices, see conf/sim/default.yaml ``contact``)."""
+    """Contact parameters of the rigid bodies (``sim.contact``; the values are in conf/sim/default.yaml)."""
 
-    steel_friction: float = 0.45  # soil on steel (bucket), wall friction angle ~24 deg
-    rock_soil_friction: float = 0.6  # rock on soil ~ the soil's own friction
-    rock_steel_friction: float = 0.5  # rock on a steel bucket (dry, rough rock)
-    rock_ground_friction: float = 0.6
-    rock_restitution: float = 0.2  # rock vs steel / the rigid ground
-    rock_rolling_friction: float = 0.0  # mu_r of the clump spheres on steel / ground (0: the clump shape alone)
+    steel_friction: float  # soil on steel (bucket), wall friction angle ~24 deg
+    rock_soil_friction: float  # rock on soil ~ the soil's own friction
+    rock_steel_friction: float  # rock on a steel bucket (dry, rough rock)
+    rock_ground_friction: float
+    rock_restitution: float  # rock vs steel / the rigid ground
+    rock_rolling_friction: float  # mu_r of the clump spheres on steel / ground (0: the clump shape alone)
     # rock vs soil grains: a rock landing on or pressed into soil deforms it plastically, which the elastic
     # grains alone do not dissipate (the contact dashpot is sized by the light grain's mass, so the heavy rock
     # would ring on its grains); a low restitution stands in for that plastic work
-    rock_soil_restitution: float = 0.15
+    rock_soil_restitution: float
     # N/m, rock sphere vs steel/ground; 0 = auto: the stiffest spring the soil time step resolves (see
     # World._rock_stiffness; 5e6 at the default fidelity, overlap ~1 mm under a 0.5 t rock)
-    rock_stiffness: float = 0.0
-    floor_stiffness: float = 2.0e8  # N/m summed over the bucket probes: the ground under the bed
-    rock_max_speed: float = 30.0  # m/s, beyond that the rock state is flagged as runaway
+    rock_stiffness: float
+    floor_stiffness: float  # N/m summed over the bucket probes: the ground under the bed
+    rock_max_speed: float  # m/s, beyond that the rock state is flagged as runaway
     # extra collision thickness of the bucket plates for rock spheres (m). 0.02-0.04 stops a 4 cm plate pressed
     # onto a rock from cutting into the clump (thrown rocks in ~1/6 scripted scoops at sim=ci), but makes a rock
     # resting in the bucket creep (yaw) at the plate junctions: kept off until the junction contacts are fixed
-    rock_bucket_margin: float = 0.0
+    rock_bucket_margin: float
     # rigid-rock substeps per soil substep: the rock's own contacts (bucket, ground) and its integration run at
     # dt / rock_substeps, with its auto stiffness for that step, while the soil's push on it is held over the
     # soil substep (multirate). The rock's contact stiffness, and so how still it lies in a tilted bucket,
     # follows the rock's step, not the soil's: a coarse soil step (sim.dt_fraction 0.2) keeps the default's rock
     # with 2. 1 = the rock steps with the soil.
-    rock_substeps: int = 1
+    rock_substeps: int
 
     @classmethod
     def from_cfg(cls, cfg) -> "ContactSettings":
-        if cfg is None:
-            return cls()
+        """``sim.contact`` (every field) -> settings; a count (rock_substeps) is an integer >= 1, a coefficient a
+        number >= 0."""
         kw = {}
-        for name in cls.__dataclass_fields__:
-            if name not in cfg or cfg[name] is None:
-                continue
-            val, key = cfg[name], f"sim.contact.{name}"
-            if isinstance(getattr(cls, name), int):  # a count (rock_substeps): an integer >= 1, never a float
+        for name, f in cls.__dataclass_fields__.items():
+            key = f"sim.contact.{name}"
+            require(name in cfg and cfg[name] is not None, key, "missing")
+            val = cfg[name]
+            if f.type == "int":
                 require(isinstance(val, int) and not isinstance(val, bool) and val >= 1, key,
                         "must be an integer >= 1", val)
                 kw[name] = int(val)
-            else:  # a physical coefficient: a number >= 0
+            else:
                 require(isinstance(val, (int, float)) and not isinstance(val, bool), key, "must be a number", val)
                 require(val >= 0.0, key, "must be >= 0", val)
                 kw[name] = float(val)
@@ -1200,17 +1199,20 @@ class World:
     # health bits that end an episode (the others are diagnostics: counted, logged)
     FATAL_FLAGS = int(HEALTH_NONFINITE | HEALTH_RUNAWAY | ROCK_FAULT | ROCK_BELOW_BED)
 
-    def __init__(self, cfg, device: str | None = None, num_envs: int | None = None, bed_bank=None):
+    def __init__(self, cfg=None, device: str | None = None, num_envs: int | None = None, bed_bank=None):
+        """``cfg``: a composed config (None = the shipped one, rockrl.config.default_config)."""
+        from rockrl.config import default_config
         from rockrl.sim.geometry import RockSet, check_rocks_fit, make_bucket_mesh
         from rockrl.sim.bed import BedBank
         from rockrl.sim.dem import SoilDEM
         from rockrl.sim.materials import SoilMaterial
 
         init_warp()
+        cfg = default_config() if cfg is None else cfg
         sim = cfg.sim
-        self.device = resolve_device(device if device is not None else cfg_get(sim, "device", "auto"))
+        self.device = resolve_device(device if device is not None else sim.device)
         compile_notice(self.device)
-        n = num_envs if num_envs is not None else cfg_get(sim, "num_envs", None)
+        n = num_envs if num_envs is not None else sim.num_envs
         require(n is not None and int(n) >= 1, "sim.num_envs", "must be an integer >= 1", n)
         self.num_envs = int(n)
         bed = sim.bed
@@ -1220,14 +1222,14 @@ class World:
         self.z_floor = self.surface_z - float(bed.depth)
         self.pivot = wp.vec3(0.0, 0.0, self.surface_z)
         # the rock's lowest point starts this far above the soil (paper appendix A: 0.5 m)
-        self.drop_height = float(cfg_get(cfg_get(cfg, "randomization", None), "drop_height", 0.5))
+        self.drop_height = float(cfg.randomization.drop_height)
 
         # --- soil
         self.material = SoilMaterial.for_sim(cfg.material, sim)
-        control_hz = float(cfg_get(sim, "control_hz", 60.0))
+        control_hz = float(sim.control_hz)
         require(control_hz > 0, "sim.control_hz", "must be > 0", control_hz)
         self.control_dt = 1.0 / control_hz
-        substeps = cfg_get(sim, "substeps", "auto")
+        substeps = sim.substeps
         if substeps == "auto":
             substeps = int(math.ceil(self.control_dt / self.material.stable_dt))
         require(int(substeps) >= 1, "sim.substeps", "must be 'auto' or an integer >= 1", substeps)
@@ -1260,7 +1262,7 @@ class World:
         self.rocks = RockSet.from_cfg(cfg.rocks)
         check_rocks_fit(self.rocks.shapes, bucket, 2.0 * self.material.max_radius)
         self.spheres_per_env = int(self.rocks.sphere_local.shape[1])
-        self.contact = ContactSettings.from_cfg(cfg_get(sim, "contact", None))
+        self.contact = ContactSettings.from_cfg(sim.contact)
         c = self.contact
         self.rock_dt = self.dt / c.rock_substeps  # s, the rock's own step (ContactSettings.rock_substeps)
         self.soil_bucket = self.material.contact_with(c.steel_friction)
@@ -1281,7 +1283,7 @@ class World:
         self.probe_damping = 2.0 * math.sqrt(self.probe_stiffness * 5000.0 / self.num_probes)
         self._allocate()
         self.graph = None
-        self.use_graph = wp.get_device(self.device).is_cuda and bool(cfg_get(sim, "cuda_graph", True))
+        self.use_graph = wp.get_device(self.device).is_cuda and bool(sim.cuda_graph)
         self.reset_all_default()
 
     # ------------------------------------------------------------------------------------------
