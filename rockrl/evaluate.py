@@ -336,11 +336,11 @@ def resolve_eval_runtime(cfg: DictConfig) -> DictConfig:
     """resolve_runtime for evaluation: the checkpoint (null = the shipped policy, SHIPPED_POLICY) and, when
     sim.num_envs is auto, no more envs than episodes (each env runs ceil(episodes / num_envs) episodes)."""
     with open_dict(cfg):
-        if cfg.get("checkpoint") is None:
+        if cfg.checkpoint is None:
             require(SHIPPED_POLICY.is_file(), "checkpoint", f"required: no checkpoint given and no shipped policy "
                     f"at {SHIPPED_POLICY} (pass checkpoint=<run dir>/checkpoints/last.pt)")
             cfg.checkpoint = str(SHIPPED_POLICY)
-        auto_envs = cfg.sim.get("num_envs", None) is None
+        auto_envs = cfg.sim.num_envs is None
     cfg = resolve_runtime(cfg)
     if auto_envs:
         with open_dict(cfg):

@@ -75,7 +75,7 @@ def load_controller(checkpoint: str | Path) -> tuple[DeployedController, object,
 
     actor = load_policy(checkpoint, int(ckpt.get("obs_dim") or 17), int(ckpt.get("action_dim") or 3), "cpu", ckpt)
     lo, hi = observation_bounds(ExcavatorParams.from_cfg(from_container(cfg["machine"])))
-    scale = cfg["task"].get("action_scale", [0.3, 0.3, 0.2])
+    scale = cfg["task"]["action_scale"]
     return DeployedController(mean_network(actor), lo, hi, scale).eval(), actor, ckpt
 
 

@@ -106,9 +106,9 @@ def refuse_overwrite(cfg: DictConfig, run_dir: str | Path, remove: bool = False)
     are rewritten)."""
     run_dir = Path(run_dir)
     last = run_dir / "checkpoints" / "last.pt"
-    if cfg.get("resume") or not last.is_file():
+    if cfg.resume or not last.is_file():
         return
-    if not cfg.get("overwrite"):
+    if not cfg.overwrite:
         raise ConfigError(f"{run_dir}: holds another run's checkpoint ({last}); continue that run with "
                           f"resume={run_dir}, or start over in this dir with overwrite=true")
     for sub in ("checkpoints", "tb") if remove else ():
@@ -370,19 +370,19 @@ def open_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, override
     run_dir = Path(D.broadcast_object(dist, str(run_dir)))  # rank 0's (torchrun: Hydra dirs may differ)
     refuse_overwrite(cfg, run_dir, remove=dist.is_main)  # every rank sees the same files: all stop, or none
     ckpt = None
-    if cfg.get("resume"):
+    if cfg.resume:
         # (checked on the command line's config: a resumed fine-tuning run carries its init_from in the saved one)
-        require(not cfg.get("init_from"), "init_from", "cannot be combined with resume (a resumed run continues "
-                "from its own checkpoint)", cfg.get("init_from"))
+        require(not cfg.init_from, "init_from", "cannot be combined with resume (a resumed run continues "
+                "from its own checkpoint)", cfg.init_from)
         resume = Path(str(cfg.resume))
         ckpt = load_checkpoint(resume)
         run_dir = resumed_run_dir(resume)
         cfg = merge_resumed_config(ckpt["config"], cfg, list(overrides or []), ckpt.get("choices") or {})
     if dist.active:
         with open_dict(cfg):
-            cfg.device = D.rank_device(cfg.get("device"), dist.local_rank, dist.world_size)
+            cfg.device = D.rank_device(cfg.device, dist.local_rank, dist.world_size)
     cfg = resolve_runtime(cfg, world_size=dist.world_size)
-    init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.get("init_from") else None  # (before any write)
+    init = load_checkpoint(cfg.init_from) if ckpt is None and cfg.init_from else None  # (before any write)
     if dist.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
@@ -415,7 +415,7 @@ def make_training_env(cfg: DictConfig, dist: D.DistContext, make_env: Callable, 
     ppo = cfg.ppo
     env = P.make_policy_env(make_env(cfg), ppo)
     env.set_seed(int(cfg.seed) + dist.rank + 1_000_003 * iteration)  # fresh episodes after a resume, per rank
-    if bool(ppo.get("stagger_episodes", False)):  # desynchronised first episodes (also after a resume: it resets all)
+    if bool(ppo.stagger_episodes):  # desynchronised first episodes (also after a resume: it resets all)
         require(callable(getattr(env.base_env, "stagger_first_episodes", None)), "ppo.stagger_episodes",
                 f"the env ({type(env.base_env).__name__}) has no stagger_first_episodes(generator) method")
         env.base_env.stagger_first_episodes(
@@ -588,7 +588,7 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
                       demo_stats=demo_stats)
     run.checkpoints = Checkpointer(run_dir, dist, run.weights, run.contents,
                                    lambda: validation.best if validation is not None else None,
-                                   log.get("checkpoint_wall_s"))
+                                   log.checkpoint_wall_s)
     run.log = RunLog(run_dir, log, main, iteration if ckpt is not None else None, frames, total_iterations)
 
     remaining = total_iterations - iteration
@@ -655,7 +655,7 @@ def train(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = None
         raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
     if D.launched_ranks() is None:
         refuse_overwrite(cfg, run_dir)  # before spawning ranks or building anything
-    if cfg.get("distributed") is not None and cfg.distributed.enabled and D.launched_ranks() is None \
+    if cfg.distributed.enabled and D.launched_ranks() is None \
             and D.nproc_from(cfg) > 1:
         return D.launch(train, cfg, run_dir, make_env=make_env, overrides=overrides, choices=choices)
     run = setup_run(cfg, run_dir, D.setup(cfg), make_env, overrides, choices)
@@ -702,7 +702,7 @@ def _hydra_main(cfg: DictConfig) -> None:
             train(cfg, Path(hc.runtime.output_dir), overrides=list(hc.overrides.task),
                   choices={k: v for k, v in hc.runtime.choices.items() if not k.startswith("hydra")})
         finally:
-            if cfg.get("resume"):
+            if cfg.resume:
                 fold_hydra_dir_into(resumed_run_dir(cfg.resume), Path(hc.runtime.output_dir))
 
 

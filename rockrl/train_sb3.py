@@ -173,7 +173,7 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
     validate(cfg)
     if cfg.scenario.name == "all":
         raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
-    require(cfg.get("resume") is None, "resume", "not supported by rockrl.train_sb3 (use rockrl.train)", cfg.get("resume"))
+    require(cfg.resume is None, "resume", "not supported by rockrl.train_sb3 (use rockrl.train)", cfg.resume)
     cfg = resolve_runtime(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

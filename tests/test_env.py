@@ -10,7 +10,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from rockrl.config import compose
+from rockrl.config import compose, default_config
 from rockrl.task.env import RockCaptureEnv, make_env
 from rockrl.task.randomization import RandomizationParams, initial_q_from_table, project_onto_disc, sample_goal
 from rockrl.task.reward import RewardParams, goal_condition, paper_reward
@@ -33,7 +33,7 @@ def test_check_env_specs(env):
 
 
 def test_reward_terms_match_hand_calculation():
-    p = RewardParams()
+    p = RewardParams.from_cfg(default_config().task)
     rock = torch.tensor([[-7.1, 1.45], [-9.0, -0.5]])
     goal = torch.tensor([[-7.0, 1.5], [-7.0, 1.5]])
     a = torch.tensor([[0.5, -0.2, 0.1], [1.0, 1.0, -1.0]])
@@ -62,7 +62,7 @@ def test_goal_condition_edges():
 
 
 def test_goal_disc_projection():
-    p = RandomizationParams()
+    p = RandomizationParams.from_cfg(default_config().randomization)
     gen = torch.Generator().manual_seed(0)
     g = sample_goal(20000, p, gen, "cpu")
     d = (g - torch.tensor(p.goal_mean)).norm(dim=-1)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 import torch
 
-from rockrl.config import compose
+from rockrl.config import compose, default_config
 from rockrl.task.env import make_env
 from rockrl.util.errors import ConfigError
 from rockrl.task.realism import Actuation, HydraulicParams, PumpLimit, RealismParams
@@ -25,7 +26,8 @@ A_RET = torch.tensor([math.pi / 4 * (b * b - r * r) * n for b, r, n in zip(BORE,
 @pytest.fixture(scope="module")
 def pump():
     machine = ExcavatorParams.from_cfg(compose([]).machine)
-    return PumpLimit.for_machine(HydraulicParams(), machine, P_RELIEF, "cpu")
+    return PumpLimit.for_machine(HydraulicParams.from_cfg({**default_config().realism.hydraulics, "enabled": True}), machine,
+                                P_RELIEF, "cpu")
 
 
 def test_areas_come_from_the_machine_cylinders(pump):
@@ -74,7 +76,8 @@ def test_pump_after_dead_time_and_lag_in_the_env():
     env = make_env(cfg, num_envs=2, device="cpu")
     assert env.pump is not None
     td = env.reset()
-    ref = Actuation(RealismParams(delay_steps=(2, 2), time_constant=(0.05, 0.05)), 2, env.world.control_dt,
+    ref = Actuation(dataclasses.replace(RealismParams.from_cfg(default_config().realism), delay_steps=(2, 2),
+                                        time_constant=(0.05, 0.05)), 2, env.world.control_dt,
                     torch.Generator().manual_seed(0), "cpu")
     ref.reset(torch.ones(2, dtype=torch.bool))
     action = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, 0.5]])

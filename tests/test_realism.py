@@ -2,22 +2,28 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from rockrl.config import compose
+from rockrl.config import complete, compose, default_config
 from rockrl.task.env import make_env
 from rockrl.util.errors import ConfigError
 from rockrl.task.realism import Actuation, RealismParams, RockEstimate, observation_noise
+
+
+def _realism(**changes) -> RealismParams:
+    """The shipped realism (the paper's: exact) with ``changes``."""
+    return dataclasses.replace(RealismParams.from_cfg(default_config().realism), **changes)
 
 DT = 1.0 / 60.0
 
 
 def _actuation(delay, tau, n=2):
-    p = RealismParams(delay_steps=(delay, delay), time_constant=(tau, tau))
+    p = _realism(delay_steps=(delay, delay), time_constant=(tau, tau))
     a = Actuation(p, n, DT, torch.Generator().manual_seed(0), "cpu")
     a.reset(torch.ones(n, dtype=torch.bool))
     return a
@@ -54,11 +60,11 @@ def test_observation_noise_and_rock_estimate_statistics():
     noisy = observation_noise(obs, 0.05, gen)
     assert noisy.std().item() == pytest.approx(0.05, rel=0.02)
     assert noisy.abs().max() <= 1.0
-    est = RockEstimate(RealismParams(rock_noise_std=0.05, rock_dropout=0.0), 20000, gen, "cpu")
+    est = RockEstimate(_realism(rock_noise_std=0.05, rock_dropout=0.0), 20000, gen, "cpu")
     rock = torch.tensor([[-9.0, -0.9]]).repeat(20000, 1)
     e = est(rock)
     assert (e - rock).std(0).tolist() == pytest.approx([0.05, 0.05], rel=0.03)
-    frozen = RockEstimate(RealismParams(rock_dropout=1.0), 4, gen, "cpu")
+    frozen = RockEstimate(_realism(rock_dropout=1.0), 4, gen, "cpu")
     frozen.reset(torch.ones(4, dtype=torch.bool), rock[:4])
     assert torch.equal(frozen(rock[:4] + 1.0), rock[:4])  # never refreshed: holds the reset estimate
 
@@ -87,4 +93,4 @@ def test_bad_realism_values_name_the_key():
         make_env(compose(["sim=ci", "realism=sim2real", "realism.observation.rock_dropout=2.0"]), num_envs=1,
                  device="cpu")
     with pytest.raises(ConfigError, match="realism.actuation.delay_steps"):
-        RealismParams.from_cfg({"actuation": {"delay_steps": [3, 1], "time_constant": [0, 0]}, "observation": {}})
+        RealismParams.from_cfg(complete({"actuation": {"delay_steps": [3, 1]}}, "realism"))

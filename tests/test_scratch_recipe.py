@@ -3,6 +3,7 @@ potential-based shaping, per-term episode sums, staggered first episodes and the
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -11,8 +12,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl.learn import ppo as P
-from rockrl.config import compose, resolve_runtime
+from rockrl.config import compose, default_config, resolve_runtime
 from rockrl.util.errors import ConfigError
+
+
+def _paper_reward():
+    from rockrl.task.reward import RewardParams
+
+    return RewardParams.from_cfg(default_config().task)
+
 
 try:  # tests/ is on sys.path under pytest
     from test_config import make_conf_copy
@@ -101,7 +109,7 @@ def test_adaptive_kl_lowers_the_lr_when_the_kl_overshoots_and_raises_it_when_it_
 
 
 def test_energy_power_and_literal_readings_match_hand_calculation():
-    from rockrl.task.reward import RewardParams, paper_reward
+    from rockrl.task.reward import paper_reward
 
     rock, goal = torch.tensor([[-7.1, 1.45]]), torch.tensor([[-7.0, 1.5]])
     a, a_prev = torch.tensor([[0.5, -0.2, 1.0]]), torch.zeros(1, 3)
@@ -110,17 +118,17 @@ def test_energy_power_and_literal_readings_match_hand_calculation():
     z = torch.zeros(1)
     literal = -((0.5 * 880) ** 2 + (0.2 * 150) ** 2 + (1.0 * 40) ** 2) / 120000.0
     power = -((0.5 * 0.3 * 880) ** 2 + (0.2 * 0.3 * 150) ** 2 + (1.0 * 0.2 * 40) ** 2) / 120000.0  # kW^2 / w3
-    r_lit, t_lit, _ = paper_reward(rock, goal, a, a_prev, f, z, z, RewardParams(), v_max)
-    r_pow, t_pow, _ = paper_reward(rock, goal, a, a_prev, f, z, z, RewardParams(energy="power"), v_max)
+    r_lit, t_lit, _ = paper_reward(rock, goal, a, a_prev, f, z, z, _paper_reward(), v_max)
+    r_pow, t_pow, _ = paper_reward(rock, goal, a, a_prev, f, z, z, dataclasses.replace(_paper_reward(), energy="power"), v_max)
     assert t_lit["energy"].item() == pytest.approx(literal, rel=1e-6)
     assert t_pow["energy"].item() == pytest.approx(power, rel=1e-6)
     assert (r_pow - r_lit).item() == pytest.approx(power - literal, rel=1e-5)  # only the energy term differs
     # a full boom command holding ~880 kN: 6.5 per step literally, 0.58 as power (rockrl.task.reward's docstring)
     full = torch.tensor([[1.0, 0.0, 0.0]])
-    assert -paper_reward(rock, goal, full, a_prev, f, z, z, RewardParams(), v_max)[1]["energy"].item() == \
+    assert -paper_reward(rock, goal, full, a_prev, f, z, z, _paper_reward(), v_max)[1]["energy"].item() == \
         pytest.approx(880**2 / 120000.0)
     with pytest.raises(ConfigError, match="^task.energy:"):
-        paper_reward(rock, goal, a, a_prev, f, z, z, RewardParams(energy="power"))  # power needs the speed limits
+        paper_reward(rock, goal, a, a_prev, f, z, z, dataclasses.replace(_paper_reward(), energy="power"))  # power needs the speed limits
 
 
 def test_shaping_term_telescopes_with_discount():

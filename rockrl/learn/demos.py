@@ -38,7 +38,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rockrl.util.console import say
 from rockrl.learn import ppo as P
-from rockrl.util.cfg import cfg_get, with_num_envs
+from rockrl.util.cfg import with_num_envs
 from rockrl.config import load_callable
 from rockrl.util.errors import require
 
@@ -65,7 +65,7 @@ def teacher_for(env, cfg: DictConfig, make_controller=None):
     ``make_controller``, else cfg.teacher_policy, else (null) cfg.baseline_policy. The default teacher,
     rockrl.task.scripted.MemorylessCapturePolicy, is the evaluation baseline's strategy with its phase read from o_t, so
     that the label of a state visited by the policy does not depend on the controller's own history in shadow."""
-    if make_controller is None and cfg_get(cfg, "teacher_policy", None):
+    if make_controller is None and cfg.teacher_policy:
         make_controller = load_callable(cfg.teacher_policy, "teacher_policy")
     return controller_for(env, cfg, make_controller)
 
@@ -263,14 +263,14 @@ def warm_start(actor, critic, cfg: DictConfig, make_env, device, make_controller
 
 
 def enabled(ppo) -> bool:
-    return bool(cfg_get(cfg_get(ppo, "demo_init", {}) or {}, "enabled", False))
+    return bool(ppo.demo_init.enabled)
 
 
 # --------------------------------------------------------------------------------------------------
 # expert guidance during PPO (ppo.guidance)
 # --------------------------------------------------------------------------------------------------
 def guidance_enabled(ppo) -> bool:
-    return bool(cfg_get(cfg_get(ppo, "guidance", {}) or {}, "enabled", False))
+    return bool(ppo.guidance.enabled)
 
 
 def guidance_coef(ppo, frames: int) -> float:
@@ -279,7 +279,7 @@ def guidance_coef(ppo, frames: int) -> float:
     if not guidance_enabled(ppo):
         return 0.0
     g = ppo.guidance
-    coef, steps = float(cfg_get(g, "coef", 1.0)), int(cfg_get(g, "decay_steps", 0))
+    coef, steps = float(g.coef), int(g.decay_steps)
     return coef if steps <= 0 else coef * max(0.0, 1.0 - float(frames) / steps)
 
 

@@ -213,11 +213,11 @@ def nproc_from(cfg) -> int:
     """distributed.nproc, or the number of visible CUDA devices."""
     nproc = cfg.distributed.get("nproc", None)
     if nproc is None:
-        count = torch.cuda.device_count() if str(cfg.get("device", "auto")) != "cpu" else 0
+        count = torch.cuda.device_count() if str(cfg.device) != "cpu" else 0
         require(count >= 1, "distributed.nproc", "no CUDA device visible; set the number of (gloo, CPU) "
                 "processes, e.g. distributed.nproc=2 device=cpu")
         return count
-    if str(cfg.get("device", "auto")) != "cpu" and torch.cuda.is_available():
+    if str(cfg.device) != "cpu" and torch.cuda.is_available():
         require(int(nproc) <= torch.cuda.device_count(), "distributed.nproc",
                 f"more processes than visible CUDA devices ({torch.cuda.device_count()})", int(nproc))
     return int(nproc)

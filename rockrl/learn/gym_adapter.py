@@ -67,7 +67,7 @@ class RockCaptureVecEnv(VecEnv):
 
         make = load_callable(cfg.env_factory, "env_factory")
         env = make(cfg) if num_envs is None and device is None else make(cfg, num_envs=num_envs, device=device)
-        return cls(env, reward_scale=float(cfg.ppo.get("reward_scale", 1.0)))
+        return cls(env, reward_scale=float(cfg.ppo.reward_scale))
 
     # --- the VecEnv contract ---------------------------------------------------------------------
     def reset(self) -> np.ndarray:

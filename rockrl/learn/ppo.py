@@ -50,7 +50,6 @@ from torchrl.modules import IndependentNormal, LSTMModule, ProbabilisticActor, V
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rockrl.util.cfg import cfg_get
 from rockrl.config import minibatch_size
 from rockrl.util.errors import require
 
@@ -76,13 +75,12 @@ def mlp(in_dim: int, out_dim: int, hidden: list[int], activation: str, out_gain:
     return nn.Sequential(*layers)
 
 
-# The option readers take a validated ppo config (rockrl.config.validate) or an older checkpoint's, without them.
 def frame_stack(ppo) -> int:
-    return int(cfg_get(ppo, "frame_stack", 1))
+    return int(ppo.frame_stack)
 
 
 def is_recurrent(ppo) -> bool:
-    return str(cfg_get(ppo, "policy", "mlp")) == "lstm"
+    return str(ppo.policy) == "lstm"
 
 
 def policy_in_key(ppo) -> str:
@@ -92,7 +90,7 @@ def policy_in_key(ppo) -> str:
 
 def _lstm(in_key: str, prefix: str, in_dim: int, ppo) -> LSTMModule:
     """One LSTM layer; its (h, c) live in the tensordict as ``<prefix>_h``/``<prefix>_c`` (primer in the env)."""
-    hidden = int(cfg_get(ppo, "lstm_hidden_size", 256))
+    hidden = int(ppo.lstm_hidden_size)
     return LSTMModule(input_size=in_dim, hidden_size=hidden, in_keys=[in_key, f"{prefix}_h", f"{prefix}_c"],
                       out_keys=[f"{prefix}_out", ("next", f"{prefix}_h"), ("next", f"{prefix}_c")])
 
@@ -162,7 +160,7 @@ def sequence_length(ppo, rollout_steps: int) -> int:
     """Steps per BPTT chunk of the LSTM (capped at the rollout length); 1 for the MLP."""
     if not is_recurrent(ppo):
         return 1
-    seq = min(int(cfg_get(ppo, "lstm_seq_len", 32)), int(rollout_steps))
+    seq = min(int(ppo.lstm_seq_len), int(rollout_steps))
     require(rollout_steps % seq == 0, "ppo.lstm_seq_len",
             f"must divide the rollout length per env ({rollout_steps} steps)", seq)
     return seq
@@ -179,7 +177,7 @@ def make_loss(actor: ProbabilisticActor, critic: ValueOperator, ppo: DictConfig)
         normalize_advantage=bool(ppo.normalize_advantage),
         # ppo.clip_value (beyond the paper, off = SB3's default): the value prediction clipped to the rollout's
         # value +- clip_epsilon (max of the clipped and unclipped errors), as rsl_rl does
-        clip_value=float(ppo.clip_epsilon) if bool(cfg_get(ppo, "clip_value", False)) else None,
+        clip_value=float(ppo.clip_epsilon) if bool(ppo.clip_value) else None,
     )
     # LSTM critic: one value-net pass over [o_0..o_T-1, o'_T-1] per env (shifted), so the states stay in order
     advantage = GAE(gamma=float(ppo.gamma), lmbda=float(ppo.gae_lambda), value_network=critic, average_gae=False,
@@ -234,7 +232,7 @@ def ppo_update(data: TensorDictBase, loss: ClipPPOLoss, advantage: GAE, optimize
 
 def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync,
                 aux_loss) -> dict[str, float]:
-    adaptive = str(cfg_get(ppo, "lr_schedule", "constant")) == "adaptive_kl"
+    adaptive = str(ppo.lr_schedule) == "adaptive_kl"
     if not adaptive:  # adaptive_kl: the optimizer keeps the lr it adapted to (saved with its state)
         for group in optimizer.param_groups:
             group["lr"] = lr
@@ -248,10 +246,10 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
     params = [p for g in optimizer.param_groups for p in g["params"]]
     actor_params = list(loss.actor_network_params.values(True, True))
     critic_params = list(loss.critic_network_params.values(True, True))
-    separate = str(cfg_get(ppo, "clip_grad", "joint")) == "separate"
+    separate = str(ppo.clip_grad) == "separate"
     max_norm = float(ppo.max_grad_norm)
-    desired_kl = float(cfg_get(ppo, "desired_kl", 0.01))
-    lr_bounds = tuple(float(b) for b in cfg_get(ppo, "lr_bounds", LR_BOUNDS))
+    desired_kl = float(ppo.desired_kl)
+    lr_bounds = tuple(float(b) for b in ppo.lr_bounds)
     kl_holder = torch.zeros(1, device=params[0].device) if adaptive and grad_sync is not None else None
     # diagnostics stay on the device as tensors (summed per minibatch) and are read once at the end: a float()
     # per statistic per minibatch would make the host wait for the device after every optimizer step
@@ -338,11 +336,8 @@ def _clip_to(params: list[torch.Tensor], norm: torch.Tensor, max_norm: float) ->
             p.grad.detach().mul_(coef.to(p.grad.dtype))
 
 
-LR_BOUNDS = (1e-5, 1e-2)  # rsl_rl's bounds of the adaptive learning rate (ppo.lr_bounds)
-
-
 def _adapt_lr(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
-              lr_bounds: tuple[float, float] = LR_BOUNDS) -> None:
+              lr_bounds: tuple[float, float]) -> None:
     """rsl_rl's adaptive learning rate (Rudin et al. 2021): lr / 1.5 where KL > 2 desired_kl, lr x 1.5 where
     0 < KL < desired_kl / 2, within ``lr_bounds`` (ppo.lr_bounds); KL measured as rsl_rl does (``_gaussian_kl``), once per minibatch
     before its step (reading it is this option's one host sync per minibatch)."""

@@ -64,7 +64,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rockrl.util.cfg import cfg_get
 from rockrl.util.errors import require
 from rockrl.task.randomization import (RandomizationParams, initial_q_from_table, sample_contact_scales, sample_goal,
                                   sample_rock)
@@ -90,8 +89,12 @@ RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket
 class RockCaptureEnv(EnvBase):
     """Batched rock capturing: ``batch_size=[N]`` envs stepped together by one :class:`rockrl.sim.World`."""
 
-    def __init__(self, cfg, world=None, num_envs: int | None = None, device: str | None = None):
+    def __init__(self, cfg=None, world=None, num_envs: int | None = None, device: str | None = None):
+        """``cfg``: a composed config (None = the shipped one, rockrl.config.default_config)."""
+        from rockrl.config import default_config
         from rockrl.sim.world import World
+
+        cfg = default_config() if cfg is None else cfg
 
         if world is None:
             world = World(cfg, device=device, num_envs=num_envs)
@@ -102,17 +105,17 @@ class RockCaptureEnv(EnvBase):
         self.num_envs = N
         task = cfg.task
         self.reward_params = RewardParams.from_cfg(task)
-        self.horizon = int(cfg_get(task, "horizon", 500))
+        self.horizon = int(task.horizon)
         require(self.horizon >= 1, "task.horizon", "must be >= 1", self.horizon)
-        self.x_truncate = float(cfg_get(task, "x_truncate", -13.0))
-        self.y_truncate = float(cfg_get(task, "y_truncate", 1.0))
-        self.rock_thrown_speed = float(cfg_get(task, "rock_thrown_speed", 4.0))
-        self.cabin_radius = float(cfg_get(task, "cabin_radius", 4.0))
+        self.x_truncate = float(task.x_truncate)
+        self.y_truncate = float(task.y_truncate)
+        self.rock_thrown_speed = float(task.rock_thrown_speed)
+        self.cabin_radius = float(task.cabin_radius)
         require(self.cabin_radius > 0, "task.cabin_radius", "must be > 0 m", self.cabin_radius)
-        scale = list(cfg_get(task, "action_scale", [0.3, 0.3, 0.2]))
+        scale = list(task.action_scale)
         require(len(scale) == 3 and all(float(s) > 0 for s in scale), "task.action_scale",
                 "must be three positive speeds (m/s)", scale)
-        self.shaping = ShapingParams.from_cfg(task, cfg_get(cfg, "ppo"))  # None = off (the paper)
+        self.shaping = ShapingParams.from_cfg(task, cfg.ppo)  # None = off (the paper)
         self.rand = RandomizationParams.from_cfg(cfg.randomization)
         world.drop_height = self.rand.drop_height
 
@@ -130,7 +133,7 @@ class RockCaptureEnv(EnvBase):
 
         self.views = world.torch_views()
         self.gen = torch.Generator(device=dev)
-        self.gen.manual_seed(int(cfg_get(cfg, "seed", 0)))
+        self.gen.manual_seed(int(cfg.seed))
         self.bed_bank_size = world.bed_bank.size
 
         # per-env episode bookkeeping (torch, on device)
@@ -153,12 +156,11 @@ class RockCaptureEnv(EnvBase):
         self._stagger_gen = None  # set by stagger_first_episodes: applied at the next reset
         self.prev_bucket_pos = z(3)  # bucket centre at the previous control step (base frame, m)
         # sim-to-real features (config group realism; paper = exact, the default)
-        self.realism = RealismParams.from_cfg(cfg.get("realism") if hasattr(cfg, "get") else None)
+        self.realism = RealismParams.from_cfg(cfg.realism)
         self.actuation = Actuation(self.realism, N, world.control_dt, self.gen, dev)
         self.rock_estimate = RockEstimate(self.realism, N, self.gen, dev)
         h = self.realism.hydraulics
-        self.pump = None if h is None else PumpLimit.for_machine(h, m, cfg_get(cfg.machine, "relief_pressure", 0.0),
-                                                                 dev)
+        self.pump = None if h is None else PumpLimit.for_machine(h, m, cfg.machine.relief_pressure, dev)
         self._make_specs()
 
     # ------------------------------------------------------------------------------------------
@@ -420,13 +422,11 @@ def observation_bounds(machine) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def make_env(cfg, world=None, num_envs: int | None = None, device: str | None = None) -> RockCaptureEnv:
-    """Build the env from a composed config (``rockrl.config.compose([...])`` or a Hydra main's cfg)."""
-    sim = cfg.sim
-    if num_envs is None:
-        num_envs = sim.get("num_envs") if hasattr(sim, "get") else None
-    if device is None:
-        device = cfg.get("device") if hasattr(cfg, "get") and cfg.get("device") not in (None, "auto") else None
+def make_env(cfg=None, world=None, num_envs: int | None = None, device: str | None = None) -> RockCaptureEnv:
+    """Build the env from a composed config (``rockrl.config.compose([...])`` or a Hydra main's cfg; None = the
+    shipped one)."""
+    if device is None and cfg is not None and cfg.device not in (None, "auto"):
+        device = cfg.device
     return RockCaptureEnv(cfg, world=world, num_envs=num_envs, device=device)
 
 

@@ -17,9 +17,10 @@ from dataclasses import dataclass
 
 import torch
 
-from rockrl.util.errors import require
+from rockrl.util.errors import require, require_range
 
 
+ROCK_DENSITY_MIN = 1000.0  # kg/m^3, a floor against a far tail of the density normal (never hit at 85 std)
 CONTACT_SCALE_NAMES = ("soil_friction", "soil_cohesion", "rock_soil_friction", "rock_steel_friction")
 
 
@@ -27,24 +28,15 @@ CONTACT_SCALE_NAMES = ("soil_friction", "soil_cohesion", "rock_soil_friction", "
 class ContactRandomization:
     """Ranges (low, high) of the per-env contact multipliers (-), in :data:`CONTACT_SCALE_NAMES` order."""
 
-    enabled: bool = False
-    ranges: tuple = ((1.0, 1.0),) * len(CONTACT_SCALE_NAMES)
+    enabled: bool
+    ranges: tuple
 
     @classmethod
     def from_cfg(cls, c) -> "ContactRandomization":
-        if c is None:
-            return cls()
-        get = (lambda k, d=None: c.get(k, d)) if hasattr(c, "get") else (lambda k, d=None: getattr(c, k, d))
-        ranges = []
-        for name in CONTACT_SCALE_NAMES:
-            r = get(name, [1.0, 1.0])
-            key = f"randomization.contact.{name}"
-            require(r is not None and len(r) == 2, key, "must be [low, high]", r)
-            lo, hi = float(r[0]), float(r[1])
-            # friction and cohesion must stay physical (>= 0) for every sample
-            require(0.0 <= lo <= hi, key, "must be [low, high] with 0 <= low <= high", list(r))
-            ranges.append((lo, hi))
-        return cls(enabled=bool(get("enabled", False)), ranges=tuple(ranges))
+        # friction and cohesion must stay physical (>= 0) for every sample
+        ranges = tuple(require_range(c[name], f"randomization.contact.{name}", minimum=0.0)
+                       for name in CONTACT_SCALE_NAMES)
+        return cls(enabled=bool(c["enabled"]), ranges=ranges)
 
 
 def sample_contact_scales(n: int, p: ContactRandomization, gen: torch.Generator, device) -> torch.Tensor:
@@ -56,43 +48,44 @@ def sample_contact_scales(n: int, p: ContactRandomization, gen: torch.Generator,
 
 @dataclass(frozen=True)
 class RandomizationParams:
-    goal_mean: tuple = (-7.0, 1.5)  # m, (x, z) base frame
-    goal_std: float = 0.1  # m
-    goal_disc_radius: float = 0.3  # m
-    rock_density_mean: float = 2000.0  # kg/m^3
-    rock_density_std: float = 85.0  # kg/m^3
-    rock_density_min: float = 1000.0  # kg/m^3, guard against a far tail of the normal (never hit at 85 std)
-    rock_x_range: tuple = (-11.5, -8.0)  # m
-    rock_y: float = 0.0  # m
-    drop_height: float = 0.5  # m
-    random_yaw: bool = False  # paper: rocks enter in their mesh orientation
-    contact: ContactRandomization = ContactRandomization()  # off: the paper's fixed material
+    """The per-episode randomisation (``randomization``; the values are in conf/randomization/*.yaml)."""
+
+    goal_mean: tuple  # m, (x, z) base frame
+    goal_std: float  # m
+    goal_disc_radius: float  # m
+    rock_density_mean: float  # kg/m^3
+    rock_density_std: float  # kg/m^3
+    rock_x_range: tuple  # m, (low, high)
+    rock_y: float  # m
+    drop_height: float  # m
+    geometry: str  # uniform: rock geometry ~ U{rocks}
+    random_yaw: bool  # false = the paper: rocks enter in their mesh orientation
+    contact: ContactRandomization  # enabled false = the paper's fixed material
 
     @classmethod
     def from_cfg(cls, r) -> "RandomizationParams":
-        get = (lambda k, d=None: r.get(k, d)) if hasattr(r, "get") else (lambda k, d=None: getattr(r, k, d))
-        gm = get("goal_mean")
+        """``randomization`` -> params; ConfigError naming the first bad key (rockrl.config.validate calls it)."""
+        gm = r["goal_mean"]
         require(gm is not None and len(gm) == 2, "randomization.goal_mean", "must be [x, z]", gm)
-        xr = get("rock_x_range")
-        require(xr is not None and len(xr) == 2 and float(xr[0]) < float(xr[1]), "randomization.rock_x_range",
-                "must be [low, high] with low < high", xr)
         p = cls(
             goal_mean=(float(gm[0]), float(gm[1])),
-            goal_std=float(get("goal_std")),
-            goal_disc_radius=float(get("goal_disc_radius")),
-            rock_density_mean=float(get("rock_density_mean")),
-            rock_density_std=float(get("rock_density_std")),
-            rock_x_range=(float(xr[0]), float(xr[1])),
-            rock_y=float(get("rock_y", 0.0)),
-            drop_height=float(get("drop_height", 0.5)),
-            random_yaw=bool(get("random_yaw", False)),
-            contact=ContactRandomization.from_cfg(get("contact")),
+            goal_std=float(r["goal_std"]),
+            goal_disc_radius=float(r["goal_disc_radius"]),
+            rock_density_mean=float(r["rock_density_mean"]),
+            rock_density_std=float(r["rock_density_std"]),
+            rock_x_range=require_range(r["rock_x_range"], "randomization.rock_x_range"),
+            rock_y=float(r["rock_y"]),
+            drop_height=float(r["drop_height"]),
+            geometry=str(r["geometry"]),
+            random_yaw=bool(r["random_yaw"]),
+            contact=ContactRandomization.from_cfg(r["contact"]),
         )
         require(p.goal_std >= 0, "randomization.goal_std", "must be >= 0", p.goal_std)
-        require(p.goal_disc_radius > 0, "randomization.goal_disc_radius", "must be > 0", p.goal_disc_radius)
+        require(p.goal_disc_radius >= 0, "randomization.goal_disc_radius", "must be >= 0", p.goal_disc_radius)
         require(p.rock_density_mean > 0, "randomization.rock_density_mean", "must be > 0", p.rock_density_mean)
         require(p.rock_density_std >= 0, "randomization.rock_density_std", "must be >= 0", p.rock_density_std)
-        require(p.drop_height >= 0, "randomization.drop_height", "must be >= 0", p.drop_height)
+        require(p.drop_height >= 0, "randomization.drop_height", "must be >= 0 m", p.drop_height)
+        require(p.geometry == "uniform", "randomization.geometry", "must be uniform", p.geometry)
         return p
 
 
@@ -116,7 +109,7 @@ def sample_rock(n: int, p: RandomizationParams, num_shapes: int, gen: torch.Gene
     orientation quaternion (x, y, z, w): identity, or a uniform yaw if ``random_yaw``."""
     geometry = torch.randint(0, num_shapes, (n,), generator=gen, device=device, dtype=torch.int32)
     density = p.rock_density_mean + p.rock_density_std * torch.randn(n, generator=gen, device=device)
-    density = density.clamp_min(p.rock_density_min)
+    density = density.clamp_min(ROCK_DENSITY_MIN)
     lo, hi = p.rock_x_range
     x = lo + (hi - lo) * torch.rand(n, generator=gen, device=device)
     xy = torch.stack([x, torch.full_like(x, p.rock_y)], dim=-1)

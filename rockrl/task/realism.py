@@ -29,38 +29,28 @@ from dataclasses import dataclass
 
 import torch
 
-from rockrl.util.errors import require
+from rockrl.util.errors import require, require_range
 from rockrl.util.tensors import assign_rows_
-
-
-def _pair(section, name: str, cast):
-    """``realism.actuation.<name>`` as a (low, high) range."""
-    val = section.get(name)
-    key = f"realism.actuation.{name}"
-    require(val is not None and len(val) == 2 and cast(val[0]) <= cast(val[1]), key, "must be [low, high]", val)
-    return cast(val[0]), cast(val[1])
 
 
 @dataclass(frozen=True)
 class RealismParams:
-    delay_steps: tuple = (0, 0)
-    time_constant: tuple = (0.0, 0.0)  # s
-    noise_std: float = 0.0
-    rock_noise_std: float = 0.0  # m
-    rock_dropout: float = 0.0
-    hydraulics: "HydraulicParams" = None  # None = off (the paper: commanded speeds within the limits are met)
+    """The sim-to-real features (``realism``; the values are in conf/realism/*.yaml)."""
+
+    delay_steps: tuple  # control steps, (low, high)
+    time_constant: tuple  # s, (low, high)
+    noise_std: float
+    rock_noise_std: float  # m
+    rock_dropout: float
+    hydraulics: "HydraulicParams | None"  # None = off (the paper: commanded speeds within the limits are met)
 
     @classmethod
     def from_cfg(cls, cfg) -> "RealismParams":
-        if cfg is None:
-            return cls()
-        act, obs = cfg.get("actuation") or {}, cfg.get("observation") or {}
-        p = cls(delay_steps=_pair(act, "delay_steps", int) if act else (0, 0),
-                time_constant=_pair(act, "time_constant", float) if act else (0.0, 0.0),
-                noise_std=float(obs.get("noise_std", 0.0)) if obs else 0.0,
-                rock_noise_std=float(obs.get("rock_noise_std", 0.0)) if obs else 0.0,
-                rock_dropout=float(obs.get("rock_dropout", 0.0)) if obs else 0.0,
-                hydraulics=HydraulicParams.from_cfg(cfg.get("hydraulics")))
+        act, obs = cfg.actuation, cfg.observation
+        p = cls(delay_steps=require_range(act.delay_steps, "realism.actuation.delay_steps", int),
+                time_constant=require_range(act.time_constant, "realism.actuation.time_constant", float),
+                noise_std=float(obs.noise_std), rock_noise_std=float(obs.rock_noise_std),
+                rock_dropout=float(obs.rock_dropout), hydraulics=HydraulicParams.from_cfg(cfg.hydraulics))
         require(p.delay_steps[0] >= 0, "realism.actuation.delay_steps", "must be >= 0", list(p.delay_steps))
         require(p.time_constant[0] >= 0, "realism.actuation.time_constant", "must be >= 0", list(p.time_constant))
         require(p.noise_std >= 0, "realism.observation.noise_std", "must be >= 0", p.noise_std)
@@ -79,19 +69,17 @@ class RealismParams:
 class HydraulicParams:
     """Pump limits shared by the three cylinders (see the module docstring)."""
 
-    max_flow_lpm: float = 860.0  # L/min, Q_max of the pumps together
-    max_power_kw: float = 320.0  # kW, P_max of the engine
-    pump_efficiency: float = 0.85  # -, hydraulic power / engine power
+    max_flow_lpm: float  # L/min, Q_max of the pumps together
+    max_power_kw: float  # kW, P_max of the engine
+    pump_efficiency: float  # -, hydraulic power / engine power
 
     @classmethod
     def from_cfg(cls, h) -> "HydraulicParams | None":
-        """``realism.hydraulics`` -> params, or None when absent or ``enabled: false``."""
-        if not h or not bool(h.get("enabled", False)):
+        """``realism.hydraulics`` -> params, or None when ``enabled: false``."""
+        if not bool(h["enabled"]):
             return None
-        d = cls()
-        p = cls(max_flow_lpm=float(h.get("max_flow_lpm", d.max_flow_lpm)),
-                max_power_kw=float(h.get("max_power_kw", d.max_power_kw)),
-                pump_efficiency=float(h.get("pump_efficiency", d.pump_efficiency)))
+        p = cls(max_flow_lpm=float(h["max_flow_lpm"]), max_power_kw=float(h["max_power_kw"]),
+                pump_efficiency=float(h["pump_efficiency"]))
         require(p.max_flow_lpm > 0, "realism.hydraulics.max_flow_lpm", "must be > 0 L/min", p.max_flow_lpm)
         require(p.max_power_kw > 0, "realism.hydraulics.max_power_kw", "must be > 0 kW", p.max_power_kw)
         require(0.0 < p.pump_efficiency <= 1.0, "realism.hydraulics.pump_efficiency", "must be in (0, 1]",

@@ -50,7 +50,6 @@ from dataclasses import dataclass
 
 import torch
 
-from rockrl.util.cfg import cfg_get
 from rockrl.util.errors import require
 
 PAPER_TERM_NAMES = ("distance_x", "distance_z", "energy", "action_rate", "tilt", "goal")
@@ -60,28 +59,28 @@ ENERGY_READINGS = ("literal", "power")  # task.energy
 
 @dataclass(frozen=True)
 class RewardParams:
-    w1: float = 13.0
-    w2: float = 8.0
-    w3: float = 3.0 * 200.0**2
-    w4: float = 12.0
-    w5: float = 1.0
-    goal_reward: float = 5.0
-    delta_prox: float = 0.2
-    delta_tilt: float = 0.1
-    failure_penalty: float = 0.0  # beyond the paper (0 = paper): subtracted once when an episode fails
-    energy: str = "literal"  # the energy term's reading: literal (paper, a normalised) | power (a in m/s)
+    """The reward's weights and thresholds (``task``; the values are in conf/task/*.yaml)."""
+
+    w1: float
+    w2: float
+    w3: float
+    w4: float
+    w5: float
+    goal_reward: float
+    delta_prox: float
+    delta_tilt: float
+    failure_penalty: float  # beyond the paper (0 = paper): subtracted once when an episode fails
+    energy: str  # the energy term's reading: literal (paper, a normalised) | power (a in m/s)
 
     @classmethod
     def from_cfg(cls, task) -> "RewardParams":
         kw = {}
-        energy = cfg_get(task, "energy", cls.energy)  # configs saved before the option existed: the paper's
+        energy = task.energy
         require(energy in ENERGY_READINGS, "task.energy", f"must be one of {', '.join(ENERGY_READINGS)}", energy)
         for name in cls.__dataclass_fields__:
             if name == "energy":
                 continue
-            val = task.get(name) if hasattr(task, "get") else getattr(task, name, None)
-            if val is None and name == "failure_penalty":  # configs saved before the option existed
-                val = cls.failure_penalty
+            val = task.get(name)
             require(val is not None, f"task.{name}", "missing")
             try:
                 val = float(val)
@@ -153,9 +152,9 @@ class CurriculumSchedule:
     the frame count of a checkpoint, and cannot stall at a loose tolerance.
     """
 
-    start_delta_prox: float = 0.6  # m
-    end_delta_prox: float = 0.2  # m
-    steps: int = 5_000_000  # env steps
+    start_delta_prox: float  # m
+    end_delta_prox: float  # m
+    steps: int  # env steps
 
     def __call__(self, frames: int) -> float:
         """delta_prox (m) after ``frames`` env steps."""
@@ -165,11 +164,11 @@ class CurriculumSchedule:
     @classmethod
     def from_cfg(cls, task) -> "CurriculumSchedule | None":
         """From ``task.curriculum`` (enabled, start_delta_prox, steps) and ``task.delta_prox``; None when off."""
-        cur = cfg_get(task, "curriculum")
-        if cur is None or not bool(cfg_get(cur, "enabled", False)):
+        cur = task.curriculum
+        if not bool(cur.enabled):
             return None
-        start, steps = float(cfg_get(cur, "start_delta_prox", cls.start_delta_prox)), cfg_get(cur, "steps", cls.steps)
-        end = float(cfg_get(task, "delta_prox", cls.end_delta_prox))
+        start, steps = float(cur.start_delta_prox), cur.steps
+        end = float(task.delta_prox)
         require(start >= end, "task.curriculum.start_delta_prox", f"must be >= task.delta_prox={end} m (it shrinks)", start)
         require(isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1, "task.curriculum.steps",
                 "must be an integer >= 1 (env steps)", steps)
@@ -181,9 +180,9 @@ class ShapingParams:
     """Potential-based shaping (``task.shaping``; module docstring): Phi(s) = -bucket_coef |bucket - rock|
     - goal_coef |rock - goal| (x-z, m); the term is gamma Phi(s') - Phi(s)."""
 
-    bucket_coef: float = 1.0  # per m of bucket centre to rock CoM
-    goal_coef: float = 0.0  # per m of rock CoM to goal
-    gamma: float = 0.99  # PPO's discount (task.shaping.gamma: null = ppo.gamma)
+    bucket_coef: float  # per m of bucket centre to rock CoM
+    goal_coef: float  # per m of rock CoM to goal
+    gamma: float  # PPO's discount (task.shaping.gamma: null = ppo.gamma)
 
     def potential(self, bucket_xz: torch.Tensor, rock_xz: torch.Tensor, goal_xz: torch.Tensor) -> torch.Tensor:
         """Phi(s) [N] from positions [N, 2] (base frame x, z; m)."""
@@ -197,20 +196,18 @@ class ShapingParams:
         return self.gamma * phi_next - phi
 
     @classmethod
-    def from_cfg(cls, task, ppo=None) -> "ShapingParams | None":
+    def from_cfg(cls, task, ppo) -> "ShapingParams | None":
         """From ``task.shaping`` (enabled, bucket_coef, goal_coef, gamma; gamma null = ``ppo.gamma``); None when off."""
-        sh = cfg_get(task, "shaping")
-        if sh is None or not bool(cfg_get(sh, "enabled", False)):
+        sh = task.shaping
+        if not bool(sh.enabled):
             return None
         kw = {}
         for name in ("bucket_coef", "goal_coef"):
-            val = cfg_get(sh, name, getattr(cls, name))
+            val = sh[name]
             require(isinstance(val, (int, float)) and not isinstance(val, bool) and val >= 0, f"task.shaping.{name}",
                     "must be a number >= 0", val)
             kw[name] = float(val)
-        gamma = cfg_get(sh, "gamma", None)
-        if gamma is None:
-            gamma = cfg_get(ppo, "gamma", cls.gamma) if ppo is not None else cls.gamma
+        gamma = ppo.gamma if sh.gamma is None else sh.gamma
         require(isinstance(gamma, (int, float)) and 0.0 < float(gamma) <= 1.0, "task.shaping.gamma",
                 "must be in (0, 1] (null = ppo.gamma)", gamma)
         return cls(gamma=float(gamma), **kw)

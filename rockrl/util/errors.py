@@ -22,3 +22,14 @@ def require(cond: bool, key: str, msg: str, value=None) -> None:
     if not cond:
         got = "" if value is None else f", got {value!r}"
         raise ConfigError(f"{key}: {msg}{got}")
+
+
+def require_range(val, key: str, cast=float, minimum=None) -> tuple:
+    """``(low, high)`` from a ``[low, high]`` config value; ConfigError naming ``key`` unless it is a pair with
+    low <= high (and low >= ``minimum`` when given). The one rule for every range in the config."""
+    ok = val is not None and not isinstance(val, (str, bytes)) and len(val) == 2
+    rule = "low <= high" if minimum is None else f"{minimum} <= low <= high"
+    require(ok, key, f"must be [low, high] with {rule}", val)
+    lo, hi = cast(val[0]), cast(val[1])
+    require(lo <= hi and (minimum is None or lo >= minimum), key, f"must be [low, high] with {rule}", list(val))
+    return lo, hi
