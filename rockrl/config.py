@@ -488,9 +488,11 @@ def default_config(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
 def complete(node, group: str) -> DictConfig:
     """``node`` (a DictConfig, a dict or None; e.g. ``{"neighbor": {"rebuild": "fixed"}}`` for ``group="sim"``)
     merged onto the composed default of ``group``: every key the default has, ``node``'s values winning."""
-    out = OmegaConf.select(default_config(), group)
+    out = default_config()
     OmegaConf.set_struct(out, False)
-    return OmegaConf.merge(out, node) if node is not None else out
+    if node is not None:
+        out = OmegaConf.merge(out, {group: node})
+    return OmegaConf.select(out, group)  # (a node of the whole config: its keys read as "<group>.<key>")
 
 
 # module paths of rockrl 0.1 before its layers became subpackages, as configs saved with older checkpoints name them

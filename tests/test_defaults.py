@@ -153,7 +153,7 @@ def test_the_key_check_fails_for_a_key_deleted_from_conf(tmp_path, monkeypatch):
         assert "reset_share" not in default_config().sim.neighbor
         with recorded_reads() as seen, pytest.raises(Exception, match="reset_share"):
             run_pipeline(tmp_path, conf)
-        assert "sim.neighbor.reset_share" in keys_not_in(default_config(), seen | {"sim.neighbor.reset_share"})
+        assert "sim.neighbor.reset_share" in keys_not_in(default_config(), seen)
     finally:
         monkeypatch.undo()
         C._composed_default.cache_clear()
