@@ -29,14 +29,14 @@ _PACKAGES = {"wandb": "wandb", "mlflow": "mlflow"}
 def tracker_names(log_cfg) -> list[str]:
     """The ``logger.trackers`` list, checked: known names, each once, its package importable, MLflow's store named.
     (rockrl.config.validate calls it, so a bad setting stops before anything is built.)"""
-    names = [str(n) for n in (log_cfg.get("trackers") or [])]
+    names = [str(n) for n in log_cfg.trackers]
     for n in names:
         require(n in TRACKERS, "logger.trackers", f"unknown tracker (one of {', '.join(TRACKERS)})", n)
         require(importlib.util.find_spec(_PACKAGES[n]) is not None, "logger.trackers",
                 f"{n} is not installed (pip install {_PACKAGES[n]}, or the rockrl[tracking] extra)", n)
     require(len(set(names)) == len(names), "logger.trackers", "names a tracker twice", names)
     if "mlflow" in names:
-        uri = (log_cfg.get("mlflow") or {}).get("tracking_uri") or os.environ.get("MLFLOW_TRACKING_URI")
+        uri = log_cfg.mlflow.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
         require(bool(uri), "logger.mlflow.tracking_uri", "is needed for the mlflow tracker (a server, "
                 "http://host:5000, or a database, sqlite:///path/mlflow.db; or set MLFLOW_TRACKING_URI)", uri)
     return names
@@ -55,18 +55,18 @@ class Trackers:
         self._closed_state: dict[str, Any] = {}
         run_dir = Path(run_dir)
         for n in tracker_names(log_cfg):
-            opts = log_cfg.get(n) or {}
+            opts = log_cfg[n]
             saved = (state or {}).get(n)
             if n == "wandb":
-                offline = bool(opts.get("offline", False))
-                kw = {"wandb_kwargs": {"project": opts.get("project") or "rockrl", "entity": opts.get("entity"),
+                offline = bool(opts.offline)
+                kw = {"wandb_kwargs": {"project": opts.project, "entity": opts.entity,
                                        "offline": offline}}
                 # an offline run cannot be resumed (W&B resumes on its server): a resumed offline run starts anew
                 self.loggers[n] = get_logger("wandb", str(run_dir), name, state_dict=None if offline else saved, **kw)
             else:  # mlflow: a local store in the run dir unless a tracking server is named
                 from torchrl.record.loggers.mlflow import MLFlowLogger
 
-                uri = opts.get("tracking_uri") or os.environ["MLFLOW_TRACKING_URI"]  # (tracker_names checked it)
+                uri = opts.tracking_uri or os.environ["MLFLOW_TRACKING_URI"]  # (tracker_names checked it)
                 self.loggers[n] = MLFlowLogger(exp_name=name, tracking_uri=str(uri))
 
     def __bool__(self) -> bool:
