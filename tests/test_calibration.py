@@ -71,7 +71,7 @@ def test_critical_cut_height_of_a_known_table():
     phi 0.60 rad) has H_c = 4 * 800 / (1600 * 9.81) * tan(62.19 deg) = 0.2039 * 1.8958 = 0.3865 m; dirt's table 1.2488 m."""
     cfg = load_material_cfg("dirt")
     cfg.macro.cohesion_pa, cfg.macro.density_kg_m3, cfg.macro.internal_friction_rad = 800.0, 1600.0, 0.60
-    loam = SoilMaterial.from_cfg(cfg, 0.08, 0.1, 0.1)
+    loam = SoilMaterial.from_cfg(cfg, 0.08, 0.1, 0.1, "explicit")
     assert C.critical_cut_height(loam) == pytest.approx(0.3865, abs=2e-4)
     assert C.critical_cut_height(material("dirt")) == pytest.approx(1.2488, abs=2e-4)
     assert C.critical_cut_height(material("sand")) == 0.0

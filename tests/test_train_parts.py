@@ -19,7 +19,8 @@ from rockrl.util.stats import EpisodeWindow
 
 
 def log_cfg(**kw):
-    return OmegaConf.create({"log_interval": 2, "csv": True, "tensorboard": False, "progress_bar": False, **kw})
+    return OmegaConf.create({"log_interval": 2, "csv": True, "tensorboard": False, "progress_bar": False,
+                             "trackers": [], **kw})
 
 
 class Recorder:

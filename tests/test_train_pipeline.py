@@ -538,18 +538,18 @@ def test_wall_clock_snapshots_are_written_once_each_mark_is_passed(conf_dir, tmp
     assert not (ck_dir / "wall_100000s.pt").exists()
 
 
-def test_a_run_saved_before_a_machine_key_existed_resumes_with_that_key_from_todays_yaml():
-    """merge_resumed_config: the saved machine config of an older run (no machine.relief_override) gets the keys it
-    lacks from the composed config; the keys it has keep their saved values."""
-    from omegaconf import OmegaConf
-
+def test_a_run_saved_before_a_machine_key_existed_resumes_with_that_key_from_todays_yaml(tmp_path):
+    """A checkpoint of an older run (its machine config without machine.relief_override) loads with the keys it lacks
+    from the composed config (rockrl.config.upgrade_saved, in load_checkpoint); the keys it has keep their saved
+    values."""
     from rockrl.config import compose, to_container
-    from rockrl.train import merge_resumed_config
 
     composed = compose(["sim=ci"])
     saved = to_container(composed)
     del saved["machine"]["relief_override"]
     saved["machine"]["relief_pressure"] = 30.0e6
-    cfg = merge_resumed_config(saved, composed, [], {})
-    assert OmegaConf.select(cfg, "machine.relief_override") == composed.machine.relief_override
-    assert cfg.machine.relief_pressure == 30.0e6
+    save_checkpoint(tmp_path / "old.pt", {"config": saved, "iteration": 0, "frames": 0, "policy": {}, "value": {},
+                                          "optimizer": {}, "rng": {}})
+    cfg = load_checkpoint(tmp_path / "old.pt")["config"]
+    assert cfg["machine"]["relief_override"] == composed.machine.relief_override
+    assert cfg["machine"]["relief_pressure"] == 30.0e6
