@@ -111,8 +111,8 @@ def export_onnx(checkpoint: str | Path, out: str | Path, samples: int = 4096, at
                       dynamo=True, external_data=False, verbose=False)
     model = onnx.load(str(tmp))
     meta = {"obs_lo": controller.obs_lo.tolist(), "obs_hi": controller.obs_hi.tolist(),
-            "action_scale": controller.action_scale.tolist(), "relative_observation": controller.relative, "frames": int(ckpt.get("frames", 0)),
-            "source": str(checkpoint)}
+            "action_scale": controller.action_scale.tolist(), "relative_observation": controller.relative,
+            "frames": int(ckpt.get("frames", 0)), "source": str(checkpoint)}
     for k, v in meta.items():
         model.metadata_props.add(key=k, value=json.dumps(v))
     onnx.checker.check_model(model)

@@ -256,7 +256,7 @@ class RunLog:
                  total_iterations: int, tracker_state: dict | None = None):
         self.interval, self.total_iterations = int(log.log_interval), total_iterations
         # W&B / MLflow beside the files (logger.trackers; rank 0): the same rows, the config once per run
-        self.trackers = Trackers(log, run_dir, run_dir.name, tracker_state) if main else None
+        self.trackers = Trackers(log, run_dir, run_dir.name, tracker_state, enabled=main)
         self.show_bar = bool(log.progress_bar and main)
         self.csv = MetricsCSV(run_dir / "metrics.csv", resumed_at) if log.csv and main else None
         self.writer = None
@@ -434,7 +434,7 @@ def make_training_env(cfg: DictConfig, dist: D.DistContext, make_env: Callable, 
     return env, curriculum
 
 
-def burn_in_batches(cfg: DictConfig, env, frames_per_batch: int) -> int:
+def burn_in_batches(cfg: DictConfig, frames_per_batch: int) -> int:
     """Batches a resumed run collects before its first update (ppo.resume_burn_in with ppo.stagger_episodes): one
     horizon of steps, rounded up to whole batches.
 
@@ -446,9 +446,8 @@ def burn_in_batches(cfg: DictConfig, env, frames_per_batch: int) -> int:
     ppo = cfg.ppo
     if not (bool(ppo.resume_burn_in) and bool(ppo.stagger_episodes)):
         return 0
-    horizon = int(getattr(env.base_env, "horizon", cfg.task.horizon))
     steps_per_env = max(1, int(frames_per_batch) // int(cfg.sim.num_envs))
-    return math.ceil(horizon / steps_per_env)
+    return math.ceil(int(cfg.task.horizon) / steps_per_env)
 
 
 def make_networks(cfg: DictConfig, run_dir: Path, dist: D.DistContext, make_env: Callable, env, obs_dim: int,
@@ -521,9 +520,7 @@ class TrainingRun:
         return {"optimizer": self.optimizer.state_dict(), "frames": self.frames, "iteration": self.iteration,
                 "rng": rng_state(), "episode_window": self.window.state_dict(), "config": to_container(self.cfg),
                 "choices": self.choices, "world_size": self.dist.world_size, **extra, "obs_dim": self.obs_dim,
-                "action_dim": self.action_dim, "wall_s": self.wall_s(),
-                "trackers": self.log.trackers.state_dict() if self.log is not None and self.log.trackers is not None
-                else {}}
+                "action_dim": self.action_dim, "wall_s": self.wall_s(), "trackers": self.log.trackers.state_dict()}
 
     def iterate(self, data) -> dict:
         """One iteration on the collected batch ``data``: counters, curriculum, the batch's episodes into the window,
@@ -649,7 +646,7 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
     policy = P.collection_policy(actor, critic, ppo)
     if demos.guidance_enabled(ppo):  # the controller labels the visited states in shadow (ppo.guidance)
         policy = demos.guided_policy(policy, env.base_env, cfg)
-    run.burn_in_batches = burn_in_batches(cfg, env, fpb) if ckpt is not None and remaining > 0 else 0
+    run.burn_in_batches = burn_in_batches(cfg, fpb) if ckpt is not None and remaining > 0 else 0
     run.collector = (P.make_collector(env, policy, fpb, (max(remaining, 1) + run.burn_in_batches) * fpb, device)
                      if remaining > 0 else None)
 

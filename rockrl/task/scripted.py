@@ -246,9 +246,9 @@ class ScriptedCapturePolicy:
         replaces it from the pose)."""
 
     def act_numpy(self, obs: np.ndarray) -> np.ndarray:
-        """Actions (n, 3) for observations (n, 17 or more: the paper's entries come first), all envs at once: each env's phase picks its tracking
-        command (tip target, bucket angle, gains) and its transition test; an env changes phase at most once
-        per call, and runs the new phase's command from the next call on."""
+        """Actions (n, 3) for observations (n, 17 or more: the paper's entries come first), all envs at once: each
+        env's phase picks its tracking command (tip target, bucket angle, gains) and its transition test; an env
+        changes phase at most once per call, and runs the new phase's command from the next call on."""
         obs = np.asarray(obs, dtype=float)
         raw = self.denormalise(obs.reshape(-1, obs.shape[-1]))
         n = raw.shape[0]

@@ -46,15 +46,17 @@ class Trackers:
     """The trackers of one run (possibly none: every method is then a no-op).
 
     ``run_dir``: where W&B keeps its local files; ``name``: the run's name in the
-    tracker; ``state``: :meth:`state_dict` of a resumed run's checkpoint."""
+    tracker; ``state``: :meth:`state_dict` of a resumed run's checkpoint; ``enabled`` False (a rank other than 0):
+    none."""
 
-    def __init__(self, log_cfg, run_dir: str | Path, name: str, state: Mapping[str, Any] | None = None):
+    def __init__(self, log_cfg, run_dir: str | Path, name: str, state: Mapping[str, Any] | None = None,
+                 enabled: bool = True):
         from torchrl.record.loggers import get_logger
 
         self.loggers: dict[str, Any] = {}
         self._closed_state: dict[str, Any] = {}
         run_dir = Path(run_dir)
-        for n in tracker_names(log_cfg):
+        for n in tracker_names(log_cfg) if enabled else ():
             opts = log_cfg[n]
             saved = (state or {}).get(n)
             if n == "wandb":
