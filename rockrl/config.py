@@ -99,6 +99,7 @@ class PPOConfig:
     clip_value: bool = MISSING
     stagger_episodes: bool = MISSING
     resume_burn_in: bool = MISSING
+    bounds_loss_coef: float = MISSING
     demo_init: DemoInitConfig = field(default_factory=DemoInitConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
@@ -301,6 +302,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(0.0 < p.desired_kl < math.inf, "ppo.desired_kl", "must be > 0 (the KL target of lr_schedule=adaptive_kl)",
             p.desired_kl)
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
+    require(p.bounds_loss_coef >= 0 and math.isfinite(p.bounds_loss_coef), "ppo.bounds_loss_coef", "must be >= 0",
+            p.bounds_loss_coef)
     require(p.value_coef > 0, "ppo.value_coef", "must be > 0", p.value_coef)
     require(p.max_grad_norm > 0, "ppo.max_grad_norm", "must be > 0", p.max_grad_norm)
     require(0.0 < p.clip_epsilon < 1.0, "ppo.clip_epsilon", "must be in (0, 1)", p.clip_epsilon)

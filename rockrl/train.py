@@ -64,9 +64,10 @@ EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "
                 *TERM_KEYS)
 CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "success_rate", "ever_success_rate",
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
-               "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "guidance_coef", "entropy", "kl_approx",
-               "clip_fraction", "explained_variance", "grad_norm", "grad_norm_actor", "grad_norm_critic", "lr",
-               "action_std", "val_success", "val_return", *(f"ep_{k}" for k in TERM_KEYS)) + FAULT_COLUMNS
+               "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "loss_bounds", "guidance_coef", "entropy",
+               "kl_approx", "clip_fraction", "explained_variance", "grad_norm", "grad_norm_actor", "grad_norm_critic",
+               "lr", "action_std", "mean_beyond_bounds", "val_success", "val_return",
+               *(f"ep_{k}" for k in TERM_KEYS)) + FAULT_COLUMNS
 
 
 def fault_columns(fault_flags) -> dict[str, int]:

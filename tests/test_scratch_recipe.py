@@ -349,3 +349,43 @@ def test_real_env_with_relative_observation_has_21_entries_the_controller_and_ex
     assert policy(td)["action"].shape == (2, 3)
     with pytest.raises(ConfigError, match="task.observation"):
         _real_env(["task.observation=absolute"], n=1)
+
+
+# ---- the bounds loss: a Gaussian mean past the clipped action range comes back --------------------------------
+
+def test_bounds_loss_matches_hand_calculation():
+    loc = torch.tensor([[1.5, -2.0, 0.3], [0.0, 1.1, -1.05]])
+    # first row: (1.5 - 1.1)^2 + (2.0 - 1.1)^2 = 0.16 + 0.81; second row: nothing past 1.1
+    assert float(P.bounds_loss(loc)) == pytest.approx((0.16 + 0.81) / 2)
+
+
+def _saturated_arm_mean(conf_dir, coef, updates=8):
+    """The actor's mean of action 1 after ``updates`` PPO iterations on the bandit (reward by action 0 alone), started
+    with that mean at 2.5 (past the clipped range); and the first iteration's stats."""
+    torch.manual_seed(0)
+    cfg = resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", "ppo.total_steps=512", "ppo.steps_per_env=1",
+                                   "sim.num_envs=512", "ppo.minibatch_size=128", "ppo.epochs=2", "ppo.lr=1e-2",
+                                   "ppo.entropy_coef=0", f"ppo.bounds_loss_coef={coef}"], conf_dir))
+    actor, critic = P.make_actor(17, 3, cfg.ppo, "cpu"), P.make_critic(17, cfg.ppo, "cpu")
+    head = [m for m in actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        head.bias[1] = 2.5
+    loss, adv = P.make_loss(actor, critic, cfg.ppo)
+    opt = P.make_optimizer(loss, cfg.ppo)
+    first = None
+    for _ in range(updates):
+        stats = P.ppo_update(_bandit_batch(actor, 512), loss, adv, opt, P.make_minibatch_buffer(512, cfg.ppo, "cpu"),
+                             cfg.ppo, 1e-2)
+        first = first or stats
+    with torch.no_grad():
+        loc = actor.get_dist(TensorDict({"observation": torch.zeros(1, 17)}, [1])).mean
+    return float(loc[0, 1]), first
+
+
+def test_bounds_loss_brings_a_mean_stuck_past_the_action_bound_back(conf_dir):
+    stuck, off = _saturated_arm_mean(conf_dir, 0.0)
+    back, on = _saturated_arm_mean(conf_dir, 1.0)
+    assert off["mean_beyond_bounds"] == pytest.approx(1 / 3) and on["mean_beyond_bounds"] == pytest.approx(1 / 3)
+    assert "loss_bounds" not in off and on["loss_bounds"] > 1.0  # 1.0 x (2.5 - 1.1)^2 = 1.96 at the start
+    assert stuck > 2.0  # nothing pulls it back: the reward does not depend on it
+    assert back < 1.4  # pulled to near the soft bound (1.1), where samples on both sides of 1 differ again

@@ -38,6 +38,7 @@ lr_bounds: [1.0e-5, 1.0e-2]   # the range adaptive_kl keeps the lr in (rsl_rl's)
 clip_value: false             # true: clipped value loss (value within clip_epsilon of the rollout's, rsl_rl)
 stagger_episodes: false       # true: training envs' first episodes end at random steps in [1, horizon] (desynchronised)
 resume_burn_in: false         # true (with stagger_episodes): a resumed run first collects one horizon without updates
+bounds_loss_coef: 0.0         # > 0: c * sum (|mean| - 1.1)^2 beyond the action range (rl_games), so the Gaussian's mean stays where samples differ
 # Beyond the paper (rockrl.learn.demos): start PPO from a behaviour-cloned copy of the scripted controller
 # (cfg.teacher_policy), rolled in an env of its own before the first iteration. Off = the paper.
 demo_init:

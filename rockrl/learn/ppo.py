@@ -31,6 +31,12 @@ Options for learning from scratch at GPU scale (defaults = the paper's):
   and every step of the actor is shrunk with it. Both pre-clip norms are logged (grad_norm_actor, grad_norm_critic).
 - ``ppo.lr_schedule: adaptive_kl``: rsl_rl's KL-adaptive learning rate towards ``ppo.desired_kl`` (``_adapt_lr``).
 - ``ppo.clip_value: true``: PPO's clipped value loss (rsl_rl, SB3's clip_range_vf = clip_epsilon).
+- ``ppo.bounds_loss_coef: c > 0``: rl_games' bounds loss, c * sum_i relu(|mu_i| - 1.1)^2 over the action dims,
+  averaged over the minibatch (``loss_bounds``). Why: the env clips actions to [-1, 1], so where the Gaussian's mean
+  has drifted past the bound nearly every sample runs the same command, the surrogate's gradient for that dimension
+  vanishes and nothing brings the mean back: the policy is stuck at a cylinder's full speed. The term acts only
+  beyond 1.1, where the deterministic policy's command is +-1 anyway. ``mean_beyond_bounds`` (logged either way) is
+  the fraction of the rollout's (step, action) means outside [-1, 1].
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ OBS_KEY = "observation"
 STACK_KEY = "observation_stack"  # the last ppo.frame_stack observations, oldest first (CatFrames)
 ACTION_KEY = "action"
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+BOUNDS_SOFT = 1.1  # |mean| past which ppo.bounds_loss_coef acts (rl_games' soft bound), in units of the action range
 
 
 def mlp(in_dim: int, out_dim: int, hidden: list[int], activation: str, out_gain: float,
@@ -185,6 +192,12 @@ def make_loss(actor: ProbabilisticActor, critic: ValueOperator, ppo: DictConfig)
     return loss, advantage
 
 
+def bounds_loss(loc: torch.Tensor) -> torch.Tensor:
+    """rl_games' bounds loss of the policy means ``loc`` [..., A] (module docstring): the minibatch mean of
+    sum_i relu(|loc_i| - BOUNDS_SOFT)^2 (0 while every mean is within the soft bound)."""
+    return (torch.relu(loc.abs() - BOUNDS_SOFT) ** 2).sum(-1).mean()
+
+
 def make_optimizer(loss: ClipPPOLoss, ppo: DictConfig) -> torch.optim.Optimizer:
     return torch.optim.Adam(loss.parameters(), lr=float(ppo.lr), eps=1e-5)
 
@@ -224,7 +237,8 @@ def ppo_update(data: TensorDictBase, loss: ClipPPOLoss, advantage: GAE, optimize
     ``aux_loss(minibatch)`` (weighted, e.g. the expert term of ppo.guidance) is added to every minibatch's loss
     and reported as ``loss_aux``.
     Returns mean losses and diagnostics (kl_approx, clip_fraction, grad_norm and its parts grad_norm_actor /
-    grad_norm_critic before clipping, explained_variance; with ppo.lr_schedule=adaptive_kl the lr it ended at).
+    grad_norm_critic before clipping, explained_variance, mean_beyond_bounds and with ppo.bounds_loss_coef > 0
+    loss_bounds; with ppo.lr_schedule=adaptive_kl the lr it ended at).
     """
     with set_recurrent_mode(is_recurrent(ppo)):
         return _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad_sync, aux_loss)
@@ -255,6 +269,8 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
     # per statistic per minibatch would make the host wait for the device after every optimizer step
     sums: dict[str, torch.Tensor] = {}
     count = 0
+    bounds_coef = float(ppo.bounds_loss_coef)
+    beyond = (data.get("loc").abs() > 1.0).float().mean() if "loc" in data.keys() else None  # the rollout's means
     for _ in range(int(ppo.epochs)):
         buffer.empty()
         buffer.extend(flat)
@@ -266,6 +282,9 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
             if aux_loss is not None:
                 out["loss_aux"] = aux_loss(batch)
                 total = total + out["loss_aux"]
+            if bounds_coef > 0:  # the means now, with gradient (the loss's actor shares the optimised parameters)
+                out["loss_bounds"] = bounds_coef * bounds_loss(loss.actor_network.get_dist(batch.copy()).mean)
+                total = total + out["loss_bounds"]
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             kl = _gaussian_kl(loss.actor_network, batch) if adaptive else None
@@ -288,8 +307,9 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
             if kl is not None:
                 _adapt_lr(optimizer, float(kl), desired_kl, lr_bounds)  # rsl_rl: one host read per minibatch, by design
             optimizer.step()
-            stats = {k: out[k] for k in ("loss_objective", "loss_critic", "loss_entropy", "loss_aux", "entropy",
-                                         "kl_approx", "clip_fraction", "explained_variance") if k in out.keys()}
+            stats = {k: out[k] for k in ("loss_objective", "loss_critic", "loss_entropy", "loss_aux", "loss_bounds",
+                                         "entropy", "kl_approx", "clip_fraction", "explained_variance")
+                     if k in out.keys()}
             stats["grad_norm"] = grad_norm
             stats["grad_norm_actor"] = norm_actor
             stats["grad_norm_critic"] = norm_critic
@@ -298,6 +318,8 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
                 v = v.detach().float().mean()
                 sums[k] = sums[k] + v if k in sums else v
             count += 1
+    if beyond is not None:
+        sums["mean_beyond_bounds"] = beyond * max(count, 1)  # one value per rollout (divided by count below)
     keys = list(sums)
     values = torch.stack([sums[k] for k in keys]).cpu().tolist() if keys else []  # the one host read
     metrics = {k: v / max(count, 1) for k, v in zip(keys, values)}
