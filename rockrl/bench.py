@@ -314,11 +314,13 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
     from rockrl.util.checkpoint import load_checkpoint
     from rockrl.config import compose, resolve_runtime
     from rockrl.task.env import make_env
-    from rockrl.evaluate import policy_and_env
+    from rockrl.evaluate import policy_and_env, with_policy_observation
 
+    ckpt = load_checkpoint(policy)
     cfg = resolve_runtime(compose(list(overrides) + [f"device={device}", f"sim.num_envs={num_envs}"]))
+    cfg = with_policy_observation(cfg, ckpt)
     base = make_env(cfg)
-    env, actor = policy_and_env(base, policy, load_checkpoint(policy), torch.device(cfg.device))
+    env, actor = policy_and_env(base, policy, ckpt, torch.device(cfg.device))
     td = env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         def run(k: int):

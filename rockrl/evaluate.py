@@ -82,6 +82,18 @@ def load_policy(checkpoint: str | Path, obs_dim: int, action_dim: int, device, c
     return actor.eval()
 
 
+def with_policy_observation(cfg: DictConfig, ckpt: dict) -> DictConfig:
+    """``cfg`` with the observation layout the checkpoint's policy was trained on (its task.observation: paper or
+    relative, rockrl.task.env): the layout is the policy's input, not a property of the scenario evaluated, so a
+    policy trained with task.observation=relative is evaluated, replayed and benchmarked with it by default."""
+    saved = ckpt.get("config", {}).get("task", {}).get("observation")
+    if saved is not None and saved != cfg.task.observation:
+        cfg = cfg.copy()
+        with open_dict(cfg):
+            cfg.task.observation = saved
+    return cfg
+
+
 def policy_env(base_env, ckpt: dict):
     """``base_env`` as the checkpoint's policy saw it in training: clipped actions, its frame stack
     (ppo.frame_stack) and, for an LSTM policy, ``is_init`` (the recurrent-state primers follow in
@@ -274,6 +286,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
             continue
         cfg = resolve_eval_runtime(cfg)
         ckpt = load_checkpoint(cfg.checkpoint, map_location="cpu")  # fail fast, before building the env
+        cfg = with_policy_observation(cfg, ckpt)
         device = torch.device(cfg.device)
         torch.manual_seed(int(cfg.seed))
         env, actor = policy_and_env((make_env or load_callable(cfg.env_factory, "env_factory"))(cfg), cfg.checkpoint,

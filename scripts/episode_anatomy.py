@@ -31,6 +31,7 @@ def anatomy(cfg) -> list[dict]:
     policy)."""
     cfg = E.resolve_eval_runtime(cfg)
     ckpt = load_checkpoint(cfg.checkpoint, map_location="cpu")
+    cfg = E.with_policy_observation(cfg, ckpt)
     env, actor = E.policy_and_env(load_callable(cfg.env_factory, "env_factory")(cfg), cfg.checkpoint, ckpt,
                                   torch.device(cfg.device))
     env.set_seed(int(cfg.seed))

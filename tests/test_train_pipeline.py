@@ -422,10 +422,12 @@ def test_resumed_staggered_run_burns_in_one_horizon_before_its_first_update(conf
 
 
 def test_real_env_train_resume_evaluate_smoke(tmp_path):
-    """The README's two commands, shortened: the real RockCaptureEnv with sim=ci on CPU."""
+    """The README's two commands, shortened: the real RockCaptureEnv with sim=ci on CPU. Trained on the relative
+    observation (21 entries), the checkpoint is evaluated without naming it: the policy's layout comes with it."""
     run = tmp_path / "smoke"
     short = ["sim=ci", "device=cpu", "task.horizon=6", "ppo.steps_per_env=6", "logger.progress_bar=false"]
-    T.main([*short, "+scenario=sand", "ppo.total_steps=12", f"hydra.run.dir={run}"])
+    T.main([*short, "+scenario=sand", "ppo.total_steps=12", "task.observation=relative", f"hydra.run.dir={run}"])
+    assert load_checkpoint(run)["obs_dim"] == 21
     assert load_checkpoint(run)["frames"] == 12
     T.main([*short, "+scenario=sand", f"resume={run}", "ppo.total_steps=24", f"hydra.run.dir={tmp_path / 'r2'}"])
     assert load_checkpoint(run)["frames"] == 24
