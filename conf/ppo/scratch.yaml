@@ -1,6 +1,6 @@
 # PPO from scratch at GPU scale: no demonstrations, no guidance, no teacher labels, nothing of the scripted
-# controller. `python -m rockrl.train ppo=scratch` also selects task=power (the energy term as power + potential-based
-# shaping, conf/task/power.yaml); give `task=paper` after it to train on the literal reward. Values from massively
+# controller. `python -m rockrl.train ppo=scratch` also selects task=power (the energy term as power, potential-based
+# shaping and the relative observation, conf/task/power.yaml); give `task=paper` after it to train on the literal reward. Values from massively
 # parallel PPO (Rudin et al. 2021, legged_gym / rsl_rl: 24 steps per env, 4 minibatches, 5 epochs, lr 1e-3 adapted
 # to a KL of 0.01, lambda 0.95, init std 1, grad norm 1) and from earlier from-scratch runs (gamma 0.995
 # found the goal; the energy as power and separate clipping kept learning; RESULTS.md).
@@ -31,6 +31,10 @@ steps_per_env: 24             # 0.4 s at 60 Hz; stagger_episodes spreads the epi
 stagger_episodes: true        # first episodes end at uniform steps in [1, 500]: no synchronised resets
 resume_burn_in: true          # a resume resets all envs: one horizon (21 batches) without updates spreads them again
 reward_scale: 0.1
+# rl_games' bounds loss (rockrl.learn.ppo): without it the arm's and the bucket's means drift to ~2 (the env clips at 1),
+# nearly every sample runs the same full-speed command and the policy can no longer learn where to stop them
+# (RESULTS.md, "PPO from scratch": with it the means stay within ~1.3)
+bounds_loss_coef: 1.0
 log_std_init: 0.0             # std 1 of the [-1, 1] action range (rsl_rl init_noise_std 1)
 total_steps: 30000000         # ~20-25 min on one H100 at 20-25k env steps/s (stop earlier with Ctrl-C: last.pt)
 demo_init:

@@ -8,12 +8,16 @@
 #   paper's distance terms see the rock only (no signal until the rock moves) and are quadratic (a gradient of
 #   ~0.03 per m inside 0.2 m of the goal); the linear potential pays for approaching the rock and for the last
 #   decimetres. Potential-based: the optimal policies stay the paper reward's. Coefficients not tuned yet.
+# - the relative observation (task.observation: relative): the paper's 17 entries plus rock CoM - goal and bucket
+#   centre - rock CoM over +-2 m. In the paper's normalisation the 0.2 m goal tolerance is 0.03 of an input's range
+#   (a 12 m box); here 0.1. A policy carries its layout: rockrl.evaluate runs a checkpoint with the one it learned on.
 # Everything else (weights, thresholds, horizon, truncation, success) is the paper's.
 defaults:
   - paper
   - _self_
 name: power
 energy: power
+observation: relative
 shaping:
   enabled: true
   bucket_coef: 1.0        # per m of bucket centre to rock CoM: ~0.017 per step at 1 m/s of approach (60 Hz)
