@@ -130,6 +130,7 @@ class TaskConfig:
     w5: float = MISSING
     goal_reward: float = MISSING
     delta_prox: float = MISSING
+    train_delta_prox: Optional[float] = MISSING
     delta_tilt: float = MISSING
     x_truncate: float = MISSING
     y_truncate: float = MISSING
@@ -345,8 +346,12 @@ def validate(cfg: DictConfig) -> DictConfig:
             "must be 3 positive speeds (boom, arm, bucket), m/s", list(t.action_scale))
     require(t.failure_penalty >= 0, "task.failure_penalty", "must be >= 0 (a magnitude; it is subtracted)", t.failure_penalty)
     require(t.cabin_radius > 0, "task.cabin_radius", "must be > 0 m", t.cabin_radius)
-    require(t.curriculum.start_delta_prox >= t.delta_prox, "task.curriculum.start_delta_prox",
-            f"must be >= task.delta_prox={t.delta_prox} m (it shrinks)", t.curriculum.start_delta_prox)
+    if t.train_delta_prox is not None:
+        require(0 < t.train_delta_prox <= t.delta_prox, "task.train_delta_prox",
+                f"must be in (0, task.delta_prox={t.delta_prox}] m (null = task.delta_prox)", t.train_delta_prox)
+    end = t.delta_prox if t.train_delta_prox is None else t.train_delta_prox
+    require(t.curriculum.start_delta_prox >= end, "task.curriculum.start_delta_prox",
+            f"must be >= the training tolerance {end} m (it shrinks to it)", t.curriculum.start_delta_prox)
     require(t.curriculum.steps >= 1, "task.curriculum.steps", "must be >= 1 (env steps)", t.curriculum.steps)
     require(t.energy in ("literal", "power"), "task.energy", "must be literal (the paper's formula, a normalised) or "
             "power (a in m/s)", t.energy)

@@ -56,12 +56,19 @@ def test_failure_term_and_curriculum_schedule():
     assert CurriculumSchedule.from_cfg(compose(["sim=ci"]).task) is None  # off by default (the paper)
     on = CurriculumSchedule.from_cfg(compose(["sim=ci", "task.curriculum.enabled=true", "task.curriculum.steps=100"]).task)
     assert (on.start_delta_prox, on.end_delta_prox, on.steps) == (0.6, 0.2, 100)
+    # a training tolerance tighter than the judged one: constant without the curriculum, its end with it
+    fixed = CurriculumSchedule.from_cfg(compose(["sim=ci", "task.train_delta_prox=0.15"]).task)
+    assert [fixed(0), fixed(10**6)] == pytest.approx([0.15, 0.15])
+    both = CurriculumSchedule.from_cfg(compose(["sim=ci", "task.train_delta_prox=0.15", "task.curriculum.enabled=true",
+                                                "task.curriculum.steps=100"]).task)
+    assert [both(0), both(50), both(100)] == pytest.approx([0.6, 0.375, 0.15])
 
 
 @pytest.mark.parametrize("override,key", [
     ("task.failure_penalty=-1", "task.failure_penalty"), ("task.cabin_radius=0", "task.cabin_radius"),
     ("task.curriculum.start_delta_prox=0.1", "task.curriculum.start_delta_prox"),
-    ("task.curriculum.steps=0", "task.curriculum.steps")])
+    ("task.curriculum.steps=0", "task.curriculum.steps"), ("task.train_delta_prox=0.3", "task.train_delta_prox"),
+    ("task.train_delta_prox=0", "task.train_delta_prox")])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(ConfigError, match=rf"^{key}:"):
         compose(["sim=ci", override])
@@ -191,3 +198,15 @@ def test_train_sets_the_curriculum_tolerance_each_batch(tmp_path):
     T.train(cfg, tmp_path / "run", make_env=RecordingEnv)
     # 3 batches of 40 frames: before the first, then after 40, 80, 120 frames
     assert RecordingEnv.tolerances == [0.6, 0.4, 0.2, 0.2]
+
+
+def test_a_training_tolerance_tighter_than_the_judged_one_leaves_validation_at_the_papers(tmp_path):
+    """task.train_delta_prox: the training env's C_goal at 0.1 m from the first batch on; the validation env (built
+    from the same config, never given a tolerance) judges at task.delta_prox."""
+    RecordingEnv.tolerances = []
+    cfg = compose([*SMALL, "logger.tensorboard=false", "logger.plots=false", "task.train_delta_prox=0.1",
+                   "logger.validate_interval=1", "logger.validate_envs=2", "logger.validate_episodes=2"])
+    T.train(cfg, tmp_path / "run", make_env=RecordingEnv)
+    assert RecordingEnv.tolerances == [0.1] * 4  # the training env only (before the first batch, then per batch)
+    real = make_env(compose(["sim=ci", "device=cpu", "sim.num_envs=1", "task.train_delta_prox=0.1"]))
+    assert real.goal_tolerance == pytest.approx(0.2)  # a fresh env (validation, evaluation): the paper's

@@ -12,6 +12,10 @@ w4: 12.0                  # action rate ||a_t - a_{t-1}||^2
 w5: 1.0                   # cabin tilt theta^2 + phi^2, rad^2
 goal_reward: 5.0          # bonus per step while C_goal holds
 delta_prox: 0.2           # m: |x_r-x_g| < delta_prox and |z_r-z_g| < delta_prox (C_proximity)
+# Beyond the paper: the C_proximity tolerance of the training reward (goal term and the training window's success),
+# tighter than the judged delta_prox: a policy drawn to the edge of the box that pays aims inside the judged one.
+# Validation and rockrl.evaluate always judge at delta_prox. null = delta_prox (the paper).
+train_delta_prox: null    # m, in (0, delta_prox]
 delta_tilt: 0.1           # rad: |theta| < delta_tilt and |phi| < delta_tilt (C_tilting)
 x_truncate: -13.0         # m: truncate when x_rock < x_truncate (too far from the machine)
 y_truncate: 1.0           # m: truncate when |y_rock| > y_truncate (out of the manipulator plane)
@@ -36,7 +40,7 @@ observation: paper
 # the cab and the operator's side of the house of a 365-class machine). Not in the reward.
 cabin_radius: 4.0         # m
 # Goal-tolerance curriculum (training only): delta_prox shrinks linearly from start_delta_prox at 0 env
-# steps to delta_prox (the paper's 0.2 m) at `steps` env steps (all envs together), then stays. The
+# steps to the training tolerance (train_delta_prox, else the paper's delta_prox 0.2 m) at `steps` env steps (all envs together), then stays. The
 # training loops (rockrl.train, rockrl.train_sb3) set it once per batch; evaluation always uses delta_prox.
 # While it is looser, the training success rates in metrics.csv use the looser tolerance.
 curriculum:

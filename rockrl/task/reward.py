@@ -31,8 +31,10 @@ Beyond the paper (all off by default, so the paper's reward is unchanged):
 
 - ``failure_penalty`` P >= 0: the term ``failure`` = -P, once, on the step where an episode fails (the rock
   left the workspace, the sim faulted, or the time limit came without C_goal); 0 on every other step.
-- ``CurriculumSchedule``: delta_prox shrinks linearly with training env steps from a loose start to the
-  paper's value (a shaped C_goal that a fresh policy can hit); evaluation always uses ``task.delta_prox``.
+- ``CurriculumSchedule``: the training goal tolerance. delta_prox shrinks linearly with training env steps from a
+  loose start (a shaped C_goal that a fresh policy can hit, ``task.curriculum``) to the training tolerance, and/or
+  is a tighter one than the judged (``task.train_delta_prox``: a policy drawn to the edge of the box that pays then
+  aims inside the paper's); validation and evaluation always use ``task.delta_prox``.
 - ``ShapingParams`` (``task.shaping``): potential-based shaping (Ng, Harada & Russell 1999), the separate term
   ``shaping`` = gamma Phi(s') - Phi(s) with Phi(s) = -bucket_coef |bucket centre - rock CoM| - goal_coef
   |rock CoM - goal| (x-z plane, m), from the simulated state only. Why: the paper's distance terms depend on the
@@ -145,8 +147,9 @@ def failure_term(failed: torch.Tensor, penalty: float) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class CurriculumSchedule:
-    """Goal-tolerance curriculum: delta_prox(frames) goes linearly from ``start_delta_prox`` at 0 env steps
-    to ``end_delta_prox`` (the paper's task.delta_prox) at ``steps`` env steps (all envs together), then stays.
+    """The training goal tolerance: delta_prox(frames) goes linearly from ``start_delta_prox`` at 0 env steps
+    to ``end_delta_prox`` (task.train_delta_prox, else the paper's task.delta_prox) at ``steps`` env steps (all envs
+    together), then stays. Without the curriculum but with task.train_delta_prox it is that tolerance throughout.
 
     Linear in env steps rather than gated on the success rate: it is deterministic, resumes exactly from
     the frame count of a checkpoint, and cannot stall at a loose tolerance.
@@ -163,13 +166,18 @@ class CurriculumSchedule:
 
     @classmethod
     def from_cfg(cls, task) -> "CurriculumSchedule | None":
-        """From ``task.curriculum`` (enabled, start_delta_prox, steps) and ``task.delta_prox``; None when off."""
+        """From ``task.curriculum`` (enabled, start_delta_prox, steps), ``task.train_delta_prox`` and
+        ``task.delta_prox``; None when the training tolerance is the paper's throughout (both off)."""
         cur = task.curriculum
+        train = task.get("train_delta_prox")
+        end = float(task.delta_prox if train is None else train)
+        require(0.0 < end <= float(task.delta_prox), "task.train_delta_prox",
+                f"must be in (0, task.delta_prox={task.delta_prox}] m (null = task.delta_prox)", train)
         if not bool(cur.enabled):
-            return None
+            return None if train is None else cls(start_delta_prox=end, end_delta_prox=end, steps=1)
         start, steps = float(cur.start_delta_prox), cur.steps
-        end = float(task.delta_prox)
-        require(start >= end, "task.curriculum.start_delta_prox", f"must be >= task.delta_prox={end} m (it shrinks)", start)
+        require(start >= end, "task.curriculum.start_delta_prox",
+                f"must be >= the training tolerance {end} m (it shrinks to it)", start)
         require(isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1, "task.curriculum.steps",
                 "must be an integer >= 1 (env steps)", steps)
         return cls(start_delta_prox=start, end_delta_prox=end, steps=int(steps))
