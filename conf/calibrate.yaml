@@ -11,7 +11,7 @@ defaults:
 size: small            # small (2-core CPU, minutes) | default (larger specimens, for the GPU machine)
 device: cpu            # auto | cpu | cuda | cuda:N
 seed: 0                # specimen k of a test uses seed + k
-tests: [shear, density, repose, cut]
+tests: [shear, density, repose, cut, stiffness]
 fit: false             # true: fit the particle block to the macro table instead (see `fitting`, CALIBRATION.md)
 
 tolerance:             # acceptance windows (CALIBRATION.md)
@@ -22,6 +22,7 @@ tolerance:             # acceptance windows (CALIBRATION.md)
   # vertical cut: no verdict within +-25 % of the critical height H_c = 4c/gamma tan(45 deg + phi/2); one
   # size=small fit scatters by ~+-450 Pa in c (~+-21 % for dirt) and +-0.03 rad in phi (~+-3 % in H_c)
   cut_band_fraction: 0.25
+  youngs_fraction: 0.25        # Young's modulus (oedometer, loading branch): +-25 % of the table
 
 fitting:               # fit=true: CMA-ES (the `cma` package) over the particle block
   params: [friction, cohesion_scale]   # particle keys fitted; cohesion_scale is dropped where the table's c is 0
@@ -74,6 +75,19 @@ sizes:
       side: 0.8
       height: 0.4              # the bed depth: the wall of a bucket's trench
       duration: 2.0
+    stiffness:                 # oedometer: the shear box, frames at rest (rockrl.calibrate.oedometer)
+      length: 1.6
+      width: 1.6
+      height: 0.96
+      stresses_pa: [4000.0, 8000.0, 12000.0, 16000.0]   # loading: the shear test's working range
+      unload_to_pa: 8000.0     # then unloading: the elastic branch
+      replicates: 2            # specimens (own seed, own env)
+      poisson_ratio: 0.3       # E = M (1 + nu)(1 - 2 nu)/(1 - nu): 0.3, within the 0.25-0.35 of loams and sands
+      consolidation_time: 2.0  # cap per level; a level ends when the lid force is within 3 % of its target
+      hold_time: 0.2           # then the lid height is averaged over this
+      approach_speed: 0.1
+      servo_time: 0.05
+      servo_max_speed: 0.3
   default:
     shear:
       length: 2.4
@@ -103,6 +117,19 @@ sizes:
       side: 1.6
       height: 0.4
       duration: 2.0
+    stiffness:
+      length: 2.4
+      width: 2.4
+      height: 1.6
+      stresses_pa: [4000.0, 8000.0, 12000.0, 16000.0]
+      unload_to_pa: 8000.0
+      replicates: 4
+      poisson_ratio: 0.3
+      consolidation_time: 2.0
+      hold_time: 0.2
+      approach_speed: 0.1
+      servo_time: 0.05
+      servo_max_speed: 0.3
 
 hydra:
   run:

@@ -19,6 +19,10 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
 * **Angle of repose** (fixed-base heap): a column prepared in a tube of frozen spheres stands on a
   raised disk of frozen spheres; the tube is taken away at once, the column collapses, the overflow
   falls off the disk; angle = atan(apex height / disk radius) of the cone left on the disk.
+* **Stiffness** (oedometer, :func:`oedometer`): the direct-shear box with both frames at rest, the lid loading the
+  specimen through the working stress range and unloading it; the constrained modulus M of the loading branch (and
+  of the unloading one) and Young's modulus E = M (1 + nu)(1 - 2 nu)/(1 - nu) at a stated Poisson's ratio, beside the
+  table's E, which reaches the particles only through k_n (rockrl.sim.materials).
 * **Vertical cut**: a short block (height ``cut.height``, default the bed depth 0.4 m) freed the same
   way; it *stands* when fewer than 5 % of its particles move more than one mean radius. Expected verdict
   from the table's critical height (:func:`critical_cut_height`, :func:`cut_expectation`).
@@ -297,14 +301,14 @@ def mohr_coulomb(sigma, tau) -> tuple[float, float, float]:
     return float(math.atan(slope)), float(intercept), 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0
 
 
-def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str,
-              friction_scale=None, cohesion_scale=None) -> dict:
-    """Shear the prepared specimens ``spec`` (one env each, normal stress ``stresses[k]`` Pa for env k).
-
-    ``friction_scale`` / ``cohesion_scale`` (num_envs,): SoilDEM's per-env multipliers of the soil-soil
-    friction and cohesion force (the split box and lid are soil spheres, so they scale too, as when the
-    particle value itself changes); None = 1. Returns per-env peak and residual stresses (Pa) and curves.
-    """
+def box_rig(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str, travel: float = 0.0,
+            friction_scale=None, cohesion_scale=None) -> tuple[Rig, np.ndarray, float]:
+    """The split box of the direct-shear test around the prepared specimens ``spec`` (one env each): rough walls
+    of frozen spheres (the lower frame FIXED, the upper MOVING, split at mid-height), a servo lid (LID) whose target
+    force is ``stresses[k]`` Pa times the box area in env k, gravity off. ``travel`` (m): the room the upper frame
+    gets to move in +x. ``friction_scale`` / ``cohesion_scale`` (num_envs,): SoilDEM's per-env multipliers of the
+    soil-soil friction and cohesion force (the box and lid are soil spheres, so they scale too, as when the particle
+    value itself changes); None = 1. Returns (rig, per-particle group, box area m^2)."""
     L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
     e = len(stresses)
     require(spec["pos"].shape[0] == e, "shear", "one specimen per normal stress", spec["pos"].shape[0])
@@ -324,8 +328,7 @@ def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device
                             np.full(len(upper), MOVING), np.full(len(lid), LID)]).astype(np.int32)
     pos = np.concatenate([spec["pos"], np.broadcast_to(walls, (e,) + walls.shape)], axis=1)
     rad = np.concatenate([spec["radius"], np.full((e, len(walls)), r)], axis=1)
-    u_max = float(cfg.max_displacement_fraction) * L
-    box = {"x_min": -1.0, "x_max": L + u_max + 1.0, "y_half_width": 0.5 * W + 1.0, "z_bottom": -1.0,
+    box = {"x_min": -1.0, "x_max": L + travel + 1.0, "y_half_width": 0.5 * W + 1.0, "z_bottom": -1.0,
            "height": 2.0 * H + 2.0}
     rig = Rig(material, pos, rad, group, box, sim_cfg, device, gravity=(0.0, 0.0, 0.0))
     if friction_scale is not None:
@@ -338,19 +341,37 @@ def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device
     rig.servo_gain = 1.0 / (rig.servo_time * k_specimen)
     rig.servo_max_speed = float(cfg.servo_max_speed)
     rig.lid_target_force.assign(np.asarray(stresses, np.float32) * area0)
-
-    # consolidation under the normal load, frame at rest
     rig.approach_speed = float(cfg.approach_speed)
     rig.set_drive((0.0, 0.0, 0.0))
-    # consolidation: until the plane's normal force is within 3 % of its target over a whole chunk
-    t, chunk, target = 0.0, 0.05, np.asarray(stresses) * area0
+    return rig, group, area0
+
+
+def consolidate(rig: Rig, target_force, max_time: float, chunk: float = 0.05) -> float:
+    """Run the rig, frames at rest, until the lid's and the upper frame's vertical reactions are within 3 % of
+    ``target_force`` (N, per env) over a whole ``chunk`` (s), or ``max_time`` (s) passed; returns the time run."""
+    t, target = 0.0, np.asarray(target_force, float)
     rig.mean_reaction()
-    while t < float(cfg.consolidation_time):
+    while t < max_time:
         rig.run(chunk)
         t += chunk
         rea = rig.mean_reaction()
         if np.all(np.abs(rea[:, LID, 2] + rea[:, MOVING, 2] - target) < 0.03 * target):
             break
+    return t
+
+
+def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str,
+              friction_scale=None, cohesion_scale=None) -> dict:
+    """Shear the prepared specimens ``spec`` (one env each, normal stress ``stresses[k]`` Pa for env k) in
+    :func:`box_rig`'s split box. Returns per-env peak and residual stresses (Pa) and curves."""
+    L, W = float(cfg.length), float(cfg.width)
+    e = len(stresses)
+    u_max = float(cfg.max_displacement_fraction) * L
+    rig, group, area0 = box_rig(material, sim_cfg, cfg, spec, stresses, device, travel=u_max,
+                                friction_scale=friction_scale, cohesion_scale=cohesion_scale)
+    walls_n = int((group != FREE).sum())
+    # consolidation under the normal load, frame at rest
+    t = consolidate(rig, np.asarray(stresses) * area0, float(cfg.consolidation_time))
     rig.run(0.1)
     consolidation_s = t + 0.1
     rig.mean_reaction()
@@ -388,7 +409,7 @@ def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device
         "tau_res": tau[-tail:].mean(axis=0), "sigma_res": sigma[-tail:].mean(axis=0),
         "curves": {"displacement_m": disp.tolist(), "shear_stress_pa": tau.T.tolist(),
                    "normal_stress_pa": sigma.T.tolist(), "lid_rise_m": dil.T.tolist()},
-        "wall_particles": int(len(walls)), "consolidation_s": consolidation_s, "healthy": rig.health() == 0,
+        "wall_particles": walls_n, "consolidation_s": consolidation_s, "healthy": rig.health() == 0,
     }
 
 
@@ -418,6 +439,69 @@ def direct_shear(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 
                      "particles": int(spec["pos"].shape[1]), "wall_particles": sh["wall_particles"]},
         "consolidation_s": sh["consolidation_s"],
         "healthy": sh["healthy"],
+    }
+
+
+def oedometric_to_youngs(constrained_modulus: float, poisson_ratio: float) -> float:
+    """Young's modulus (Pa) of an isotropic linear-elastic solid from its constrained (oedometric) modulus M (Pa):
+    E = M (1 + nu)(1 - 2 nu) / (1 - nu)."""
+    nu = float(poisson_ratio)
+    return float(constrained_modulus) * (1.0 + nu) * (1.0 - 2.0 * nu) / (1.0 - nu)
+
+
+def oedometer(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 0) -> dict:
+    """Stiffness: one-dimensional (oedometric) compression in the direct-shear box with both frames at rest (rigid,
+    rough side walls: no lateral strain), gravity off. The servo lid loads each specimen (``cfg.replicates``, one env
+    and seed each) through ``cfg.stresses_pa`` and then unloads to ``cfg.unload_to_pa``; at each level, once the
+    lid's force is within 3 % of its target, the lid height and force are averaged over ``cfg.hold_time``.
+
+    Strain eps = settlement of the lid / the specimen height under the first level. The constrained modulus of the
+    loading branch is the least-squares slope of sigma against eps over the loading levels (the working range), the
+    unloading one the secant of the unloading step (elastic: stiffer in a granular packing, whose first loading
+    also rearranges grains). Young's modulus from each by :func:`oedometric_to_youngs` with ``cfg.poisson_ratio``.
+    The table's E is judged against the loading branch (soil tables give the first-loading modulus). The side walls'
+    friction carries part of the lid's force, so the specimen's mean stress is a little below the lid's (H/L 0.6)."""
+    L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
+    levels = [float(x) for x in cfg.stresses_pa]
+    require(len(levels) >= 2 and all(b > a > 0 for a, b in zip(levels, levels[1:])), "stiffness.stresses_pa",
+            "must be >= 2 increasing stresses > 0 Pa", levels)
+    unload = float(cfg.unload_to_pa)
+    require(0 < unload < levels[-1], "stiffness.unload_to_pa", f"must be in (0, {levels[-1]}) Pa", unload)
+    nu = float(cfg.poisson_ratio)
+    require(0.0 <= nu < 0.5, "stiffness.poisson_ratio", "must be in [0, 0.5)", nu)
+    reps = int(cfg.replicates)
+    require(reps >= 1, "stiffness.replicates", "must be >= 1", reps)
+    spec = prepare_specimen(material, sim_cfg, L, W, H, [seed + k for k in range(reps)], device)
+    rig, group, area = box_rig(material, sim_cfg, cfg, spec, [levels[0]] * reps, device)
+    r = material.particle_radius
+    stress, lid_z, held = [], [], 0.0
+    for level in levels + [unload]:
+        rig.lid_target_force.assign(np.full(reps, level * area, np.float32))
+        held += consolidate(rig, np.full(reps, level * area), float(cfg.consolidation_time))
+        rig.mean_reaction()
+        zs = []
+        for _ in range(5):  # the lid height averaged over the hold, in 5 samples
+            rig.run(float(cfg.hold_time) / 5)
+            zs.append(rig.dem.pos.numpy().reshape(reps, -1, 3)[:, group == LID, 2].mean(axis=1))
+        held += float(cfg.hold_time)
+        stress.append(rig.mean_reaction()[:, LID, 2] / area)
+        lid_z.append(np.mean(zs, axis=0))
+    stress, lid_z = np.asarray(stress), np.asarray(lid_z)  # (levels + 1, reps)
+    h0 = lid_z[0] - r  # the specimen's top is the lid spheres' bottom; its bottom is z = 0
+    strain = (lid_z[0] - lid_z) / h0
+    n = len(levels)
+    m_load = np.array([np.polyfit(strain[:n, j], stress[:n, j], 1)[0] for j in range(reps)])
+    m_unload = (stress[n - 1] - stress[n]) / (strain[n - 1] - strain[n])
+    return {
+        "constrained_modulus_pa": float(m_load.mean()),
+        "constrained_modulus_unloading_pa": float(m_unload.mean()),
+        "youngs_modulus_pa": oedometric_to_youngs(m_load.mean(), nu),
+        "youngs_modulus_unloading_pa": oedometric_to_youngs(m_unload.mean(), nu),
+        "per_specimen_constrained_modulus_pa": m_load.tolist(),
+        "per_specimen_constrained_modulus_unloading_pa": m_unload.tolist(),
+        "poisson_ratio": nu, "target_stress_pa": levels + [unload],
+        "stress_pa": stress.T.tolist(), "strain": strain.T.tolist(), "specimen_height_m": h0.tolist(),
+        "particles": int(spec["pos"].shape[1]), "simulated_s": held, "healthy": rig.health() == 0,
     }
 
 
@@ -585,10 +669,17 @@ def targets(material: SoilMaterial, tol: dict, cut_height: float) -> dict:
         "bulk_density_kg_m3": ((1 - tol["density_fraction"]) * material.bulk_density,
                                (1 + tol["density_fraction"]) * material.bulk_density),
         "vertical_cut": cut_expectation(cut_height, critical_cut_height(material), tol["cut_band_fraction"]),
+        "youngs_modulus_pa": ((1 - tol["youngs_fraction"]) * material.youngs_modulus,
+                              (1 + tol["youngs_fraction"]) * material.youngs_modulus),
     }
 
 
-def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=("shear", "density", "repose", "cut")) -> dict:
+# the lab tests by name (conf/calibrate.yaml `tests`), in the order they run
+LAB_TESTS = {"shear": direct_shear, "density": bulk_density, "repose": angle_of_repose, "cut": vertical_cut,
+             "stiffness": oedometer}
+
+
+def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=tuple(LAB_TESTS)) -> dict:
     """Run the selected tests; returns the calibration dict (the calibration.json content)."""
     size = str(cfg.size)
     require(size in cfg.sizes, "size", f"must be one of {sorted(cfg.sizes)}", size)
@@ -600,8 +691,7 @@ def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=
                                                          "cohesion_scale", "restitution")},
            "cohesion_force_n": material.cohesion_force, "dt_s": material.stable_dt,
            "dt_fraction": material.dt_fraction, "contact_damping": material.contact_damping, "timings_s": {}}
-    for name, fn in (("shear", direct_shear), ("density", bulk_density), ("repose", angle_of_repose),
-                     ("cut", vertical_cut)):
+    for name, fn in LAB_TESTS.items():
         if name not in tests:
             continue
         t0 = time.perf_counter()
@@ -614,6 +704,8 @@ def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=
         out["bulk_density_kg_m3"] = out["density"]["bulk_density_kg_m3"]
     if "repose" in out:
         out["angle_of_repose_rad"] = out["repose"]["angle_of_repose_rad"]
+    if "stiffness" in out:
+        out["youngs_modulus_pa"] = out["stiffness"]["youngs_modulus_pa"]
     if "cut" in out:
         out["vertical_cut_stands"] = out["cut"]["vertical_cut_stands"]
         out["vertical_cut"] = "stands" if out["vertical_cut_stands"] else "collapses"
@@ -634,6 +726,7 @@ def table(res: dict) -> str:
             ("cohesion_pa", "cohesion", "Pa", "{:.0f}"),
             ("bulk_density_kg_m3", "settled bulk density", "kg/m^3", "{:.0f}"),
             ("angle_of_repose_rad", "angle of repose", "rad", "{:.3f}"),
+            ("youngs_modulus_pa", "Young's modulus (oedometer, loading)", "Pa", "{:.3g}"),
             ("vertical_cut", "vertical cut", "-", "{}")]
     lines = [f"material {res['material']}, size {res['size']}, radius {res['particle_radius_m']} m, "
              f"device {res['device']}", "",
@@ -659,6 +752,12 @@ def table(res: dict) -> str:
                      f"height retained {c['height_retained']:.2f}; critical height of an unsupported cut "
                      f"H_c = 4c/gamma tan(45 deg + phi/2) = {c['critical_height_m']:.2f} m, no verdict within "
                      f"+-{100 * res['cut_band_fraction']:.0f} % of it")
+    if "stiffness" in res:
+        st = res["stiffness"]
+        lines.append(f"oedometer {st['target_stress_pa'][0]:.0f}-{st['target_stress_pa'][-2]:.0f} Pa: constrained "
+                     f"modulus {st['constrained_modulus_pa']:.3g} Pa loading, {st['constrained_modulus_unloading_pa']:.3g}"
+                     f" Pa unloading to {st['target_stress_pa'][-1]:.0f} Pa (E {st['youngs_modulus_unloading_pa']:.3g} "
+                     f"Pa); E = M (1 + nu)(1 - 2 nu)/(1 - nu), nu {st['poisson_ratio']}")
     if "density" in res:
         dd = res["density"]
         lines.append(f"density: solid fraction {dd['solid_fraction']:.3f}, whole-bed {dd['bed_density_kg_m3']:.0f} kg/m^3, "
@@ -737,7 +836,7 @@ def calibrate(cfg: DictConfig, run_dir: Path) -> dict:
         return run_fit(cfg, material, device, run_dir)
     tests = [str(t) for t in cfg.tests]
     for t in tests:
-        require(t in ("shear", "density", "repose", "cut"), "tests", "entries must be shear|density|repose|cut", t)
+        require(t in LAB_TESTS, "tests", f"entries must be {'|'.join(LAB_TESTS)}", t)
     run_dir.mkdir(parents=True, exist_ok=True)
     res = run_calibration(cfg, material, device, tests)
     res["command"] = " ".join(["python -m rockrl.calibrate"] + list(cfg.get("_overrides", [])))

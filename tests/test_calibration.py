@@ -84,7 +84,7 @@ def test_cut_expectation_has_a_no_verdict_band():
     assert C.cut_expectation(0.28, 0.3865, 0.25) == "stands"
     assert C.cut_expectation(0.49, 0.3865, 0.25) == "collapses"
     tol = {"friction_angle_rad": 0.05, "cohesion_fraction": 0.25, "cohesionless_pa": 500.0, "density_fraction": 0.05,
-           "cut_band_fraction": 0.25}
+           "youngs_fraction": 0.25, "cut_band_fraction": 0.25}
     assert C.targets(material("dirt"), tol, 0.4)["vertical_cut"] == "stands"
     assert C.targets(material("sand"), tol, 0.4)["vertical_cut"] == "collapses"
 
@@ -173,6 +173,7 @@ CI_SIZE = [
     "sizes.small.density.length=1.6", "sizes.small.density.width=1.6",
     "sizes.small.repose.height=1.2", "sizes.small.repose.duration=2.0",
     "sizes.small.cut.duration=1.5",
+    "sizes.small.stiffness.replicates=1", "sizes.small.stiffness.stresses_pa=[4000.0,12000.0]",
 ]
 
 
@@ -200,6 +201,9 @@ def test_calibrated_preset_stays_within_bounds(name, tmp_path):
     assert res["pass"]["vertical_cut"]
     assert 0.3 < res["angle_of_repose_rad"] < 1.2
     assert res["shear"]["healthy"] and res["repose"]["healthy"] and res["cut"]["healthy"]
+    # the oedometer: a plausible modulus (the judged window is the table's +-25 %; CALIBRATION.md has the figures)
+    assert res["stiffness"]["healthy"] and 0.1 < res["youngs_modulus_pa"] / 1.0e6 < 2.0
+    assert "Young's modulus" in (tmp_path / "calibration.md").read_text()
 
 
 def test_cli_bad_table_is_one_line_error_naming_the_file(tmp_path):
@@ -217,3 +221,30 @@ def test_cli_bad_input_is_one_line_error(tmp_path):
     assert out.returncode == 2
     err = [ln for ln in out.stderr.strip().splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and "size" in err[0]
+
+
+# --- stiffness: the oedometer ----------------------------------------------------------------------
+def test_oedometric_to_youngs_modulus():
+    assert C.oedometric_to_youngs(1.0e6, 0.0) == pytest.approx(1.0e6)  # no lateral coupling: E = M
+    assert C.oedometric_to_youngs(1.0e6, 0.25) == pytest.approx(1.0e6 * 1.25 * 0.5 / 0.75)
+    assert C.oedometric_to_youngs(1.0e6, 0.3) == pytest.approx(0.742857e6, rel=1e-5)
+
+
+def _oedometer(stiffness_scale):
+    cfg = _composed("dirt", [f"material.particle.stiffness_scale={stiffness_scale}", "sizes.small.stiffness.replicates=1",
+                             "sizes.small.stiffness.stresses_pa=[4000.0,8000.0,12000.0]"])
+    return C.oedometer(C.load_material(cfg), cfg.sim, cfg.sizes.small.stiffness, "cpu", 0)
+
+
+def test_oedometer_modulus_follows_the_particle_stiffness():
+    """Twice the particle stiffness k_n stiffens the packing, by less than twice: the contacts' elastic part scales
+    with k_n, the grains' sliding and rolling (set by friction) does not (dirt at this size: x1.3 loading, x1.45
+    unloading). The loading branch, which rearranges grains, is softer than the unloading one; the strain grows
+    with each load step and partly recovers on unloading."""
+    one, two = _oedometer(1.0), _oedometer(2.0)
+    assert one["healthy"] and two["healthy"]
+    ratio = two["constrained_modulus_unloading_pa"] / one["constrained_modulus_unloading_pa"]
+    assert 1.2 < ratio < 2.3
+    assert one["constrained_modulus_unloading_pa"] > one["constrained_modulus_pa"] > 0
+    strain = np.asarray(one["strain"][0])
+    assert np.all(np.diff(strain[:3]) > 0) and strain[3] < strain[2]  # loading compresses, unloading swells back

@@ -24,6 +24,7 @@ particle:
   restitution: 0.30              # moist soil grains are strongly dissipative
   tangential_stiffness_ratio: 0.2857   # k_t / k_n = 2/7: tangential mode as fast as the normal one
   cohesion_scale: 1.2            # multiplier on the Rumpf cohesion force: 1.0 gave c = 1761 Pa (mean of 5 fits), CALIBRATION.md
+  stiffness_scale: 1.0          # multiplier on the mapped k_n (1.0 = raw mapping; the oedometer measures E, CALIBRATION.md)
   cohesion_gap_fraction: 0.05    # cohesion acts up to this gap, as a fraction of the mean radius
   ground_friction: 0.80          # rigid bed bottom: rough (it stands for more soil)
   ground_cohesion_scale: 1.0     # bottom holds soil like soil does

@@ -18,6 +18,7 @@ particle:
   restitution: 0.50              # dry grains rebound more than moist dirt
   tangential_stiffness_ratio: 0.2857
   cohesion_scale: 1.0            # no effect: cohesion_pa = 0
+  stiffness_scale: 1.0          # multiplier on the mapped k_n (1.0 = raw mapping; the oedometer measures E, CALIBRATION.md)
   cohesion_gap_fraction: 0.0
   ground_friction: 0.80
   ground_cohesion_scale: 0.0

@@ -9,6 +9,10 @@ Mapping (``SoilMaterial.from_cfg``), SI units throughout:
   (normal k_n, tangential alpha k_n, solid fraction phi, coordination Z; Walton 1987, Cambou et al.) is
   E = phi Z k_n / (5 pi R) * (2 + 3 alpha) / (4 + alpha), hence
   k_n = E * 5 pi R (4 + alpha) / (phi Z (2 + 3 alpha))   (~3.3 E d for phi 0.6, Z 6, alpha 2/7).
+  times ``particle.stiffness_scale`` (calibration knob, 1.0 = raw mapping): the estimate ignores the grains'
+  non-affine rearrangement, and the oedometer of rockrl.calibrate measures the packing's E (CALIBRATION.md).
+  k_n sets dt (t_c ~ 1 / sqrt(k_n)), so a scale s divides dt by sqrt(s) and multiplies the substeps per control
+  step by about sqrt(s).
   A simple-cubic spring lattice (E = k/d) would be 3.3x softer than the table and let overlaps under the
   bed's self-weight reach ~5 % of the radius; with this mapping they stay <= ~2 %. Hertz with the grain
   modulus (quartz ~70 GPa) would be ~1e4 x stiffer (dt ~ 1e-6 s, unusable); Hertz with the bulk E makes
@@ -66,6 +70,7 @@ _PARTICLE_KEYS = (
     "restitution",
     "tangential_stiffness_ratio",
     "cohesion_scale",
+    "stiffness_scale",
     "cohesion_gap_fraction",
     "ground_friction",
     "ground_cohesion_scale",
@@ -115,6 +120,7 @@ class SoilMaterial:
     restitution: float
     tangential_stiffness_ratio: float
     cohesion_scale: float
+    stiffness_scale: float  # multiplier on the mapped k_n (1.0 = raw mapping)
     cohesion_gap: float  # m
     crush_overlap: float  # m, spring force stops growing beyond this overlap (rockrl.sim.contact)
     ground_friction: float
@@ -172,6 +178,7 @@ class SoilMaterial:
         for key in ("friction", "rolling_friction", "ground_friction", "wall_friction", "cohesion_scale",
                     "ground_cohesion_scale", "cohesion_gap_fraction"):
             require(p[key] >= 0.0, f"material.particle.{key}", "must be >= 0", p[key])
+        require(p["stiffness_scale"] > 0.0, "material.particle.stiffness_scale", "must be > 0", p["stiffness_scale"])
         require(p["rolling_friction"] <= 0.5, "material.particle.rolling_friction",
                 "must be <= 0.5 (type-C spring stability)", p["rolling_friction"])
         require(p["cohesion_gap_fraction"] <= 0.2, "material.particle.cohesion_gap_fraction",
@@ -190,7 +197,7 @@ class SoilMaterial:
         d = 2.0 * r
         particle_density = m["density_kg_m3"] / phi
         alpha = p["tangential_stiffness_ratio"]
-        k_normal = (m["youngs_modulus_pa"] * 5.0 * math.pi * r * (4.0 + alpha)
+        k_normal = (p["stiffness_scale"] * m["youngs_modulus_pa"] * 5.0 * math.pi * r * (4.0 + alpha)
                     / (phi * p["coordination_number"] * (2.0 + 3.0 * alpha)))
         tan_phi = math.tan(m["internal_friction_rad"])
         cohesion_force = (p["cohesion_scale"] * m["cohesion_pa"] * math.pi * d * d
@@ -214,6 +221,7 @@ class SoilMaterial:
             restitution=p["restitution"],
             tangential_stiffness_ratio=p["tangential_stiffness_ratio"],
             cohesion_scale=p["cohesion_scale"],
+            stiffness_scale=p["stiffness_scale"],
             cohesion_gap=p["cohesion_gap_fraction"] * r,
             crush_overlap=crush_fraction * r * (1.0 - float(polydispersity)),
             ground_friction=p["ground_friction"],
@@ -310,6 +318,8 @@ class SoilMaterial:
         d = asdict(self)
         if d.get("contact_damping") == "explicit":
             del d["contact_damping"]  # the default keeps the pre-option hashes (and bed caches)
+        if d.get("stiffness_scale") == 1.0:
+            del d["stiffness_scale"]  # likewise (k_normal, in the hash, carries a scale other than 1)
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
