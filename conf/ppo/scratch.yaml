@@ -1,9 +1,9 @@
 # PPO from scratch at GPU scale: no demonstrations, no guidance, no teacher labels, nothing of the scripted
 # controller. `python -m rockrl.train ppo=scratch` also selects task=power (the energy term as power, potential-based
-# shaping and the relative observation, conf/task/power.yaml); give `task=paper` after it to train on the literal reward. Values from massively
-# parallel PPO (Rudin et al. 2021, legged_gym / rsl_rl: 24 steps per env, 4 minibatches, 5 epochs, lr 1e-3 adapted
-# to a KL of 0.01, lambda 0.95, init std 1, grad norm 1) and from earlier from-scratch runs (gamma 0.995
-# found the goal; the energy as power and separate clipping kept learning; RESULTS.md).
+# shaping and the relative observation, conf/task/power.yaml); give `task=paper` after it to train on the literal
+# reward. Values from massively parallel PPO (Rudin et al. 2021, legged_gym / rsl_rl: 24 steps per env, 4
+# minibatches, 5 epochs, lr 1e-3 adapted to a KL of 0.01, lambda 0.95, init std 1, grad norm 1) and from earlier
+# from-scratch runs (gamma 0.995 found the goal; the energy as power and separate clipping kept learning; RESULTS.md).
 defaults:
   - gpu
   - override /task@_global_.task: power   # the group task, at the top level (this file's package is ppo)

@@ -40,8 +40,9 @@ observation: paper
 # the cab and the operator's side of the house of a 365-class machine). Not in the reward.
 cabin_radius: 4.0         # m
 # Goal-tolerance curriculum (training only): delta_prox shrinks linearly from start_delta_prox at 0 env
-# steps to the training tolerance (train_delta_prox, else the paper's delta_prox 0.2 m) at `steps` env steps (all envs together), then stays. The
-# training loops (rockrl.train, rockrl.train_sb3) set it once per batch; evaluation always uses delta_prox.
+# steps to the training tolerance (train_delta_prox, else the paper's delta_prox 0.2 m) at `steps` env steps
+# (all envs together), then stays. The training loops (rockrl.train, rockrl.train_sb3) set it once per batch;
+# evaluation always uses delta_prox.
 # While it is looser, the training success rates in metrics.csv use the looser tolerance.
 curriculum:
   enabled: false

@@ -8,8 +8,8 @@ Mapping (``SoilMaterial.from_cfg``), SI units throughout:
   affine (Voigt) micromechanical estimate for a random packing of spheres of radius R with linear contacts
   (normal k_n, tangential alpha k_n, solid fraction phi, coordination Z; Walton 1987, Cambou et al.) is
   E = phi Z k_n / (5 pi R) * (2 + 3 alpha) / (4 + alpha), hence
-  k_n = E * 5 pi R (4 + alpha) / (phi Z (2 + 3 alpha))   (~3.3 E d for phi 0.6, Z 6, alpha 2/7).
-  times ``particle.stiffness_scale`` (calibration knob, 1.0 = raw mapping): the estimate ignores the grains'
+  k_n = s E * 5 pi R (4 + alpha) / (phi Z (2 + 3 alpha))   (~3.3 E d for phi 0.6, Z 6, alpha 2/7, s = 1),
+  with s = ``particle.stiffness_scale`` (calibration knob, 1.0 = raw mapping): the estimate ignores the grains'
   non-affine rearrangement, and the oedometer of rockrl.calibrate measures the packing's E (CALIBRATION.md).
   k_n sets dt (t_c ~ 1 / sqrt(k_n)), so a scale s divides dt by sqrt(s) and multiplies the substeps per control
   step by about sqrt(s).
