@@ -5,6 +5,9 @@
   commands vs time, cabin pitch/roll vs time with the +-delta_tilt band.
 - ``plot_training_curves(csv_path, path)``: mean episode return and success rate vs env steps,
   smoothed as the paper (w_s = 0.9) over the faint raw values.
+- ``plot_runs({label: csv_path}, path)``: several runs (seeds, ablations) on shared axes: the training
+  window's success (smoothed) and the validation success against env steps and wall clock
+  (``scripts/compare_runs.py``).
 
 A trajectory is a dict of numpy arrays, T control steps:
   t (T,) s; rock_xz, bucket_xz (T, 2) m; goal_xz (2,) m; speed_command (T, 3) m/s (boom, arm,
@@ -115,6 +118,40 @@ def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, w
         axes[row, 1].set_ylim(-0.02, 1.02)
     fig.tight_layout()
     path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weight: float = 0.9) -> Path:
+    """Several runs' metrics.csv on shared axes, one colour per run: the training window's success rate (the
+    policy sampling; EMA-smoothed, w_s = ``weight``) as a line and the validation success (the deterministic
+    policy, logger.validate_interval) as dots joined by a dashed line, against env steps (left) and wall-clock
+    minutes (right). A run without validation columns shows its training success only."""
+    if not runs:
+        raise ValueError("plot_runs: no runs given")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for i, (label, csv_path) in enumerate(runs.items()):
+        m = read_metrics(csv_path)
+        colour = f"C{i % 10}"
+        for ax, x in ((axes[0], m.get("frames", np.zeros(0))), (axes[1], m.get("wall_s", np.zeros(0)) / 60.0)):
+            train = m.get("success_rate", np.zeros(0))
+            ok = np.isfinite(train)  # nan before the first episodes end
+            if ok.any():
+                ax.plot(x[ok], ema_smooth(train[ok], weight), color=colour, label=f"{label}: training (sampled)")
+            val = m.get("val_success", np.zeros(0))
+            if val.size == x.size and np.isfinite(val).any():
+                ok = np.isfinite(val)
+                ax.plot(x[ok], val[ok], "o--", color=colour, ms=3, lw=1, label=f"{label}: validation (mean)")
+    for ax, xlabel in zip(axes, ("env steps", "wall-clock [min]")):
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
