@@ -88,6 +88,7 @@ class PPOConfig:
     normalize_advantage: bool = MISSING
     reward_scale: float = MISSING
     log_std_init: float = MISSING
+    min_std: float = MISSING
     ortho_init: bool = MISSING
     frame_stack: int = MISSING
     policy: str = MISSING
@@ -137,6 +138,7 @@ class TaskConfig:
     rock_thrown_speed: float = MISSING
     action_scale: list[float] = MISSING
     failure_penalty: float = MISSING
+    goal_centre_reward: float = MISSING
     observation: str = MISSING
     cabin_radius: float = MISSING
     energy: str = MISSING
@@ -303,6 +305,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(0.0 < p.desired_kl < math.inf, "ppo.desired_kl", "must be > 0 (the KL target of lr_schedule=adaptive_kl)",
             p.desired_kl)
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
+    require(0.0 < p.min_std < 1.0, "ppo.min_std", "must be in (0, 1) (a floor under the std of the [-1, 1] action range)",
+            p.min_std)
     require(p.bounds_loss_coef >= 0 and math.isfinite(p.bounds_loss_coef), "ppo.bounds_loss_coef", "must be >= 0",
             p.bounds_loss_coef)
     require(p.value_coef > 0, "ppo.value_coef", "must be > 0", p.value_coef)
@@ -345,6 +349,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(len(t.action_scale) == 3 and all(s > 0 for s in t.action_scale), "task.action_scale",
             "must be 3 positive speeds (boom, arm, bucket), m/s", list(t.action_scale))
     require(t.failure_penalty >= 0, "task.failure_penalty", "must be >= 0 (a magnitude; it is subtracted)", t.failure_penalty)
+    require(t.goal_centre_reward >= 0, "task.goal_centre_reward", "must be >= 0 (0 = the paper)", t.goal_centre_reward)
     require(t.cabin_radius > 0, "task.cabin_radius", "must be > 0 m", t.cabin_radius)
     if t.train_delta_prox is not None:
         require(0 < t.train_delta_prox <= t.delta_prox, "task.train_delta_prox",

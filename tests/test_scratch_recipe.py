@@ -131,6 +131,22 @@ def test_energy_power_and_literal_readings_match_hand_calculation():
         paper_reward(rock, goal, a, a_prev, f, z, z, dataclasses.replace(_paper_reward(), energy="power"))  # power needs the speed limits
 
 
+def test_centre_term_peaks_at_the_goal_and_vanishes_on_the_box_edge_and_outside():
+    from rockrl.task.reward import centre_term, goal_condition
+
+    p = dataclasses.replace(_paper_reward(), goal_centre_reward=4.0)  # delta_prox 0.2 m
+    goal = torch.zeros(5, 2)
+    rock = torch.tensor([[0.0, 0.0], [0.05, -0.1], [-0.15, 0.02], [0.1999, 0.0], [0.25, 0.0]])
+    level = torch.zeros(5)
+    c_goal = goal_condition(rock, goal, level, level, p.delta_prox, p.delta_tilt)
+    term = centre_term(rock, goal, c_goal, p)
+    # 4 (1 - max(|dx|, |dz|) / 0.2): the Chebyshev distance, C_proximity's box
+    assert term.tolist() == pytest.approx([4.0, 4.0 * 0.5, 4.0 * 0.25, 4.0 * 0.0005, 0.0], abs=1e-5)
+    tilted = goal_condition(rock, goal, torch.full((5,), 0.2), level, p.delta_prox, p.delta_tilt)
+    assert centre_term(rock, goal, tilted, p).abs().max() == 0  # only with C_goal (the cabin level too)
+    assert centre_term(rock, goal, c_goal, _paper_reward()).abs().max() == 0  # the paper: 0
+
+
 def test_shaping_term_telescopes_with_discount():
     from rockrl.task.reward import ShapingParams
 
@@ -160,10 +176,12 @@ PAPER_TERMS = ("distance_x", "distance_z", "energy", "action_rate", "tilt", "goa
 
 
 def test_episode_term_sums_add_up_to_the_return_and_the_shaping_telescopes():
-    """task.energy=power, shaping with gamma 1 (its sum over an episode is Phi(s_T) - Phi(s_0)), a failure penalty;
-    two episodes per env (the potential restarts at each reset)."""
+    """task.energy=power, shaping with gamma 1 (its sum over an episode is Phi(s_T) - Phi(s_0)), a failure penalty,
+    the centre term (with a goal box of 30 m, so that C_goal holds); two episodes per env (the potential restarts at
+    each reset)."""
     env = _real_env(["task.horizon=5", "task.energy=power", "task.shaping.enabled=true", "task.shaping.goal_coef=0.5",
-                     "task.shaping.gamma=1.0", "task.failure_penalty=2.0"])
+                     "task.shaping.gamma=1.0", "task.failure_penalty=2.0", "task.goal_centre_reward=3.0"])
+    env.set_goal_tolerance(30.0)
     g = torch.Generator().manual_seed(1)
     td = env.reset()
     phi0 = env.shaping.potential(td["raw", "bucket_pos"], td["raw", "rock_pos"], td["raw", "goal"])
@@ -180,7 +198,7 @@ def test_episode_term_sums_add_up_to_the_return_and_the_shaping_telescopes():
             assert done.all()  # horizon 5, no stagger: all envs together
             ep = nxt["episode"]
             col = lambda k: ep[k].reshape(3)  # noqa: E731
-            terms = sum(col(f"term_{k}") for k in (*PAPER_TERMS, "failure", "shaping"))
+            terms = sum(col(f"term_{k}") for k in (*PAPER_TERMS, "failure", "shaping", "centre"))
             torch.testing.assert_close(terms, col("return"), rtol=1e-5, atol=1e-4)
             torch.testing.assert_close(rewards, col("return"), rtol=1e-5, atol=1e-4)
             phi_T = env.shaping.potential(nxt["raw", "bucket_pos"], nxt["raw", "rock_pos"], nxt["raw", "goal"])
@@ -188,11 +206,13 @@ def test_episode_term_sums_add_up_to_the_return_and_the_shaping_telescopes():
             torch.testing.assert_close(col("term_shaping"), shaping, rtol=1e-5, atol=1e-5)
             torch.testing.assert_close(col("term_energy"), col("term_energy_power"))  # the reward reads power
             assert (col("term_energy_literal") < col("term_energy_power")).all()  # v_max < 1 m/s: power costs less
-            paper = col("return") - col("term_shaping") - col("term_failure")
+            paper = col("return") - col("term_shaping") - col("term_failure") - col("term_centre")
             torch.testing.assert_close(col("return_paper"), paper, rtol=1e-5, atol=1e-4)
             torch.testing.assert_close(col("return_paper_literal"), paper - col("term_energy_power")
                                        + col("term_energy_literal"), rtol=1e-5, atol=1e-4)
             assert (col("term_shaping") != 0).all() and (col("term_failure") <= 0).all()
+            # the rock ~2-4 m from the goal, in a 30 m box: 3 (1 - d / 30) per step of the 5
+            assert ((col("term_centre") > 5 * 3.0 * 0.8) & (col("term_centre") <= 5 * 3.0)).all()
             assert (col("staggered") == 0).all()
             episodes += 1
             rewards.zero_(), shaping.zero_()
@@ -260,7 +280,8 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
 @pytest.mark.parametrize("override,key", [
     ("ppo.clip_grad=both", "ppo.clip_grad"), ("ppo.lr_schedule=cosine", "ppo.lr_schedule"),
     ("ppo.desired_kl=0", "ppo.desired_kl"), ("ppo.lr_bounds=[1e-3,1e-4]", "ppo.lr_bounds"), ("ppo.stagger_episodes=maybe", "ppo.stagger_episodes"),
-    ("ppo.clip_value=abc", "ppo.clip_value"), ("ppo.bounds_loss_coef=-1", "ppo.bounds_loss_coef"), ("task.energy=kinetic", "task.energy"),
+    ("ppo.clip_value=abc", "ppo.clip_value"), ("ppo.bounds_loss_coef=-1", "ppo.bounds_loss_coef"),
+    ("ppo.min_std=0", "ppo.min_std"), ("ppo.min_std=1.5", "ppo.min_std"), ("task.goal_centre_reward=-1", "task.goal_centre_reward"), ("task.energy=kinetic", "task.energy"),
     ("task.shaping.bucket_coef=-1", "task.shaping.bucket_coef"), ("task.shaping.gamma=1.5", "task.shaping.gamma"),
     ("+task.shaping.foo=1", "task.shaping.foo")])
 def test_new_keys_bad_values_are_one_line_errors_naming_the_key(conf_dir, override, key):
@@ -391,3 +412,19 @@ def test_bounds_loss_brings_a_mean_stuck_past_the_action_bound_back(conf_dir):
     assert "loss_bounds" not in off and on["loss_bounds"] > 1.0  # 1.0 x (2.5 - 1.1)^2 = 1.96 at the start
     assert stuck > 2.0  # nothing pulls it back: the reward does not depend on it
     assert back < 1.4  # pulled to near the soft bound (1.1), where samples on both sides of 1 differ again
+
+
+@pytest.mark.parametrize("min_std", [None, 0.1])
+def test_min_std_floors_the_std_the_policy_samples_with(conf_dir, min_std):
+    """A learned std of 0.01 samples at 0.01, or at the floor ppo.min_std = 0.1; action_std reports the std sampled."""
+    torch.manual_seed(0)
+    extra = [] if min_std is None else [f"ppo.min_std={min_std}"]
+    cfg = resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", *extra], conf_dir))
+    actor = P.make_actor(17, 3, cfg.ppo, "cpu")
+    P.set_log_std(actor, math.log(0.01))
+    expected = 0.01 if min_std is None else min_std
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = actor(TensorDict({"observation": torch.zeros(4096, 17)}, [4096]))
+    assert P.action_std(actor) == pytest.approx(expected)
+    assert td["scale"].min().item() == pytest.approx(expected)
+    assert float((td["action"] - td["loc"]).std()) == pytest.approx(expected, rel=0.05)

@@ -25,6 +25,7 @@ frames_per_batch: null        # null = steps_per_env * num_envs (capped at total
 normalize_advantage: true
 reward_scale: 1.0             # rewards multiplied by this before GAE (1 = the paper)
 log_std_init: 0.0             # initial log std of the Gaussian policy (SB3 default)
+min_std: 1.0e-4               # floor under the learned std (the scale's clamp; 1e-4, tensordict's, is no floor in effect)
 ortho_init: true
 # Options beyond the paper (defaults = the paper's memoryless MLP policy):
 frame_stack: 1                # k > 1: the nets see the last k observations concatenated (TorchRL CatFrames)

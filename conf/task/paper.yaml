@@ -31,6 +31,7 @@ action_scale: [0.3, 0.3, 0.2]   # m/s per unit action: boom, arm, bucket cylinde
 # Failure penalty: subtracted once (reward term "failure") on the step where an episode fails: the rock
 # left the workspace (x_truncate / y_truncate), the sim faulted, or the horizon came without C_goal.
 failure_penalty: 0.0      # >= 0; 0 = paper
+goal_centre_reward: 0.0   # >= 0; 0 = paper. Per step in C_goal: this x (1 - max(|dx|, |dz|) / delta_prox), 0 on the box's edge
 # Observation: paper = the paper's 17 entries, each min-max normalised over its range (positions over the 12 m x 7 m
 # workspace box); relative = those 17 plus rock CoM - goal and bucket centre - rock CoM (x, z) over +-2 m, so the
 # 0.2 m goal tolerance is 0.1 of an input's range instead of 0.03 (rockrl.task.env.normalise_observation).

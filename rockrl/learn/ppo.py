@@ -5,7 +5,8 @@ paper's numbers with SB3's semantics:
 
 - separate actor and critic MLPs (``ppo.hidden_sizes``, ``ppo.activation``), linear output layers,
   orthogonal init (hidden gain sqrt(2), policy head 0.01, value head 1);
-- a diagonal Gaussian policy with a state-independent learned log-std (init ``ppo.log_std_init``);
+- a diagonal Gaussian policy with a state-independent learned log-std (init ``ppo.log_std_init``; the std it samples
+  with is floored at ``ppo.min_std``, and a log-std below the floor gets no gradient, so it stays there);
   the sampled action is stored unclipped (PPO's ratio uses it) and clipped to [-1, 1] only on its
   way into the env (``clip_env_actions``), as SB3 does;
 - GAE computed once per rollout (before the epochs) with bootstrapping on truncation (TorchRL GAE uses
@@ -103,7 +104,7 @@ def _lstm(in_key: str, prefix: str, in_dim: int, ppo) -> LSTMModule:
 
 
 def make_actor(obs_dim: int, action_dim: int, ppo: DictConfig, device) -> ProbabilisticActor:
-    """Gaussian policy: obs -> (loc, scale); ``scale`` = exp(learned log-std), state independent.
+    """Gaussian policy: obs -> (loc, scale); ``scale`` = max(exp(learned log-std), ppo.min_std), state independent.
 
     ``obs_dim`` is the width of ``policy_in_key(ppo)`` (17 x ppo.frame_stack); with ppo.policy=lstm an LSTM
     sits before the MLP."""
@@ -112,7 +113,8 @@ def make_actor(obs_dim: int, action_dim: int, ppo: DictConfig, device) -> Probab
     width = lstm.lstm.hidden_size if lstm is not None else obs_dim
     net = nn.Sequential(
         mlp(width, action_dim, list(ppo.hidden_sizes), ppo.activation, 0.01, ppo.ortho_init),
-        AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=float(ppo.log_std_init)),
+        AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=float(ppo.log_std_init),
+                                       scale_lb=float(ppo.min_std)),
     )
     module = TensorDictModule(net, in_keys=[lstm.out_keys[0] if lstm is not None else in_key], out_keys=["loc", "scale"])
     if lstm is not None:
@@ -381,8 +383,9 @@ def set_log_std(actor: ProbabilisticActor, value: float) -> None:
 
 
 def action_std(actor: ProbabilisticActor) -> float:
-    """Mean policy std (exp of the state-independent log-std) — a learning-progress diagnostic."""
+    """Mean policy std (exp of the state-independent log-std, at least ppo.min_std: the std the policy samples with) —
+    a learning-progress diagnostic."""
     for m in actor.modules():
         if isinstance(m, AddStateIndependentNormalScale):
-            return float(torch.exp(m.state_independent_scale.detach()).mean())
+            return float(torch.exp(m.state_independent_scale.detach()).clamp_min(m.scale_lb).mean())
     return float("nan")

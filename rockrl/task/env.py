@@ -42,15 +42,15 @@ device: rockrl.sim.world.FAULT_KINDS, decoded by fault_kind_counts; an integer b
 ``grains_put_back`` (soil grains that crossed a wall or the bottom and were put back in the box).
 
 Beyond the paper (off by default): ``task.failure_penalty`` (reward term ``failure``, rockrl.task.reward),
-``task.energy: power`` (the energy term with a in m/s), ``task.shaping`` (reward term ``shaping``, potential-based),
+``task.goal_centre_reward`` (reward term ``centre``, a peak at the goal inside C_goal's box), ``task.energy: power`` (the energy term with a in m/s), ``task.shaping`` (reward term ``shaping``, potential-based),
 ``set_goal_tolerance(delta_prox)``, which a training loop calls with rockrl.task.reward.CurriculumSchedule, and
 ``stagger_first_episodes()`` (training: desynchronised first episodes).
 
 The reward term by term, per episode (in ``("episode", k)``): ``term_<name>`` is the episode's sum of each reward
-term (distance_x, distance_z, energy, action_rate, tilt, goal, failure, shaping: they add up to ``return``), plus
+term (distance_x, distance_z, energy, action_rate, tilt, goal, failure, shaping, centre: they add up to ``return``), plus
 ``term_energy_literal`` / ``term_energy_power``, the energy term's two readings (rockrl.task.reward) whichever one the
 reward uses. ``return_paper`` is the paper's five terms plus goal with the energy read as power (no failure, no
-shaping term), ``return_paper_literal`` the same with the literal reading (= ``return`` under task=paper).
+shaping, no centre term), ``return_paper_literal`` the same with the literal reading (= ``return`` under task=paper).
 ``staggered`` = 1 for a first episode cut short by ``stagger_first_episodes`` (not a task outcome).
 """
 
@@ -68,7 +68,7 @@ from rockrl.util.errors import require
 from rockrl.task.randomization import (RandomizationParams, initial_q_from_table, sample_contact_scales, sample_goal,
                                   sample_rock)
 from rockrl.task.realism import Actuation, PumpLimit, RealismParams, RockEstimate, observation_noise
-from rockrl.task.reward import (PAPER_TERM_NAMES, TERM_NAMES, RewardParams, ShapingParams, energy_readings, failure_term,
+from rockrl.task.reward import (PAPER_TERM_NAMES, TERM_NAMES, RewardParams, ShapingParams, centre_term, energy_readings, failure_term,
                            paper_reward)
 from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
 from rockrl.util.tensors import assign_rows_
@@ -392,8 +392,10 @@ class RockCaptureEnv(EnvBase):
         full = self.step_limit == self.horizon
         terms["failure"] = failure_term(out_of_reach | fault | (time_up & full & ~c_goal),
                                         self.reward_params.failure_penalty)
-        reward = reward + terms["failure"] + terms["shaping"]
-        self.ep_return += terms["failure"] + terms["shaping"]
+        terms["centre"] = zero_at_fault(centre_term(raw["rock_pos"], self.goal, c_goal, self.reward_params))
+        extra = terms["failure"] + terms["shaping"] + terms["centre"]
+        reward = reward + extra
+        self.ep_return += extra
         self.ep_terms += torch.stack([terms[k] for k in TERM_NAMES] + [energy_literal, energy_power], dim=-1)
         terminated = torch.zeros_like(truncated)
         out = TensorDict({

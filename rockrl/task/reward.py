@@ -31,6 +31,12 @@ Beyond the paper (all off by default, so the paper's reward is unchanged):
 
 - ``failure_penalty`` P >= 0: the term ``failure`` = -P, once, on the step where an episode fails (the rock
   left the workspace, the sim faulted, or the time limit came without C_goal); 0 on every other step.
+- ``goal_centre_reward`` G >= 0: the term ``centre`` = G (1 - max(|x_r - x_g|, |z_r - z_g|) / delta_prox) on every
+  step with C_goal, else 0: a pyramid over C_proximity's box, G at the goal, 0 on the box's edge. Why: inside the box
+  the paper's distance terms are negligible (-0.0045 per step at 0.15 m against the goal's +5), so every point of
+  the box pays alike and a policy learns to stop where it enters, on the edge; success is judged at the last step
+  only, so an edge that a little drift leaves fails (RESULTS.md, run C). Not potential-based: it moves the optimum
+  to the box's centre, which is where the judged criterion is most robust. Not in ``return_paper``.
 - ``CurriculumSchedule``: the training goal tolerance. delta_prox shrinks linearly with training env steps from a
   loose start (a shaped C_goal that a fresh policy can hit, ``task.curriculum``) to the training tolerance, and/or
   is a tighter one than the judged (``task.train_delta_prox``: a policy drawn to the edge of the box that pays then
@@ -55,7 +61,7 @@ import torch
 from rockrl.util.errors import require
 
 PAPER_TERM_NAMES = ("distance_x", "distance_z", "energy", "action_rate", "tilt", "goal")
-TERM_NAMES = PAPER_TERM_NAMES + ("failure", "shaping")  # the env's ("reward_terms", k): they sum to the reward
+TERM_NAMES = PAPER_TERM_NAMES + ("failure", "shaping", "centre")  # the env's ("reward_terms", k): they sum to the reward
 ENERGY_READINGS = ("literal", "power")  # task.energy
 
 
@@ -72,6 +78,7 @@ class RewardParams:
     delta_prox: float
     delta_tilt: float
     failure_penalty: float  # beyond the paper (0 = paper): subtracted once when an episode fails
+    goal_centre_reward: float  # beyond the paper (0 = paper): the centre term's peak per step (module docstring)
     energy: str  # the energy term's reading: literal (paper, a normalised) | power (a in m/s)
 
     @classmethod
@@ -95,6 +102,8 @@ class RewardParams:
         require(kw["delta_tilt"] > 0.0, "task.delta_tilt", "must be > 0", kw["delta_tilt"])
         require(kw["failure_penalty"] >= 0.0, "task.failure_penalty", "must be >= 0 (a magnitude; it is subtracted)",
                 kw["failure_penalty"])
+        require(kw["goal_centre_reward"] >= 0.0, "task.goal_centre_reward", "must be >= 0 (0 = the paper)",
+                kw["goal_centre_reward"])
         return cls(**kw, energy=str(energy))
 
 
@@ -138,6 +147,16 @@ def paper_reward(rock_xz: torch.Tensor, goal_xz: torch.Tensor, action: torch.Ten
     }
     reward = sum(terms[k] for k in PAPER_TERM_NAMES)
     return reward, terms, c_goal
+
+
+def centre_term(rock_xz: torch.Tensor, goal_xz: torch.Tensor, c_goal: torch.Tensor, p: RewardParams) -> torch.Tensor:
+    """The ``centre`` reward term [N]: p.goal_centre_reward (1 - max(|dx|, |dz|) / p.delta_prox) where C_goal
+    (``c_goal``, bool [N]), else 0; positions [N, 2] in m. Zero on C_proximity's edge, so the goal reward stays
+    the paper's step there."""
+    if not p.goal_centre_reward:
+        return torch.zeros_like(rock_xz[..., 0])
+    depth = 1.0 - (rock_xz - goal_xz).abs().amax(dim=-1) / p.delta_prox  # 1 at the goal, 0 on the edge
+    return p.goal_centre_reward * c_goal.to(rock_xz.dtype) * depth.clamp_min(0.0)
 
 
 def failure_term(failed: torch.Tensor, penalty: float) -> torch.Tensor:
