@@ -280,6 +280,7 @@ def _typed(schema, node, key: str):
 def validate(cfg: DictConfig) -> DictConfig:
     """Check the composed config; raise ConfigError naming the first bad key. Returns ``cfg``."""
     from rockrl.task.randomization import RandomizationParams
+    from rockrl.task.reward import CurriculumSchedule, RewardParams, ShapingParams
 
     require(isinstance(cfg, DictConfig), "config", "must be a mapping")
     allowed_top = {f.name for f in dataclasses.fields(TopLevelConfig)} | set(SCHEMAS) | _group_names()
@@ -340,32 +341,15 @@ def validate(cfg: DictConfig) -> DictConfig:
 
     t = typed["task"]
     require(t.horizon >= 1, "task.horizon", "must be >= 1", t.horizon)
-    for w in ("w1", "w2", "w3", "w4", "w5"):
-        require(getattr(t, w) > 0, f"task.{w}", "must be > 0 (it divides a penalty)", getattr(t, w))
-    require(t.delta_prox > 0, "task.delta_prox", "must be > 0 m", t.delta_prox)
-    require(t.delta_tilt > 0, "task.delta_tilt", "must be > 0 rad", t.delta_tilt)
+    # the reward's weights and thresholds, the training tolerance and the shaping: one rule with the env's
+    RewardParams.from_cfg(t)
+    CurriculumSchedule.from_cfg(t)
+    ShapingParams.from_cfg(t, typed["ppo"])
     require(t.y_truncate > 0, "task.y_truncate", "must be > 0 m", t.y_truncate)
     require(t.rock_thrown_speed > 0, "task.rock_thrown_speed", "must be > 0 m/s", t.rock_thrown_speed)
     require(len(t.action_scale) == 3 and all(s > 0 for s in t.action_scale), "task.action_scale",
             "must be 3 positive speeds (boom, arm, bucket), m/s", list(t.action_scale))
-    require(t.failure_penalty >= 0, "task.failure_penalty", "must be >= 0 (a magnitude; it is subtracted)", t.failure_penalty)
-    require(t.goal_centre_reward >= 0, "task.goal_centre_reward", "must be >= 0 (0 = the paper)", t.goal_centre_reward)
     require(t.cabin_radius > 0, "task.cabin_radius", "must be > 0 m", t.cabin_radius)
-    if t.train_delta_prox is not None:
-        require(0 < t.train_delta_prox <= t.delta_prox, "task.train_delta_prox",
-                f"must be in (0, task.delta_prox={t.delta_prox}] m (null = task.delta_prox)", t.train_delta_prox)
-    end = t.delta_prox if t.train_delta_prox is None else t.train_delta_prox
-    require(t.curriculum.start_delta_prox >= end, "task.curriculum.start_delta_prox",
-            f"must be >= the training tolerance {end} m (it shrinks to it)", t.curriculum.start_delta_prox)
-    require(t.curriculum.steps >= 1, "task.curriculum.steps", "must be >= 1 (env steps)", t.curriculum.steps)
-    require(t.energy in ("literal", "power"), "task.energy", "must be literal (the paper's formula, a normalised) or "
-            "power (a in m/s)", t.energy)
-    sh = t.shaping
-    for k in ("bucket_coef", "goal_coef"):
-        require(getattr(sh, k) >= 0 and math.isfinite(getattr(sh, k)), f"task.shaping.{k}", "must be >= 0",
-                getattr(sh, k))
-    require(sh.gamma is None or 0.0 < sh.gamma <= 1.0, "task.shaping.gamma", "must be in (0, 1] (null = ppo.gamma)",
-            sh.gamma)
 
     RandomizationParams.from_cfg(typed["randomization"])  # its ranges, one rule with the env's
 

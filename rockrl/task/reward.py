@@ -54,6 +54,7 @@ Beyond the paper (all off by default, so the paper's reward is unchanged):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -97,9 +98,9 @@ class RewardParams:
                 require(False, f"task.{name}", "must be a number", val)
             kw[name] = val
         for w in ("w1", "w2", "w3", "w4", "w5"):
-            require(kw[w] > 0.0, f"task.{w}", "must be > 0", kw[w])
-        require(kw["delta_prox"] > 0.0, "task.delta_prox", "must be > 0", kw["delta_prox"])
-        require(kw["delta_tilt"] > 0.0, "task.delta_tilt", "must be > 0", kw["delta_tilt"])
+            require(math.isfinite(kw[w]) and kw[w] > 0.0, f"task.{w}", "must be > 0 (it divides a penalty)", kw[w])
+        require(kw["delta_prox"] > 0.0, "task.delta_prox", "must be > 0 m", kw["delta_prox"])
+        require(kw["delta_tilt"] > 0.0, "task.delta_tilt", "must be > 0 rad", kw["delta_tilt"])
         require(kw["failure_penalty"] >= 0.0, "task.failure_penalty", "must be >= 0 (a magnitude; it is subtracted)",
                 kw["failure_penalty"])
         require(kw["goal_centre_reward"] >= 0.0, "task.goal_centre_reward", "must be >= 0 (0 = the paper)",
@@ -186,19 +187,20 @@ class CurriculumSchedule:
     @classmethod
     def from_cfg(cls, task) -> "CurriculumSchedule | None":
         """From ``task.curriculum`` (enabled, start_delta_prox, steps), ``task.train_delta_prox`` and
-        ``task.delta_prox``; None when the training tolerance is the paper's throughout (both off)."""
+        ``task.delta_prox``; None when the training tolerance is the paper's throughout (both off). The curriculum's
+        values are checked whether it is on or not (config.validate calls this)."""
         cur = task.curriculum
         train = task.get("train_delta_prox")
         end = float(task.delta_prox if train is None else train)
         require(0.0 < end <= float(task.delta_prox), "task.train_delta_prox",
                 f"must be in (0, task.delta_prox={task.delta_prox}] m (null = task.delta_prox)", train)
-        if not bool(cur.enabled):
-            return None if train is None else cls(start_delta_prox=end, end_delta_prox=end, steps=1)
         start, steps = float(cur.start_delta_prox), cur.steps
         require(start >= end, "task.curriculum.start_delta_prox",
                 f"must be >= the training tolerance {end} m (it shrinks to it)", start)
         require(isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1, "task.curriculum.steps",
                 "must be an integer >= 1 (env steps)", steps)
+        if not bool(cur.enabled):
+            return None if train is None else cls(start_delta_prox=end, end_delta_prox=end, steps=1)
         return cls(start_delta_prox=start, end_delta_prox=end, steps=int(steps))
 
 
@@ -224,17 +226,16 @@ class ShapingParams:
 
     @classmethod
     def from_cfg(cls, task, ppo) -> "ShapingParams | None":
-        """From ``task.shaping`` (enabled, bucket_coef, goal_coef, gamma; gamma null = ``ppo.gamma``); None when off."""
+        """From ``task.shaping`` (enabled, bucket_coef, goal_coef, gamma; gamma null = ``ppo.gamma``); None when off.
+        The values are checked whether it is on or not (config.validate calls this)."""
         sh = task.shaping
-        if not bool(sh.enabled):
-            return None
         kw = {}
         for name in ("bucket_coef", "goal_coef"):
             val = sh[name]
-            require(isinstance(val, (int, float)) and not isinstance(val, bool) and val >= 0, f"task.shaping.{name}",
-                    "must be a number >= 0", val)
+            require(isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val) and val >= 0,
+                    f"task.shaping.{name}", "must be a number >= 0", val)
             kw[name] = float(val)
         gamma = ppo.gamma if sh.gamma is None else sh.gamma
         require(isinstance(gamma, (int, float)) and 0.0 < float(gamma) <= 1.0, "task.shaping.gamma",
                 "must be in (0, 1] (null = ppo.gamma)", gamma)
-        return cls(gamma=float(gamma), **kw)
+        return cls(gamma=float(gamma), **kw) if bool(sh.enabled) else None
