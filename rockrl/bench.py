@@ -187,7 +187,7 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
 
     graph = None
     if wp.get_device(device).is_cuda:
-        dem.simulate(dem.rebuild_interval)  # load modules before capture
+        dem.simulate(dem.check_interval)  # load modules before capture
         with wp.ScopedCapture(device=device) as cap:
             dem.simulate(substeps)
         graph = cap.graph
@@ -200,7 +200,7 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
     result = {
         "device": str(wp.get_device(device)), "device_name": wp.get_device(device).name,
         "num_envs": int(num_envs), "particles_per_env": dem.particles_per_env, "num_particles": n,
-        "substeps": substeps, "dt": dem.dt, "rebuild_interval": dem.rebuild_interval,
+        "substeps": substeps, "dt": dem.dt, "check_interval": dem.check_interval,
         "material": material, "sim": sim, "cuda_graph": graph is not None,
         "seconds_per_substep": seconds / substeps,
         "particle_updates_per_s": n * substeps / seconds,
@@ -409,7 +409,7 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
             mem = (total - free) / 1e9
         row = {
             "num_envs": int(n), "particles_per_env": w.particles_per_env, "substeps": w.substeps,
-            "rebuild_interval": w.soil.rebuild_interval, "cuda_graph": w.graph is not None,
+            "check_interval": w.soil.check_interval, "cuda_graph": w.graph is not None,
             "env_steps_per_s": int(n) * int(steps) / seconds,
             "particle_updates_per_s": int(n) * int(steps) * w.particles_per_env * w.substeps / seconds,
             "gpu_mem_gb": mem, "unhealthy_envs": int(np.count_nonzero(w.health.numpy() & World.FATAL_FLAGS)),
@@ -630,7 +630,7 @@ def run_bench(cfg, task_overrides=(), choices=None) -> int:
     )
     print(f"soil DEM on {res['device']} ({res['device_name']}): {res['num_envs']} envs x "
           f"{res['particles_per_env']} particles, {res['substeps']} substeps (dt {res['dt']:.3e} s, "
-          f"rebuild every {res['rebuild_interval']}, cuda graph {res['cuda_graph']})")
+          f"lists checked every {res['check_interval']}, cuda graph {res['cuda_graph']})")
     print(f"  particle-updates/s        {res['particle_updates_per_s']:.3e}")
     if "naive_particle_updates_per_s" in res:
         print(f"  naive all-pairs updates/s {res['naive_particle_updates_per_s']:.3e}")

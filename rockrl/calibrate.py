@@ -29,7 +29,8 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
 
 The rig reuses :class:`rockrl.sim.dem.SoilDEM` unchanged (its own rebuild and force kernels); the
 kernels here only (a) sum the contact reactions on each kinematic group and (b) integrate free particles
-while driving the kinematic ones (frozen walls, moving frame, servo lid). They run on CPU and CUDA
+while driving the kinematic ones (frozen walls, moving frame, servo lid), flagging the envs due for a list rebuild
+as SoilDEM.integrate does. They run on CPU and CUDA
 unchanged (atomics for the sums, no host sync inside a substep).
 """
 
@@ -49,7 +50,7 @@ from rockrl.util.console import say
 from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
-from rockrl.sim.dem import SoilDEM, velocity_update
+from rockrl.sim.dem import REBUILD_DUE, SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -122,8 +123,12 @@ def rig_integrate_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.ve
                          torque: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
                          inv_inertia: wp.array(dtype=float), group: wp.array(dtype=wp.int32),
                          particles_per_env: int, group_velocity: wp.array(dtype=wp.vec3), dt: float,
-                         implicit: int, damp_lin: wp.array(dtype=float), damp_ang: wp.array(dtype=float)):
-    """Free particles: rockrl.sim.dem.velocity_update (as SoilDEM.integrate); kinematic ones follow their group."""
+                         implicit: int, damp_lin: wp.array(dtype=float), damp_ang: wp.array(dtype=float),
+                         pos_at_rebuild: wp.array(dtype=wp.vec3), rebuild_trigger: float,
+                         rebuild_due: wp.array(dtype=wp.int32)):
+    """Free particles: rockrl.sim.dem.velocity_update (as SoilDEM.integrate); kinematic ones follow their group.
+    An env where a particle moved more than ``rebuild_trigger`` (m) from its list's reference is due for a rebuild,
+    as in SoilDEM.integrate."""
     i = wp.tid()
     g = group[i]
     if g == FREE:
@@ -133,7 +138,10 @@ def rig_integrate_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.ve
         w = wp.vec3(0.0)
     vel[i] = v
     omega[i] = w
-    pos[i] = pos[i] + v * dt
+    x = pos[i] + v * dt
+    pos[i] = x
+    if wp.length(x - pos_at_rebuild[i]) > rebuild_trigger:
+        rebuild_due[i // particles_per_env] = REBUILD_DUE
 
 
 # --------------------------------------------------------------------------------------------------
@@ -182,8 +190,7 @@ class Rig:
 
     def substep(self) -> None:
         d = self.dem
-        if d._substep_count % d.rebuild_interval == 0:  # fixed schedule: the rig's integrator flags no env
-            d.rebuild_neighbors()
+        d.rebuild_if_scheduled(d._substep_count)
         d.compute_forces()
         self.reaction.zero_()
         wp.launch(group_reaction_kernel, d.num_particles, inputs=[
@@ -195,8 +202,8 @@ class Rig:
             self.servo_integral, self.group_velocity], device=self.device)
         wp.launch(rig_integrate_kernel, d.num_particles, inputs=[
             d.pos, d.vel, d.omega, d.force, d.torque, d.inv_mass, d.inv_inertia, self.group,
-            self.particles_per_env, self.group_velocity, d.dt, d.implicit_damping, d.damp_lin, d.damp_ang],
-            device=self.device)
+            self.particles_per_env, self.group_velocity, d.dt, d.implicit_damping, d.damp_lin, d.damp_ang,
+            d.pos_at_rebuild, d.rebuild_trigger, d.rebuild_due], device=self.device)
         d._substep_count += 1
         self.steps_summed += 1
 

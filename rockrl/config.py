@@ -8,7 +8,7 @@ and code reads a fully composed config rather than inventing a fallback.
 - ``default_config(overrides)``: ``compose`` cached: a fresh copy of what ships (an engine built without a
   config uses it); ``complete(node, group)`` merges a partial group (e.g. a sim dict) onto its composed default.
 - ``upgrade_saved(saved)``: a config saved with an older checkpoint merged onto the composed defaults (the
-  saved values win), so it holds every key the code reads.
+  saved values win; the keys of retired options dropped), so it holds every key the code reads.
 - ``validate(cfg)``: typed schema for the groups this module owns (ppo, task, randomization, logger,
   scenario and the top-level keys) plus range checks; unknown and missing keys are rejected. Every failure
   raises ``ConfigError("<key>: <what>, got <value>")``.
@@ -513,7 +513,7 @@ def default_config(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
 
 
 def complete(node, group: str) -> DictConfig:
-    """``node`` (a DictConfig, a dict or None; e.g. ``{"neighbor": {"rebuild": "fixed"}}`` for ``group="sim"``)
+    """``node`` (a DictConfig, a dict or None; e.g. ``{"sleep": {"enabled": False}}`` for ``group="sim"``)
     merged onto the composed default of ``group``: every key the default has, ``node``'s values winning."""
     out = default_config()
     OmegaConf.set_struct(out, False)
@@ -525,14 +525,26 @@ def complete(node, group: str) -> DictConfig:
 # module paths of rockrl 0.1 before its layers became subpackages, as configs saved with older checkpoints name them
 LEGACY_MODULES = {"rockrl.env": "rockrl.task.env", "rockrl.scripted": "rockrl.task.scripted"}
 CALLABLE_KEYS = ("env_factory", "baseline_policy", "teacher_policy")  # top-level "module:callable" values
+# keys of options the engine no longer has, as configs saved with older checkpoints carry them: each selected a mode
+# whose motion is the shipped engine's (the same contacts), so a saved value is dropped, not translated
+RETIRED_KEYS = ("sim.neighbor.rebuild", "sim.neighbor.rebuild_interval")
 
 
 def upgrade_saved(saved: dict) -> dict:
     """A config saved with a checkpoint (a plain dict) merged onto the composed defaults, the saved values winning:
     the keys added since the checkpoint was written take their defaults (what the code did before they existed),
-    and a module path of an older layout (``LEGACY_MODULES``, e.g. ``rockrl.env:make_env``) names its new place."""
+    those of retired options (``RETIRED_KEYS``) are dropped, and a module path of an older layout
+    (``LEGACY_MODULES``, e.g. ``rockrl.env:make_env``) names its new place."""
     base = default_config()
     OmegaConf.set_struct(base, False)
+    saved = copy.deepcopy(saved)
+    for key in RETIRED_KEYS:
+        *path, leaf = key.split(".")
+        node = saved
+        for part in path:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
     out = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.create(saved)), resolve=True)
     for key in CALLABLE_KEYS:
         if out.get(key):

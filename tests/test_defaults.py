@@ -35,13 +35,13 @@ def test_soil_built_without_a_config_runs_the_shipped_engine():
     mat = SoilMaterial.for_sim(load_material_cfg("dirt"), None)
     assert (mat.particle_radius, mat.dt_fraction) == (sim.particle.radius, sim.dt_fraction)
     dem = SoilDEM(1, 4, mat, BOX)
-    assert dem.rebuild_mode == sim.neighbor.rebuild == "local"
+    assert dem.check_interval == sim.neighbor.check_interval
+    assert dem.reset_distance == pytest.approx(sim.neighbor.reset_share * dem.rebuild_trigger)
     assert dem.sleep_after == sim.sleep.after and dem.sleep_compact == 1
     assert dem.skin == pytest.approx(sim.neighbor.skin * mat.particle_radius)
-    assert dem.rebuild_interval == int(0.5 * dem.skin / (sim.neighbor.max_speed * dem.dt))
     # a part of the sim group names what differs; the rest is still what ships
-    ref = SoilDEM(1, 4, mat, BOX, {"neighbor": {"rebuild": "fixed"}})
-    assert ref.rebuild_mode == "fixed" and ref.sleep_after == sim.sleep.after
+    ref = SoilDEM(1, 4, mat, BOX, {"neighbor": {"skin": 1.0}})
+    assert ref.skin == pytest.approx(mat.particle_radius) and ref.sleep_after == sim.sleep.after
 
 
 def test_the_default_config_is_a_fresh_copy_of_conf():
@@ -175,6 +175,30 @@ def test_the_shipped_policys_config_is_upgraded_on_load():
     assert cfg.env_factory == "rockrl.task.env:make_env"  # a module path of the older layout names its new place
     C.validate(cfg)
     assert upgrade_saved(ckpt["config"]) == ckpt["config"]  # once is enough
+    assert saved["sim"]["neighbor"]["rebuild"] == "adaptive" and "rebuild" not in cfg.sim.neighbor  # a retired key
+
+
+def test_a_saved_config_drops_the_keys_of_retired_options():
+    """A config saved by an engine that had them still loads: each of RETIRED_KEYS is dropped, whatever its value,
+    the keys around it are kept, and the result holds the composed default's keys, no more."""
+    def keys(node, prefix=""):
+        return {k for key, v in node.items()
+                for k in (keys(v, f"{prefix}{key}.") if isinstance(v, dict) else [f"{prefix}{key}"])}
+
+    default = OmegaConf.to_container(default_config(), resolve=True)
+    saved = OmegaConf.to_container(default_config(), resolve=True)
+    for key in C.RETIRED_KEYS:
+        *path, leaf = key.split(".")
+        node = saved
+        for part in path:
+            node = node[part]
+        assert leaf not in node, key  # not an option of this engine
+        node[leaf] = "fixed"
+    saved["sim"]["neighbor"]["skin"] = 0.75
+    upgraded = upgrade_saved(saved)
+    assert keys(upgraded) == keys(default)
+    assert upgraded["sim"]["neighbor"]["skin"] == 0.75
+    C.validate(OmegaConf.create(upgraded))
 
 
 def test_the_shipped_policy_fine_tunes_resumes_and_evaluates(tmp_path):

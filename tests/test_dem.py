@@ -72,8 +72,7 @@ def test_undamped_frictionless_energy_conservation():
     mat = dirt()
     m_eff = 0.5 * mat.mass_of(R)
     t_c = math.pi * math.sqrt(m_eff / mat.k_normal)
-    # speeds reach ~7 m/s (1.5 m/s per axis + 1.2 m of fall): the rebuild interval must be set for that (else skin violations, missed contacts)
-    dem = SoilDEM(1, 12, mat, BOX, {"neighbor": {"max_speed": 10.0}}, dt=t_c / 50)
+    dem = SoilDEM(1, 12, mat, BOX, dt=t_c / 50)
     elastic = make_contact_material(mat.k_normal, 1.0, 2 / 7, 0.0)  # zeta = 0, mu = 0, no cohesion
     dem.soil_soil = dem.soil_ground = dem.soil_wall = elastic
     rng = np.random.default_rng(3)
@@ -183,7 +182,7 @@ def assert_brute_force_lists(dem, envs, at="pos"):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("looped", [False, True])
 def test_grid_of_the_due_envs_only_gives_their_brute_force_lists(device, looped):
-    """A rebuild of the envs flagged in rebuild_due (the adaptive check, a masked reset) sorts their grains only:
+    """A rebuild of the envs flagged in rebuild_due (the scheduled check, a masked reset) sorts their grains only:
     their lists are the brute-force ones of their new positions, the other envs' lists stay as they were (though
     their grains moved), the cell counts are back to 0 and the flags cleared; then the other envs in turn.
     ``looped``: the rebuild's launches as one block whose threads loop over the grains (sim.blocks_per_sm's
@@ -222,11 +221,14 @@ def frictional_square(sim_cfg):
 
 
 def test_rebuilds_carry_contact_history():
-    """Rebuilding every substep gives the bitwise trajectory of never rebuilding (history is carried)."""
-    a = frictional_square({"neighbor": {"rebuild_interval": 1}})
-    b = frictional_square({"neighbor": {"rebuild_interval": 100000}})
-    a.simulate(400)
-    b.simulate(400)
+    """A whole rebuild of every list before every substep gives the bitwise trajectory of never rebuilding (history
+    is carried by neighbour index)."""
+    a, b = frictional_square({}), frictional_square({})
+    for _ in range(400):
+        a.rebuild_neighbors()
+        for dem in (a, b):
+            dem.compute_forces()
+            dem.integrate()
     assert np.abs(a.nbr_tspring.numpy()).max() > 1e-7  # history is in use
     assert np.array_equal(a.pos.numpy(), b.pos.numpy())
     assert np.array_equal(a.omega.numpy(), b.omega.numpy())
@@ -334,7 +336,7 @@ def test_cuda_graph_capture_matches_eager_and_cpu():
     eager.set_state(pos, vel)
     graphed = SoilDEM(2, n, mat, BOX, device="cuda:0")
     graphed.set_state(pos, vel)
-    k = graphed.rebuild_interval
+    k = 4
     graphed.simulate(k)  # warm-up: loads the module before capture
     eager.simulate(k)
     with wp.ScopedCapture(device="cuda:0") as cap:
@@ -430,8 +432,9 @@ def test_max_neighbors_above_the_kernel_limit_is_a_config_error():
         SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"max_neighbors": MAX_NEIGHBORS_LIMIT + 1}})
 
 
-def thrown_grains(device, mode, **neighbor):
-    """Env 0: one layer of 16 grains at rest on the bottom; env 1: 16 grains thrown about (1 m/s)."""
+def thrown_grains(device, **neighbor):
+    """Env 0: one layer of 16 grains at rest on the bottom; env 1: 16 grains thrown about (1 m/s). Sleep off: a
+    sleeping grain is woken through its list, which the brute-force reference's lists do not reproduce."""
     rng = np.random.default_rng(11)
     n = 16
     pos = random_spheres(2, n, rng)
@@ -439,79 +442,98 @@ def thrown_grains(device, mode, **neighbor):
     pos[0] = np.stack([gx.ravel(), gy.ravel(), np.full(n, -1.0 + R)], axis=1)
     vel = np.zeros((2, n, 3))
     vel[1] = rng.normal(0, 1.0, size=(n, 3))
-    dem = SoilDEM(2, n, dirt(), BOX, {"neighbor": {"skin": 0.5, "max_speed": 6.0, "rebuild": mode, **neighbor}},
-                  device=device)
+    dem = SoilDEM(2, n, dirt(), BOX, {"neighbor": {"skin": 0.5, "max_speed": 6.0, **neighbor}}, device=device,
+                  allow_sleep=False)
     dem.set_state(pos, vel)
     return dem
 
 
+CONTACT_MARGIN = 1e-4  # m: the reference's lists also hold pairs this far beyond the cohesion gap (out of contact)
+
+
+def brute_force_substep(dem):
+    """The test reference of the neighbour search: a substep of ``dem`` whose lists are, before the forces, every
+    pair of its env within r_i + r_j + cohesion_gap + CONTACT_MARGIN at the current positions (all pairs, numpy),
+    sorted by index, each pair of the old list keeping its history and active bit, a new pair starting at zero. The
+    lists hold every contact by construction (no grid, no skin, no rebuild schedule); the force sums run over the
+    contacts in index order, so an engine whose lists hold every contact moves bitwise as this one."""
+    n, e = dem.particles_per_env, dem.num_envs
+    p, r = dem.pos.numpy().astype(np.float64), dem.radius.numpy().astype(np.float64)
+    idx, cnt, act = dem.nbr_index.numpy(), dem.nbr_count.numpy(), dem.nbr_active.numpy()
+    ts, rs = dem.nbr_tspring.numpy(), dem.nbr_rspring.numpy()
+    new = [np.zeros_like(idx), np.zeros_like(cnt), np.zeros_like(act), np.zeros_like(ts), np.zeros_like(rs)]
+    for env in range(e):
+        cols = slice(env * n, (env + 1) * n)
+        gap = np.linalg.norm(p[cols, None] - p[None, cols], axis=2) - r[cols, None] - r[None, cols]
+        np.fill_diagonal(gap, np.inf)
+        for i in range(env * n, (env + 1) * n):
+            nbrs = env * n + np.flatnonzero(gap[i - env * n] < dem.soil_soil.cohesion_gap + CONTACT_MARGIN)
+            assert len(nbrs) <= dem.max_neighbors
+            old = {int(j): k for k, j in enumerate(idx[: cnt[i], i])}
+            for s, j in enumerate(nbrs):
+                new[0][s, i] = j
+                k = old.get(int(j))
+                if k is not None:
+                    new[2][i] |= ((int(act[i]) >> k) & 1) << s
+                    new[3][s, i], new[4][s, i] = ts[k, i], rs[k, i]
+            new[1][i] = len(nbrs)
+    for a, v in zip((dem.nbr_index, dem.nbr_count, dem.nbr_active, dem.nbr_tspring, dem.nbr_rspring), new):
+        a.assign(v)
+    dem.compute_forces()
+    dem.integrate()
+
+
 @pytest.mark.parametrize("check_interval", [1, 3])
 @pytest.mark.parametrize("device", DEVICES)
-def test_adaptive_rebuild_gives_the_same_motion_and_skips_quiet_envs(device, check_interval):
-    """sim.neighbor.rebuild=adaptive: an env's lists are rebuilt only once one of its grains has moved more than
-    skin/2 - max_speed * dt * (check_interval - 1), so no force uses a list beyond skin/2 and the lists always hold
-    every contact: the motion is the fixed schedule's to the bit (contact sums run over index-sorted lists), no skin
-    violation, and an env at rest keeps its lists while a falling one gets new ones."""
-    n = 16
-    fixed = thrown_grains(device, "fixed", check_interval=check_interval)
-    adaptive = thrown_grains(device, "adaptive", check_interval=check_interval)
-    start = adaptive.pos_at_rebuild.numpy().copy()
-    steps = 6 * fixed.rebuild_interval
-    fixed.simulate(steps)
-    adaptive.simulate(steps)
-    for k in ("pos", "vel", "omega"):
-        assert np.array_equal(getattr(fixed, k).numpy(), getattr(adaptive, k).numpy()), k
-    assert adaptive.skin_violation_count.numpy().tolist() == [0, 0]
-    at_rebuild = adaptive.pos_at_rebuild.numpy().reshape(2, n, 3)
-    assert np.array_equal(at_rebuild[0], start.reshape(2, n, 3)[0])  # the quiet env kept its lists
-    assert not np.array_equal(at_rebuild[1], start.reshape(2, n, 3)[1])  # the moving one was rebuilt
-    from rockrl.util.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="sim.neighbor.check_interval"):
-        SoilDEM(1, n, dirt(), BOX, {"neighbor": {"rebuild": "adaptive", "check_interval": 10 * fixed.rebuild_interval}},
-                device=device)
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_local_rebuild_gives_the_adaptive_motion_with_lists_exact_at_the_references(device):
-    """sim.neighbor.rebuild=local: a due env renews only the references of the grains that moved more than
-    reset_distance, and the lists near them. At every substep each list is the brute-force one over the references
-    and every grain is within skin/2 of its reference, so the lists hold every contact: the motion is the adaptive
-    mode's to the bit (sleep off), with no skin violation; references that stayed put are those of grains that
-    moved less than reset_distance."""
-    adaptive = thrown_grains(device, "adaptive")
-    local = thrown_grains(device, "local")
-    assert 0.0 < local.reset_distance == 0.25 * local.rebuild_trigger
+def test_rebuild_gives_the_brute_force_motion_and_keeps_the_lists_of_resting_grains(device, check_interval):
+    """The neighbour search against the brute-force reference (:func:`brute_force_substep`): every check_interval
+    substeps a due env (a grain moved more than rebuild_trigger = skin/2 - max_speed dt (check_interval - 1) from its
+    reference) renews the references of the grains that moved more than reset_distance, and the lists near them. At
+    every substep each list is the brute-force one over the references and every grain is within skin/2 of its
+    reference, so the lists hold every contact: the motion is the reference's to the bit, with no skin violation.
+    References that stayed put are those of grains that moved less than reset_distance; the env at rest rebuilds no
+    list. A copy whose lists are never renewed misses contacts and leaves the reference's motion: the comparison
+    sees a missed neighbour."""
+    engine, reference, stale = (thrown_grains(device, check_interval=check_interval) for _ in range(3))
+    stale.rebuild_trigger = 1.0e30  # never due: the lists of set_state throughout
+    assert 0.0 < engine.reset_distance == 0.25 * engine.rebuild_trigger
+    assert engine.rebuild_trigger == pytest.approx(0.5 * engine.skin - 6.0 * engine.dt * (check_interval - 1))
+    start = engine.pos_at_rebuild.numpy().copy()
+    builds_at_rest = engine.list_builds.numpy()[:16].copy()
     kept_some = False
-    builds_at_rest = local.list_builds.numpy()[:16].copy()
-    for _ in range(40 * local.rebuild_interval):
-        ref_before, x = local.pos_at_rebuild.numpy().copy(), local.pos.numpy().copy()  # x: where the forces are taken
-        adaptive.simulate(1)
-        local.simulate(1)  # rebuild (if due), forces at x, move
-        assert_brute_force_lists(local, range(2), at="pos_at_rebuild")
-        ref = local.pos_at_rebuild.numpy()
-        assert np.linalg.norm(x - ref, axis=1).max() <= local.rebuild_trigger + 1e-6  # <= skin/2 at the forces
+    for _ in range(160):
+        ref_before, x = engine.pos_at_rebuild.numpy().copy(), engine.pos.numpy().copy()  # x: where the forces are taken
+        brute_force_substep(reference)
+        stale.simulate(1)
+        engine.simulate(1)  # rebuild (if scheduled and due), forces at x, move
+        assert_brute_force_lists(engine, range(2), at="pos_at_rebuild")
+        ref = engine.pos_at_rebuild.numpy()
+        assert np.linalg.norm(x - ref, axis=1).max() <= 0.5 * engine.skin + 1e-6  # no force beyond skin/2
         renewed = np.any(ref != ref_before, axis=1)
         assert np.array_equal(ref[renewed], x[renewed])  # a renewed reference is where its grain was
         kept_some |= bool(np.any(~renewed[16:] & np.any(x[16:] != ref[16:], axis=1)))
     assert kept_some  # the thrown env had rebuilds that kept some (moved) grains' references
     for k in ("pos", "vel", "omega"):
-        assert np.array_equal(getattr(adaptive, k).numpy(), getattr(local, k).numpy()), k
-    assert local.skin_violation_count.numpy().tolist() == [0, 0]
-    assert np.array_equal(local.list_builds.numpy()[:16], builds_at_rest)  # the env at rest rebuilt no list
+        assert np.array_equal(getattr(reference, k).numpy(), getattr(engine, k).numpy()), k
+        assert not np.array_equal(getattr(reference, k).numpy(), getattr(stale, k).numpy()), k
+    assert engine.skin_violation_count.numpy().tolist() == [0, 0]
+    assert np.array_equal(engine.list_builds.numpy()[:16], builds_at_rest)  # the env at rest rebuilt no list
+    assert np.array_equal(engine.pos_at_rebuild.numpy()[:16], start[:16])  # nor moved a reference
+    assert not np.array_equal(engine.pos_at_rebuild.numpy()[16:], start[16:])  # the thrown one did
     from rockrl.util.errors import ConfigError
 
+    too_long = int(np.ceil(0.5 * engine.skin / (6.0 * engine.dt))) + 1
+    with pytest.raises(ConfigError, match="sim.neighbor.check_interval"):
+        SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"check_interval": too_long}}, device=device)
     for bad in (0.0, 1.5):
         with pytest.raises(ConfigError, match="sim.neighbor.reset_share"):
-            SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"rebuild": "local", "reset_share": bad}}, device=device)
-    with pytest.raises(ConfigError, match="sim.neighbor.rebuild"):
-        SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"rebuild": "nearby"}}, device=device)
+            SoilDEM(1, 4, dirt(), BOX, {"neighbor": {"reset_share": bad}}, device=device)
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_local_rebuild_renews_only_the_lists_within_reach_of_a_moved_reference(device):
+def test_rebuild_of_a_due_env_renews_only_the_lists_within_reach_of_a_moved_reference(device):
     """120 grains per env in which a few are carried elsewhere (out of one group into another) and many
-    creep less than reset_distance: after each local rebuild the lists are the brute-force ones over the references,
+    creep less than reset_distance: after each rebuild of the due envs the lists are the brute-force ones over the references,
     the creeping grains keep theirs, every grain with a changed reference within its cut-off (before or after) has
     a new list, and the grains farther than the reach box from every changed reference keep theirs. An env restored
     from a bed bank (REBUILD_ALL) renews every reference and list."""
@@ -519,8 +541,7 @@ def test_local_rebuild_renews_only_the_lists_within_reach_of_a_moved_reference(d
     mat = dirt(radius=r, polydispersity=0.1)
     rng = np.random.default_rng(5)
     n_envs, n = 2, 120
-    dem = SoilDEM(n_envs, n, mat, BOX, {"neighbor": {"skin": 0.5, "rebuild": "local", "max_neighbors": 32}},
-                  device=device)
+    dem = SoilDEM(n_envs, n, mat, BOX, {"neighbor": {"skin": 0.5, "max_neighbors": 32}}, device=device)
     dem.set_state(random_spheres(n_envs, n, rng, r=1.1 * r, z_range=(-0.9, 0.5)))
     box_reach = (2 * mat.max_radius + dem.cutoff_extra) + 2 * dem.cell_size  # past any cell of the reach box
     for round_ in range(4):
@@ -553,7 +574,7 @@ def test_local_rebuild_renews_only_the_lists_within_reach_of_a_moved_reference(d
         assert np.all(rebuilt[near]) and not np.any(rebuilt[far]), round_
         assert near.sum() >= 6 and far.sum() > n  # both kinds exercised, and the other env rebuilt nothing
     # an env restored from a bank: every reference moves to its grain, every list is new (brute force at pos), though
-    # its grains are within reset_distance of their references (a local rebuild would keep the lists, now cleared)
+    # its grains are within reset_distance of their references (a due env's rebuild would keep the lists, now cleared)
     bed = dem.pos_at_rebuild.numpy().reshape(n_envs, n, 3)[:1] + np.float32([0.0, 0.0, 0.2 * dem.reset_distance])
     bank = BedBank(bed, np.zeros_like(bed), np.zeros_like(bed), dem.radius.numpy().reshape(n_envs, n)[:1],
                    device=device)

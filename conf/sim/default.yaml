@@ -19,21 +19,17 @@ particle:
 neighbor:
   skin: 0.5             # Verlet skin as a fraction of the mean radius
   max_neighbors: 24
-  # the lists are rebuilt every floor(skin/2 / (max_speed * dt)) substeps; the bucket throws grains at a few
-  # m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
+  # m/s, the speed bound of the rebuild trigger below: a grain flagged for a rebuild may move check_interval - 1
+  # more substeps at it before the check rebuilds its list (no effect at check_interval 1). The bucket throws grains
+  # at a few m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
   max_speed: 6.0
-  # adaptive: every check_interval substeps, the envs where a grain moved more than skin/2 - max_speed * dt *
-  # check_interval since their last rebuild get a new grid and new lists; fixed: every env's every
-  # rebuild_interval substeps. The same contacts and the same motion either way (rockrl.sim.dem); adaptive builds
-  # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
-  # local (the default): as adaptive, but in a due env only the grains that moved more than
-  # reset_share * that trigger get a new reference position, and only the lists within reach of one are rebuilt:
-  # a resting part keeps its lists. Same contacts; 3.9x fewer lists built under the shipped policy, 1.03x its
-  # env-steps/s on an H200 (commit eb7d727)
-  rebuild: local
+  # every check_interval substeps, the envs where a grain moved more than skin/2 - max_speed * dt *
+  # (check_interval - 1) from where its list was built are rebuilt: there only the grains that moved more than
+  # reset_share * that trigger get a new reference position, and only the lists within reach of one are rebuilt, so
+  # a resting part keeps its lists (rockrl.sim.dem). 3.9x fewer lists built under the shipped policy than a rebuild of
+  # every list of a due env, 1.03x its env-steps/s on an H200 (commit eb7d727)
   check_interval: 1
   reset_share: 0.25
-  rebuild_interval: null  # rebuild=fixed: substeps between rebuilds; null = floor(skin/2 / (max_speed * dt))
   grid_height: null       # m of cells above the bed bottom; null = bed.depth + 1 m
 blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
                         # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the

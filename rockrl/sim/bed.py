@@ -207,7 +207,9 @@ class BedBank:
             "material": material.fingerprint(),
             "bed": {k: float(sim_cfg["bed"][k]) for k in ("x_min", "x_max", "y_half_width", "depth", "surface_z")},
             "settle_time": float(sim_cfg["bed_bank"]["settle_time"]),
-            "neighbor": {k: str(nb[k]) for k in ("skin", "max_neighbors", "rebuild_interval", "max_speed")},
+            # rebuild_interval: a key of an older list schedule, at the value every bed was made with, so that their
+            # cache files keep their names
+            "neighbor": {**{k: str(nb[k]) for k in ("skin", "max_neighbors", "max_speed")}, "rebuild_interval": "None"},
             "seeds": [int(s) for s in seeds],
         }
         return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]

@@ -12,11 +12,10 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    history carried over by neighbour index, in place: each thread owns its column of the slot-major lists, so no
    scratch lists and no copies). The lists are built from each grain's reference position ``pos_at_rebuild`` and
    hold every pair within the cut-off there; every grain stays within skin/2 of its reference, so they hold every
-   contact. Adaptive (``sim.neighbor.rebuild``): every ``check_interval`` substeps, the grid and lists of
-   the envs flagged by ``integrate`` (each reference moved to its grain); local (conf default): the same envs, but only the grains
-   that moved more than ``reset_distance`` get a new reference, and only the lists within reach of a changed
-   reference are rebuilt (cells stamped per rebuild generation); fixed: every env every ``rebuild_interval``
-   substeps. The same contacts in every mode;
+   contact. Every ``sim.neighbor.check_interval`` substeps the envs flagged by ``integrate`` are rebuilt: in each,
+   only the grains that moved more than ``reset_distance`` get a new reference, and only the lists within reach of
+   a changed reference are rebuilt (cells stamped per rebuild generation); an env restored from the bed bank, and
+   every env at ``set_state``, renews every reference and list;
 2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
    deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``. A history is read and
    written only while its bit in ``nbr_active`` / ``wall_active`` is set (clear = it is zero);
@@ -103,7 +102,7 @@ def env_cell_key(env: int, c: wp.vec3i, nx: int, ny: int, cell_stride: int):
 # slot (grid_offsets_kernel, one tile-parallel block per env), and each grain goes to its cell's first slot + rank
 # (grid_scatter_kernel). An env's grains fill sorted slots [env * P, (env + 1) * P), its cells the keys
 # [env * cell_stride, (env + 1) * cell_stride): cell_stride > cells_per_env, so cell c's slots end where cell c + 1's
-# begin, also for the last cell. The work is proportional to the grains of the envs due: an adaptive check where 5 %
+# begin, also for the last cell. The work is proportional to the grains of the envs due: a check where 5 %
 # of the envs are due does 5 % of a full sort's work (rather than a global radix sort of all keys). The order
 # within a cell is the atomics' (any, on GPU); the lists do not depend on it (sorted by neighbour index, and on
 # overflow the lowest indices are kept).
@@ -117,22 +116,22 @@ def env_kept(only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
 
 
 # rebuild_due values: an env due (integrate: a grain moved past rebuild_trigger) / an env whose every list is rebuilt
-# (restored from the bank; and every env due in the whole-env modes)
+# (restored from the bank)
 REBUILD_DUE = wp.constant(1)
 REBUILD_ALL = wp.constant(2)
 
 
 @wp.func
-def rebuild_whole(local: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
-    """Whether this rebuild renews every grain's reference position and list in ``env`` (a full rebuild, the fixed
-    and adaptive modes, a restored env), not only those near the grains that moved (``local``, rebuild=local)."""
-    return local == 0 or only_due == 0 or rebuild_due[env] == REBUILD_ALL
+def rebuild_whole(only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
+    """Whether this rebuild renews every grain's reference position and list in ``env`` (a full rebuild, a restored
+    env), not only those near the grains that moved."""
+    return only_due == 0 or rebuild_due[env] == REBUILD_ALL
 
 
 @wp.kernel
 def rebuild_generation_kernel(rebuild_due: wp.array(dtype=wp.int32), rebuild_gen: wp.array(dtype=wp.int32)):
-    """rebuild=local: a new stamp value for each env due, so that the cells marked by its earlier rebuilds read as
-    clean without a pass that clears them."""
+    """A new stamp value for each env due, so that the cells marked by its earlier rebuilds read as clean without a
+    pass that clears them."""
     e = wp.tid()
     if rebuild_due[e] != 0:
         rebuild_gen[e] = rebuild_gen[e] + 1
@@ -141,13 +140,13 @@ def rebuild_generation_kernel(rebuild_due: wp.array(dtype=wp.int32), rebuild_gen
 @wp.kernel
 def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
                       nx: int, ny: int, nz: int, cell_stride: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
-                      local: int, reset_distance: float, pos_at_rebuild: wp.array(dtype=wp.vec3),
+                      reset_distance: float, pos_at_rebuild: wp.array(dtype=wp.vec3),
                       rebuild_gen: wp.array(dtype=wp.int32), cell_moved: wp.array(dtype=wp.int32),
                       cell_count: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
                       cell_rank: wp.array(dtype=wp.int32)):
     """Grain i's reference position (where its lists are built from, ``pos_at_rebuild``), its cell key there and its
     rank among the grains of that cell (cell_count starts at 0 for the envs due). A whole rebuild moves every
-    reference to the grain's position; a local one (rebuild=local) only those of the grains that moved more than
+    reference to the grain's position; the rebuild of a due env only those of the grains that moved more than
     ``reset_distance`` (m) from theirs, and marks the cell of the old and of the new reference of each with the env's
     generation in ``cell_moved``: the lists whose reach holds neither cell are unchanged."""
     i = wp.tid()
@@ -155,7 +154,7 @@ def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, orig
     if env_kept(only_due, rebuild_due, env):
         return
     x = pos[i]
-    if rebuild_whole(local, only_due, rebuild_due, env):
+    if rebuild_whole(only_due, rebuild_due, env):
         pos_at_rebuild[i] = x
     else:
         p = pos_at_rebuild[i]
@@ -252,19 +251,18 @@ def build_neighbors_kernel(
     overflow_count: wp.array(dtype=wp.int32),
     only_due: int,
     rebuild_due: wp.array(dtype=wp.int32),
-    local: int,
     rebuild_gen: wp.array(dtype=wp.int32),
     cell_moved: wp.array(dtype=wp.int32),
     list_builds: wp.array(dtype=wp.int32),
 ):
     """Grain i's list from the reference positions (``pos_at_rebuild``, set by grid_count_kernel): every grain j with
     |p_i - p_j| < r_i + r_j + cutoff_extra. Every grain is within skin/2 of its reference (the trigger), so no pair
-    within r_i + r_j + cohesion_gap is missing. In a local rebuild a grain whose reach holds no cell marked by a
-    moved reference keeps its list: no reference within reach of its own changed, so it would build the same one."""
+    within r_i + r_j + cohesion_gap is missing. In the rebuild of a due env a grain whose reach holds no cell marked by
+    a moved reference keeps its list: no reference within reach of its own changed, so it would build the same one."""
     i = wp.tid()
     env = i // particles_per_env
     if env_kept(only_due, rebuild_due, env):
-        return  # this env's lists are still exact (adaptive rebuild): keep them, and their history
+        return  # this env's lists are still exact (not due): keep them, and their history
     xi = pos_at_rebuild[i]
     ri = radius[i]
     c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
@@ -281,9 +279,9 @@ def build_neighbors_kernel(
     reach = ri + r_max + cutoff_extra + GRID_MARGIN
     lo = grid_cell(xi - wp.vec3(reach), origin, inv_cell, nx, ny, nz)
     hi = grid_cell(xi + wp.vec3(reach), origin, inv_cell, nx, ny, nz)
-    if not rebuild_whole(local, only_due, rebuild_due, env):
-        # rebuild=local: any reference that moved into or out of reach marked its cell (old and new) with this
-        # rebuild's generation; the cells of the box about the reach hold every point within it (they clamp
+    if not rebuild_whole(only_due, rebuild_due, env):
+        # a due env: any reference that moved into or out of reach marked its cell (old and new) with this rebuild's
+        # generation; the cells of the box about the reach hold every point within it (they clamp
         # monotonically), so none marked = the same list as before
         g = rebuild_gen[env]
         touched = int(0)
@@ -776,7 +774,7 @@ def _integrate_kernel(compact: bool):
         if out != 0:
             wp.atomic_add(out_of_bed_count, env, 1)
         if wp.length(x - pos_at_rebuild[i]) > rebuild_trigger:
-            rebuild_due[env] = REBUILD_DUE  # adaptive rebuild: this env's lists are rebuilt at the next check
+            rebuild_due[env] = REBUILD_DUE  # this env's lists are rebuilt at the next check
         if sleep_after > 0:
             # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
             # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped) and its force is
@@ -908,10 +906,10 @@ class SoilDEM:
         num_envs, particles_per_env: batch layout.
         material: :class:`rockrl.sim.materials.SoilMaterial` (radius, density, contact materials, dt).
         bed_cfg: ``x_min, x_max, y_half_width, depth, surface_z`` (m); bottom at surface_z - depth.
-        sim_cfg: the ``sim`` group, whole or in part (a dict such as ``{"neighbor": {"rebuild": "fixed"}}``): merged
+        sim_cfg: the ``sim`` group, whole or in part (a dict such as ``{"neighbor": {"skin": 1.0}}``): merged
             onto the composed default (rockrl.config.complete), so what it leaves out is what ships. Reads
-            ``neighbor.*`` (skin, max_neighbors, max_speed, rebuild, rebuild_interval, check_interval,
-            reset_share, grid_height), ``sleep.*`` (enabled, speed, after, compact) and ``blocks_per_sm``.
+            ``neighbor.*`` (skin, max_neighbors, max_speed, check_interval, reset_share, grid_height), ``sleep.*``
+            (enabled, speed, after, compact) and ``blocks_per_sm``.
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
         gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
@@ -923,7 +921,7 @@ class SoilDEM:
     [m], ``nbr_rspring`` [rad] vec3 (max_neighbors, N), ``wall_tspring/wall_rspring`` (5, N), their int32 bit
     masks ``nbr_active`` / ``wall_active`` (N,) (bit set = that history may be non-zero; anything that writes a
     non-zero history from outside must set it, or rebuild, which marks every carried slot);
-    per-env int32 counters ``out_of_bed_count, overflow_count, skin_violation_count`` and the adaptive rebuild's
+    per-env int32 counters ``out_of_bed_count, overflow_count, skin_violation_count`` and the rebuild's
     ``rebuild_due`` flags (num_envs,).
     Per-env float32 (num_envs,) ``friction_scale``, ``cohesion_scale`` (-): multipliers of the soil-soil
     Coulomb friction and cohesion force, 1.0 by default (domain randomisation writes them on reset).
@@ -971,40 +969,25 @@ class SoilDEM:
         require(self.max_neighbors <= MAX_NEIGHBORS_LIMIT, "sim.neighbor.max_neighbors",
                 f"must be <= {MAX_NEIGHBORS_LIMIT} (rockrl.sim.dem.MAX_NEIGHBORS_LIMIT, the per-thread list "
                 "of the rebuild kernel)", self.max_neighbors)
+        # every check_interval substeps, the envs where a grain moved more than rebuild_trigger from its reference
+        # get new lists (rebuild_neighbors). A grain flagged by the integration of substep k is rebuilt by the check
+        # at k + c at the latest (c = check_interval), so the forces of k + 1 .. k + c - 1 still use its old list,
+        # after at most c - 1 more moves at max_speed: rebuild_trigger leaves room for those, so no force sees a
+        # grain beyond skin/2 of where its list was built. At c = 1 that is skin/2 itself: the next forces have the
+        # new list. In a due env only the grains that moved past reset_distance get a new reference, and only the
+        # lists within reach of those are rebuilt: a resting part of the env keeps its lists
         max_speed = float(nb.max_speed)
-        interval = nb.rebuild_interval
-        if interval is None:
-            interval = max(1, int(math.floor(0.5 * self.skin / (max_speed * self.dt))))
-        self.rebuild_interval = int(interval)
-        require(self.rebuild_interval >= 1, "sim.neighbor.rebuild_interval", "must be >= 1", interval)
-        # sim.neighbor.rebuild: fixed = every env every rebuild_interval substeps; adaptive = every check_interval
-        # substeps, the envs where a grain moved more than rebuild_trigger since their last rebuild get a new grid
-        # and new lists. A grain flagged by the integration of substep k is rebuilt by the check at k + c at the
-        # latest (c = check_interval), so the forces of k + 1 .. k + c - 1 still use its old list, after at most
-        # c - 1 more moves at max_speed: rebuild_trigger leaves room for those, so no force sees a grain beyond
-        # skin/2 of where its list was built. At c = 1 that is skin/2 itself: the next forces have the new list.
-        # The lists hold every contact in both modes, and the contact sums (over index-sorted lists) are the same.
-        # local = adaptive, but a rebuild moves the reference positions of the grains that moved past reset_distance
-        # only, and rebuilds the lists within reach of those (rebuild_neighbors): a sleeping part of a due env
-        # keeps its lists
-        self.rebuild_mode = str(nb.rebuild)
-        require(self.rebuild_mode in ("fixed", "adaptive", "local"), "sim.neighbor.rebuild",
-                "must be fixed, adaptive or local", self.rebuild_mode)
         self.check_interval = int(nb.check_interval)
         require(self.check_interval >= 1, "sim.neighbor.check_interval", "must be >= 1", self.check_interval)
         self.rebuild_trigger = 0.5 * self.skin - max_speed * self.dt * (self.check_interval - 1)
-        if self.rebuild_mode != "fixed":
-            require(self.rebuild_trigger > 0.0, "sim.neighbor.check_interval", "too long: a grain at "
-                    f"neighbor.max_speed would pass skin/2 within it (at most {self.rebuild_interval})",
-                    self.check_interval)
-        else:
-            self.rebuild_trigger = 1.0e30  # never due: fixed rebuilds
-        # rebuild=local: a due env renews the reference of each grain that moved more than this share of the trigger
-        # from it (1: only the grains past it; lower also takes the slower ones, which would be due soon)
+        require(self.rebuild_trigger > 0.0, "sim.neighbor.check_interval", "too long: a grain at neighbor.max_speed "
+                f"would pass skin/2 within it (at most {math.ceil(0.5 * self.skin / (max_speed * self.dt))})",
+                self.check_interval)
+        # a due env renews the reference of each grain that moved more than this share of the trigger from it
+        # (1: only the grains past it; lower also takes the slower ones, which would be due soon)
         reset_share = float(nb.reset_share)
         require(0.0 < reset_share <= 1.0, "sim.neighbor.reset_share", "must be in (0, 1]", reset_share)
-        self.local_rebuild = 1 if self.rebuild_mode == "local" else 0
-        self.reset_distance = reset_share * self.rebuild_trigger if self.local_rebuild else 0.0
+        self.reset_distance = reset_share * self.rebuild_trigger
         self.cell_size = 2.0 * material.max_radius + material.cohesion_gap + self.skin
         self.cutoff_extra = material.cohesion_gap + self.skin
         grid_height = float(self.depth + 1.0 if nb.grid_height is None else nb.grid_height)
@@ -1045,10 +1028,9 @@ class SoilDEM:
         self._cell_first = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._sorted_index = wp.zeros(n, dtype=wp.int32, device=d)
         self._sorted_sphere = wp.zeros(n, dtype=wp.vec4, device=d)  # (x, y, z, r) of the grain in each sorted slot
-        # rebuild=local: per cell, the generation of the env's last rebuild in which a reference moved into or out of
-        # it; per env, its rebuild generation (a stamp of an earlier one reads as clean)
-        n_stamps = self.num_envs * self.cell_stride if self.local_rebuild else 1
-        self._cell_moved = wp.zeros(n_stamps, dtype=wp.int32, device=d)
+        # per cell, the generation of the env's last rebuild in which a reference moved into or out of it; per env,
+        # its rebuild generation (a stamp of an earlier one reads as clean)
+        self._cell_moved = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._rebuild_gen = wp.zeros(self.num_envs, dtype=wp.int32, device=d)
         self.list_builds = wp.zeros(n, dtype=wp.int32, device=d)  # per grain, the lists built for it (diagnostics)
         e = self.num_envs
@@ -1058,7 +1040,7 @@ class SoilDEM:
         self._health = wp.zeros(e, dtype=wp.int32, device=d)
         self._mask_int = wp.zeros(e, dtype=wp.int32, device=d)
         self._all_envs = wp.ones(e, dtype=wp.int32, device=d)
-        self.rebuild_due = wp.zeros(e, dtype=wp.int32, device=d)  # adaptive rebuild: env flagged by integrate
+        self.rebuild_due = wp.zeros(e, dtype=wp.int32, device=d)  # env flagged by integrate (REBUILD_DUE, REBUILD_ALL)
         # per-env multipliers of the soil-soil Coulomb friction and cohesion force (domain randomisation,
         # rockrl.task.randomization); 1.0 = the material as configured, bitwise
         self.friction_scale = wp.ones(e, dtype=float, device=d)
@@ -1157,14 +1139,14 @@ class SoilDEM:
     def rebuild_neighbors(self, only_due: bool = False) -> None:
         """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index); with ``only_due``
         the grid and lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
-        n, d, due, local = self.num_particles, self.device, int(only_due), self.local_rebuild
+        n, d, due = self.num_particles, self.device, int(only_due)
         inv_cell = 1.0 / self.cell_size
         blocks = self.sparse_max_blocks if only_due else 0  # the threads of the envs not due leave at once
-        if local and only_due:
+        if only_due:
             wp.launch(rebuild_generation_kernel, self.num_envs, inputs=[self.rebuild_due, self._rebuild_gen], device=d)
         wp.launch(grid_count_kernel, n, inputs=[
             self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
-            due, self.rebuild_due, local, self.reset_distance, self.pos_at_rebuild, self._rebuild_gen,
+            due, self.rebuild_due, self.reset_distance, self.pos_at_rebuild, self._rebuild_gen,
             self._cell_moved, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
         wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
@@ -1177,21 +1159,20 @@ class SoilDEM:
             self.cell_stride, self._cell_first, self._sorted_index, self._sorted_sphere, self.cell_size,
             self.material.max_radius, self.cutoff_extra,
             self.max_neighbors, self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.overflow_count, due, self.rebuild_due, local, self._rebuild_gen, self._cell_moved, self.list_builds],
+            self.overflow_count, due, self.rebuild_due, self._rebuild_gen, self._cell_moved, self.list_builds],
             max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
 
     def rebuild_scheduled(self, substep: int) -> bool:
-        """Whether ``substep`` (a host count, so a captured sequence replays it) sorts the grid and rebuilds lists:
-        fixed, every ``rebuild_interval``: all envs; adaptive and local, every ``check_interval``: the envs that are
-        due."""
-        return substep % (self.rebuild_interval if self.rebuild_mode == "fixed" else self.check_interval) == 0
+        """Whether ``substep`` (a host count, so a captured sequence replays it) rebuilds the grid and lists of the
+        envs that are due: every ``check_interval``."""
+        return substep % self.check_interval == 0
 
     def rebuild_if_scheduled(self, substep: int) -> None:
         """The rebuild of ``substep``, if :meth:`rebuild_scheduled`."""
         if self.rebuild_scheduled(substep):
-            self.rebuild_neighbors(only_due=self.rebuild_mode != "fixed")
+            self.rebuild_neighbors(only_due=True)
 
     def compute_forces(self) -> None:
         """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
@@ -1232,7 +1213,7 @@ class SoilDEM:
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.
 
-        The rebuild schedule is a host counter, so a captured sequence of k * rebuild_interval substeps
+        The rebuild schedule is a host counter, so a captured sequence of k * check_interval substeps
         replays exactly; a world that captures a control step schedules by its own substep index.
         """
         self.rebuild_if_scheduled(self._substep_count)
