@@ -61,7 +61,7 @@ case $plan in
     FT_S=${FT_S:-330} bash dev/device_finetune.sh
     cat $OUT/gpu.txt; tail -3 $OUT/train.log; tail -14 $OUT/eval.log ;;
   bench)
-    bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false;sleep_plain|sim.sleep.compact=false"}"
+    bench_rows "${BENCH_ROWS:-"default|;sleep_off|sim.sleep.enabled=false"}"
     gpu_tests ;;
   quick)
     LIMIT_S=$(( $(el) + 200 )) GPU_TESTS="tests/test_dem.py tests/test_sleep.py" gpu_tests

@@ -527,7 +527,7 @@ LEGACY_MODULES = {"rockrl.env": "rockrl.task.env", "rockrl.scripted": "rockrl.ta
 CALLABLE_KEYS = ("env_factory", "baseline_policy", "teacher_policy")  # top-level "module:callable" values
 # keys of options the engine no longer has, as configs saved with older checkpoints carry them: each selected a mode
 # whose motion is the shipped engine's (the same contacts), so a saved value is dropped, not translated
-RETIRED_KEYS = ("sim.neighbor.rebuild", "sim.neighbor.rebuild_interval")
+RETIRED_KEYS = ("sim.neighbor.rebuild", "sim.neighbor.rebuild_interval", "sim.sleep.compact")
 
 
 def upgrade_saved(saved: dict) -> dict:

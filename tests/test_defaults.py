@@ -37,7 +37,7 @@ def test_soil_built_without_a_config_runs_the_shipped_engine():
     dem = SoilDEM(1, 4, mat, BOX)
     assert dem.check_interval == sim.neighbor.check_interval
     assert dem.reset_distance == pytest.approx(sim.neighbor.reset_share * dem.rebuild_trigger)
-    assert dem.sleep_after == sim.sleep.after and dem.sleep_compact == 1
+    assert dem.sleep_after == sim.sleep.after and dem.awake_list == 1
     assert dem.skin == pytest.approx(sim.neighbor.skin * mat.particle_radius)
     # a part of the sim group names what differs; the rest is still what ships
     ref = SoilDEM(1, 4, mat, BOX, {"neighbor": {"skin": 1.0}})
@@ -134,7 +134,7 @@ def test_every_key_the_code_reads_is_in_the_composed_default_config(tmp_path):
     with recorded_reads() as seen:
         run_pipeline(tmp_path)
     assert len(seen) > 100  # the recorder sees the reads
-    assert {"sim.neighbor.reset_share", "sim.sleep.compact", "task.cabin_radius", "ppo.clip_grad"} <= seen
+    assert {"sim.neighbor.reset_share", "sim.sleep.after", "task.cabin_radius", "ppo.clip_grad"} <= seen
     assert keys_not_in(default_config(), seen) == []
 
 

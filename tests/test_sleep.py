@@ -1,7 +1,6 @@
 """Sleeping grains (sim.sleep, rockrl.sim.dem): a settled bed falls asleep and then does not move at all; a moving
 grain wakes its list neighbours at once, and the bed's response to it matches the bed with sleeping off; a wake
-zone (a body's reach) keeps its grains awake; off is the default and changes nothing (the hash test of
-tests/test_implicit_damping.py)."""
+zone (a body's reach) keeps its grains awake; the kernels run over a list of exactly the awake grains."""
 
 from __future__ import annotations
 
@@ -130,19 +129,18 @@ def test_wake_zone_keeps_its_grains_awake(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
-    """sim.sleep.compact (the force, integrate and soil-body kernels over a list of the awake grains) changes which
-    thread computes a grain, not what it computes: a kicked bed with a wake zone evolves bitwise as with the per-grain
-    check inside the force kernel, and the list holds exactly the awake grains, in index order."""
+def test_awake_list_holds_the_awake_grains_in_index_order_and_looped_launches_give_the_same_bed(device):
+    """The force, integrate and soil-body kernels run over a list of the awake grains: on a kicked bed with a wake
+    zone, a mix of sleeping and awake grains all along, the list holds exactly the awake grains after the wake check,
+    in index order, each once. The list's launches and the rebuilds as capped grids of threads looping over the
+    grains (sim.blocks_per_sm; CUDA only, the CPU ignores it) change which thread computes a grain, not what it
+    computes: the same bed to the bit."""
     import warp as wp
 
-    # the third: the list's launches and the rebuilds as capped grids of threads looping over the grains
-    # (sim.blocks_per_sm; CUDA only)
-    beds = (soil(True, device, compact="false"), soil(True, device, compact="true"),
-            soil(True, device, extra=["sim.blocks_per_sm=1"]))
-    assert [b.sleep_compact for b in beds] == [0, 1, 1]
-    assert (beds[2].compact_max_blocks > 0) == device.startswith("cuda")
-    beds[2].compact_max_blocks = beds[2].sparse_max_blocks = 1  # one block of 256 threads looping over the grains
+    beds = (soil(True, device), soil(True, device, extra=["sim.blocks_per_sm=1"]))
+    assert [b.awake_list for b in beds] == [1, 1]
+    assert (beds[1].awake_max_blocks > 0) == device.startswith("cuda")
+    beds[1].awake_max_blocks = beds[1].sparse_max_blocks = 1  # one block of 256 threads looping over the grains
     centre = beds[0].pos.numpy().mean(axis=0)
     for b in beds:
         b.simulate(SUBSTEPS)
@@ -159,12 +157,11 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     for _ in range(6):
         for b in beds:
             b.simulate(10)
-        share.append(float(beds[1].sleeping_share()[0]))
+        share.append(float(beds[0].sleeping_share()[0]))
         for k in ("pos", "vel", "omega", "quiet_steps", "force", "nbr_tspring", "nbr_active"):
-            for b in beds[1:]:
-                assert np.array_equal(getattr(beds[0], k).numpy(), getattr(b, k).numpy()), k
+            assert np.array_equal(getattr(beds[0], k).numpy(), getattr(beds[1], k).numpy()), k
     assert 0.1 < min(share) and max(share) < 0.95, share  # a mix of sleeping and awake grains all along
-    c = beds[1]
+    c = beds[0]
     c.compute_forces()  # the list: every grain awake after the wake check, in index order, each once
     ids, (n_awake, n_asleep) = c.awake_ids.numpy(), c.awake_count.numpy()
     assert n_awake + n_asleep == c.num_particles
@@ -172,7 +169,7 @@ def test_compact_awake_list_gives_the_same_bed_to_the_bit(device):
     assert np.array_equal(ids[:n_awake], np.nonzero(awake)[0])
 
 
-@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1), ("compact", "yes")])
+@pytest.mark.parametrize("key,value", [("speed", 0.0), ("after", 1)])
 def test_bad_sleep_config_is_an_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.sleep.{key}"):
         soil(True, **{key: value})

@@ -328,28 +328,6 @@ def test_masked_reset_leaves_other_envs_untouched(cfg):
     np.testing.assert_array_equal(soil_after["pos"][1], w.bed_bank.pos[0])
 
 
-def test_awake_list_drags_the_bucket_to_the_bit():
-    """sim.sleep.compact (the soil force, soil-body and integrate kernels over the awake grains first) changes which
-    thread computes a grain, not what it computes: a cut through a partly sleeping bed loads the bucket bitwise as
-    with the per-grain sleep check, step by step, and leaves the same soil and body-contact histories."""
-    runs = []
-    for compact in ("false", "true"):
-        steps = []
-
-        def record(w):
-            steps.append((w.bucket_wrench_mean.numpy().copy(), w.hist_soil_active.numpy().copy(),
-                          float(w.soil.sleeping_share()[0])))
-        _drag_force(compose(["sim=ci", "sim.sleep.enabled=true", f"sim.sleep.compact={compact}"]), 0.18,
-                    on_step=record)
-        runs.append(steps)
-    plain, compact = runs
-    assert len(plain) == len(compact) == 300
-    for k, (a, b) in enumerate(zip(plain, compact)):
-        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]), k
-    assert np.mean([s[2] for s in compact]) > 0.3  # most of the bed sleeps: the list is a real partition
-    assert sum(int(np.count_nonzero(s[1])) for s in compact) > 100  # grains in contact with the bucket
-
-
 @pytest.mark.parametrize("plates", ["world", "thick"])
 def test_clearance_grid_bounds_the_distance_to_the_plates_and_gives_the_mesh_querys_hits(world, plates):
     """The bucket's clearance grid (the broad phase of sphere_vs_bucket): each cell's value is a lower bound of the

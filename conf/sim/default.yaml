@@ -39,7 +39,6 @@ sleep:                  # grains at rest skip the force kernel and integration (
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
-  compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
 contact:                # rigid-body contacts (rockrl.sim.world.ContactSettings documents each)
   steel_friction: 0.45          # soil on steel (bucket), wall friction angle ~24 deg
   rock_soil_friction: 0.6       # rock on soil ~ the soil's own friction

@@ -28,15 +28,14 @@ Sleeping grains (``sim.sleep``, default on): a grain whose |v| and |omega| r sta
 does not move) until a list neighbour moves faster than that speed or it enters a wake zone (``set_wake_zones``:
 boxes around the world's bucket and rock, so no body ever pushes a sleeping grain). A sleeping grain still pushes its
 awake neighbours (they gather its position). A wake reaches the neighbours in the next substep, as a force
-change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. With
-``sleep.compact`` (default when sleeping) the sleep check runs first and the awake grains are listed in index order
-(``sleep_flag_kernel``, a scan, ``awake_scatter_kernel``), and the force, integrate and soil-body kernels run over
-that list, so that GPU warps are full of awake grains; bitwise the same motion. The wake by a list neighbour is
-pushed (``wake_neighbours_kernel``: the grains that moved wake their sleeping neighbours; the lists are symmetric),
+change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. The sleep check
+runs first and the awake grains are listed in index order (``sleep_flag_kernel``, a scan, ``awake_scatter_kernel``),
+and the force, integrate and soil-body kernels run over that list, so that GPU warps are full of awake grains (with
+sleep off they run over every grain). The wake by a list neighbour is pushed (``wake_neighbours_kernel``: the grains that moved wake their sleeping neighbours; the lists are symmetric),
 so a sleeper's check reads no list.
 
-The force and soil-body kernels exist once per damping mode (``SOIL_FORCES_KERNELS``, fixed at compile time):
-the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
+The force and soil-body kernels exist once per damping mode and per sleep setting (``SOIL_FORCES_KERNELS``, fixed at
+compile time): the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
 (:func:`rockrl.sim.bed.spatial_order`), so the grains a GPU warp gathers share cache lines.
 
 Memory layout: per-slot arrays are slot-major, shape (max_neighbors, N) and (5, N), so that the threads
@@ -462,9 +461,9 @@ def wake_neighbours_kernel(nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.
 @wp.func
 def sleep_check(x: wp.vec3, r: float, env: int, sleep_after: int, quiet_steps: wp.array(dtype=wp.int32), i: int,
                 wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
-    """The sleep check of grain i for this substep, after :func:`wake_neighbours_kernel`; True = it sleeps on (its
-    force and torque stay the zeros that ``integrate_kernel`` wrote when it fell asleep, so a sleeper costs no write
-    here). A sleeper that overlaps one of its env's wake zones (boxes around the bodies, which must never touch a
+    """The sleep check of grain i for this substep (``sleep_flag_kernel``), after :func:`wake_neighbours_kernel`;
+    True = it sleeps on (its force and torque stay the zeros that ``integrate_kernel`` wrote when it fell asleep, so a
+    sleeper costs no write). A sleeper that overlaps one of its env's wake zones (boxes around the bodies, which must never touch a
     sleeping grain) is awake again for sleep_after substeps at least (quiet_steps = 1)."""
     if quiet_steps[i] < sleep_after:
         return False
@@ -478,13 +477,14 @@ def sleep_check(x: wp.vec3, r: float, env: int, sleep_after: int, quiet_steps: w
     return True
 
 
-def _soil_forces_kernel(implicit: bool, compact: bool = False):
+def _soil_forces_kernel(implicit: bool, awake_list: bool):
     """The soil force kernel for one damping mode (sim.contact_damping), fixed at compile time: the implicit
     dashpots' per-contact work costs registers, and the explicit (default) kernel must not pay for them.
 
-    ``compact`` (sim.sleep.compact): thread k computes the k-th awake grain of ``awake_ids`` (built by
+    ``awake_list`` (sim.sleep on): thread k computes the k-th awake grain of ``awake_ids`` (built by
     ``sleep_flag_kernel``, which also did the sleep check, and ``awake_scatter_kernel``), so a GPU warp holds 32
-    awake grains instead of a mix with sleeping lanes that idle while the others gather."""
+    awake grains instead of a mix with sleeping lanes that idle while the others gather; else thread i computes
+    grain i."""
 
     @wp.kernel
     def soil_forces_kernel(
@@ -518,26 +518,17 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
         torque: wp.array(dtype=wp.vec3),
         damp_lin: wp.array(dtype=float),
         damp_ang: wp.array(dtype=float),
-        sleep_after: int,
-        quiet_steps: wp.array(dtype=wp.int32),
-        wake_frame: wp.array(dtype=wp.transform),
-        wake_half: wp.array(dtype=wp.vec3),
-        zones_per_env: int,
         awake_ids: wp.array(dtype=wp.int32),
         awake_count: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
-        if wp.static(compact):
+        if wp.static(awake_list):
             if i >= awake_count[0]:
                 return
             i = awake_ids[i]
         xi = pos[i]
         ri = radius[i]
         env = i // particles_per_env
-        if wp.static(not compact):  # (compact: sleep_flag_kernel made this check)
-            if sleep_after > 0:  # sim.sleep: a sleeping grain is skipped unless something near it moves
-                if sleep_check(xi, ri, env, sleep_after, quiet_steps, i, wake_frame, wake_half, zones_per_env):
-                    return
         vi = vel[i]
         wi = omega[i]
         inv_mi = inv_mass[i]
@@ -619,9 +610,9 @@ def _soil_forces_kernel(implicit: bool, compact: bool = False):
     return soil_forces_kernel
 
 
-# the specialisations, keyed by (SoilDEM.implicit_damping, SoilDEM.sleep_compact) (all built at import: one module,
-# one compile)
-SOIL_FORCES_KERNELS = {(m, c): _soil_forces_kernel(bool(m), bool(c)) for m in (0, 1) for c in (0, 1)}
+# the specialisations, keyed by (SoilDEM.implicit_damping, SoilDEM.awake_list) (all built at import: one module, one
+# compile)
+SOIL_FORCES_KERNELS = {(m, a): _soil_forces_kernel(bool(m), bool(a)) for m in (0, 1) for a in (0, 1)}
 
 
 # bits of a grain's body-contact history flags (World.hist_soil_active; the world's bodies: bucket, rock). A set bit:
@@ -650,7 +641,7 @@ def sleep_flag_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float
                       body_hist_active: wp.array(dtype=wp.int32), bucket_hist_t: wp.array(dtype=wp.vec3),
                       bucket_hist_r: wp.array(dtype=wp.vec3), rock_hist_t: wp.array(dtype=wp.vec3),
                       rock_hist_r: wp.array(dtype=wp.vec3), awake_flag: wp.array(dtype=wp.int32)):
-    """sim.sleep.compact, first of the partition's three steps (flag, scan, scatter; SoilDEM.compute_forces), one
+    """sim.sleep, first of the partition's three steps (flag, scan, scatter; SoilDEM.compute_forces), one
     thread per grain, after wake_neighbours_kernel: each sleeping grain makes its :func:`sleep_check`;
     ``awake_flag[i]`` = 1 if grain i is awake for this substep, else 0. A grain that sleeps on has its body-contact
     histories retired (it is out of every wake zone, so out of both bodies' reach: it wakes with none;
@@ -699,9 +690,10 @@ def velocity_update(i: int, vel: wp.array(dtype=wp.vec3), omega: wp.array(dtype=
     return v, w
 
 
-def _integrate_kernel(compact: bool):
-    """The integrator; ``compact`` (sim.sleep.compact): thread k integrates the k-th grain of the awake list that the
-    force kernel ran over (the soil-body kernel between them wakes no grain), so sleeping grains cost no lane."""
+def _integrate_kernel(awake_list: bool):
+    """The integrator; ``awake_list`` (sim.sleep on): thread k integrates the k-th grain of the awake list that the
+    force kernel ran over (the soil-body kernel between them wakes no grain), so sleeping grains cost no lane; else
+    thread i integrates grain i."""
 
     @wp.kernel
     def integrate_kernel(
@@ -735,7 +727,7 @@ def _integrate_kernel(compact: bool):
         awake_count: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
-        if wp.static(compact):
+        if wp.static(awake_list):
             if i >= awake_count[0]:
                 return
             i = awake_ids[i]
@@ -795,7 +787,7 @@ def _integrate_kernel(compact: bool):
     return integrate_kernel
 
 
-INTEGRATE_KERNELS = {c: _integrate_kernel(bool(c)) for c in (0, 1)}  # keyed by SoilDEM.sleep_compact
+INTEGRATE_KERNELS = {a: _integrate_kernel(bool(a)) for a in (0, 1)}  # keyed by SoilDEM.awake_list
 
 
 # --------------------------------------------------------------------------------------------------
@@ -909,7 +901,7 @@ class SoilDEM:
         sim_cfg: the ``sim`` group, whole or in part (a dict such as ``{"neighbor": {"skin": 1.0}}``): merged
             onto the composed default (rockrl.config.complete), so what it leaves out is what ships. Reads
             ``neighbor.*`` (skin, max_neighbors, max_speed, check_interval, reset_share, grid_height), ``sleep.*``
-            (enabled, speed, after, compact) and ``blocks_per_sm``.
+            (enabled, speed, after) and ``blocks_per_sm``.
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
         gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
@@ -1064,11 +1056,9 @@ class SoilDEM:
             require(self.sleep_speed > 0.0, "sim.sleep.speed", "must be > 0 (m/s)", self.sleep_speed)
             require(self.sleep_after >= 2, "sim.sleep.after", "must be >= 2 substeps", self.sleep_after)
         self.quiet_steps = wp.zeros(n, dtype=wp.int32, device=d)
-        # sim.sleep.compact: the force kernel and the integrator run over the awake grains only
-        # (awake_ids[0:awake_count[0]]), the world's soil-body kernel over awake_ids, the awake grains first
-        compact = sl.compact
-        require(isinstance(compact, bool), "sim.sleep.compact", "must be true or false", compact)
-        self.sleep_compact = 1 if (enabled and compact) else 0
+        # with sleep on, the force kernel, the integrator and the world's soil-body kernels run over the awake grains
+        # only (awake_ids[0:awake_count[0]]); with sleep off over every grain
+        self.awake_list = 1 if enabled else 0
         # sim.blocks_per_sm: on a GPU the per-grain launches that most threads leave at once (over the awake list:
         # forces, integrate, the world's soil-body contacts; the rebuild of the due envs) as a grid of this many blocks
         # per SM, each thread looping over grains (Warp's grid-stride loop), so a grain skipped costs a loop test, not
@@ -1078,8 +1068,8 @@ class SoilDEM:
                 "must be an integer >= 0", per_sm)
         dev = wp.get_device(d)
         self.sparse_max_blocks = per_sm * dev.sm_count if dev.is_cuda else 0
-        self.compact_max_blocks = self.sparse_max_blocks if self.sleep_compact else 0  # the awake list's launches
-        n_list = n if self.sleep_compact else 1
+        self.awake_max_blocks = self.sparse_max_blocks if self.awake_list else 0  # the awake list's launches
+        n_list = n if self.awake_list else 1
         self.awake_ids = wp.zeros(n_list, dtype=wp.int32, device=d)  # [0, awake_count[0]): the awake grains
         self.awake_count = wp.zeros(2, dtype=wp.int32, device=d)  # [awake, asleep]: see awake_scatter_kernel
         self.awake_flag = wp.zeros(n_list, dtype=wp.int32, device=d)  # per grain, 1 = awake this substep
@@ -1104,9 +1094,9 @@ class SoilDEM:
     def set_body_histories(self, active: wp.array, bucket_t: wp.array, bucket_r: wp.array, rock_t: wp.array,
                            rock_r: wp.array) -> None:
         """The world's per-grain soil-body contact histories (one slot per grain: tangential and rolling springs of
-        the bucket and of the rock contact, and ``active``, their BODY_HIST_BUCKET | BODY_HIST_ROCK bits). With
-        sim.sleep.compact, a grain that sleeps on has them retired in the partition (a sleeper is out of every wake
-        zone, so out of the bodies' reach), so the soil-body kernel can run over the awake grains only."""
+        the bucket and of the rock contact, and ``active``, their BODY_HIST_BUCKET | BODY_HIST_ROCK bits). A grain
+        that sleeps on has them retired in the partition (a sleeper is out of every wake zone, so out of the bodies'
+        reach), so the soil-body kernel can run over the awake grains only."""
         n = self.num_particles
         arrays = (active, bucket_t, bucket_r, rock_t, rock_r)
         require(all(a.shape[0] == n for a in arrays), "body histories", "need one entry per grain",
@@ -1175,13 +1165,14 @@ class SoilDEM:
             self.rebuild_neighbors(only_due=True)
 
     def compute_forces(self) -> None:
-        """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With
-        sim.sleep.compact, the sleep check first, then the list of awake grains, then the forces of those only."""
+        """Gravity + soil-soil + bottom/walls into ``force``/``torque`` (overwritten, no clear needed). With sleep on,
+        the pushed wake and the sleep check first, then the list of awake grains, then the forces of those only."""
         n, d = self.num_particles, self.device
-        if self.sleep_after > 0:  # the grains that moved wake their sleeping list neighbours
+        if self.awake_list:
+            # the grains that moved wake their sleeping list neighbours
             wp.launch(wake_neighbours_kernel, n, inputs=[self.nbr_index, self.nbr_count, self.sleep_after,
                                                          self.quiet_steps], device=d)
-        if self.sleep_compact:  # the partition: flag (with the sleep check), exclusive scan, scatter
+            # the partition: flag (with the sleep check), exclusive scan, scatter
             h = self._body_hist
             wp.launch(sleep_flag_kernel, n, inputs=[
                 self.pos, self.radius, self.particles_per_env, self.sleep_after, self.quiet_steps, self.wake_frame,
@@ -1190,25 +1181,24 @@ class SoilDEM:
             wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
             wp.launch(awake_scatter_kernel, n, inputs=[self.awake_flag, self.awake_rank, self.awake_ids,
                                                         self.awake_count], device=d)
-        wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.sleep_compact], n, inputs=[
+        wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.awake_list], n, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass,
             self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
             self.wall_tspring, self.wall_rspring, self.wall_active, self.soil_soil, self.soil_ground, self.soil_wall,
             self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
             self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
-            self.damp_ang, self.sleep_after, self.quiet_steps, self.wake_frame, self.wake_half, self.zones_per_env,
-            self.awake_ids, self.awake_count], max_blocks=self.compact_max_blocks, device=d)
+            self.damp_ang, self.awake_ids, self.awake_count], max_blocks=self.awake_max_blocks, device=d)
 
     def integrate(self) -> None:
-        """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check. With
-        sim.sleep.compact, over the awake list of the last ``compute_forces``."""
-        wp.launch(INTEGRATE_KERNELS[self.sleep_compact], self.num_particles, inputs=[
+        """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check. With sleep on,
+        over the awake list of the last ``compute_forces``."""
+        wp.launch(INTEGRATE_KERNELS[self.awake_list], self.num_particles, inputs=[
             self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
             self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
             self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
             self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
             self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps,
-            self.awake_ids, self.awake_count], max_blocks=self.compact_max_blocks, device=self.device)
+            self.awake_ids, self.awake_count], max_blocks=self.awake_max_blocks, device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.

@@ -408,9 +408,10 @@ def body_wake_zones(
     wake_half[2 * e + 1] = wp.vec3(rock_bound_radius[e] + margin)
 
 
-def _soil_body_broadphase_kernel(compact: bool):
-    """soil_body_broadphase; ``compact`` (sim.sleep.compact): thread k < awake_count[0] takes the awake grain
-    ``awake_ids[k]`` (SoilDEM's partition, which retired the sleepers' body histories), the other threads exit."""
+def _soil_body_broadphase_kernel(awake_list: bool):
+    """soil_body_broadphase; ``awake_list`` (sim.sleep on): thread k < awake_count[0] takes the awake grain
+    ``awake_ids[k]`` (SoilDEM's partition, which retired the sleepers' body histories), the other threads exit;
+    else thread i takes grain i."""
 
     @wp.kernel
     def soil_body_broadphase(
@@ -427,8 +428,6 @@ def _soil_body_broadphase_kernel(compact: bool):
         hist_rock_t: wp.array(dtype=wp.vec3),
         hist_rock_r: wp.array(dtype=wp.vec3),
         hist_active: wp.array(dtype=wp.int32),
-        sleep_after: int,
-        quiet_steps: wp.array(dtype=wp.int32),
         awake_ids: wp.array(dtype=wp.int32),
         awake_count: wp.array(dtype=wp.int32),
         body_ids: wp.array(dtype=wp.int32),
@@ -442,19 +441,12 @@ def _soil_body_broadphase_kernel(compact: bool):
         order of the atomic appends: grain index order on the CPU (one thread), any on a GPU, where the per-env
         force sums already add in any order."""
         i = wp.tid()
-        if wp.static(compact):
+        if wp.static(awake_list):
             if i >= awake_count[0]:
                 return  # a sleeper: out of both bodies' reach, its histories retired by SoilDEM's partition
             i = awake_ids[i]
         if inv_mass[i] <= 0.0:
             return
-        if wp.static(not compact):  # (compact: the sleepers are not in this launch)
-            if sleep_after > 0:
-                if quiet_steps[i] >= sleep_after:
-                    # still asleep after the force kernel: outside every wake zone, so out of reach of both bodies
-                    # zero the body-contact histories its active bits still flag: it wakes with none
-                    retire_body_histories(i, hist_active, hist_bucket_t, hist_bucket_r, hist_rock_t, hist_rock_r)
-                    return
         e = i // particles_per_env
         x = pos[i]
         r = radius[i]
@@ -471,8 +463,8 @@ def _soil_body_broadphase_kernel(compact: bool):
     return soil_body_broadphase
 
 
-# keyed by SoilDEM.sleep_compact
-SOIL_BODY_BROADPHASE_KERNELS = {c: _soil_body_broadphase_kernel(bool(c)) for c in (0, 1)}
+# keyed by SoilDEM.awake_list
+SOIL_BODY_BROADPHASE_KERNELS = {a: _soil_body_broadphase_kernel(bool(a)) for a in (0, 1)}
 
 
 def _soil_body_contacts_kernel(implicit: bool):
@@ -1075,18 +1067,18 @@ def soil_probe_kernel(
     rock_bound_radius: wp.array(dtype=float),
     sphere_pos: wp.array(dtype=wp.vec3),
     sphere_radius: wp.array(dtype=float),
-    compact: int,
+    awake_list: int,
     awake_ids: wp.array(dtype=wp.int32),
     awake_count: wp.array(dtype=wp.int32),
     probe: wp.array2d(dtype=float),
 ):
     """Per grain, at the positions this substep's forces saw: its deepest overlap with a list neighbour, a bed
     wall, the bucket plates (the contact query's own) and a rock clump sphere, and its speed, into ``probe``. With
-    ``compact`` (sim.sleep.compact) over the awake grains only, as the force kernel: a sleeper is at rest, so its
+    ``awake_list`` (sim.sleep on) over the awake grains only, as the force kernel: a sleeper is at rest, so its
     overlaps are those it had when it fell asleep (probed then), a pair with a moving grain is that grain's (the lists
     are symmetric), and the wake zones keep every grain within a body's reach awake."""
     i = wp.tid()
-    if compact != 0:
+    if awake_list != 0:
         if i >= awake_count[0]:
             return
         i = awake_ids[i]
@@ -1565,12 +1557,12 @@ class World:
                     self.rock_bound_radius, soil.cutoff_extra, self.wake_frame, self.wake_half])
             soil.compute_forces()
             self.body_count.zero_()
-            wp.launch(SOIL_BODY_BROADPHASE_KERNELS[soil.sleep_compact], N * self.particles_per_env, device=d, inputs=[
+            wp.launch(SOIL_BODY_BROADPHASE_KERNELS[soil.awake_list], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, soil.pos, soil.radius, soil.inv_mass, self.bucket_shape, self.bucket_xform,
                 self.rock_pos, self.rock_bound_radius, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
-                self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active, soil.sleep_after,
-                soil.quiet_steps, soil.awake_ids, soil.awake_count, self.body_ids, self.body_count],
-                max_blocks=soil.compact_max_blocks)
+                self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active, soil.awake_ids,
+                soil.awake_count, self.body_ids, self.body_count],
+                max_blocks=soil.awake_max_blocks)
             wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
                 self.particles_per_env, self.spheres_per_env, self.dt,
                 soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
@@ -1581,7 +1573,7 @@ class World:
                 self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
                 self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
                 self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, self.body_ids, self.body_count],
-                max_blocks=soil.compact_max_blocks)
+                max_blocks=soil.awake_max_blocks)
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
@@ -1639,7 +1631,7 @@ class World:
             self.particles_per_env, soil.pos, soil.vel, soil.radius, soil.inv_mass, soil.nbr_index, soil.nbr_count,
             self.x_min, self.x_max, self.y_half, self.z_floor, self.bucket_shape, self.bucket_xform,
             self.spheres_per_env, self.rock_pos, self.rock_bound_radius, self.sphere_pos, self.sphere_radius,
-            soil.sleep_compact, soil.awake_ids, soil.awake_count, self.probe_max], max_blocks=soil.compact_max_blocks)
+            soil.awake_list, soil.awake_ids, soil.awake_count, self.probe_max], max_blocks=soil.awake_max_blocks)
         wp.launch(body_probe_kernel, N * self.spheres_per_env, device=d, inputs=[
             self.model, self.spheres_per_env, self.sphere_pos, self.sphere_vel, self.sphere_radius,
             self.bucket_shape, self.contact.rock_bucket_margin, self.bucket_xform, self.x_min, self.x_max,
