@@ -50,81 +50,71 @@ import warp as wp
 from rockrl.util.errors import CheckpointError, ConfigError, RockRLError
 from rockrl.util.jsonio import write_json
 from rockrl.sim.contact import ContactMaterial, contact_force
-from rockrl.sim.dem import INTEGRATE_KERNELS, SoilDEM, plane_contact_wrench
-from rockrl.sim.warp_utils import resolve_device
+from rockrl.sim.dem import (INTEGRATE_KERNELS, BedBox, Grains, ImplicitDashpots, RebuildState, SleepState, SoilDEM,
+                             plane_contact_wrench)
+from rockrl.sim.warp_utils import make_struct, resolve_device
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 @wp.kernel
-def naive_soil_forces_kernel(
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    omega: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    particles_per_env: int,
-    soil_soil: ContactMaterial,
-    soil_ground: ContactMaterial,
-    soil_wall: ContactMaterial,
-    x_min: float,
-    x_max: float,
-    y_half: float,
-    z_bottom: float,
-    gravity: wp.vec3,
-    dt: float,
-    force: wp.array(dtype=wp.vec3),
-    torque: wp.array(dtype=wp.vec3),
-):
+def naive_soil_forces_kernel(grains: Grains, soil_soil: ContactMaterial, soil_ground: ContactMaterial,
+                             soil_wall: ContactMaterial, box: BedBox, gravity: wp.vec3, dt: float):
     """All pairs within contact range inside the env (O(P^2) per env), no contact history."""
     i = wp.tid()
-    first = (i // particles_per_env) * particles_per_env
-    xi = pos[i]
-    vi = vel[i]
-    wi = omega[i]
-    ri = radius[i]
-    mi = 1.0 / inv_mass[i]
+    first = (i // grains.particles_per_env) * grains.particles_per_env
+    xi = grains.pos[i]
+    vi = grains.vel[i]
+    wi = grains.omega[i]
+    ri = grains.radius[i]
+    mi = 1.0 / grains.inv_mass[i]
     f = mi * gravity
     t = wp.vec3(0.0)
-    for j in range(first, first + particles_per_env):
+    for j in range(first, first + grains.particles_per_env):
         if j == i:
             continue
-        d = xi - pos[j]
+        d = xi - grains.pos[j]
         dist = wp.length(d)
-        overlap = ri + radius[j] - dist
+        rj = grains.radius[j]
+        overlap = ri + rj - dist
         if overlap > -soil_soil.cohesion_gap and dist > 0.0:
             n = d / dist
             arm_i = ri - 0.5 * overlap
-            v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(omega[j], (radius[j] - 0.5 * overlap) * n))
-            c = contact_force(soil_soil, n, overlap, v_rel, 1.0 / (inv_mass[i] + inv_mass[j]), wp.vec3(0.0), dt)
+            v_j = grains.vel[j] + wp.cross(grains.omega[j], (rj - 0.5 * overlap) * n)
+            v_rel = (vi + wp.cross(wi, -arm_i * n)) - v_j
+            c = contact_force(soil_soil, n, overlap, v_rel, 1.0 / (grains.inv_mass[i] + grains.inv_mass[j]),
+                              wp.vec3(0.0), dt)
             f += c.force
             t += wp.cross(-arm_i * n, c.force)
     zero = wp.vec3(0.0)
-    cw = plane_contact_wrench(soil_ground, wp.vec3(0.0, 0.0, 1.0), xi[2] - z_bottom, ri, vi, wi, mi, zero, zero, dt)
+    cw = plane_contact_wrench(soil_ground, wp.vec3(0.0, 0.0, 1.0), xi[2] - box.z_bottom, ri, vi, wi, mi, zero, zero, dt)
     f += cw.force
     t += cw.torque
-    cw = plane_contact_wrench(soil_wall, wp.vec3(1.0, 0.0, 0.0), xi[0] - x_min, ri, vi, wi, mi, zero, zero, dt)
+    cw = plane_contact_wrench(soil_wall, wp.vec3(1.0, 0.0, 0.0), xi[0] - box.x_min, ri, vi, wi, mi, zero, zero, dt)
     f += cw.force
-    cw = plane_contact_wrench(soil_wall, wp.vec3(-1.0, 0.0, 0.0), x_max - xi[0], ri, vi, wi, mi, zero, zero, dt)
+    cw = plane_contact_wrench(soil_wall, wp.vec3(-1.0, 0.0, 0.0), box.x_max - xi[0], ri, vi, wi, mi, zero, zero, dt)
     f += cw.force
-    cw = plane_contact_wrench(soil_wall, wp.vec3(0.0, 1.0, 0.0), xi[1] + y_half, ri, vi, wi, mi, zero, zero, dt)
+    cw = plane_contact_wrench(soil_wall, wp.vec3(0.0, 1.0, 0.0), xi[1] + box.y_half, ri, vi, wi, mi, zero, zero, dt)
     f += cw.force
-    cw = plane_contact_wrench(soil_wall, wp.vec3(0.0, -1.0, 0.0), y_half - xi[1], ri, vi, wi, mi, zero, zero, dt)
+    cw = plane_contact_wrench(soil_wall, wp.vec3(0.0, -1.0, 0.0), box.y_half - xi[1], ri, vi, wi, mi, zero, zero, dt)
     f += cw.force
-    force[i] = f
-    torque[i] = t
+    grains.force[i] = f
+    grains.torque[i] = t
 
 
 def naive_substep(dem: SoilDEM) -> None:
+    """The naive forces, then SoilDEM's integrator over every grain with no list checks (a rebuild trigger and skin
+    bar that never fire), no sleep and explicit dashpots, on dem's own arrays."""
     wp.launch(naive_soil_forces_kernel, dem.num_particles, inputs=[
-        dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.particles_per_env,
-        dem.soil_soil, dem.soil_ground, dem.soil_wall, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
-        dem.gravity, dem.dt, dem.force, dem.torque], device=dem.device)
+        dem.grains, dem.soil_soil, dem.soil_ground, dem.soil_wall, dem.box, dem.gravity, dem.dt], device=dem.device)
+    r, sl = dem.rebuild_state, dem.sleep
+    rebuild = make_struct(RebuildState, pos_at_rebuild=r.pos_at_rebuild, list_builds=r.list_builds, due=r.due,
+                          generation=r.generation, trigger=1e30, reset_distance=0.0, half_skin=1e30)
+    sleep = make_struct(SleepState, after=0, speed=0.0, quiet_steps=sl.quiet_steps, awake_flag=sl.awake_flag,
+                        awake_rank=sl.awake_rank, awake_ids=sl.awake_ids, awake_count=sl.awake_count)
+    dashpots = make_struct(ImplicitDashpots, enabled=0, damp_lin=dem.damp_lin, damp_ang=dem.damp_ang)
     wp.launch(INTEGRATE_KERNELS[0], dem.num_particles, inputs=[
-        dem.pos, dem.vel, dem.omega, dem.radius, dem.inv_mass, dem.inv_inertia, dem.force, dem.torque,
-        dem.pos_at_rebuild, dem.particles_per_env, 1e30, dem.x_min, dem.x_max, dem.y_half, dem.z_bottom,
-        dem.dt, dem.out_of_bed_count, dem.skin_violation_count, 0, dem.damp_lin, dem.damp_ang, 1e30, dem.rebuild_due,
-        0, 0.0, dem.quiet_steps, dem.awake_ids, dem.awake_count], device=dem.device)  # explicit only, never sleeps
+        dem.grains, dem.box, dashpots, rebuild, sleep, dem.counters, dem.dt], device=dem.device)
 
 
 def load_sim_cfg(name: str = "default"):

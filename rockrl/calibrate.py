@@ -50,7 +50,7 @@ from rockrl.util.console import say
 from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
-from rockrl.sim.dem import REBUILD_DUE, SoilDEM, velocity_update
+from rockrl.sim.dem import REBUILD_DUE, Grains, ImplicitDashpots, RebuildState, SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -118,30 +118,25 @@ def drive_kernel(reaction: wp.array(dtype=wp.vec3), drive_velocity: wp.array(dty
 
 
 @wp.kernel
-def rig_integrate_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3),
-                         omega: wp.array(dtype=wp.vec3), force: wp.array(dtype=wp.vec3),
-                         torque: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
-                         inv_inertia: wp.array(dtype=float), group: wp.array(dtype=wp.int32),
-                         particles_per_env: int, group_velocity: wp.array(dtype=wp.vec3), dt: float,
-                         implicit: int, damp_lin: wp.array(dtype=float), damp_ang: wp.array(dtype=float),
-                         pos_at_rebuild: wp.array(dtype=wp.vec3), rebuild_trigger: float,
-                         rebuild_due: wp.array(dtype=wp.int32)):
+def rig_integrate_kernel(grains: Grains, dashpots: ImplicitDashpots, rebuild: RebuildState,
+                         group: wp.array(dtype=wp.int32), group_velocity: wp.array(dtype=wp.vec3), dt: float):
     """Free particles: rockrl.sim.dem.velocity_update (as SoilDEM.integrate); kinematic ones follow their group.
-    An env where a particle moved more than ``rebuild_trigger`` (m) from its list's reference is due for a rebuild,
+    An env where a particle moved more than ``rebuild.trigger`` (m) from its list's reference is due for a rebuild,
     as in SoilDEM.integrate."""
     i = wp.tid()
     g = group[i]
+    env = i // grains.particles_per_env
     if g == FREE:
-        v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
+        v, w = velocity_update(grains, dashpots, i, dt)
     else:
-        v = group_velocity[(i // particles_per_env) * NUM_GROUPS + g]
+        v = group_velocity[env * NUM_GROUPS + g]
         w = wp.vec3(0.0)
-    vel[i] = v
-    omega[i] = w
-    x = pos[i] + v * dt
-    pos[i] = x
-    if wp.length(x - pos_at_rebuild[i]) > rebuild_trigger:
-        rebuild_due[i // particles_per_env] = REBUILD_DUE
+    grains.vel[i] = v
+    grains.omega[i] = w
+    x = grains.pos[i] + v * dt
+    grains.pos[i] = x
+    if wp.length(x - rebuild.pos_at_rebuild[i]) > rebuild.trigger:
+        rebuild.due[env] = REBUILD_DUE
 
 
 # --------------------------------------------------------------------------------------------------
@@ -201,9 +196,7 @@ class Rig:
             float(self.servo_time), float(self.servo_max_speed), float(self.approach_speed), d.dt,
             self.servo_integral, self.group_velocity], device=self.device)
         wp.launch(rig_integrate_kernel, d.num_particles, inputs=[
-            d.pos, d.vel, d.omega, d.force, d.torque, d.inv_mass, d.inv_inertia, self.group,
-            self.particles_per_env, self.group_velocity, d.dt, d.implicit_damping, d.damp_lin, d.damp_ang,
-            d.pos_at_rebuild, d.rebuild_trigger, d.rebuild_due], device=self.device)
+            d.grains, d.dashpots, d.rebuild_state, self.group, self.group_velocity, d.dt], device=self.device)
         d._substep_count += 1
         self.steps_summed += 1
 

@@ -495,7 +495,7 @@ def test_rebuild_gives_the_brute_force_motion_and_keeps_the_lists_of_resting_gra
     list. A copy whose lists are never renewed misses contacts and leaves the reference's motion: the comparison
     sees a missed neighbour."""
     engine, reference, stale = (thrown_grains(device, check_interval=check_interval) for _ in range(3))
-    stale.rebuild_trigger = 1.0e30  # never due: the lists of set_state throughout
+    stale.rebuild_state.trigger = 1.0e30  # never due: the lists of set_state throughout
     assert 0.0 < engine.reset_distance == 0.25 * engine.rebuild_trigger
     assert engine.rebuild_trigger == pytest.approx(0.5 * engine.skin - 6.0 * engine.dt * (check_interval - 1))
     start = engine.pos_at_rebuild.numpy().copy()
@@ -533,10 +533,10 @@ def test_rebuild_gives_the_brute_force_motion_and_keeps_the_lists_of_resting_gra
 @pytest.mark.parametrize("device", DEVICES)
 def test_rebuild_of_a_due_env_renews_only_the_lists_within_reach_of_a_moved_reference(device):
     """120 grains per env in which a few are carried elsewhere (out of one group into another) and many
-    creep less than reset_distance: after each rebuild of the due envs the lists are the brute-force ones over the references,
-    the creeping grains keep theirs, every grain with a changed reference within its cut-off (before or after) has
-    a new list, and the grains farther than the reach box from every changed reference keep theirs. An env restored
-    from a bed bank (REBUILD_ALL) renews every reference and list."""
+    creep less than reset_distance: after each rebuild of the due envs the lists are the brute-force ones over the
+    references, the creeping grains keep theirs, every grain with a changed reference within its cut-off (before or
+    after) has a new list, and the grains farther than the reach box from every changed reference keep theirs. An env
+    restored from a bed bank (REBUILD_ALL) renews every reference and list."""
     r = 0.06
     mat = dirt(radius=r, polydispersity=0.1)
     rng = np.random.default_rng(5)

@@ -31,8 +31,8 @@ awake neighbours (they gather its position). A wake reaches the neighbours in th
 change does in an explicit step; what is lost is the sub-speed creep of grains next to slow ones. The sleep check
 runs first and the awake grains are listed in index order (``sleep_flag_kernel``, a scan, ``awake_scatter_kernel``),
 and the force, integrate and soil-body kernels run over that list, so that GPU warps are full of awake grains (with
-sleep off they run over every grain). The wake by a list neighbour is pushed (``wake_neighbours_kernel``: the grains that moved wake their sleeping neighbours; the lists are symmetric),
-so a sleeper's check reads no list.
+sleep off they run over every grain). The wake by a list neighbour is pushed (``wake_neighbours_kernel``: the grains
+that moved wake their sleeping neighbours; the lists are symmetric), so a sleeper's check reads no list.
 
 The force and soil-body kernels exist once per damping mode and per sleep setting (``SOIL_FORCES_KERNELS``, fixed at
 compile time): the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
@@ -63,7 +63,7 @@ from rockrl.sim.contact import (
     scaled_material,
     sphere_contact_wrench,
 )
-from rockrl.sim.warp_utils import compile_notice, init_warp
+from rockrl.sim.warp_utils import compile_notice, init_warp, make_struct
 
 # per-env health bits (``SoilDEM.health()``)
 HEALTH_NONFINITE = wp.constant(1)  # a NaN/inf in pos, vel or omega
@@ -80,20 +80,174 @@ NUM_WALLS = 5  # 0 bottom (z), 1 x_min, 2 x_max, 3 y_min, 4 y_max
 
 
 # --------------------------------------------------------------------------------------------------
+# kernel arguments (SoilDEM builds one of each; the arrays are its own, so a launch passes them as they are)
+# --------------------------------------------------------------------------------------------------
+@wp.struct
+class Grains:
+    """Per-grain state, N = num_envs * particles_per_env grains, grain i in env i // particles_per_env: centre ``pos``
+    (m, env frame), ``vel`` (m/s), ``omega`` (rad/s), ``radius`` (m), ``inv_mass`` (1/kg), ``inv_inertia``
+    (1/(kg m^2)), and the substep's ``force`` (N) and ``torque`` (N m)."""
+
+    particles_per_env: int
+    pos: wp.array(dtype=wp.vec3)
+    vel: wp.array(dtype=wp.vec3)
+    omega: wp.array(dtype=wp.vec3)
+    radius: wp.array(dtype=float)
+    inv_mass: wp.array(dtype=float)
+    inv_inertia: wp.array(dtype=float)
+    force: wp.array(dtype=wp.vec3)
+    torque: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class ContactLists:
+    """The grains' Verlet lists and contact histories, slot-major: neighbour ``index`` (max_neighbors, N), sorted,
+    ``count`` (N,); per slot the tangential spring ``tspring`` (m) and rolling spring ``rspring`` (rad) of that pair;
+    ``active`` (N,): bit s set = slot s may hold a non-zero history (clear = it is zero). The same for the planes of
+    the bed box, ``wall_tspring`` / ``wall_rspring`` (NUM_WALLS, N) and ``wall_active``."""
+
+    max_neighbors: int
+    index: wp.array2d(dtype=wp.int32)
+    count: wp.array(dtype=wp.int32)
+    tspring: wp.array2d(dtype=wp.vec3)
+    rspring: wp.array2d(dtype=wp.vec3)
+    active: wp.array(dtype=wp.int32)
+    wall_tspring: wp.array2d(dtype=wp.vec3)
+    wall_rspring: wp.array2d(dtype=wp.vec3)
+    wall_active: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class BedBox:
+    """The rigid box of the bed, env frame (m): walls at x = x_min, x = x_max, y = -y_half, y = y_half, the bottom at
+    z = z_bottom (open at the top)."""
+
+    x_min: float
+    x_max: float
+    y_half: float
+    z_bottom: float
+
+
+@wp.struct
+class NeighborGrid:
+    """The per-env cell grid of the list build: cells of edge ``cell_size`` (m, 1 / ``inv_cell``) from the corner
+    ``origin`` (env frame), ``nx`` x ``ny`` x ``nz`` per env (indices clamped), env e's cell keys in
+    [e * cell_stride, (e + 1) * cell_stride). A list holds the grains within r_i + r_j + ``cutoff_extra`` (m:
+    cohesion gap + skin), r_j at most ``max_radius`` (m). Per grain its cell key and rank in the cell; per cell its
+    count (0 between rebuilds), first sorted slot and ``cell_moved`` (the env's last rebuild generation in which a
+    reference moved into or out of it); per sorted slot the grain and its reference centre and radius (x, y, z, r)."""
+
+    origin: wp.vec3
+    cell_size: float
+    inv_cell: float
+    nx: int
+    ny: int
+    nz: int
+    cell_stride: int
+    cutoff_extra: float
+    max_radius: float
+    cell_key: wp.array(dtype=wp.int32)
+    cell_rank: wp.array(dtype=wp.int32)
+    cell_count: wp.array(dtype=wp.int32)
+    cell_first: wp.array(dtype=wp.int32)
+    cell_moved: wp.array(dtype=wp.int32)
+    sorted_index: wp.array(dtype=wp.int32)
+    sorted_sphere: wp.array(dtype=wp.vec4)
+
+
+@wp.struct
+class RebuildState:
+    """What decides which lists a rebuild renews: per grain ``pos_at_rebuild``, the reference position its list was
+    built from (m), and ``list_builds``, the lists built for it (diagnostics); per env ``due`` (REBUILD_DUE: a grain
+    moved more than ``trigger`` (m) from its reference, integrate sets it; REBUILD_ALL: restored from the bank) and
+    ``generation`` (its rebuild count, the stamp of grid.cell_moved). A due env renews the references of the grains
+    that moved more than ``reset_distance`` (m). A force taken more than ``half_skin`` (m) from the reference is a
+    skin violation."""
+
+    pos_at_rebuild: wp.array(dtype=wp.vec3)
+    list_builds: wp.array(dtype=wp.int32)
+    due: wp.array(dtype=wp.int32)
+    generation: wp.array(dtype=wp.int32)
+    trigger: float
+    reset_distance: float
+    half_skin: float
+
+
+@wp.struct
+class SleepState:
+    """sim.sleep: a grain with ``quiet_steps`` >= ``after`` (substeps; 0 = sleep off) sleeps; ``speed`` (m/s) is the
+    quiet bar of |v| and |omega| r. The partition of a substep: ``awake_flag`` per grain (1 = awake), ``awake_rank``
+    its exclusive scan, ``awake_ids[0:awake_count[0]]`` the awake grains in index order, ``awake_count`` = [awake,
+    asleep]."""
+
+    after: int
+    speed: float
+    quiet_steps: wp.array(dtype=wp.int32)
+    awake_flag: wp.array(dtype=wp.int32)
+    awake_rank: wp.array(dtype=wp.int32)
+    awake_ids: wp.array(dtype=wp.int32)
+    awake_count: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class WakeZones:
+    """Oriented boxes that no sleeping grain may overlap, ``per_env`` per env (env e's are [e * per_env, (e + 1) *
+    per_env)): ``frame`` the box centre and orientation, env frame; ``half`` its half extents (m)."""
+
+    per_env: int
+    frame: wp.array(dtype=wp.transform)
+    half: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class ImplicitDashpots:
+    """sim.contact_damping: implicit (``enabled`` 1): per grain the diagonal damping of its contacts, ``damp_lin``
+    (N s/m) and ``damp_ang`` (N m s), summed by the force kernels and read by the velocity update."""
+
+    enabled: int
+    damp_lin: wp.array(dtype=float)
+    damp_ang: wp.array(dtype=float)
+
+
+@wp.struct
+class HealthCounters:
+    """Per env, since its last reset: grains put back in the bed box (``out_of_bed``), list slots dropped from full
+    lists (``overflow``) and forces taken beyond skin/2 of a list's reference (``skin_violation``)."""
+
+    out_of_bed: wp.array(dtype=wp.int32)
+    overflow: wp.array(dtype=wp.int32)
+    skin_violation: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class BodyHistories:
+    """Per grain, its contact histories with the world's bodies: tangential and rolling springs of the bucket contact
+    (``bucket_t`` m, ``bucket_r`` rad) and of the rock contact (``rock_t``, ``rock_r``), and ``active``, their
+    BODY_HIST_BUCKET | BODY_HIST_ROCK bits (a set bit: that history may be non-zero). Arrays of one entry: none."""
+
+    active: wp.array(dtype=wp.int32)
+    bucket_t: wp.array(dtype=wp.vec3)
+    bucket_r: wp.array(dtype=wp.vec3)
+    rock_t: wp.array(dtype=wp.vec3)
+    rock_r: wp.array(dtype=wp.vec3)
+
+
+# --------------------------------------------------------------------------------------------------
 # neighbour grid
 # --------------------------------------------------------------------------------------------------
 @wp.func
-def grid_cell(p: wp.vec3, origin: wp.vec3, inv_cell: float, nx: int, ny: int, nz: int):
-    ix = wp.clamp(int(wp.floor((p[0] - origin[0]) * inv_cell)), 0, nx - 1)
-    iy = wp.clamp(int(wp.floor((p[1] - origin[1]) * inv_cell)), 0, ny - 1)
-    iz = wp.clamp(int(wp.floor((p[2] - origin[2]) * inv_cell)), 0, nz - 1)
+def grid_cell(grid: NeighborGrid, p: wp.vec3):
+    """The (clamped) cell of point ``p`` (env frame, m)."""
+    ix = wp.clamp(int(wp.floor((p[0] - grid.origin[0]) * grid.inv_cell)), 0, grid.nx - 1)
+    iy = wp.clamp(int(wp.floor((p[1] - grid.origin[1]) * grid.inv_cell)), 0, grid.ny - 1)
+    iz = wp.clamp(int(wp.floor((p[2] - grid.origin[2]) * grid.inv_cell)), 0, grid.nz - 1)
     return wp.vec3i(ix, iy, iz)
 
 
 @wp.func
-def env_cell_key(env: int, c: wp.vec3i, nx: int, ny: int, cell_stride: int):
+def env_cell_key(grid: NeighborGrid, env: int, c: wp.vec3i):
     """The grid key of cell ``c`` of ``env``: the env's keys are [env * cell_stride, (env + 1) * cell_stride)."""
-    return env * cell_stride + (c[2] * ny + c[1]) * nx + c[0]
+    return env * grid.cell_stride + (c[2] * grid.ny + c[1]) * grid.nx + c[0]
 
 
 # The grid is a counting sort per env, over the envs being rebuilt only (all of them in a full rebuild): each of
@@ -110,7 +264,8 @@ GRID_TILE = wp.constant(256)  # cells per step of the per-env scan (a CUDA block
 
 @wp.func
 def env_kept(only_due: int, rebuild_due: wp.array(dtype=wp.int32), env: int):
-    """Whether a rebuild with ``only_due`` leaves ``env`` as it is (not flagged): its grid and lists stay."""
+    """Whether a rebuild with ``only_due`` leaves ``env`` as it is (not flagged in ``rebuild_due``): its grid and
+    lists stay."""
     return only_due != 0 and rebuild_due[env] == 0
 
 
@@ -137,36 +292,31 @@ def rebuild_generation_kernel(rebuild_due: wp.array(dtype=wp.int32), rebuild_gen
 
 
 @wp.kernel
-def grid_count_kernel(pos: wp.array(dtype=wp.vec3), particles_per_env: int, origin: wp.vec3, inv_cell: float,
-                      nx: int, ny: int, nz: int, cell_stride: int, only_due: int, rebuild_due: wp.array(dtype=wp.int32),
-                      reset_distance: float, pos_at_rebuild: wp.array(dtype=wp.vec3),
-                      rebuild_gen: wp.array(dtype=wp.int32), cell_moved: wp.array(dtype=wp.int32),
-                      cell_count: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
-                      cell_rank: wp.array(dtype=wp.int32)):
+def grid_count_kernel(grains: Grains, grid: NeighborGrid, only_due: int, rebuild: RebuildState):
     """Grain i's reference position (where its lists are built from, ``pos_at_rebuild``), its cell key there and its
     rank among the grains of that cell (cell_count starts at 0 for the envs due). A whole rebuild moves every
     reference to the grain's position; the rebuild of a due env only those of the grains that moved more than
     ``reset_distance`` (m) from theirs, and marks the cell of the old and of the new reference of each with the env's
     generation in ``cell_moved``: the lists whose reach holds neither cell are unchanged."""
     i = wp.tid()
-    env = i // particles_per_env
-    if env_kept(only_due, rebuild_due, env):
+    env = i // grains.particles_per_env
+    if env_kept(only_due, rebuild.due, env):
         return
-    x = pos[i]
-    if rebuild_whole(only_due, rebuild_due, env):
-        pos_at_rebuild[i] = x
+    x = grains.pos[i]
+    if rebuild_whole(only_due, rebuild.due, env):
+        rebuild.pos_at_rebuild[i] = x
     else:
-        p = pos_at_rebuild[i]
-        if wp.length(x - p) > reset_distance:
-            g = rebuild_gen[env]
-            cell_moved[env_cell_key(env, grid_cell(p, origin, inv_cell, nx, ny, nz), nx, ny, cell_stride)] = g
-            cell_moved[env_cell_key(env, grid_cell(x, origin, inv_cell, nx, ny, nz), nx, ny, cell_stride)] = g
-            pos_at_rebuild[i] = x
+        p = rebuild.pos_at_rebuild[i]
+        if wp.length(x - p) > rebuild.reset_distance:
+            g = rebuild.generation[env]
+            grid.cell_moved[env_cell_key(grid, env, grid_cell(grid, p))] = g
+            grid.cell_moved[env_cell_key(grid, env, grid_cell(grid, x))] = g
+            rebuild.pos_at_rebuild[i] = x
         else:
             x = p
-    key = env_cell_key(env, grid_cell(x, origin, inv_cell, nx, ny, nz), nx, ny, cell_stride)
-    cell_key[i] = key
-    cell_rank[i] = wp.atomic_add(cell_count, key, 1)
+    key = env_cell_key(grid, env, grid_cell(grid, x))
+    grid.cell_key[i] = key
+    grid.cell_rank[i] = wp.atomic_add(grid.cell_count, key, 1)
 
 
 @wp.kernel
@@ -188,19 +338,16 @@ def grid_offsets_kernel(cell_count: wp.array(dtype=wp.int32), particles_per_env:
 
 
 @wp.kernel
-def grid_scatter_kernel(pos_at_rebuild: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
-                        only_due: int, rebuild_due: wp.array(dtype=wp.int32), cell_key: wp.array(dtype=wp.int32),
-                        cell_rank: wp.array(dtype=wp.int32), cell_first: wp.array(dtype=wp.int32),
-                        sorted_index: wp.array(dtype=wp.int32), sorted_sphere: wp.array(dtype=wp.vec4)):
+def grid_scatter_kernel(grains: Grains, grid: NeighborGrid, only_due: int, rebuild: RebuildState):
     """Grain i to its sorted slot, with a copy of its reference centre and radius (x, y, z, r) there: the list build
     reads each cell's candidates from consecutive addresses instead of gathering them by index."""
     i = wp.tid()
-    if env_kept(only_due, rebuild_due, i // particles_per_env):
+    if env_kept(only_due, rebuild.due, i // grains.particles_per_env):
         return
-    slot = cell_first[cell_key[i]] + cell_rank[i]
-    sorted_index[slot] = i
-    x = pos_at_rebuild[i]
-    sorted_sphere[slot] = wp.vec4(x[0], x[1], x[2], radius[i])
+    slot = grid.cell_first[grid.cell_key[i]] + grid.cell_rank[i]
+    grid.sorted_index[slot] = i
+    x = rebuild.pos_at_rebuild[i]
+    grid.sorted_sphere[slot] = wp.vec4(x[0], x[1], x[2], grains.radius[i])
 
 
 # Verlet lists are collected per thread in a local fixed-size vector (written to the slot-major global
@@ -225,94 +372,67 @@ def band_gap(p: float, origin: float, cell_size: float, k: int, k_of_p: int):
 
 
 @wp.kernel
-def build_neighbors_kernel(
-    pos_at_rebuild: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    particles_per_env: int,
-    origin: wp.vec3,
-    inv_cell: float,
-    nx: int,
-    ny: int,
-    nz: int,
-    cell_stride: int,
-    cell_first: wp.array(dtype=wp.int32),
-    sorted_index: wp.array(dtype=wp.int32),
-    sorted_sphere: wp.array(dtype=wp.vec4),
-    cell_size: float,
-    r_max: float,
-    cutoff_extra: float,
-    max_neighbors: int,
-    nbr_index: wp.array2d(dtype=wp.int32),
-    nbr_count: wp.array(dtype=wp.int32),
-    nbr_tspring: wp.array2d(dtype=wp.vec3),
-    nbr_rspring: wp.array2d(dtype=wp.vec3),
-    nbr_active: wp.array(dtype=wp.int32),
-    overflow_count: wp.array(dtype=wp.int32),
-    only_due: int,
-    rebuild_due: wp.array(dtype=wp.int32),
-    rebuild_gen: wp.array(dtype=wp.int32),
-    cell_moved: wp.array(dtype=wp.int32),
-    list_builds: wp.array(dtype=wp.int32),
-):
+def build_neighbors_kernel(grains: Grains, grid: NeighborGrid, lists: ContactLists, only_due: int,
+                           rebuild: RebuildState, counters: HealthCounters):
     """Grain i's list from the reference positions (``pos_at_rebuild``, set by grid_count_kernel): every grain j with
     |p_i - p_j| < r_i + r_j + cutoff_extra. Every grain is within skin/2 of its reference (the trigger), so no pair
     within r_i + r_j + cohesion_gap is missing. In the rebuild of a due env a grain whose reach holds no cell marked by
     a moved reference keeps its list: no reference within reach of its own changed, so it would build the same one."""
     i = wp.tid()
-    env = i // particles_per_env
-    if env_kept(only_due, rebuild_due, env):
+    env = i // grains.particles_per_env
+    if env_kept(only_due, rebuild.due, env):
         return  # this env's lists are still exact (not due): keep them, and their history
-    xi = pos_at_rebuild[i]
-    ri = radius[i]
-    c = grid_cell(xi, origin, inv_cell, nx, ny, nz)
+    xi = rebuild.pos_at_rebuild[i]
+    ri = grains.radius[i]
+    c = grid_cell(grid, xi)
     lst = nbr_vec()  # the list, sorted by neighbour index (max_neighbors <= MAX_NEIGHBORS_LIMIT)
     count = int(0)
     dropped = int(0)
     # The cells that can hold a grain within the cut-off: rows (z, y) of x-adjacent cells, whose keys are
     # consecutive, so each row is one contiguous run of the sorted array. Every j with |xi - xj| < ri + rj +
-    # cutoff_extra is within `reach` (radius[j] <= r_max, set_state checks it); a row whose (y, z) band lies farther
-    # than reach is skipped, and a row's x run is cut to the chord |dx| < sqrt(reach^2 - gap^2). Grid cells clamp
-    # monotonically, so those bounds keep every such j (GRID_MARGIN absorbs the rounding of the cell edges), and the
-    # distance test still decides: the same lists. On a settled dirt bed: 39 candidates per grain instead of the
+    # cutoff_extra is within `reach` (radius[j] <= max_radius, set_state checks it); a row whose (y, z) band lies
+    # farther than reach is skipped, and a row's x run is cut to the chord |dx| < sqrt(reach^2 - gap^2). Grid cells
+    # clamp monotonically, so those bounds keep every such j (GRID_MARGIN absorbs the rounding of the cell edges), and
+    # the distance test still decides: the same lists. On a settled dirt bed: 39 candidates per grain instead of the
     # 3 x 3 x 3 cells' 49 (9.2 in the list).
-    reach = ri + r_max + cutoff_extra + GRID_MARGIN
-    lo = grid_cell(xi - wp.vec3(reach), origin, inv_cell, nx, ny, nz)
-    hi = grid_cell(xi + wp.vec3(reach), origin, inv_cell, nx, ny, nz)
-    if not rebuild_whole(only_due, rebuild_due, env):
+    reach = ri + grid.max_radius + grid.cutoff_extra + GRID_MARGIN
+    lo = grid_cell(grid, xi - wp.vec3(reach))
+    hi = grid_cell(grid, xi + wp.vec3(reach))
+    if not rebuild_whole(only_due, rebuild.due, env):
         # a due env: any reference that moved into or out of reach marked its cell (old and new) with this rebuild's
         # generation; the cells of the box about the reach hold every point within it (they clamp
         # monotonically), so none marked = the same list as before
-        g = rebuild_gen[env]
+        g = rebuild.generation[env]
         touched = int(0)
         for z in range(lo[2], hi[2] + 1):
             for y in range(lo[1], hi[1] + 1):
-                base = env * cell_stride + (z * ny + y) * nx
+                base = env * grid.cell_stride + (z * grid.ny + y) * grid.nx
                 for x in range(lo[0], hi[0] + 1):
-                    if cell_moved[base + x] == g:
+                    if grid.cell_moved[base + x] == g:
                         touched = 1
         if touched == 0:
             return
     for z in range(lo[2], hi[2] + 1):
-        gz = band_gap(xi[2], origin[2], cell_size, z, c[2])
+        gz = band_gap(xi[2], grid.origin[2], grid.cell_size, z, c[2])
         for y in range(lo[1], hi[1] + 1):
-            gy = band_gap(xi[1], origin[1], cell_size, y, c[1])
+            gy = band_gap(xi[1], grid.origin[1], grid.cell_size, y, c[1])
             g2 = gy * gy + gz * gz
             if g2 >= reach * reach:
                 continue
             w = wp.sqrt(reach * reach - g2)
-            x_lo = wp.clamp(int(wp.floor((xi[0] - w - origin[0]) * inv_cell)), 0, nx - 1)
-            x_hi = wp.clamp(int(wp.floor((xi[0] + w - origin[0]) * inv_cell)), 0, nx - 1)
-            base = env * cell_stride + (z * ny + y) * nx
-            for s in range(cell_first[base + x_lo], cell_first[base + x_hi + 1]):
-                q = sorted_sphere[s]  # pos[j], radius[j] of j = sorted_index[s], from consecutive addresses
-                if wp.length(xi - wp.vec3(q[0], q[1], q[2])) < ri + q[3] + cutoff_extra:
-                    j = sorted_index[s]
+            x_lo = wp.clamp(int(wp.floor((xi[0] - w - grid.origin[0]) * grid.inv_cell)), 0, grid.nx - 1)
+            x_hi = wp.clamp(int(wp.floor((xi[0] + w - grid.origin[0]) * grid.inv_cell)), 0, grid.nx - 1)
+            base = env * grid.cell_stride + (z * grid.ny + y) * grid.nx
+            for s in range(grid.cell_first[base + x_lo], grid.cell_first[base + x_hi + 1]):
+                q = grid.sorted_sphere[s]  # pos[j], radius[j] of j = sorted_index[s], from consecutive addresses
+                if wp.length(xi - wp.vec3(q[0], q[1], q[2])) < ri + q[3] + grid.cutoff_extra:
+                    j = grid.sorted_index[s]
                     if j == i:
                         continue
                     # insertion by neighbour index; when full, the max_neighbors lowest indices stay: the list does
                     # not depend on the order in which the cells' grains are visited
                     k = count
-                    if count == max_neighbors:
+                    if count == lists.max_neighbors:
                         dropped += 1
                         k = count - 1
                         if lst[k] < j:
@@ -325,26 +445,26 @@ def build_neighbors_kernel(
                             lst[k] = prev
                             k -= 1
                         lst[k] = j
-                        if count < max_neighbors:
+                        if count < lists.max_neighbors:
                             count += 1
     if dropped > 0:
-        wp.atomic_add(overflow_count, env, dropped)
+        wp.atomic_add(counters.overflow, env, dropped)
     # history carried over by neighbour index, IN PLACE (thread i owns column i of the list arrays):
     # (1) both lists are sorted, so a two-pointer merge finds the old slot src[s] of each new slot s
     # (-1: a new contact); s -> src[s] is strictly increasing on the matched slots.
     src = nbr_vec()
-    n_old = nbr_count[i]
+    n_old = lists.count[i]
     k_old = int(0)
     j_old = INT32_MAX
     if n_old > 0:
-        j_old = nbr_index[0, i]
+        j_old = lists.index[0, i]
     for s in range(count):
         j = lst[s]
         while j_old < j:
             k_old += 1
             j_old = INT32_MAX
             if k_old < n_old:
-                j_old = nbr_index[k_old, i]
+                j_old = lists.index[k_old, i]
         src[s] = -1
         if j_old == j:
             src[s] = k_old
@@ -353,45 +473,45 @@ def build_neighbors_kernel(
     for s in range(count):
         k = src[s]
         if k > s:
-            nbr_tspring[s, i] = nbr_tspring[k, i]
-            nbr_rspring[s, i] = nbr_rspring[k, i]
+            lists.tspring[s, i] = lists.tspring[k, i]
+            lists.rspring[s, i] = lists.rspring[k, i]
     for q in range(count):
         s = count - 1 - q
         k = src[s]
         if k >= 0 and k < s:
-            nbr_tspring[s, i] = nbr_tspring[k, i]
-            nbr_rspring[s, i] = nbr_rspring[k, i]
+            lists.tspring[s, i] = lists.tspring[k, i]
+            lists.rspring[s, i] = lists.rspring[k, i]
     # a carried slot may hold history (its bit is set, the force kernel clears it again once the pair is apart);
     # a new one is zero
     active = int(0)
     for s in range(count):
         if src[s] < 0:
-            nbr_tspring[s, i] = wp.vec3(0.0)
-            nbr_rspring[s, i] = wp.vec3(0.0)
+            lists.tspring[s, i] = wp.vec3(0.0)
+            lists.rspring[s, i] = wp.vec3(0.0)
         else:
             active = active | (1 << s)
-        nbr_index[s, i] = lst[s]
-    nbr_count[i] = count
-    nbr_active[i] = active
-    list_builds[i] = list_builds[i] + 1
+        lists.index[s, i] = lst[s]
+    lists.count[i] = count
+    lists.active[i] = active
+    rebuild.list_builds[i] = rebuild.list_builds[i] + 1
 
 
 # --------------------------------------------------------------------------------------------------
 # forces
 # --------------------------------------------------------------------------------------------------
 @wp.func
-def bed_plane(x: wp.vec3, k: int, x_min: float, x_max: float, y_half: float, z_bottom: float):
+def bed_plane(box: BedBox, x: wp.vec3, k: int):
     """Plane k of the bed box (0 bottom, 1 x_min, 2 x_max, 3 -y side, 4 +y side): its inward unit normal and
     the signed distance of point ``x`` from it (m, positive inside the bed)."""
     if k == 0:
-        return wp.vec3(0.0, 0.0, 1.0), x[2] - z_bottom
+        return wp.vec3(0.0, 0.0, 1.0), x[2] - box.z_bottom
     if k == 1:
-        return wp.vec3(1.0, 0.0, 0.0), x[0] - x_min
+        return wp.vec3(1.0, 0.0, 0.0), x[0] - box.x_min
     if k == 2:
-        return wp.vec3(-1.0, 0.0, 0.0), x_max - x[0]
+        return wp.vec3(-1.0, 0.0, 0.0), box.x_max - x[0]
     if k == 3:
-        return wp.vec3(0.0, 1.0, 0.0), x[1] + y_half
-    return wp.vec3(0.0, -1.0, 0.0), y_half - x[1]
+        return wp.vec3(0.0, 1.0, 0.0), x[1] + box.y_half
+    return wp.vec3(0.0, -1.0, 0.0), box.y_half - x[1]
 
 
 @wp.func
@@ -441,38 +561,37 @@ def retire_history(active: int, t_spring: wp.array(dtype=wp.vec3), r_spring: wp.
 
 
 @wp.kernel
-def wake_neighbours_kernel(nbr_index: wp.array2d(dtype=wp.int32), nbr_count: wp.array(dtype=wp.int32),
-                           sleep_after: int, quiet_steps: wp.array(dtype=wp.int32)):
+def wake_neighbours_kernel(lists: ContactLists, sleep: SleepState):
     """sim.sleep, first of a substep's sleep kernels, one thread per grain: a grain that moved in the last substep
     (quiet_steps == 0: faster than sim.sleep.speed) wakes its sleeping list neighbours (quiet_steps = 1: awake again
-    for sleep_after substeps at least). The lists are symmetric (built together, cut-off symmetric in i and j), so
+    for sleep.after substeps at least). The lists are symmetric (built together, cut-off symmetric in i and j), so
     that is each sleeper's "a list neighbour moved", asked by the few grains that move instead of by every sleeper.
     The writes cannot race: each writes 1 where it found a sleeper, and no thread reads a sleeper's quiet_steps but
-    to compare it with 0 (its own) or with sleep_after (a sleeper's, which ends as 1 whoever writes it)."""
+    to compare it with 0 (its own) or with sleep.after (a sleeper's, which ends as 1 whoever writes it)."""
     j = wp.tid()
-    if quiet_steps[j] != 0:
+    if sleep.quiet_steps[j] != 0:
         return
-    for s in range(nbr_count[j]):
-        k = nbr_index[s, j]
-        if quiet_steps[k] >= sleep_after:
-            quiet_steps[k] = 1
+    for s in range(lists.count[j]):
+        k = lists.index[s, j]
+        if sleep.quiet_steps[k] >= sleep.after:
+            sleep.quiet_steps[k] = 1
 
 
 @wp.func
-def sleep_check(x: wp.vec3, r: float, env: int, sleep_after: int, quiet_steps: wp.array(dtype=wp.int32), i: int,
-                wake_frame: wp.array(dtype=wp.transform), wake_half: wp.array(dtype=wp.vec3), zones_per_env: int):
-    """The sleep check of grain i for this substep (``sleep_flag_kernel``), after :func:`wake_neighbours_kernel`;
-    True = it sleeps on (its force and torque stay the zeros that ``integrate_kernel`` wrote when it fell asleep, so a
-    sleeper costs no write). A sleeper that overlaps one of its env's wake zones (boxes around the bodies, which must never touch a
-    sleeping grain) is awake again for sleep_after substeps at least (quiet_steps = 1)."""
-    if quiet_steps[i] < sleep_after:
+def sleep_check(sleep: SleepState, zones: WakeZones, i: int, x: wp.vec3, r: float, env: int):
+    """The sleep check of grain i (centre ``x``, radius ``r``) for this substep (``sleep_flag_kernel``), after
+    :func:`wake_neighbours_kernel`; True = it sleeps on (its force and torque stay the zeros that ``integrate_kernel``
+    wrote when it fell asleep, so a sleeper costs no write). A sleeper that overlaps one of its env's wake zones (boxes
+    around the bodies, which must never touch a sleeping grain) is awake again for sleep.after substeps at least
+    (quiet_steps = 1)."""
+    if sleep.quiet_steps[i] < sleep.after:
         return False
-    for k in range(zones_per_env):
-        z = env * zones_per_env + k
-        local = wp.transform_point(wp.transform_inverse(wake_frame[z]), x)
-        h = wake_half[z]
+    for k in range(zones.per_env):
+        z = env * zones.per_env + k
+        local = wp.transform_point(wp.transform_inverse(zones.frame[z]), x)
+        h = zones.half[z]
         if wp.abs(local[0]) <= h[0] + r and wp.abs(local[1]) <= h[1] + r and wp.abs(local[2]) <= h[2] + r:
-            quiet_steps[i] = 1
+            sleep.quiet_steps[i] = 1
             return False
     return True
 
@@ -488,50 +607,33 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
 
     @wp.kernel
     def soil_forces_kernel(
-        pos: wp.array(dtype=wp.vec3),
-        vel: wp.array(dtype=wp.vec3),
-        omega: wp.array(dtype=wp.vec3),
-        radius: wp.array(dtype=float),
-        inv_mass: wp.array(dtype=float),
-        nbr_index: wp.array2d(dtype=wp.int32),
-        nbr_count: wp.array(dtype=wp.int32),
-        nbr_tspring: wp.array2d(dtype=wp.vec3),
-        nbr_rspring: wp.array2d(dtype=wp.vec3),
-        nbr_active: wp.array(dtype=wp.int32),
-        wall_tspring: wp.array2d(dtype=wp.vec3),
-        wall_rspring: wp.array2d(dtype=wp.vec3),
-        wall_active: wp.array(dtype=wp.int32),
+        grains: Grains,
+        lists: ContactLists,
         soil_soil: ContactMaterial,
         soil_ground: ContactMaterial,
         soil_wall: ContactMaterial,
-        particles_per_env: int,
         friction_scale: wp.array(dtype=float),
         cohesion_scale: wp.array(dtype=float),
-        x_min: float,
-        x_max: float,
-        y_half: float,
-        z_bottom: float,
+        box: BedBox,
         gravity: wp.vec3,
         drag: float,
         dt: float,
-        force: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        damp_lin: wp.array(dtype=float),
-        damp_ang: wp.array(dtype=float),
-        awake_ids: wp.array(dtype=wp.int32),
-        awake_count: wp.array(dtype=wp.int32),
+        dashpots: ImplicitDashpots,
+        sleep: SleepState,
     ):
+        """Gravity, drag (1/s) and every contact of grain i (its list, the bed box) into its force and torque, over
+        the time step ``dt`` (s); ``friction_scale`` / ``cohesion_scale``: per-env multipliers of soil_soil's."""
         i = wp.tid()
         if wp.static(awake_list):
-            if i >= awake_count[0]:
+            if i >= sleep.awake_count[0]:
                 return
-            i = awake_ids[i]
-        xi = pos[i]
-        ri = radius[i]
-        env = i // particles_per_env
-        vi = vel[i]
-        wi = omega[i]
-        inv_mi = inv_mass[i]
+            i = sleep.awake_ids[i]
+        xi = grains.pos[i]
+        ri = grains.radius[i]
+        env = i // grains.particles_per_env
+        vi = grains.vel[i]
+        wi = grains.omega[i]
+        inv_mi = grains.inv_mass[i]
         mi = 1.0 / inv_mi
         # per-env soil-soil friction and cohesion (domain randomisation; 1.0 = the material as configured)
         soil_soil_env = scaled_material(soil_soil, friction_scale[env], cohesion_scale[env])
@@ -539,56 +641,57 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
         t = wp.vec3(0.0)
         d_lin = float(0.0)
         d_ang = float(0.0)
-        # bit s of nbr_active: slot s may hold non-zero history; clear = its history IS zero, so a slot out of
+        # bit s of lists.active: slot s may hold non-zero history; clear = its history IS zero, so a slot out of
         # contact costs no history traffic (no reads, no zero writes: most list slots are skin, not contacts)
-        active = nbr_active[i]
+        active = lists.active[i]
         now_active = int(0)
 
-        for s in range(nbr_count[i]):
-            j = nbr_index[s, i]
-            d = xi - pos[j]
+        for s in range(lists.count[i]):
+            j = lists.index[s, i]
+            d = xi - grains.pos[j]
             dist = wp.length(d)
-            rj = radius[j]
+            rj = grains.radius[j]
             overlap = ri + rj - dist
             was_active = (active >> s) & 1
             if dist <= 0.0 or overlap <= -soil_soil.cohesion_gap:
-                retire_history(was_active, nbr_tspring, nbr_rspring, s, i)
+                retire_history(was_active, lists.tspring, lists.rspring, s, i)
                 continue
-            t_spring, r_spring = active_history(was_active, nbr_tspring, nbr_rspring, s, i)
+            t_spring, r_spring = active_history(was_active, lists.tspring, lists.rspring, s, i)
             n = d / dist  # pushes i away from j
             arm_i = ri - 0.5 * overlap
             arm_j = rj - 0.5 * overlap
-            wj = omega[j]
-            v_rel = (vi + wp.cross(wi, -arm_i * n)) - (vel[j] + wp.cross(wj, arm_j * n))
-            m_eff = 1.0 / (inv_mi + inv_mass[j])
+            wj = grains.omega[j]
+            v_rel = (vi + wp.cross(wi, -arm_i * n)) - (grains.vel[j] + wp.cross(wj, arm_j * n))
+            inv_mj = grains.inv_mass[j]
+            m_eff = 1.0 / (inv_mi + inv_mj)
             r_eff = ri * rj / (ri + rj)
             mat_c = soil_soil_env
             if wp.static(implicit):
-                mat_c, rates = implicit_contact(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mass[j]), dt,
-                                                overlap, arm_i, r_eff)
+                mat_c, rates = implicit_contact(soil_soil_env, m_eff, implicit_beta(inv_mi, inv_mj), dt, overlap,
+                                                arm_i, r_eff)
                 d_lin += rates[0]
                 d_ang += rates[1]
             cw = sphere_contact_wrench(mat_c, n, overlap, arm_i, v_rel, wi - wj, r_eff, m_eff, t_spring, r_spring, dt)
             f += cw.force
             t += cw.torque
-            nbr_tspring[s, i] = cw.tangential_spring
-            nbr_rspring[s, i] = cw.rolling_spring
+            lists.tspring[s, i] = cw.tangential_spring
+            lists.rspring[s, i] = cw.rolling_spring
             now_active = now_active | (1 << s)
-        nbr_active[i] = now_active
+        lists.active[i] = now_active
 
-        # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i); wall_active as nbr_active
-        walls_was = wall_active[i]
+        # bottom and side walls (fixed planes, infinitely heavy: m_eff = m_i); wall_active as active
+        walls_was = lists.wall_active[i]
         walls_now = int(0)
         for k in range(NUM_WALLS):
-            n, dist = bed_plane(xi, k, x_min, x_max, y_half, z_bottom)
+            n, dist = bed_plane(box, xi, k)
             mat = soil_ground
             if k > 0:
                 mat = soil_wall
             was_active = (walls_was >> k) & 1
             if ri - dist <= -mat.cohesion_gap:
-                retire_history(was_active, wall_tspring, wall_rspring, k, i)
+                retire_history(was_active, lists.wall_tspring, lists.wall_rspring, k, i)
                 continue
-            t_spring, r_spring = active_history(was_active, wall_tspring, wall_rspring, k, i)
+            t_spring, r_spring = active_history(was_active, lists.wall_tspring, lists.wall_rspring, k, i)
             if wp.static(implicit):
                 mat, rates = implicit_contact(mat, mi, 2.0, dt, ri - dist, dist, ri)
                 d_lin += rates[0]
@@ -596,16 +699,16 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
             cw = plane_contact_wrench(mat, n, dist, ri, vi, wi, mi, t_spring, r_spring, dt)
             f += cw.force
             t += cw.torque
-            wall_tspring[k, i] = cw.tangential_spring
-            wall_rspring[k, i] = cw.rolling_spring
+            lists.wall_tspring[k, i] = cw.tangential_spring
+            lists.wall_rspring[k, i] = cw.rolling_spring
             walls_now = walls_now | (1 << k)
-        wall_active[i] = walls_now
+        lists.wall_active[i] = walls_now
 
-        force[i] = f
-        torque[i] = t
+        grains.force[i] = f
+        grains.torque[i] = t
         if wp.static(implicit):
-            damp_lin[i] = d_lin
-            damp_ang[i] = d_ang
+            dashpots.damp_lin[i] = d_lin
+            dashpots.damp_ang[i] = d_ang
 
     return soil_forces_kernel
 
@@ -615,78 +718,67 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
 SOIL_FORCES_KERNELS = {(m, a): _soil_forces_kernel(bool(m), bool(a)) for m in (0, 1) for a in (0, 1)}
 
 
-# bits of a grain's body-contact history flags (World.hist_soil_active; the world's bodies: bucket, rock). A set bit:
+# bits of a grain's body-contact history flags (BodyHistories.active; the world's bodies: bucket, rock). A set bit:
 # that history may be non-zero (clear = it is zero). sleep_flag_kernel retires them for a grain that sleeps on.
 BODY_HIST_BUCKET = wp.constant(1)
 BODY_HIST_ROCK = wp.constant(2)
 
 
 @wp.func
-def retire_body_histories(i: int, active: wp.array(dtype=wp.int32), bucket_t: wp.array(dtype=wp.vec3),
-                          bucket_r: wp.array(dtype=wp.vec3), rock_t: wp.array(dtype=wp.vec3),
-                          rock_r: wp.array(dtype=wp.vec3)):
-    """Grain i is out of both bodies' reach: zero the bucket and rock contact histories its BODY_HIST_* bits in
-    ``active`` still flag, and clear the bits (no traffic when none is set)."""
-    bits = active[i]
+def retire_body_histories(hist: BodyHistories, i: int):
+    """Grain i is out of both bodies' reach: zero the bucket and rock contact histories its BODY_HIST_* bits still
+    flag, and clear the bits (no traffic when none is set)."""
+    bits = hist.active[i]
     if bits != 0:
-        retire_history(bits & BODY_HIST_BUCKET, bucket_t, bucket_r, i)
-        retire_history(bits & BODY_HIST_ROCK, rock_t, rock_r, i)
-        active[i] = 0
+        retire_history(bits & BODY_HIST_BUCKET, hist.bucket_t, hist.bucket_r, i)
+        retire_history(bits & BODY_HIST_ROCK, hist.rock_t, hist.rock_r, i)
+        hist.active[i] = 0
 
 
 @wp.kernel
-def sleep_flag_kernel(pos: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), particles_per_env: int,
-                      sleep_after: int, quiet_steps: wp.array(dtype=wp.int32), wake_frame: wp.array(dtype=wp.transform),
-                      wake_half: wp.array(dtype=wp.vec3), zones_per_env: int,
-                      body_hist_active: wp.array(dtype=wp.int32), bucket_hist_t: wp.array(dtype=wp.vec3),
-                      bucket_hist_r: wp.array(dtype=wp.vec3), rock_hist_t: wp.array(dtype=wp.vec3),
-                      rock_hist_r: wp.array(dtype=wp.vec3), awake_flag: wp.array(dtype=wp.int32)):
+def sleep_flag_kernel(grains: Grains, sleep: SleepState, zones: WakeZones, body_hist: BodyHistories):
     """sim.sleep, first of the partition's three steps (flag, scan, scatter; SoilDEM.compute_forces), one
     thread per grain, after wake_neighbours_kernel: each sleeping grain makes its :func:`sleep_check`;
     ``awake_flag[i]`` = 1 if grain i is awake for this substep, else 0. A grain that sleeps on has its body-contact
     histories retired (it is out of every wake zone, so out of both bodies' reach: it wakes with none;
-    ``body_hist_active`` as set_body_histories gave it, a single 0 = none registered)."""
+    ``body_hist`` as set_body_histories gave it, arrays of one entry = none registered)."""
     i = wp.tid()
     awake = int(1)
-    if quiet_steps[i] >= sleep_after:
-        if sleep_check(pos[i], radius[i], i // particles_per_env, sleep_after, quiet_steps, i, wake_frame, wake_half,
-                       zones_per_env):
+    if sleep.quiet_steps[i] >= sleep.after:
+        if sleep_check(sleep, zones, i, grains.pos[i], grains.radius[i], i // grains.particles_per_env):
             awake = 0
-            if body_hist_active.shape[0] == awake_flag.shape[0]:
-                retire_body_histories(i, body_hist_active, bucket_hist_t, bucket_hist_r, rock_hist_t, rock_hist_r)
-    awake_flag[i] = awake
+            if body_hist.active.shape[0] == sleep.awake_flag.shape[0]:
+                retire_body_histories(body_hist, i)
+    sleep.awake_flag[i] = awake
 
 
 @wp.kernel
-def awake_scatter_kernel(awake_flag: wp.array(dtype=wp.int32), awake_rank: wp.array(dtype=wp.int32),
-                         awake_ids: wp.array(dtype=wp.int32), awake_count: wp.array(dtype=wp.int32)):
+def awake_scatter_kernel(sleep: SleepState):
     """Last step of the partition, one thread per grain: ``awake_rank`` is the exclusive scan of ``awake_flag``
     (wp.utils.array_scan), so awake grain i goes to ``awake_ids[awake_rank[i]]``: the list of the awake grains in
     index order (Z order: a warp of the force kernel gathers from one or two runs of neighbours), whichever thread
     writes it. ``awake_count`` = [awake, asleep]."""
     i = wp.tid()
-    if awake_flag[i] != 0:
-        awake_ids[awake_rank[i]] = i
-    n = awake_flag.shape[0]
+    if sleep.awake_flag[i] != 0:
+        sleep.awake_ids[sleep.awake_rank[i]] = i
+    n = sleep.awake_flag.shape[0]
     if i == n - 1:
-        total = awake_rank[i] + awake_flag[i]
-        awake_count[0] = total
-        awake_count[1] = n - total
+        total = sleep.awake_rank[i] + sleep.awake_flag[i]
+        sleep.awake_count[0] = total
+        sleep.awake_count[1] = n - total
 
 
 @wp.func
-def velocity_update(i: int, vel: wp.array(dtype=wp.vec3), omega: wp.array(dtype=wp.vec3),
-                    force: wp.array(dtype=wp.vec3), torque: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
-                    inv_inertia: wp.array(dtype=float), implicit: int, damp_lin: wp.array(dtype=float),
-                    damp_ang: wp.array(dtype=float), dt: float):
-    """Particle i's new (v, omega) from its force and torque: semi-implicit Euler, v += h F / m; with ``implicit``
-    (sim.contact_damping: implicit) the linearly implicit dashpots v += h F / (m + h D), D the diagonal damping
-    Jacobian of its contacts (rockrl.sim.contact.dashpot_rates; ``damp_*`` are only read then), same for omega."""
-    v = vel[i] + force[i] * (inv_mass[i] * dt)
-    w = omega[i] + torque[i] * (inv_inertia[i] * dt)  # spheres: isotropic inertia, no gyroscopic term
-    if implicit != 0:
-        v = vel[i] + force[i] * (dt / (1.0 / inv_mass[i] + dt * damp_lin[i]))
-        w = omega[i] + torque[i] * (dt / (1.0 / inv_inertia[i] + dt * damp_ang[i]))
+def velocity_update(grains: Grains, dashpots: ImplicitDashpots, i: int, dt: float):
+    """Particle i's new (v, omega) from its force and torque over ``dt`` (s): semi-implicit Euler, v += h F / m; with
+    ``dashpots.enabled`` (sim.contact_damping: implicit) the linearly implicit dashpots v += h F / (m + h D), D the
+    diagonal damping Jacobian of its contacts (rockrl.sim.contact.dashpot_rates; ``damp_*`` are only read then), same
+    for omega."""
+    v = grains.vel[i] + grains.force[i] * (grains.inv_mass[i] * dt)
+    w = grains.omega[i] + grains.torque[i] * (grains.inv_inertia[i] * dt)  # spheres: isotropic, no gyroscopic term
+    if dashpots.enabled != 0:
+        v = grains.vel[i] + grains.force[i] * (dt / (1.0 / grains.inv_mass[i] + dt * dashpots.damp_lin[i]))
+        w = grains.omega[i] + grains.torque[i] * (dt / (1.0 / grains.inv_inertia[i] + dt * dashpots.damp_ang[i]))
     return v, w
 
 
@@ -696,93 +788,68 @@ def _integrate_kernel(awake_list: bool):
     thread i integrates grain i."""
 
     @wp.kernel
-    def integrate_kernel(
-        pos: wp.array(dtype=wp.vec3),
-        vel: wp.array(dtype=wp.vec3),
-        omega: wp.array(dtype=wp.vec3),
-        radius: wp.array(dtype=float),
-        inv_mass: wp.array(dtype=float),
-        inv_inertia: wp.array(dtype=float),
-        force: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        pos_at_rebuild: wp.array(dtype=wp.vec3),
-        particles_per_env: int,
-        half_skin: float,
-        x_min: float,
-        x_max: float,
-        y_half: float,
-        z_bottom: float,
-        dt: float,
-        out_of_bed_count: wp.array(dtype=wp.int32),
-        skin_violation_count: wp.array(dtype=wp.int32),
-        implicit: int,
-        damp_lin: wp.array(dtype=float),
-        damp_ang: wp.array(dtype=float),
-        rebuild_trigger: float,
-        rebuild_due: wp.array(dtype=wp.int32),
-        sleep_after: int,
-        sleep_speed: float,
-        quiet_steps: wp.array(dtype=wp.int32),
-        awake_ids: wp.array(dtype=wp.int32),
-        awake_count: wp.array(dtype=wp.int32),
-    ):
+    def integrate_kernel(grains: Grains, box: BedBox, dashpots: ImplicitDashpots, rebuild: RebuildState,
+                         sleep: SleepState, counters: HealthCounters, dt: float):
+        """One step ``dt`` (s) of grain i; a grain put back in the bed box is counted, a force taken beyond
+        rebuild.half_skin of its list's reference too, and an env where a grain moved more than rebuild.trigger from
+        its reference is due for a rebuild."""
         i = wp.tid()
         if wp.static(awake_list):
-            if i >= awake_count[0]:
+            if i >= sleep.awake_count[0]:
                 return
-            i = awake_ids[i]
-        env = i // particles_per_env
-        if sleep_after > 0:
-            if quiet_steps[i] >= sleep_after:
+            i = sleep.awake_ids[i]
+        env = i // grains.particles_per_env
+        if sleep.after > 0:
+            if sleep.quiet_steps[i] >= sleep.after:
                 return  # asleep (and not woken by the force kernel): at rest, v = omega = 0, nothing to integrate
-        v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
-        x_used = pos[i]  # where the forces of this substep saw grain i
-        if wp.length(x_used - pos_at_rebuild[i]) > half_skin:
-            wp.atomic_add(skin_violation_count, env, 1)  # those forces used a list that may have missed a pair
+        v, w = velocity_update(grains, dashpots, i, dt)
+        x_used = grains.pos[i]  # where the forces of this substep saw grain i
+        if wp.length(x_used - rebuild.pos_at_rebuild[i]) > rebuild.half_skin:
+            wp.atomic_add(counters.skin_violation, env, 1)  # those forces used a list that may have missed a pair
         x = x_used + v * dt
         # keep the particle in the bed: a centre beyond a wall/bottom means it tunnelled; put it back
-        r = radius[i]
+        r = grains.radius[i]
         out = int(0)
-        if x[0] < x_min:
-            x = wp.vec3(x_min + r, x[1], x[2])
+        if x[0] < box.x_min:
+            x = wp.vec3(box.x_min + r, x[1], x[2])
             v = wp.vec3(wp.max(v[0], 0.0), v[1], v[2])
             out = 1
-        if x[0] > x_max:
-            x = wp.vec3(x_max - r, x[1], x[2])
+        if x[0] > box.x_max:
+            x = wp.vec3(box.x_max - r, x[1], x[2])
             v = wp.vec3(wp.min(v[0], 0.0), v[1], v[2])
             out = 1
-        if x[1] < -y_half:
-            x = wp.vec3(x[0], -y_half + r, x[2])
+        if x[1] < -box.y_half:
+            x = wp.vec3(x[0], -box.y_half + r, x[2])
             v = wp.vec3(v[0], wp.max(v[1], 0.0), v[2])
             out = 1
-        if x[1] > y_half:
-            x = wp.vec3(x[0], y_half - r, x[2])
+        if x[1] > box.y_half:
+            x = wp.vec3(x[0], box.y_half - r, x[2])
             v = wp.vec3(v[0], wp.min(v[1], 0.0), v[2])
             out = 1
-        if x[2] < z_bottom:
-            x = wp.vec3(x[0], x[1], z_bottom + r)
+        if x[2] < box.z_bottom:
+            x = wp.vec3(x[0], x[1], box.z_bottom + r)
             v = wp.vec3(v[0], v[1], wp.max(v[2], 0.0))
             out = 1
         if out != 0:
-            wp.atomic_add(out_of_bed_count, env, 1)
-        if wp.length(x - pos_at_rebuild[i]) > rebuild_trigger:
-            rebuild_due[env] = REBUILD_DUE  # this env's lists are rebuilt at the next check
-        if sleep_after > 0:
-            # quiet_steps: consecutive substeps below sleep_speed (0 = moving, which wakes sleeping neighbours);
-            # at sleep_after the grain falls asleep at rest (its residual < sleep_speed is dropped) and its force is
+            wp.atomic_add(counters.out_of_bed, env, 1)
+        if wp.length(x - rebuild.pos_at_rebuild[i]) > rebuild.trigger:
+            rebuild.due[env] = REBUILD_DUE  # this env's lists are rebuilt at the next check
+        if sleep.after > 0:
+            # quiet_steps: consecutive substeps below sleep.speed (0 = moving, which wakes sleeping neighbours);
+            # at sleep.after the grain falls asleep at rest (its residual < sleep.speed is dropped) and its force is
             # zeroed once, here, after its last use: no kernel reads a sleeper's force, which stays 0 until it wakes
             q = int(0)
-            if wp.max(wp.length(v), wp.length(w) * r) < sleep_speed:
-                q = wp.min(quiet_steps[i] + 1, sleep_after)
-            if q >= sleep_after:
+            if wp.max(wp.length(v), wp.length(w) * r) < sleep.speed:
+                q = wp.min(sleep.quiet_steps[i] + 1, sleep.after)
+            if q >= sleep.after:
                 v = wp.vec3(0.0)
                 w = wp.vec3(0.0)
-                force[i] = wp.vec3(0.0)
-                torque[i] = wp.vec3(0.0)
-            quiet_steps[i] = q
-        vel[i] = v
-        omega[i] = w
-        pos[i] = x
+                grains.force[i] = wp.vec3(0.0)
+                grains.torque[i] = wp.vec3(0.0)
+            sleep.quiet_steps[i] = q
+        grains.vel[i] = v
+        grains.omega[i] = w
+        grains.pos[i] = x
 
     return integrate_kernel
 
@@ -794,14 +861,14 @@ INTEGRATE_KERNELS = {a: _integrate_kernel(bool(a)) for a in (0, 1)}  # keyed by 
 # guards, resets
 # --------------------------------------------------------------------------------------------------
 @wp.kernel
-def particle_health_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3),
-                           omega: wp.array(dtype=wp.vec3), particles_per_env: int, runaway_speed: float,
-                           flags: wp.array(dtype=wp.int32)):
+def particle_health_kernel(grains: Grains, runaway_speed: float, flags: wp.array(dtype=wp.int32)):
+    """Per grain: HEALTH_NONFINITE for a NaN/inf in its state, else HEALTH_RUNAWAY above ``runaway_speed`` (m/s),
+    OR-ed into its env's ``flags``."""
     i = wp.tid()
-    env = i // particles_per_env
-    p = pos[i]
-    v = vel[i]
-    w = omega[i]
+    env = i // grains.particles_per_env
+    p = grains.pos[i]
+    v = grains.vel[i]
+    w = grains.omega[i]
     if not (wp.isfinite(p) and wp.isfinite(v) and wp.isfinite(w)):
         wp.atomic_or(flags, env, HEALTH_NONFINITE)
     elif wp.length(v) > runaway_speed:
@@ -809,15 +876,15 @@ def particle_health_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.
 
 
 @wp.kernel
-def env_health_kernel(out_of_bed_count: wp.array(dtype=wp.int32), overflow_count: wp.array(dtype=wp.int32),
-                      skin_violation_count: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+def env_health_kernel(counters: HealthCounters, flags: wp.array(dtype=wp.int32)):
+    """Per env: the bits of its non-zero counters, OR-ed into ``flags``."""
     e = wp.tid()
     f = flags[e]
-    if out_of_bed_count[e] > 0:
+    if counters.out_of_bed[e] > 0:
         f = f | HEALTH_OUT_OF_BED
-    if overflow_count[e] > 0:
+    if counters.overflow[e] > 0:
         f = f | HEALTH_NEIGHBOR_OVERFLOW
-    if skin_violation_count[e] > 0:
+    if counters.skin_violation[e] > 0:
         f = f | HEALTH_SKIN_VIOLATION
     flags[e] = f
 
@@ -837,55 +904,46 @@ def restore_particles_kernel(
     bank_vel: wp.array(dtype=wp.vec3),
     bank_omega: wp.array(dtype=wp.vec3),
     bank_radius: wp.array(dtype=float),
-    particles_per_env: int,
     particle_density: float,
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    omega: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    inv_inertia: wp.array(dtype=float),
-    nbr_count: wp.array(dtype=wp.int32),
-    nbr_active: wp.array(dtype=wp.int32),
-    wall_tspring: wp.array2d(dtype=wp.vec3),
-    wall_rspring: wp.array2d(dtype=wp.vec3),
-    wall_active: wp.array(dtype=wp.int32),
-    quiet_steps: wp.array(dtype=wp.int32),
+    grains: Grains,
+    lists: ContactLists,
+    sleep: SleepState,
 ):
+    """Every grain of an env with ``env_mask`` set from bed ``bank_index[env]`` of the bank (``bank_size`` beds of
+    the same grain count), its mass properties from ``particle_density`` (kg/m^3); its histories cleared."""
     i = wp.tid()
-    env = i // particles_per_env
+    P = grains.particles_per_env
+    env = i // P
     if env_mask[env] == 0:
         return
     b = wp.clamp(bank_index[env], 0, bank_size - 1)
-    src = b * particles_per_env + i % particles_per_env
+    src = b * P + i % P
     r = bank_radius[src]
-    pos[i] = bank_pos[src]
-    vel[i] = bank_vel[src]
-    omega[i] = bank_omega[src]
-    radius[i] = r
+    grains.pos[i] = bank_pos[src]
+    grains.vel[i] = bank_vel[src]
+    grains.omega[i] = bank_omega[src]
+    grains.radius[i] = r
     m = particle_density * 4.0 / 3.0 * wp.pi * r * r * r
-    inv_mass[i] = 1.0 / m
-    inv_inertia[i] = 1.0 / (0.4 * m * r * r)
-    nbr_count[i] = 0  # no history survives a reset
-    nbr_active[i] = 0
+    grains.inv_mass[i] = 1.0 / m
+    grains.inv_inertia[i] = 1.0 / (0.4 * m * r * r)
+    lists.count[i] = 0  # no history survives a reset
+    lists.active[i] = 0
     for k in range(NUM_WALLS):
-        wall_tspring[k, i] = wp.vec3(0.0)
-        wall_rspring[k, i] = wp.vec3(0.0)
-    wall_active[i] = 0
-    quiet_steps[i] = 0  # awake: a new bed sleeps again only once it has been quiet for sleep_after substeps
+        lists.wall_tspring[k, i] = wp.vec3(0.0)
+        lists.wall_rspring[k, i] = wp.vec3(0.0)
+    lists.wall_active[i] = 0
+    sleep.quiet_steps[i] = 0  # awake: a new bed sleeps again only once it has been quiet for sleep.after substeps
 
 
 @wp.kernel
-def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), out_of_bed_count: wp.array(dtype=wp.int32),
-                              overflow_count: wp.array(dtype=wp.int32),
-                              skin_violation_count: wp.array(dtype=wp.int32), rebuild_due: wp.array(dtype=wp.int32)):
+def clear_env_counters_kernel(env_mask: wp.array(dtype=wp.int32), counters: HealthCounters, rebuild: RebuildState):
     """A restored env: its health counters to 0, and its grid and lists due."""
     e = wp.tid()
     if env_mask[e] != 0:
-        out_of_bed_count[e] = 0
-        overflow_count[e] = 0
-        skin_violation_count[e] = 0
-        rebuild_due[e] = REBUILD_ALL
+        counters.out_of_bed[e] = 0
+        counters.overflow[e] = 0
+        counters.skin_violation[e] = 0
+        rebuild.due[e] = REBUILD_ALL
 
 
 # --------------------------------------------------------------------------------------------------
@@ -917,6 +975,11 @@ class SoilDEM:
     ``rebuild_due`` flags (num_envs,).
     Per-env float32 (num_envs,) ``friction_scale``, ``cohesion_scale`` (-): multipliers of the soil-soil
     Coulomb friction and cohesion force, 1.0 by default (domain randomisation writes them on reset).
+
+    Kernel arguments (the structs above, built at construction over these arrays; their scalars are fixed then):
+    ``grains``, ``lists``, ``box``, ``grid``, ``rebuild_state``, ``sleep``, ``dashpots``, ``counters``, and
+    ``wake_zones`` / ``body_hist`` (set_wake_zones, set_body_histories). The contact materials, ``gravity``, ``drag``
+    and ``dt`` are read at each launch.
     """
 
     def __init__(self, num_envs: int, particles_per_env: int, material, bed_cfg, sim_cfg=None,
@@ -1031,7 +1094,6 @@ class SoilDEM:
         self.skin_violation_count = wp.zeros(e, dtype=wp.int32, device=d)
         self._health = wp.zeros(e, dtype=wp.int32, device=d)
         self._mask_int = wp.zeros(e, dtype=wp.int32, device=d)
-        self._all_envs = wp.ones(e, dtype=wp.int32, device=d)
         self.rebuild_due = wp.zeros(e, dtype=wp.int32, device=d)  # env flagged by integrate (REBUILD_DUE, REBUILD_ALL)
         # per-env multipliers of the soil-soil Coulomb friction and cohesion force (domain randomisation,
         # rockrl.task.randomization); 1.0 = the material as configured, bitwise
@@ -1075,11 +1137,41 @@ class SoilDEM:
         self.awake_flag = wp.zeros(n_list, dtype=wp.int32, device=d)  # per grain, 1 = awake this substep
         self.awake_rank = wp.zeros(n_list, dtype=wp.int32, device=d)  # its exclusive scan
         v0 = wp.zeros(1, dtype=wp.vec3, device=d)
-        self._body_hist = (wp.zeros(1, dtype=wp.int32, device=d), v0, v0, v0, v0)  # none: set_body_histories
-        self.zones_per_env = 0
-        self.wake_frame = wp.zeros(1, dtype=wp.transform, device=d)  # (num_envs * zones_per_env,): box pose, m
-        self.wake_half = wp.zeros(1, dtype=wp.vec3, device=d)  # its half extents, m
+        self.body_hist = make_struct(BodyHistories, active=wp.zeros(1, dtype=wp.int32, device=d), bucket_t=v0,
+                                     bucket_r=v0, rock_t=v0, rock_r=v0)  # none registered: set_body_histories
+        self._use_wake_zones(wp.zeros(1, dtype=wp.transform, device=d), wp.zeros(1, dtype=wp.vec3, device=d), 0)
         self._substep_count = 0
+        self._build_kernel_args()
+
+    def _build_kernel_args(self) -> None:
+        """The kernels' argument structs, over the arrays above (which stay in place: set_state and the resets write
+        into them) and the parameters fixed at construction."""
+        self.grains = make_struct(Grains, particles_per_env=self.particles_per_env, pos=self.pos, vel=self.vel,
+                                  omega=self.omega, radius=self.radius, inv_mass=self.inv_mass,
+                                  inv_inertia=self.inv_inertia, force=self.force, torque=self.torque)
+        self.lists = make_struct(ContactLists, max_neighbors=self.max_neighbors, index=self.nbr_index,
+                                 count=self.nbr_count, tspring=self.nbr_tspring, rspring=self.nbr_rspring,
+                                 active=self.nbr_active, wall_tspring=self.wall_tspring,
+                                 wall_rspring=self.wall_rspring, wall_active=self.wall_active)
+        self.box = make_struct(BedBox, x_min=self.x_min, x_max=self.x_max, y_half=self.y_half, z_bottom=self.z_bottom)
+        self.grid = make_struct(NeighborGrid, origin=self.grid_origin, cell_size=self.cell_size,
+                                inv_cell=1.0 / self.cell_size, nx=self.nx, ny=self.ny, nz=self.nz,
+                                cell_stride=self.cell_stride, cutoff_extra=self.cutoff_extra,
+                                max_radius=self.material.max_radius, cell_key=self._cell_key,
+                                cell_rank=self._cell_rank, cell_count=self._cell_count, cell_first=self._cell_first,
+                                cell_moved=self._cell_moved, sorted_index=self._sorted_index,
+                                sorted_sphere=self._sorted_sphere)
+        self.rebuild_state = make_struct(RebuildState, pos_at_rebuild=self.pos_at_rebuild,
+                                         list_builds=self.list_builds, due=self.rebuild_due,
+                                         generation=self._rebuild_gen, trigger=self.rebuild_trigger,
+                                         reset_distance=self.reset_distance, half_skin=0.5 * self.skin)
+        self.sleep = make_struct(SleepState, after=self.sleep_after, speed=self.sleep_speed,
+                                 quiet_steps=self.quiet_steps, awake_flag=self.awake_flag, awake_rank=self.awake_rank,
+                                 awake_ids=self.awake_ids, awake_count=self.awake_count)
+        self.dashpots = make_struct(ImplicitDashpots, enabled=self.implicit_damping, damp_lin=self.damp_lin,
+                                    damp_ang=self.damp_ang)
+        self.counters = make_struct(HealthCounters, out_of_bed=self.out_of_bed_count, overflow=self.overflow_count,
+                                    skin_violation=self.skin_violation_count)
 
     def set_wake_zones(self, frame: wp.array, half_extents: wp.array, zones_per_env: int) -> None:
         """Oriented boxes, ``zones_per_env`` per env (``frame``: wp.transform of the box centre, env-local;
@@ -1089,7 +1181,11 @@ class SoilDEM:
         n = self.num_envs * int(zones_per_env)
         require(frame.shape[0] == n and half_extents.shape[0] == n, "wake zones",
                 "need num_envs * zones_per_env entries", (frame.shape, half_extents.shape))
-        self.wake_frame, self.wake_half, self.zones_per_env = frame, half_extents, int(zones_per_env)
+        self._use_wake_zones(frame, half_extents, int(zones_per_env))
+
+    def _use_wake_zones(self, frame: wp.array, half_extents: wp.array, zones_per_env: int) -> None:
+        self.wake_frame, self.wake_half, self.zones_per_env = frame, half_extents, zones_per_env
+        self.wake_zones = make_struct(WakeZones, per_env=zones_per_env, frame=frame, half=half_extents)
 
     def set_body_histories(self, active: wp.array, bucket_t: wp.array, bucket_r: wp.array, rock_t: wp.array,
                            rock_r: wp.array) -> None:
@@ -1101,7 +1197,8 @@ class SoilDEM:
         arrays = (active, bucket_t, bucket_r, rock_t, rock_r)
         require(all(a.shape[0] == n for a in arrays), "body histories", "need one entry per grain",
                 [a.shape for a in arrays])
-        self._body_hist = arrays
+        self.body_hist = make_struct(BodyHistories, active=active, bucket_t=bucket_t, bucket_r=bucket_r,
+                                     rock_t=rock_t, rock_r=rock_r)
 
     @property
     def sleep_enabled(self) -> bool:
@@ -1130,27 +1227,17 @@ class SoilDEM:
         """Rebuild the per-env grid and Verlet lists (history carried over by neighbour index); with ``only_due``
         the grid and lists of the envs flagged in ``rebuild_due`` only (then cleared), the others keep theirs."""
         n, d, due = self.num_particles, self.device, int(only_due)
-        inv_cell = 1.0 / self.cell_size
         blocks = self.sparse_max_blocks if only_due else 0  # the threads of the envs not due leave at once
+        grains, grid, rebuild = self.grains, self.grid, self.rebuild_state
         if only_due:
             wp.launch(rebuild_generation_kernel, self.num_envs, inputs=[self.rebuild_due, self._rebuild_gen], device=d)
-        wp.launch(grid_count_kernel, n, inputs=[
-            self.pos, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz, self.cell_stride,
-            due, self.rebuild_due, self.reset_distance, self.pos_at_rebuild, self._rebuild_gen,
-            self._cell_moved, self._cell_count, self._cell_key, self._cell_rank], max_blocks=blocks, device=d)
+        wp.launch(grid_count_kernel, n, inputs=[grains, grid, due, rebuild], max_blocks=blocks, device=d)
         wp.launch_tiled(grid_offsets_kernel, dim=[self.num_envs], inputs=[
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
-        wp.launch(grid_scatter_kernel, n, inputs=[
-            self.pos_at_rebuild, self.radius, self.particles_per_env, due, self.rebuild_due, self._cell_key, self._cell_rank,
-            self._cell_first, self._sorted_index, self._sorted_sphere], max_blocks=blocks, device=d)
-        wp.launch(build_neighbors_kernel, n, inputs=[
-            self.pos_at_rebuild, self.radius, self.particles_per_env, self.grid_origin, inv_cell, self.nx, self.ny, self.nz,
-            self.cell_stride, self._cell_first, self._sorted_index, self._sorted_sphere, self.cell_size,
-            self.material.max_radius, self.cutoff_extra,
-            self.max_neighbors, self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.overflow_count, due, self.rebuild_due, self._rebuild_gen, self._cell_moved, self.list_builds],
-            max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
+        wp.launch(grid_scatter_kernel, n, inputs=[grains, grid, due, rebuild], max_blocks=blocks, device=d)
+        wp.launch(build_neighbors_kernel, n, inputs=[grains, grid, self.lists, due, rebuild, self.counters],
+                  max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
 
@@ -1170,35 +1257,24 @@ class SoilDEM:
         n, d = self.num_particles, self.device
         if self.awake_list:
             # the grains that moved wake their sleeping list neighbours
-            wp.launch(wake_neighbours_kernel, n, inputs=[self.nbr_index, self.nbr_count, self.sleep_after,
-                                                         self.quiet_steps], device=d)
+            wp.launch(wake_neighbours_kernel, n, inputs=[self.lists, self.sleep], device=d)
             # the partition: flag (with the sleep check), exclusive scan, scatter
-            h = self._body_hist
-            wp.launch(sleep_flag_kernel, n, inputs=[
-                self.pos, self.radius, self.particles_per_env, self.sleep_after, self.quiet_steps, self.wake_frame,
-                self.wake_half, self.zones_per_env, h[0], h[1], h[2], h[3], h[4], self.awake_flag], device=d)
+            wp.launch(sleep_flag_kernel, n, inputs=[self.grains, self.sleep, self.wake_zones, self.body_hist],
+                      device=d)
             # CUB's device scan; under CUDA-graph capture its scratch becomes a graph allocation
             wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
-            wp.launch(awake_scatter_kernel, n, inputs=[self.awake_flag, self.awake_rank, self.awake_ids,
-                                                        self.awake_count], device=d)
+            wp.launch(awake_scatter_kernel, n, inputs=[self.sleep], device=d)
         wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.awake_list], n, inputs=[
-            self.pos, self.vel, self.omega, self.radius, self.inv_mass,
-            self.nbr_index, self.nbr_count, self.nbr_tspring, self.nbr_rspring, self.nbr_active,
-            self.wall_tspring, self.wall_rspring, self.wall_active, self.soil_soil, self.soil_ground, self.soil_wall,
-            self.particles_per_env, self.friction_scale, self.cohesion_scale, self.x_min, self.x_max, self.y_half,
-            self.z_bottom, self.gravity, float(self.drag), self.dt, self.force, self.torque, self.damp_lin,
-            self.damp_ang, self.awake_ids, self.awake_count], max_blocks=self.awake_max_blocks, device=d)
+            self.grains, self.lists, self.soil_soil, self.soil_ground, self.soil_wall, self.friction_scale,
+            self.cohesion_scale, self.box, self.gravity, float(self.drag), self.dt, self.dashpots, self.sleep],
+            max_blocks=self.awake_max_blocks, device=d)
 
     def integrate(self) -> None:
         """Semi-implicit Euler for v, omega, x from ``force``/``torque``; bed containment; skin check. With sleep on,
         over the awake list of the last ``compute_forces``."""
         wp.launch(INTEGRATE_KERNELS[self.awake_list], self.num_particles, inputs=[
-            self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
-            self.force, self.torque, self.pos_at_rebuild, self.particles_per_env, 0.5 * self.skin,
-            self.x_min, self.x_max, self.y_half, self.z_bottom, self.dt,
-            self.out_of_bed_count, self.skin_violation_count, self.implicit_damping, self.damp_lin, self.damp_ang,
-            self.rebuild_trigger, self.rebuild_due, self.sleep_after, self.sleep_speed, self.quiet_steps,
-            self.awake_ids, self.awake_count], max_blocks=self.awake_max_blocks, device=self.device)
+            self.grains, self.box, self.dashpots, self.rebuild_state, self.sleep, self.counters, self.dt],
+            max_blocks=self.awake_max_blocks, device=self.device)
 
     def substep(self) -> None:
         """Soil-only substep: the scheduled rebuild (``rebuild_if_scheduled``), forces, integrate.
@@ -1280,24 +1356,17 @@ class SoilDEM:
         mask = self._as_int_mask(env_mask)
         wp.launch(restore_particles_kernel, self.num_particles, inputs=[
             mask, bank_index, bank.size, bank.pos_wp, bank.vel_wp, bank.omega_wp, bank.radius_wp,
-            self.particles_per_env, float(self.material.particle_density),
-            self.pos, self.vel, self.omega, self.radius, self.inv_mass, self.inv_inertia,
-            self.nbr_count, self.nbr_active, self.wall_tspring, self.wall_rspring, self.wall_active,
-            self.quiet_steps], device=self.device)
-        wp.launch(clear_env_counters_kernel, self.num_envs, inputs=[
-            mask, self.out_of_bed_count, self.overflow_count, self.skin_violation_count, self.rebuild_due],
-            device=self.device)
+            float(self.material.particle_density), self.grains, self.lists, self.sleep], device=self.device)
+        wp.launch(clear_env_counters_kernel, self.num_envs, inputs=[mask, self.counters, self.rebuild_state],
+                  device=self.device)
         self.rebuild_neighbors(only_due=True)
 
     def health(self) -> wp.array:
         """Per-env int32 bit flags (HEALTH_*), evaluated now; counters accumulate since the last reset."""
         self._health.zero_()
-        wp.launch(particle_health_kernel, self.num_particles, inputs=[
-            self.pos, self.vel, self.omega, self.particles_per_env, RUNAWAY_SPEED, self._health],
-            device=self.device)
-        wp.launch(env_health_kernel, self.num_envs, inputs=[
-            self.out_of_bed_count, self.overflow_count, self.skin_violation_count, self._health],
-            device=self.device)
+        wp.launch(particle_health_kernel, self.num_particles, inputs=[self.grains, RUNAWAY_SPEED, self._health],
+                  device=self.device)
+        wp.launch(env_health_kernel, self.num_envs, inputs=[self.counters, self._health], device=self.device)
         return self._health
 
     # diagnostics (host side, not for the hot path) ------------------------------------------------

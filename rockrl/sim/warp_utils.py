@@ -72,3 +72,17 @@ def resolve_device(device: str = "auto") -> str:
 def cuda_available() -> bool:
     init_warp()
     return wp.get_cuda_device_count() > 0
+
+
+def make_struct(struct, **fields):
+    """An instance of the ``wp.struct`` ``struct`` with each of its fields given by keyword: a kernel argument built
+    once from arrays that stay in place. A field left out (a null array in the kernel) or one the struct does not
+    have is a TypeError here."""
+    names = set(struct.vars)
+    if set(fields) != names:
+        raise TypeError(f"{getattr(struct, 'key', struct)}: fields missing {sorted(names - set(fields))}, "
+                        f"unknown {sorted(set(fields) - names)}")
+    out = struct()
+    for name, value in fields.items():
+        setattr(out, name, value)
+    return out

@@ -52,9 +52,10 @@ from rockrl.sim.contact import (
     sphere_contact_wrench,
 )
 from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, HEALTH_NEIGHBOR_OVERFLOW, HEALTH_NONFINITE,
-                             HEALTH_OUT_OF_BED, HEALTH_RUNAWAY, HEALTH_SKIN_VIOLATION, NUM_WALLS, active_history,
-                             bed_plane, retire_body_histories, retire_history)
-from rockrl.sim.warp_utils import compile_notice, init_warp, resolve_device
+                             HEALTH_OUT_OF_BED, HEALTH_RUNAWAY, HEALTH_SKIN_VIOLATION, NUM_WALLS, BedBox, BodyHistories,
+                             ContactLists, Grains, ImplicitDashpots, SleepState, WakeZones, active_history, bed_plane,
+                             retire_body_histories, retire_history)
+from rockrl.sim.warp_utils import compile_notice, init_warp, make_struct, resolve_device
 
 GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
 NUM_PLANES = NUM_WALLS  # rock contact slots per sphere: the bed box planes (rockrl.sim.dem.bed_plane)
@@ -279,72 +280,178 @@ def make_bucket_shape(mesh: wp.Mesh, bucket, device) -> BucketShape:
 
 
 # --------------------------------------------------------------------------------------------------
+# kernel arguments (World builds one of each over its arrays, which stay in place)
+# --------------------------------------------------------------------------------------------------
+@wp.struct
+class MachineState:
+    """Per env, the machine (exc.ExcavatorModel's linkage on its track springs) over a control step: cylinder
+    strokes ``q`` (m, at the step's end), ``q_start`` (at its start), ``q_cur`` (this substep); ``q_speed`` the
+    step's mean executed speed and ``cylinder_speed`` this substep's (m/s); ``cylinder_force_kN`` the step's mean load
+    (capped at the relief limits); the body's heave, pitch, roll ``base_u`` (m, rad, rad; absolute) and their rates
+    ``base_u_dot``, ``pitch_roll`` (rad, from the reference tilt) and ``base_heave`` (m); the sums of the substeps'
+    bucket load ``bucket_force_sum`` (N) / ``bucket_moment_sum`` (N m); and the observed ``bucket_wrench_mean``
+    (base frame), ``bucket_centre_base`` and ``rock_pos_base`` (m, base frame)."""
+
+    q: wp.array(dtype=wp.vec3)
+    q_start: wp.array(dtype=wp.vec3)
+    q_cur: wp.array(dtype=wp.vec3)
+    q_speed: wp.array(dtype=wp.vec3)
+    cylinder_speed: wp.array(dtype=wp.vec3)
+    cylinder_force_kN: wp.array(dtype=wp.vec3)
+    base_u: wp.array(dtype=wp.vec3)
+    base_u_dot: wp.array(dtype=wp.vec3)
+    pitch_roll: wp.array(dtype=wp.vec2)
+    base_heave: wp.array(dtype=float)
+    bucket_force_sum: wp.array(dtype=wp.vec3)
+    bucket_moment_sum: wp.array(dtype=wp.vec3)
+    bucket_wrench_mean: wp.array(dtype=wp.spatial_vector)
+    bucket_centre_base: wp.array(dtype=wp.vec3)
+    rock_pos_base: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class BucketMotion:
+    """Per env, the bucket at this substep, world frame: ``xform`` its pose (translation at the pin), ``lin_vel`` the
+    pin's velocity (m/s) and ``ang_vel`` (rad/s), by finite difference over the substep."""
+
+    xform: wp.array(dtype=wp.transform)
+    lin_vel: wp.array(dtype=wp.vec3)
+    ang_vel: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class BucketLoad:
+    """Per env, the contacts' load on the bucket in a substep, world frame: ``force`` (N) and ``moment`` about the pin
+    (N m), and ``load_rate`` (N s/m per cylinder, spring part then dashpot part: the load's response to each
+    cylinder's speed) through ``cylinder_twist`` (3 per env: the bucket's twist per unit speed of each cylinder,
+    about the pin). bucket_kinematics reads and clears force, moment and load_rate."""
+
+    force: wp.array(dtype=wp.vec3)
+    moment: wp.array(dtype=wp.vec3)
+    cylinder_twist: wp.array(dtype=wp.spatial_vector)
+    load_rate: wp.array(dtype=wp.spatial_vector)
+
+
+@wp.struct
+class RockBodies:
+    """Per env, the rigid rock: CoM ``pos`` (m), ``rot``, ``vel`` (m/s), ``omega`` (rad/s), ``mass`` (kg) and
+    ``inv_mass``, ``inertia_body`` / ``inv_inertia_body`` (body frame, kg m^2), ``inv_inertia_world`` (refreshed by
+    rock_integrate), ``bound_radius`` (m, its clump about the CoM), ``geometry`` (its rock library index), and the
+    ``force`` (N) / ``torque`` (N m) the contacts sum."""
+
+    pos: wp.array(dtype=wp.vec3)
+    rot: wp.array(dtype=wp.quat)
+    vel: wp.array(dtype=wp.vec3)
+    omega: wp.array(dtype=wp.vec3)
+    mass: wp.array(dtype=float)
+    inv_mass: wp.array(dtype=float)
+    inertia_body: wp.array(dtype=wp.mat33)
+    inv_inertia_body: wp.array(dtype=wp.mat33)
+    inv_inertia_world: wp.array(dtype=wp.mat33)
+    bound_radius: wp.array(dtype=float)
+    geometry: wp.array(dtype=wp.int32)
+    force: wp.array(dtype=wp.vec3)
+    torque: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class RockSpheres:
+    """The rocks' clump spheres, ``per_env`` per env (radius 0: padding): ``local`` centre in the rock's body frame,
+    ``pos`` / ``vel`` in the world at this substep (m, m/s), ``radius`` (m)."""
+
+    per_env: int
+    local: wp.array(dtype=wp.vec3)
+    pos: wp.array(dtype=wp.vec3)
+    vel: wp.array(dtype=wp.vec3)
+    radius: wp.array(dtype=float)
+
+
+@wp.struct
+class RockContactHistory:
+    """Per clump sphere, the tangential and rolling springs of its contact with the bucket (``bucket_t`` m,
+    ``bucket_r`` rad) and, NUM_PLANES per sphere, with the bed box's planes (``planes_t``, ``planes_r``)."""
+
+    bucket_t: wp.array(dtype=wp.vec3)
+    bucket_r: wp.array(dtype=wp.vec3)
+    planes_t: wp.array(dtype=wp.vec3)
+    planes_r: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class ResetInputs:
+    """Per env, what a masked reset (``mask`` 1) starts from: the rock's library ``geometry``, ``density`` (kg/m^3),
+    ``rock_xy`` (m) and ``rock_rot``, the cylinder strokes ``q0`` (m)."""
+
+    mask: wp.array(dtype=wp.int32)
+    geometry: wp.array(dtype=wp.int32)
+    density: wp.array(dtype=float)
+    rock_xy: wp.array(dtype=wp.vec2)
+    rock_rot: wp.array(dtype=wp.quat)
+    q0: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class RockLibrary:
+    """The rock shapes, G of them padded to S spheres each (radius 0): sphere centres ``sphere_local`` (m, body frame)
+    and ``sphere_radius`` (G * S), per shape its ``volume`` (m^3), ``inertia_unit`` (kg m^2 per kg/m^3 of density) and
+    ``bound_radius`` (m)."""
+
+    sphere_local: wp.array(dtype=wp.vec3)
+    sphere_radius: wp.array(dtype=float)
+    volume: wp.array(dtype=float)
+    inertia_unit: wp.array(dtype=wp.mat33)
+    bound_radius: wp.array(dtype=float)
+
+
+# --------------------------------------------------------------------------------------------------
 # kernels
 # --------------------------------------------------------------------------------------------------
 
 
 @wp.kernel
-def bucket_kinematics(
-    model: exc.ExcavatorModel,
-    q_speed_cmd: wp.array(dtype=wp.vec3),
-    pivot: wp.vec3,
-    dt: float,
-    q_cur: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
-    bucket_force_sum: wp.array(dtype=wp.vec3),
-    bucket_moment_sum: wp.array(dtype=wp.vec3),
-    load_rate: wp.array(dtype=wp.spatial_vector),
-    cylinder_speed: wp.array(dtype=wp.vec3),
-    base_u: wp.array(dtype=wp.vec3),
-    base_u_dot: wp.array(dtype=wp.vec3),
-    pitch_roll: wp.array(dtype=wp.vec2),
-    base_heave: wp.array(dtype=float),
-    bucket_xform: wp.array(dtype=wp.transform),
-    bucket_lin_vel: wp.array(dtype=wp.vec3),
-    bucket_ang_vel: wp.array(dtype=wp.vec3),
-    cylinder_twist: wp.array(dtype=wp.spatial_vector),
-):
-    """Advance the cylinders and the machine body one substep and pose the bucket (world frame), velocity over
-    the substep.
+def bucket_kinematics(model: exc.ExcavatorModel, machine: MachineState, q_speed_cmd: wp.array(dtype=wp.vec3),
+                      pivot: wp.vec3, load: BucketLoad, motion: BucketMotion, dt: float):
+    """Advance the cylinders and the machine body one substep ``dt`` (s) and pose the bucket (world frame), velocity
+    over the substep.
 
-    The cylinders execute the commanded speeds unless a relief valve opens (exc.actuate): from the load of the last
-    substep (link gravity + the contact wrench on the bucket), that load's response ``load_rate`` to each cylinder's
-    own speed (N s/m per cylinder, spring part then dashpot part, summed by the contact kernels) and the speed it was
-    met at (``cylinder_speed``, this substep's
-    executed speed on return), each cylinder's speed is solved so that its load stays on its valve's characteristic,
-    at most the relief setting: a kinematic bucket cannot crush what it presses against the rigid ground with more
-    than the hydraulics hold. The same load moves the machine body on its track springs (heave, pitch, roll:
-    exc.base_state_step), which carries the bucket. ``cylinder_twist`` (3 per env, world frame, about the pin): the
-    bucket's twist per unit speed of each cylinder at the new pose, for the contacts' ``load_rate``.
+    The cylinders execute the commanded speeds ``q_speed_cmd`` (m/s) unless a relief valve opens (exc.actuate): from
+    the load of the last substep (link gravity + the contact wrench on the bucket), that load's response
+    ``load.load_rate`` to each cylinder's own speed (N s/m per cylinder, spring part then dashpot part, summed by the
+    contact kernels) and the speed it was met at (``machine.cylinder_speed``, this substep's executed speed on
+    return), each cylinder's speed is solved so that its load stays on its valve's characteristic, at most the relief
+    setting: a kinematic bucket cannot crush what it presses against the rigid ground with more than the hydraulics
+    hold. The same load moves the machine body on its track springs (heave, pitch, roll: exc.base_state_step), which
+    carries the bucket, about ``pivot`` (the ground point under the swing pin). ``load.cylinder_twist`` (3 per env,
+    world frame, about the pin): the bucket's twist per unit speed of each cylinder at the new pose, for the contacts'
+    ``load_rate``.
     """
     e = wp.tid()
-    tilt = tilt_rotation(pitch_roll[e])
-    pivot_old = pivot + wp.vec3(0.0, 0.0, base_heave[e])
-    f = wp.quat_rotate_inv(tilt, bucket_force[e])
-    mom = wp.quat_rotate_inv(tilt, bucket_moment[e])
-    bucket_force_sum[e] = bucket_force_sum[e] + bucket_force[e]
-    bucket_moment_sum[e] = bucket_moment_sum[e] + bucket_moment[e]
-    bucket_force[e] = wp.vec3(0.0)
-    bucket_moment[e] = wp.vec3(0.0)
-    rate = load_rate[e]
-    load_rate[e] = wp.spatial_vector()
-    qp = q_cur[e]
+    tilt = tilt_rotation(machine.pitch_roll[e])
+    pivot_old = pivot + wp.vec3(0.0, 0.0, machine.base_heave[e])
+    f = wp.quat_rotate_inv(tilt, load.force[e])
+    mom = wp.quat_rotate_inv(tilt, load.moment[e])
+    machine.bucket_force_sum[e] = machine.bucket_force_sum[e] + load.force[e]
+    machine.bucket_moment_sum[e] = machine.bucket_moment_sum[e] + load.moment[e]
+    load.force[e] = wp.vec3(0.0)
+    load.moment[e] = wp.vec3(0.0)
+    rate = load.load_rate[e]
+    load.load_rate[e] = wp.spatial_vector()
+    qp = machine.q_cur[e]
     load_kN = exc.cylinder_forces_kN(model, qp, f, mom)
     res = exc.actuate(model, qp, q_speed_cmd[e], load_kN, wp.spatial_top(rate) * 1.0e-3,
-                      wp.spatial_bottom(rate) * 1.0e-3, cylinder_speed[e], dt)
+                      wp.spatial_bottom(rate) * 1.0e-3, machine.cylinder_speed[e], dt)
     qs = res.q
-    q_cur[e] = qs
-    cylinder_speed[e] = res.q_speed
+    machine.q_cur[e] = qs
+    machine.cylinder_speed[e] = res.q_speed
     # machine body: heave, pitch, roll under the same load
-    st = exc.base_state_step(model, exc.support_loads(model, qp, f, mom), base_u[e], base_u_dot[e], dt)
+    st = exc.base_state_step(model, exc.support_loads(model, qp, f, mom), machine.base_u[e], machine.base_u_dot[e], dt)
     un = wp.spatial_top(st)
-    base_u[e] = un
-    base_u_dot[e] = wp.spatial_bottom(st)
+    machine.base_u[e] = un
+    machine.base_u_dot[e] = wp.spatial_bottom(st)
     pr = wp.vec2(un[1] - model.tilt_reference[0], un[2] - model.tilt_reference[1])
-    pitch_roll[e] = pr
+    machine.pitch_roll[e] = pr
     heave = un[0] - model.heave_reference
-    base_heave[e] = heave
+    machine.base_heave[e] = heave
     tilt_new = tilt_rotation(pr)
     pivot_new = pivot + wp.vec3(0.0, 0.0, heave)
     pose = exc.bucket_pose(model, qs)
@@ -352,60 +459,44 @@ def bucket_kinematics(
     p = base_to_world(tilt_new, pivot_new, wp.transform_get_translation(pose))
     p_prev = base_to_world(tilt, pivot_old, wp.transform_get_translation(pose_prev))
     rot = tilt_new * wp.transform_get_rotation(pose)
-    bucket_xform[e] = wp.transform(p, rot)
-    bucket_lin_vel[e] = (p - p_prev) / dt
+    motion.xform[e] = wp.transform(p, rot)
+    motion.lin_vel[e] = (p - p_prev) / dt
     # small-angle log map of the relative world rotation over one substep: omega = 2 vec(dq) / dt
     rel = rot * wp.quat_inverse(tilt * wp.transform_get_rotation(pose_prev))
     sgn = float(1.0)
     if rel[3] < 0.0:
         sgn = -1.0
-    bucket_ang_vel[e] = wp.vec3(rel[0], rel[1], rel[2]) * (2.0 * sgn / dt)
+    motion.ang_vel[e] = wp.vec3(rel[0], rel[1], rel[2]) * (2.0 * sgn / dt)
     jac = exc.bucket_jacobian(model, qs)
     for i in range(3):
         w_i = wp.quat_rotate(tilt_new, wp.vec3(0.0, jac[2, i], 0.0))
         v_i = wp.quat_rotate(tilt_new, wp.vec3(jac[0, i], 0.0, jac[1, i]))
-        cylinder_twist[3 * e + i] = wp.spatial_vector(w_i, v_i)
+        load.cylinder_twist[3 * e + i] = wp.spatial_vector(w_i, v_i)
 
 
 @wp.kernel
-def rock_spheres_to_world(
-    spheres_per_env: int,
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_rot: wp.array(dtype=wp.quat),
-    rock_vel: wp.array(dtype=wp.vec3),
-    rock_omega: wp.array(dtype=wp.vec3),
-    sphere_local: wp.array(dtype=wp.vec3),
-    sphere_pos: wp.array(dtype=wp.vec3),
-    sphere_vel: wp.array(dtype=wp.vec3),
-):
+def rock_spheres_to_world(rock: RockBodies, spheres: RockSpheres):
+    """World centre and velocity of every clump sphere from its rock's state."""
     i = wp.tid()
-    e = i // spheres_per_env
-    arm = wp.quat_rotate(rock_rot[e], sphere_local[i])
-    sphere_pos[i] = rock_pos[e] + arm
-    sphere_vel[i] = rock_vel[e] + wp.cross(rock_omega[e], arm)
+    e = i // spheres.per_env
+    arm = wp.quat_rotate(rock.rot[e], spheres.local[i])
+    spheres.pos[i] = rock.pos[e] + arm
+    spheres.vel[i] = rock.vel[e] + wp.cross(rock.omega[e], arm)
 
 
 @wp.kernel
-def body_wake_zones(
-    bucket_xform: wp.array(dtype=wp.transform),
-    bucket_box_centre: wp.vec3,
-    bucket_box_half: wp.vec3,
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_bound_radius: wp.array(dtype=float),
-    margin: float,
-    wake_frame: wp.array(dtype=wp.transform),
-    wake_half: wp.array(dtype=wp.vec3),
-):
+def body_wake_zones(motion: BucketMotion, bucket_box_centre: wp.vec3, bucket_box_half: wp.vec3, rock: RockBodies,
+                    margin: float, zones: WakeZones):
     """sim.sleep: per env, boxes that hold every grain centre soil_body_contacts can touch, less the grain's radius
     (bucket: the plates' box in the bucket frame + their half thickness; rock: the cube around its clump's bounding
-    sphere), widened by ``margin``. SoilDEM keeps every grain overlapping one awake, so a body never pushes a
+    sphere), widened by ``margin`` (m). SoilDEM keeps every grain overlapping one awake, so a body never pushes a
     sleeping grain."""
     e = wp.tid()
-    xf = bucket_xform[e]
-    wake_frame[2 * e] = wp.transform(wp.transform_point(xf, bucket_box_centre), wp.transform_get_rotation(xf))
-    wake_half[2 * e] = bucket_box_half + wp.vec3(margin)
-    wake_frame[2 * e + 1] = wp.transform(rock_pos[e], wp.quat_identity())
-    wake_half[2 * e + 1] = wp.vec3(rock_bound_radius[e] + margin)
+    xf = motion.xform[e]
+    zones.frame[2 * e] = wp.transform(wp.transform_point(xf, bucket_box_centre), wp.transform_get_rotation(xf))
+    zones.half[2 * e] = bucket_box_half + wp.vec3(margin)
+    zones.frame[2 * e + 1] = wp.transform(rock.pos[e], wp.quat_identity())
+    zones.half[2 * e + 1] = wp.vec3(rock.bound_radius[e] + margin)
 
 
 def _soil_body_broadphase_kernel(awake_list: bool):
@@ -414,25 +505,9 @@ def _soil_body_broadphase_kernel(awake_list: bool):
     else thread i takes grain i."""
 
     @wp.kernel
-    def soil_body_broadphase(
-        particles_per_env: int,
-        pos: wp.array(dtype=wp.vec3),
-        radius: wp.array(dtype=float),
-        inv_mass: wp.array(dtype=float),
-        bucket: BucketShape,
-        bucket_xform: wp.array(dtype=wp.transform),
-        rock_pos: wp.array(dtype=wp.vec3),
-        rock_bound_radius: wp.array(dtype=float),
-        hist_bucket_t: wp.array(dtype=wp.vec3),
-        hist_bucket_r: wp.array(dtype=wp.vec3),
-        hist_rock_t: wp.array(dtype=wp.vec3),
-        hist_rock_r: wp.array(dtype=wp.vec3),
-        hist_active: wp.array(dtype=wp.int32),
-        awake_ids: wp.array(dtype=wp.int32),
-        awake_count: wp.array(dtype=wp.int32),
-        body_ids: wp.array(dtype=wp.int32),
-        body_count: wp.array(dtype=wp.int32),
-    ):
+    def soil_body_broadphase(grains: Grains, sleep: SleepState, bucket: BucketShape, motion: BucketMotion,
+                             rock: RockBodies, hist: BodyHistories, body_ids: wp.array(dtype=wp.int32),
+                             body_count: wp.array(dtype=wp.int32)):
         """The broad phase of the soil-body contacts, a light kernel over every awake grain: one within reach of the
         bucket's plates (its bounding sphere, then the clearance grid: sphere_vs_bucket's own tests) or inside the
         rock clump's bounding sphere (+ its radius, soil_body_contacts' test) is appended to ``body_ids`` (count
@@ -442,23 +517,23 @@ def _soil_body_broadphase_kernel(awake_list: bool):
         force sums already add in any order."""
         i = wp.tid()
         if wp.static(awake_list):
-            if i >= awake_count[0]:
+            if i >= sleep.awake_count[0]:
                 return  # a sleeper: out of both bodies' reach, its histories retired by SoilDEM's partition
-            i = awake_ids[i]
-        if inv_mass[i] <= 0.0:
+            i = sleep.awake_ids[i]
+        if grains.inv_mass[i] <= 0.0:
             return
-        e = i // particles_per_env
-        x = pos[i]
-        r = radius[i]
-        local = wp.transform_point(wp.transform_inverse(bucket_xform[e]), x)
+        e = i // grains.particles_per_env
+        x = grains.pos[i]
+        r = grains.radius[i]
+        local = wp.transform_point(wp.transform_inverse(motion.xform[e]), x)
         reach = r + bucket.half_thickness
         near = bucket_clearance(bucket, local, reach) <= reach  # sphere_vs_bucket's own broad phase
         if not near:
-            near = wp.length(x - rock_pos[e]) <= rock_bound_radius[e] + r
+            near = wp.length(x - rock.pos[e]) <= rock.bound_radius[e] + r
         if near:
             body_ids[wp.atomic_add(body_count, 0, 1)] = i
         else:
-            retire_body_histories(i, hist_active, hist_bucket_t, hist_bucket_r, hist_rock_t, hist_rock_r)
+            retire_body_histories(hist, i)
 
     return soil_body_broadphase
 
@@ -475,146 +550,121 @@ def _soil_body_contacts_kernel(implicit: bool):
 
     @wp.kernel
     def soil_body_contacts(
-        particles_per_env: int,
-        spheres_per_env: int,
-        dt: float,
-        # soil
-        pos: wp.array(dtype=wp.vec3),
-        vel: wp.array(dtype=wp.vec3),
-        omega: wp.array(dtype=wp.vec3),
-        radius: wp.array(dtype=float),
-        inv_mass: wp.array(dtype=float),
-        soil_force: wp.array(dtype=wp.vec3),
-        soil_torque: wp.array(dtype=wp.vec3),
-        # bucket
+        grains: Grains,
+        dashpots: ImplicitDashpots,
         bucket: BucketShape,
-        bucket_xform: wp.array(dtype=wp.transform),
-        bucket_lin_vel: wp.array(dtype=wp.vec3),
-        bucket_ang_vel: wp.array(dtype=wp.vec3),
+        motion: BucketMotion,
+        load: BucketLoad,
         soil_bucket: ContactMaterial,
-        hist_bucket_t: wp.array(dtype=wp.vec3),
-        hist_bucket_r: wp.array(dtype=wp.vec3),
-        bucket_force: wp.array(dtype=wp.vec3),
-        bucket_moment: wp.array(dtype=wp.vec3),
-        cylinder_twist: wp.array(dtype=wp.spatial_vector),
-        load_rate: wp.array(dtype=wp.spatial_vector),
-        # rock
-        rock_pos: wp.array(dtype=wp.vec3),
-        rock_omega: wp.array(dtype=wp.vec3),
-        rock_bound_radius: wp.array(dtype=float),
-        rock_inv_mass: wp.array(dtype=float),
-        rock_inv_inertia_world: wp.array(dtype=wp.mat33),
-        sphere_pos: wp.array(dtype=wp.vec3),
-        sphere_vel: wp.array(dtype=wp.vec3),
-        sphere_radius: wp.array(dtype=float),
+        rock: RockBodies,
+        spheres: RockSpheres,
         soil_rock: ContactMaterial,
         rock_soil_friction_scale: wp.array(dtype=float),
-        hist_rock_t: wp.array(dtype=wp.vec3),
-        hist_rock_r: wp.array(dtype=wp.vec3),
-        hist_active: wp.array(dtype=wp.int32),
-        rock_force: wp.array(dtype=wp.vec3),
-        rock_torque: wp.array(dtype=wp.vec3),
-        damp_lin: wp.array(dtype=float),
-        damp_ang: wp.array(dtype=float),
+        hist: BodyHistories,
         body_ids: wp.array(dtype=wp.int32),
         body_count: wp.array(dtype=wp.int32),
+        dt: float,
     ):
-        """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way.
-        ``hist_active``: bits BODY_HIST_BUCKET / BODY_HIST_ROCK set = that history may be non-zero, clear = it is zero
-        (a grain away from the bucket and rock costs no history traffic). With implicit damping these contacts join the grain's implicit dashpots (their diagonal damping
-        added to ``damp_lin/damp_ang`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the soil kernel)."""
+        """Soil particle vs the bucket plates and vs the rock clump (deepest sphere), both two-way, over ``dt`` (s).
+        ``hist.active``: bits BODY_HIST_BUCKET / BODY_HIST_ROCK set = that history may be non-zero, clear = it is
+        zero (a grain away from the bucket and rock costs no history traffic). ``rock_soil_friction_scale``: per-env
+        multiplier of soil_rock's friction. With implicit damping these contacts join the grain's implicit dashpots
+        (their diagonal damping added to ``dashpots`` after SoilDEM.compute_forces wrote the soil's, zeta' as in the
+        soil kernel)."""
         k_list = wp.tid()
         if k_list >= body_count[0]:
             return
         i = body_ids[k_list]
-        e = i // particles_per_env
-        x = pos[i]
-        r = radius[i]
-        m_p = 1.0 / inv_mass[i]
-        was = hist_active[i]
+        e = i // grains.particles_per_env
+        x = grains.pos[i]
+        r = grains.radius[i]
+        inv_m_p = grains.inv_mass[i]
+        m_p = 1.0 / inv_m_p
+        w_i = grains.omega[i]
+        was = hist.active[i]
         now = int(0)
 
         # ---- bucket (kinematic: infinite mass, reaction summed into the bucket wrench about the pin)
-        xf = bucket_xform[e]
+        xf = motion.xform[e]
         hit = sphere_vs_bucket(bucket, xf, x, r, bucket.half_thickness)
         if hit.hit == 1:
             pin = wp.transform_get_translation(xf)
-            v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
+            v_tool = motion.lin_vel[e] + wp.cross(motion.ang_vel[e], hit.point - pin)
             arm = r - 0.5 * hit.overlap
-            v_self = vel[i] + wp.cross(omega[i], -arm * hit.normal)
+            v_self = grains.vel[i] + wp.cross(w_i, -arm * hit.normal)
             mat_b = soil_bucket
             if wp.static(implicit):
                 mat_b, rates = implicit_contact(soil_bucket, m_p, 2.0, dt, hit.overlap, arm, r)  # bucket: a fixed wall
-                damp_lin[i] = damp_lin[i] + rates[0]
-                damp_ang[i] = damp_ang[i] + rates[1]
-            t_spring, r_spring = active_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
+                dashpots.damp_lin[i] = dashpots.damp_lin[i] + rates[0]
+                dashpots.damp_ang[i] = dashpots.damp_ang[i] + rates[1]
+            t_spring, r_spring = active_history(was & BODY_HIST_BUCKET, hist.bucket_t, hist.bucket_r, i)
             w = sphere_contact_wrench(mat_b, hit.normal, hit.overlap, arm, v_self - v_tool,
-                                      omega[i] - bucket_ang_vel[e], r, m_p, t_spring, r_spring, dt)
-            wp.atomic_add(soil_force, i, w.force)
-            wp.atomic_add(soil_torque, i, w.torque)
+                                      w_i - motion.ang_vel[e], r, m_p, t_spring, r_spring, dt)
+            wp.atomic_add(grains.force, i, w.force)
+            wp.atomic_add(grains.torque, i, w.torque)
             rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
-            wp.atomic_add(bucket_force, e, -w.force)
-            wp.atomic_add(bucket_moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
-            wp.atomic_add(load_rate, e, cylinder_load_rate(
-                cylinder_twist, e, pin, hit.point, hit.normal, force_direction(w.force, w.normal_force, hit.normal),
-                normal_load_rate(mat_b, hit.overlap, m_p, dt)))
-            hist_bucket_t[i] = w.tangential_spring
-            hist_bucket_r[i] = w.rolling_spring
+            wp.atomic_add(load.force, e, -w.force)
+            wp.atomic_add(load.moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
+            wp.atomic_add(load.load_rate, e, cylinder_load_rate(
+                load.cylinder_twist, e, pin, hit.point, hit.normal,
+                force_direction(w.force, w.normal_force, hit.normal), normal_load_rate(mat_b, hit.overlap, m_p, dt)))
+            hist.bucket_t[i] = w.tangential_spring
+            hist.bucket_r[i] = w.rolling_spring
             now = BODY_HIST_BUCKET
         else:
-            retire_history(was & BODY_HIST_BUCKET, hist_bucket_t, hist_bucket_r, i)
+            retire_history(was & BODY_HIST_BUCKET, hist.bucket_t, hist.bucket_r, i)
 
         # ---- rock clump: the deepest overlapping sphere only (overlapping clump spheres must not add up
         # their stiffness), one history slot per particle
-        com = rock_pos[e]
+        com = rock.pos[e]
         best = int(-1)  # stays -1 beyond the clump's bounding sphere
         best_overlap = float(-1.0e9)
-        if wp.length(x - com) <= rock_bound_radius[e] + r:
-            for k in range(spheres_per_env):
-                s = e * spheres_per_env + k
-                rs = sphere_radius[s]
+        if wp.length(x - com) <= rock.bound_radius[e] + r:
+            for k in range(spheres.per_env):
+                s = e * spheres.per_env + k
+                rs = spheres.radius[s]
                 if rs > 0.0:
-                    ov = r + rs - wp.length(x - sphere_pos[s])
+                    ov = r + rs - wp.length(x - spheres.pos[s])
                     if ov > best_overlap:
                         best_overlap = ov
                         best = s
         if best < 0 or best_overlap <= -soil_rock.cohesion_gap or (best_overlap <= 0.0 and soil_rock.cohesion_force <= 0.0):
-            retire_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
-            hist_active[i] = now
+            retire_history(was & BODY_HIST_ROCK, hist.rock_t, hist.rock_r, i)
+            hist.active[i] = now
             return
-        d_vec = x - sphere_pos[best]
+        d_vec = x - spheres.pos[best]
         d = wp.length(d_vec)
         if d < 1.0e-9:
-            hist_active[i] = now | (was & BODY_HIST_ROCK)  # degenerate: the rock history is kept as it is
+            hist.active[i] = now | (was & BODY_HIST_ROCK)  # degenerate: the rock history is kept as it is
             return
         n = d_vec / d
-        rs = sphere_radius[best]
+        rs = spheres.radius[best]
         arm = r - 0.5 * best_overlap
         contact_pt = x - arm * n
-        v_self = vel[i] + wp.cross(omega[i], -arm * n)
-        v_rock = sphere_vel[best] + wp.cross(rock_omega[e], contact_pt - sphere_pos[best])
+        v_self = grains.vel[i] + wp.cross(w_i, -arm * n)
+        v_rock = spheres.vel[best] + wp.cross(rock.omega[e], contact_pt - spheres.pos[best])
         m_eff = m_p
-        if rock_inv_mass[e] > 0.0:
-            m_rock = rigid_point_mass(rock_inv_mass[e], rock_inv_inertia_world[e], contact_pt - com, n)
-            m_eff = 1.0 / (inv_mass[i] + 1.0 / m_rock)
+        if rock.inv_mass[e] > 0.0:
+            m_rock = rigid_point_mass(rock.inv_mass[e], rock.inv_inertia_world[e], contact_pt - com, n)
+            m_eff = 1.0 / (inv_m_p + 1.0 / m_rock)
         r_eff = r * rs / (r + rs)
         soil_rock_env = scaled_material(soil_rock, rock_soil_friction_scale[e], 1.0)  # per-env (randomisation)
         if wp.static(implicit):
-            soil_rock_env, rates = implicit_contact(soil_rock_env, m_eff, implicit_beta(inv_mass[i], 1.0 / m_eff - inv_mass[i]),
+            soil_rock_env, rates = implicit_contact(soil_rock_env, m_eff, implicit_beta(inv_m_p, 1.0 / m_eff - inv_m_p),
                                                     dt, best_overlap, arm, r_eff)
-            damp_lin[i] = damp_lin[i] + rates[0]
-            damp_ang[i] = damp_ang[i] + rates[1]
-        t_spring, r_spring = active_history(was & BODY_HIST_ROCK, hist_rock_t, hist_rock_r, i)
-        w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, omega[i] - rock_omega[e],
+            dashpots.damp_lin[i] = dashpots.damp_lin[i] + rates[0]
+            dashpots.damp_ang[i] = dashpots.damp_ang[i] + rates[1]
+        t_spring, r_spring = active_history(was & BODY_HIST_ROCK, hist.rock_t, hist.rock_r, i)
+        w = sphere_contact_wrench(soil_rock_env, n, best_overlap, arm, v_self - v_rock, w_i - rock.omega[e],
                                   r_eff, m_eff, t_spring, r_spring, dt)
-        wp.atomic_add(soil_force, i, w.force)
-        wp.atomic_add(soil_torque, i, w.torque)
+        wp.atomic_add(grains.force, i, w.force)
+        wp.atomic_add(grains.torque, i, w.torque)
         rolling = w.torque - wp.cross(-arm * n, w.force)  # rolling-resistance torque: its reaction acts on the rock
-        wp.atomic_add(rock_force, e, -w.force)
-        wp.atomic_add(rock_torque, e, wp.cross(contact_pt - com, -w.force) - rolling)
-        hist_rock_t[i] = w.tangential_spring
-        hist_rock_r[i] = w.rolling_spring
-        hist_active[i] = now | BODY_HIST_ROCK
+        wp.atomic_add(rock.force, e, -w.force)
+        wp.atomic_add(rock.torque, e, wp.cross(contact_pt - com, -w.force) - rolling)
+        hist.rock_t[i] = w.tangential_spring
+        hist.rock_r[i] = w.rolling_spring
+        hist.active[i] = now | BODY_HIST_ROCK
 
     return soil_body_contacts
 
@@ -625,109 +675,90 @@ SOIL_BODY_CONTACTS_KERNELS = {m: _soil_body_contacts_kernel(bool(m)) for m in (0
 
 @wp.kernel
 def rock_contacts(
-    spheres_per_env: int,
-    dt: float,
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_omega: wp.array(dtype=wp.vec3),
-    rock_inv_mass: wp.array(dtype=float),
-    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
-    sphere_pos: wp.array(dtype=wp.vec3),
-    sphere_vel: wp.array(dtype=wp.vec3),
-    sphere_radius: wp.array(dtype=float),
-    # bucket
+    spheres: RockSpheres,
+    rock: RockBodies,
     bucket: BucketShape,
     rock_bucket_margin: float,
-    bucket_xform: wp.array(dtype=wp.transform),
-    bucket_lin_vel: wp.array(dtype=wp.vec3),
-    bucket_ang_vel: wp.array(dtype=wp.vec3),
+    motion: BucketMotion,
     rock_bucket: ContactMaterial,
     rock_steel_friction_scale: wp.array(dtype=float),
-    hist_bucket: wp.array(dtype=wp.vec3),
-    hist_bucket_roll: wp.array(dtype=wp.vec3),
-    # bed box
-    x_min: float,
-    x_max: float,
-    y_half: float,
-    z_floor: float,
+    box: BedBox,
     rock_ground: ContactMaterial,
-    hist_planes: wp.array(dtype=wp.vec3),
-    hist_planes_roll: wp.array(dtype=wp.vec3),
-    # outputs
-    rock_force: wp.array(dtype=wp.vec3),
-    rock_torque: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
+    hist: RockContactHistory,
+    load: BucketLoad,
     bucket_weight: float,
-    cylinder_twist: wp.array(dtype=wp.spatial_vector),
-    load_rate: wp.array(dtype=wp.spatial_vector),
     rock_flags: wp.array(dtype=wp.int32),
+    dt: float,
 ):
-    """Rock clump spheres vs the bucket plates and the rigid bed box. Rolling resistance stands in for the
-    corners the clump rounds off (a clump of spheres would otherwise roll like a ball). ``bucket_weight``: the
-    share of the soil substep this rock substep covers (1 / rock_substeps), so the bucket's load is the mean.
-    ``rock_flags`` (per env, OR-ed; rock_health merges and clears them once per control step): ROCK_THROUGH_BUCKET
-    where a sphere's centre is inside the steel, ROCK_BELOW_BED where it is below the bed bottom."""
+    """Rock clump spheres vs the bucket plates (their thickness grown by ``rock_bucket_margin``, m) and the rigid bed
+    box, over the rock's step ``dt`` (s). Rolling resistance stands in for the corners the clump rounds off (a clump
+    of spheres would otherwise roll like a ball). ``rock_steel_friction_scale``: per-env multiplier of rock_bucket's
+    friction. ``bucket_weight``: the share of the soil substep this rock substep covers (1 / rock_substeps), so the
+    bucket's load is the mean. ``rock_flags`` (per env, OR-ed; rock_health merges and clears them once per control
+    step): ROCK_THROUGH_BUCKET where a sphere's centre is inside the steel, ROCK_BELOW_BED where it is below the bed
+    bottom."""
     s = wp.tid()
-    rs = sphere_radius[s]
+    rs = spheres.radius[s]
     if rs <= 0.0:
         return
-    e = s // spheres_per_env
-    x = sphere_pos[s]
-    com = rock_pos[e]
-    inv_m = rock_inv_mass[e]
-    inv_I = rock_inv_inertia_world[e]
+    e = s // spheres.per_env
+    x = spheres.pos[s]
+    com = rock.pos[e]
+    inv_m = rock.inv_mass[e]
+    inv_I = rock.inv_inertia_world[e]
+    w_rock = rock.omega[e]
     zero = wp.vec3(0.0)
 
-    if x[2] < z_floor:
+    if x[2] < box.z_bottom:
         wp.atomic_or(rock_flags, e, ROCK_BELOW_BED)
-    xf = bucket_xform[e]
+    xf = motion.xform[e]
     hit = sphere_vs_bucket(bucket, xf, x, rs, bucket.half_thickness + rock_bucket_margin)
     if hit.hit == 1:
         # overlap = reach + d only where the signed query put the centre inside the steel, else reach - d
         if hit.overlap > rs + bucket.half_thickness + rock_bucket_margin:
             wp.atomic_or(rock_flags, e, ROCK_THROUGH_BUCKET)
         pin = wp.transform_get_translation(xf)
-        v_tool = bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], hit.point - pin)
-        v_self = sphere_vel[s] + wp.cross(rock_omega[e], hit.point - x)
+        v_tool = motion.lin_vel[e] + wp.cross(motion.ang_vel[e], hit.point - pin)
+        v_self = spheres.vel[s] + wp.cross(w_rock, hit.point - x)
         arm = rs - 0.5 * hit.overlap
         m = rigid_point_mass(inv_m, inv_I, hit.point - com, hit.normal)
         rock_bucket_env = scaled_material(rock_bucket, rock_steel_friction_scale[e], 1.0)  # per-env (randomisation)
         w = sphere_contact_wrench(rock_bucket_env, hit.normal, hit.overlap, arm, v_self - v_tool,
-                                  rock_omega[e] - bucket_ang_vel[e], rs, m, hist_bucket[s], hist_bucket_roll[s], dt)
+                                  w_rock - motion.ang_vel[e], rs, m, hist.bucket_t[s], hist.bucket_r[s], dt)
         rolling = w.torque - wp.cross(-arm * hit.normal, w.force)
-        wp.atomic_add(rock_force, e, w.force)
-        wp.atomic_add(rock_torque, e, wp.cross(hit.point - com, w.force) + rolling)
-        wp.atomic_add(bucket_force, e, -w.force * bucket_weight)
-        wp.atomic_add(bucket_moment, e, (wp.cross(hit.point - pin, -w.force) - rolling) * bucket_weight)
+        wp.atomic_add(rock.force, e, w.force)
+        wp.atomic_add(rock.torque, e, wp.cross(hit.point - com, w.force) + rolling)
+        wp.atomic_add(load.force, e, -w.force * bucket_weight)
+        wp.atomic_add(load.moment, e, (wp.cross(hit.point - pin, -w.force) - rolling) * bucket_weight)
         # the bucket moves over the whole soil substep (dt / bucket_weight); this rock substep's share of S_i
-        wp.atomic_add(load_rate, e, cylinder_load_rate(
-            cylinder_twist, e, pin, hit.point, hit.normal, force_direction(w.force, w.normal_force, hit.normal),
+        wp.atomic_add(load.load_rate, e, cylinder_load_rate(
+            load.cylinder_twist, e, pin, hit.point, hit.normal, force_direction(w.force, w.normal_force, hit.normal),
             normal_load_rate(rock_bucket_env, hit.overlap, m, dt / bucket_weight) * bucket_weight))
-        hist_bucket[s] = w.tangential_spring
-        hist_bucket_roll[s] = w.rolling_spring
+        hist.bucket_t[s] = w.tangential_spring
+        hist.bucket_r[s] = w.rolling_spring
     else:
-        hist_bucket[s] = zero
-        hist_bucket_roll[s] = zero
+        hist.bucket_t[s] = zero
+        hist.bucket_r[s] = zero
 
     for k in range(NUM_PLANES):
         slot = s * NUM_PLANES + k
-        n, dist = bed_plane(x, k, x_min, x_max, y_half, z_floor)
+        n, dist = bed_plane(box, x, k)
         ov = rs - dist
         if ov > 0.0:
             arm = rs - 0.5 * ov
             pt = x - arm * n
-            v_self = sphere_vel[s] + wp.cross(rock_omega[e], pt - x)
+            v_self = spheres.vel[s] + wp.cross(w_rock, pt - x)
             m = rigid_point_mass(inv_m, inv_I, pt - com, n)
-            w = sphere_contact_wrench(rock_ground, n, ov, arm, v_self, rock_omega[e], rs, m, hist_planes[slot],
-                                      hist_planes_roll[slot], dt)
+            w = sphere_contact_wrench(rock_ground, n, ov, arm, v_self, w_rock, rs, m, hist.planes_t[slot],
+                                      hist.planes_r[slot], dt)
             rolling = w.torque - wp.cross(-arm * n, w.force)
-            wp.atomic_add(rock_force, e, w.force)
-            wp.atomic_add(rock_torque, e, wp.cross(pt - com, w.force) + rolling)
-            hist_planes[slot] = w.tangential_spring
-            hist_planes_roll[slot] = w.rolling_spring
+            wp.atomic_add(rock.force, e, w.force)
+            wp.atomic_add(rock.torque, e, wp.cross(pt - com, w.force) + rolling)
+            hist.planes_t[slot] = w.tangential_spring
+            hist.planes_r[slot] = w.rolling_spring
         else:
-            hist_planes[slot] = zero
-            hist_planes_roll[slot] = zero
+            hist.planes_t[slot] = zero
+            hist.planes_r[slot] = zero
 
 
 @wp.kernel
@@ -737,264 +768,181 @@ def bucket_floor_contacts(
     probe_stiffness: float,
     probe_damping: float,
     z_floor: float,
-    bucket_xform: wp.array(dtype=wp.transform),
-    bucket_lin_vel: wp.array(dtype=wp.vec3),
-    bucket_ang_vel: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
+    motion: BucketMotion,
+    load: BucketLoad,
     probe_rate: wp.vec2,
-    cylinder_twist: wp.array(dtype=wp.spatial_vector),
-    load_rate: wp.array(dtype=wp.spatial_vector),
 ):
-    """The rigid ground under the bed pushes back on bucket probe points (penalty, no friction); ``probe_rate``
-    (N s/m): a pressed probe's (k dt, c), its share of the relief valves' load response (cylinder_load_rate)."""
+    """The rigid ground under the bed (at ``z_floor``, m) pushes back on bucket probe points (``probe_local``, bucket
+    frame; penalty ``probe_stiffness`` N/m and ``probe_damping`` N s/m each, no friction); ``probe_rate`` (N s/m): a
+    pressed probe's (k dt, c), its share of the relief valves' load response (cylinder_load_rate)."""
     i = wp.tid()
     e = i // verts_per_env
     v = i - e * verts_per_env
-    xf = bucket_xform[e]
+    xf = motion.xform[e]
     p = wp.transform_point(xf, probe_local[v])
     pen = z_floor - p[2]
     if pen > 0.0:
         pin = wp.transform_get_translation(xf)
-        vz = (bucket_lin_vel[e] + wp.cross(bucket_ang_vel[e], p - pin))[2]
+        vz = (motion.lin_vel[e] + wp.cross(motion.ang_vel[e], p - pin))[2]
         fz = wp.max(probe_stiffness * pen - probe_damping * vz, 0.0)
         f = wp.vec3(0.0, 0.0, fz)
-        wp.atomic_add(bucket_force, e, f)
-        wp.atomic_add(bucket_moment, e, wp.cross(p - pin, f))
+        wp.atomic_add(load.force, e, f)
+        wp.atomic_add(load.moment, e, wp.cross(p - pin, f))
         up = wp.vec3(0.0, 0.0, 1.0)  # frictionless: the force is normal
-        wp.atomic_add(load_rate, e, cylinder_load_rate(cylinder_twist, e, pin, p, up, up, probe_rate))
+        wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, p, up, up, probe_rate))
 
 
 @wp.kernel
-def rock_integrate(
-    dt: float,
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_rot: wp.array(dtype=wp.quat),
-    rock_vel: wp.array(dtype=wp.vec3),
-    rock_omega: wp.array(dtype=wp.vec3),
-    rock_mass: wp.array(dtype=float),
-    rock_inertia_body: wp.array(dtype=wp.mat33),
-    rock_inv_inertia_body: wp.array(dtype=wp.mat33),
-    rock_force: wp.array(dtype=wp.vec3),
-    rock_torque: wp.array(dtype=wp.vec3),
-    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
-    carry: int,
-    carry_force: wp.array(dtype=wp.vec3),
-    carry_torque: wp.array(dtype=wp.vec3),
-):
-    """Semi-implicit Euler for the rock with the gyroscopic term; quaternion update, renormalised. Refreshes
-    the world-frame inverse inertia that the contact kernels of the next substep use. The force accumulators
-    restart at zero, or with ``carry`` at ``carry_force/torque`` (the soil's push, held over the rock substeps
-    of one soil substep)."""
+def rock_integrate(rock: RockBodies, carry: int, carry_force: wp.array(dtype=wp.vec3),
+                   carry_torque: wp.array(dtype=wp.vec3), dt: float):
+    """Semi-implicit Euler over ``dt`` (s) for the rock with the gyroscopic term; quaternion update, renormalised.
+    Refreshes the world-frame inverse inertia that the contact kernels of the next substep use. The force
+    accumulators restart at zero, or with ``carry`` at ``carry_force/torque`` (the soil's push, held over the rock
+    substeps of one soil substep)."""
     e = wp.tid()
-    m = rock_mass[e]
+    m = rock.mass[e]
     if m > 0.0:
-        v = rock_vel[e] + (rock_force[e] / m + GRAVITY) * dt
-        rot = rock_rot[e]
+        v = rock.vel[e] + (rock.force[e] / m + GRAVITY) * dt
+        rot = rock.rot[e]
         R = wp.quat_to_matrix(rot)
-        I_world = R * rock_inertia_body[e] * wp.transpose(R)
-        w = rock_omega[e]
-        w = w + rock_inv_inertia_world[e] * (rock_torque[e] - wp.cross(w, I_world * w)) * dt
-        x = rock_pos[e] + v * dt
+        I_world = R * rock.inertia_body[e] * wp.transpose(R)
+        w = rock.omega[e]
+        w = w + rock.inv_inertia_world[e] * (rock.torque[e] - wp.cross(w, I_world * w)) * dt
+        x = rock.pos[e] + v * dt
         dq = wp.quat(w[0], w[1], w[2], 0.0) * rot * (0.5 * dt)
         rot = wp.normalize(rot + dq)
-        rock_pos[e] = x
-        rock_vel[e] = v
-        rock_omega[e] = w
-        rock_rot[e] = rot
-        rock_inv_inertia_world[e] = world_inverse_inertia(rot, rock_inv_inertia_body[e])
+        rock.pos[e] = x
+        rock.vel[e] = v
+        rock.omega[e] = w
+        rock.rot[e] = rot
+        rock.inv_inertia_world[e] = world_inverse_inertia(rot, rock.inv_inertia_body[e])
     if carry != 0:
-        rock_force[e] = carry_force[e]
-        rock_torque[e] = carry_torque[e]
+        rock.force[e] = carry_force[e]
+        rock.torque[e] = carry_torque[e]
     else:
-        rock_force[e] = wp.vec3(0.0)
-        rock_torque[e] = wp.vec3(0.0)
+        rock.force[e] = wp.vec3(0.0)
+        rock.torque[e] = wp.vec3(0.0)
 
 
 @wp.kernel
-def excavator_control_begin(
-    q: wp.array(dtype=wp.vec3),
-    q_start: wp.array(dtype=wp.vec3),
-    q_cur: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
-    bucket_force_sum: wp.array(dtype=wp.vec3),
-    bucket_moment_sum: wp.array(dtype=wp.vec3),
-):
+def excavator_control_begin(machine: MachineState, load: BucketLoad):
     """Start of a control step: remember q, start the wrench sums (the speeds are limited per substep).
 
-    The previous step's last substep load is still in ``bucket_force/moment`` (the first substep's relief check
+    The previous step's last substep load is still in ``load.force/moment`` (the first substep's relief check
     reads it) and that substep adds it to the sums: they start at its negative, so the step's mean wrench covers
     this step's substeps only (it counted n + 1 loads over n before: +1/n, 3.6 % at 28 substeps)."""
     e = wp.tid()
-    q_start[e] = q[e]
-    q_cur[e] = q[e]
-    bucket_force_sum[e] = -bucket_force[e]
-    bucket_moment_sum[e] = -bucket_moment[e]
+    machine.q_start[e] = machine.q[e]
+    machine.q_cur[e] = machine.q[e]
+    machine.bucket_force_sum[e] = -load.force[e]
+    machine.bucket_moment_sum[e] = -load.moment[e]
 
 
 @wp.kernel
-def excavator_control_end(
-    model: exc.ExcavatorModel,
-    substeps: int,
-    control_dt: float,
-    pivot: wp.vec3,
-    cavity_centre_local: wp.vec3,
-    q_start: wp.array(dtype=wp.vec3),
-    q_cur: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
-    bucket_force_sum: wp.array(dtype=wp.vec3),
-    bucket_moment_sum: wp.array(dtype=wp.vec3),
-    rock_pos: wp.array(dtype=wp.vec3),
-    pitch_roll: wp.array(dtype=wp.vec2),
-    base_heave: wp.array(dtype=float),
-    # outputs
-    q: wp.array(dtype=wp.vec3),
-    q_speed: wp.array(dtype=wp.vec3),
-    cylinder_force_kN: wp.array(dtype=wp.vec3),
-    bucket_wrench_mean: wp.array(dtype=wp.spatial_vector),
-    bucket_centre_base: wp.array(dtype=wp.vec3),
-    rock_pos_base: wp.array(dtype=wp.vec3),
-):
-    """End of the control step: joint positions, cylinder forces from the mean contact wrench on the
-    bucket, and the base-frame positions the policy observes (the tilt is the body's, bucket_kinematics)."""
+def excavator_control_end(model: exc.ExcavatorModel, machine: MachineState, load: BucketLoad, rock: RockBodies,
+                          substeps: int, control_dt: float, pivot: wp.vec3, cavity_centre_local: wp.vec3):
+    """End of the control step (``substeps`` substeps, ``control_dt`` s): joint positions, cylinder forces from the
+    mean contact wrench on the bucket, and the base-frame positions the policy observes (the tilt is the body's,
+    bucket_kinematics; ``cavity_centre_local``: the bucket's cavity centre, bucket frame)."""
     e = wp.tid()
-    qn = q_cur[e]
-    q[e] = qn
-    q_speed[e] = (qn - q_start[e]) / control_dt  # executed speed, mean over the step
+    qn = machine.q_cur[e]
+    machine.q[e] = qn
+    machine.q_speed[e] = (qn - machine.q_start[e]) / control_dt  # executed speed, mean over the step
     inv_n = 1.0 / float(substeps)
     # mean contact wrench over the substeps (the last substep's is still in the instantaneous arrays),
     # in the base frame of the tilted machine (the linkage lives in that frame)
-    tilt_old = tilt_rotation(pitch_roll[e])
-    f = wp.quat_rotate_inv(tilt_old, (bucket_force_sum[e] + bucket_force[e]) * inv_n)
-    mom = wp.quat_rotate_inv(tilt_old, (bucket_moment_sum[e] + bucket_moment[e]) * inv_n)
-    bucket_wrench_mean[e] = wp.spatial_vector(f, mom)
+    tilt_old = tilt_rotation(machine.pitch_roll[e])
+    f = wp.quat_rotate_inv(tilt_old, (machine.bucket_force_sum[e] + load.force[e]) * inv_n)
+    mom = wp.quat_rotate_inv(tilt_old, (machine.bucket_moment_sum[e] + load.moment[e]) * inv_n)
+    machine.bucket_wrench_mean[e] = wp.spatial_vector(f, mom)
     # the cylinders hold at most their relief pressure: the reported (observed) force is capped there
-    load = exc.cylinder_forces_kN(model, qn, f, mom)
-    cylinder_force_kN[e] = wp.vec3(
-        wp.clamp(load[0], -model.pull_limit_kN[0], model.push_limit_kN[0]),
-        wp.clamp(load[1], -model.pull_limit_kN[1], model.push_limit_kN[1]),
-        wp.clamp(load[2], -model.pull_limit_kN[2], model.push_limit_kN[2]))
+    cyl = exc.cylinder_forces_kN(model, qn, f, mom)
+    machine.cylinder_force_kN[e] = wp.vec3(
+        wp.clamp(cyl[0], -model.pull_limit_kN[0], model.push_limit_kN[0]),
+        wp.clamp(cyl[1], -model.pull_limit_kN[1], model.push_limit_kN[1]),
+        wp.clamp(cyl[2], -model.pull_limit_kN[2], model.push_limit_kN[2]))
     pose = exc.bucket_pose(model, qn)
-    bucket_centre_base[e] = wp.transform_point(pose, cavity_centre_local)
-    rock_pos_base[e] = world_to_base(tilt_old, pivot + wp.vec3(0.0, 0.0, base_heave[e]), rock_pos[e])
+    machine.bucket_centre_base[e] = wp.transform_point(pose, cavity_centre_local)
+    machine.rock_pos_base[e] = world_to_base(tilt_old, pivot + wp.vec3(0.0, 0.0, machine.base_heave[e]), rock.pos[e])
 
 
 @wp.kernel
 def reset_envs(
     model: exc.ExcavatorModel,
-    mask: wp.array(dtype=wp.int32),
-    spheres_per_env: int,
-    # per-env reset inputs
-    geometry: wp.array(dtype=wp.int32),
-    density: wp.array(dtype=float),
-    rock_xy: wp.array(dtype=wp.vec2),
-    rock_rot_in: wp.array(dtype=wp.quat),
-    q0: wp.array(dtype=wp.vec3),
+    reset: ResetInputs,
+    library: RockLibrary,
     drop_height: float,
     surface_z: float,
     pivot: wp.vec3,
     cavity_centre_local: wp.vec3,
-    # rock library (G shapes, padded to S spheres)
-    lib_sphere_local: wp.array(dtype=wp.vec3),
-    lib_sphere_radius: wp.array(dtype=float),
-    lib_volume: wp.array(dtype=float),
-    lib_inertia_unit: wp.array(dtype=wp.mat33),
-    lib_bound_radius: wp.array(dtype=float),
     # state to overwrite
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_rot: wp.array(dtype=wp.quat),
-    rock_vel: wp.array(dtype=wp.vec3),
-    rock_omega: wp.array(dtype=wp.vec3),
-    rock_mass: wp.array(dtype=float),
-    rock_inv_mass: wp.array(dtype=float),
-    rock_inertia_body: wp.array(dtype=wp.mat33),
-    rock_inv_inertia_body: wp.array(dtype=wp.mat33),
-    rock_inv_inertia_world: wp.array(dtype=wp.mat33),
-    rock_bound_radius: wp.array(dtype=float),
-    rock_geometry: wp.array(dtype=wp.int32),
-    sphere_local: wp.array(dtype=wp.vec3),
-    sphere_radius: wp.array(dtype=float),
-    hist_rock_bucket: wp.array(dtype=wp.vec3),
-    hist_rock_planes: wp.array(dtype=wp.vec3),
-    hist_rock_bucket_roll: wp.array(dtype=wp.vec3),
-    hist_rock_planes_roll: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.vec3),
-    q_cur: wp.array(dtype=wp.vec3),
-    q_speed: wp.array(dtype=wp.vec3),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
-    load_rate: wp.array(dtype=wp.spatial_vector),
-    cylinder_speed: wp.array(dtype=wp.vec3),
-    cylinder_force_kN: wp.array(dtype=wp.vec3),
-    pitch_roll: wp.array(dtype=wp.vec2),
-    base_u: wp.array(dtype=wp.vec3),
-    base_u_dot: wp.array(dtype=wp.vec3),
-    base_heave: wp.array(dtype=float),
-    bucket_centre_base: wp.array(dtype=wp.vec3),
-    rock_pos_base: wp.array(dtype=wp.vec3),
+    rock: RockBodies,
+    spheres: RockSpheres,
+    rock_hist: RockContactHistory,
+    machine: MachineState,
+    load: BucketLoad,
     episode_flags: wp.array(dtype=wp.int32),
 ):
-    """Masked reset: new rock (shape, density, pose: lowest point ``drop_height`` above the soil surface),
-    manipulator at q0, machine body at rest in its static equilibrium for q0 (unloaded). The soil is restored
-    separately from the bed bank."""
+    """Masked reset: new rock (shape, density, pose: lowest point ``drop_height`` (m) above the soil surface at
+    ``surface_z``), manipulator at q0, machine body at rest in its static equilibrium for q0 (unloaded). The soil is
+    restored separately from the bed bank."""
     e = wp.tid()
-    if mask[e] == 0:
+    if reset.mask[e] == 0:
         return
-    g = geometry[e]
-    rot = rock_rot_in[e]
+    g = reset.geometry[e]
+    rot = reset.rock_rot[e]
     lowest = float(1.0e9)
-    for k in range(spheres_per_env):
-        src = g * spheres_per_env + k
-        dst = e * spheres_per_env + k
-        sphere_local[dst] = lib_sphere_local[src]
-        sphere_radius[dst] = lib_sphere_radius[src]
-        hist_rock_bucket[dst] = wp.vec3(0.0)
-        hist_rock_bucket_roll[dst] = wp.vec3(0.0)
+    for k in range(spheres.per_env):
+        src = g * spheres.per_env + k
+        dst = e * spheres.per_env + k
+        spheres.local[dst] = library.sphere_local[src]
+        spheres.radius[dst] = library.sphere_radius[src]
+        rock_hist.bucket_t[dst] = wp.vec3(0.0)
+        rock_hist.bucket_r[dst] = wp.vec3(0.0)
         for p in range(NUM_PLANES):
-            hist_rock_planes[dst * NUM_PLANES + p] = wp.vec3(0.0)
-            hist_rock_planes_roll[dst * NUM_PLANES + p] = wp.vec3(0.0)
-        if lib_sphere_radius[src] > 0.0:
-            z = wp.quat_rotate(rot, lib_sphere_local[src])[2] - lib_sphere_radius[src]
+            rock_hist.planes_t[dst * NUM_PLANES + p] = wp.vec3(0.0)
+            rock_hist.planes_r[dst * NUM_PLANES + p] = wp.vec3(0.0)
+        if library.sphere_radius[src] > 0.0:
+            z = wp.quat_rotate(rot, library.sphere_local[src])[2] - library.sphere_radius[src]
             lowest = wp.min(lowest, z)
-    m = density[e] * lib_volume[g]
-    xy = rock_xy[e]
+    density = reset.density[e]
+    m = density * library.volume[g]
+    xy = reset.rock_xy[e]
     pos = wp.vec3(xy[0], xy[1], surface_z + drop_height - lowest)
-    rock_pos[e] = pos
-    rock_rot[e] = rot
-    rock_vel[e] = wp.vec3(0.0)
-    rock_omega[e] = wp.vec3(0.0)
-    rock_mass[e] = m
-    rock_inv_mass[e] = 1.0 / m
-    rock_inertia_body[e] = lib_inertia_unit[g] * density[e]
-    rock_inv_inertia_body[e] = wp.inverse(lib_inertia_unit[g]) / density[e]
-    rock_inv_inertia_world[e] = world_inverse_inertia(rot, rock_inv_inertia_body[e])
-    rock_bound_radius[e] = lib_bound_radius[g]
-    rock_geometry[e] = g
-    q[e] = q0[e]
-    q_cur[e] = q0[e]
-    q_speed[e] = wp.vec3(0.0)
-    bucket_force[e] = wp.vec3(0.0)
-    bucket_moment[e] = wp.vec3(0.0)
-    load_rate[e] = wp.spatial_vector()
-    cylinder_speed[e] = wp.vec3(0.0)
-    cylinder_force_kN[e] = exc.cylinder_forces_kN(model, q0[e], wp.vec3(0.0), wp.vec3(0.0))
-    rest = exc.support_equilibrium(model, exc.support_loads(model, q0[e], wp.vec3(0.0), wp.vec3(0.0)))
-    base_u[e] = wp.vec3(rest[0], rest[1], rest[2])
-    base_u_dot[e] = wp.vec3(0.0)
+    rock.pos[e] = pos
+    rock.rot[e] = rot
+    rock.vel[e] = wp.vec3(0.0)
+    rock.omega[e] = wp.vec3(0.0)
+    rock.mass[e] = m
+    rock.inv_mass[e] = 1.0 / m
+    rock.inertia_body[e] = library.inertia_unit[g] * density
+    rock.inv_inertia_body[e] = wp.inverse(library.inertia_unit[g]) / density
+    rock.inv_inertia_world[e] = world_inverse_inertia(rot, rock.inv_inertia_body[e])
+    rock.bound_radius[e] = library.bound_radius[g]
+    rock.geometry[e] = g
+    q0 = reset.q0[e]
+    machine.q[e] = q0
+    machine.q_cur[e] = q0
+    machine.q_speed[e] = wp.vec3(0.0)
+    load.force[e] = wp.vec3(0.0)
+    load.moment[e] = wp.vec3(0.0)
+    load.load_rate[e] = wp.spatial_vector()
+    machine.cylinder_speed[e] = wp.vec3(0.0)
+    machine.cylinder_force_kN[e] = exc.cylinder_forces_kN(model, q0, wp.vec3(0.0), wp.vec3(0.0))
+    rest = exc.support_equilibrium(model, exc.support_loads(model, q0, wp.vec3(0.0), wp.vec3(0.0)))
+    machine.base_u[e] = wp.vec3(rest[0], rest[1], rest[2])
+    machine.base_u_dot[e] = wp.vec3(0.0)
     pr = wp.vec2(rest[1] - model.tilt_reference[0], rest[2] - model.tilt_reference[1])
-    pitch_roll[e] = pr
-    base_heave[e] = rest[0] - model.heave_reference
-    bucket_centre_base[e] = wp.transform_point(exc.bucket_pose(model, q0[e]), cavity_centre_local)
-    rock_pos_base[e] = world_to_base(tilt_rotation(pr), pivot + wp.vec3(0.0, 0.0, base_heave[e]), pos)
+    machine.pitch_roll[e] = pr
+    machine.base_heave[e] = rest[0] - model.heave_reference
+    machine.bucket_centre_base[e] = wp.transform_point(exc.bucket_pose(model, q0), cavity_centre_local)
+    machine.rock_pos_base[e] = world_to_base(tilt_rotation(pr), pivot + wp.vec3(0.0, 0.0, machine.base_heave[e]), pos)
     episode_flags[e] = 0
 
 
 @wp.kernel
 def rock_health(
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_vel: wp.array(dtype=wp.vec3),
+    rock: RockBodies,
     max_speed: float,
     z_floor: float,
     rock_flags: wp.array(dtype=wp.int32),
@@ -1006,8 +954,8 @@ def rock_health(
     step (``rock_flags``, from rock_contacts, as ROCK_THROUGH_BUCKET; cleared here for the next step). The step's
     flags are OR-ed into ``episode_flags`` (cleared by a masked reset): every kind seen since the episode began."""
     e = wp.tid()
-    x = rock_pos[e]
-    v = rock_vel[e]
+    x = rock.pos[e]
+    v = rock.vel[e]
     f = flags[e] | rock_flags[e]
     bad = not (wp.isfinite(x) and wp.isfinite(v))
     if bad or wp.length(v) > max_speed:
@@ -1049,27 +997,15 @@ def probe_raise(probe: wp.array2d(dtype=float), e: int, k: int, value: float):
 
 @wp.kernel
 def soil_probe_kernel(
-    particles_per_env: int,
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    nbr_index: wp.array2d(dtype=wp.int32),
-    nbr_count: wp.array(dtype=wp.int32),
-    x_min: float,
-    x_max: float,
-    y_half: float,
-    z_floor: float,
+    grains: Grains,
+    lists: ContactLists,
+    box: BedBox,
     bucket: BucketShape,
-    bucket_xform: wp.array(dtype=wp.transform),
-    spheres_per_env: int,
-    rock_pos: wp.array(dtype=wp.vec3),
-    rock_bound_radius: wp.array(dtype=float),
-    sphere_pos: wp.array(dtype=wp.vec3),
-    sphere_radius: wp.array(dtype=float),
+    motion: BucketMotion,
+    rock: RockBodies,
+    spheres: RockSpheres,
     awake_list: int,
-    awake_ids: wp.array(dtype=wp.int32),
-    awake_count: wp.array(dtype=wp.int32),
+    sleep: SleepState,
     probe: wp.array2d(dtype=float),
 ):
     """Per grain, at the positions this substep's forces saw: its deepest overlap with a list neighbour, a bed
@@ -1079,88 +1015,80 @@ def soil_probe_kernel(
     are symmetric), and the wake zones keep every grain within a body's reach awake."""
     i = wp.tid()
     if awake_list != 0:
-        if i >= awake_count[0]:
+        if i >= sleep.awake_count[0]:
             return
-        i = awake_ids[i]
-    if inv_mass[i] <= 0.0:
+        i = sleep.awake_ids[i]
+    if grains.inv_mass[i] <= 0.0:
         return
-    e = i // particles_per_env
-    x = pos[i]
-    r = radius[i]
+    e = i // grains.particles_per_env
+    x = grains.pos[i]
+    r = grains.radius[i]
     w_soil = float(0.0)
-    for slot in range(nbr_count[i]):
-        j = nbr_index[slot, i]
-        rj = radius[j]
-        w_soil = wp.max(w_soil, (r + rj - wp.length(x - pos[j])) / wp.min(r, rj))
+    for slot in range(lists.count[i]):
+        j = lists.index[slot, i]
+        rj = grains.radius[j]
+        w_soil = wp.max(w_soil, (r + rj - wp.length(x - grains.pos[j])) / wp.min(r, rj))
     probe_raise(probe, e, PROBE_OVERLAP_SOIL_SOIL, w_soil)
     w_wall = float(0.0)
     for k in range(NUM_PLANES):
-        n, dist = bed_plane(x, k, x_min, x_max, y_half, z_floor)
+        n, dist = bed_plane(box, x, k)
         w_wall = wp.max(w_wall, (r - dist) / r)
     probe_raise(probe, e, PROBE_OVERLAP_SOIL_WALL, w_wall)
-    probe_raise(probe, e, PROBE_GRAIN_SPEED, wp.length(vel[i]))
-    hit = sphere_vs_bucket(bucket, bucket_xform[e], x, r, bucket.half_thickness)
+    probe_raise(probe, e, PROBE_GRAIN_SPEED, wp.length(grains.vel[i]))
+    hit = sphere_vs_bucket(bucket, motion.xform[e], x, r, bucket.half_thickness)
     if hit.hit == 1:
         probe_raise(probe, e, PROBE_OVERLAP_SOIL_BUCKET, hit.overlap / r)
-    if wp.length(x - rock_pos[e]) <= rock_bound_radius[e] + r:
+    if wp.length(x - rock.pos[e]) <= rock.bound_radius[e] + r:
         w_rock = float(0.0)
-        for k in range(spheres_per_env):
-            si = e * spheres_per_env + k
-            rs = sphere_radius[si]
+        for k in range(spheres.per_env):
+            si = e * spheres.per_env + k
+            rs = spheres.radius[si]
             if rs > 0.0:
-                w_rock = wp.max(w_rock, (r + rs - wp.length(x - sphere_pos[si])) / r)
+                w_rock = wp.max(w_rock, (r + rs - wp.length(x - spheres.pos[si])) / r)
         probe_raise(probe, e, PROBE_OVERLAP_SOIL_ROCK, w_rock)
 
 
 @wp.kernel
 def body_probe_kernel(
     model: exc.ExcavatorModel,
-    spheres_per_env: int,
-    sphere_pos: wp.array(dtype=wp.vec3),
-    sphere_vel: wp.array(dtype=wp.vec3),
-    sphere_radius: wp.array(dtype=float),
+    spheres: RockSpheres,
     bucket: BucketShape,
     rock_bucket_margin: float,
-    bucket_xform: wp.array(dtype=wp.transform),
-    x_min: float,
-    x_max: float,
-    y_half: float,
-    z_floor: float,
-    rock_vel: wp.array(dtype=wp.vec3),
-    q_cur: wp.array(dtype=wp.vec3),
-    pitch_roll: wp.array(dtype=wp.vec2),
-    bucket_force: wp.array(dtype=wp.vec3),
-    bucket_moment: wp.array(dtype=wp.vec3),
+    motion: BucketMotion,
+    box: BedBox,
+    rock: RockBodies,
+    machine: MachineState,
+    load: BucketLoad,
     probe: wp.array2d(dtype=float),
 ):
     """Per rock clump sphere: its deepest overlap with the bucket plates (rock_contacts' query) and the bed box, its
     speed; per env (its first sphere's thread) the rock's CoM speed and the cylinder loads of this substep's bucket
     wrench (the load the next substep's relief check reads, bucket_kinematics) over their relief limits."""
     s = wp.tid()
-    e = s // spheres_per_env
-    if s == e * spheres_per_env:
-        probe_raise(probe, e, PROBE_ROCK_SPEED, wp.length(rock_vel[e]))
-        tilt = tilt_rotation(pitch_roll[e])
-        load = exc.cylinder_forces_kN(model, q_cur[e], wp.quat_rotate_inv(tilt, bucket_force[e]),
-                                      wp.quat_rotate_inv(tilt, bucket_moment[e]))
+    e = s // spheres.per_env
+    if s == e * spheres.per_env:
+        probe_raise(probe, e, PROBE_ROCK_SPEED, wp.length(rock.vel[e]))
+        tilt = tilt_rotation(machine.pitch_roll[e])
+        cyl = exc.cylinder_forces_kN(model, machine.q_cur[e], wp.quat_rotate_inv(tilt, load.force[e]),
+                                     wp.quat_rotate_inv(tilt, load.moment[e]))
         w_load = float(0.0)
         for c in range(3):
-            if load[c] > 0.0:
-                w_load = wp.max(w_load, load[c] / model.push_limit_kN[c])
+            if cyl[c] > 0.0:
+                w_load = wp.max(w_load, cyl[c] / model.push_limit_kN[c])
             else:
-                w_load = wp.max(w_load, -load[c] / model.pull_limit_kN[c])
+                w_load = wp.max(w_load, -cyl[c] / model.pull_limit_kN[c])
         probe_raise(probe, e, PROBE_CYLINDER_LOAD, w_load)
-    rs = sphere_radius[s]
+    rs = spheres.radius[s]
     if rs <= 0.0:
         return
-    x = sphere_pos[s]
-    probe_raise(probe, e, PROBE_ROCK_POINT_SPEED, wp.length(sphere_vel[s]))
-    hit = sphere_vs_bucket(bucket, bucket_xform[e], x, rs, bucket.half_thickness + rock_bucket_margin)
+    x = spheres.pos[s]
+    probe_raise(probe, e, PROBE_ROCK_POINT_SPEED, wp.length(spheres.vel[s]))
+    hit = sphere_vs_bucket(bucket, motion.xform[e], x, rs, bucket.half_thickness + rock_bucket_margin)
     if hit.hit == 1:
         probe_raise(probe, e, PROBE_OVERLAP_ROCK_BUCKET, hit.overlap / rs)
     w_ground = float(0.0)
     for k in range(NUM_PLANES):
-        n, dist = bed_plane(x, k, x_min, x_max, y_half, z_floor)
+        n, dist = bed_plane(box, x, k)
         w_ground = wp.max(w_ground, (rs - dist) / rs)
     probe_raise(probe, e, PROBE_OVERLAP_ROCK_GROUND, w_ground)
 
@@ -1453,6 +1381,42 @@ class World:
         self.lib_volume = wp.array(np.asarray(r.volume, np.float32), dtype=float, device=d)
         self.lib_inertia_unit = wp.array(np.asarray(r.inertia_unit, np.float32), dtype=wp.mat33, device=d)
         self.lib_bound_radius = wp.array(np.asarray(r.bounding_radius, np.float32), dtype=float, device=d)
+        self._build_kernel_args()
+
+    def _build_kernel_args(self) -> None:
+        """The kernels' argument structs, over the arrays of _allocate (which stay in place: the resets, the env and
+        the kernels write into them)."""
+        self.machine_state = make_struct(
+            MachineState, q=self.q, q_start=self.q_start, q_cur=self.q_cur, q_speed=self.q_speed,
+            cylinder_speed=self.cylinder_speed, cylinder_force_kN=self.cylinder_force_kN, base_u=self.base_u,
+            base_u_dot=self.base_u_dot, pitch_roll=self.pitch_roll, base_heave=self.base_heave,
+            bucket_force_sum=self.bucket_force_sum, bucket_moment_sum=self.bucket_moment_sum,
+            bucket_wrench_mean=self.bucket_wrench_mean, bucket_centre_base=self.bucket_centre_base,
+            rock_pos_base=self.rock_pos_base)
+        self.bucket_motion = make_struct(BucketMotion, xform=self.bucket_xform, lin_vel=self.bucket_lin_vel,
+                                         ang_vel=self.bucket_ang_vel)
+        self.bucket_load = make_struct(BucketLoad, force=self.bucket_force, moment=self.bucket_moment,
+                                       cylinder_twist=self.cylinder_twist, load_rate=self.load_rate)
+        self.rock = make_struct(
+            RockBodies, pos=self.rock_pos, rot=self.rock_rot, vel=self.rock_vel, omega=self.rock_omega,
+            mass=self.rock_mass, inv_mass=self.rock_inv_mass, inertia_body=self.rock_inertia_body,
+            inv_inertia_body=self.rock_inv_inertia_body, inv_inertia_world=self.rock_inv_inertia_world,
+            bound_radius=self.rock_bound_radius, geometry=self.rock_geometry, force=self.rock_force,
+            torque=self.rock_torque)
+        self.rock_spheres = make_struct(RockSpheres, per_env=self.spheres_per_env, local=self.sphere_local,
+                                        pos=self.sphere_pos, vel=self.sphere_vel, radius=self.sphere_radius)
+        self.rock_hist = make_struct(RockContactHistory, bucket_t=self.hist_rock_bucket,
+                                     bucket_r=self.hist_rock_bucket_roll, planes_t=self.hist_rock_planes,
+                                     planes_r=self.hist_rock_planes_roll)
+        self.soil_body_hist = make_struct(BodyHistories, active=self.hist_soil_active, bucket_t=self.hist_soil_bucket_t,
+                                          bucket_r=self.hist_soil_bucket_r, rock_t=self.hist_soil_rock_t,
+                                          rock_r=self.hist_soil_rock_r)
+        self.reset_inputs = make_struct(ResetInputs, mask=self.reset_mask, geometry=self.reset_geometry,
+                                        density=self.reset_density, rock_xy=self.reset_rock_xy,
+                                        rock_rot=self.reset_rock_rot, q0=self.reset_q0)
+        self.rock_library = make_struct(RockLibrary, sphere_local=self.lib_sphere_local,
+                                        sphere_radius=self.lib_sphere_radius, volume=self.lib_volume,
+                                        inertia_unit=self.lib_inertia_unit, bound_radius=self.lib_bound_radius)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -1473,21 +1437,11 @@ class World:
     def reset(self):
         """Masked reset from the ``reset_*`` input arrays (written by the caller; mask 1 = reset)."""
         wp.launch(reset_envs, self.num_envs, device=self.device, inputs=[
-            self.model, self.reset_mask, self.spheres_per_env, self.reset_geometry, self.reset_density,
-            self.reset_rock_xy, self.reset_rock_rot, self.reset_q0, self.drop_height,
-            self.surface_z, self.pivot, self.cavity_centre_local,
-            self.lib_sphere_local, self.lib_sphere_radius, self.lib_volume, self.lib_inertia_unit, self.lib_bound_radius,
-            self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass, self.rock_inv_mass,
-            self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_inv_inertia_world, self.rock_bound_radius,
-            self.rock_geometry, self.sphere_local, self.sphere_radius,
-            self.hist_rock_bucket, self.hist_rock_planes, self.hist_rock_bucket_roll, self.hist_rock_planes_roll,
-            self.q, self.q_cur, self.q_speed, self.bucket_force,
-            self.bucket_moment, self.load_rate, self.cylinder_speed, self.cylinder_force_kN, self.pitch_roll,
-            self.base_u, self.base_u_dot, self.base_heave,
-            self.bucket_centre_base, self.rock_pos_base, self.episode_flags])
+            self.model, self.reset_inputs, self.rock_library, self.drop_height, self.surface_z, self.pivot,
+            self.cavity_centre_local, self.rock, self.rock_spheres, self.rock_hist, self.machine_state,
+            self.bucket_load, self.episode_flags])
         wp.launch(clear_masked_particle_history, self.num_envs * self.particles_per_env, device=self.device, inputs=[
-            self.reset_mask, self.particles_per_env, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
-            self.hist_soil_rock_t, self.hist_soil_rock_r])
+            self.reset_mask, self.particles_per_env, self.soil_body_hist])
         self.soil.restore_envs(self.reset_mask, self.bed_bank, self.reset_bed_index)
         wp.launch(set_contact_scales, self.num_envs, device=self.device, inputs=[
             self.reset_mask, self.reset_contact_scale, self.soil.friction_scale, self.soil.cohesion_scale,
@@ -1532,48 +1486,32 @@ class World:
 
     def _pose_rock_spheres(self):
         """World position and velocity of every clump sphere from the rock's state (the contacts read them)."""
-        wp.launch(rock_spheres_to_world, self.num_envs * self.spheres_per_env, device=self.device, inputs=[
-            self.spheres_per_env, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega,
-            self.sphere_local, self.sphere_pos, self.sphere_vel])
+        wp.launch(rock_spheres_to_world, self.num_envs * self.spheres_per_env, device=self.device,
+                  inputs=[self.rock, self.rock_spheres])
 
     def _control_step(self):
         d, N, c = self.device, self.num_envs, self.contact
-        wp.launch(excavator_control_begin, N, device=d, inputs=[
-            self.q, self.q_start, self.q_cur, self.bucket_force, self.bucket_moment, self.bucket_force_sum,
-            self.bucket_moment_sum])
-        soil = self.soil
+        soil, machine, motion, load = self.soil, self.machine_state, self.bucket_motion, self.bucket_load
+        rock, spheres = self.rock, self.rock_spheres
+        wp.launch(excavator_control_begin, N, device=d, inputs=[machine, load])
         for s in range(self.substeps):
             # the rebuild schedule follows the substep index within a control step (capturable)
             soil.rebuild_if_scheduled(s)
             wp.launch(bucket_kinematics, N, device=d, inputs=[
-                self.model, self.q_speed_cmd, self.pivot, self.dt, self.q_cur,
-                self.bucket_force, self.bucket_moment, self.bucket_force_sum, self.bucket_moment_sum,
-                self.load_rate, self.cylinder_speed, self.base_u, self.base_u_dot, self.pitch_roll, self.base_heave,
-                self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.cylinder_twist])
+                self.model, machine, self.q_speed_cmd, self.pivot, load, motion, self.dt])
             self._pose_rock_spheres()
             if soil.sleep_enabled:
                 wp.launch(body_wake_zones, N, device=d, inputs=[
-                    self.bucket_xform, self.bucket_box_centre, self.bucket_box_half, self.rock_pos,
-                    self.rock_bound_radius, soil.cutoff_extra, self.wake_frame, self.wake_half])
+                    motion, self.bucket_box_centre, self.bucket_box_half, rock, soil.cutoff_extra, soil.wake_zones])
             soil.compute_forces()
             self.body_count.zero_()
             wp.launch(SOIL_BODY_BROADPHASE_KERNELS[soil.awake_list], N * self.particles_per_env, device=d, inputs=[
-                self.particles_per_env, soil.pos, soil.radius, soil.inv_mass, self.bucket_shape, self.bucket_xform,
-                self.rock_pos, self.rock_bound_radius, self.hist_soil_bucket_t, self.hist_soil_bucket_r,
-                self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active, soil.awake_ids,
-                soil.awake_count, self.body_ids, self.body_count],
-                max_blocks=soil.awake_max_blocks)
+                soil.grains, soil.sleep, self.bucket_shape, motion, rock, self.soil_body_hist, self.body_ids,
+                self.body_count], max_blocks=soil.awake_max_blocks)
             wp.launch(SOIL_BODY_CONTACTS_KERNELS[soil.implicit_damping], N * self.particles_per_env, device=d, inputs=[
-                self.particles_per_env, self.spheres_per_env, self.dt,
-                soil.pos, soil.vel, soil.omega, soil.radius, soil.inv_mass, soil.force, soil.torque,
-                self.bucket_shape, self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.soil_bucket,
-                self.hist_soil_bucket_t, self.hist_soil_bucket_r, self.bucket_force, self.bucket_moment,
-                self.cylinder_twist, self.load_rate, self.rock_pos, self.rock_omega, self.rock_bound_radius,
-                self.rock_inv_mass,
-                self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius, self.soil_rock,
-                self.rock_soil_friction_scale, self.hist_soil_rock_t, self.hist_soil_rock_r, self.hist_soil_active,
-                self.rock_force, self.rock_torque, soil.damp_lin, soil.damp_ang, self.body_ids, self.body_count],
-                max_blocks=soil.awake_max_blocks)
+                soil.grains, soil.dashpots, self.bucket_shape, motion, load, self.soil_bucket, rock, spheres,
+                self.soil_rock, self.rock_soil_friction_scale, self.soil_body_hist, self.body_ids, self.body_count,
+                self.dt], max_blocks=soil.awake_max_blocks)
             k = c.rock_substeps
             if k > 1:  # the soil's push (soil_body_contacts), held over the rock substeps
                 wp.copy(self.rock_soil_force, self.rock_force)
@@ -1582,36 +1520,23 @@ class World:
                 if j > 0:
                     self._pose_rock_spheres()  # the rock moved in the previous rock substep
                 wp.launch(rock_contacts, N * self.spheres_per_env, device=d, inputs=[
-                    self.spheres_per_env, self.rock_dt, self.rock_pos, self.rock_omega, self.rock_inv_mass,
-                    self.rock_inv_inertia_world, self.sphere_pos, self.sphere_vel, self.sphere_radius,
-                    self.bucket_shape, c.rock_bucket_margin, self.bucket_xform, self.bucket_lin_vel,
-                    self.bucket_ang_vel, self.rock_bucket,
-                    self.rock_steel_friction_scale, self.hist_rock_bucket,
-                    self.hist_rock_bucket_roll, self.x_min, self.x_max, self.y_half, self.z_floor, self.rock_ground,
-                    self.hist_rock_planes, self.hist_rock_planes_roll,
-                    self.rock_force, self.rock_torque, self.bucket_force, self.bucket_moment, 1.0 / k,
-                    self.cylinder_twist, self.load_rate, self.rock_flags])
+                    spheres, rock, self.bucket_shape, c.rock_bucket_margin, motion, self.rock_bucket,
+                    self.rock_steel_friction_scale, soil.box, self.rock_ground, self.rock_hist, load, 1.0 / k,
+                    self.rock_flags, self.rock_dt])
                 if j == 0:
                     wp.launch(bucket_floor_contacts, N * self.num_probes, device=d, inputs=[
                         self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping,
-                        self.bucket_floor_z,
-                        self.bucket_xform, self.bucket_lin_vel, self.bucket_ang_vel, self.bucket_force,
-                        self.bucket_moment, self.probe_rate, self.cylinder_twist, self.load_rate])
+                        self.bucket_floor_z, motion, load, self.probe_rate])
                 wp.launch(rock_integrate, N, device=d, inputs=[
-                    self.rock_dt, self.rock_pos, self.rock_rot, self.rock_vel, self.rock_omega, self.rock_mass,
-                    self.rock_inertia_body, self.rock_inv_inertia_body, self.rock_force, self.rock_torque,
-                    self.rock_inv_inertia_world, int(j < k - 1), self.rock_soil_force, self.rock_soil_torque])
+                    rock, int(j < k - 1), self.rock_soil_force, self.rock_soil_torque, self.rock_dt])
             if self.probe_max is not None:
                 self._launch_probes()
             soil.integrate()
         wp.launch(excavator_control_end, N, device=d, inputs=[
-            self.model, self.substeps, self.control_dt, self.pivot, self.cavity_centre_local,
-            self.q_start, self.q_cur, self.bucket_force, self.bucket_moment, self.bucket_force_sum,
-            self.bucket_moment_sum, self.rock_pos, self.pitch_roll, self.base_heave, self.q, self.q_speed,
-            self.cylinder_force_kN, self.bucket_wrench_mean, self.bucket_centre_base, self.rock_pos_base])
+            self.model, machine, load, rock, self.substeps, self.control_dt, self.pivot, self.cavity_centre_local])
         soil.health()  # writes self.health (the soil's flag array), then the rock's bit is OR-ed in
-        wp.launch(rock_health, N, device=d, inputs=[self.rock_pos, self.rock_vel, self.contact.rock_max_speed,
-                                                    self.z_floor, self.rock_flags, self.health, self.episode_flags])
+        wp.launch(rock_health, N, device=d, inputs=[rock, self.contact.rock_max_speed, self.z_floor, self.rock_flags,
+                                                    self.health, self.episode_flags])
 
     # ------------------------------------------------------------------------------------------
     def enable_probes(self) -> None:
@@ -1628,15 +1553,11 @@ class World:
     def _launch_probes(self):
         d, N, soil = self.device, self.num_envs, self.soil
         wp.launch(soil_probe_kernel, N * self.particles_per_env, device=d, inputs=[
-            self.particles_per_env, soil.pos, soil.vel, soil.radius, soil.inv_mass, soil.nbr_index, soil.nbr_count,
-            self.x_min, self.x_max, self.y_half, self.z_floor, self.bucket_shape, self.bucket_xform,
-            self.spheres_per_env, self.rock_pos, self.rock_bound_radius, self.sphere_pos, self.sphere_radius,
-            soil.awake_list, soil.awake_ids, soil.awake_count, self.probe_max], max_blocks=soil.awake_max_blocks)
+            soil.grains, soil.lists, soil.box, self.bucket_shape, self.bucket_motion, self.rock, self.rock_spheres,
+            soil.awake_list, soil.sleep, self.probe_max], max_blocks=soil.awake_max_blocks)
         wp.launch(body_probe_kernel, N * self.spheres_per_env, device=d, inputs=[
-            self.model, self.spheres_per_env, self.sphere_pos, self.sphere_vel, self.sphere_radius,
-            self.bucket_shape, self.contact.rock_bucket_margin, self.bucket_xform, self.x_min, self.x_max,
-            self.y_half, self.z_floor, self.rock_vel, self.q_cur, self.pitch_roll, self.bucket_force,
-            self.bucket_moment, self.probe_max])
+            self.model, self.rock_spheres, self.bucket_shape, self.contact.rock_bucket_margin, self.bucket_motion,
+            soil.box, self.rock, self.machine_state, self.bucket_load, self.probe_max])
 
     # ------------------------------------------------------------------------------------------
     def snapshot(self, env: int = 0) -> dict:
@@ -1682,17 +1603,12 @@ def set_contact_scales(
 
 
 @wp.kernel
-def clear_masked_particle_history(
-    mask: wp.array(dtype=wp.int32),
-    particles_per_env: int,
-    a: wp.array(dtype=wp.vec3),
-    b: wp.array(dtype=wp.vec3),
-    c: wp.array(dtype=wp.vec3),
-    d: wp.array(dtype=wp.vec3),
-):
+def clear_masked_particle_history(mask: wp.array(dtype=wp.int32), particles_per_env: int, hist: BodyHistories):
+    """Masked reset of the grains' soil-body contact springs: zero (a bit of ``hist.active`` left set still holds:
+    a set bit allows a zero history)."""
     i = wp.tid()
     if mask[i // particles_per_env] != 0:
-        a[i] = wp.vec3(0.0)
-        b[i] = wp.vec3(0.0)
-        c[i] = wp.vec3(0.0)
-        d[i] = wp.vec3(0.0)
+        hist.bucket_t[i] = wp.vec3(0.0)
+        hist.bucket_r[i] = wp.vec3(0.0)
+        hist.rock_t[i] = wp.vec3(0.0)
+        hist.rock_r[i] = wp.vec3(0.0)
