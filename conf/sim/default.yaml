@@ -33,7 +33,9 @@ neighbor:
   grid_height: null       # m of cells above the bed bottom; null = bed.depth + 1 m
 blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
                         # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the
-                        # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain
+                        # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain.
+                        # At 8 on an H200 (commit e971bbd): 1.06x env-steps/s under the fixed command, none under the
+                        # shipped policy
 sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem; BENCHMARKS.md:
   enabled: true         # 1.5-1.6x faster scripted episodes on a CPU, the same task outcomes within their noise)
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
