@@ -38,6 +38,10 @@ The force and soil-body kernels exist once per damping mode and per sleep settin
 compile time): the explicit default does not pay for the implicit option's registers. Beds come from the bank in Z order
 (:func:`rockrl.sim.bed.spatial_order`), so the grains a GPU warp gathers share cache lines.
 
+Kernel arguments are ``wp.struct`` s that SoilDEM builds once over its arrays (``Grains``, ``ContactLists``,
+``BedBox``, ``NeighborGrid``, ``RebuildState``, ``SleepState``, ``WakeZones``, ``ImplicitDashpots``,
+``HealthCounters``, ``BodyHistories``); the world's kernels take the same ones.
+
 Memory layout: per-slot arrays are slot-major, shape (max_neighbors, N) and (5, N), so that the threads
 of a warp reading slot s of consecutive particles touch consecutive addresses (coalesced on GPU).
 
