@@ -29,7 +29,8 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
 
 The rig reuses :class:`rockrl.sim.dem.SoilDEM` unchanged (its own rebuild and force kernels); the
 kernels here only (a) sum the contact reactions on each kinematic group and (b) integrate free particles
-while driving the kinematic ones (frozen walls, moving frame, servo lid). They run on CPU and CUDA
+while driving the kinematic ones (frozen walls, moving frame, servo lid), flagging the envs due for a list rebuild
+as SoilDEM.integrate does. They run on CPU and CUDA
 unchanged (atomics for the sums, no host sync inside a substep).
 """
 
@@ -49,7 +50,7 @@ from rockrl.util.console import say
 from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
-from rockrl.sim.dem import SoilDEM, velocity_update
+from rockrl.sim.dem import REBUILD_DUE, Grains, ImplicitDashpots, RebuildState, SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -117,23 +118,25 @@ def drive_kernel(reaction: wp.array(dtype=wp.vec3), drive_velocity: wp.array(dty
 
 
 @wp.kernel
-def rig_integrate_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3),
-                         omega: wp.array(dtype=wp.vec3), force: wp.array(dtype=wp.vec3),
-                         torque: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
-                         inv_inertia: wp.array(dtype=float), group: wp.array(dtype=wp.int32),
-                         particles_per_env: int, group_velocity: wp.array(dtype=wp.vec3), dt: float,
-                         implicit: int, damp_lin: wp.array(dtype=float), damp_ang: wp.array(dtype=float)):
-    """Free particles: rockrl.sim.dem.velocity_update (as SoilDEM.integrate); kinematic ones follow their group."""
+def rig_integrate_kernel(grains: Grains, dashpots: ImplicitDashpots, rebuild: RebuildState,
+                         group: wp.array(dtype=wp.int32), group_velocity: wp.array(dtype=wp.vec3), dt: float):
+    """Free particles: rockrl.sim.dem.velocity_update (as SoilDEM.integrate); kinematic ones follow their group.
+    An env where a particle moved more than ``rebuild.trigger`` (m) from its list's reference is due for a rebuild,
+    as in SoilDEM.integrate."""
     i = wp.tid()
     g = group[i]
+    env = i // grains.particles_per_env
     if g == FREE:
-        v, w = velocity_update(i, vel, omega, force, torque, inv_mass, inv_inertia, implicit, damp_lin, damp_ang, dt)
+        v, w = velocity_update(grains, dashpots, i, dt)
     else:
-        v = group_velocity[(i // particles_per_env) * NUM_GROUPS + g]
+        v = group_velocity[env * NUM_GROUPS + g]
         w = wp.vec3(0.0)
-    vel[i] = v
-    omega[i] = w
-    pos[i] = pos[i] + v * dt
+    grains.vel[i] = v
+    grains.omega[i] = w
+    x = grains.pos[i] + v * dt
+    grains.pos[i] = x
+    if wp.length(x - rebuild.pos_at_rebuild[i]) > rebuild.trigger:
+        rebuild.due[env] = REBUILD_DUE
 
 
 # --------------------------------------------------------------------------------------------------
@@ -182,8 +185,7 @@ class Rig:
 
     def substep(self) -> None:
         d = self.dem
-        if d._substep_count % d.rebuild_interval == 0:  # fixed schedule: the rig's integrator flags no env
-            d.rebuild_neighbors()
+        d.rebuild_if_scheduled(d._substep_count)
         d.compute_forces()
         self.reaction.zero_()
         wp.launch(group_reaction_kernel, d.num_particles, inputs=[
@@ -194,9 +196,7 @@ class Rig:
             float(self.servo_time), float(self.servo_max_speed), float(self.approach_speed), d.dt,
             self.servo_integral, self.group_velocity], device=self.device)
         wp.launch(rig_integrate_kernel, d.num_particles, inputs=[
-            d.pos, d.vel, d.omega, d.force, d.torque, d.inv_mass, d.inv_inertia, self.group,
-            self.particles_per_env, self.group_velocity, d.dt, d.implicit_damping, d.damp_lin, d.damp_ang],
-            device=self.device)
+            d.grains, d.dashpots, d.rebuild_state, self.group, self.group_velocity, d.dt], device=self.device)
         d._substep_count += 1
         self.steps_summed += 1
 

@@ -19,31 +19,28 @@ particle:
 neighbor:
   skin: 0.5             # Verlet skin as a fraction of the mean radius
   max_neighbors: 24
-  # the lists are rebuilt every floor(skin/2 / (max_speed * dt)) substeps; the bucket throws grains at a few
-  # m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
+  # m/s, the speed bound of the rebuild trigger below: a grain flagged for a rebuild may move check_interval - 1
+  # more substeps at it before the check rebuilds its list (no effect at check_interval 1). The bucket throws grains
+  # at a few m/s, and a grain that outruns the skin misses contacts (then pops out of a deep overlap), so 6 m/s
   max_speed: 6.0
-  # adaptive: every check_interval substeps, the envs where a grain moved more than skin/2 - max_speed * dt *
-  # check_interval since their last rebuild get a new grid and new lists; fixed: every env's every
-  # rebuild_interval substeps. The same contacts and the same motion either way (rockrl.sim.dem); adaptive builds
-  # ~4x fewer lists in a scripted episode, 1.13x env-steps/s on the GPU (BENCHMARKS.md)
-  # local (the default): as adaptive, but in a due env only the grains that moved more than
-  # reset_share * that trigger get a new reference position, and only the lists within reach of one are rebuilt:
-  # a resting part keeps its lists. Same contacts; 3.9x fewer lists built under the shipped policy, 1.03x its
-  # env-steps/s on an H200 (commit eb7d727)
-  rebuild: local
+  # every check_interval substeps, the envs where a grain moved more than skin/2 - max_speed * dt *
+  # (check_interval - 1) from where its list was built are rebuilt: there only the grains that moved more than
+  # reset_share * that trigger get a new reference position, and only the lists within reach of one are rebuilt, so
+  # a resting part keeps its lists (rockrl.sim.dem). 3.9x fewer lists built under the shipped policy than a rebuild of
+  # every list of a due env, 1.03x its env-steps/s on an H200 (commit eb7d727)
   check_interval: 1
   reset_share: 0.25
-  rebuild_interval: null  # rebuild=fixed: substeps between rebuilds; null = floor(skin/2 / (max_speed * dt))
   grid_height: null       # m of cells above the bed bottom; null = bed.depth + 1 m
 blocks_per_sm: 0        # GPU: the per-grain launches that most threads leave at once (over the awake list; the
                         # rebuild of the due envs) as a grid of this many blocks per SM whose threads loop over the
-                        # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain
+                        # grains, so a skipped grain costs a loop test, not a share of a block; 0 = a thread per grain.
+                        # At 8 on an H200 (commit e971bbd): 1.06x env-steps/s under the fixed command, none under the
+                        # shipped policy
 sleep:                  # grains at rest skip the force kernel and integration (rockrl.sim.dem; BENCHMARKS.md:
   enabled: true         # 1.5-1.6x faster scripted episodes on a CPU, the same task outcomes within their noise)
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
-  compact: true         # the force kernel runs over a list of the awake grains (full GPU warps); same physics, to the bit
 contact:                # rigid-body contacts (rockrl.sim.world.ContactSettings documents each)
   steel_friction: 0.45          # soil on steel (bucket), wall friction angle ~24 deg
   rock_soil_friction: 0.6       # rock on soil ~ the soil's own friction
