@@ -78,7 +78,7 @@ case $plan in
       c=$(basename "$dir") && b=/tmp/base_$c
       rm -rf "$b" && mkdir -p "$b" && tar xzf "$dir/tree.tar.gz" -C "$b" && ln -s $PWD/outputs "$b/"
       (cd "$b" && PYTHONPATH=$b:/tmp/site ROCKRL_COMMIT=$c ROWS="base_$c|" EXTRA=$(policy_extra) TRAIN=0 \
-        bash dev/device_bench.sh)
+        bash "$OLDPWD/dev/device_bench.sh")  # this tree's script: a base tree holds no dev/
       echo "base $c row at $(el) s" >> $OUT/times.txt
       row_summary $OUT/bench_base_$c.json
     done
