@@ -4,25 +4,24 @@ Hand calculations use the YAML numbers directly (link laid horizontal toward the
 [along, height] sits at pivot + (-along, +height) in base (x, z)), not the module's own code paths.
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 import warp as wp
 from omegaconf import OmegaConf
 
+from rockrl.config import compose
 from rockrl.util.errors import ConfigError
 from rockrl.sim import excavator as exc
 from rockrl.sim.warp_utils import init_warp
 
-CFG_PATH = Path(__file__).resolve().parents[1] / "conf" / "machine" / "cat365.yaml"
 SURFACE_Z = -1.30
 G = 9.81
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return OmegaConf.to_container(OmegaConf.load(CFG_PATH), resolve=True)
+    return OmegaConf.to_container(compose([]).machine, resolve=True)  # conf/machine/cat365.yaml, gravity from sim
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,7 @@ def _rock_state(w: World, env: int = 0):
     return w.rock_pos.numpy()[env].astype(float), w.rock_vel.numpy()[env].astype(float)
 
 
-def test_rock_free_fall_matches_symplectic_euler(world):
+def _free_fall(world, g):
     world.drop_height = 3.0  # far above the soil: no contact during the test
     world.reset_all_default(rock_x=-9.5)
     z0 = _rock_state(world)[0][2]
@@ -43,11 +43,30 @@ def test_rock_free_fall_matches_symplectic_euler(world):
     n = steps * world.substeps * world.contact.rock_substeps  # the rock's own steps (multirate rock)
     dt = world.rock_dt
     # semi-implicit Euler: v_n = -g n dt, z_n = z_0 - g dt^2 n (n + 1) / 2
-    assert vel[2] == pytest.approx(-G * n * dt, rel=1e-4)
-    assert pos[2] == pytest.approx(z0 - G * dt * dt * n * (n + 1) / 2, abs=2e-4)
+    assert vel[2] == pytest.approx(-g * n * dt, rel=1e-4)
+    assert pos[2] == pytest.approx(z0 - g * dt * dt * n * (n + 1) / 2, abs=2e-4)
     assert abs(pos[0] + 9.5) < 1e-5 and abs(pos[1]) < 1e-5
     assert np.linalg.norm(world.rock_omega.numpy()[0]) < 1e-6
     world.drop_height = 0.5
+
+
+def test_rock_free_fall_matches_symplectic_euler(world):
+    _free_fall(world, G)
+
+
+def test_sim_gravity_is_the_one_gravity_of_soil_rock_and_machine():
+    """sim.gravity = 3.71 (Mars): the rock falls at it, the soil's force kernel and the machine's links use it
+    (machine.gravity reads sim.gravity), and the beds made under it are cached under their own name."""
+    from rockrl.sim.bed import BedBank
+
+    cfg = compose(["sim=ci", "sim.gravity=3.71"])
+    assert cfg.machine.gravity == 3.71
+    w = World(cfg, device="cpu", num_envs=1)
+    assert tuple(w.soil.gravity) == pytest.approx((0.0, 0.0, -3.71))
+    assert w.machine.gravity == pytest.approx(3.71)
+    _free_fall(w, 3.71)
+    standard = compose(["sim=ci"]).sim
+    assert BedBank.cache_key(w.material, cfg.sim, [0]) != BedBank.cache_key(w.material, standard, [0])
 
 
 def test_rock_comes_to_rest_on_the_soil(world):

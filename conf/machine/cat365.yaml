@@ -30,7 +30,7 @@
 # effective bucket lever 1/(dalpha/dq) then spans 0.18-0.64 m).
 # Results (tests/test_excavator.py): reach at ground 13.43 m, max digging depth 8.71 m.
 
-gravity: 9.81                     # m/s^2
+gravity: ${sim.gravity}           # m/s^2: the sim's (conf/sim/default.yaml), one value for soil, rock and machine
 
 speed_limits: [0.3, 0.3, 0.2]     # m/s, boom, arm, bucket cylinder (paper sec. 3.5)
 relief_pressure: 35.0e6           # Pa, main relief class figure (CAT 365: 35 MPa; heavy lift 37 MPa not used): the

@@ -4,6 +4,7 @@
 device: auto            # auto | cpu | cuda | cuda:N
 num_envs: null          # null = by_device.<cuda|cpu>.num_envs (conf/config.yaml); the entry points resolve it
 control_hz: 60.0        # policy rate (paper: 60 Hz)
+gravity: 9.81           # m/s^2, along -z: the soil, the beds it is made in, the rock and the machine's links (machine.gravity reads it)
 substeps: auto          # DEM substeps per control step; auto = ceil(control_dt / material stable dt)
 dt_fraction: 0.1        # DEM dt as a fraction of the binary contact duration t_c (stable, accurate)
 contact_damping: explicit  # explicit | implicit: linearly implicit dashpots (rockrl.sim.contact; opt-in, sim=fast uses it)

@@ -212,6 +212,8 @@ class BedBank:
             "neighbor": {**{k: str(nb[k]) for k in ("skin", "max_neighbors", "max_speed")}, "rebuild_interval": "None"},
             "seeds": [int(s) for s in seeds],
         }
+        if float(sim_cfg["gravity"]) != 9.81:  # the beds are made under it; the standard value keeps the old names
+            ident["gravity"] = float(sim_cfg["gravity"])
         return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
     @classmethod

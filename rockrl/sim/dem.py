@@ -963,10 +963,10 @@ class SoilDEM:
         sim_cfg: the ``sim`` group, whole or in part (a dict such as ``{"neighbor": {"skin": 1.0}}``): merged
             onto the composed default (rockrl.config.complete), so what it leaves out is what ships. Reads
             ``neighbor.*`` (skin, max_neighbors, max_speed, check_interval, reset_share, grid_height), ``sleep.*``
-            (enabled, speed, after) and ``blocks_per_sm``.
+            (enabled, speed, after), ``blocks_per_sm`` and ``gravity`` (m/s^2, the default of ``gravity``).
         device: Warp device string.
         dt: substep (s); default ``material.stable_dt``.
-        gravity: (m/s^2), default (0, 0, -9.81); a tilted vector realises an incline.
+        gravity: (m/s^2) vector, default (0, 0, -``sim.gravity``); a tilted vector realises an incline.
         allow_sleep: False keeps ``sim.sleep`` off whatever the config says (bed generation: a bed settles in full).
 
     Arrays (Warp, on ``device``; N = num_envs * particles_per_env): ``pos, vel, omega, force, torque``
@@ -987,7 +987,7 @@ class SoilDEM:
     """
 
     def __init__(self, num_envs: int, particles_per_env: int, material, bed_cfg, sim_cfg=None,
-                 device: str = "cpu", dt: float | None = None, gravity=(0.0, 0.0, -9.81), allow_sleep: bool = True):
+                 device: str = "cpu", dt: float | None = None, gravity=None, allow_sleep: bool = True):
         init_warp()
         compile_notice(device)
         require(int(num_envs) >= 1, "sim.num_envs", "must be >= 1", num_envs)
@@ -999,7 +999,6 @@ class SoilDEM:
         self.material = material
         self.dt = float(dt) if dt is not None else float(material.stable_dt)
         require(self.dt > 0, "sim.dt", "must be > 0", self.dt)
-        self.gravity = wp.vec3(*[float(g) for g in gravity])
         self.drag = 0.0  # 1/s, extra viscous drag (settling only)
 
         # bed geometry
@@ -1020,6 +1019,7 @@ class SoilDEM:
 
         # neighbour search parameters
         sim = complete(sim_cfg, "sim")
+        self.gravity = wp.vec3(*[float(g) for g in ((0.0, 0.0, -float(sim.gravity)) if gravity is None else gravity)])
         nb = sim.neighbor
         self.skin = float(nb.skin) * material.particle_radius
         self.max_neighbors = int(nb.max_neighbors)

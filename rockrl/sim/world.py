@@ -57,7 +57,6 @@ from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, HEALTH_NEIGHBOR_OV
                              retire_body_histories, retire_history)
 from rockrl.sim.warp_utils import compile_notice, init_warp, make_struct, resolve_device
 
-GRAVITY = wp.constant(wp.vec3(0.0, 0.0, -9.81))
 NUM_PLANES = NUM_WALLS  # rock contact slots per sphere: the bed box planes (rockrl.sim.dem.bed_plane)
 ROCK_FAULT = wp.constant(1 << 12)  # health bit: rock state non-finite or runaway (soil uses the low bits)
 # health bit: the rock went through the rigid bed bottom: its CoM, or a clump sphere's centre (an overlap with the
@@ -794,15 +793,15 @@ def bucket_floor_contacts(
 
 @wp.kernel
 def rock_integrate(rock: RockBodies, carry: int, carry_force: wp.array(dtype=wp.vec3),
-                   carry_torque: wp.array(dtype=wp.vec3), dt: float):
+                   carry_torque: wp.array(dtype=wp.vec3), gravity: wp.vec3, dt: float):
     """Semi-implicit Euler over ``dt`` (s) for the rock with the gyroscopic term; quaternion update, renormalised.
     Refreshes the world-frame inverse inertia that the contact kernels of the next substep use. The force
     accumulators restart at zero, or with ``carry`` at ``carry_force/torque`` (the soil's push, held over the rock
-    substeps of one soil substep)."""
+    substeps of one soil substep). ``gravity`` (m/s^2): the soil's (sim.gravity)."""
     e = wp.tid()
     m = rock.mass[e]
     if m > 0.0:
-        v = rock.vel[e] + (rock.force[e] / m + GRAVITY) * dt
+        v = rock.vel[e] + (rock.force[e] / m + gravity) * dt
         rot = rock.rot[e]
         R = wp.quat_to_matrix(rot)
         I_world = R * rock.inertia_body[e] * wp.transpose(R)
@@ -1528,7 +1527,7 @@ class World:
                         self.num_probes, self.bucket_probes, self.probe_stiffness, self.probe_damping,
                         self.bucket_floor_z, motion, load, self.probe_rate])
                 wp.launch(rock_integrate, N, device=d, inputs=[
-                    rock, int(j < k - 1), self.rock_soil_force, self.rock_soil_torque, self.rock_dt])
+                    rock, int(j < k - 1), self.rock_soil_force, self.rock_soil_torque, self.soil.gravity, self.rock_dt])
             if self.probe_max is not None:
                 self._launch_probes()
             soil.integrate()
