@@ -8,7 +8,8 @@ with the same contact law, no history, no grid) + the same integrator.
 
 Keys (all optional; conf/bench.yaml): device=auto|cpu|cuda:0  num_envs=N (cpu 2, cuda 4096)  substeps=50
 sim=default|ci  material=dirt|sand  repeats=5  naive=1|0  out=FILE.json; any group or dotted override of conf/config.yaml
-(``sim.neighbor.skin=0.4``). Lists are Hydra lists, quoted in the shell: ``'num_envs=[256,1024]'``.
+(``sim.neighbor.skin=0.4``). Lists are Hydra lists, quoted in the shell: ``'num_envs=[256,1024]'``. A key left null
+takes its part's value in ``by_part`` (conf/bench.yaml: the counts and defaults quoted here).
 
 Soak (``part=soak``): ``'drivers=[uniform,bang_bang,policy]'`` (default all three: uniform random commands, bang-bang
 +-1 on every cylinder flipping with probability ``switch_prob`` (0.05) per step, a freshly initialised PPO actor of
@@ -579,7 +580,7 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
 
 
 BENCH_KEYS = ("part", "device", "num_envs", "substeps", "repeats", "naive", "steps", "train", "train_iters", "profile",
-              "policy", "policy_steps", "drivers", "env_steps", "switch_prob", "seed", "out")
+              "policy", "policy_steps", "drivers", "env_steps", "switch_prob", "seed", "out", "by_part")
 """The bench's own keys (conf/bench.yaml); every other override (a group such as ``material=sand``, a dotted key such
 as ``sim.neighbor.skin=0.4``) also composes the world's config in the world and soak parts."""
 
@@ -590,7 +591,7 @@ def world_overrides(task_overrides) -> list[str]:
     out = []
     for o in task_overrides:
         key = o.lstrip("+~").partition("=")[0]
-        if key not in BENCH_KEYS and key != "sim" and not key.startswith("hydra"):
+        if key not in BENCH_KEYS and key.partition(".")[0] != "by_part" and key != "sim" and not key.startswith("hydra"):
             out.append(o)
     return out
 
@@ -609,11 +610,11 @@ def run_bench(cfg, task_overrides=(), choices=None) -> int:
         return _main_soak(cfg, sim, world_overrides(task_overrides))
     res = bench_soil(
         device=str(cfg.device),
-        num_envs=_one_count(cfg.num_envs, part),
+        num_envs=_one_count(_by_part(cfg, "num_envs"), part),
         substeps=_int("substeps", cfg.substeps),
         sim=sim,
         material=str(choices.get("material", cfg.material.get("name", "dirt"))),
-        repeats=_int("repeats", 5 if cfg.repeats is None else cfg.repeats),
+        repeats=_int("repeats", _by_part(cfg, "repeats")),
         naive=_flag(cfg.naive),
         sim_cfg=cfg.sim,
         material_cfg=cfg.material,
@@ -648,6 +649,17 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     return cli_status(_hydra_entry(), argv)
+
+
+def _by_part(cfg, key: str):
+    """``cfg[key]``, or where it is null the part's value in ``by_part`` (conf/bench.yaml; a per-device-kind num_envs
+    resolved for cfg.device)."""
+    value = cfg[key]
+    if value is None:
+        value = cfg.by_part[cfg.part][key]
+        if key == "num_envs" and not isinstance(value, (int, list)) and "cpu" in value:
+            value = value["cpu" if resolve_device(str(cfg.device)) == "cpu" else "cuda"]
+    return value
 
 
 def _int(key: str, value) -> int:
@@ -713,7 +725,7 @@ def _total_ms(profile: dict) -> float:
 
 
 def _main_world(cfg, sim: str, forwarded) -> int:
-    envs = _counts(cfg.num_envs)
+    envs = _counts(_by_part(cfg, "num_envs"))
     dev = resolve_device(str(cfg.device))
     commit = current_commit()
     overrides = [f"sim={sim}"] + list(forwarded)
@@ -733,8 +745,8 @@ def _main_world(cfg, sim: str, forwarded) -> int:
             load_checkpoint(policy)
         except CheckpointError as exc:
             raise ConfigError(f"policy: {policy}: {exc}") from None
-    rows = bench_world(device=dev, num_envs_list=envs, steps=_int("steps", 30 if cfg.steps is None else cfg.steps),
-                       overrides=overrides, repeats=_int("repeats", 3 if cfg.repeats is None else cfg.repeats),
+    rows = bench_world(device=dev, num_envs_list=envs, steps=_int("steps", _by_part(cfg, "steps")),
+                       overrides=overrides, repeats=_int("repeats", _by_part(cfg, "repeats")),
                        naive=_flag(cfg.naive), train=_flag(cfg.train), profile=_flag(cfg.profile), on_row=write,
                        train_iterations=_int("train_iters", cfg.train_iters), policy=policy,
                        policy_steps=_int("policy_steps", cfg.policy_steps))
@@ -778,12 +790,12 @@ def _float(key: str, value) -> float:
 
 def _main_soak(cfg, sim: str, forwarded) -> int:
     dev = resolve_device(str(cfg.device))
-    num_envs = _one_count(cfg.num_envs, "soak")
+    num_envs = _one_count(_by_part(cfg, "num_envs"), "soak")
     if cfg.env_steps is not None and cfg.steps is not None:
         raise ConfigError("steps: give steps (control steps per env) or env_steps (over all envs), not both")
     drivers = cfg.drivers if cfg.drivers is not None else list(SOAK_DRIVERS)
     drivers = [str(d).strip() for d in (drivers if not isinstance(drivers, str) else [drivers]) if str(d).strip()]
-    steps = _int("steps", 100 if cfg.steps is None else cfg.steps)
+    steps = _int("steps", _by_part(cfg, "steps"))
     env_steps = None if cfg.env_steps is None else _int("env_steps", cfg.env_steps)
     out = None if cfg.out is None else str(cfg.out)
 

@@ -75,6 +75,9 @@ def test_bench_reads_hydra_lists_and_forwards_other_overrides_to_the_world(monke
     assert seen["overrides"] == ["sim=ci", "material=sand", "sim.neighbor.skin=0.4"]
     assert os.getcwd() == str(tmp_path) and list(tmp_path.iterdir()) == []  # no outputs/, no .hydra/
     assert bench.main(["part=world", "device=cpu", "num_envs=4"]) == 0 and seen["num_envs_list"] == [4]
+    # a null takes the part's value in by_part (conf/bench.yaml), which an override changes and the world never sees
+    assert bench.main(["part=world", "device=cpu", "by_part.world.steps=7", "by_part.world.num_envs=[3]"]) == 0
+    assert (seen["steps"], seen["repeats"], seen["num_envs_list"], seen["overrides"]) == (7, 3, [3], ["sim=default"])
     assert bench.world_overrides(["+foo=1", "~bar", "seed=2", "hydra.verbose=true", "ppo=gpu"]) == ["+foo=1", "~bar",
                                                                                                    "ppo=gpu"]
 
