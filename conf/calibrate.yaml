@@ -11,7 +11,7 @@ defaults:
 size: small            # small (2-core CPU, minutes) | default (larger specimens, for the GPU machine)
 device: cpu            # auto | cpu | cuda | cuda:N
 seed: 0                # specimen k of a test uses seed + k
-tests: [shear, density, repose, cut, stiffness]
+tests: [shear, density, repose, cut, stiffness, blade]
 fit: false             # true: fit the particle block to the macro table instead (see `fitting`, CALIBRATION.md)
 
 tolerance:             # acceptance windows (CALIBRATION.md)
@@ -23,6 +23,7 @@ tolerance:             # acceptance windows (CALIBRATION.md)
   # size=small fit scatters by ~+-450 Pa in c (~+-21 % for dirt) and +-0.03 rad in phi (~+-3 % in H_c)
   cut_band_fraction: 0.25
   youngs_fraction: 0.25        # Young's modulus (oedometer, loading branch): +-25 % of the table
+  blade_fraction: 0.30         # blade: steady horizontal force within +-30 % of the FEE's
 
 fitting:               # fit=true: CMA-ES (the `cma` package) over the particle block
   params: [friction, cohesion_scale]   # particle keys fitted; cohesion_scale is dropped where the table's c is 0
@@ -88,6 +89,21 @@ sizes:
       approach_speed: 0.1
       servo_time: 0.05
       servo_max_speed: 0.3
+    blade:                     # flat blade vs the Fundamental Earthmoving Equation (rockrl.calibrate.blade_cut)
+      rake_deg: 60.0           # from the horizontal, the blade leaning back from its tip (60-90)
+      width: 1.0               # the bed's width: the blade spans it between frictionless walls (plane strain)
+      speed: 0.3
+      depths_diameters: [5.0]  # cut depths in grain diameters of the fidelity's radius (0.8 m at r = 0.08 m)
+      finer_radii: []          # further runs at these radii (m), the same depths in m
+      replicates: 2            # specimens (own seed, own env) per depth
+      friction: null           # blade-soil Coulomb friction; null = sim.contact.steel_friction (the bucket's)
+      half_thickness_radii: 0.25   # plate half-thickness (rounded edges), in grain radii
+      freeboard_depths: 0.0    # the face's top above the surface, in depths (0: soil spills over its top)
+      travel_depths: 2.0       # blade travel, in depths of the deepest cut
+      steady_from_depths: 1.0  # the steady part of the travel starts here (in depths)
+      margin_depths: 0.5       # bed beyond the failure plane's outcrop at the end of the travel
+      below_tip_diameters: 2.0 # soil under the cut
+      samples: 40
   default:
     shear:
       length: 2.4
@@ -130,6 +146,21 @@ sizes:
       approach_speed: 0.1
       servo_time: 0.05
       servo_max_speed: 0.3
+    blade:
+      rake_deg: 60.0           # from the horizontal, the blade leaning back from its tip (60-90)
+      width: 1.0               # the bed's width: the blade spans it between frictionless walls (plane strain)
+      speed: 0.3
+      depths_diameters: [5.0]  # cut depths in grain diameters of the fidelity's radius (0.8 m at r = 0.08 m)
+      finer_radii: [0.0533, 0.04]  # further runs at these radii (m), the same depths in m
+      replicates: 2            # specimens (own seed, own env) per depth
+      friction: null           # blade-soil Coulomb friction; null = sim.contact.steel_friction (the bucket's)
+      half_thickness_radii: 0.25   # plate half-thickness (rounded edges), in grain radii
+      freeboard_depths: 0.0    # the face's top above the surface, in depths (0: soil spills over its top)
+      travel_depths: 2.0       # blade travel, in depths of the deepest cut
+      steady_from_depths: 1.0  # the steady part of the travel starts here (in depths)
+      margin_depths: 0.5       # bed beyond the failure plane's outcrop at the end of the travel
+      below_tip_diameters: 2.0 # soil under the cut
+      samples: 40
 
 hydra:
   run:

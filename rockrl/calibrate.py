@@ -49,6 +49,7 @@ from rockrl.util.console import say
 from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
+from rockrl.sim.contact import ContactMaterial, sphere_contact_wrench
 from rockrl.sim.dem import SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
@@ -656,12 +657,347 @@ def cut_expectation(cut_height: float, critical_height: float, band: float) -> s
 
 
 # --------------------------------------------------------------------------------------------------
+# cutting: a flat blade against the Fundamental Earthmoving Equation
+# --------------------------------------------------------------------------------------------------
+def fee_blade_force(depth: float, width: float, rake: float, friction_angle: float, cohesion: float,
+                    unit_weight: float, interface_friction: float, adhesion: float = 0.0,
+                    surcharge: float = 0.0) -> dict:
+    """Fundamental Earthmoving Equation (Reece 1964, Proc. Instn Mech. Engrs 179(3F); McKyes 1985, Soil Cutting and
+    Tillage, Elsevier, ch. 4): the force on a flat blade of width w (m) at rake alpha (rad, from the horizontal, the
+    blade leaning back from its tip) cutting at depth d (m), from a planar soil wedge failing on a plane from the tip
+    at beta (rad, from the horizontal) to the surface, Mohr-Coulomb soil (phi rad, c Pa, gamma = rho g N/m^3), blade
+    interface friction delta (rad) and adhesion c_a (Pa), surcharge q (Pa) on the wedge's top:
+
+        P = w (gamma d^2 N_gamma + c d N_c + q d N_q + c_a d N_ca),   D = cos(alpha + delta) + sin(alpha + delta) cot(beta + phi)
+        N_gamma = (cot alpha + cot beta) / (2 D)        N_c  = (1 + cot beta cot(beta + phi)) / D
+        N_q     = (cot alpha + cot beta) / D            N_ca = (1 - cot alpha cot(beta + phi)) / D
+
+    P (N) acts on the soil at delta from the blade's normal: horizontal H = P sin(alpha + delta), vertical (upward on
+    the soil) V = P cos(alpha + delta). The wedge's statics (weight, surcharge, cohesion and friction on the failure
+    plane, P and adhesion on the blade) give these N for any beta; the failing wedge is the beta in (0, pi/2) with the
+    least P (one beta for all terms, as McKyes). alpha = pi/2, delta = 0 is Rankine's passive force
+    P = w (gamma d^2 K_p / 2 + 2 c d sqrt(K_p)), K_p = tan^2(pi/4 + phi/2); alpha = pi/2, c = 0 is Coulomb's.
+
+    Returns H and V (N), P (N), beta (rad) and the N factors at beta."""
+    from scipy.optimize import minimize_scalar
+
+    require(depth > 0 and width > 0, "blade", "depth and width must be > 0", (depth, width))
+    require(0.0 < rake <= 0.5 * math.pi, "blade.rake_deg", "must be in (0, 90] deg", math.degrees(rake))
+    require(0.0 < friction_angle < 0.5 * math.pi, "material.macro.internal_friction_rad", "must be in (0, pi/2)",
+            friction_angle)
+    require(0.0 <= interface_friction < 0.5 * math.pi, "blade interface friction", "must be in [0, pi/2)",
+            interface_friction)
+    a, phi, delta = float(rake), float(friction_angle), float(interface_friction)
+    cot_a = math.cos(a) / math.sin(a)
+
+    def factors(beta):
+        cot_b, cot_bp = 1.0 / np.tan(beta), 1.0 / np.tan(beta + phi)
+        den = math.cos(a + delta) + math.sin(a + delta) * cot_bp
+        return (0.5 * (cot_a + cot_b) / den, (1.0 + cot_b * cot_bp) / den, (cot_a + cot_b) / den,
+                (1.0 - cot_a * cot_bp) / den, den)
+
+    def force(beta):
+        n_g, n_c, n_q, n_ca, den = factors(beta)
+        p = width * (unit_weight * depth**2 * n_g + cohesion * depth * n_c + surcharge * depth * n_q
+                     + adhesion * depth * n_ca)
+        return np.where(den > 0.0, p, np.inf)
+
+    grid = np.linspace(1e-4, 0.5 * math.pi - 1e-4, 4001)
+    k = int(np.argmin(force(grid)))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    beta = float(minimize_scalar(lambda b: float(force(b)), bounds=(lo, hi), method="bounded",
+                                 options={"xatol": 1e-10}).x)
+    p = float(force(beta))
+    n_g, n_c, n_q, n_ca, _ = factors(beta)
+    return {"horizontal_n": p * math.sin(a + delta), "vertical_n": p * math.cos(a + delta), "total_n": p,
+            "beta_rad": beta, "n_gamma": float(n_g), "n_c": float(n_c), "n_q": float(n_q), "n_ca": float(n_ca)}
+
+
+def material_variant(material: SoilMaterial, radius: float | None = None, **particle) -> SoilMaterial:
+    """``material`` rebuilt by SoilMaterial.from_cfg from its own table at another mean ``radius`` (m; None = its
+    own) and with the ``particle`` entries (conf/material keys, e.g. wall_friction=0.0) replaced."""
+    r0 = material.particle_radius
+    macro = {"cohesion_pa": material.bulk_cohesion_pa, "density_kg_m3": material.bulk_density,
+             "max_density_kg_m3": material.max_density, "youngs_modulus_pa": material.youngs_modulus,
+             "internal_friction_rad": material.internal_friction_angle, "dilatancy_rad": material.dilatancy_angle,
+             "swell_factor": material.swell_factor, "repose_compaction_rate": material.repose_compaction_rate}
+    part = {k: getattr(material, k) for k in (
+        "solid_fraction", "coordination_number", "friction", "rolling_friction", "restitution",
+        "tangential_stiffness_ratio", "cohesion_scale", "stiffness_scale", "ground_friction", "ground_cohesion_scale",
+        "wall_friction")}
+    part["cohesion_gap_fraction"] = material.cohesion_gap / r0
+    part["crush_overlap_fraction"] = material.crush_overlap / (r0 * (1.0 - material.polydispersity))
+    for k, v in particle.items():
+        require(k in part, f"material.particle.{k}", "unknown particle key", v)
+        part[k] = float(v)
+    return SoilMaterial.from_cfg({"name": material.name, "macro": macro, "particle": part},
+                                 r0 if radius is None else float(radius), material.polydispersity,
+                                 material.dt_fraction, material.contact_damping)
+
+
+def equivalent_surface(pos, radius, area: float, z_ref: float, z_slab: float) -> float:
+    """Height (m) of a bed's dividing surface: z_ref + (solid volume above z_ref) / (phi A), phi the solid fraction
+    of the slab [z_slab, z_ref] (exact sphere caps), A (m^2) the bed's plan area: the top of a bed of the interior
+    packing holding the same solid above z_ref."""
+    z = np.asarray(pos)[:, 2]
+    phi = slab_sphere_volume(z, radius, z_slab, z_ref).sum() / (area * (z_ref - z_slab))
+    return float(z_ref + slab_sphere_volume(z, radius, z_ref, math.inf).sum() / (phi * area))
+
+
+BLADE_FACE = wp.constant(0)  # parts of the blade whose reactions are summed apart
+BLADE_TIP = wp.constant(1)
+BLADE_TOP = wp.constant(2)
+BLADE_PARTS = 3
+
+
+@wp.kernel
+def blade_contact_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3),
+                         omega: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
+                         inv_mass: wp.array(dtype=float), group: wp.array(dtype=wp.int32), particles_per_env: int,
+                         bottom: wp.array(dtype=wp.vec3), length: wp.array(dtype=float), up: wp.vec3,
+                         half_thickness: float, offset: float, speed: float, mat: ContactMaterial, dt: float,
+                         hist_t: wp.array(dtype=wp.vec3), hist_r: wp.array(dtype=wp.vec3),
+                         blade_force: wp.array(dtype=wp.vec3), blade_torque: wp.array(dtype=wp.vec3),
+                         force_sum: wp.array(dtype=wp.vec3)):
+    """Free grain i vs its env's blade: a steel plate of half-thickness t (m) around the segment from ``bottom[e]``
+    + ``offset`` x (m) along the unit vector ``up`` (in the x-z plane) for ``length[e]`` m, unbounded in y, moving at
+    ``speed`` (m/s) in +x. The contact law and material of the bucket (rockrl.sim.world: sphere_contact_wrench, the
+    grain's k_n, m_eff = the grain's mass). Writes the wrench on the grain (N, N m) and adds the force (N, on the soil)
+    into ``force_sum[e * BLADE_PARTS + part]``, part BLADE_FACE (the flat faces), BLADE_TIP (the rounded lower edge)
+    or BLADE_TOP (the upper edge)."""
+    i = wp.tid()
+    blade_force[i] = wp.vec3(0.0)
+    blade_torque[i] = wp.vec3(0.0)
+    if group[i] != FREE:
+        return
+    e = i // particles_per_env
+    x = pos[i]
+    r = radius[i]
+    b = bottom[e] + wp.vec3(offset, 0.0, 0.0)
+    q = wp.vec3(x[0] - b[0], 0.0, x[2] - b[2])
+    s_raw = wp.dot(q, up)
+    s = wp.clamp(s_raw, 0.0, length[e])
+    d = q - s * up
+    dist = wp.length(d)
+    overlap = r + half_thickness - dist
+    if overlap <= 0.0 or dist < 1.0e-9:
+        hist_t[i] = wp.vec3(0.0)
+        hist_r[i] = wp.vec3(0.0)
+        return
+    n = d / dist
+    arm = r - 0.5 * overlap
+    v_rel = vel[i] + wp.cross(omega[i], -arm * n) - wp.vec3(speed, 0.0, 0.0)
+    w = sphere_contact_wrench(mat, n, overlap, arm, v_rel, omega[i], r, 1.0 / inv_mass[i], hist_t[i], hist_r[i], dt)
+    hist_t[i] = w.tangential_spring
+    hist_r[i] = w.rolling_spring
+    blade_force[i] = w.force
+    blade_torque[i] = w.torque
+    part = BLADE_FACE
+    if s_raw <= 0.0:
+        part = BLADE_TIP
+    elif s_raw >= length[e]:
+        part = BLADE_TOP
+    wp.atomic_add(force_sum, e * BLADE_PARTS + part, w.force)
+
+
+@wp.kernel
+def blade_kick_kernel(pos: wp.array(dtype=wp.vec3), vel: wp.array(dtype=wp.vec3), omega: wp.array(dtype=wp.vec3),
+                      inv_mass: wp.array(dtype=float), inv_inertia: wp.array(dtype=float),
+                      blade_force: wp.array(dtype=wp.vec3), blade_torque: wp.array(dtype=wp.vec3), dt: float):
+    """After a Rig substep: the blade wrench of the substep's start state through the same semi-implicit Euler step
+    (v += h F/m, omega += h T/I, x += h^2 F/m), so the step is that of soil + blade forces together."""
+    i = wp.tid()
+    dv = blade_force[i] * (inv_mass[i] * dt)
+    vel[i] = vel[i] + dv
+    omega[i] = omega[i] + blade_torque[i] * (inv_inertia[i] * dt)
+    pos[i] = pos[i] + dv * dt
+
+
+class BladeRig(Rig):
+    """A Rig of free soil and, per env, a rigid flat blade (:func:`blade_contact_kernel`) at rake ``rake`` (rad, from
+    the horizontal, leaning back from its tip) driven at ``speed`` (m/s) in +x. ``bottom`` (num_envs, 3): the centre
+    of the plate's rounded lower edge at the start (m); ``length`` (num_envs,): the plate's length along the rake
+    (m); ``half_thickness`` (m); ``friction``: the blade-soil Coulomb friction (no adhesion, the bucket's contact:
+    ``material.contact_with``). Explicit contact damping: the blade's contacts then enter the step exactly as
+    SoilDEM's own (sim.contact_damping implicit would leave them explicit)."""
+
+    def __init__(self, material: SoilMaterial, pos, radius, box: dict, sim_cfg, device: str, rake: float, bottom,
+                 length, half_thickness: float, friction: float, speed: float):
+        p = np.asarray(pos).shape[1]
+        super().__init__(material, pos, radius, np.full(p, FREE, np.int32), box, sim_cfg, device)
+        n = self.dem.num_particles
+        self.rake, self.speed, self.half_thickness = float(rake), float(speed), float(half_thickness)
+        self.up = wp.vec3(-math.cos(self.rake), 0.0, math.sin(self.rake))
+        self.normal = np.array([math.sin(self.rake), 0.0, math.cos(self.rake)])  # the face's, into the soil
+        self.bottom = wp.array(np.asarray(bottom, np.float32), dtype=wp.vec3, device=device)
+        self.length = wp.array(np.asarray(length, np.float32), dtype=float, device=device)
+        self.blade_material = material.contact_with(float(friction))
+        self.hist_t = wp.zeros(n, dtype=wp.vec3, device=device)
+        self.hist_r = wp.zeros(n, dtype=wp.vec3, device=device)
+        self.blade_force = wp.zeros(n, dtype=wp.vec3, device=device)
+        self.blade_torque = wp.zeros(n, dtype=wp.vec3, device=device)
+        self.blade_force_sum = wp.zeros(self.num_envs * BLADE_PARTS, dtype=wp.vec3, device=device)
+        self.blade_steps = 0
+        self.offset = 0.0  # m travelled
+
+    def substep(self) -> None:
+        d = self.dem
+        wp.launch(blade_contact_kernel, d.num_particles, inputs=[
+            d.pos, d.vel, d.omega, d.radius, d.inv_mass, self.group, self.particles_per_env, self.bottom,
+            self.length, self.up, self.half_thickness, float(self.offset), self.speed, self.blade_material, d.dt,
+            self.hist_t, self.hist_r, self.blade_force, self.blade_torque, self.blade_force_sum], device=self.device)
+        super().substep()
+        wp.launch(blade_kick_kernel, d.num_particles, inputs=[
+            d.pos, d.vel, d.omega, d.inv_mass, d.inv_inertia, self.blade_force, self.blade_torque, d.dt],
+            device=self.device)
+        self.offset += self.speed * d.dt
+        self.blade_steps += 1
+
+    def mean_blade_force(self) -> np.ndarray:
+        """Time-mean force (N) of the blade on the soil since the last call, (num_envs, BLADE_PARTS, 3)."""
+        out = self.blade_force_sum.numpy().astype(np.float64).reshape(self.num_envs, BLADE_PARTS, 3)
+        out /= max(1, self.blade_steps)
+        self.blade_force_sum.zero_()
+        self.blade_steps = 0
+        return out
+
+
+def blade_run(material: SoilMaterial, sim_cfg, cfg, depths, device: str, seeds) -> dict:
+    """One batched blade test at ``material``'s radius: an env per (depth ``depths[k]`` m, seed), each a bed
+    prepared like a production bed (:func:`prepare_specimen`) between the SoilDEM box's frictionless side walls
+    (plane strain: the blade spans the width, the 2-D FEE applies). The blade starts clear of the bed's x = 0 end
+    (the box's frictionless x_min wall holds the bed there and, later, the soil under the blade's cut), its lowest
+    point ``depth`` below the bed's dividing surface (:func:`equivalent_surface`) and its face's top
+    ``cfg.freeboard_depths`` x depth above it, and travels ``cfg.travel_depths`` x the deepest depth at
+    ``cfg.speed``. Per sample of the travel: the time-mean blade force and the surcharge q (Pa) on the wedge's top:
+    the weight of the grains (by centre) above the FEE's failure plane (at the blade's mu) between the face and the
+    plane's outcrop, less the wedge's gamma d^2 (cot alpha + cot beta) / 2, per m^2 of the wedge's top (so q also
+    takes the wedge's own loosening: the FEE's W + Q is the measured load).
+    Steady part: travel >= ``cfg.steady_from_depths`` x depth. H (N/m) is the horizontal force on the whole blade per
+    metre of width (its rounded tip's share reported apart); the mobilised interface friction delta = atan(T / N) of
+    the face's tangential (down the face) and normal force over the steady part, the FEE's delta (the whole blade's
+    resultant also holds the tip's push on the soil under the cut, which the FEE's wedge does not carry: its angle to
+    the face normal, and the FEE at it, are reported beside)."""
+    rake = math.radians(float(cfg.rake_deg))
+    require(math.radians(60.0) - 1e-9 <= rake <= 0.5 * math.pi, "blade.rake_deg", "must be in [60, 90]", cfg.rake_deg)
+    friction = float(cfg.friction) if cfg.get("friction") is not None else float(sim_cfg.contact.steel_friction)
+    r = material.particle_radius
+    D = 2.0 * r
+    depths = [float(x) for x in depths]
+    d_max = max(depths)
+    width, speed = float(cfg.width), float(cfg.speed)
+    t = float(cfg.half_thickness_radii) * r
+    gamma = material.bulk_density * 9.81
+    phi, c = material.internal_friction_angle, material.bulk_cohesion_pa
+    layout = fee_blade_force(d_max, 1.0, rake, phi, c, gamma, math.atan(friction))  # its beta sets the bed's length
+    run_out = d_max / math.tan(layout["beta_rad"])  # the failure plane's outcrop ahead of the tip
+    travel = float(cfg.travel_depths) * d_max
+    length = travel + run_out + float(cfg.margin_depths) * d_max
+    height = d_max + float(cfg.below_tip_diameters) * D
+    env_depth = np.repeat(depths, len(seeds))
+    spec = prepare_specimen(material, sim_cfg, length, width, height, list(seeds) * len(depths), device)
+    e = len(env_depth)
+    z_ref = height - 2.0 * D  # the packing is measured in [z_slab, z_ref], a diameter or more from the bottom
+    z_slab = max(D, z_ref - 2.0 * D)
+    require(z_ref - z_slab >= D - 1e-9, "blade.below_tip_diameters", "bed too shallow for its surface measurement",
+            height)
+    surface = np.array([equivalent_surface(spec["pos"][k], spec["radius"][k], length * width, z_ref, z_slab)
+                        for k in range(e)])
+    n_vec = np.array([math.sin(rake), 0.0, math.cos(rake)])
+    t_vec = np.array([math.cos(rake), 0.0, -math.sin(rake)])  # down the face: friction on soil sliding up it
+    z_low = surface - env_depth
+    r_max = float(spec["radius"].max())
+    bottom = np.stack([np.full(e, -t - 1.05 * r_max), np.zeros(e), z_low + t], axis=1)
+    face_top = surface + float(cfg.freeboard_depths) * env_depth
+    plate_length = (face_top - t * math.cos(rake) - bottom[:, 2]) / math.sin(rake)
+    box = {"x_min": 0.0, "x_max": length, "y_half_width": 0.5 * width, "z_bottom": 0.0, "height": height + 1.0}
+    rig = BladeRig(material, spec["pos"], spec["radius"], box, sim_cfg, device, rake, bottom, plate_length, t,
+                   friction, speed)
+    n_samples = int(cfg.samples)
+    dt_sample = travel / speed / n_samples
+    mass = material.particle_density * 4.0 / 3.0 * math.pi * spec["radius"] ** 3  # (e, P) kg
+    cot_a, tan_b, cot_b = 1.0 / math.tan(rake), math.tan(layout["beta_rad"]), 1.0 / math.tan(layout["beta_rad"])
+    face_x0 = bottom[:, 0] + t * math.sin(rake) + t * (1.0 + math.cos(rake)) * cot_a  # the face's plane at z_low
+    travelled, parts, q = [], [], []
+    for _ in range(n_samples):
+        rig.run(dt_sample)
+        parts.append(rig.mean_blade_force())
+        travelled.append(rig.offset - 0.5 * dt_sample * speed)
+        pos = rig.dem.pos.numpy().reshape(e, -1, 3)
+        qs = []
+        for k in range(e):
+            dk = env_depth[k]
+            tip_x = face_x0[k] + rig.offset  # the face's plane at z_low
+            x, z = pos[k, :, 0], pos[k, :, 2] - z_low[k]
+            region = (z >= (x - tip_x) * tan_b) & (x >= tip_x - z * cot_a) & (x <= tip_x + dk * cot_b)
+            top = dk * (cot_a + cot_b)
+            qs.append((9.81 * float(mass[k][region].sum()) / width - gamma * 0.5 * dk * top) / top)
+        q.append(qs)
+    travelled, parts, q = np.asarray(travelled), np.asarray(parts), np.asarray(q)  # (S,), (S, e, parts, 3), (S, e)
+    force = parts.sum(axis=2) / width  # N/m, blade on the soil
+    h = force[..., 0]  # the horizontal force on the soil = the draft on the blade
+    h_tip = parts[:, :, BLADE_TIP, 0] / width
+    normal, tangential = parts[:, :, BLADE_FACE] @ n_vec, parts[:, :, BLADE_FACE] @ t_vec  # the face's, N
+    normal_all, tangential_all = force @ n_vec, force @ t_vec  # the whole blade's, N/m
+    out = {"particle_radius_m": r, "rake_rad": rake, "blade_friction": friction, "width_m": width,
+           "speed_m_s": speed, "bed": {"length_m": length, "height_m": height, "particles": int(spec["pos"].shape[1]),
+                                       "surface_m": surface.tolist()},
+           "travel_m": travel, "dt_s": rig.dt, "healthy": rig.health() == 0, "depths": []}
+    for depth in depths:
+        cols = np.flatnonzero(env_depth == depth)
+        steady = travelled >= float(cfg.steady_from_depths) * depth
+        require(steady.sum() >= 2, "blade.steady_from_depths", "leaves < 2 samples of the travel", cfg.steady_from_depths)
+        sel = lambda a: a[steady][:, cols]  # noqa: E731
+        h_env = sel(h).mean(axis=0)
+        delta = math.atan(sel(tangential).mean() / sel(normal).mean())
+        resultant = math.atan(sel(tangential_all).mean() / sel(normal_all).mean())
+        q_mean = float(sel(q).mean())
+        fee = fee_blade_force(depth, 1.0, rake, phi, c, gamma, max(delta, 0.0), surcharge=q_mean)
+        fee0 = fee_blade_force(depth, 1.0, rake, phi, c, gamma, max(delta, 0.0))
+        fee_mu = fee_blade_force(depth, 1.0, rake, phi, c, gamma, math.atan(friction), surcharge=q_mean)
+        fee_res = fee_blade_force(depth, 1.0, rake, phi, c, gamma, max(resultant, 0.0), surcharge=q_mean)
+        h_mean = float(h_env.mean())
+        out["depths"].append({
+            "depth_m": depth, "depth_diameters": depth / D, "horizontal_force_n_m": h_mean,
+            "per_specimen_horizontal_force_n_m": h_env.tolist(),
+            "sample_std_n_m": float(sel(h).mean(axis=1).std()),
+            "tip_horizontal_force_n_m": float(sel(h_tip).mean()),
+            "vertical_force_n_m": float(-sel(force[..., 2]).mean()),  # on the blade, up positive
+            "interface_friction_rad": delta, "resultant_angle_rad": resultant, "surcharge_pa": q_mean,
+            "fee_horizontal_n_m": fee["horizontal_n"], "fee_beta_rad": fee["beta_rad"],
+            "fee_no_surcharge_n_m": fee0["horizontal_n"], "fee_full_friction_n_m": fee_mu["horizontal_n"],
+            "fee_resultant_angle_n_m": fee_res["horizontal_n"],
+            "ratio": h_mean / fee["horizontal_n"],
+            "curve": {"travel_m": travelled.tolist(), "horizontal_force_n_m": h[:, cols].mean(axis=1).tolist(),
+                      "surcharge_pa": q[:, cols].mean(axis=1).tolist()},
+        })
+    return out
+
+
+def blade_cut(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 0) -> dict:
+    """Cutting test (:func:`blade_run`) at ``cfg.depths_diameters`` x the material's grain diameter, at its radius
+    and at each of ``cfg.finer_radii`` (m; the same depths in m), ``cfg.replicates`` seeds each; the side and end
+    walls frictionless (plane strain). The judged case is the finest radius's deepest cut: measured H against the
+    FEE's (:func:`fee_blade_force`) with the table's phi, c, rho, the measured delta and surcharge."""
+    D = 2.0 * material.particle_radius
+    depths = [float(x) * D for x in cfg.depths_diameters]
+    require(len(depths) >= 1 and min(depths) > 0, "blade.depths_diameters", "needs >= 1 depth > 0", depths)
+    radii = [material.particle_radius] + [float(x) for x in cfg.get("finer_radii", [])]
+    seeds = [seed + k for k in range(int(cfg.replicates))]
+    runs = [blade_run(material_variant(material, radius=rad, wall_friction=0.0), sim_cfg, cfg, depths, device, seeds)
+            for rad in radii]
+    best = min(runs, key=lambda x: x["particle_radius_m"])["depths"][-1]
+    return {"runs": runs, "ratio": best["ratio"], "horizontal_force_n_m": best["horizontal_force_n_m"],
+            "fee_horizontal_n_m": best["fee_horizontal_n_m"], "healthy": all(x["healthy"] for x in runs)}
+
+
+# --------------------------------------------------------------------------------------------------
 # report
 # --------------------------------------------------------------------------------------------------
 def targets(material: SoilMaterial, tol: dict, cut_height: float) -> dict:
     """Acceptance windows from the material's macro table; the cut's expected verdict for ``cut_height`` (m)."""
     c = material.bulk_cohesion_pa
-    return {
+    out = {
         "friction_angle_rad": (material.internal_friction_angle - tol["friction_angle_rad"],
                                material.internal_friction_angle + tol["friction_angle_rad"]),
         "cohesion_pa": ((1 - tol["cohesion_fraction"]) * c, (1 + tol["cohesion_fraction"]) * c) if c > 0
@@ -672,11 +1008,14 @@ def targets(material: SoilMaterial, tol: dict, cut_height: float) -> dict:
         "youngs_modulus_pa": ((1 - tol["youngs_fraction"]) * material.youngs_modulus,
                               (1 + tol["youngs_fraction"]) * material.youngs_modulus),
     }
+    if "blade_fraction" in tol:  # blade force / FEE force
+        out["blade_force_ratio"] = (1.0 - tol["blade_fraction"], 1.0 + tol["blade_fraction"])
+    return out
 
 
 # the lab tests by name (conf/calibrate.yaml `tests`), in the order they run
 LAB_TESTS = {"shear": direct_shear, "density": bulk_density, "repose": angle_of_repose, "cut": vertical_cut,
-             "stiffness": oedometer}
+             "stiffness": oedometer, "blade": blade_cut}
 
 
 def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=tuple(LAB_TESTS)) -> dict:
@@ -706,6 +1045,8 @@ def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=
         out["angle_of_repose_rad"] = out["repose"]["angle_of_repose_rad"]
     if "stiffness" in out:
         out["youngs_modulus_pa"] = out["stiffness"]["youngs_modulus_pa"]
+    if "blade" in out:
+        out["blade_force_ratio"] = out["blade"]["ratio"]
     if "cut" in out:
         out["vertical_cut_stands"] = out["cut"]["vertical_cut_stands"]
         out["vertical_cut"] = "stands" if out["vertical_cut_stands"] else "collapses"
@@ -727,6 +1068,7 @@ def table(res: dict) -> str:
             ("bulk_density_kg_m3", "settled bulk density", "kg/m^3", "{:.0f}"),
             ("angle_of_repose_rad", "angle of repose", "rad", "{:.3f}"),
             ("youngs_modulus_pa", "Young's modulus (oedometer, loading)", "Pa", "{:.3g}"),
+            ("blade_force_ratio", "blade force / FEE force", "-", "{:.2f}"),
             ("vertical_cut", "vertical cut", "-", "{}")]
     lines = [f"material {res['material']}, size {res['size']}, radius {res['particle_radius_m']} m, "
              f"device {res['device']}", "",
@@ -758,6 +1100,18 @@ def table(res: dict) -> str:
                      f"modulus {st['constrained_modulus_pa']:.3g} Pa loading, {st['constrained_modulus_unloading_pa']:.3g}"
                      f" Pa unloading to {st['target_stress_pa'][-1]:.0f} Pa (E {st['youngs_modulus_unloading_pa']:.3g} "
                      f"Pa); E = M (1 + nu)(1 - 2 nu)/(1 - nu), nu {st['poisson_ratio']}")
+    if "blade" in res:
+        for run in res["blade"]["runs"]:
+            for b in run["depths"]:
+                lines.append(
+                    f"blade (rake {math.degrees(run['rake_rad']):.0f} deg, {run['speed_m_s']} m/s, radius "
+                    f"{run['particle_radius_m']:.3g} m) at {b['depth_m']:.3f} m = {b['depth_diameters']:.1f} diameters: "
+                    f"H {b['horizontal_force_n_m']:.0f} N/m (+-{b['sample_std_n_m']:.0f} over the steady samples; tip "
+                    f"{b['tip_horizontal_force_n_m']:.0f}), FEE {b['fee_horizontal_n_m']:.0f} N/m (ratio {b['ratio']:.2f}; "
+                    f"beta {b['fee_beta_rad']:.3f} rad) at the face's delta {b['interface_friction_rad']:.3f} rad (blade mu "
+                    f"{run['blade_friction']}) and surcharge {b['surcharge_pa']:.0f} Pa; FEE without surcharge "
+                    f"{b['fee_no_surcharge_n_m']:.0f}, at delta = atan(mu) {b['fee_full_friction_n_m']:.0f}, at the "
+                    f"resultant's angle {b['resultant_angle_rad']:.3f} rad {b['fee_resultant_angle_n_m']:.0f} N/m")
     if "density" in res:
         dd = res["density"]
         lines.append(f"density: solid fraction {dd['solid_fraction']:.3f}, whole-bed {dd['bed_density_kg_m3']:.0f} kg/m^3, "
@@ -772,7 +1126,8 @@ def plot(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
+    panels = 4 if "blade" in res else 3
+    fig, ax = plt.subplots(1, panels, figsize=(5 * panels, 4.5))
     if "shear" in res:
         s = res["shear"]
         u = np.asarray(s["curves"]["displacement_m"])
@@ -809,6 +1164,17 @@ def plot(res: dict, path: Path) -> None:
         ax[2].set_ylabel("height (m)")
         ax[2].set_title(f"heap: repose {math.degrees(res['angle_of_repose_rad']):.1f} deg")
         ax[2].legend()
+    if "blade" in res:
+        for run in res["blade"]["runs"]:
+            for b in run["depths"]:
+                cur = b["curve"]
+                label = f"r {run['particle_radius_m']:.3g} m, d {b['depth_m']:.2f} m"
+                line, = ax[3].plot(cur["travel_m"], np.asarray(cur["horizontal_force_n_m"]) / 1e3, label=label)
+                ax[3].axhline(b["fee_horizontal_n_m"] / 1e3, color=line.get_color(), ls="--")
+        ax[3].set_xlabel("blade travel (m)")
+        ax[3].set_ylabel("horizontal force (kN/m)")
+        ax[3].set_title("blade (dashed: FEE, measured delta and surcharge)")
+        ax[3].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
