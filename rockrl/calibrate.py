@@ -968,8 +968,12 @@ def blade_run(material: SoilMaterial, sim_cfg, cfg, depths, device: str, seeds) 
             "fee_no_surcharge_n_m": fee0["horizontal_n"], "fee_full_friction_n_m": fee_mu["horizontal_n"],
             "fee_resultant_angle_n_m": fee_res["horizontal_n"],
             "ratio": h_mean / fee["horizontal_n"],
+            "steady_from_m": float(cfg.steady_from_depths) * depth,
             "curve": {"travel_m": travelled.tolist(), "horizontal_force_n_m": h[:, cols].mean(axis=1).tolist(),
-                      "surcharge_pa": q[:, cols].mean(axis=1).tolist()},
+                      "surcharge_pa": q[:, cols].mean(axis=1).tolist(),
+                      "fee_horizontal_n_m": [fee_blade_force(depth, 1.0, rake, phi, c, gamma, max(delta, 0.0),
+                                                             surcharge=qs)["horizontal_n"]
+                                             for qs in q[:, cols].mean(axis=1)]},
         })
     return out
 
@@ -1170,10 +1174,11 @@ def plot(res: dict, path: Path) -> None:
                 cur = b["curve"]
                 label = f"r {run['particle_radius_m']:.3g} m, d {b['depth_m']:.2f} m"
                 line, = ax[3].plot(cur["travel_m"], np.asarray(cur["horizontal_force_n_m"]) / 1e3, label=label)
-                ax[3].axhline(b["fee_horizontal_n_m"] / 1e3, color=line.get_color(), ls="--")
+                ax[3].plot(cur["travel_m"], np.asarray(cur["fee_horizontal_n_m"]) / 1e3, color=line.get_color(), ls="--")
+                ax[3].axvline(b["steady_from_m"], color=line.get_color(), ls=":")
         ax[3].set_xlabel("blade travel (m)")
         ax[3].set_ylabel("horizontal force (kN/m)")
-        ax[3].set_title("blade (dashed: FEE, measured delta and surcharge)")
+        ax[3].set_title("blade (dashed: FEE at the surcharge; dotted: steady from)")
         ax[3].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
