@@ -26,10 +26,16 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
 * **Vertical cut**: a short block (height ``cut.height``, default the bed depth 0.4 m) freed the same
   way; it *stands* when fewer than 5 % of its particles move more than one mean radius. Expected verdict
   from the table's critical height (:func:`critical_cut_height`, :func:`cut_expectation`).
+* **Cutting** (:func:`blade_cut`): a flat steel blade (the bucket's contact law and steel friction) at rake 60 deg
+  pushed at 0.3 m/s through a prepared bed spanning its width between frictionless walls (plane strain), 5 grain
+  diameters deep, gravity on; the steady horizontal force per metre beside the Fundamental Earthmoving Equation
+  (:func:`fee_blade_force`) with the table's phi, c, rho, the face's mobilised friction and the measured surcharge.
+  The blade is a plate, not particles: :class:`BladeRig` adds its contact forces to the Rig's step.
 
 The rig reuses :class:`rockrl.sim.dem.SoilDEM` unchanged (its own rebuild and force kernels); the
-kernels here only (a) sum the contact reactions on each kinematic group and (b) integrate free particles
-while driving the kinematic ones (frozen walls, moving frame, servo lid). They run on CPU and CUDA
+kernels here only (a) sum the contact reactions on each kinematic group, (b) integrate free particles
+while driving the kinematic ones (frozen walls, moving frame, servo lid) and (c) add the blade's plate contacts
+(rockrl.sim.contact.sphere_contact_wrench, as the bucket's) to that step. They run on CPU and CUDA
 unchanged (atomics for the sums, no host sync inside a substep).
 """
 
@@ -663,12 +669,13 @@ def fee_blade_force(depth: float, width: float, rake: float, friction_angle: flo
                     unit_weight: float, interface_friction: float, adhesion: float = 0.0,
                     surcharge: float = 0.0) -> dict:
     """Fundamental Earthmoving Equation (Reece 1964, Proc. Instn Mech. Engrs 179(3F); McKyes 1985, Soil Cutting and
-    Tillage, Elsevier, ch. 4): the force on a flat blade of width w (m) at rake alpha (rad, from the horizontal, the
+    Tillage, Elsevier): the force on a flat blade of width w (m) at rake alpha (rad, from the horizontal, the
     blade leaning back from its tip) cutting at depth d (m), from a planar soil wedge failing on a plane from the tip
     at beta (rad, from the horizontal) to the surface, Mohr-Coulomb soil (phi rad, c Pa, gamma = rho g N/m^3), blade
     interface friction delta (rad) and adhesion c_a (Pa), surcharge q (Pa) on the wedge's top:
 
-        P = w (gamma d^2 N_gamma + c d N_c + q d N_q + c_a d N_ca),   D = cos(alpha + delta) + sin(alpha + delta) cot(beta + phi)
+        P = w (gamma d^2 N_gamma + c d N_c + q d N_q + c_a d N_ca)
+        D = cos(alpha + delta) + sin(alpha + delta) cot(beta + phi)
         N_gamma = (cot alpha + cot beta) / (2 D)        N_c  = (1 + cot beta cot(beta + phi)) / D
         N_q     = (cot alpha + cot beta) / D            N_ca = (1 - cot alpha cot(beta + phi)) / D
 
@@ -946,7 +953,8 @@ def blade_run(material: SoilMaterial, sim_cfg, cfg, depths, device: str, seeds) 
     for depth in depths:
         cols = np.flatnonzero(env_depth == depth)
         steady = travelled >= float(cfg.steady_from_depths) * depth
-        require(steady.sum() >= 2, "blade.steady_from_depths", "leaves < 2 samples of the travel", cfg.steady_from_depths)
+        require(steady.sum() >= 2, "blade.steady_from_depths", "leaves < 2 samples of the travel",
+                cfg.steady_from_depths)
         sel = lambda a: a[steady][:, cols]  # noqa: E731
         h_env = sel(h).mean(axis=0)
         delta = math.atan(sel(tangential).mean() / sel(normal).mean())
@@ -1072,7 +1080,7 @@ def table(res: dict) -> str:
             ("bulk_density_kg_m3", "settled bulk density", "kg/m^3", "{:.0f}"),
             ("angle_of_repose_rad", "angle of repose", "rad", "{:.3f}"),
             ("youngs_modulus_pa", "Young's modulus (oedometer, loading)", "Pa", "{:.3g}"),
-            ("blade_force_ratio", "blade force / FEE force", "-", "{:.2f}"),
+            ("blade_force_ratio", "blade force / FEE force (finest radius, deepest cut)", "-", "{:.2f}"),
             ("vertical_cut", "vertical cut", "-", "{}")]
     lines = [f"material {res['material']}, size {res['size']}, radius {res['particle_radius_m']} m, "
              f"device {res['device']}", "",
@@ -1105,17 +1113,19 @@ def table(res: dict) -> str:
                      f" Pa unloading to {st['target_stress_pa'][-1]:.0f} Pa (E {st['youngs_modulus_unloading_pa']:.3g} "
                      f"Pa); E = M (1 + nu)(1 - 2 nu)/(1 - nu), nu {st['poisson_ratio']}")
     if "blade" in res:
+        lines.append("")
         for run in res["blade"]["runs"]:
             for b in run["depths"]:
                 lines.append(
                     f"blade (rake {math.degrees(run['rake_rad']):.0f} deg, {run['speed_m_s']} m/s, radius "
-                    f"{run['particle_radius_m']:.3g} m) at {b['depth_m']:.3f} m = {b['depth_diameters']:.1f} diameters: "
-                    f"H {b['horizontal_force_n_m']:.0f} N/m (+-{b['sample_std_n_m']:.0f} over the steady samples; tip "
-                    f"{b['tip_horizontal_force_n_m']:.0f}), FEE {b['fee_horizontal_n_m']:.0f} N/m (ratio {b['ratio']:.2f}; "
-                    f"beta {b['fee_beta_rad']:.3f} rad) at the face's delta {b['interface_friction_rad']:.3f} rad (blade mu "
-                    f"{run['blade_friction']}) and surcharge {b['surcharge_pa']:.0f} Pa; FEE without surcharge "
-                    f"{b['fee_no_surcharge_n_m']:.0f}, at delta = atan(mu) {b['fee_full_friction_n_m']:.0f}, at the "
-                    f"resultant's angle {b['resultant_angle_rad']:.3f} rad {b['fee_resultant_angle_n_m']:.0f} N/m")
+                    f"{run['particle_radius_m']:.3g} m) at {b['depth_m']:.3f} m = {b['depth_diameters']:.1f} "
+                    f"diameters: H {b['horizontal_force_n_m']:.0f} N/m (+-{b['sample_std_n_m']:.0f} over the steady "
+                    f"samples; tip {b['tip_horizontal_force_n_m']:.0f}), FEE {b['fee_horizontal_n_m']:.0f} N/m "
+                    f"(ratio {b['ratio']:.2f}; beta {b['fee_beta_rad']:.3f} rad) at the face's delta "
+                    f"{b['interface_friction_rad']:.3f} rad (blade mu {run['blade_friction']}) and surcharge "
+                    f"{b['surcharge_pa']:.0f} Pa; FEE without surcharge {b['fee_no_surcharge_n_m']:.0f}, at delta = "
+                    f"atan(mu) {b['fee_full_friction_n_m']:.0f}, at the resultant's angle "
+                    f"{b['resultant_angle_rad']:.3f} rad {b['fee_resultant_angle_n_m']:.0f} N/m")
     if "density" in res:
         dd = res["density"]
         lines.append(f"density: solid fraction {dd['solid_fraction']:.3f}, whole-bed {dd['bed_density_kg_m3']:.0f} kg/m^3, "
@@ -1174,11 +1184,12 @@ def plot(res: dict, path: Path) -> None:
                 cur = b["curve"]
                 label = f"r {run['particle_radius_m']:.3g} m, d {b['depth_m']:.2f} m"
                 line, = ax[3].plot(cur["travel_m"], np.asarray(cur["horizontal_force_n_m"]) / 1e3, label=label)
-                ax[3].plot(cur["travel_m"], np.asarray(cur["fee_horizontal_n_m"]) / 1e3, color=line.get_color(), ls="--")
+                ax[3].plot(cur["travel_m"], np.asarray(cur["fee_horizontal_n_m"]) / 1e3, color=line.get_color(),
+                           ls="--")
                 ax[3].axvline(b["steady_from_m"], color=line.get_color(), ls=":")
         ax[3].set_xlabel("blade travel (m)")
         ax[3].set_ylabel("horizontal force (kN/m)")
-        ax[3].set_title("blade (dashed: FEE at the surcharge; dotted: steady from)")
+        ax[3].set_title("blade: H (solid), FEE (dashed), steady right of dotted")
         ax[3].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
