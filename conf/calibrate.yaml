@@ -11,7 +11,7 @@ defaults:
 size: small            # small (2-core CPU, minutes) | default (larger specimens, for the GPU machine)
 device: cpu            # auto | cpu | cuda | cuda:N
 seed: 0                # specimen k of a test uses seed + k
-tests: [shear, density, repose, cut, stiffness, blade]
+tests: [shear, density, repose, cut, stiffness]   # also: blade (CALIBRATION.md, "Cutting")
 fit: false             # true: fit the particle block to the macro table instead (see `fitting`, CALIBRATION.md)
 
 tolerance:             # acceptance windows (CALIBRATION.md)
