@@ -51,7 +51,7 @@ import numpy as np
 import warp as wp
 from omegaconf import DictConfig, OmegaConf
 
-from rockrl.config import CONF_DIR
+from rockrl.config import CONF_DIR, complete
 from rockrl.util.console import say
 from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
@@ -158,7 +158,10 @@ class Rig:
     """
 
     def __init__(self, material: SoilMaterial, pos, radius, group, box: dict, sim_cfg, device: str,
-                 gravity=(0.0, 0.0, -9.81)):
+                 gravity=None):
+        """``gravity``: the rig's vector (m/s^2), default (0, 0, -``sim.gravity``); the lab rigs pass 0."""
+        if gravity is None:
+            gravity = (0.0, 0.0, -float(complete(sim_cfg, "sim").gravity))
         pos = np.asarray(pos, np.float64)
         e, p = pos.shape[:2]
         bed_cfg = {"x_min": box["x_min"], "x_max": box["x_max"], "y_half_width": box["y_half_width"],
@@ -634,16 +637,17 @@ def vertical_cut(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 
         "displaced_fraction": frac,
         "height_retained": float((top_after + material.particle_radius) / (top_before + material.particle_radius)),
         "cut_height_m": height,
-        "critical_height_m": critical_cut_height(material),
+        "critical_height_m": critical_cut_height(material, float(complete(sim_cfg, "sim").gravity)),
         "healthy": rig.health() == 0,
     }
 
 
-def critical_cut_height(material: SoilMaterial) -> float:
+def critical_cut_height(material: SoilMaterial, gravity: float) -> float:
     """Critical height (m) of an unsupported vertical cut, H_c = 4 c / gamma tan(45 deg + phi/2), gamma = rho g
-    (Rankine active pressure integrated over the face, Terzaghi): a cut lower than H_c stands. Half of it,
-    2 c / gamma tan(45 deg + phi/2), is the tension-crack depth, not a stability limit."""
-    gamma = material.bulk_density * 9.81
+    (``gravity`` g in m/s^2, sim.gravity; Rankine active pressure integrated over the face, Terzaghi): a cut lower
+    than H_c stands. Half of it, 2 c / gamma tan(45 deg + phi/2), is the tension-crack depth, not a stability
+    limit."""
+    gamma = material.bulk_density * gravity
     return 4.0 * material.bulk_cohesion_pa / gamma * math.tan(0.25 * math.pi + 0.5 * material.internal_friction_angle)
 
 
@@ -894,7 +898,8 @@ def blade_run(material: SoilMaterial, sim_cfg, cfg, depths, device: str, seeds) 
     d_max = max(depths)
     width, speed = float(cfg.width), float(cfg.speed)
     t = float(cfg.half_thickness_radii) * r
-    gamma = material.bulk_density * 9.81
+    g = float(complete(sim_cfg, "sim").gravity)  # m/s^2
+    gamma = material.bulk_density * g
     phi, c = material.internal_friction_angle, material.bulk_cohesion_pa
     layout = fee_blade_force(d_max, 1.0, rake, phi, c, gamma, math.atan(friction))  # its beta sets the bed's length
     run_out = d_max / math.tan(layout["beta_rad"])  # the failure plane's outcrop ahead of the tip
@@ -938,7 +943,7 @@ def blade_run(material: SoilMaterial, sim_cfg, cfg, depths, device: str, seeds) 
             x, z = pos[k, :, 0], pos[k, :, 2] - z_low[k]
             region = (z >= (x - tip_x) * tan_b) & (x >= tip_x - z * cot_a) & (x <= tip_x + dk * cot_b)
             top = dk * (cot_a + cot_b)
-            qs.append((9.81 * float(mass[k][region].sum()) / width - gamma * 0.5 * dk * top) / top)
+            qs.append((g * float(mass[k][region].sum()) / width - gamma * 0.5 * dk * top) / top)
         q.append(qs)
     travelled, parts, q = np.asarray(travelled), np.asarray(parts), np.asarray(q)  # (S,), (S, e, parts, 3), (S, e)
     force = parts.sum(axis=2) / width  # N/m, blade on the soil
@@ -1006,8 +1011,9 @@ def blade_cut(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 0) 
 # --------------------------------------------------------------------------------------------------
 # report
 # --------------------------------------------------------------------------------------------------
-def targets(material: SoilMaterial, tol: dict, cut_height: float) -> dict:
-    """Acceptance windows from the material's macro table; the cut's expected verdict for ``cut_height`` (m)."""
+def targets(material: SoilMaterial, tol: dict, cut_height: float, gravity: float) -> dict:
+    """Acceptance windows from the material's macro table; the cut's expected verdict for ``cut_height`` (m) under
+    ``gravity`` (m/s^2, sim.gravity)."""
     c = material.bulk_cohesion_pa
     out = {
         "friction_angle_rad": (material.internal_friction_angle - tol["friction_angle_rad"],
@@ -1016,7 +1022,7 @@ def targets(material: SoilMaterial, tol: dict, cut_height: float) -> dict:
         else (-tol["cohesionless_pa"], tol["cohesionless_pa"]),
         "bulk_density_kg_m3": ((1 - tol["density_fraction"]) * material.bulk_density,
                                (1 + tol["density_fraction"]) * material.bulk_density),
-        "vertical_cut": cut_expectation(cut_height, critical_cut_height(material), tol["cut_band_fraction"]),
+        "vertical_cut": cut_expectation(cut_height, critical_cut_height(material, gravity), tol["cut_band_fraction"]),
         "youngs_modulus_pa": ((1 - tol["youngs_fraction"]) * material.youngs_modulus,
                               (1 + tol["youngs_fraction"]) * material.youngs_modulus),
     }
@@ -1062,7 +1068,8 @@ def run_calibration(cfg: DictConfig, material: SoilMaterial, device: str, tests=
     if "cut" in out:
         out["vertical_cut_stands"] = out["cut"]["vertical_cut_stands"]
         out["vertical_cut"] = "stands" if out["vertical_cut_stands"] else "collapses"
-    tgt = targets(material, OmegaConf.to_container(cfg.tolerance, resolve=True), float(sz.cut.height))
+    tgt = targets(material, OmegaConf.to_container(cfg.tolerance, resolve=True), float(sz.cut.height),
+                  float(cfg.sim.gravity))
     out["cut_band_fraction"] = float(cfg.tolerance.cut_band_fraction)
     out["targets"] = {k: list(v) if isinstance(v, tuple) else v for k, v in tgt.items()}
     passed = {}

@@ -72,9 +72,10 @@ def test_critical_cut_height_of_a_known_table():
     cfg = load_material_cfg("dirt")
     cfg.macro.cohesion_pa, cfg.macro.density_kg_m3, cfg.macro.internal_friction_rad = 800.0, 1600.0, 0.60
     loam = SoilMaterial.from_cfg(cfg, 0.08, 0.1, 0.1, "explicit")
-    assert C.critical_cut_height(loam) == pytest.approx(0.3865, abs=2e-4)
-    assert C.critical_cut_height(material("dirt")) == pytest.approx(1.2488, abs=2e-4)
-    assert C.critical_cut_height(material("sand")) == 0.0
+    assert C.critical_cut_height(loam, 9.81) == pytest.approx(0.3865, abs=2e-4)
+    assert C.critical_cut_height(material("dirt"), 9.81) == pytest.approx(1.2488, abs=2e-4)
+    assert C.critical_cut_height(material("sand"), 9.81) == 0.0
+    assert C.critical_cut_height(loam, 3.71) == pytest.approx(C.critical_cut_height(loam, 9.81) * 9.81 / 3.71)  # 1/g
 
 
 def test_cut_expectation_has_a_no_verdict_band():
@@ -85,8 +86,8 @@ def test_cut_expectation_has_a_no_verdict_band():
     assert C.cut_expectation(0.49, 0.3865, 0.25) == "collapses"
     tol = {"friction_angle_rad": 0.05, "cohesion_fraction": 0.25, "cohesionless_pa": 500.0, "density_fraction": 0.05,
            "youngs_fraction": 0.25, "cut_band_fraction": 0.25}
-    assert C.targets(material("dirt"), tol, 0.4)["vertical_cut"] == "stands"
-    assert C.targets(material("sand"), tol, 0.4)["vertical_cut"] == "collapses"
+    assert C.targets(material("dirt"), tol, 0.4, 9.81)["vertical_cut"] == "stands"
+    assert C.targets(material("sand"), tol, 0.4, 9.81)["vertical_cut"] == "collapses"
 
 
 @pytest.mark.parametrize("override, field", [
