@@ -11,6 +11,22 @@ from rockrl.sim.dem import SoilDEM
 # torch's thread pool from spin-waiting against Warp's CPU kernels (or a busy machine) on 2-core CI runners.
 torch.set_num_threads(1)
 
+# xdist hands out whole files (--dist loadfile) in collection order (--no-loadscope-reorder, pyproject.toml). The files
+# that run longest go first, so that the last ones handed out are short and no worker idles at the end while another
+# still runs a long file (xdist's default order, by number of tests, would hand out the files of a few long tests --
+# the subprocess runs, the fit -- last). Value: seconds of the file on one worker of the suite on a 2-core CPU
+# (--durations); a file not listed is short and keeps its place after these.
+LONG_FILES = {
+    "test_calibration.py": 150, "test_train_pipeline.py": 150, "test_world.py": 140, "test_scratch_recipe.py": 100,
+    "test_concurrent_caches.py": 90, "test_distributed.py": 90, "test_scripted.py": 80, "test_calibrate_fit.py": 50,
+    "test_bench.py": 45, "test_cli_contract.py": 40, "test_env.py": 40, "test_config.py": 30,
+    "test_policy_memory.py": 30, "test_demos.py": 25,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: -LONG_FILES.get(item.path.name, 0))  # stable: each file's own order is kept
+
 
 @pytest.fixture
 def restitution_over_contact_phases():
