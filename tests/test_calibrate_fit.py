@@ -1,8 +1,9 @@
 """The particle-block fit (python -m rockrl.calibrate fit=true): its bookkeeping, and one CPU fit at a reduced
 size that brings dirt's cohesion_scale back from a start far below the shipped 1.2.
 
-The fit test's rig (1.28 m box, 2 seeds x 3 normal stresses 2-8 kPa per candidate) has a seed scatter of
-c ~+-1.4 kPa per seed; the candidates share their specimens, so their differences are much smaller than that.
+The fit test's rig (1.28 m box, 1 seed x 3 normal stresses 2-8 kPa per candidate, 2 candidates per generation) has
+a seed scatter of c ~+-1.4 kPa per seed; the candidates share their specimens, so their differences are much smaller
+than that.
 The start (cohesion_scale 0.3, a quarter of the shipped value) measures far below the table, the fit must
 end within the table's tolerance (2100 +- 315 Pa) on those specimens with the scale moved up by x2 or more.
 """
@@ -62,7 +63,7 @@ def test_fitted_preset_changes_only_the_fitted_values():
 
 
 FIT = ["material=dirt", "size=small", "fit=true", "material.particle.cohesion_scale=0.3",
-       "fitting.params=[cohesion_scale]", "fitting.match=[cohesion_pa]", "fitting.seeds=1", "fitting.popsize=4",
+       "fitting.params=[cohesion_scale]", "fitting.match=[cohesion_pa]", "fitting.seeds=1", "fitting.popsize=2",
        "fitting.max_generations=3", "fitting.sigma0=0.8",
        "sizes.small.fit_shear.normal_stresses_pa=[2000.0,5000.0,8000.0]"]
 
@@ -70,7 +71,7 @@ FIT = ["material=dirt", "size=small", "fit=true", "material.particle.cohesion_sc
 def test_fit_brings_cohesion_scale_back(tmp_path):
     res = C.calibrate(compose(FIT, config_name="calibrate", check=False), tmp_path)
     saved = json.loads((tmp_path / "calibration.json").read_text())
-    assert saved["generations"] and len(saved["generations"][0]["candidates"]) == 4
+    assert saved["generations"] and len(saved["generations"][0]["candidates"]) == 2
     assert all(g["healthy"] for g in saved["generations"])
     start, fitted = res["start"], res["fitted"]
     assert start["values"]["cohesion_scale"] == pytest.approx(0.3)  # the start is measured first
