@@ -173,7 +173,7 @@ CI_SIZE = [
     "sizes.small.density.length=1.6", "sizes.small.density.width=1.6",
     "sizes.small.repose.height=1.2", "sizes.small.repose.duration=2.0",
     "sizes.small.cut.duration=1.5",
-    "sizes.small.stiffness.replicates=1", "sizes.small.stiffness.stresses_pa=[4000.0,12000.0]",
+    "sizes.small.stiffness.replicates=1", "sizes.small.stiffness.stresses_pa=[4000.0,8000.0,12000.0]",
 ]
 
 
@@ -181,9 +181,24 @@ def _composed(name, extra=()):
     return compose([f"material={name}", "size=small", *CI_SIZE, *extra], config_name="calibrate", check=False)
 
 
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """``run(name)`` -> (C.calibrate result, run dir) of preset ``name`` at the CI size, run once per module: the
+    preset test judges it, the oedometer test takes dirt's stiffness at k_n x1 from it."""
+    runs = {}
+
+    def run(name):
+        if name not in runs:
+            out = tmp_path_factory.mktemp(f"calibrate_{name}")
+            runs[name] = (C.calibrate(_composed(name), out), out)
+        return runs[name]
+
+    return run
+
+
 @pytest.mark.parametrize("name", ["dirt", "sand"])
-def test_calibrated_preset_stays_within_bounds(name, tmp_path):
-    res = C.calibrate(_composed(name), tmp_path)
+def test_calibrated_preset_stays_within_bounds(name, calibrated):
+    res, tmp_path = calibrated(name)
     saved = json.loads((tmp_path / "calibration.json").read_text())
     for key in ("material", "friction_angle_rad", "cohesion_pa", "bulk_density_kg_m3", "angle_of_repose_rad",
                 "vertical_cut_stands", "vertical_cut"):
@@ -230,18 +245,15 @@ def test_oedometric_to_youngs_modulus():
     assert C.oedometric_to_youngs(1.0e6, 0.3) == pytest.approx(0.742857e6, rel=1e-5)
 
 
-def _oedometer(stiffness_scale):
-    cfg = _composed("dirt", [f"material.particle.stiffness_scale={stiffness_scale}", "sizes.small.stiffness.replicates=1",
-                             "sizes.small.stiffness.stresses_pa=[4000.0,8000.0,12000.0]"])
-    return C.oedometer(C.load_material(cfg), cfg.sim, cfg.sizes.small.stiffness, "cpu", 0)
-
-
-def test_oedometer_modulus_follows_the_particle_stiffness():
+def test_oedometer_modulus_follows_the_particle_stiffness(calibrated):
     """Twice the particle stiffness k_n stiffens the packing, by less than twice: the contacts' elastic part scales
     with k_n, the grains' sliding and rolling (set by friction) does not (dirt at this size: x1.3 loading, x1.45
     unloading). The loading branch, which rearranges grains, is softer than the unloading one; the strain grows
-    with each load step and partly recovers on unloading."""
-    one, two = _oedometer(1.0), _oedometer(2.0)
+    with each load step and partly recovers on unloading. k_n x1 is the dirt preset's own oedometer (the same
+    specimen, seed and levels as this test's C.oedometer call)."""
+    cfg = _composed("dirt", ["material.particle.stiffness_scale=2.0"])
+    one = calibrated("dirt")[0]["stiffness"]
+    two = C.oedometer(C.load_material(cfg), cfg.sim, cfg.sizes.small.stiffness, "cpu", int(cfg.seed))
     assert one["healthy"] and two["healthy"]
     ratio = two["constrained_modulus_unloading_pa"] / one["constrained_modulus_unloading_pa"]
     assert 1.2 < ratio < 2.3
