@@ -148,19 +148,3 @@ def test_random_policy_runs_two_episodes():
     assert torch.isfinite(ro["next", "reward"]).all()
     assert torch.isfinite(ro["next", "observation"]).all()
     assert ro["next", "observation"].abs().max() <= 1.0
-
-
-def test_scripted_controller_captures_and_carries_rocks():
-    """The hand-written baseline (rockrl.task.scripted) reaches C_goal at the end of some episodes: the env is
-    solvable by a simple strategy (sim=ci, 4 envs, seed 0; 3/4 when written; default fidelity: see the notes)."""
-    from rockrl.config import compose
-    from rockrl.task.env import make_env
-    from rockrl.task.scripted import ScriptedCapturePolicy
-    from rockrl.evaluate import run_episodes
-
-    cfg = compose(["sim=ci"])
-    env = make_env(cfg, num_envs=4, device="cpu")
-    env.set_seed(0)
-    rows, _ = run_episodes(env, ScriptedCapturePolicy(env), 4, cfg.task, env.world.control_dt, record_envs=0)
-    assert len(rows) == 4
-    assert sum(r["success"] for r in rows) >= 1, rows

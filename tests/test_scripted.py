@@ -181,31 +181,39 @@ def test_batched_tip_tracking_matches_the_scalar_reference(machine):
                                             alpha_gain=alpha_gain[7], max_pin_speed=max_pin[7]), a[7])
 
 
-def test_batched_controller_matches_the_per_env_loop_on_a_recorded_rollout():
-    """300 steps of the controller on sim=ci (4 envs, 250-step episodes: every env restarts once): the recorded
-    observations (and episode starts) replayed through the batched act_numpy and the old per-env loop give the
-    same phase at every step and the same actions to 1e-9."""
+def test_controller_captures_rocks_and_matches_the_per_env_loop_on_its_rollout():
+    """The hand-written baseline reaches C_goal at the end of some episodes: the env is solvable by a simple strategy
+    (sim=ci, 4 envs, seed 0, one episode each through rockrl.evaluate.run_episodes; 3/4 when written; default
+    fidelity: see the notes). The observations it acted on (every episode ran to the 500-step horizon when written),
+    replayed through the batched act_numpy and the old per-env loop with a restart of envs 0 and 2 half-way, give
+    the same phase at every step and the same actions to 1e-9."""
+    from rockrl.evaluate import run_episodes
     from rockrl.task.env import make_env
 
-    cfg = compose(["sim=ci", "device=cpu", "task.horizon=250"])
+    cfg = compose(["sim=ci"])
     env = make_env(cfg, num_envs=4, device="cpu")
     env.set_seed(0)
     pol = ScriptedCapturePolicy(env)
     record = []
 
-    def recorder(td):
-        starts = (env.step_count == 0).cpu().numpy().reshape(-1).copy()
-        record.append((td.get("observation").cpu().numpy().copy(), starts))
-        return pol(td)
+    class Recorder:  # the policy that run_episodes drives, recording each observation and which envs just started
+        def __call__(self, td):
+            starts = (env.step_count == 0).cpu().numpy().reshape(-1).copy()
+            record.append((td.get("observation").cpu().numpy().copy(), starts))
+            return pol(td)
 
-    with torch.no_grad():
-        env.rollout(300, recorder, break_when_any_done=False)
-    assert len(record) == 300
-    assert sum(starts.any() for _, starts in record[1:]) >= 1  # episodes restarted mid-replay
+        def reset(self, mask):
+            pol.reset(mask)
+
+    rows, _ = run_episodes(env, Recorder(), 4, cfg.task, env.world.control_dt, record_envs=0)
+    assert len(rows) == 4
+    assert sum(r["success"] for r in rows) >= 1, rows
 
     new, ref = ScriptedCapturePolicy(env), _ReferenceLoop(pol)
     phases = []
-    for obs, starts in record:
+    for t, (obs, starts) in enumerate(record):
+        if t == len(record) // 2:
+            starts = starts | np.array([True, False, True, False])  # two envs restart, two carry on
         new.reset(starts)
         ref.reset(starts)
         a_new, a_ref = new.act_numpy(obs), ref.act_numpy(obs)
