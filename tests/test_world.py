@@ -236,35 +236,50 @@ def test_drag_resistance_grows_with_depth(awake_drag):
     assert f[2] < 1.3 * f[0]
 
 
-def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_one(awake_drag):
-    """sim.sleep: every grain a body touched in the last substep lies in that body's wake zone (so it was awake,
-    and a sleeping one would have been woken), while most of the bed sleeps; the drag resistance at 0.18 m does not
-    differ from the awake bed's by more than 3 standard errors (the drag of one cut fluctuates by ~10 %: a 10 %
-    bound would test the noise)."""
+@pytest.fixture(scope="module")
+def asleep_drag():
+    """The 0.18 m drag through the sleeping bed (sim.sleep on, compact: the defaults), shared by the two tests below:
+    (mean drag, per-step series, per control step: the bucket's mean wrench, the soil-body contact history, the
+    sleeping share, and per wake zone the touched grains and how far the farthest lies outside the zone (m))."""
     from rockrl.sim.dem import BODY_HIST_BUCKET, BODY_HIST_ROCK
 
-    seen = {"touched": 0, "asleep": []}
+    steps = []
 
-    def check(w):
+    def record(w):
         soil, r = w.soil, w.soil.radius.numpy()
         touched = w.hist_soil_active.numpy()
         frames, halves = w.wake_frame.numpy(), w.wake_half.numpy()  # (p, q) and half extents, zone 0 bucket, 1 rock
+        zones = []
         for zone, bit in ((0, int(BODY_HIST_BUCKET)), (1, int(BODY_HIST_ROCK))):
             idx = np.nonzero(touched & bit)[0]
             if len(idx) == 0:
+                zones.append((0, -np.inf))
                 continue
             p, q = frames[zone][:3], frames[zone][3:]  # quaternion x, y, z, w
             d = soil.pos.numpy()[idx] - p
             u, qw = -q[:3], q[3]  # rotate d by the inverse rotation
             local = d + 2.0 * np.cross(u, np.cross(u, d) + qw * d)
-            assert np.all(np.abs(local) <= halves[zone] + r[idx, None]), zone
-            seen["touched"] += len(idx)
-        seen["asleep"].append(float(soil.sleeping_share()[0]))
+            zones.append((len(idx), float(np.max(np.abs(local) - halves[zone] - r[idx, None]))))
+        steps.append((w.bucket_wrench_mean.numpy().copy(), touched.copy(), float(soil.sleeping_share()[0]), zones))
 
+    series = []
+    cfg = compose(["sim=ci", "sim.sleep.enabled=true", "sim.sleep.compact=true"])
+    return _drag_force(cfg, 0.18, on_step=record, series=series), series, steps
+
+
+def test_sleeping_grains_stay_out_of_the_bodies_reach_and_the_drag_is_the_awake_one(awake_drag, asleep_drag):
+    """sim.sleep: every grain a body touched in the last substep lies in that body's wake zone (so it was awake,
+    and a sleeping one would have been woken), while most of the bed sleeps; the drag resistance at 0.18 m does not
+    differ from the awake bed's by more than 3 standard errors (the drag of one cut fluctuates by ~10 %: a 10 %
+    bound would test the noise)."""
+    asleep, s_asleep, steps = asleep_drag
+    for zone in (0, 1):
+        outside = max(s[3][zone][1] for s in steps)
+        assert outside <= 0.0, (zone, outside)  # m beyond the zone's half extents plus the grain's radius
+    touched = sum(n for s in steps for n, _ in s[3])
+    share = np.mean([s[2] for s in steps])
+    assert touched > 100 and share > 0.3, (touched, share)
     awake, s_awake = awake_drag[0.18]
-    s_asleep = []
-    asleep = _drag_force(compose(["sim=ci", "sim.sleep.enabled=true"]), 0.18, on_step=check, series=s_asleep)
-    assert seen["touched"] > 100 and np.mean(seen["asleep"]) > 0.3, (seen["touched"], np.mean(seen["asleep"]))
     se = math.hypot(_standard_error(s_awake), _standard_error(s_asleep))
     assert abs(asleep - awake) < 3.0 * se and se < 0.2 * abs(awake), (asleep, awake, se)
 
@@ -328,21 +343,18 @@ def test_masked_reset_leaves_other_envs_untouched(cfg):
     np.testing.assert_array_equal(soil_after["pos"][1], w.bed_bank.pos[0])
 
 
-def test_awake_list_drags_the_bucket_to_the_bit():
+def test_awake_list_drags_the_bucket_to_the_bit(asleep_drag):
     """sim.sleep.compact (the soil force, soil-body and integrate kernels over the awake grains first) changes which
     thread computes a grain, not what it computes: a cut through a partly sleeping bed loads the bucket bitwise as
-    with the per-grain sleep check, step by step, and leaves the same soil and body-contact histories."""
-    runs = []
-    for compact in ("false", "true"):
-        steps = []
+    with the per-grain sleep check, step by step, and leaves the same soil and body-contact histories (compact: the
+    shared sleeping drag)."""
+    plain = []
 
-        def record(w):
-            steps.append((w.bucket_wrench_mean.numpy().copy(), w.hist_soil_active.numpy().copy(),
-                          float(w.soil.sleeping_share()[0])))
-        _drag_force(compose(["sim=ci", "sim.sleep.enabled=true", f"sim.sleep.compact={compact}"]), 0.18,
-                    on_step=record)
-        runs.append(steps)
-    plain, compact = runs
+    def record(w):
+        plain.append((w.bucket_wrench_mean.numpy().copy(), w.hist_soil_active.numpy().copy(),
+                      float(w.soil.sleeping_share()[0])))
+    _drag_force(compose(["sim=ci", "sim.sleep.enabled=true", "sim.sleep.compact=false"]), 0.18, on_step=record)
+    compact = asleep_drag[2]
     assert len(plain) == len(compact) == 300
     for k, (a, b) in enumerate(zip(plain, compact)):
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]), k
