@@ -533,13 +533,9 @@ def test_goal_region_reachable_with_a_level_bucket(params, machine):
     c = make_bucket_mesh(**params.bucket_mesh_kwargs()).cavity_centre
     level = level_bucket_angle(params.tip_radius)
     grids = [np.linspace(params.stroke_min[i], params.stroke_max[i], 21) for i in range(3)]
-    best = -np.inf
-    for q in np.stack(np.meshgrid(*grids), -1).reshape(-1, 3):
-        k = machine.forward_kinematics(q)
-        a = k["bucket_angle"]
-        if not k["valid"] or abs((a - level + np.pi) % (2 * np.pi) - np.pi) > 0.45:
-            continue
-        centre = k["bucket_pin"] + exc._rot_batch(np.array([a]), np.array([c[0], c[2]]))[0]  # frame B (x_B, z_B) -> base (x, z)
-        if abs(centre[1] - 1.5) < 0.15:
-            best = max(best, centre[0])
+    k = machine.forward_kinematics_batch(np.stack(np.meshgrid(*grids), -1).reshape(-1, 3))  # rows: forward_kinematics
+    a = k["bucket_angle"]
+    centre = k["bucket_pin"] + exc._rot_batch(a, np.array([c[0], c[2]]))  # frame B (x_B, z_B) -> base (x, z)
+    ok = k["valid"] & (np.abs((a - level + np.pi) % (2 * np.pi) - np.pi) <= 0.45) & (np.abs(centre[:, 1] - 1.5) < 0.15)
+    best = centre[ok, 0].max() if ok.any() else -np.inf
     assert best > -6.5, best
