@@ -1,8 +1,9 @@
 """Two runs started at once on fresh caches (a Hydra multirun on a parallel launcher, two users on one
 machine): both build or read the same bed bank (sim.bed_bank.cache_dir) and the same Warp kernel cache
 (WARP_CACHE_PATH), and both finish with the same bed. CPU, sim=ci: a world of one env and a few steps each. The
-children compile at -O0 (Warp's optimization_level: its own cache key, the same build and rename into the cache):
-~14 s instead of ~75 s of compiling per process, the bed then settles in ~30 s instead of ~6 s."""
+children build the modules without adjoints (wp.config.enable_backward: nothing here differentiates a kernel; its own
+cache key, the same build and rename into the cache, the same forward code): ~20 s of compiling per process instead
+of ~75 s."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 CHILD = r"""
 import hashlib, sys
 import warp as wp
-wp.config.optimization_level = 0
+wp.config.enable_backward = False
 from rockrl.config import compose
 from rockrl.sim.world import World
 
