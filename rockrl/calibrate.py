@@ -53,6 +53,9 @@ from rockrl.sim.dem import SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
+# no kernel here is differentiated: built without adjoints (a third of the CPU build time)
+wp.set_module_options({"enable_backward": False})
+
 # kinematic groups of the rig
 FREE = 0  # soil: integrated
 FIXED = 1  # lower shear frame, tube walls at rest

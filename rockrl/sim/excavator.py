@@ -92,6 +92,9 @@ import warp as wp
 
 from rockrl.util.errors import ConfigError, require
 
+# no kernel here is differentiated: built without adjoints (a third of the CPU build time)
+wp.set_module_options({"enable_backward": False})
+
 CYLINDERS = ("boom", "arm", "bucket")
 
 
