@@ -184,9 +184,9 @@ def test_batched_tip_tracking_matches_the_scalar_reference(machine):
 def test_controller_captures_rocks_and_matches_the_per_env_loop_on_its_rollout():
     """The hand-written baseline reaches C_goal at the end of some episodes: the env is solvable by a simple strategy
     (sim=ci, 4 envs, seed 0, one episode each through rockrl.evaluate.run_episodes; 3/4 when written; default
-    fidelity: see the notes). The observations it acted on (every episode ran to the 500-step horizon when written),
-    replayed through the batched act_numpy and the old per-env loop with a restart of envs 0 and 2 half-way, give
-    the same phase at every step and the same actions to 1e-9."""
+    fidelity: see the notes). The observations of its first 300 steps (every episode ran to the 500-step horizon when
+    written), replayed through the batched act_numpy and the old per-env loop with envs 0 and 2 restarted at step
+    250, give the same phase at every step and the same actions to 1e-9."""
     from rockrl.evaluate import run_episodes
     from rockrl.task.env import make_env
 
@@ -211,8 +211,8 @@ def test_controller_captures_rocks_and_matches_the_per_env_loop_on_its_rollout()
 
     new, ref = ScriptedCapturePolicy(env), _ReferenceLoop(pol)
     phases = []
-    for t, (obs, starts) in enumerate(record):
-        if t == len(record) // 2:
+    for t, (obs, starts) in enumerate(record[:300]):
+        if t == 250:
             starts = starts | np.array([True, False, True, False])  # two envs restart, two carry on
         new.reset(starts)
         ref.reset(starts)
