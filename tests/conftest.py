@@ -14,13 +14,15 @@ torch.set_num_threads(1)
 # xdist hands out whole files (--dist loadfile) in collection order (--no-loadscope-reorder, pyproject.toml). The files
 # that run longest go first, so that the last ones handed out are short and no worker idles at the end while another
 # still runs a long file (xdist's default order, by number of tests, would hand out the files of a few long tests --
-# the subprocess runs, the fit -- last). Value: seconds of the file on one worker of the suite on a 2-core CPU
-# (--durations); a file not listed is short and keeps its place after these.
+# the subprocess runs, the fit -- last). Value: CPU seconds of the file in the suite on a 2-core CPU, fresh kernel and
+# bed caches (the first file to launch a Warp module builds it); a file not listed is short and keeps its place after
+# these.
 LONG_FILES = {
-    "test_calibration.py": 150, "test_train_pipeline.py": 150, "test_world.py": 140, "test_scratch_recipe.py": 100,
-    "test_concurrent_caches.py": 90, "test_distributed.py": 90, "test_scripted.py": 80, "test_calibrate_fit.py": 50,
-    "test_bench.py": 45, "test_cli_contract.py": 40, "test_env.py": 40, "test_config.py": 30,
-    "test_policy_memory.py": 30, "test_demos.py": 25,
+    "test_calibration.py": 150, "test_train_pipeline.py": 115, "test_world.py": 105, "test_distributed.py": 70,
+    "test_scripted.py": 65, "test_scratch_recipe.py": 55, "test_concurrent_caches.py": 40, "test_demos.py": 30,
+    "test_bench.py": 30, "test_calibrate_fit.py": 27, "test_docs.py": 25, "test_defaults.py": 22,
+    "test_cli_contract.py": 20, "test_domain_randomization.py": 19, "test_config.py": 18, "test_contact_law.py": 17,
+    "test_policy_memory.py": 16, "test_render.py": 15,
 }
 
 
