@@ -61,6 +61,9 @@ from rockrl.sim.dem import REBUILD_DUE, Grains, ImplicitDashpots, RebuildState, 
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
+# no kernel here is differentiated: built without adjoints (a third of the CPU build time)
+wp.set_module_options({"enable_backward": False})
+
 # kinematic groups of the rig
 FREE = 0  # soil: integrated
 FIXED = 1  # lower shear frame, tube walls at rest
