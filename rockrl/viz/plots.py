@@ -32,6 +32,16 @@ from rockrl.util.stats import ema_smooth  # noqa: E402
 JOINTS = ("boom", "arm", "bucket")
 
 
+def _save(fig, path: str | os.PathLike) -> Path:
+    """Lay out ``fig``, write it to ``path`` (PNG, 110 dpi; parent folders made) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_episode(trajectory: dict, path: str | os.PathLike) -> Path:
     tr = {k: (np.asarray(v) if not isinstance(v, (str, float, int)) else v) for k, v in trajectory.items()}
     t = tr["t"]
@@ -73,12 +83,7 @@ def plot_episode(trajectory: dict, path: str | os.PathLike) -> Path:
 
     if "title" in tr:
         fig.suptitle(str(tr["title"]))
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def read_metrics(csv_path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -116,11 +121,7 @@ def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, w
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         axes[row, 1].set_ylim(-0.02, 1.02)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weight: float = 0.9) -> Path:
@@ -149,9 +150,4 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(-0.02, 1.02)
     axes[1].legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
