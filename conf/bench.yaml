@@ -19,7 +19,7 @@ defaults:
 
 part: soil             # soil (DEM throughput vs a naive kernel) | world (whole World, train) | soak (faults)
 device: auto           # auto | cpu | cuda | cuda:N
-num_envs: null         # soil/soak: one count; world: a list [256,1024] (null: by_part below)
+num_envs: null         # soil/soak: one count; world: a list [256,1024] (null: by_part below; soak: conf/config.yaml's by_device)
 substeps: 50           # soil: substeps per timed run
 repeats: null          # timed runs, median (null: by_part)
 naive: true            # soil/world: also the naive all-pairs kernel and the ratio
@@ -34,11 +34,11 @@ env_steps: null        # soak: env steps over all envs per driver (instead of st
 switch_prob: 0.05      # soak: bang-bang flip probability per step
 seed: 0                # soak: seeds the drivers and the env
 out: null              # FILE.json: the report
-# What a null above means, per part (num_envs per device kind where it is one count)
+# What a null above means, per part (soil's num_envs per device kind)
 by_part:
   soil: {num_envs: {cpu: 2, cuda: 4096}, repeats: 5}
   world: {num_envs: [2], repeats: 3, steps: 30}
-  soak: {num_envs: {cpu: 4, cuda: 4096}, steps: 100}
+  soak: {steps: 100}
 
 hydra:
   run:

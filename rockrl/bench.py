@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import warp as wp
+from omegaconf import DictConfig
 
 from rockrl.util.errors import CheckpointError, ConfigError, RockRLError
 from rockrl.util.jsonio import write_json
@@ -158,7 +159,7 @@ def _settled_soil(material, sim_cfg, num_envs: int, device: str):
     return dem
 
 
-def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int = 50, sim: str = "default",
+def bench_soil(device: str = "auto", num_envs: int = 2, substeps: int = 50, sim: str = "default",
                material: str = "dirt", repeats: int = 5, naive: bool = True, sim_cfg=None, material_cfg=None) -> dict:
     """Particle-updates/s of the soil substep on a settled bed, and of the naive baseline (same run). ``sim_cfg`` and
     ``material_cfg`` (composed configs, e.g. the bench's) replace conf/sim/<sim>.yaml and conf/material/<material>.yaml."""
@@ -166,8 +167,6 @@ def bench_soil(device: str = "auto", num_envs: int | None = None, substeps: int 
 
     device = resolve_device(device)
     cfg = sim_cfg if sim_cfg is not None else load_sim_cfg(sim)
-    if num_envs is None:
-        num_envs = 2 if device == "cpu" else 4096
     mat = SoilMaterial.for_sim(material_cfg if material_cfg is not None else load_material_cfg(material), cfg)
     dem = _settled_soil(mat, cfg, int(num_envs), device)
     substeps = int(substeps)
@@ -652,12 +651,12 @@ def main(argv=None) -> int:
 
 
 def _by_part(cfg, key: str):
-    """``cfg[key]``, or where it is null the part's value in ``by_part`` (conf/bench.yaml; a per-device-kind num_envs
-    resolved for cfg.device)."""
+    """``cfg[key]``, or where it is null the part's value in ``by_part`` (conf/bench.yaml; a value per device kind,
+    ``{cpu: .., cuda: ..}``, resolved for cfg.device)."""
     value = cfg[key]
     if value is None:
         value = cfg.by_part[cfg.part][key]
-        if key == "num_envs" and not isinstance(value, (int, list)) and "cpu" in value:
+        if isinstance(value, DictConfig):
             value = value["cpu" if resolve_device(str(cfg.device)) == "cpu" else "cuda"]
     return value
 
@@ -790,7 +789,7 @@ def _float(key: str, value) -> float:
 
 def _main_soak(cfg, sim: str, forwarded) -> int:
     dev = resolve_device(str(cfg.device))
-    num_envs = _one_count(_by_part(cfg, "num_envs"), "soak")
+    num_envs = _one_count(cfg.num_envs, "soak")  # null: the env's sim.num_envs, by_device of conf/config.yaml
     if cfg.env_steps is not None and cfg.steps is not None:
         raise ConfigError("steps: give steps (control steps per env) or env_steps (over all envs), not both")
     drivers = cfg.drivers if cfg.drivers is not None else list(SOAK_DRIVERS)
