@@ -69,6 +69,9 @@ from rockrl.sim.contact import (
 )
 from rockrl.sim.warp_utils import compile_notice, init_warp, make_struct
 
+# no kernel here is differentiated: built without adjoints (less build time and a smaller kernel cache)
+wp.set_module_options({"enable_backward": False})
+
 # per-env health bits (``SoilDEM.health()``)
 HEALTH_NONFINITE = wp.constant(1)  # a NaN/inf in pos, vel or omega
 HEALTH_RUNAWAY = wp.constant(2)  # a particle faster than RUNAWAY_SPEED

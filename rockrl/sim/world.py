@@ -57,6 +57,9 @@ from rockrl.sim.dem import (BODY_HIST_BUCKET, BODY_HIST_ROCK, HEALTH_NEIGHBOR_OV
                              retire_body_histories, retire_history)
 from rockrl.sim.warp_utils import compile_notice, init_warp, make_struct, resolve_device
 
+# no kernel here is differentiated: built without adjoints (less build time and a smaller kernel cache)
+wp.set_module_options({"enable_backward": False})
+
 NUM_PLANES = NUM_WALLS  # rock contact slots per sphere: the bed box planes (rockrl.sim.dem.bed_plane)
 ROCK_FAULT = wp.constant(1 << 12)  # health bit: rock state non-finite or runaway (soil uses the low bits)
 # health bit: the rock went through the rigid bed bottom: its CoM, or a clump sphere's centre (an overlap with the
