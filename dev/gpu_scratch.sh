@@ -7,6 +7,10 @@
 # logs, the soak and eval JSON.
 #   PRE="tests soak" TRAIN_S=300 bash dev/gpu_scratch.sh            # first call (after the stack is installed)
 #   TRAIN_S=480 EVAL="wall_600s.pt last.pt" bash dev/gpu_scratch.sh  # a later call: resume, then evaluate
+# DETACH=1 starts the training in its own process session (setsid), which outlives the call while the machine stays
+# held: later calls back to back (TRAIN_S unset) wait for it up to WAIT_S s of their own, so a run longer than one
+# call needs no resume (no burn-in, no reset of every env). EVAL runs once the training has ended.
+#   PRE=tests DETACH=1 TRAIN_S=1290 bash dev/gpu_scratch.sh   # then: WAIT_S=570 bash dev/gpu_scratch.sh, ... EVAL=...
 set -u
 T0=$(date +%s); el() { echo $(( $(date +%s) - T0 )); }
 SEED=${SEED:-0}; RUN=${RUN:-$PWD/outputs/scratch_seed$SEED}
@@ -22,15 +26,30 @@ for step in ${PRE:-}; do case $step in
     timeout ${SOAK_TO:-240} python3 -m rockrl.bench part=soak device=cuda:0 num_envs=${SOAK_ENVS:-4096} env_steps=${SOAK_STEPS:-250000} \
       out=$OUT/soak.json > $OUT/soak.log 2>&1; echo "soak rc $? at $(el) s" >> $OUT/times.txt ;;
 esac; done
+mkdir -p $(dirname $RUN)
 if [ "${TRAIN_S:-0}" -gt 0 ]; then
   if [ -f $RUN/checkpoints/last.pt ]; then args="resume=$RUN"; else args="ppo=scratch seed=$SEED"; fi
-  timeout -s INT ${TRAIN_S} python3 -m rockrl.train $args device=cuda:0 logger.progress_bar=false logger.plots=false \
-    logger.validate_interval=${VAL_IT:-20} logger.validate_envs=256 logger.validate_episodes=256 \
-    'logger.checkpoint_wall_s=[300,600,900,1200]' ${TRAIN_EXTRA:-} hydra.run.dir=$RUN >> $OUT/train.log 2>&1
-  echo "train rc $? at $(el) s" >> $OUT/times.txt
-  tail -2 $RUN/metrics.csv | cut -c1-400 >> $OUT/times.txt
+  train=(timeout -s INT ${TRAIN_S} python3 -m rockrl.train $args device=cuda:0 logger.progress_bar=false logger.plots=false
+    logger.validate_interval=${VAL_IT:-20} logger.validate_envs=256 logger.validate_episodes=256
+    'logger.checkpoint_wall_s=[300,600,900,1200]' ${TRAIN_EXTRA:-} hydra.run.dir=$RUN)
+  if [ "${DETACH:-0}" = 1 ]; then
+    setsid nohup "${train[@]}" >> $RUN.train.log 2>&1 < /dev/null &
+    echo $! > $RUN.pid; echo "train detached (pid $!) at $(el) s" >> $OUT/times.txt
+  else
+    "${train[@]}" >> $RUN.train.log 2>&1
+    echo "train rc $? at $(el) s" >> $OUT/times.txt
+  fi
 fi
+if [ -f $RUN.pid ]; then  # a detached training, of this call or an earlier one
+  pid=$(cat $RUN.pid)
+  while kill -0 $pid 2> /dev/null && [ $(el) -lt ${WAIT_S:-560} ]; do sleep 5; done
+  if kill -0 $pid 2> /dev/null; then echo "train still running at $(el) s" >> $OUT/times.txt
+  else rm -f $RUN.pid; echo "train ended at $(el) s" >> $OUT/times.txt; fi
+fi
+[ -f $RUN/metrics.csv ] && tail -2 $RUN/metrics.csv | cut -c1-400 >> $OUT/times.txt
+cp $RUN.train.log $OUT/train.log 2> /dev/null
 for ck in ${EVAL:-}; do
+  [ -f $RUN.pid ] && { echo "eval skipped: training still running" >> $OUT/times.txt; break; }
   [ -f $RUN/checkpoints/$ck ] || { echo "no $ck" >> $OUT/times.txt; continue; }
   timeout ${EVAL_TO:-120} python3 -m rockrl.evaluate checkpoint=$RUN/checkpoints/$ck ${EVAL_SCENARIO:-+scenario=training} \
     episodes=${EVAL_EPISODES:-256} sim.num_envs=256 seed=${EVAL_SEED:-12345} baseline=${BASELINE:-false} device=cuda:0 \
