@@ -96,7 +96,7 @@ sizes:
       depths_diameters: [5.0]  # cut depths in grain diameters of the fidelity's radius (0.8 m at r = 0.08 m)
       finer_radii: []          # further runs at these radii (m), the same depths in m
       replicates: 4            # specimens (own seed, own env) per depth: specimens differ by ~+-5 % in H
-      friction: null           # blade-soil Coulomb friction; null = sim.contact.steel_friction (the bucket's)
+      friction: null           # blade-soil Coulomb friction; null = material.interface.steel_friction (the bucket's)
       half_thickness_radii: 0.25   # plate half-thickness (rounded edges), in grain radii
       freeboard_depths: 0.0    # the face's top above the surface, in depths (0: soil spills over its top)
       travel_depths: 2.0       # blade travel, in depths of the deepest cut
@@ -153,7 +153,7 @@ sizes:
       depths_diameters: [5.0]  # cut depths in grain diameters of the fidelity's radius (0.8 m at r = 0.08 m)
       finer_radii: [0.0533, 0.04]  # further runs at these radii (m), the same depths in m
       replicates: 2            # specimens (own seed, own env) per depth
-      friction: null           # blade-soil Coulomb friction; null = sim.contact.steel_friction (the bucket's)
+      friction: null           # blade-soil Coulomb friction; null = material.interface.steel_friction (the bucket's)
       half_thickness_radii: 0.25   # plate half-thickness (rounded edges), in grain radii
       freeboard_depths: 0.0    # the face's top above the surface, in depths (0: soil spills over its top)
       travel_depths: 2.0       # blade travel, in depths of the deepest cut

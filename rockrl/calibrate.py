@@ -26,7 +26,8 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
 * **Vertical cut**: a short block (height ``cut.height``, default the bed depth 0.4 m) freed the same
   way; it *stands* when fewer than 5 % of its particles move more than one mean radius. Expected verdict
   from the table's critical height (:func:`critical_cut_height`, :func:`cut_expectation`).
-* **Cutting** (:func:`blade_cut`): a flat steel blade (the bucket's contact law and steel friction) at rake 60 deg
+* **Cutting** (:func:`blade_cut`): a flat steel blade (the bucket's contact law and the material's steel friction,
+  ``material.interface.steel_friction``) at rake 60 deg
   pushed at 0.3 m/s through a prepared bed spanning its width between frictionless walls (plane strain), 5 grain
   diameters deep, gravity on; the steady horizontal force per metre beside the Fundamental Earthmoving Equation
   (:func:`fee_blade_force`) with the table's phi, c, rho, the face's mobilised friction and the measured surcharge.
@@ -744,7 +745,8 @@ def material_variant(material: SoilMaterial, radius: float | None = None, **part
     for k, v in particle.items():
         require(k in part, f"material.particle.{k}", "unknown particle key", v)
         part[k] = float(v)
-    return SoilMaterial.from_cfg({"name": material.name, "macro": macro, "particle": part},
+    interface = {"steel_friction": material.steel_friction, "rock_friction": material.rock_friction}
+    return SoilMaterial.from_cfg({"name": material.name, "macro": macro, "interface": interface, "particle": part},
                                  r0 if radius is None else float(radius), material.polydispersity,
                                  material.dt_fraction, material.contact_damping)
 
@@ -894,7 +896,8 @@ def blade_run(material: SoilMaterial, sim_cfg, cfg, depths, device: str, seeds) 
     the face normal, and the FEE at it, are reported beside)."""
     rake = math.radians(float(cfg.rake_deg))
     require(math.radians(60.0) - 1e-9 <= rake <= 0.5 * math.pi, "blade.rake_deg", "must be in [60, 90]", cfg.rake_deg)
-    friction = float(cfg.friction) if cfg.get("friction") is not None else float(sim_cfg.contact.steel_friction)
+    # null: the bucket's, the material's soil-steel friction (material.interface.steel_friction)
+    friction = float(cfg.friction) if cfg.get("friction") is not None else material.steel_friction
     r = material.particle_radius
     D = 2.0 * r
     depths = [float(x) for x in depths]

@@ -211,3 +211,31 @@ def test_bad_material_values_raise_config_error_naming_the_key():
         SoilMaterial.for_sim(cfg, {"particle": {"radius": 0.08, "polydispersity": 0.0}})
     with pytest.raises(ConfigError, match="sim.particle.radius"):
         SoilMaterial.for_sim(load_material_cfg("dirt"), {"particle": {"radius": 0.0, "polydispersity": 0.0}})
+
+
+@pytest.mark.parametrize("key,value,why", [("steel_friction", -0.1, "must be >= 0"),
+                                           ("rock_friction", "rough", "must be a number"),
+                                           ("steel_friction", None, "missing")])
+def test_bad_interface_friction_is_a_one_line_config_error_naming_the_field(key, value, why):
+    cfg = load_material_cfg("dirt")
+    cfg.interface[key] = value
+    with pytest.raises(ConfigError, match=rf"^material\.interface\.{key}: {why}") as err:
+        SoilMaterial.for_sim(cfg, {"particle": {"radius": 0.08, "polydispersity": 0.0}})
+    assert "\n" not in str(err.value)
+    del cfg["interface"]
+    with pytest.raises(ConfigError, match=r"^material\.interface: missing section"):
+        SoilMaterial.for_sim(cfg, {"particle": {"radius": 0.08, "polydispersity": 0.0}})
+
+
+@pytest.mark.parametrize("name", ["dirt", "sand", "gravel"])
+def test_interface_friction_is_the_presets_and_no_part_of_its_beds(name):
+    """Each preset's soil-steel and rock-soil mu (conf/material/<name>.yaml `interface`) reach its SoilMaterial; they
+    are not in the bed caches' fingerprint (beds are soil alone)."""
+    cfg = load_material_cfg(name)
+    sim = {"particle": {"radius": 0.08, "polydispersity": 0.1}}
+    m = SoilMaterial.for_sim(cfg, sim)
+    assert (m.steel_friction, m.rock_friction) == (0.45, 0.60)  # the values of the former global sim.contact keys
+    cfg.interface.steel_friction, cfg.interface.rock_friction = 0.3, 0.7
+    other = SoilMaterial.for_sim(cfg, sim)
+    assert (other.steel_friction, other.rock_friction) == (0.3, 0.7)
+    assert other.fingerprint() == m.fingerprint()

@@ -156,7 +156,8 @@ def test_bad_rock_substeps_is_a_config_error_naming_the_key(value):
         World(compose(["sim=ci", f"sim.contact.rock_substeps={value}"]), device="cpu", num_envs=1)
 
 
-@pytest.mark.parametrize("key,value", [("steel_friction", "rough"), ("rock_restitution", -0.1), ("rock_stiffness", True)])
+@pytest.mark.parametrize("key,value", [("rock_ground_friction", "rough"), ("rock_restitution", -0.1),
+                                       ("rock_stiffness", True)])
 def test_bad_contact_coefficient_is_a_config_error_naming_the_key(key, value):
     from rockrl.config import complete
     from rockrl.sim.world import ContactSettings
@@ -166,6 +167,21 @@ def test_bad_contact_coefficient_is_a_config_error_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=f"sim.contact.{key}"):
         ContactSettings.from_cfg(contact(value))
     assert ContactSettings.from_cfg(contact(1)).__dict__[key] == 1.0  # an integer is a number
+
+
+def test_the_soils_friction_on_the_bucket_and_the_rock_is_the_materials(world):
+    """material.interface reaches the soil-bucket and soil-rock contacts (a value of the scenario's material: the
+    world reads cfg.material); the rock-steel one stays sim.contact's. The bed bank is the default's (no part of it)."""
+    from rockrl.sim.bed import BedBank
+
+    assert float(world.soil_bucket.friction) == pytest.approx(world.material.steel_friction)
+    assert float(world.soil_rock.friction) == pytest.approx(world.material.rock_friction)
+    cfg = compose(["sim=ci", "material.interface.steel_friction=0.3", "material.interface.rock_friction=0.7"])
+    w = World(cfg, device="cpu", num_envs=1)
+    assert float(w.soil_bucket.friction) == pytest.approx(0.3)
+    assert float(w.soil_rock.friction) == pytest.approx(0.7)
+    assert float(w.rock_bucket.friction) == pytest.approx(float(cfg.sim.contact.rock_steel_friction))
+    assert BedBank.cache_key(w.material, cfg.sim, [0]) == BedBank.cache_key(world.material, cfg.sim, [0])
 
 
 def _default_substeps() -> int:

@@ -16,6 +16,18 @@ macro:
   dilatancy_rad: 0.23            # rad (continuum-model parameter, not mapped)
   swell_factor: 1.10             # - (continuum-model parameter, not mapped)
   repose_compaction_rate: 24.0   # - (continuum-model parameter, not mapped)
+interface:                       # soil against the other bodies (rockrl.sim.world; the calibration blade rig)
+  # Coulomb mu of a soil grain on the bucket's steel (and the blade rig's, conf/calibrate.yaml), mu = tan(delta),
+  # delta the soil-steel interface friction angle. Potyondy (1961, "Skin friction between various soils and
+  # construction materials", Geotechnique 11(4), 339-353) found delta/phi of roughly 0.5 (smooth steel) to 0.8
+  # (rough steel); McKyes (1985, "Soil Cutting and Tillage") uses the soil-metal delta in the tool forces (the FEE,
+  # CALIBRATION.md). 0.45: delta = atan(0.45) = 24.2 deg = 0.423 rad, delta/phi = 0.60 of phi = 0.70 rad (40.1 deg).
+  # A grain-level mu: the bulk delta mobilised on a blade is lower (0.25-0.29 rad, grains roll; CALIBRATION.md)
+  steel_friction: 0.45
+  # Coulomb mu of a rock clump sphere on a soil grain: a grain-level contact, 0.60 = dirt's inter-particle friction
+  # (particle.friction). delta = atan(0.60) = 31.0 deg = 0.540 rad, delta/phi = 0.77: a rough-interface value (a
+  # rock's rough surface; the rough end of Potyondy's range). Scaled per env by randomization.contact.rock_soil_friction
+  rock_friction: 0.60
 particle:
   solid_fraction: 0.645          # measured interior packing of a generated bed (CALIBRATION.md; was 0.60)
   coordination_number: 6.0       # mean contacts per particle at that packing (Rumpf's Z)

@@ -2,7 +2,8 @@
 # to add a soil. How to add your own:
 #   1. write `macro:` from a lab/field table (SI units; the four continuum-only keys are carried, not mapped);
 #   2. start `particle:` from the closest preset; keep solid_fraction at the bed generator's measured
-#      interior packing (0.635-0.645, CALIBRATION.md) unless `tests=[density]` says otherwise;
+#      interior packing (0.635-0.645, CALIBRATION.md) unless `tests=[density]` says otherwise; write
+#      `interface:` (the soil's friction on the bucket's steel and on the rock, sourced as in dirt.yaml);
 #   3. run `python -m rockrl.calibrate material=<name> size=small`; adjust friction / rolling_friction
 #      (friction angle) and cohesion_scale (cohesion) until the table is met; record the run in CALIBRATION.md.
 # Macro values: typical textbook values for a loose, clean sandy gravel (e.g. Das, Principles of
@@ -22,6 +23,16 @@ macro:
   dilatancy_rad: 0.20            # rad (continuum-model parameter, not mapped)
   swell_factor: 1.10             # - (continuum-model parameter, not mapped)
   repose_compaction_rate: 1.0    # - (continuum-model parameter, not mapped)
+interface:                       # soil against the other bodies (rockrl.sim.world; the calibration blade rig)
+  # Coulomb mu of a soil grain on the bucket's steel, mu = tan(delta) (sources: dirt.yaml's interface block,
+  # Potyondy 1961: delta/phi roughly 0.5 smooth to 0.8 rough steel; McKyes 1985). 0.45, as dirt and sand:
+  # delta = atan(0.45) = 24.2 deg = 0.423 rad, delta/phi = 0.56 of phi = 0.75 rad (43.0 deg), inside that range
+  # (kept while the particle block is not calibrated, see STATUS)
+  steel_friction: 0.45
+  # Coulomb mu of a rock clump sphere on a soil grain (grain-level contact), as dirt's 0.60 (dirt's inter-particle
+  # friction): delta = atan(0.60) = 31.0 deg = 0.540 rad, delta/phi = 0.72, a rough interface (rough rock surface).
+  # Scaled per env by randomization.contact.rock_soil_friction
+  rock_friction: 0.60
 particle:
   solid_fraction: 0.635          # the bed generator's interior packing, as sand (CALIBRATION.md)
   coordination_number: 6.0

@@ -10,6 +10,15 @@ macro:
   dilatancy_rad: 0.16            # rad (continuum-model parameter, not mapped)
   swell_factor: 1.0              # - (continuum-model parameter, not mapped)
   repose_compaction_rate: 1.0    # - (continuum-model parameter, not mapped)
+interface:                       # soil against the other bodies (rockrl.sim.world; the calibration blade rig)
+  # Coulomb mu of a soil grain on the bucket's steel, mu = tan(delta) (sources: dirt.yaml's interface block,
+  # Potyondy 1961: delta/phi roughly 0.5 smooth to 0.8 rough steel; McKyes 1985). 0.45, as dirt: delta = atan(0.45)
+  # = 24.2 deg = 0.423 rad, delta/phi = 0.62 of phi = 0.68 rad (39.0 deg)
+  steel_friction: 0.45
+  # Coulomb mu of a rock clump sphere on a soil grain (grain-level contact), as dirt's 0.60 (dirt's inter-particle
+  # friction; sand's own particle.friction is 0.45): delta = atan(0.60) = 31.0 deg = 0.540 rad, delta/phi = 0.79,
+  # a rough interface (rough rock surface). Scaled per env by randomization.contact.rock_soil_friction
+  rock_friction: 0.60
 particle:
   solid_fraction: 0.635          # measured interior packing of a generated bed (CALIBRATION.md; was 0.60)
   coordination_number: 6.0

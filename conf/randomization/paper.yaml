@@ -18,5 +18,5 @@ contact:
   enabled: false
   soil_friction: [0.8, 1.2]        # x soil-soil Coulomb mu (material.particle.friction)
   soil_cohesion: [0.5, 1.5]        # x soil-soil cohesion force (Rumpf mapping of material.macro.cohesion_pa)
-  rock_soil_friction: [0.8, 1.2]   # x rock-soil mu (sim.contact.rock_soil_friction)
+  rock_soil_friction: [0.8, 1.2]   # x rock-soil mu (the material's: material.interface.rock_friction)
   rock_steel_friction: [0.8, 1.2]  # x rock-bucket mu (sim.contact.rock_steel_friction)

@@ -42,9 +42,8 @@ sleep:                  # grains at rest skip the force kernel and integration (
   speed: 0.01           # m/s: a grain is quiet while |v| and |omega| r are below this
   after: 28             # quiet substeps (28 = one 60 Hz control step) before it sleeps; a moving list neighbour
                         # or a body's reach (bucket, rock) wakes it at once
-contact:                # rigid-body contacts (rockrl.sim.world.ContactSettings documents each)
-  steel_friction: 0.45          # soil on steel (bucket), wall friction angle ~24 deg
-  rock_soil_friction: 0.6       # rock on soil ~ the soil's own friction
+contact:                # rigid-body contacts (rockrl.sim.world.ContactSettings documents each); the soil's friction
+                        # on the bucket's steel and on the rock is the material's (conf/material/*.yaml `interface`)
   rock_steel_friction: 0.5      # rock on a steel bucket (dry, rough rock)
   rock_ground_friction: 0.6
   rock_restitution: 0.2         # rock vs steel / the rigid ground

@@ -24,6 +24,11 @@ Mapping (``SoilMaterial.from_cfg``), SI units throughout:
   particle weight (Bond number ~1, a moist cohesive soil); sand: 0.
 * friction, rolling friction, restitution, wall/ground friction: particle-level values stored in the YAML
   (initial values, calibrated against the internal friction angle by the virtual shear test of rockrl.calibrate).
+* interface friction (``interface:``): the Coulomb mu of a soil grain on the bucket's steel (``steel_friction``,
+  mu = tan(delta), delta the soil-steel interface friction angle: Potyondy 1961) and of a rock clump sphere on a grain
+  (``rock_friction``), per material; each preset documents its value and source. rockrl.sim.world builds the
+  soil-bucket and soil-rock contacts from them (:meth:`SoilMaterial.contact_with`), the calibration blade rig its
+  blade's. They are no part of a bed (beds are soil alone), so the bed caches' fingerprint leaves them out.
 * damping ratio zeta from restitution e with the exact relation of the clamped dashpot
   (:func:`rockrl.sim.contact.damping_ratio_for_restitution`).
 * stable time step dt = dt_fraction * t_c with t_c = pi sqrt(m_eff / k) for the lightest pair
@@ -77,6 +82,7 @@ _PARTICLE_KEYS = (
     "wall_friction",
     "crush_overlap_fraction",
 )
+_INTERFACE_KEYS = ("steel_friction", "rock_friction")  # soil vs the bodies: bucket/blade steel, rock
 
 
 def _get(cfg, key):
@@ -126,6 +132,10 @@ class SoilMaterial:
     ground_friction: float
     ground_cohesion_scale: float
     wall_friction: float
+    # soil vs the other bodies (``interface:``): Coulomb mu on the bucket's steel (tan of the interface friction
+    # angle) and on a rock clump sphere. Not in the fingerprint: beds are soil alone
+    steel_friction: float
+    rock_friction: float
     dt_fraction: float
     # derived
     particle_density: float  # kg/m^3
@@ -146,16 +156,20 @@ class SoilMaterial:
     @classmethod
     def from_cfg(cls, material_cfg, particle_radius: float, polydispersity: float, dt_fraction: float,
                  contact_damping: str) -> "SoilMaterial":
-        """Build from ``conf/material/<name>.yaml`` (``macro:`` and ``particle:`` sections) at the fidelity the
-        arguments name (``for_sim`` reads them from a ``sim`` config)."""
+        """Build from ``conf/material/<name>.yaml`` (``macro:``, ``interface:`` and ``particle:`` sections) at the
+        fidelity the arguments name (``for_sim`` reads them from a ``sim`` config)."""
         require(material_cfg is not None, "material", "missing")
         name = str(_get(material_cfg, "name") or "soil")
         macro = _get(material_cfg, "macro")
         part = _get(material_cfg, "particle")
+        interface = _get(material_cfg, "interface")
         require(macro is not None, "material.macro", "missing section")
         require(part is not None, "material.particle", "missing section")
+        require(interface is not None, "material.interface",
+                "missing section (steel_friction, rock_friction: see conf/material/dirt.yaml)")
         m = {k: _num(macro, "macro", k) for k in _MACRO_KEYS}
         p = {k: _num(part, "particle", k) for k in _PARTICLE_KEYS}
+        f = {k: _num(interface, "interface", k) for k in _INTERFACE_KEYS}
         r = float(particle_radius)
         require(r > 0.0, "sim.particle.radius", "must be > 0", particle_radius)
         require(0.0 <= polydispersity < 0.5, "sim.particle.polydispersity", "must be in [0, 0.5)",
@@ -178,6 +192,8 @@ class SoilMaterial:
         for key in ("friction", "rolling_friction", "ground_friction", "wall_friction", "cohesion_scale",
                     "ground_cohesion_scale", "cohesion_gap_fraction"):
             require(p[key] >= 0.0, f"material.particle.{key}", "must be >= 0", p[key])
+        for key in _INTERFACE_KEYS:
+            require(f[key] >= 0.0, f"material.interface.{key}", "must be >= 0", f[key])
         require(p["stiffness_scale"] > 0.0, "material.particle.stiffness_scale", "must be > 0", p["stiffness_scale"])
         require(p["rolling_friction"] <= 0.5, "material.particle.rolling_friction",
                 "must be <= 0.5 (type-C spring stability)", p["rolling_friction"])
@@ -227,6 +243,8 @@ class SoilMaterial:
             ground_friction=p["ground_friction"],
             ground_cohesion_scale=p["ground_cohesion_scale"],
             wall_friction=p["wall_friction"],
+            steel_friction=f["steel_friction"],
+            rock_friction=f["rock_friction"],
             dt_fraction=float(dt_fraction),
             contact_damping=str(contact_damping),
             particle_density=particle_density,
@@ -314,8 +332,11 @@ class SoilMaterial:
         return d
 
     def fingerprint(self) -> str:
-        """Hash of every parameter (for bed caches)."""
+        """Hash of every parameter of the soil (for bed caches): the interface frictions are left out, as no part of
+        a bed."""
         d = asdict(self)
+        for key in _INTERFACE_KEYS:
+            del d[key]
         if d.get("contact_damping") == "explicit":
             del d["contact_damping"]  # the default keeps the pre-option hashes (and bed caches)
         if d.get("stiffness_scale") == 1.0:

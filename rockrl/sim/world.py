@@ -1121,10 +1121,10 @@ def fault_kind_counts(flags) -> dict:
 
 @dataclass(frozen=True)
 class ContactSettings:
-    """Contact parameters of the rigid bodies (``sim.contact``; the values are in conf/sim/default.yaml)."""
+    """Contact parameters of the rigid bodies (``sim.contact``; the values are in conf/sim/default.yaml). The soil's
+    friction on them (bucket steel, rock) is the material's: ``material.interface`` (SoilMaterial.steel_friction,
+    rock_friction)."""
 
-    steel_friction: float  # soil on steel (bucket), wall friction angle ~24 deg
-    rock_soil_friction: float  # rock on soil ~ the soil's own friction
     rock_steel_friction: float  # rock on a steel bucket (dry, rough rock)
     rock_ground_friction: float
     rock_restitution: float  # rock vs steel / the rigid ground
@@ -1251,8 +1251,9 @@ class World:
         self.contact = ContactSettings.from_cfg(sim.contact)
         c = self.contact
         self.rock_dt = self.dt / c.rock_substeps  # s, the rock's own step (ContactSettings.rock_substeps)
-        self.soil_bucket = self.material.contact_with(c.steel_friction)
-        self.soil_rock = self.material.contact_with(c.rock_soil_friction, restitution=c.rock_soil_restitution)
+        # the soil's friction on the bucket's steel and on the rock: the material's (material.interface)
+        self.soil_bucket = self.material.contact_with(self.material.steel_friction)
+        self.soil_rock = self.material.contact_with(self.material.rock_friction, restitution=c.rock_soil_restitution)
         kt = self.material.tangential_stiffness_ratio
         self.rock_stiffness = self._rock_stiffness()
         self.rock_bucket = make_contact_material(self.rock_stiffness, c.rock_restitution, kt, c.rock_steel_friction,

@@ -4,10 +4,11 @@ All samplers take an explicit ``torch.Generator`` so seeded runs repeat exactly.
 
 Beyond the paper (off by default, ``randomization.contact.enabled``): domain randomisation of the contact
 parameters. Per episode and per env, four multipliers ~ U(low, high) scale the soil-soil Coulomb friction and
-cohesion force and the rock-soil and rock-steel (bucket) Coulomb friction of the configured material
-(:data:`CONTACT_SCALE_NAMES`; the Warp kernels read them by env, rockrl.sim.contact.scaled_material). The bed
-bottom and side walls (boundaries of the box, not the soil), soil-steel friction and the rock-ground contact
-keep their values. Settled beds come from the bank built with the nominal material.
+cohesion force of the configured material, its rock-soil Coulomb friction (material.interface.rock_friction) and the
+rock-steel (bucket) one (sim.contact.rock_steel_friction) (:data:`CONTACT_SCALE_NAMES`; the Warp kernels read them by
+env, rockrl.sim.contact.scaled_material). The bed bottom and side walls (boundaries of the box, not the soil),
+soil-steel friction (material.interface.steel_friction) and the rock-ground contact keep their values. Settled beds
+come from the bank built with the nominal material.
 """
 
 from __future__ import annotations
