@@ -8,7 +8,8 @@ and code reads a fully composed config rather than inventing a fallback.
 - ``default_config(overrides)``: ``compose`` cached: a fresh copy of what ships (an engine built without a
   config uses it); ``complete(node, group)`` merges a partial group (e.g. a sim dict) onto its composed default.
 - ``upgrade_saved(saved)``: a config saved with an older checkpoint merged onto the composed defaults (the
-  saved values win; the keys of retired options dropped), so it holds every key the code reads.
+  saved values win; the keys of retired options dropped, those of moved ones moved), so it holds every key the code
+  reads.
 - ``validate(cfg)``: typed schema for the groups this module owns (ppo, task, randomization, logger,
   scenario and the top-level keys) plus range checks; unknown and missing keys are rejected. Every failure
   raises ``ConfigError("<key>: <what>, got <value>")``.
@@ -384,6 +385,12 @@ def validate(cfg: DictConfig) -> DictConfig:
             require(re.fullmatch(r"[A-Za-z0-9_.-]+", str(m)) is not None and m != "all", "scenario.members",
                     "entries must be scenario names (not 'all')", m)
 
+    for old in MOVED_KEYS:  # e.g. +sim.contact.steel_friction=... on a command line
+        parent, _, leaf = old.rpartition(".")
+        node = OmegaConf.select(cfg, parent)
+        if isinstance(node, DictConfig) and leaf in node:
+            raise ConfigError(f"{moved_key_message(old)}, got {node[leaf]!r}")
+
     sim = cfg.sim
     n = sim.get("num_envs", None)
     require(n is None or (isinstance(n, int) and not isinstance(n, bool) and n >= 1), "sim.num_envs",
@@ -429,7 +436,8 @@ def _one_line_hydra_error(exc: Exception) -> str:
     cause = str(getattr(exc, "__cause__", None) or "")
     m = re.match(r"^Could not override '([^']+)'", first)
     if m and "not in struct" in cause:
-        first = f"{m.group(1)}: unknown key (to add a new key use +{m.group(1)}=...)"
+        first = (moved_key_message(m.group(1)) if m.group(1) in MOVED_KEYS
+                 else f"{m.group(1)}: unknown key (to add a new key use +{m.group(1)}=...)")
     return first
 
 
@@ -517,23 +525,48 @@ CALLABLE_KEYS = ("env_factory", "baseline_policy", "teacher_policy")  # top-leve
 # keys of options the engine no longer has, as configs saved with older checkpoints carry them: each selected a mode
 # whose motion is the shipped engine's (the same contacts), so a saved value is dropped, not translated
 RETIRED_KEYS = ("sim.neighbor.rebuild", "sim.neighbor.rebuild_interval", "sim.sleep.compact")
+# keys whose option moved (old key -> new key): a value saved under the old key is moved to the new one (an old run
+# loads as it ran), and the old key in a composed config (a command line's override) is an error naming the new one.
+# The soil's interface frictions became the material's (conf/material/*.yaml `interface`)
+MOVED_KEYS = {"sim.contact.steel_friction": "material.interface.steel_friction",
+              "sim.contact.rock_soil_friction": "material.interface.rock_friction"}
+
+
+def moved_key_message(old: str) -> str:
+    """The one line for a key of ``MOVED_KEYS`` given where it no longer is."""
+    new = MOVED_KEYS[old]
+    return f"{old}: moved to {new} (the {new.split('.')[0]} preset's, conf/{new.split('.')[0]}/<name>.yaml)"
+
+
+def _pop_key(node, key: str):
+    """Remove the dotted ``key`` from the nested dict ``node``: (True, its value), or (False, None) where absent."""
+    *path, leaf = key.split(".")
+    for part in path:
+        node = node.get(part) if isinstance(node, dict) else None
+    if isinstance(node, dict) and leaf in node:
+        return True, node.pop(leaf)
+    return False, None
 
 
 def upgrade_saved(saved: dict) -> dict:
     """A config saved with a checkpoint (a plain dict) merged onto the composed defaults, the saved values winning:
     the keys added since the checkpoint was written take their defaults (what the code did before they existed),
-    those of retired options (``RETIRED_KEYS``) are dropped, and a module path of an older layout
-    (``LEGACY_MODULES``, e.g. ``rockrl.env:make_env``) names its new place."""
+    those of retired options (``RETIRED_KEYS``) are dropped, those of moved ones (``MOVED_KEYS``) take their new
+    place (where the saved config has none there), and a module path of an older layout (``LEGACY_MODULES``, e.g.
+    ``rockrl.env:make_env``) names its new place."""
     base = default_config()
     OmegaConf.set_struct(base, False)
     saved = copy.deepcopy(saved)
     for key in RETIRED_KEYS:
-        *path, leaf = key.split(".")
-        node = saved
-        for part in path:
-            node = node.get(part) if isinstance(node, dict) else None
-        if isinstance(node, dict):
-            node.pop(leaf, None)
+        _pop_key(saved, key)
+    for old, new in MOVED_KEYS.items():
+        found, value = _pop_key(saved, old)
+        if found:
+            *path, leaf = new.split(".")
+            node = saved
+            for part in path:
+                node = node.setdefault(part, {})
+            node.setdefault(leaf, value)
     out = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.create(saved)), resolve=True)
     for key in CALLABLE_KEYS:
         if out.get(key):

@@ -75,7 +75,10 @@ def test_scenario_all_lists_the_policy_scenarios(conf_dir):
     ("ppo.lr=-1", "ppo.lr"), ("sim.num_envs=0", "sim.num_envs"), ("task.horizon=0", "task.horizon"),
     ("ppo.epochs=1.5", "ppo.epochs"), ("ppo.lr=abc", "ppo.lr"), ("+ppo.foo=1", "ppo.foo"), ("ppo.foo=1", "ppo.foo"),
     ("+foo=1", "foo"), ("material=doesnotexist", "material/doesnotexist"), ("task.action_scale=[0.3,0.3]", "task.action_scale"),
-    ("ppo.minibatch_size=null", "ppo.minibatch_size"), ("env_factory=nocolon", "env_factory")])
+    ("ppo.minibatch_size=null", "ppo.minibatch_size"), ("env_factory=nocolon", "env_factory"),
+    # moved keys: the message names the new place
+    ("sim.contact.steel_friction=0.5", "moved to material.interface.steel_friction"),
+    ("+sim.contact.rock_soil_friction=0.5", "moved to material.interface.rock_friction")])
 def test_bad_override_is_a_one_line_config_error_naming_the_key(conf_dir, override, key):
     with pytest.raises(ConfigError) as err:
         resolve_runtime(compose([override], conf_dir))

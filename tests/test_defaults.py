@@ -201,6 +201,22 @@ def test_a_saved_config_drops_the_keys_of_retired_options():
     C.validate(OmegaConf.create(upgraded))
 
 
+def test_a_saved_config_moves_the_interface_frictions_into_its_material():
+    """A config saved while the soil's friction on steel and rock were sim.contact's (MOVED_KEYS) loads as it ran:
+    each value moves to material.interface (the saved material's), and sim.contact no longer holds it."""
+    default = OmegaConf.to_container(default_config(), resolve=True)
+    saved = OmegaConf.to_container(default_config(["material=sand"]), resolve=True)
+    del saved["material"]["interface"]  # not in a material saved then
+    saved["sim"]["contact"].update(steel_friction=0.5, rock_soil_friction=0.65)
+    upgraded = upgrade_saved(saved)
+    assert upgraded["material"]["name"] == "sand"
+    assert upgraded["material"]["interface"] == {"steel_friction": 0.5, "rock_friction": 0.65}
+    assert "steel_friction" not in upgraded["sim"]["contact"] and "rock_soil_friction" not in upgraded["sim"]["contact"]
+    assert upgraded["sim"]["contact"] == default["sim"]["contact"]
+    C.validate(OmegaConf.create(upgraded))
+    assert upgrade_saved(upgraded) == upgraded  # once is enough
+
+
 def test_the_shipped_policy_fine_tunes_resumes_and_evaluates(tmp_path):
     """At sim=ci on the CPU: init_from starts a new run from the shipped weights; a checkpoint that carries the
     shipped config as it was saved (the shipped file has no optimizer state, so the fine-tuned run lends its) resumes;
