@@ -14,7 +14,7 @@ from rockrl.task.env import make_env
 from rockrl.util.errors import ConfigError
 from rockrl.evaluate import format_table, summarise
 from rockrl.task.reward import CurriculumSchedule, RewardParams, failure_term
-from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
+from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio, rock_thrown_speed
 
 try:
     from test_train_pipeline import SMALL, PointMassCaptureEnv
@@ -79,6 +79,53 @@ def test_paper_defaults_are_off():
     assert t.failure_penalty == 0.0 and not t.curriculum.enabled
     assert RewardParams.from_cfg(t).failure_penalty == 0.0
 
+
+
+def test_rock_thrown_speed_needs_speed_both_absolute_and_against_the_bucket():
+    pin = torch.zeros(4, 3)
+    rock = torch.tensor([[1.0, 0.0, 0.0]] * 4)  # 1 m from the pin along x
+    omega = torch.tensor([[0.0, 0.0, 2.0]] * 4)  # 2 rad/s about z: the bucket's field at the rock is (0, 2, 0)
+    pin_vel = torch.tensor([[3.0, 0.0, 0.0]] * 4)  # plus 3 m/s along x: (3, 2, 0), |.| = 3.61 m/s
+    vel = torch.tensor([[3.0, 2.0, 0.0],    # carried: moves with the bucket, 3.61 m/s absolute, 0 relative
+                        [0.0, 0.0, 0.0],    # at rest while the bucket sweeps past: 0 absolute, 3.61 relative
+                        [3.0, 2.0, -5.0],   # falling out at 5 m/s against the bucket: 6.16 absolute, 5 relative
+                        [6.0, 6.0, 0.0]])   # flung ahead: 8.49 absolute, |(3, 4, 0)| = 5 relative
+    np.testing.assert_allclose(rock_thrown_speed(rock, vel, pin, pin_vel, omega).numpy(), [0.0, 0.0, 5.0, 5.0],
+                               atol=1e-6)
+
+
+def _bucket_point(xform: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+    """World position of a point at ``local`` in the bucket frame: xform [N, 7] = (p, q xyzw), Warp's layout."""
+    p, q = xform[:, :3], xform[:, 3:]
+    u, w = q[:, :3], q[:, 3:]
+    t = 2.0 * torch.linalg.cross(u, local.expand_as(u), dim=-1)
+    return p + local + w * t + torch.linalg.cross(u, t, dim=-1)
+
+
+def test_a_rock_carried_with_the_bucket_has_no_thrown_speed_in_the_env():
+    """The world's bucket pin velocity and angular velocity describe the bucket's rigid motion: a point fixed in the
+    bucket frame moves, over one control step, at the velocity the thrown speed subtracts (so a rock carried in the
+    bucket is not thrown, however fast the bucket goes)."""
+    env = _env(["task.horizon=20"])
+    td = env.reset()
+    for _ in range(6):  # the cylinders moving at steady commanded speeds
+        td = env.step_mdp(env.step(td.set("action", ACTION)))
+    local = torch.tensor([0.5, 0.0, 0.3])  # a point 0.58 m from the pin, fixed in the bucket
+    before = _bucket_point(env.views["bucket_xform"].clone(), local)
+    td = env.step(td.set("action", ACTION))
+    v = env.views
+    after = _bucket_point(v["bucket_xform"], local)
+    moved = (after - before) / env.world.control_dt  # m/s over the control step
+    carried = v["bucket_lin_vel"] + torch.linalg.cross(v["bucket_ang_vel"], after - v["bucket_xform"][:, :3], dim=-1)
+    assert (moved.norm(dim=-1) > 0.05).all()  # the bucket moves
+    torch.testing.assert_close(carried, moved, atol=0.02 * float(moved.norm(dim=-1).max()), rtol=0.0)
+    assert (rock_thrown_speed(after, moved, v["bucket_xform"][:, :3], v["bucket_lin_vel"], v["bucket_ang_vel"])
+            < 0.03 * moved.norm(dim=-1)).all()
+    # the raw key the episode statistic reads is this function of the world's state
+    expect = rock_thrown_speed(v["rock_pos"], v["rock_vel"], v["bucket_xform"][:, :3], v["bucket_lin_vel"],
+                               v["bucket_ang_vel"])
+    torch.testing.assert_close(td["next", "raw", "rock_thrown_speed"][:, 0], expect)
+    assert (td["next", "raw", "rock_thrown_speed"][:, 0] <= td["next", "raw", "rock_speed"][:, 0] + 1e-6).all()
 
 # ---- the env ---------------------------------------------------------------------------------
 

@@ -34,7 +34,8 @@ satisfied" read at the end of the episode); ``ever_success`` is C_goal at any st
 Safety and effort in ``("episode", k)`` (rockrl.task.safety): ``energy`` (kJ, sum of abs(F v) dt over the cylinders),
 ``max_force_ratio`` (largest cylinder force / its relief capacity), ``max_bucket_speed_near_cabin`` (m/s, peak
 bucket-centre speed while within task.cabin_radius of the swing pin; 0 if it never came that close),
-``rock_thrown`` (rock speed above task.rock_thrown_speed).
+``rock_thrown`` (the rock faster than task.rock_thrown_speed both absolutely and relative to the bucket's motion:
+rockrl.task.safety.rock_thrown_speed; ``max_rock_speed`` is the absolute speed's peak).
 
 Simulator faults in ``("episode", k)``: ``sim_fault`` (1 where the episode ended on a fatal fault, World.FATAL_FLAGS:
 its last step's reward is zeroed), ``fault_flags`` (the health bits of every kind seen in the episode, OR-ed on the
@@ -70,7 +71,7 @@ from rockrl.task.randomization import (RandomizationParams, initial_q_from_table
 from rockrl.task.realism import Actuation, PumpLimit, RealismParams, RockEstimate, observation_noise
 from rockrl.task.reward import (PAPER_TERM_NAMES, TERM_NAMES, RewardParams, ShapingParams, centre_term, energy_readings, failure_term,
                            paper_reward)
-from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio
+from rockrl.task.safety import bucket_speed_near_cabin, cylinder_power_kW, relief_force_ratio, rock_thrown_speed
 from rockrl.util.tensors import assign_rows_
 
 WORKSPACE_X = (-14.0, -2.0)  # m, base frame
@@ -83,7 +84,7 @@ EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "
                 *(f"term_{k}" for k in EPISODE_TERM_SUMS), "return_paper", "return_paper_literal", "staggered",
                 "fault_flags", "grains_put_back")
 RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket_pos": 2, "rock_pos": 2,
-            "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1}
+            "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1, "rock_thrown_speed": 1}
 
 
 class RockCaptureEnv(EnvBase):
@@ -150,6 +151,7 @@ class RockCaptureEnv(EnvBase):
         self.ep_time_to_goal = torch.full((N,), float("nan"), device=dev)
         self.ep_max_tilt = z()
         self.ep_max_rock_speed = z()
+        self.ep_max_thrown_speed = z()  # m/s, rockrl.task.safety.rock_thrown_speed's peak
         self.ep_energy = z()
         self.ep_max_force_ratio = z()
         self.ep_max_bucket_speed_near_cabin = z()
@@ -209,6 +211,8 @@ class RockCaptureEnv(EnvBase):
             "pitch": pr[:, 0:1].clone(),
             "roll": pr[:, 1:2].clone(),
             "rock_speed": v["rock_vel"].norm(dim=-1, keepdim=True),
+            "rock_thrown_speed": rock_thrown_speed(v["rock_pos"], v["rock_vel"], v["bucket_xform"][:, :3],
+                                                   v["bucket_lin_vel"], v["bucket_ang_vel"])[:, None],
         }
 
     def policy_observation(self, raw: dict, reset_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -246,7 +250,7 @@ class RockCaptureEnv(EnvBase):
             "length": f(self.step_count),
             "time_to_goal": f(self.ep_time_to_goal),
             "max_tilt": f(self.ep_max_tilt),
-            "rock_thrown": f(self.ep_max_rock_speed > self.rock_thrown_speed),
+            "rock_thrown": f(self.ep_max_thrown_speed > self.rock_thrown_speed),
             "max_rock_speed": f(self.ep_max_rock_speed),
             "energy": f(self.ep_energy),
             "sim_fault": f(fault if fault is not None else zeros),
@@ -305,7 +309,7 @@ class RockCaptureEnv(EnvBase):
         m = mask
         assign_rows_(self.goal, m, goal)
         for t in (self.prev_action, self.step_count, self.ep_return, self.ep_ever, self.ep_max_tilt,
-                  self.ep_max_rock_speed, self.ep_energy, self.ep_max_force_ratio, self.ep_max_bucket_speed_near_cabin):
+                  self.ep_max_rock_speed, self.ep_max_thrown_speed, self.ep_energy, self.ep_max_force_ratio, self.ep_max_bucket_speed_near_cabin):
             assign_rows_(t, m, 0)
         assign_rows_(self.ep_time_to_goal, m, float("nan"))
         assign_rows_(self.prev_bucket_pos, m, v["bucket_centre_base"])
@@ -376,6 +380,7 @@ class RockCaptureEnv(EnvBase):
         self.ep_ever |= c_goal
         self.ep_max_tilt = torch.maximum(self.ep_max_tilt, torch.maximum(pitch.abs(), roll.abs()))
         self.ep_max_rock_speed = torch.maximum(self.ep_max_rock_speed, raw["rock_speed"][:, 0])
+        self.ep_max_thrown_speed = torch.maximum(self.ep_max_thrown_speed, raw["rock_thrown_speed"][:, 0])
         dt = self.world.control_dt
         self.ep_energy += cylinder_power_kW(raw["cylinder_force"], raw["q_speed"]) * dt  # kJ
         self.ep_max_force_ratio = torch.maximum(self.ep_max_force_ratio, relief_force_ratio(
