@@ -30,7 +30,7 @@ mkdir -p $(dirname $RUN)
 if [ "${TRAIN_S:-0}" -gt 0 ]; then
   if [ -f $RUN/checkpoints/last.pt ]; then args="resume=$RUN"; else args="ppo=scratch seed=$SEED"; fi
   train=(timeout -s INT ${TRAIN_S} python3 -m rockrl.train $args device=cuda:0 logger.progress_bar=false logger.plots=false
-    logger.validate_interval=${VAL_IT:-20} logger.validate_envs=256 logger.validate_episodes=256
+    logger.validate_interval=${VAL_IT:-40} logger.validate_envs=256 logger.validate_episodes=256
     'logger.checkpoint_wall_s=[300,600,900,1200]' ${TRAIN_EXTRA:-} hydra.run.dir=$RUN)
   if [ "${DETACH:-0}" = 1 ]; then
     setsid nohup "${train[@]}" >> $RUN.train.log 2>&1 < /dev/null &
