@@ -460,9 +460,7 @@ def soak_driver(name: str, num_envs: int, device, gen, switch_prob: float = 0.05
         from rockrl.learn import ppo as P
 
         actor = P.make_actor(17, 3, ppo_cfg, device)
-        for m in actor.modules():
-            if isinstance(m, P.AddStateIndependentNormalScale):
-                m.state_independent_scale.data.zero_()  # std exp(0) = 1 on every cylinder
+        P.set_log_std(actor, 0.0)  # std exp(0) = 1 on every cylinder
 
         def policy(td):  # (loc, scale) from the observation, sampled with the soak's generator
             with torch.no_grad():

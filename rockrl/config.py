@@ -90,6 +90,7 @@ class PPOConfig:
     reward_scale: float = MISSING
     log_std_init: float = MISSING
     min_std: float = MISSING
+    std_mode: str = MISSING
     ortho_init: bool = MISSING
     frame_stack: int = MISSING
     policy: str = MISSING
@@ -309,6 +310,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
     require(0.0 < p.min_std < 1.0, "ppo.min_std", "must be in (0, 1) (a floor under the std of the [-1, 1] action range)",
             p.min_std)
+    require(p.std_mode in STD_MODES, "ppo.std_mode", f"must be one of {', '.join(STD_MODES)}", p.std_mode)
     require(p.bounds_loss_coef >= 0 and math.isfinite(p.bounds_loss_coef), "ppo.bounds_loss_coef", "must be >= 0",
             p.bounds_loss_coef)
     require(p.value_coef > 0, "ppo.value_coef", "must be > 0", p.value_coef)
@@ -406,6 +408,7 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 ACTIVATIONS = {"tanh", "relu", "elu"}
 POLICIES = ("mlp", "lstm")
+STD_MODES = ("global", "state")  # ppo.std_mode: a learned log-std vector, or a log-std output of the policy network
 LR_SCHEDULES = ("constant", "linear", "adaptive_kl")  # ppo.lr_schedule  # ppo.policy: the paper's MLP, or an LSTM before it
 
 

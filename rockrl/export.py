@@ -56,11 +56,12 @@ class DeployedController(nn.Module):
 
 
 def mean_network(actor) -> nn.Module:
-    """The MLP that maps the normalised observation to the Gaussian's mean (the deterministic action)."""
-    for m in actor.modules():
-        if isinstance(m, nn.Sequential) and m and isinstance(m[0], nn.Sequential):
-            return m[0]  # Sequential(mlp, AddStateIndependentNormalScale): rockrl.learn.ppo.make_actor
-    raise ConfigError("export: the actor has no MLP mean network (rockrl.learn.ppo.make_actor layout)")
+    """The network that maps the normalised observation to the Gaussian's mean (the deterministic action): the MLP,
+    or with ppo.std_mode=state its first action_dim outputs (rockrl.learn.ppo.mean_network)."""
+    net = P.mean_network(actor)
+    if net is None:
+        raise ConfigError("export: the actor has no MLP mean network (rockrl.learn.ppo.make_actor layout)")
+    return net
 
 
 def load_controller(checkpoint: str | Path) -> tuple[DeployedController, object, dict]:

@@ -559,7 +559,7 @@ class TrainingRun:
                 "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
                 "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                 "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
-                "action_std": P.action_std(self.actor), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
+                "action_std": P.action_std(self.actor, data), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
                 **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
 
     def burn_in(self, data) -> None:

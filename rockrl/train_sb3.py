@@ -21,6 +21,7 @@ rockrl.learn.gym_adapter.RockCaptureVecEnv (N envs = SB3's n_envs). The ppo grou
 | normalize_advantage     | normalize_advantage                       |
 | hidden_sizes, activation| policy_kwargs net_arch=dict(pi=..., vf=...), activation_fn (128x128 tanh) |
 | log_std_init, ortho_init| policy_kwargs log_std_init, ortho_init    |
+| std_mode                | global only (SB3's MlpPolicy: a state-independent log-std) |
 | reward_scale            | RockCaptureVecEnv(reward_scale=...)       |
 
 The run dir receives config.yaml (resolved), ``model.zip`` (the SB3 model, written atomically: at every
@@ -174,6 +175,8 @@ def train_sb3(cfg: DictConfig, run_dir: str | Path, make_env: Callable | None = 
     if cfg.scenario.name == "all":
         raise ConfigError("scenario: all is for rockrl.evaluate; train one scenario per run (or sweep with -m)")
     require(cfg.resume is None, "resume", "not supported by rockrl.train_sb3 (use rockrl.train)", cfg.resume)
+    require(cfg.ppo.std_mode == "global", "ppo.std_mode", "must be global for rockrl.train_sb3 (SB3's MlpPolicy learns "
+            "one state-independent log-std; use rockrl.train)", cfg.ppo.std_mode)
     cfg = resolve_runtime(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -148,3 +148,18 @@ def test_soak_argument_errors_are_one_line(capsys):
         assert len(err) == 1 and err[0].startswith("error:") and key in err[0], err
     assert bench.main(["part=soak", "device=cpu", "steps=2", "env_steps=4"]) == 2
     assert "not both" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("std_mode", ["global", "state"])
+def test_soak_policy_driver_samples_a_fresh_actor_at_std_one(std_mode):
+    import torch
+    from tensordict import TensorDict
+
+    from rockrl.config import compose
+
+    torch.manual_seed(0)
+    ppo = compose(["device=cpu", f"ppo.std_mode={std_mode}", "ppo.log_std_init=-2.0"]).ppo  # std 0.14 unless reset
+    drive = bench.soak_driver("policy", 4096, "cpu", torch.Generator().manual_seed(0), ppo_cfg=ppo)
+    action = drive(TensorDict({"observation": torch.zeros(4096, 17)}, [4096]))
+    assert action.shape == (4096, 3)
+    assert 0.68 < float(action.std()) < 0.76  # N(~0, 1) clipped to [-1, 1]: std 0.72 (0.14 at log_std_init)

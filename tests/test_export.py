@@ -27,8 +27,11 @@ def _checkpoint(path, overrides=()):
     return cfg, actor
 
 
-def test_onnx_controller_matches_the_torch_actor_in_machine_units(tmp_path):
-    cfg, actor = _checkpoint(tmp_path / "ck.pt")
+@pytest.mark.parametrize("std_mode", ["global", "state"])
+def test_onnx_controller_matches_the_torch_actor_in_machine_units(tmp_path, std_mode):
+    """The controller is the deterministic policy: with ppo.std_mode=state the MLP's first action_dim outputs (its
+    log-std half is not exported)."""
+    cfg, actor = _checkpoint(tmp_path / "ck.pt", [f"ppo.std_mode={std_mode}"])
     report = X.export_onnx(tmp_path / "ck.pt", tmp_path / "policy.onnx", samples=512)
     assert report["max_abs_action_diff"] <= 1e-4 and report["samples"] == 515
     # independent check on raw observations in SI units: normalise with the env's bounds by hand
@@ -41,6 +44,7 @@ def test_onnx_controller_matches_the_torch_actor_in_machine_units(tmp_path):
     with torch.no_grad():
         want = actor(TensorDict({"observation": torch.as_tensor(norm)}, [64]))["loc"].clamp(-1, 1).numpy()
     action, speed = ort.InferenceSession(str(tmp_path / "policy.onnx")).run(None, {"observation": raw})
+    assert action.shape == (64, 3)
     np.testing.assert_allclose(action, want, atol=1e-4)
     np.testing.assert_allclose(speed, want * np.array(cfg.task.action_scale), atol=1e-4)
     assert (np.abs(action) == 1.0).any()  # the clip is in the graph

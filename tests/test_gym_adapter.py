@@ -140,3 +140,5 @@ def test_train_sb3_bad_input_names_the_key(tmp_path):
         train_sb3(compose(["sim=ci", "device=cpu", "resume=somewhere"]), tmp_path / "r")
     with pytest.raises(ConfigError, match="^scenario:"):
         train_sb3(compose(["sim=ci", "device=cpu", "scenario=all"]), tmp_path / "r")
+    with pytest.raises(ConfigError, match="^ppo.std_mode:"):  # SB3's MlpPolicy has no state-dependent std
+        train_sb3(compose(["sim=ci", "device=cpu", "ppo.std_mode=state"]), tmp_path / "r")

@@ -281,7 +281,7 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
     ("ppo.clip_grad=both", "ppo.clip_grad"), ("ppo.lr_schedule=cosine", "ppo.lr_schedule"),
     ("ppo.desired_kl=0", "ppo.desired_kl"), ("ppo.lr_bounds=[1e-3,1e-4]", "ppo.lr_bounds"), ("ppo.stagger_episodes=maybe", "ppo.stagger_episodes"),
     ("ppo.clip_value=abc", "ppo.clip_value"), ("ppo.bounds_loss_coef=-1", "ppo.bounds_loss_coef"),
-    ("ppo.min_std=0", "ppo.min_std"), ("ppo.min_std=1.5", "ppo.min_std"), ("task.goal_centre_reward=-1", "task.goal_centre_reward"), ("task.energy=kinetic", "task.energy"),
+    ("ppo.min_std=0", "ppo.min_std"), ("ppo.min_std=1.5", "ppo.min_std"), ("ppo.std_mode=foo", "ppo.std_mode"), ("task.goal_centre_reward=-1", "task.goal_centre_reward"), ("task.energy=kinetic", "task.energy"),
     ("task.shaping.bucket_coef=-1", "task.shaping.bucket_coef"), ("task.shaping.gamma=1.5", "task.shaping.gamma"),
     ("+task.shaping.foo=1", "task.shaping.foo")])
 def test_new_keys_bad_values_are_one_line_errors_naming_the_key(conf_dir, override, key):
@@ -291,10 +291,11 @@ def test_new_keys_bad_values_are_one_line_errors_naming_the_key(conf_dir, overri
     assert msg.startswith(key) and "\n" not in msg, msg
 
 
-def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path):
+@pytest.mark.parametrize("std_mode", ["global", "state"])
+def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path, std_mode):
     """ppo=scratch (adaptive-KL lr, separate clipping, staggered first episodes) on the point-mass stand-in, 40
     iterations of 32 envs x 20 steps: the window's return and success rise; the staggered first episodes are not in
-    the window; both networks' gradient norms are logged."""
+    the window; both networks' gradient norms and the policy's std are logged (with either ppo.std_mode)."""
     import csv
 
     from rockrl import train as T
@@ -302,7 +303,8 @@ def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path):
     torch.manual_seed(0)
     cfg = compose(["ppo=scratch", "sim=ci", "device=cpu", "sim.num_envs=32", "task.horizon=20", "ppo.steps_per_env=20",
                    "ppo.total_steps=25600", "logger.progress_bar=false", "logger.plots=false",
-                   "logger.tensorboard=false", "logger.episode_window=64", f"env_factory={STANDIN}"], conf_dir)
+                   "logger.tensorboard=false", "logger.episode_window=64", f"env_factory={STANDIN}",
+                   f"ppo.std_mode={std_mode}"], conf_dir)
     T.train(cfg, tmp_path / "run")
     with open(tmp_path / "run" / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -316,6 +318,7 @@ def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path):
     for r in rows:
         assert float(r["grad_norm_actor"]) > 0 and float(r["grad_norm_critic"]) > 0
         assert 1e-5 <= float(r["lr"]) <= 1e-2  # adaptive_kl's bounds
+        assert 0.0 < float(r["action_std"]) < 2.0
 
 
 def test_two_ranks_stay_in_sync_with_adaptive_kl_and_separate_clipping(tmp_path, conf_dir):
@@ -414,17 +417,96 @@ def test_bounds_loss_brings_a_mean_stuck_past_the_action_bound_back(conf_dir):
     assert back < 1.4  # pulled to near the soft bound (1.1), where samples on both sides of 1 differ again
 
 
+@pytest.mark.parametrize("std_mode", ["global", "state"])
 @pytest.mark.parametrize("min_std", [None, 0.1])
-def test_min_std_floors_the_std_the_policy_samples_with(conf_dir, min_std):
+def test_min_std_floors_the_std_the_policy_samples_with(conf_dir, min_std, std_mode):
     """A learned std of 0.01 samples at 0.01, or at the floor ppo.min_std = 0.1; action_std reports the std sampled."""
     torch.manual_seed(0)
     extra = [] if min_std is None else [f"ppo.min_std={min_std}"]
-    cfg = resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", *extra], conf_dir))
+    cfg = resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", f"ppo.std_mode={std_mode}", *extra],
+                                  conf_dir))
     actor = P.make_actor(17, 3, cfg.ppo, "cpu")
     P.set_log_std(actor, math.log(0.01))
     expected = 0.01 if min_std is None else min_std
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         td = actor(TensorDict({"observation": torch.zeros(4096, 17)}, [4096]))
-    assert P.action_std(actor) == pytest.approx(expected)
+    assert P.action_std(actor, td) == pytest.approx(expected)
     assert td["scale"].min().item() == pytest.approx(expected)
     assert float((td["action"] - td["loc"]).std()) == pytest.approx(expected, rel=0.05)
+
+
+# ---- ppo.std_mode: a learned log-std vector (global) or a log-std output of the policy network (state) ----------
+
+OBS_A, OBS_B = torch.ones(1, 17), -torch.ones(1, 17)  # two far-apart (normalised) observations
+
+
+def _actor(conf_dir, *overrides):
+    torch.manual_seed(0)
+    cfg = resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", *overrides], conf_dir))
+    return P.make_actor(17, 3, cfg.ppo, "cpu")
+
+
+def _out_layer(actor) -> torch.nn.Linear:
+    return [m for m in actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+
+
+def _scale(actor, obs):
+    return actor.get_dist_params(TensorDict({"observation": obs}, [len(obs)]))["scale"]
+
+
+def test_state_std_starts_at_log_std_init_everywhere_and_then_depends_on_the_observation(conf_dir):
+    actor = _actor(conf_dir, "ppo.std_mode=state", "ppo.log_std_init=-0.5")
+    with torch.no_grad():
+        before = {k: _scale(actor, o) for k, o in (("A", OBS_A), ("B", OBS_B))}
+    for v in before.values():  # a fresh policy explores as the global one does, wherever it is
+        torch.testing.assert_close(v, torch.full((1, 3), math.exp(-0.5)))
+    out = _out_layer(actor)
+    assert out.out_features == 6  # loc and log-std
+    # the mean half keeps the policy head's orthogonal init with gain 0.01 (rows of norm 0.01)
+    torch.testing.assert_close(torch.linalg.vector_norm(out.weight[:3].detach(), dim=1), torch.full((3,), 0.01))
+    # one SGD step on a loss that pays for a smaller std at A only: the std falls at A, and less (or not) at B
+    opt = torch.optim.SGD(actor.parameters(), lr=0.1)
+    opt.zero_grad()
+    _scale(actor, OBS_A).log().sum().backward()
+    opt.step()
+    with torch.no_grad():
+        drop = {k: before[k] - _scale(actor, o) for k, o in (("A", OBS_A), ("B", OBS_B))}
+    assert (drop["A"] > 1e-3).all() and (drop["A"] > drop["B"] + 1e-3).all(), drop
+
+
+def test_global_std_keeps_the_networks_parameters_and_checkpoint_keys(conf_dir):
+    from rockrl.config import upgrade_saved, to_container
+
+    mlp = [("module.0.module.0.0.weight", (128, 17)), ("module.0.module.0.0.bias", (128,)),
+           ("module.0.module.0.2.weight", (128, 128)), ("module.0.module.0.2.bias", (128,))]
+    shapes = lambda a: [(k, tuple(v.shape)) for k, v in a.state_dict().items()]  # noqa: E731
+    default, named = _actor(conf_dir), _actor(conf_dir, "ppo.std_mode=global")
+    assert shapes(default) == [*mlp, ("module.0.module.0.4.weight", (3, 128)), ("module.0.module.0.4.bias", (3,)),
+                               ("module.0.module.1.state_independent_scale", (3,))]
+    for (k, v), w in zip(default.state_dict().items(), named.state_dict().values()):
+        assert torch.equal(v, w), k
+    assert shapes(_actor(conf_dir, "ppo.std_mode=state")) == [
+        *mlp, ("module.0.module.0.4.weight", (6, 128)), ("module.0.module.0.4.bias", (6,))]
+    # a config saved before the option existed reads as global
+    saved = to_container(compose([], conf_dir))
+    del saved["ppo"]["std_mode"]
+    assert upgrade_saved(saved)["ppo"]["std_mode"] == "global"
+
+
+def test_state_std_below_the_floor_samples_at_the_floor_and_gets_no_gradient(conf_dir):
+    actor = _actor(conf_dir, "ppo.std_mode=state", "ppo.min_std=0.3", f"ppo.log_std_init={math.log(0.1)}")
+    obs = torch.cat([OBS_A, OBS_B, torch.zeros(1, 17)])
+    scale = _scale(actor, obs)
+    torch.testing.assert_close(scale, torch.full((3, 3), 0.3))
+    scale.sum().backward()
+    out = _out_layer(actor)
+    assert not out.weight.grad[3:].any() and not out.bias.grad[3:].any()  # the log-std head's half
+
+
+def test_set_log_std_sets_the_state_std_for_every_observation(conf_dir):
+    actor = _actor(conf_dir, "ppo.std_mode=state")
+    with torch.no_grad():  # a head that depends on the observation, as after training
+        _out_layer(actor).weight[3:].normal_()
+    P.set_log_std(actor, math.log(0.2))
+    with torch.no_grad():
+        torch.testing.assert_close(_scale(actor, torch.cat([OBS_A, OBS_B])), torch.full((2, 3), 0.2))

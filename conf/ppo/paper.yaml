@@ -26,6 +26,10 @@ normalize_advantage: true
 reward_scale: 1.0             # rewards multiplied by this before GAE (1 = the paper)
 log_std_init: 0.0             # initial log std of the Gaussian policy (SB3 default)
 min_std: 1.0e-4               # floor under the learned std (the scale's clamp; 1e-4, tensordict's, is no floor in effect)
+# global: one learned log-std per action dim, whatever the observation (SB3) | state: the policy MLP outputs the log-std
+# too (starting at log_std_init everywhere), so the std can be small where the hold at the goal needs precision and
+# large where the approach explores (rockrl/learn/ppo.py)
+std_mode: global
 ortho_init: true
 # Options beyond the paper (defaults = the paper's memoryless MLP policy):
 frame_stack: 1                # k > 1: the nets see the last k observations concatenated (TorchRL CatFrames)

@@ -7,6 +7,7 @@ paper's numbers with SB3's semantics:
   orthogonal init (hidden gain sqrt(2), policy head 0.01, value head 1);
 - a diagonal Gaussian policy with a state-independent learned log-std (init ``ppo.log_std_init``; the std it samples
   with is floored at ``ppo.min_std``, and a log-std below the floor gets no gradient, so it stays there);
+  ``ppo.std_mode: state`` makes the log-std an output of the policy network instead (below);
   the sampled action is stored unclipped (PPO's ratio uses it) and clipped to [-1, 1] only on its
   way into the env (``clip_env_actions``), as SB3 does;
 - GAE computed once per rollout (before the epochs) with bootstrapping on truncation (TorchRL GAE uses
@@ -38,6 +39,14 @@ Options for learning from scratch at GPU scale (defaults = the paper's):
   vanishes and nothing brings the mean back: the policy is stuck at a cylinder's full speed. The term acts only
   beyond 1.1, where the deterministic policy's command is +-1 anyway. ``mean_beyond_bounds`` (logged either way) is
   the fraction of the rollout's (step, action) means outside [-1, 1].
+- ``ppo.std_mode: state`` (``global``: the learned log-std vector above, SB3): the actor MLP outputs 2 x action_dim
+  values, the mean and a log-std per observation (tensordict ``NormalParamExtractor``, exp mapping, the same
+  ``ppo.min_std`` floor and no gradient below it). The log-std half of the output layer starts with zero weights
+  and bias ``ppo.log_std_init``, so a fresh policy samples with exp(log_std_init) everywhere, as the global one
+  does; the mean half keeps the output gain 0.01. Why: the capture needs a fast, exploring approach and then a
+  precise hold at the goal, and one global std must serve both; a state-dependent std (SAC-style heads) can be
+  small where precision pays and large where exploration does (RESULTS.md: the sampling policy succeeds more often
+  than its mean, which carries the arm to the end of its stroke).
 """
 
 from __future__ import annotations
@@ -47,7 +56,7 @@ import math
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictSequential
+from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -103,24 +112,73 @@ def _lstm(in_key: str, prefix: str, in_dim: int, ppo) -> LSTMModule:
                       out_keys=[f"{prefix}_out", ("next", f"{prefix}_h"), ("next", f"{prefix}_c")])
 
 
+def state_std(ppo) -> bool:
+    """ppo.std_mode=state: the log-std is an output of the policy network (module docstring)."""
+    return str(ppo.std_mode) == "state"
+
+
 def make_actor(obs_dim: int, action_dim: int, ppo: DictConfig, device) -> ProbabilisticActor:
-    """Gaussian policy: obs -> (loc, scale); ``scale`` = max(exp(learned log-std), ppo.min_std), state independent.
+    """Gaussian policy: obs -> (loc, scale); ``scale`` = max(exp(log-std), ppo.min_std), the log-std a learned
+    vector (ppo.std_mode=global) or the second half of the MLP's 2 x action_dim outputs (state).
 
     ``obs_dim`` is the width of ``policy_in_key(ppo)`` (17 x ppo.frame_stack); with ppo.policy=lstm an LSTM
     sits before the MLP."""
     in_key = policy_in_key(ppo)
     lstm = _lstm(in_key, "actor_lstm", obs_dim, ppo) if is_recurrent(ppo) else None
     width = lstm.lstm.hidden_size if lstm is not None else obs_dim
-    net = nn.Sequential(
-        mlp(width, action_dim, list(ppo.hidden_sizes), ppo.activation, 0.01, ppo.ortho_init),
-        AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=float(ppo.log_std_init),
-                                       scale_lb=float(ppo.min_std)),
-    )
-    module = TensorDictModule(net, in_keys=[lstm.out_keys[0] if lstm is not None else in_key], out_keys=["loc", "scale"])
+    if state_std(ppo):
+        body = mlp(width, 2 * action_dim, list(ppo.hidden_sizes), ppo.activation, 0.01, ppo.ortho_init)
+        _fill_log_std_head(body[-1], float(ppo.log_std_init))  # exp(log_std_init) for every observation
+        head = NormalParamExtractor(scale_mapping="exp", scale_lb=float(ppo.min_std))
+    else:
+        body = mlp(width, action_dim, list(ppo.hidden_sizes), ppo.activation, 0.01, ppo.ortho_init)
+        head = AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=float(ppo.log_std_init),
+                                              scale_lb=float(ppo.min_std))
+    module = TensorDictModule(nn.Sequential(body, head), in_keys=[lstm.out_keys[0] if lstm is not None else in_key],
+                              out_keys=["loc", "scale"])
     if lstm is not None:
         module = TensorDictSequential(lstm, module)
     return ProbabilisticActor(module.to(device), in_keys=["loc", "scale"], out_keys=[ACTION_KEY],
                               distribution_class=IndependentNormal, return_log_prob=True)
+
+
+def _fill_log_std_head(out: nn.Linear, value: float) -> None:
+    """The log-std half (the last half of the outputs) of the state-std MLP's output layer ``out``: zero weights and
+    bias ``value``, so the log-std is ``value`` whatever the observation."""
+    half = out.out_features // 2
+    with torch.no_grad():
+        out.weight[half:].zero_()
+        out.bias[half:].fill_(float(value))
+
+
+def _gaussian_head(actor) -> tuple[nn.Sequential, nn.Module] | None:
+    """(the MLP, the module that makes (loc, scale) of its output) of a ``make_actor`` actor; None for another."""
+    for m in actor.modules():
+        if isinstance(m, nn.Sequential) and len(m) == 2 and isinstance(m[0], nn.Sequential) \
+                and isinstance(m[1], (AddStateIndependentNormalScale, NormalParamExtractor)):
+            return m[0], m[1]
+    return None
+
+
+class _LocHalf(nn.Module):
+    """The state-std MLP's first half of outputs: the Gaussian's mean (NormalParamExtractor's split)."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).chunk(2, -1)[0]
+
+
+def mean_network(actor) -> nn.Module | None:
+    """The module from the MLP's input to the Gaussian's mean (the deterministic action): the MLP itself
+    (ppo.std_mode=global) or its first action_dim outputs (state); None for an actor not made by ``make_actor``."""
+    found = _gaussian_head(actor)
+    if found is None:
+        return None
+    body, head = found
+    return _LocHalf(body) if isinstance(head, NormalParamExtractor) else body
 
 
 def make_critic(obs_dim: int, ppo: DictConfig, device):
@@ -375,17 +433,27 @@ def _adapt_lr(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
 
 
 def set_log_std(actor: ProbabilisticActor, value: float) -> None:
-    """Set the state-independent log-std of the Gaussian policy (every action dimension) to ``value``."""
-    for m in actor.modules():
-        if isinstance(m, AddStateIndependentNormalScale):
-            with torch.no_grad():
-                m.state_independent_scale.fill_(float(value))
+    """Set the log-std of the Gaussian policy to ``value`` on every action dimension (ppo.std_mode=state: for every
+    observation too, the log-std head's weights zeroed and its bias ``value``)."""
+    found = _gaussian_head(actor)
+    if found is None:
+        return
+    body, head = found
+    if isinstance(head, NormalParamExtractor):
+        _fill_log_std_head(body[-1], value)
+    else:
+        with torch.no_grad():
+            head.state_independent_scale.fill_(float(value))
 
 
-def action_std(actor: ProbabilisticActor) -> float:
-    """Mean policy std (exp of the state-independent log-std, at least ppo.min_std: the std the policy samples with) —
-    a learning-progress diagnostic."""
-    for m in actor.modules():
-        if isinstance(m, AddStateIndependentNormalScale):
-            return float(torch.exp(m.state_independent_scale.detach()).clamp_min(m.scale_lb).mean())
+def action_std(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> float:
+    """Mean policy std, the std the policy samples with (at least ppo.min_std) — a learning-progress diagnostic.
+    ppo.std_mode=global: exp of the learned log-std now; state: the mean of the rollout ``data``'s ``scale`` over its
+    steps and action dimensions (the std the rollout sampled with; nan without ``data``)."""
+    found = _gaussian_head(actor)
+    head = found[1] if found is not None else None
+    if isinstance(head, AddStateIndependentNormalScale):
+        return float(torch.exp(head.state_independent_scale.detach()).clamp_min(head.scale_lb).mean())
+    if isinstance(head, NormalParamExtractor) and data is not None and "scale" in data.keys():
+        return float(data.get("scale").detach().float().mean())
     return float("nan")
