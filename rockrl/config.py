@@ -407,9 +407,9 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 
 ACTIVATIONS = {"tanh", "relu", "elu"}
-POLICIES = ("mlp", "lstm")
+POLICIES = ("mlp", "lstm")  # ppo.policy: the paper's MLP, or an LSTM before it
 STD_MODES = ("global", "state")  # ppo.std_mode: a learned log-std vector, or a log-std output of the policy network
-LR_SCHEDULES = ("constant", "linear", "adaptive_kl")  # ppo.lr_schedule  # ppo.policy: the paper's MLP, or an LSTM before it
+LR_SCHEDULES = ("constant", "linear", "adaptive_kl")  # ppo.lr_schedule
 
 
 # --- composition ------------------------------------------------------------------------------
