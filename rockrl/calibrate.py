@@ -96,21 +96,37 @@ def group_reaction_kernel(force: wp.array(dtype=wp.vec3), inv_mass: wp.array(dty
 @wp.kernel
 def drive_kernel(reaction: wp.array(dtype=wp.vec3), drive_velocity: wp.array(dtype=wp.vec3),
                  lid_target_force: wp.array(dtype=float), servo_gain: float, servo_time: float,
-                 servo_max_speed: float, approach_speed: float, dt: float,
-                 servo_integral: wp.array(dtype=float), group_velocity: wp.array(dtype=wp.vec3)):
+                 servo_max_speed: float, approach_speed: float, frame_inv_mass: float, frame_min_rise: float,
+                 dt: float, servo_integral: wp.array(dtype=float), frame_vz: wp.array(dtype=float),
+                 frame_rise: wp.array(dtype=float), group_velocity: wp.array(dtype=wp.vec3)):
     """Per env: MOVING group at the drive velocity; LID at the drive's x and a servo z velocity.
 
     The servo holds the normal force carried by the shear plane, F_z = lid + upper-frame vertical
-    reactions (the fixed frame's wall friction restrains dilation; the lid compensates). PI law on the
-    error e = F_z - F_target (N): v_z = K (e + 1/(4 tau) int e dt), |v_z| <= max speed, K = 1/(tau k)
-    (m/s per N) with k the specimen stiffness: the plant dF/dt = -k v_z then has a double closed-loop
+    reactions. PI law on the error e = F_z - F_target (N): v_z = K (e + 1/(4 tau) int e dt), |v_z| <= max speed,
+    K = 1/(tau k) (m/s per N) with k the specimen stiffness: the plant dF/dt = -k v_z then has a double closed-loop
     pole at -1/(2 tau) (critically damped) and tracks a steady dilation rate without offset.
+
+    ``frame_inv_mass`` > 0 (1/kg): the MOVING group (the shear box's upper frame) floats in z, a free, weightless
+    rigid body of that mass (semi-implicit Euler, as a grain: v_z += dt F_z / m): its time-mean vertical reaction is
+    its inertia only, so the frame carries no normal load, the lid all of it (the usual DEM direct-shear set-up).
+    ``frame_vz`` (m/s) and ``frame_rise`` (m) are its z velocity and travel; at ``frame_rise`` = ``frame_min_rise``
+    (m, < 0) it rests on a stop (clear of the lower frame). ``frame_inv_mass`` 0: the drive's z.
     """
     e = wp.tid()
     v = drive_velocity[e]
     group_velocity[e * NUM_GROUPS + FIXED] = wp.vec3(0.0)
+    frame_fz = reaction[e * NUM_GROUPS + MOVING][2]
+    if frame_inv_mass > 0.0:
+        fvz = frame_vz[e] + frame_fz * frame_inv_mass * dt
+        rise = frame_rise[e] + fvz * dt
+        if rise < frame_min_rise:  # lands on its stop (inelastic)
+            fvz = (frame_min_rise - frame_rise[e]) / dt
+            rise = frame_min_rise
+        frame_vz[e] = wp.where(rise > frame_min_rise, fvz, 0.0)
+        frame_rise[e] = rise
+        v = wp.vec3(v[0], v[1], fvz)
     group_velocity[e * NUM_GROUPS + MOVING] = v
-    fz = reaction[e * NUM_GROUPS + LID][2] + reaction[e * NUM_GROUPS + MOVING][2]
+    fz = reaction[e * NUM_GROUPS + LID][2] + frame_fz
     target = lid_target_force[e]
     err = fz - target
     vz = float(0.0)
@@ -190,6 +206,11 @@ class Rig:
         self.servo_integral = wp.zeros(e, dtype=float, device=device)  # N s
         self.servo_max_speed = 0.0
         self.approach_speed = 0.0  # m/s, lid descent while it carries < 25 % of its target force
+        self.frame_inv_mass = 0.0  # 1/kg; > 0: the MOVING group floats in z, a free body (drive_kernel)
+        self.frame_min_rise = -1.0e3  # m, the floating group's stop (lowest z travel)
+        self.frame_mass = 0.0  # kg, the floating group's (box_rig: the upper frame's spheres)
+        self.frame_vz = wp.zeros(e, dtype=float, device=device)  # m/s, the floating group's z velocity
+        self.frame_rise = wp.zeros(e, dtype=float, device=device)  # m, the floating group's z travel
         self.gravity = self.dem.gravity
         self.steps_summed = 0
 
@@ -207,8 +228,9 @@ class Rig:
             self.reaction_sum], device=self.device)
         wp.launch(drive_kernel, self.num_envs, inputs=[
             self.reaction, self.drive_velocity, self.lid_target_force, float(self.servo_gain),
-            float(self.servo_time), float(self.servo_max_speed), float(self.approach_speed), d.dt,
-            self.servo_integral, self.group_velocity], device=self.device)
+            float(self.servo_time), float(self.servo_max_speed), float(self.approach_speed), float(self.frame_inv_mass),
+            float(self.frame_min_rise), d.dt, self.servo_integral, self.frame_vz, self.frame_rise,
+            self.group_velocity], device=self.device)
         wp.launch(rig_integrate_kernel, d.num_particles, inputs=[
             d.grains, d.dashpots, d.rebuild_state, self.group, self.group_velocity, d.dt], device=self.device)
         d._substep_count += 1
@@ -320,7 +342,7 @@ def box_rig(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: 
     """The split box of the direct-shear test around the prepared specimens ``spec`` (one env each): rough walls
     of frozen spheres (the lower frame FIXED, the upper MOVING, split at mid-height), a servo lid (LID) whose target
     force is ``stresses[k]`` Pa times the box area in env k, gravity off. ``travel`` (m): the room the upper frame
-    gets to move in +x. ``friction_scale`` / ``cohesion_scale`` (num_envs,): SoilDEM's per-env multipliers of the
+    gets to move in +x; the upper frame is fixed in z until :func:`float_upper_frame`. ``friction_scale`` / ``cohesion_scale`` (num_envs,): SoilDEM's per-env multipliers of the
     soil-soil friction and cohesion force (the box and lid are soil spheres, so they scale too, as when the particle
     value itself changes); None = 1. Returns (rig, per-particle group, box area m^2)."""
     L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
@@ -356,6 +378,8 @@ def box_rig(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: 
     rig.servo_max_speed = float(cfg.servo_max_speed)
     rig.lid_target_force.assign(np.asarray(stresses, np.float32) * area0)
     rig.approach_speed = float(cfg.approach_speed)
+    rig.frame_mass = len(upper) * material.mass_of(r)  # kg, the upper frame's spheres (float_upper_frame)
+    rig.frame_min_rise = -0.5 * gap  # its stop: half the frames' gap below its start, clear of the lower frame
     rig.set_drive((0.0, 0.0, 0.0))
     return rig, group, area0
 
@@ -374,18 +398,30 @@ def consolidate(rig: Rig, target_force, max_time: float, chunk: float = 0.05) ->
     return t
 
 
+def float_upper_frame(rig: Rig) -> None:
+    """Let :func:`box_rig`'s upper frame float in z from now on: a free, weightless body of its spheres' mass
+    (drive_kernel) on a stop half the frames' gap below where it is now; it still follows the drive in x and y."""
+    rig.frame_inv_mass = 1.0 / rig.frame_mass
+    rig.frame_vz.zero_()
+    rig.frame_rise.zero_()
+
+
 def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str,
               friction_scale=None, cohesion_scale=None) -> dict:
     """Shear the prepared specimens ``spec`` (one env each, normal stress ``stresses[k]`` Pa for env k) in
-    :func:`box_rig`'s split box. Returns per-env peak and residual stresses (Pa) and curves."""
+    :func:`box_rig`'s split box. The upper frame is held in z while the specimen consolidates (as a lab box's
+    alignment screws) and floats in z from then on (:func:`float_upper_frame`): the lid carries the normal load, the
+    frame's vertical reaction (~0) is reported. Returns per-env peak and residual stresses (Pa) and curves."""
     L, W = float(cfg.length), float(cfg.width)
     e = len(stresses)
     u_max = float(cfg.max_displacement_fraction) * L
     rig, group, area0 = box_rig(material, sim_cfg, cfg, spec, stresses, device, travel=u_max,
                                 friction_scale=friction_scale, cohesion_scale=cohesion_scale)
     walls_n = int((group != FREE).sum())
-    # consolidation under the normal load, frame at rest
+    # consolidation under the normal load, frame at rest; then the frame floats and the lid takes up its share
     t = consolidate(rig, np.asarray(stresses) * area0, float(cfg.consolidation_time))
+    float_upper_frame(rig)
+    t += consolidate(rig, np.asarray(stresses) * area0, float(cfg.consolidation_time))
     rig.run(0.1)
     consolidation_s = t + 0.1
     rig.mean_reaction()
@@ -394,9 +430,10 @@ def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device
     rig.set_drive((v, 0.0, 0.0))
     n_samples = int(cfg.samples)
     dt_sample = u_max / v / n_samples
-    disp, tau, sigma = [], [], []
+    disp, tau, sigma, frame_fz = [], [], [], []
     lid_z0 = None
-    dil = []
+    dil, frame_dz = [], []
+    frame_z0 = rig.frame_rise.numpy().copy()
     for k in range(n_samples):
         rig.run(dt_sample)
         rea = rig.mean_reaction()
@@ -407,6 +444,8 @@ def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device
         disp.append(u)
         tau.append(shear_force / area)
         sigma.append(normal_force / area)
+        frame_fz.append(rea[:, MOVING, 2])
+        frame_dz.append(rig.frame_rise.numpy() - frame_z0)
         lid_z = rig.dem.pos.numpy().reshape(e, -1, 3)[:, group == LID, 2].mean(axis=1)
         lid_z0 = lid_z if lid_z0 is None else lid_z0
         dil.append(lid_z - lid_z0)
@@ -418,11 +457,22 @@ def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device
     sig_s = np.stack([np.convolve(sigma[:, j], kern, mode="valid") for j in range(e)], axis=1)
     ipk = tau_s.argmax(axis=0)
     tail = max(1, n_samples // 5)
+    frame_fz, frame_dz = np.asarray(frame_fz), np.asarray(frame_dz)
+    load = np.asarray(stresses, float) * area0  # the target normal force sigma A
+    frame_s = np.stack([np.convolve(frame_fz[:, j], kern, mode="valid") for j in range(e)], axis=1)
+    # grains out of the box (through the frames' gap, which opens as the upper frame rises): centre beyond a side wall
+    soil = rig.dem.pos.numpy().reshape(e, -1, 3)[:, group == FREE]
+    out = (soil[..., 0] < 0.0) | (soil[..., 0] > L + u_max) | (np.abs(soil[..., 1]) > 0.5 * W)
     return {
         "tau_peak": tau_s[ipk, np.arange(e)], "sigma_peak": sig_s[ipk, np.arange(e)],
         "tau_res": tau[-tail:].mean(axis=0), "sigma_res": sigma[-tail:].mean(axis=0),
         "curves": {"displacement_m": disp.tolist(), "shear_stress_pa": tau.T.tolist(),
-                   "normal_stress_pa": sigma.T.tolist(), "lid_rise_m": dil.T.tolist()},
+                   "normal_stress_pa": sigma.T.tolist(), "lid_rise_m": dil.T.tolist(),
+                   "frame_vertical_force_n": frame_fz.T.tolist(), "frame_rise_m": frame_dz.T.tolist()},
+        # the upper frame's vertical reaction / sigma A: at the peak (smoothed as tau) and its largest sample
+        "frame_load_fraction_at_peak": frame_s[ipk, np.arange(e)] / load,
+        "frame_load_fraction_max": np.abs(frame_fz).max(axis=0) / load,
+        "frame_rise_m": frame_dz[-1], "lid_rise_m": dil[-1], "escaped_grains": out.sum(axis=1),
         "wall_particles": walls_n, "consolidation_s": consolidation_s, "healthy": rig.health() == 0,
     }
 
@@ -449,6 +499,10 @@ def direct_shear(material: SoilMaterial, sim_cfg, cfg, device: str, seed: int = 
         "peak_shear_stress_pa": sh["tau_peak"].tolist(),
         "residual_shear_stress_pa": sh["tau_res"].tolist(),
         "curves": sh["curves"],
+        "frame_load_fraction_at_peak": sh["frame_load_fraction_at_peak"].tolist(),
+        "frame_load_fraction_max": sh["frame_load_fraction_max"].tolist(),
+        "frame_rise_m": sh["frame_rise_m"].tolist(), "lid_rise_m": sh["lid_rise_m"].tolist(),
+        "escaped_grains": sh["escaped_grains"].tolist(),
         "specimen": {"length_m": L, "width_m": W, "height_m": H,
                      "particles": int(spec["pos"].shape[1]), "wall_particles": sh["wall_particles"]},
         "consolidation_s": sh["consolidation_s"],
@@ -1113,6 +1167,12 @@ def table(res: dict) -> str:
             f"sigma {a:.0f} Pa -> tau {b:.0f} Pa" for a, b in zip(s["normal_stress_at_peak_pa"], s["peak_shear_stress_pa"])))
         lines.append(f"fit r^2 {s['r2']:.3f}; residual (last 20 %): phi {s['residual_friction_angle_rad']:.3f} rad, "
                      f"c {s['residual_cohesion_pa']:.0f} Pa")
+        if "frame_load_fraction_max" in s:
+            lines.append(f"floating upper frame: vertical reaction / sigma A at the peaks "
+                         f"{max(map(abs, s['frame_load_fraction_at_peak'])):.3f} at most (any sample "
+                         f"{max(s['frame_load_fraction_max']):.3f}); rise over the shear {min(s['frame_rise_m']) * 1e3:.1f}"
+                         f" to {max(s['frame_rise_m']) * 1e3:.1f} mm (lid {min(s['lid_rise_m']) * 1e3:.1f} to "
+                         f"{max(s['lid_rise_m']) * 1e3:.1f} mm)")
     if "cut" in res:
         c = res["cut"]
         lines.append(f"vertical cut {c['cut_height_m']} m: displaced fraction {c['displaced_fraction']:.3f}, "

@@ -222,6 +222,25 @@ def test_calibrated_preset_stays_within_bounds(name, calibrated):
     assert "Young's modulus" in (tmp_path / "calibration.md").read_text()
 
 
+def test_upper_frame_floats_in_direct_shear():
+    """The split box's upper frame floats in z once the specimen is consolidated (C.float_upper_frame): in gravel
+    (stiff, rough grains), which wedged in the former fixed frame (whose vertical reaction reached several times the
+    normal load, CALIBRATION.md), the frame carries < 10 % of the normal load sigma A at the peak and on average over
+    the shear, rises with the dilating specimen, and no grain leaves the box through the frames' widening gap. CI box
+    (1.28 m), two specimens."""
+    cfg = _composed("gravel", ["sizes.small.shear.samples=12"])
+    mat, sc = C.load_material(cfg), cfg.sizes.small.shear
+    spec = C.prepare_specimen(mat, cfg.sim, float(sc.length), float(sc.width), float(sc.height), [0, 1], "cpu")
+    sh = C.shear_box(mat, cfg.sim, sc, spec, [3000.0, 15000.0], "cpu")
+    assert sh["healthy"]
+    assert np.all(np.abs(sh["frame_load_fraction_at_peak"]) < 0.10)
+    load = np.array([3000.0, 15000.0]) * float(sc.length) * float(sc.width)
+    mean_frame = np.abs(np.mean(sh["curves"]["frame_vertical_force_n"], axis=1)) / load
+    assert np.all(mean_frame < 0.10)
+    assert np.all(sh["frame_rise_m"] > 0.25 * mat.particle_radius)  # 2 cm: dilation lifts the frame
+    assert np.all(sh["escaped_grains"] <= 2)  # of 461 grains each
+
+
 def test_cli_bad_table_is_one_line_error_naming_the_file(tmp_path):
     out = subprocess.run([sys.executable, "-m", "rockrl.calibrate", "material=sand", "material.macro.cohesion_pa=-1.0",
                           f"hydra.run.dir={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=120)
