@@ -10,10 +10,12 @@ Tests (all at the fidelity's particle radius, ``sim.particle.radius``; SI units)
 * **Direct shear** at >= 3 normal stresses: a specimen prepared exactly like a bed
   (:func:`rockrl.sim.bed.generate_beds`: rain, then settle at the true parameters) sits in a split box
   whose walls are frozen soil spheres (rough, like a real shear box's roughened faces). The upper frame
-  and the lid move at the shear speed; the lid is servo-controlled to a constant normal force. Gravity is
-  off in the rig (lab specimens' self-weight is negligible next to the applied stress), so the normal
-  stress on the shear plane is exactly (lid reaction + upper-frame vertical reaction) / area. Peak shear
-  stress vs normal stress -> least-squares Mohr-Coulomb line tau = c + sigma tan(phi).
+  and the lid move at the shear speed; the lid is servo-controlled to a constant normal force. The upper
+  frame is held in z while the specimen consolidates and floats in z while it is sheared (a free, weightless
+  body: the usual DEM direct-shear set-up), so grains wedged in it cannot load it; its vertical reaction (~0)
+  is reported. Gravity is off in the rig (lab specimens' self-weight is negligible next to the applied stress),
+  so the normal stress on the shear plane is exactly (lid reaction + upper-frame vertical reaction) / area. Peak
+  shear stress vs normal stress -> least-squares Mohr-Coulomb line tau = c + sigma tan(phi).
 * **Bulk density**: a deep bed made by the production bed generator; density = sphere volume inside an
   interior slab (exact cap volumes in z, centres counted in x, y) times the particle density / slab volume.
 * **Angle of repose** (fixed-base heap): a column prepared in a tube of frozen spheres stands on a
