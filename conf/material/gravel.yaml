@@ -10,9 +10,9 @@
 # Geotechnical Engineering: phi 35-45 deg, c = 0, dry unit weight 16-19 kN/m^3); E is the low end of
 # loose gravel (10-30 MPa, lower than real dense gravel to keep the DEM step affordable: dt ~ 1/sqrt(E)).
 # Grains are the fidelity's 0.08 m spheres, so "gravel" here means its bulk behaviour, not its grain size.
-# STATUS (CALIBRATION.md): density, repose and cut pass; the friction angle is NOT yet calibrated: at this
-# stiffness and friction the soil wedges in the upper shear frame, the normal stress on the shear plane
-# drifts far from its targets and the Mohr-Coulomb fit is poor (r^2 0.74-0.85, phi 0.685-0.715 rad vs 0.75).
+# STATUS (CALIBRATION.md): density, repose and cut pass. With the fixed upper shear frame the soil wedged in it
+# (fit r^2 0.74-0.85, phi 0.685-0.715 rad vs 0.75); with the floating frame (27070e2) phi 0.771 rad (pass),
+# c -888 Pa (just outside +-500), r^2 0.975, these particles unchanged; the mu / mu_r search is still to do.
 name: gravel
 macro:
   cohesion_pa: 0.0               # Pa
