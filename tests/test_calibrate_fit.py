@@ -6,6 +6,8 @@ a seed scatter of c ~+-1.4 kPa per seed; the candidates share their specimens, s
 than that.
 The start (cohesion_scale 0.3, a quarter of the shipped value) measures far below the table, the fit must
 end within the table's tolerance (2100 +- 315 Pa) on those specimens with the scale moved up by x2 or more.
+Up to 5 generations: with the floating upper shear frame (27070e2) this box measures c 1590 Pa at scale 1.1, and
+the CMA run of seed 1 needs its 4th generation (scale 1.19, c 1825 Pa); 3 were enough with the fixed frame.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def test_fitted_preset_changes_only_the_fitted_values():
 
 FIT = ["material=dirt", "size=small", "fit=true", "material.particle.cohesion_scale=0.3",
        "fitting.params=[cohesion_scale]", "fitting.match=[cohesion_pa]", "fitting.seeds=1", "fitting.popsize=2",
-       "fitting.max_generations=3", "fitting.sigma0=0.8",
+       "fitting.max_generations=5", "fitting.sigma0=0.8",
        "sizes.small.fit_shear.normal_stresses_pa=[2000.0,5000.0,8000.0]"]
 
 
