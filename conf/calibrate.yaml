@@ -26,7 +26,9 @@ tolerance:             # acceptance windows (CALIBRATION.md)
   blade_fraction: 0.30         # blade: steady horizontal force within +-30 % of the FEE's
 
 fitting:               # fit=true: CMA-ES (the `cma` package) over the particle block
-  params: [friction, cohesion_scale]   # particle keys fitted; cohesion_scale is dropped where the table's c is 0
+  # particle keys fitted, of those SoilDEM varies per env (friction, cohesion_scale, rolling_friction);
+  # cohesion_scale is dropped where the table's c is 0
+  params: [friction, cohesion_scale]
   match: [friction_angle_rad, cohesion_pa]   # table quantities in the objective
   seeds: 4             # specimen seeds per normal stress; phi and c are the means of the per-seed fits
   popsize: 4           # candidates per generation (each its own specimens, all in one batched SoilDEM)
@@ -36,6 +38,7 @@ fitting:               # fit=true: CMA-ES (the `cma` package) over the particle 
   bounds:              # search range of each parameter
     friction: [0.05, 1.5]
     cohesion_scale: [0.05, 10.0]
+    rolling_friction: [0.005, 0.5]
   tolerance:           # the fit is done when the best candidate's means are within these
     friction_angle_rad: 0.03
     cohesion_fraction: 0.15

@@ -60,7 +60,7 @@ from rockrl.util.errors import ConfigError, require
 from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
 from rockrl.sim.contact import ContactMaterial, sphere_contact_wrench
-from rockrl.sim.dem import REBUILD_DUE, Grains, ImplicitDashpots, RebuildState, SoilDEM, velocity_update
+from rockrl.sim.dem import REBUILD_DUE, SOIL_SCALES, Grains, ImplicitDashpots, RebuildState, SoilDEM, velocity_update
 from rockrl.sim.materials import SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
@@ -340,13 +340,14 @@ def mohr_coulomb(sigma, tau) -> tuple[float, float, float]:
 
 
 def box_rig(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str, travel: float = 0.0,
-            friction_scale=None, cohesion_scale=None) -> tuple[Rig, np.ndarray, float]:
+            scales: dict | None = None) -> tuple[Rig, np.ndarray, float]:
     """The split box of the direct-shear test around the prepared specimens ``spec`` (one env each): rough walls
     of frozen spheres (the lower frame FIXED, the upper MOVING, split at mid-height), a servo lid (LID) whose target
     force is ``stresses[k]`` Pa times the box area in env k, gravity off. ``travel`` (m): the room the upper frame
-    gets to move in +x; the upper frame is fixed in z until :func:`float_upper_frame`. ``friction_scale`` / ``cohesion_scale`` (num_envs,): SoilDEM's per-env multipliers of the
-    soil-soil friction and cohesion force (the box and lid are soil spheres, so they scale too, as when the particle
-    value itself changes); None = 1. Returns (rig, per-particle group, box area m^2)."""
+    gets to move in +x; the upper frame is fixed in z until :func:`float_upper_frame`. ``scales``: SoilDEM's per-env
+    multipliers of the soil-soil material by attribute name (``friction_scale``, ``cohesion_scale``,
+    ``rolling_scale``), each (num_envs,); the box and lid are soil spheres, so they scale too, as when the particle
+    value itself changes; a name left out = 1. Returns (rig, per-particle group, box area m^2)."""
     L, W, H = float(cfg.length), float(cfg.width), float(cfg.height)
     e = len(stresses)
     require(spec["pos"].shape[0] == e, "shear", "one specimen per normal stress", spec["pos"].shape[0])
@@ -369,10 +370,9 @@ def box_rig(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: 
     box = {"x_min": -1.0, "x_max": L + travel + 1.0, "y_half_width": 0.5 * W + 1.0, "z_bottom": -1.0,
            "height": 2.0 * H + 2.0}
     rig = Rig(material, pos, rad, group, box, sim_cfg, device, gravity=(0.0, 0.0, 0.0))
-    if friction_scale is not None:
-        rig.dem.friction_scale.assign(np.asarray(friction_scale, np.float32))
-    if cohesion_scale is not None:
-        rig.dem.cohesion_scale.assign(np.asarray(cohesion_scale, np.float32))
+    for name, values in (scales or {}).items():
+        require(name in SOIL_SCALES, "scales", f"must name SoilDEM's per-env multipliers {SOIL_SCALES}", name)
+        getattr(rig.dem, name).assign(np.asarray(values, np.float32))
     area0 = L * W
     k_specimen = material.youngs_modulus * area0 / H
     rig.servo_time = float(cfg.servo_time)
@@ -409,16 +409,17 @@ def float_upper_frame(rig: Rig) -> None:
 
 
 def shear_box(material: SoilMaterial, sim_cfg, cfg, spec: dict, stresses, device: str,
-              friction_scale=None, cohesion_scale=None) -> dict:
+              scales: dict | None = None) -> dict:
     """Shear the prepared specimens ``spec`` (one env each, normal stress ``stresses[k]`` Pa for env k) in
     :func:`box_rig`'s split box. The upper frame is held in z while the specimen consolidates (as a lab box's
     alignment screws) and floats in z from then on (:func:`float_upper_frame`): the lid carries the normal load, the
-    frame's vertical reaction (~0) is reported. Returns per-env peak and residual stresses (Pa) and curves."""
+    frame's vertical reaction (~0) is reported. ``scales``: per-env soil multipliers, as :func:`box_rig`'s. Returns
+    per-env peak and residual stresses (Pa) and curves."""
     L, W = float(cfg.length), float(cfg.width)
     e = len(stresses)
     u_max = float(cfg.max_displacement_fraction) * L
     rig, group, area0 = box_rig(material, sim_cfg, cfg, spec, stresses, device, travel=u_max,
-                                friction_scale=friction_scale, cohesion_scale=cohesion_scale)
+                                scales=scales)
     walls_n = int((group != FREE).sum())
     # consolidation under the normal load, frame at rest; then the frame floats and the lid takes up its share
     t = consolidate(rig, np.asarray(stresses) * area0, float(cfg.consolidation_time))

@@ -3,11 +3,11 @@
 The fitted quantities are the Mohr-Coulomb parameters of the direct shear test (rockrl.calibrate): the peak
 friction angle phi (rad) and the cohesion c (Pa), against the table's ``internal_friction_rad`` and
 ``cohesion_pa``. The particle parameters varied are those SoilDEM can change per env -- the inter-particle
-friction (``particle.friction``, through SoilDEM.friction_scale) and ``particle.cohesion_scale`` (through
-SoilDEM.cohesion_scale) -- so a whole CMA-ES generation is ONE batched SoilDEM: candidate k owns envs
+friction (``particle.friction``, through SoilDEM.friction_scale), ``particle.cohesion_scale`` (through
+SoilDEM.cohesion_scale) and the rolling friction (``particle.rolling_friction``, through SoilDEM.rolling_scale)
+-- so a whole CMA-ES generation is ONE batched SoilDEM: candidate k owns envs
 [k S, (k + 1) S), the same S = seeds x normal stresses specimens as every other candidate (common random
-numbers: the candidates differ by their parameters only, not by their packings). The rolling friction is
-global in SoilDEM (one ContactMaterial) and is not fitted here.
+numbers: the candidates differ by their parameters only, not by their packings).
 
 The specimens are prepared (rained and settled, rockrl.sim.bed) once, at the start parameters; a candidate's
 parameters act from the consolidation on. A bed of the fitted preset is settled at the fitted values, so the
@@ -38,7 +38,7 @@ from rockrl.util.errors import require
 from rockrl.util.jsonio import write_json
 
 # fitted particle key -> SoilDEM per-env multiplier that realises it
-PER_ENV_SCALE = {"friction": "friction_scale", "cohesion_scale": "cohesion_scale"}
+PER_ENV_SCALE = {"friction": "friction_scale", "cohesion_scale": "cohesion_scale", "rolling_friction": "rolling_scale"}
 
 
 def fit_tolerances(material: SoilMaterial, tol) -> tuple[float, float]:
@@ -119,7 +119,7 @@ class ShearBatch:
         for j, p in enumerate(self.params):
             scales[PER_ENV_SCALE[p]] = np.repeat(values[:, j] / self.start[j], s)
         sh = shear_box(self.material, self.sim_cfg, self.cfg, spec, self.stresses * k, self.device,
-                       friction_scale=scales["friction_scale"], cohesion_scale=scales["cohesion_scale"])
+                       scales=scales)
         n = len(self.levels)
         out = []
         for c in range(k):

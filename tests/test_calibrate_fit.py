@@ -48,8 +48,9 @@ def test_tolerances_follow_the_table():
 def test_fit_params_are_per_env_and_cohesion_needs_a_cohesive_table():
     assert F.fit_params(material("dirt"), ["friction", "cohesion_scale"]) == ["friction", "cohesion_scale"]
     assert F.fit_params(material("sand"), ["friction", "cohesion_scale"]) == ["friction"]
+    assert F.fit_params(material("dirt"), ["friction", "rolling_friction"]) == ["friction", "rolling_friction"]
     with pytest.raises(ConfigError, match="fitting.params"):
-        F.fit_params(material("dirt"), ["rolling_friction"])  # global in SoilDEM: not batched over envs
+        F.fit_params(material("dirt"), ["restitution"])  # global in SoilDEM: not batched over envs
     with pytest.raises(ConfigError, match="fitting.params"):
         F.fit_params(material("sand"), ["cohesion_scale"])
 

@@ -105,6 +105,33 @@ def test_cohesion_scale_sets_each_envs_static_overlap():
     assert np.abs(dem.vel.numpy()).max() < 5e-3
 
 
+
+@pytest.mark.parametrize("scales", [(0.6, 1.4), (1.4, 0.6)])
+def test_rolling_scale_sets_each_envs_rolling_resistance(scales):
+    """A sphere U on the shoulder of a sphere L whose rotation is locked, contact normal atan(0.04) from the vertical,
+    Coulomb mu 1 (no sliding): U is held by rolling resistance alone where gravity's torque about its centre,
+    m g R sin(theta) (the tangential contact force times R), is within the type-C cap mu_r r_eff m g cos(theta),
+    r_eff = R / 2: tan(theta) <= mu_r scale / 2 = 0.05 scale. Scale 1.4 (0.07) holds, 0.6 (0.03) rolls off."""
+    mu_r = 0.1
+    mat = _dirt()
+    soil_soil = make_contact_material(mat.k_normal, 0.3, 2 / 7, 1.0, rolling_friction=mu_r)
+    dem, _ = _block_on_sphere((1.0, 1.0), math.atan(0.04), soil_soil=soil_soil)
+    inv_inertia = np.full(2 * len(scales), 1.0 / (0.4 * mat.mass_of(R) * R * R), np.float32)
+    inv_inertia[0::2] = 0.0  # L's rotation locked (held by the floor and the wall), U free to roll
+    dem.inv_inertia.assign(inv_inertia)
+    dem.rolling_scale.assign(np.asarray(scales, np.float32))
+    x_start = dem.pos.numpy().reshape(-1, 2, 3)[:, 1].copy()
+    moved = []
+    for _ in range(5):  # 0.5 s
+        dem.simulate(int(0.1 / DT))
+        moved.append(np.linalg.norm(dem.pos.numpy().reshape(-1, 2, 3)[:, 1] - x_start, axis=1))
+    moved = np.array(moved)
+    for e, s in enumerate(scales):
+        if mu_r * s / 2 < 0.04:  # rolls off L's shoulder, faster and faster (35 mm by 0.5 s)
+            assert moved[-1, e] > 0.02 and np.all(np.diff(moved[:, e]) > 0)
+        else:  # held: it rocks on the rolling spring (< 1 mm) and stays
+            assert moved[:, e].max() < 2e-3
+
 def test_soil_envs_are_isolated_bitwise():
     """Env 1 of a 2-env run (env 0 at another friction) is bitwise the same as env 1 run alone."""
     pair, _ = _block_on_sphere((0.9, 0.97), math.atan(0.5))

@@ -206,6 +206,21 @@ class WakeZones:
     half: wp.array(dtype=wp.vec3)
 
 
+# SoilDEM's per-env multiplier arrays of the soil-soil material, by attribute name (the fields of SoilScales)
+SOIL_SCALES = ("friction_scale", "cohesion_scale", "rolling_scale")
+
+
+@wp.struct
+class SoilScales:
+    """Per env (num_envs,), multipliers of the soil-soil material: Coulomb ``friction`` and ``cohesion`` force (domain
+    randomisation, rockrl.task.randomization) and ``rolling`` friction mu_r (the calibration fit,
+    rockrl.calibration_fit: mu_r also sets the rolling spring, k_r ~ mu_r^2). 1.0 = as configured, bitwise."""
+
+    friction: wp.array(dtype=float)
+    cohesion: wp.array(dtype=float)
+    rolling: wp.array(dtype=float)
+
+
 @wp.struct
 class ImplicitDashpots:
     """sim.contact_damping: implicit (``enabled`` 1): per grain the diagonal damping of its contacts, ``damp_lin``
@@ -619,8 +634,7 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
         soil_soil: ContactMaterial,
         soil_ground: ContactMaterial,
         soil_wall: ContactMaterial,
-        friction_scale: wp.array(dtype=float),
-        cohesion_scale: wp.array(dtype=float),
+        scales: SoilScales,
         box: BedBox,
         gravity: wp.vec3,
         drag: float,
@@ -629,7 +643,7 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
         sleep: SleepState,
     ):
         """Gravity, drag (1/s) and every contact of grain i (its list, the bed box) into its force and torque, over
-        the time step ``dt`` (s); ``friction_scale`` / ``cohesion_scale``: per-env multipliers of soil_soil's."""
+        the time step ``dt`` (s); ``scales``: per-env multipliers of soil_soil's friction, cohesion and mu_r."""
         i = wp.tid()
         if wp.static(awake_list):
             if i >= sleep.awake_count[0]:
@@ -642,8 +656,10 @@ def _soil_forces_kernel(implicit: bool, awake_list: bool):
         wi = grains.omega[i]
         inv_mi = grains.inv_mass[i]
         mi = 1.0 / inv_mi
-        # per-env soil-soil friction and cohesion (domain randomisation; 1.0 = the material as configured)
-        soil_soil_env = scaled_material(soil_soil, friction_scale[env], cohesion_scale[env])
+        # per-env soil-soil friction, cohesion (domain randomisation) and mu_r (the calibration fit); 1.0 = the
+        # material as configured
+        soil_soil_env = scaled_material(soil_soil, scales.friction[env], scales.cohesion[env])
+        soil_soil_env.rolling_friction = soil_soil.rolling_friction * scales.rolling[env]
         f = mi * gravity - (drag * mi) * vi  # drag: optional settling aid, 0 in normal use
         t = wp.vec3(0.0)
         d_lin = float(0.0)
@@ -980,8 +996,9 @@ class SoilDEM:
     non-zero history from outside must set it, or rebuild, which marks every carried slot);
     per-env int32 counters ``out_of_bed_count, overflow_count, skin_violation_count`` and the rebuild's
     ``rebuild_due`` flags (num_envs,).
-    Per-env float32 (num_envs,) ``friction_scale``, ``cohesion_scale`` (-): multipliers of the soil-soil
-    Coulomb friction and cohesion force, 1.0 by default (domain randomisation writes them on reset).
+    Per-env float32 (num_envs,) ``friction_scale``, ``cohesion_scale``, ``rolling_scale`` (-): multipliers of the
+    soil-soil Coulomb friction, cohesion force and rolling friction, 1.0 by default (domain randomisation writes the
+    first two on reset, the calibration fit all three); the kernels read them as the struct ``scales``.
 
     Kernel arguments (the structs above, built at construction over these arrays; their scalars are fixed then):
     ``grains``, ``lists``, ``box``, ``grid``, ``rebuild_state``, ``sleep``, ``dashpots``, ``counters``, and
@@ -1102,10 +1119,14 @@ class SoilDEM:
         self._health = wp.zeros(e, dtype=wp.int32, device=d)
         self._mask_int = wp.zeros(e, dtype=wp.int32, device=d)
         self.rebuild_due = wp.zeros(e, dtype=wp.int32, device=d)  # env flagged by integrate (REBUILD_DUE, REBUILD_ALL)
-        # per-env multipliers of the soil-soil Coulomb friction and cohesion force (domain randomisation,
-        # rockrl.task.randomization); 1.0 = the material as configured, bitwise
+        # per-env multipliers of the soil-soil Coulomb friction, cohesion force (domain randomisation,
+        # rockrl.task.randomization) and rolling friction (the calibration fit); 1.0 = the material as configured,
+        # bitwise. Write them with assign(): the kernels read them through self.scales
         self.friction_scale = wp.ones(e, dtype=float, device=d)
         self.cohesion_scale = wp.ones(e, dtype=float, device=d)
+        self.rolling_scale = wp.ones(e, dtype=float, device=d)
+        self.scales = make_struct(SoilScales, friction=self.friction_scale, cohesion=self.cohesion_scale,
+                                  rolling=self.rolling_scale)
         # sim.contact_damping (the material carries it, so every SoilDEM of it agrees): explicit (default) |
         # implicit (linearly implicit dashpots, rockrl.sim.contact); D_i accumulated by the force kernel
         mode = str(getattr(material, "contact_damping", "explicit"))
@@ -1272,8 +1293,8 @@ class SoilDEM:
             wp.utils.array_scan(self.awake_flag, self.awake_rank, inclusive=False)
             wp.launch(awake_scatter_kernel, n, inputs=[self.sleep], device=d)
         wp.launch(SOIL_FORCES_KERNELS[self.implicit_damping, self.awake_list], n, inputs=[
-            self.grains, self.lists, self.soil_soil, self.soil_ground, self.soil_wall, self.friction_scale,
-            self.cohesion_scale, self.box, self.gravity, float(self.drag), self.dt, self.dashpots, self.sleep],
+            self.grains, self.lists, self.soil_soil, self.soil_ground, self.soil_wall, self.scales, self.box,
+            self.gravity, float(self.drag), self.dt, self.dashpots, self.sleep],
             max_blocks=self.awake_max_blocks, device=d)
 
     def integrate(self) -> None:
