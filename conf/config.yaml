@@ -23,6 +23,8 @@ init_from: null        # train: a checkpoint (.pt or run dir) whose policy/value
 checkpoint: null       # evaluate: path to a checkpoint (.pt) written by rockrl.train
 episodes: null         # evaluate: episodes per scenario; null = by_device.<cuda|cpu>.episodes
 baseline: false        # evaluate: also run the scripted controller (baseline_policy) for comparison
+policy_action: mean    # evaluate: the policy's action, mean (the Gaussian's mean, clipped: the deployed controller) or
+                       # sample (drawn at the learned std, as in training: a diagnostic of the gap between the two)
 video: false           # evaluate: also save videos/<scenario>.mp4 and .gif of one episode (rockrl.viz.render)
 env_factory: rockrl.task.env:make_env                       # "module:callable", called as f(cfg) -> EnvBase
 baseline_policy: rockrl.task.scripted:EarlyCurlCapturePolicy  # "module:callable", called as f(env) -> policy: the scripted controller, curling early (RESULTS.md)

@@ -242,6 +242,7 @@ class TopLevelConfig:
     checkpoint: Optional[str] = MISSING
     episodes: Optional[int] = MISSING
     baseline: bool = MISSING
+    policy_action: str = MISSING
     video: bool = MISSING
     env_factory: str = MISSING
     baseline_policy: str = MISSING
@@ -403,10 +404,13 @@ def validate(cfg: DictConfig) -> DictConfig:
                 'must be "module:callable"', cfg.get(key))
     ep = cfg.get("episodes", None)
     require(ep is None or ep >= 1, "episodes", "must be >= 1 (or null = auto)", ep)
+    require(cfg.policy_action in POLICY_ACTIONS, "policy_action", f"must be one of {', '.join(POLICY_ACTIONS)}",
+            cfg.policy_action)
     return cfg
 
 
 ACTIVATIONS = {"tanh", "relu", "elu"}
+POLICY_ACTIONS = ("mean", "sample")  # policy_action: how rockrl.evaluate runs the policy
 POLICIES = ("mlp", "lstm")  # ppo.policy: the paper's MLP, or an LSTM before it
 STD_MODES = ("global", "state")  # ppo.std_mode: a learned log-std vector, or a log-std output of the policy network
 LR_SCHEDULES = ("constant", "linear", "adaptive_kl")  # ppo.lr_schedule

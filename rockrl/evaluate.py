@@ -6,8 +6,10 @@ Examples::
     python -m rockrl.evaluate checkpoint=outputs/smoke/checkpoints/last.pt +scenario=unseen_rocks sim=ci episodes=4
     python -m rockrl.evaluate checkpoint=outputs/run/checkpoints/last.pt scenario=all baseline=true
 
-The deterministic policy (the Gaussian's mean, clipped to [-1, 1]) runs ``episodes`` episodes per
-scenario; every env contributes the same number of episodes, ceil(episodes / num_envs), so early-ending
+The deterministic policy (the Gaussian's mean, clipped to [-1, 1]: the controller a machine would run) runs
+``episodes`` episodes per scenario (``policy_action=sample`` draws its actions from the Gaussian at its learned std
+instead, as in training: a diagnostic of the gap between the two, reported as controller "ppo (sampled)" and
+``policy_action`` in eval.json); every env contributes the same number of episodes, ceil(episodes / num_envs), so early-ending
 (truncated) episodes are not over-represented. Written to the run dir (Hydra's, or hydra.run.dir=...):
 
 - ``eval.json``: per scenario (and per baseline scenario when baseline=true) episodes, success_rate,
@@ -118,8 +120,10 @@ def _xz(v: torch.Tensor) -> np.ndarray:
 
 
 def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: float,
-                 record_envs: int = RECORD_ENVS) -> tuple[list[dict], list[dict]]:
-    """Roll ``policy`` deterministically until every env finished ceil(episodes/N) episodes.
+                 record_envs: int = RECORD_ENVS, exploration: ExplorationType = ExplorationType.DETERMINISTIC,
+                 ) -> tuple[list[dict], list[dict]]:
+    """Roll ``policy`` until every env finished ceil(episodes/N) episodes: deterministically (the Gaussian's mean),
+    or sampling from it with ``exploration=ExplorationType.RANDOM`` (``policy_action=sample``).
 
     A policy with a ``reset(mask)`` method (a stateful controller such as the scripted baseline) is
     told which envs started a new episode after each step. Returns (per-episode info rows, recorded
@@ -136,7 +140,7 @@ def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: flo
     buf = {i: [] for i in rec}
     td = env.reset()
     max_steps = (per_env + 1) * horizon + 10
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    with torch.no_grad(), set_exploration_type(exploration):
         for _ in range(max_steps):
             if (counts >= per_env).all():
                 break
@@ -232,7 +236,8 @@ def format_table(results: dict[str, dict[str, dict]]) -> str:
     for scenario, by_ctrl in results.items():
         for ctrl, s in by_ctrl.items():
             lo, hi = s["success_ci95"]
-            lines.append(f"| {scenario} | {ctrl} | {s['episodes']} | {f(s['success_rate'])} [{f(lo)}, {f(hi)}] | "
+            label = f"{ctrl} (sampled)" if s.get("policy_action") == "sample" else ctrl
+            lines.append(f"| {scenario} | {label} | {s['episodes']} | {f(s['success_rate'])} [{f(lo)}, {f(hi)}] | "
                          f"{f(s['reward_mean'])} ± {f(s['reward_std'])} | {f(s['time_to_goal_mean'])} ± "
                          f"{f(s['time_to_goal_std'])} | {f(s['max_tilt_mean'], 3)} (max {f(s['max_tilt_max'], 3)}) | "
                          f"{f(s.get('rock_thrown_rate'))} | {f(s.get('energy_mean'), 0)} ± {f(s.get('energy_std'), 0)} | "
@@ -301,8 +306,12 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
         say_episode_count(name, int(cfg.episodes), int(env.batch_size[0]))
         for ctrl, policy in controllers:
             env.set_seed(int(cfg.seed))  # same episode randomisation for every controller
-            rows, trajs = run_episodes(env, policy, int(cfg.episodes), cfg.task, dt)
+            sample = ctrl == "ppo" and cfg.policy_action == "sample"
+            rows, trajs = run_episodes(env, policy, int(cfg.episodes), cfg.task, dt, exploration=(
+                ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC))
             summary = summarise(rows)
+            if ctrl == "ppo":
+                summary["policy_action"] = str(cfg.policy_action)
             chosen = pick_episode(trajs, np.random.default_rng(int(cfg.seed)))
             if chosen is not None:
                 suffix = "" if ctrl == "ppo" else f"_{ctrl}"

@@ -26,7 +26,7 @@ from rockrl import evaluate as E
 from rockrl.learn import ppo as P
 from rockrl import train as T
 from rockrl.util.checkpoint import load_checkpoint, save_checkpoint
-from rockrl.config import compose, load_callable, resolve_runtime
+from rockrl.config import compose, load_callable, resolve_runtime, validate
 from rockrl.util.errors import CheckpointError, ConfigError
 
 try:  # tests/ is on sys.path under pytest; imported as tests.test_train_pipeline by env_factory otherwise
@@ -285,6 +285,26 @@ def test_evaluate_all_scenarios_writes_table_json_and_figures(trained_run, conf_
     assert table.count("| scripted |") == 3 and table.count("| ppo |") == 3 and "±" in table
     assert "success rate [95 % CI]" in capsys.readouterr().out
 
+
+
+def test_evaluate_can_sample_the_policy_instead_of_its_mean(trained_run, conf_dir, tmp_path):
+    """policy_action=sample draws the actions at the learned std (a diagnostic); the default runs the mean. Same
+    episodes (seed), so the two differ by the actions only; each says which it ran."""
+    reports = {}
+    for mode in ("mean", "sample", "mean"):
+        out = tmp_path / f"eval_{mode}_{len(reports)}"
+        E.main(["--config-dir", str(conf_dir), f"checkpoint={trained_run / 'checkpoints' / 'last.pt'}",
+                "+scenario=training", "sim=ci", "device=cpu", "task.horizon=10", "episodes=4", f"env_factory={FACTORY}",
+                f"policy_action={mode}", f"hydra.run.dir={out}"])
+        reports[len(reports)] = (json.loads((out / "eval.json").read_text())["scenarios"]["training"],
+                                 (out / "eval_table.md").read_text())
+    (mean, mean_table), (sample, sample_table), (mean2, _) = reports[0], reports[1], reports[2]
+    assert mean["policy_action"] == "mean" and sample["policy_action"] == "sample"
+    assert "| ppo (sampled) |" in sample_table and "| ppo |" in mean_table
+    assert mean["reward_mean"] == mean2["reward_mean"]  # the mean policy is deterministic
+    assert sample["reward_mean"] != mean["reward_mean"]  # sampled actions: other returns on the same episodes
+    with pytest.raises(ConfigError, match="^policy_action: must be one of mean, sample"):
+        validate(compose(["policy_action=noisy"], conf_dir))
 
 def test_multirun_sweeps_seeds_and_scenarios(conf_dir, tmp_path):
     sweep = tmp_path / "sweep"
