@@ -588,7 +588,7 @@ def world_overrides(task_overrides) -> list[str]:
     out = []
     for o in task_overrides:
         key = o.lstrip("+~").partition("=")[0]
-        if key not in BENCH_KEYS and key.partition(".")[0] != "by_part" and key != "sim" and not key.startswith("hydra"):
+        if key.partition(".")[0] not in BENCH_KEYS and key != "sim" and not key.startswith("hydra"):
             out.append(o)
     return out
 

@@ -61,7 +61,7 @@ from rockrl.util.jsonio import write_json
 from rockrl.sim.bed import generate_beds
 from rockrl.sim.contact import ContactMaterial, sphere_contact_wrench
 from rockrl.sim.dem import REBUILD_DUE, SOIL_SCALES, Grains, ImplicitDashpots, RebuildState, SoilDEM, velocity_update
-from rockrl.sim.materials import SoilMaterial
+from rockrl.sim.materials import INTERFACE_KEYS, SoilMaterial
 from rockrl.sim.warp_utils import init_warp, resolve_device
 
 # no kernel here is differentiated: built without adjoints (a third of the CPU build time)
@@ -802,7 +802,7 @@ def material_variant(material: SoilMaterial, radius: float | None = None, **part
     for k, v in particle.items():
         require(k in part, f"material.particle.{k}", "unknown particle key", v)
         part[k] = float(v)
-    interface = {"steel_friction": material.steel_friction, "rock_friction": material.rock_friction}
+    interface = {k: getattr(material, k) for k in INTERFACE_KEYS}
     return SoilMaterial.from_cfg({"name": material.name, "macro": macro, "interface": interface, "particle": part},
                                  r0 if radius is None else float(radius), material.polydispersity,
                                  material.dt_fraction, material.contact_damping)

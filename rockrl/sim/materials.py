@@ -82,7 +82,7 @@ _PARTICLE_KEYS = (
     "wall_friction",
     "crush_overlap_fraction",
 )
-_INTERFACE_KEYS = ("steel_friction", "rock_friction")  # soil vs the bodies: bucket/blade steel, rock
+INTERFACE_KEYS = ("steel_friction", "rock_friction")  # soil vs the bodies: bucket/blade steel, rock
 
 
 def _get(cfg, key):
@@ -169,7 +169,7 @@ class SoilMaterial:
                 "missing section (steel_friction, rock_friction: see conf/material/dirt.yaml)")
         m = {k: _num(macro, "macro", k) for k in _MACRO_KEYS}
         p = {k: _num(part, "particle", k) for k in _PARTICLE_KEYS}
-        f = {k: _num(interface, "interface", k) for k in _INTERFACE_KEYS}
+        f = {k: _num(interface, "interface", k) for k in INTERFACE_KEYS}
         r = float(particle_radius)
         require(r > 0.0, "sim.particle.radius", "must be > 0", particle_radius)
         require(0.0 <= polydispersity < 0.5, "sim.particle.polydispersity", "must be in [0, 0.5)",
@@ -192,7 +192,7 @@ class SoilMaterial:
         for key in ("friction", "rolling_friction", "ground_friction", "wall_friction", "cohesion_scale",
                     "ground_cohesion_scale", "cohesion_gap_fraction"):
             require(p[key] >= 0.0, f"material.particle.{key}", "must be >= 0", p[key])
-        for key in _INTERFACE_KEYS:
+        for key in INTERFACE_KEYS:
             require(f[key] >= 0.0, f"material.interface.{key}", "must be >= 0", f[key])
         require(p["stiffness_scale"] > 0.0, "material.particle.stiffness_scale", "must be > 0", p["stiffness_scale"])
         require(p["rolling_friction"] <= 0.5, "material.particle.rolling_friction",
@@ -335,7 +335,7 @@ class SoilMaterial:
         """Hash of every parameter of the soil (for bed caches): the interface frictions are left out, as no part of
         a bed."""
         d = asdict(self)
-        for key in _INTERFACE_KEYS:
+        for key in INTERFACE_KEYS:
             del d[key]
         if d.get("contact_damping") == "explicit":
             del d["contact_damping"]  # the default keeps the pre-option hashes (and bed caches)

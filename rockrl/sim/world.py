@@ -1430,8 +1430,9 @@ class World:
         """Zero-copy torch views of the per-env state (shared memory with the Warp arrays)."""
         names = ("q", "q_speed", "q_speed_cmd", "cylinder_force_kN", "pitch_roll", "bucket_centre_base",
                  "rock_pos_base", "rock_pos", "rock_vel", "rock_omega", "rock_rot", "rock_mass", "rock_geometry",
-                 "bucket_xform", "bucket_lin_vel", "bucket_ang_vel", "bucket_wrench_mean", "health", "episode_flags", "reset_mask", "reset_geometry", "reset_density", "reset_rock_xy",
-                 "reset_rock_rot", "reset_q0", "reset_bed_index", "reset_contact_scale")
+                 "bucket_xform", "bucket_lin_vel", "bucket_ang_vel", "bucket_wrench_mean", "health", "episode_flags",
+                 "reset_mask", "reset_geometry", "reset_density", "reset_rock_xy", "reset_rock_rot", "reset_q0",
+                 "reset_bed_index", "reset_contact_scale")
         views = {k: wp.to_torch(getattr(self, k)) for k in names}
         views["grains_put_back"] = wp.to_torch(self.soil.out_of_bed_count)  # per env, since its last reset
         return views

@@ -309,7 +309,8 @@ class RockCaptureEnv(EnvBase):
         m = mask
         assign_rows_(self.goal, m, goal)
         for t in (self.prev_action, self.step_count, self.ep_return, self.ep_ever, self.ep_max_tilt,
-                  self.ep_max_rock_speed, self.ep_max_thrown_speed, self.ep_energy, self.ep_max_force_ratio, self.ep_max_bucket_speed_near_cabin):
+                  self.ep_max_rock_speed, self.ep_max_thrown_speed, self.ep_energy, self.ep_max_force_ratio,
+                  self.ep_max_bucket_speed_near_cabin):
             assign_rows_(t, m, 0)
         assign_rows_(self.ep_time_to_goal, m, float("nan"))
         assign_rows_(self.prev_bucket_pos, m, v["bucket_centre_base"])
