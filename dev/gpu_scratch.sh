@@ -9,7 +9,8 @@
 #   TRAIN_S=480 EVAL="wall_600s.pt last.pt" bash dev/gpu_scratch.sh  # a later call: resume, then evaluate
 # DETACH=1 starts the training in its own process session (setsid), which outlives the call while the machine stays
 # held: later calls back to back (TRAIN_S unset) wait for it up to WAIT_S s of their own, so a run longer than one
-# call needs no resume (no burn-in, no reset of every env). EVAL runs once the training has ended.
+# call needs no resume (no burn-in, no reset of every env). EVAL runs once the training has ended. An EVAL entry with a
+# slash is a checkpoint path of any run; EVAL_ACTIONS="mean sample" evaluates each checkpoint with each policy_action.
 #   PRE=tests DETACH=1 TRAIN_S=1290 bash dev/gpu_scratch.sh   # then: WAIT_S=570 bash dev/gpu_scratch.sh, ... EVAL=...
 set -u
 T0=$(date +%s); el() { echo $(( $(date +%s) - T0 )); }
@@ -50,11 +51,17 @@ fi
 cp $RUN.train.log $OUT/train.log 2> /dev/null
 for ck in ${EVAL:-}; do
   [ -f $RUN.pid ] && { echo "eval skipped: training still running" >> $OUT/times.txt; break; }
-  [ -f $RUN/checkpoints/$ck ] || { echo "no $ck" >> $OUT/times.txt; continue; }
-  timeout ${EVAL_TO:-120} python3 -m rockrl.evaluate checkpoint=$RUN/checkpoints/$ck ${EVAL_SCENARIO:-+scenario=training} \
-    episodes=${EVAL_EPISODES:-256} sim.num_envs=256 seed=${EVAL_SEED:-12345} baseline=${BASELINE:-false} device=cuda:0 \
-    hydra.run.dir=$RUN/eval_${ck%.pt} > $OUT/eval_${ck%.pt}.log 2>&1
-  echo "eval $ck rc $? at $(el) s: $(grep -iE 'success' $OUT/eval_${ck%.pt}.log | tail -3 | tr '\n' ' ')" >> $OUT/times.txt
+  case $ck in */*) path=$ck ;; *) path=$RUN/checkpoints/$ck ;; esac  # a path, or a checkpoint of this run
+  [ -f $path ] || { echo "no $ck" >> $OUT/times.txt; continue; }
+  name=$(basename $(dirname $(dirname $path)))_$(basename ${ck%.pt})
+  [ "$path" = "$RUN/checkpoints/$ck" ] && name=${ck%.pt}
+  for act in ${EVAL_ACTIONS:-mean}; do
+    tag=eval_$name; [ $act = mean ] || tag=${tag}_$act
+    timeout ${EVAL_TO:-120} python3 -m rockrl.evaluate checkpoint=$path ${EVAL_SCENARIO:-+scenario=training} \
+      episodes=${EVAL_EPISODES:-256} sim.num_envs=256 seed=${EVAL_SEED:-12345} baseline=${BASELINE:-false} \
+      policy_action=$act device=cuda:0 hydra.run.dir=$RUN/$tag > $OUT/$tag.log 2>&1
+    echo "$tag rc $? at $(el) s: $(grep -iE 'success' $OUT/$tag.log | tail -3 | tr '\n' ' ')" >> $OUT/times.txt
+  done
 done
 tar czf $OUT/run.tar.gz --exclude='*.tfevents*' -C $(dirname $RUN) $(basename $RUN) 2>/dev/null
 cat $OUT/times.txt
