@@ -22,7 +22,11 @@ instead, as in training: a diagnostic of the gap between the two, reported as co
   distance_z, energy, action_rate, tilt, goal, failure, shaping, energy_literal, energy_power) and
   return_paper_mean/std (the paper's five terms + goal, energy read as power, no shaping), return_paper_literal_*;
   simulator faults: fault_episodes {kind: episodes with a fault of that kind (rockrl.sim.world.FAULT_KINDS), any: of any
-  kind}, sim_fault_episodes (ended by a fatal fault), grains_put_back.
+  kind}, sim_fault_episodes (ended by a fatal fault), grains_put_back; the rock's offset from the goal at the last step
+  (rock_goal_dx/dz_mean/std, m, and rock_goal_offset_median: the median of max(|dx|, |dz|), which C_proximity
+  judges against delta_prox); and ``episode_records``, one row per episode (EPISODE_RECORD_KEYS, with its env and
+  its index in that env): every controller of a scenario plays the same episodes, so two controllers, or two
+  evaluations with the same seed, compare episode by episode.
 - ``eval_table.md``: the paper-style table (also printed).
 - ``episode_<scenario>.png``: the paper's three figures for one randomly sampled successful episode
   among the recorded envs (the first ``RECORD_ENVS``); if none succeeded, the highest-return one, titled so.
@@ -185,6 +189,17 @@ def run_episodes(env, policy: Callable, episodes: int, task: DictConfig, dt: flo
     return rows, trajectories
 
 
+# per-episode columns kept in eval.json's episode_records (the env's episode info, rockrl.task.env)
+EPISODE_RECORD_KEYS = ("env", "index", "success", "ever_success", "return", "time_to_goal", "rock_thrown",
+                       "max_rock_speed", "rock_goal_dx", "rock_goal_dz", "fault_flags")
+
+
+def episode_records(rows: list[dict]) -> list[dict]:
+    """The rows' EPISODE_RECORD_KEYS (those present), in the order the episodes ended; integers where they count."""
+    ints = {"env", "index", "fault_flags"}
+    return [{k: (int(r[k]) if k in ints else r[k]) for k in EPISODE_RECORD_KEYS if k in r} for r in rows]
+
+
 def summarise(rows: list[dict]) -> dict:
     """The paper's table entries plus diagnostics, from per-episode rows."""
     col = lambda k: np.array([r.get(k, math.nan) for r in rows], dtype=float)  # noqa: E731
@@ -202,7 +217,13 @@ def summarise(rows: list[dict]) -> dict:
     terms = {}
     for key in sorted({k for r in rows for k in r if k.startswith("term_") or k.startswith("return_paper")}):
         terms[f"{key}_mean"], terms[f"{key}_std"] = mean_std(col(key))
-    return {**terms, "episodes": n, "successes": k, "success_rate": k / n if n else math.nan, "success_ci95": [low, high],
+    offsets = {}
+    if any("rock_goal_dx" in r for r in rows):
+        dx, dz = col("rock_goal_dx"), col("rock_goal_dz")
+        offsets = {"rock_goal_dx_mean": mean_std(dx)[0], "rock_goal_dx_std": mean_std(dx)[1],
+                   "rock_goal_dz_mean": mean_std(dz)[0], "rock_goal_dz_std": mean_std(dz)[1],
+                   "rock_goal_offset_median": float(np.nanmedian(np.maximum(np.abs(dx), np.abs(dz))))}
+    return {**terms, **offsets, "episodes": n, "successes": k, "success_rate": k / n if n else math.nan, "success_ci95": [low, high],
             "reward_mean": rmean, "reward_std": rstd, "ever_success_rate": nanmean(col("ever_success") > 0.5),
             "time_to_goal_mean": tmean, "time_to_goal_std": tstd, "max_tilt_mean": nanmean(tilt),
             "max_tilt_max": nanmax(tilt),
@@ -310,6 +331,7 @@ def evaluate(scenarios: list[tuple[str, DictConfig]], run_dir: str | Path, make_
             rows, trajs = run_episodes(env, policy, int(cfg.episodes), cfg.task, dt, exploration=(
                 ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC))
             summary = summarise(rows)
+            summary["episode_records"] = episode_records(rows)
             if ctrl == "ppo":
                 summary["policy_action"] = str(cfg.policy_action)
             chosen = pick_episode(trajs, np.random.default_rng(int(cfg.seed)))

@@ -94,6 +94,11 @@ def test_truncation_when_rock_leaves_the_workspace(env):
     env.world.rock_pos.assign(pos)
     td = env.step(td.set("action", torch.zeros(2, 3)))
     assert td["next", "truncated"].squeeze(-1).tolist() == [True, True]
+    # the episode's rock_goal_dx/dz: the rock CoM minus the goal at its last step (what C_proximity judges)
+    nxt = td["next"]
+    ep, goal = nxt["episode"], nxt["raw", "goal"]
+    torch.testing.assert_close(torch.cat([ep["rock_goal_dx"], ep["rock_goal_dz"]], dim=-1), nxt["raw", "rock_pos"] - goal)
+    assert ep["rock_goal_dx"][1].item() + goal[1, 0].item() < -13.0  # env 1: the rock past the x bound
     td = env.reset()
     td = env.step(td.set("action", torch.zeros(2, 3)))
     assert td["next", "truncated"].squeeze(-1).tolist() == [False, False]

@@ -302,6 +302,11 @@ def test_evaluate_can_sample_the_policy_instead_of_its_mean(trained_run, conf_di
     assert mean["policy_action"] == "mean" and sample["policy_action"] == "sample"
     assert "| ppo (sampled) |" in sample_table and "| ppo |" in mean_table
     assert mean["reward_mean"] == mean2["reward_mean"]  # the mean policy is deterministic
+    # one record per episode, the same episodes (env, index) for both actions: they pair episode by episode
+    assert len(mean["episode_records"]) == 4 and mean["episode_records"] == mean2["episode_records"]
+    pairs = lambda s: sorted((r["env"], r["index"]) for r in s["episode_records"])  # noqa: E731
+    assert pairs(mean) == pairs(sample) and mean["episode_records"] != sample["episode_records"]
+    assert all(isinstance(r["return"], float) for r in mean["episode_records"])
     assert sample["reward_mean"] != mean["reward_mean"]  # sampled actions: other returns on the same episodes
     with pytest.raises(ConfigError, match="^policy_action: must be one of mean, sample"):
         validate(compose(["policy_action=noisy"], conf_dir))

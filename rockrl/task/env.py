@@ -53,6 +53,8 @@ term (distance_x, distance_z, energy, action_rate, tilt, goal, failure, shaping,
 reward uses. ``return_paper`` is the paper's five terms plus goal with the energy read as power (no failure, no
 shaping, no centre term), ``return_paper_literal`` the same with the literal reading (= ``return`` under task=paper).
 ``staggered`` = 1 for a first episode cut short by ``stagger_first_episodes`` (not a task outcome).
+``rock_goal_dx`` / ``rock_goal_dz`` (m): the rock CoM's offset from the goal at the episode's last step (base frame; x
+to the rear, z up), which C_proximity judges against delta_prox.
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ EPISODE_TERM_SUMS = TERM_NAMES + ("energy_literal", "energy_power")
 EPISODE_KEYS = ("success", "ever_success", "return", "length", "time_to_goal", "max_tilt", "rock_thrown",
                 "max_rock_speed", "energy", "sim_fault", "max_force_ratio", "max_bucket_speed_near_cabin",
                 *(f"term_{k}" for k in EPISODE_TERM_SUMS), "return_paper", "return_paper_literal", "staggered",
-                "fault_flags", "grains_put_back")
+                "fault_flags", "grains_put_back", "rock_goal_dx", "rock_goal_dz")
 RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket_pos": 2, "rock_pos": 2,
             "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1, "rock_thrown_speed": 1}
 
@@ -232,10 +234,11 @@ class RockCaptureEnv(EnvBase):
                        raw["goal"], raw["pitch"], raw["roll"]], dim=-1)
         return normalise_observation(x, self.obs_lo, self.obs_hi, self.relative_obs)
 
-    def _episode_td(self, success=None, done=None, fault=None) -> TensorDict:
+    def _episode_td(self, success=None, done=None, fault=None, rock_goal=None) -> TensorDict:
         N, dev = self.num_envs, self.device
         f = lambda x: x.to(torch.float32).reshape(N, 1).clone()  # noqa: E731  (a copy: counters reset later)
         zeros = torch.zeros(N, device=dev)
+        rock_goal = rock_goal if rock_goal is not None else torch.zeros(N, 2, device=dev)
         sums = {f"term_{k}": self.ep_terms[:, i:i + 1].clone() for i, k in enumerate(EPISODE_TERM_SUMS)}
         paper = [self.ep_terms[:, EPISODE_TERM_SUMS.index(k)] for k in PAPER_TERM_NAMES if k != "energy"]
         paper = sum(paper)
@@ -258,6 +261,8 @@ class RockCaptureEnv(EnvBase):
             "max_bucket_speed_near_cabin": f(self.ep_max_bucket_speed_near_cabin),
             "fault_flags": f(self.views["episode_flags"]),
             "grains_put_back": f(self.views["grains_put_back"]),
+            "rock_goal_dx": f(rock_goal[:, 0]),
+            "rock_goal_dz": f(rock_goal[:, 1]),
         }, batch_size=[N], device=dev)
 
     def set_goal_tolerance(self, delta_prox: float) -> None:
@@ -408,7 +413,7 @@ class RockCaptureEnv(EnvBase):
             "observation": self.policy_observation(raw),
             "raw": TensorDict(raw, batch_size=[N], device=dev),
             "reward_terms": TensorDict({k: t.reshape(N, 1) for k, t in terms.items()}, batch_size=[N], device=dev),
-            "episode": self._episode_td(success=c_goal & truncated, fault=fault),
+            "episode": self._episode_td(success=c_goal & truncated, fault=fault, rock_goal=raw["rock_pos"] - self.goal),
             "reward": reward.reshape(N, 1),
             "done": (truncated | terminated).reshape(N, 1),
             "terminated": terminated.reshape(N, 1),
