@@ -8,8 +8,11 @@ Any override of the training config (``+scenario=sand``, ``seed=...``) applies; 
 as JSON. The policy acts deterministically (the Gaussian's mean), as ``rockrl.evaluate`` runs it, for one episode
 per env from ``env.set_seed(seed)`` (seed 12345 unless given). Columns: success (C_goal at the last step), the first
 and last step with C_goal's proximity part and the number of such steps, the first step with the rock faster than
-task.rock_thrown_speed, the rock's final offset from the goal (x, z; m) and from the bucket centre (m), and the
-fraction of steps each command (boom, arm, bucket) is at +-1.
+task.rock_thrown_speed, the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the
+fraction of steps each command (boom, arm, bucket) is at +-1, and the std the policy would sample with (the
+Gaussian's scale, mean over the three cylinders; its learned std, whose mean the env runs) averaged over the steps
+before the rock first comes near the goal and over the steps it is near it: with ``ppo.std_mode=state`` the two
+differ where the policy learned to explore in one phase and not in the other.
 """
 
 from __future__ import annotations
@@ -38,10 +41,11 @@ def anatomy(cfg) -> list[dict]:
     td = env.reset()
     horizon, n = int(cfg.task.horizon), int(env.batch_size[0])
     prox, thrown = float(cfg.task.delta_prox), float(cfg.task.rock_thrown_speed)
-    near, fast, sat = [], [], []
+    near, fast, sat, std = [], [], [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(horizon):
             td = env.step(actor(td))
+            std.append(td["scale"].mean(-1).cpu())  # the Gaussian's scale (ProbabilisticActor writes loc and scale)
             raw = td["next", "raw"]
             near.append(((raw["rock_pos"] - raw["goal"]).abs() < prox).all(-1).cpu())
             fast.append((raw["rock_speed"].reshape(n) > thrown).cpu())
@@ -49,33 +53,43 @@ def anatomy(cfg) -> list[dict]:
             last = td["next"]
             td = env.step_mdp(td)
     near, fast, sat = torch.stack(near).numpy(), torch.stack(fast).numpy(), torch.stack(sat).float().numpy()
+    std = torch.stack(std).numpy()  # [steps, envs]
     raw, ep = last["raw"], last["episode"]
     offset = (raw["rock_pos"] - raw["goal"]).cpu().numpy()
     to_bucket = (raw["rock_pos"] - raw["bucket_pos"]).norm(dim=-1).cpu().numpy()
     first = lambda m: int(np.argmax(m)) + 1 if m.any() else None  # noqa: E731  (steps counted from 1)
+    mean_or_none = lambda x: round(float(x.mean()), 3) if x.size else None  # noqa: E731
     rows = []
     for i in range(n):
         steps = np.nonzero(near[:, i])[0]
+        before = std[:int(steps[0]), i] if len(steps) else std[:, i]
         rows.append({"env": i, "success": bool(ep["success"][i].item() > 0.5),
                      "first_near_goal": first(near[:, i]), "last_near_goal": int(steps[-1]) + 1 if len(steps) else None,
                      "steps_near_goal": int(len(steps)), "thrown_at": first(fast[:, i]),
                      "rock_offset_xz": [round(float(v), 3) for v in offset[i]],
                      "rock_to_bucket": round(float(to_bucket[i]), 3),
-                     "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)]})
+                     "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],
+                     "std_before_goal": mean_or_none(before), "std_near_goal": mean_or_none(std[steps, i])})
     env.close()
     return rows
 
 
 def format_rows(rows: list[dict]) -> str:
-    head = "env success near-goal(first..last, steps) thrown-at rock-goal(x,z) m rock-bucket m saturated(boom,arm,bucket)"
+    head = ("env success near-goal(first..last, steps) thrown-at rock-goal(x,z) m rock-bucket m saturated(boom,arm,bucket)"
+            " std(before goal, near it)")
     lines = [head]
     for r in rows:
         span = f"{r['first_near_goal']}..{r['last_near_goal']} ({r['steps_near_goal']})" if r["steps_near_goal"] else "-"
         lines.append(f"{r['env']:>3} {str(r['success']):>7} {span:>24} {str(r['thrown_at'] or '-'):>9} "
-                     f"{r['rock_offset_xz']!s:>16} {r['rock_to_bucket']:>13} {r['saturated']!s:>24}")
+                     f"{r['rock_offset_xz']!s:>16} {r['rock_to_bucket']:>13} {r['saturated']!s:>24} "
+                     f"{r['std_before_goal']!s:>6} {r['std_near_goal']!s:>6}")
     ok = sum(r["success"] for r in rows)
     lines.append(f"success {ok}/{len(rows)}; near the goal at some step {sum(r['steps_near_goal'] > 0 for r in rows)}; "
                  f"thrown {sum(r['thrown_at'] is not None for r in rows)}")
+    stds = [(r["std_before_goal"], r["std_near_goal"]) for r in rows if r["std_near_goal"] is not None]
+    if stds:
+        lines.append(f"policy std before the goal {np.mean([a for a, _ in stds if a is not None]):.3f}, near it "
+                     f"{np.mean([b for _, b in stds]):.3f} (mean over the {len(stds)} envs that came near it)")
     return "\n".join(lines)
 
 

@@ -11,8 +11,12 @@ from scripts_loader import load_script
 
 
 def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, capsys):
+    from rockrl.evaluate import SHIPPED_POLICY, load_policy
+    from rockrl.learn.ppo import action_std
+
     anatomy = load_script("episode_anatomy")
     out = tmp_path / "anatomy.json"
+    shipped_std = action_std(load_policy(SHIPPED_POLICY, 17, 3, "cpu"))  # exp of its learned log-std vector
     rows = anatomy.main(["sim=ci", "device=cpu", "sim.num_envs=2", "task.horizon=5", "task.delta_prox=50.0",
                          "task.curriculum.start_delta_prox=50.0",
                          f"out={out}"])
@@ -21,6 +25,8 @@ def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, caps
         assert r["success"] and (r["first_near_goal"], r["last_near_goal"], r["steps_near_goal"]) == (1, 5, 5)
         assert r["thrown_at"] is None and len(r["rock_offset_xz"]) == 2 and r["rock_to_bucket"] >= 0
         assert all(0.0 <= f <= 1.0 for f in r["saturated"])
+        # near the goal from step 1: no step before it; the shipped policy's learned std (global) on every step
+        assert r["std_before_goal"] is None and r["std_near_goal"] == pytest.approx(shipped_std, abs=1e-3)
     assert json.loads(out.read_text())["rows"] == rows
     assert "success 2/2" in capsys.readouterr().out
 
