@@ -264,7 +264,7 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
     assert (p.clip_grad, p.stagger_episodes, p.lr_schedule, p.desired_kl) == ("separate", True, "adaptive_kl", 0.01)
     assert (p.steps_per_env, p.num_minibatches, p.epochs, p.gamma, p.gae_lambda) == (24, 4, 5, 0.995, 0.95)
     assert (p.log_std_init, p.max_grad_norm, list(p.hidden_sizes)) == (0.0, 1.0, [128, 128])
-    assert (p.bounds_loss_coef, t.observation) == (1.0, "relative")
+    assert (p.bounds_loss_coef, t.observation, p.std_mode) == (1.0, "relative", "state")
     with initialize_config_dir(str(conf_dir), version_base="1.3"):  # the run records task=power as its choice
         choices = hydra_compose("config", overrides=["ppo=scratch"], return_hydra_config=True).hydra.runtime.choices
     assert (choices["ppo"], choices["task"]) == ("scratch", "power")
@@ -273,7 +273,7 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
         c = compose(overrides, conf_dir)
         assert (c.task.name, c.task.energy, c.task.shaping.enabled) == ("paper", "literal", False)
         assert (c.ppo.clip_grad, c.ppo.stagger_episodes, c.ppo.clip_value) == ("joint", False, False)
-        assert (c.ppo.bounds_loss_coef, c.task.observation) == (0.0, "paper")
+        assert (c.ppo.bounds_loss_coef, c.task.observation, c.ppo.std_mode) == (0.0, "paper", "global")
     assert compose([], conf_dir).ppo.lr_schedule == "constant"
 
 

@@ -5,6 +5,7 @@ machine:
   - 0.3
   - 0.2
   relief_pressure: 35000000.0
+  relief_override: 0.1
   cylinders:
     boom:
       retracted_length: 2.55
@@ -147,6 +148,9 @@ material:
     dilatancy_rad: 0.23
     swell_factor: 1.1
     repose_compaction_rate: 24.0
+  interface:
+    steel_friction: 0.45
+    rock_friction: 0.6
   particle:
     solid_fraction: 0.645
     coordination_number: 6.0
@@ -155,10 +159,12 @@ material:
     restitution: 0.3
     tangential_stiffness_ratio: 0.2857
     cohesion_scale: 1.2
+    stiffness_scale: 1.0
     cohesion_gap_fraction: 0.05
     ground_friction: 0.8
     ground_cohesion_scale: 1.0
     wall_friction: 0.3
+    crush_overlap_fraction: 0.3
 rocks:
   names:
   - rock_I
@@ -192,6 +198,7 @@ randomization:
   rock_y: 0.0
   drop_height: 0.5
   geometry: uniform
+  random_yaw: false
   contact:
     enabled: false
     soil_friction:
@@ -216,6 +223,7 @@ task:
   w5: 1.0
   goal_reward: 5.0
   delta_prox: 0.2
+  train_delta_prox: null
   delta_tilt: 0.1
   x_truncate: -13.0
   y_truncate: 1.0
@@ -225,6 +233,8 @@ task:
   - 0.3
   - 0.2
   failure_penalty: 0.0
+  goal_centre_reward: 0.0
+  observation: relative
   cabin_radius: 4.0
   curriculum:
     enabled: false
@@ -240,6 +250,7 @@ sim:
   device: cuda:0
   num_envs: 4096
   control_hz: 60.0
+  gravity: 9.81
   substeps: auto
   dt_fraction: 0.1
   contact_damping: explicit
@@ -256,17 +267,26 @@ sim:
     skin: 0.5
     max_neighbors: 24
     max_speed: 6.0
-    rebuild: local
     check_interval: 1
     reset_share: 0.25
+    grid_height: null
   blocks_per_sm: 0
   sleep:
     enabled: true
     speed: 0.01
     after: 28
-    compact: true
   contact:
+    rock_steel_friction: 0.5
+    rock_ground_friction: 0.6
+    rock_restitution: 0.2
+    rock_rolling_friction: 0.0
+    rock_soil_restitution: 0.15
+    rock_stiffness: 0.0
+    floor_stiffness: 200000000.0
+    rock_max_speed: 30.0
+    rock_bucket_margin: 0.0
     rock_substeps: 1
+  cuda_graph: true
   bed_bank:
     size: 4
     settle_time: 2.0
@@ -294,6 +314,8 @@ ppo:
   normalize_advantage: true
   reward_scale: 0.1
   log_std_init: 0.0
+  min_std: 0.0001
+  std_mode: state
   ortho_init: true
   frame_stack: 1
   policy: mlp
@@ -307,6 +329,7 @@ ppo:
   clip_value: false
   stagger_episodes: true
   resume_burn_in: true
+  bounds_loss_coef: 1.0
   demo_init:
     enabled: false
     num_envs: 256
@@ -326,6 +349,13 @@ logger:
   name: default
   csv: true
   tensorboard: true
+  trackers: []
+  wandb:
+    project: rockrl
+    entity: null
+    offline: false
+  mlflow:
+    tracking_uri: null
   log_interval: 1
   checkpoint_interval: 10
   checkpoint_wall_s:
@@ -336,7 +366,7 @@ logger:
   episode_window: 100
   progress_bar: false
   plots: false
-  validate_interval: 20
+  validate_interval: 40
   validate_envs: 256
   validate_episodes: 256
   validate_seed: 1000000
@@ -360,16 +390,24 @@ realism:
     pump_efficiency: 0.85
 seed: 0
 device: cuda:0
-resume: /work/main/outputs/scratch_seed0
+resume: null
 overwrite: false
 init_from: null
 checkpoint: null
 episodes: 200
 baseline: false
+policy_action: mean
 video: false
 env_factory: rockrl.task.env:make_env
 baseline_policy: rockrl.task.scripted:EarlyCurlCapturePolicy
 teacher_policy: rockrl.task.scripted:MemorylessCapturePolicy
+by_device:
+  cuda:
+    num_envs: 4096
+    episodes: 200
+  cpu:
+    num_envs: 4
+    episodes: 4
 distributed:
   enabled: false
   nproc: null
