@@ -21,3 +21,43 @@ def test_device_call_refuses_an_unknown_plan_before_installing(tmp_path):
                        env={"OUT": str(tmp_path), "PATH": "/usr/bin:/bin"})
     assert r.returncode == 2 and "unknown plan 'fine-tune'" in r.stdout, (r.returncode, r.stdout, r.stderr)
     assert not (tmp_path / "install.log").exists()  # nothing installed
+
+
+def _sweep(tmp_path, runs: str, gpus: int, **env):
+    """dev/gpu_sweep.sh with a stand-in nvidia-smi listing ``gpus`` GPUs and a stand-in per-run script that records
+    what it was given."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    smi = bin_dir / "nvidia-smi"
+    smi.write_text("#!/bin/sh\n" + "".join(f"echo 'GPU {i}: NVIDIA H100 (UUID: GPU-{i})'\n" for i in range(gpus)))
+    smi.chmod(0o755)
+    stub = tmp_path / "stub.sh"
+    stub.write_text('echo "gpu=$CUDA_VISIBLE_DEVICES seed=$SEED run=$RUN pre=$PRE extra=$TRAIN_EXTRA train_s=$TRAIN_S"'
+                    ' > $OUT/times.txt\n')
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    script = next(p for p in SCRIPTS if p.name == "gpu_sweep.sh")
+    return subprocess.run(["bash", str(script)], capture_output=True, text=True, cwd=tmp_path,
+                          env={"OUT": str(out), "PATH": f"{bin_dir}:/usr/bin:/bin", "RUNS": runs,
+                               "SCRATCH": str(stub), **env}), out
+
+
+def test_gpu_sweep_gives_each_run_its_own_gpu_seed_outputs_and_overrides(tmp_path):
+    runs = "# seeds, then an ablation\ns0 0\n\ns1 1\nno_bounds 0 ppo.bounds_loss_coef=0 task.shaping.enabled=false\n"
+    r, out = _sweep(tmp_path, runs, gpus=4, PRE="tests", TRAIN_S="690")
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = {name: (out / name / "times.txt").read_text().strip() for name in ("s0", "s1", "no_bounds")}
+    assert got["s0"] == "gpu=0 seed=0 run=/tmp/runs/s0 pre=tests extra= train_s=690"
+    assert got["s1"] == "gpu=1 seed=1 run=/tmp/runs/s1 pre= extra= train_s=690"  # the GPU tests run once
+    assert got["no_bounds"] == ("gpu=2 seed=0 run=/tmp/runs/no_bounds pre= "
+                                "extra=ppo.bounds_loss_coef=0 task.shaping.enabled=false train_s=690")
+    assert "== no_bounds" in r.stdout and got["s1"] in r.stdout
+
+
+@pytest.mark.parametrize("runs,gpus,message", [
+    ("a 0\nb 1\nc 2", 2, "3 runs for 2 GPUs"), ("", 8, "RUNS is empty"), ("a x", 8, "run 'a' needs a seed"),
+    ("a 0\na 1", 8, "run name 'a' given twice"), ("a/b 0", 8, "bad run name 'a/b'")])
+def test_gpu_sweep_refuses_a_bad_plan_before_starting_anything(tmp_path, runs, gpus, message):
+    r, out = _sweep(tmp_path, runs, gpus=gpus)
+    assert r.returncode == 2 and message in r.stdout, (r.returncode, r.stdout, r.stderr)
+    assert not any(out.iterdir())  # no run started
