@@ -15,6 +15,10 @@ writes into that run dir: the saved config is reused, single-key overrides on th
 applied on top (e.g. a larger ppo.total_steps), group overrides must match the saved choices; the device
 and the distributed block are run-time choices (taken from the command line, not the saved run).
 
+``wall_s`` (metrics.csv, checkpoints) is the training's wall clock from the first iteration on, summed over resumes;
+the start-up before it (imports, env and bed bank, Warp kernels, networks, collector) is printed at the start and
+kept per process in each checkpoint's ``startup_s`` list.
+
 Multi-GPU (rockrl.learn.distributed): ``torchrun --nproc_per_node=K -m rockrl.train ...`` or
 ``python -m rockrl.train distributed=true [distributed.nproc=K]``; one World per GPU, gradients averaged.
 """
@@ -36,6 +40,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+import rockrl
 from rockrl.learn import demos
 from rockrl.learn import distributed as D
 from rockrl.learn import ppo as P
@@ -50,6 +55,10 @@ from rockrl.task.reward import CurriculumSchedule
 from rockrl.util.stats import EpisodeWindow
 from rockrl.util.tracking import Trackers
 from rockrl.sim.world import FAULT_KINDS, fault_kind_counts
+
+# s from the rockrl package's import to the end of this module's (torch, TorchRL, Warp): part of the start-up of the
+# process's first run only (popped by it)
+_IMPORT_S = [time.perf_counter() - rockrl.IMPORTED_AT]
 
 # simulator faults (rockrl.sim.world.FAULT_KINDS): per iteration, the episodes that ended in it with a fault of each
 # kind (fault_episodes: of any kind), read from the episode record (its fault_flags, OR-ed on the device)
@@ -506,6 +515,7 @@ class TrainingRun:
     seq_len: int | None = None
     wall0: float = 0.0  # wall clock of the run before this process: the resumed run's, or the warm start's
     start: float = 0.0  # perf_counter() at the start of this process's loop
+    startup_s: list = field(default_factory=list)  # s before the first iteration, per process of the run (resumes)
     t_iter: float = 0.0  # perf_counter() at the end of the last iteration
     burn_in_batches: int = 0  # batches a resumed run still collects without an update (ppo.resume_burn_in)
     burn_in_faults: list = field(default_factory=list)  # their episodes' fault flags, for the next row
@@ -521,7 +531,8 @@ class TrainingRun:
         return {"optimizer": self.optimizer.state_dict(), "frames": self.frames, "iteration": self.iteration,
                 "rng": rng_state(), "episode_window": self.window.state_dict(), "config": to_container(self.cfg),
                 "choices": self.choices, "world_size": self.dist.world_size, **extra, "obs_dim": self.obs_dim,
-                "action_dim": self.action_dim, "wall_s": self.wall_s(), "trackers": self.log.trackers.state_dict()}
+                "action_dim": self.action_dim, "wall_s": self.wall_s(), "startup_s": list(self.startup_s),
+                "trackers": self.log.trackers.state_dict()}
 
     def iterate(self, data) -> dict:
         """One iteration on the collected batch ``data``: counters, curriculum, the batch's episodes into the window,
@@ -602,6 +613,7 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
     staggered, curriculum), the networks (init_from weights, or the demonstration warm start; broadcast from rank 0),
     loss and optimizer (a resumed run's weights and optimizer state), validation (rank 0), RunLog, the start line,
     the collector, the progress bar, and after a warm start its checkpoint."""
+    t_setup = time.perf_counter()
     cfg, run_dir, ckpt, init = open_run(cfg, run_dir, dist, overrides)
     make_env = make_env or load_callable(cfg.env_factory, "env_factory")
     main = dist.is_main
@@ -656,6 +668,13 @@ def setup_run(cfg: DictConfig, run_dir: str | Path, dist: D.DistContext, make_en
         say(f"resumed: {run.burn_in_batches} batches of burn-in with the restored policy before the first update "
             f"(ppo.resume_burn_in; they are not trained on)")
     run.start = time.perf_counter()
+    # the start-up this process spent before its first iteration (imports, env and bed bank, Warp kernels, networks,
+    # collector; a warm start's demonstrations are in wall_s instead): wall_s does not count it
+    startup = run.start - t_setup + (_IMPORT_S.pop() if _IMPORT_S else 0.0)
+    run.startup_s = [*((ckpt or {}).get("startup_s") or []), startup]
+    if main:
+        say(f"start-up {startup:.1f} s before the first iteration (imports, env, networks, collector); wall_s counts "
+            f"from here")
     run.wall0 = float(ckpt.get("wall_s", 0.0)) if ckpt is not None else (demo_stats or {}).get("total_s", 0.0)
     if demo_stats is not None:
         run.checkpoints.save_warm_start()

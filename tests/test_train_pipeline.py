@@ -252,6 +252,9 @@ def test_resume_continues_from_the_checkpoint(trained_run, conf_dir, tmp_path):
     after = load_checkpoint(run)
     assert (before["iteration"], before["frames"]) == (3, 120)
     assert (after["iteration"], after["frames"]) == (5, 200)
+    # each process's start-up before its first iteration (not in wall_s), kept across the resume
+    assert len(before["startup_s"]) == 1 and len(after["startup_s"]) == 2
+    assert after["startup_s"][0] == before["startup_s"][0] and all(0.0 < t < 600.0 for t in after["startup_s"])
     assert after["config"]["ppo"]["total_steps"] == 200 and after["config"]["scenario"]["name"] == "sand"
     assert after["choices"]["material"] == "sand"  # the run's own group choices survive a resume
     assert not torch.equal(after["policy"]["module.0.module.0.0.weight"], before["policy"]["module.0.module.0.0.weight"])
