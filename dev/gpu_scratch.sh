@@ -47,6 +47,7 @@ if [ -f $RUN.pid ]; then  # a detached training, of this call or an earlier one
   if kill -0 $pid 2> /dev/null; then echo "train still running at $(el) s" >> $OUT/times.txt
   else rm -f $RUN.pid; echo "train ended at $(el) s" >> $OUT/times.txt; fi
 fi
+grep "^start-up" $RUN.train.log 2> /dev/null >> $OUT/times.txt  # each process's start-up (not in wall_s)
 [ -f $RUN/metrics.csv ] && tail -2 $RUN/metrics.csv | cut -c1-400 >> $OUT/times.txt
 cp $RUN.train.log $OUT/train.log 2> /dev/null
 for ck in ${EVAL:-}; do
