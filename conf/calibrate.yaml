@@ -39,10 +39,16 @@ fitting:               # fit=true: CMA-ES (the `cma` package) over the particle 
     friction: [0.05, 1.5]
     cohesion_scale: [0.05, 10.0]
     rolling_friction: [0.005, 0.5]
+    stiffness_scale: [0.2, 20.0]
+  # true: then particle.stiffness_scale (k_n) to the table's Young's modulus with the oedometer, candidates in sequence
+  # (k_n sets dt, global to a SoilDEM); each candidate's DEM substeps per control step are reported (~sqrt(scale))
+  stiffness: false
+  stiffness_evals: 4   # oedometer runs at most (a secant on log E against log scale)
   tolerance:           # the fit is done when the best candidate's means are within these
     friction_angle_rad: 0.03
     cohesion_fraction: 0.15
     cohesion_pa_below_1kpa: 150.0   # absolute tolerance where the table's c < 1 kPa
+    youngs_fraction: 0.25           # fitting.stiffness: E within +-25 % of the table
 
 sizes:
   small:

@@ -19,6 +19,14 @@ of ((measured - table) / tolerance)^2 over the matched quantities (``fitting.mat
 the mean over the specimen seeds (one Mohr-Coulomb fit per seed); the report gives the 95 % interval of that
 mean and says whether it is inside the tolerance (else the seeds do not resolve the table: run more). The fit stops at the first generation whose best candidate is within the
 tolerances, or after ``fitting.max_generations``; the result is the best candidate of the whole history.
+
+Stiffness (``fitting.stiffness: true``): then ``particle.stiffness_scale`` s (the multiplier on the mapped k_n) is
+fitted to the table's Young's modulus with the oedometer (rockrl.calibrate.oedometer), at the shear fit's values.
+k_n sets the time step, which is global to a SoilDEM, so these candidates run one after another, not batched: a
+secant on log E against log s (:func:`fit_stiffness`; the first step assumes E ~ s^0.5, between the x1.31 and x1.60
+that twice k_n gave dirt and sand, CALIBRATION.md). The report gives each candidate's dt and DEM substeps per 60 Hz
+control step, which grow as sqrt(s) and divide the env-steps/s by about as much. The shear fit ran at the start
+stiffness: the fitted preset's own check (``python -m rockrl.calibrate material=<fitted>``) confirms both together.
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from rockrl.calibrate import mohr_coulomb, prepare_specimen, shear_box, shear_levels
+from rockrl.calibrate import material_variant, mohr_coulomb, oedometer, prepare_specimen, shear_box, shear_levels
 from rockrl.sim.materials import SoilMaterial
 from rockrl.util.console import say
 from rockrl.util.errors import require
@@ -201,6 +209,43 @@ def fit_particles(cfg: DictConfig, material: SoilMaterial, device: str) -> dict:
     }
 
 
+def fit_stiffness(material: SoilMaterial, measure, start: float, bounds, tolerance_fraction: float, max_evals: int,
+                  control_hz: float = 60.0, first_slope: float = 0.5) -> dict:
+    """Fit ``particle.stiffness_scale`` s so that ``measure(s)`` (Young's modulus, Pa) meets the table's E within
+    +- ``tolerance_fraction``: from ``start``, steps s <- s (E_table / E)^(1 / b) with b the log-log slope of the last
+    two candidates (``first_slope`` for the first step; clipped to [0.05, 2] against noise), s kept within
+    ``bounds``, at most ``max_evals`` measurements. Returns the candidates (s, E, misfit, dt, substeps per control
+    step), the best one (smallest |log(E / E_table)|) and whether it is within the tolerance."""
+    lo, hi = (float(b) for b in bounds)
+    require(0.0 < lo <= float(start) <= hi, "fitting.bounds.stiffness_scale",
+            f"must hold the start value {start} and be > 0", list(bounds))
+    require(int(max_evals) >= 1, "fitting.stiffness_evals", "must be >= 1", max_evals)
+    target = float(material.youngs_modulus)
+    require(target > 0.0, "material.macro.youngs_modulus_pa", "must be > 0 to fit the stiffness", target)
+    evals, s = [], float(start)
+    for _ in range(int(max_evals)):
+        E = float(measure(s))
+        m = material_variant(material, stiffness_scale=s)
+        evals.append({"stiffness_scale": s, "youngs_modulus_pa": E, "misfit": (E / target - 1.0) / tolerance_fraction,
+                      "dt_s": m.stable_dt, "substeps_per_control_step": math.ceil(1.0 / control_hz / m.stable_dt)})
+        if abs(E / target - 1.0) <= tolerance_fraction:
+            break
+        slope = first_slope
+        if len(evals) >= 2:
+            a, b = evals[-2], evals[-1]
+            slope = math.log(b["youngs_modulus_pa"] / a["youngs_modulus_pa"]) / math.log(
+                b["stiffness_scale"] / a["stiffness_scale"])
+            slope = min(max(slope, 0.05), 2.0)
+        s_next = min(max(s * (target / E) ** (1.0 / slope), lo), hi)
+        if s_next == s:  # at a bound, and the table lies beyond it
+            break
+        s = s_next
+    best = min(evals, key=lambda c: abs(math.log(c["youngs_modulus_pa"] / target)))
+    return {"target_pa": target, "tolerance_fraction": float(tolerance_fraction), "candidates": evals, "fitted": best,
+            "within_tolerance": abs(best["youngs_modulus_pa"] / target - 1.0) <= tolerance_fraction,
+            "substeps_ratio": best["substeps_per_control_step"] / evals[0]["substeps_per_control_step"]}
+
+
 def fitted_preset(material_cfg, fitted_values: dict) -> dict:
     """The material file's content with the fitted particle values (plain dict, ready for YAML)."""
     out = OmegaConf.to_container(material_cfg, resolve=True)
@@ -236,18 +281,51 @@ def fit_report(res: dict) -> str:
         rows.append(f"* generation {g['generation']} ({g['wall_s']:.0f} s): " + "; ".join(
             ", ".join(f"{p} {v:.4f}" for p, v in c["values"].items())
             + f" -> phi {c['friction_angle_rad']:.3f}, c {c['cohesion_pa']:.0f}" for c in g["candidates"]))
+    if "stiffness_fit" in res:
+        sf = res["stiffness_fit"]
+        rows += ["", f"stiffness (oedometer, in sequence; {sf.get('wall_s', 0.0):.0f} s): table E "
+                 f"{sf['target_pa']:.3g} Pa +- {100 * sf['tolerance_fraction']:.0f} %; within tolerance: "
+                 f"{'yes' if sf['within_tolerance'] else 'NO'}; the fitted scale costs x{sf['substeps_ratio']:.2f} "
+                 "substeps per control step (about as much env-steps/s)", "",
+                 "| stiffness_scale | E (Pa) | dt (s) | substeps per control step |", "|---|---|---|---|"]
+        rows += [f"| {c['stiffness_scale']:.3f} | {c['youngs_modulus_pa']:.3g} | {c['dt_s']:.3g} | "
+                 f"{c['substeps_per_control_step']} |" for c in sf["candidates"]]
     return "\n".join(rows)
 
 
 def run_fit(cfg: DictConfig, material: SoilMaterial, device: str, run_dir: Path) -> dict:
     """fit=true body: fit, then write calibration.json / .md and ``<name>.yaml`` (the fitted preset)."""
     res = fit_particles(cfg, material, device)
+    values = res["fitted"]["values"]
+    require(isinstance(cfg.fitting.stiffness, bool), "fitting.stiffness", "must be true or false", cfg.fitting.stiffness)
+    if cfg.fitting.stiffness:  # then k_n, in sequence (module docstring)
+        fc, t0 = cfg.fitting, time.perf_counter()
+        sheared = material_variant(material, **values)
+        stiff_cfg = cfg.sizes[str(cfg.size)].stiffness
+
+        def measure(scale: float) -> float:
+            m = material_variant(sheared, stiffness_scale=scale)
+            out = oedometer(m, cfg.sim, stiff_cfg, device, int(cfg.seed))
+            say(f"fit {material.name} stiffness_scale {scale:.3f}: E {out['youngs_modulus_pa']:.3g} Pa (table "
+                f"{material.youngs_modulus:.3g}), {math.ceil(1.0 / float(cfg.sim.control_hz) / m.stable_dt)} substeps")
+            return out["youngs_modulus_pa"]
+
+        res["stiffness_fit"] = fit_stiffness(sheared, measure, material.stiffness_scale, fc.bounds.stiffness_scale,
+                                             float(fc.tolerance.youngs_fraction), int(fc.stiffness_evals),
+                                             float(cfg.sim.control_hz))
+        res["stiffness_fit"]["wall_s"] = time.perf_counter() - t0
+        values = {**values, "stiffness_scale": res["stiffness_fit"]["fitted"]["stiffness_scale"]}
+        res["fitted"] = {**res["fitted"], "values": values}  # a copy: the history keeps the candidate as measured
     res["command"] = " ".join(["python -m rockrl.calibrate"] + list(cfg.get("_overrides", [])))
     preset = run_dir / f"{material.name}.yaml"
     header = (f"# fitted by: {res['command']}\n# measured (mean of {res['seeds']} seeds): phi "
               f"{res['fitted']['friction_angle_rad']:.3f} rad, c {res['fitted']['cohesion_pa']:.0f} Pa; within "
               f"tolerance: {'yes' if res['within_tolerance'] else 'NO'} (calibration.md beside this file)\n")
-    preset.write_text(header + OmegaConf.to_yaml(OmegaConf.create(fitted_preset(cfg.material, res["fitted"]["values"]))))
+    if "stiffness_fit" in res:
+        sf = res["stiffness_fit"]["fitted"]
+        header += (f"# stiffness: E {sf['youngs_modulus_pa']:.3g} Pa at stiffness_scale {sf['stiffness_scale']:.3f}, "
+                   f"{sf['substeps_per_control_step']} DEM substeps per control step\n")
+    preset.write_text(header + OmegaConf.to_yaml(OmegaConf.create(fitted_preset(cfg.material, values))))
     res["fitted_preset"] = str(preset)
     write_json(run_dir / "calibration.json", res, indent=1)
     txt = fit_report(res)

@@ -87,3 +87,70 @@ def test_fit_brings_cohesion_scale_back(tmp_path):
     md = (tmp_path / "calibration.md").read_text()
     assert "generation 0" in md and "fitted" in md
     assert math.isnan(fitted["ci95_cohesion_pa"])  # one specimen seed (kept small for CI): no interval of the mean
+
+
+# --- stiffness: particle.stiffness_scale to the table's E, in sequence -----------------------------------------
+
+
+def _power_law(e1: float, exponent: float, calls: list):
+    def measure(scale):  # a packing whose modulus grows as scale^exponent (dirt's oedometer: ~0.4)
+        calls.append(scale)
+        return e1 * scale ** exponent
+
+    return measure
+
+
+def test_stiffness_fit_finds_the_scale_of_the_tables_modulus():
+    m = material("dirt")  # table E 1.0 MPa; this packing: 0.43 MPa at k_n x1, E ~ s^0.4 -> s = 8.2 meets it
+    calls = []
+    res = F.fit_stiffness(m, _power_law(0.43e6, 0.4, calls), 1.0, [0.2, 20.0], 0.25, 4)
+    assert res["within_tolerance"] and calls[0] == 1.0 and len(calls) <= 4
+    fitted = res["fitted"]
+    assert abs(fitted["youngs_modulus_pa"] / 1.0e6 - 1.0) <= 0.25 and fitted["stiffness_scale"] > 3.0
+    # the cost: dt ~ 1/sqrt(k_n), so the substeps per 60 Hz control step grow as ~sqrt(scale)
+    first = res["candidates"][0]
+    assert first["substeps_per_control_step"] == math.ceil(1.0 / 60.0 / m.stable_dt)
+    assert fitted["dt_s"] == pytest.approx(first["dt_s"] / math.sqrt(fitted["stiffness_scale"]), rel=1e-6)
+    assert res["substeps_ratio"] == pytest.approx(math.sqrt(fitted["stiffness_scale"]), rel=0.1)
+
+
+def test_stiffness_fit_stops_at_its_bound_and_says_the_table_is_out_of_reach():
+    calls = []
+    res = F.fit_stiffness(material("dirt"), _power_law(0.43e6, 0.4, calls), 1.0, [0.5, 2.0], 0.25, 6)
+    assert calls == [1.0, 2.0] and not res["within_tolerance"]  # no third run at the same bound
+    assert res["fitted"]["stiffness_scale"] == 2.0
+    with pytest.raises(ConfigError, match="^fitting.bounds.stiffness_scale"):
+        F.fit_stiffness(material("dirt"), _power_law(1e6, 0.4, []), 1.0, [1.5, 3.0], 0.25, 4)  # start outside
+
+
+def test_fit_with_stiffness_writes_the_fitted_scale_and_its_cost(tmp_path, monkeypatch):
+    """run_fit with fitting.stiffness: the shear fit's values, then the stiffness scale, in the preset and the report;
+    the shear history keeps its candidates as measured. The shear fit and the oedometer are stand-ins here (the
+    real ones are tested above and in test_calibration.py)."""
+    cand = {"values": {"cohesion_scale": 1.3}, "friction_angle_rad": 0.70, "cohesion_pa": 2100.0,
+            "friction_angle_std_rad": 0.0, "cohesion_std_pa": 0.0, "ci95_friction_angle_rad": 0.01,
+            "ci95_cohesion_pa": 100.0}
+    shear = {"resolved": True, "material": "dirt", "size": "small", "device": "cpu", "fit": True,
+             "params": ["cohesion_scale"], "match": ["cohesion_pa"], "start": cand, "fitted": cand,
+             "within_tolerance": True, "targets": {"friction_angle_rad": 0.70, "cohesion_pa": 2100.0},
+             "tolerance": {"friction_angle_rad": 0.03, "cohesion_pa": 315.0}, "seeds": 1,
+             "normal_stresses_pa": [2000.0], "envs_per_generation": 1, "particles_per_env": 1, "shear": {},
+             "generations": [{"generation": 0, "wall_s": 1.0, "healthy": True, "candidates": [cand]}], "wall_s": 1.0}
+    monkeypatch.setattr(F, "fit_particles", lambda cfg, material, device: shear)
+    seen = []
+
+    def oedometer(m, sim, cfg, device, seed):  # E ~ k_n^0.5 from 0.5 MPa at the preset's own k_n
+        seen.append((m.stiffness_scale, m.cohesion_scale))
+        return {"youngs_modulus_pa": 0.5e6 * m.stiffness_scale ** 0.5}
+
+    monkeypatch.setattr(F, "oedometer", oedometer)
+    cfg = compose(["material=dirt", "size=small", "fit=true", "fitting.stiffness=true"], config_name="calibrate",
+                  check=False)
+    res = F.run_fit(cfg, C.load_material(cfg), "cpu", tmp_path)
+    assert seen[0] == (1.0, pytest.approx(1.3)) and len(seen) == 2  # at the shear fit's cohesion scale; x4 = 1 MPa
+    assert res["stiffness_fit"]["within_tolerance"] and res["fitted"]["values"]["stiffness_scale"] == pytest.approx(4.0)
+    assert "stiffness_scale" not in res["generations"][0]["candidates"][0]["values"]
+    preset = OmegaConf.load(tmp_path / "dirt.yaml")
+    assert preset.particle.stiffness_scale == pytest.approx(4.0) and preset.particle.cohesion_scale == 1.3
+    md = (tmp_path / "calibration.md").read_text()
+    assert "| stiffness_scale | E (Pa) | dt (s) | substeps per control step |" in md and "x2.0" in md
