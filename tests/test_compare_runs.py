@@ -47,3 +47,29 @@ def test_bad_arguments_one_line(args, message, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
+
+
+def test_validation_stability_judges_the_readings_after_the_first_high_one():
+    from rockrl.util.stats import validation_stability
+
+    s = validation_stability([60, 120, 180, 240], [0.3, 0.86, 0.82, 0.9])
+    assert (s["best"], s["best_wall_s"], s["first_high_wall_s"]) == (0.9, 240.0, 120.0)
+    assert (s["lowest_after_high"], s["stable"]) == (0.82, True)
+    assert validation_stability([60, 120, 180], [0.86, 0.79, 0.95])["stable"] is False  # one dip below 0.80
+    assert validation_stability([60, 120], [0.5, 0.84])["stable"] is None  # never reached 0.85
+    assert validation_stability([60, 120], [0.5, 0.9])["stable"] is None  # nothing after it to judge
+
+
+def test_compare_runs_prints_each_runs_validation_line(tmp_path, capsys):
+    path = tmp_path / "m.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "frames", "wall_s", "success_rate", "val_success"])
+        for i, val in enumerate(["", "0.5", "", "0.9", "0.78", ""]):
+            w.writerow([i + 1, (i + 1) * 1000, (i + 1) * 60.0, 0.5, val])
+    assert compare_runs.main([f"run={path}", f"none={write_metrics(tmp_path / 'n.csv', [0.1] * 4, 99)}",
+                              f"out={tmp_path / 'c.png'}"]) == 0
+    out = capsys.readouterr().out
+    assert ("run: 3 validations, best 0.900 at 4.0 min; >= 0.85 first at 4.0 min, lowest after it 0.780: NOT stable"
+            in out)
+    assert "none: 1 validations, best 0.080" in out  # only row 0 has a validation (every 99th)

@@ -82,3 +82,26 @@ class EpisodeWindow:
         self.size = int(state["size"])
         self.total = int(state["total"])
         self.records = {k: deque(v, maxlen=self.size) for k, v in state["records"].items()}
+
+
+def validation_stability(wall_s: Iterable[float], success: Iterable[float], high: float = 0.85,
+                         low: float = 0.80) -> dict:
+    """A run's validations (wall clock in s, success in [0, 1], in order): the best, the first reading >= ``high`` and
+    the lowest after it; ``stable`` is whether, once a validation read >= ``high``, none later read below ``low``
+    (None where none reached ``high``, or none came after the first that did: nothing to judge)."""
+    t = np.asarray(list(wall_s), dtype=float)
+    v = np.asarray(list(success), dtype=float)
+    if t.shape != v.shape:
+        raise ValueError(f"validation_stability: {t.size} times for {v.size} readings")
+    out = {"validations": int(v.size), "best": float(v.max()) if v.size else math.nan,
+           "best_wall_s": float(t[np.argmax(v)]) if v.size else math.nan, "first_high_wall_s": None,
+           "lowest_after_high": None, "stable": None}
+    reached = np.nonzero(v >= high)[0]
+    if reached.size:
+        k = int(reached[0])
+        after = v[k + 1:]
+        out["first_high_wall_s"] = float(t[k])
+        out["lowest_after_high"] = float(after.min()) if after.size else None
+        out["stable"] = bool((after >= low).all()) if after.size else None
+    return out
+
