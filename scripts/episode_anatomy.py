@@ -10,8 +10,8 @@ per env from ``env.set_seed(seed)`` (seed 12345 unless given). Columns: success 
 and last step with C_goal's proximity part and the number of such steps, the first step with the rock faster than
 task.rock_thrown_speed, the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the
 fraction of steps each command (boom, arm, bucket) is at +-1, and the std the policy would sample with (the
-Gaussian's scale, mean over the three cylinders; its learned std, whose mean the env runs) averaged over the steps
-before the rock first comes near the goal and over the steps it is near it: with ``ppo.std_mode=state`` the two
+Gaussian's scale, mean over the three cylinders, and per cylinder; its learned std, whose mean the env runs)
+averaged over the steps before the rock first comes near the goal and over the steps it is near it: with ``ppo.std_mode=state`` the two
 differ where the policy learned to explore in one phase and not in the other.
 """
 
@@ -45,7 +45,7 @@ def anatomy(cfg) -> list[dict]:
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(horizon):
             td = env.step(actor(td))
-            std.append(td["scale"].mean(-1).cpu())  # the Gaussian's scale (ProbabilisticActor writes loc and scale)
+            std.append(td["scale"].cpu())  # the Gaussian's scale per cylinder (ProbabilisticActor writes loc, scale)
             raw = td["next", "raw"]
             near.append(((raw["rock_pos"] - raw["goal"]).abs() < prox).all(-1).cpu())
             fast.append((raw["rock_speed"].reshape(n) > thrown).cpu())
@@ -53,12 +53,13 @@ def anatomy(cfg) -> list[dict]:
             last = td["next"]
             td = env.step_mdp(td)
     near, fast, sat = torch.stack(near).numpy(), torch.stack(fast).numpy(), torch.stack(sat).float().numpy()
-    std = torch.stack(std).numpy()  # [steps, envs]
+    std = torch.stack(std).numpy()  # [steps, envs, cylinders]
     raw, ep = last["raw"], last["episode"]
     offset = (raw["rock_pos"] - raw["goal"]).cpu().numpy()
     to_bucket = (raw["rock_pos"] - raw["bucket_pos"]).norm(dim=-1).cpu().numpy()
     first = lambda m: int(np.argmax(m)) + 1 if m.any() else None  # noqa: E731  (steps counted from 1)
     mean_or_none = lambda x: round(float(x.mean()), 3) if x.size else None  # noqa: E731
+    per_cylinder = lambda x: [round(float(v), 3) for v in x.mean(0)] if x.size else None  # noqa: E731
     rows = []
     for i in range(n):
         steps = np.nonzero(near[:, i])[0]
@@ -69,7 +70,9 @@ def anatomy(cfg) -> list[dict]:
                      "rock_offset_xz": [round(float(v), 3) for v in offset[i]],
                      "rock_to_bucket": round(float(to_bucket[i]), 3),
                      "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],
-                     "std_before_goal": mean_or_none(before), "std_near_goal": mean_or_none(std[steps, i])})
+                     "std_before_goal": mean_or_none(before), "std_near_goal": mean_or_none(std[steps, i]),
+                     "std_before_goal_per_cylinder": per_cylinder(before),
+                     "std_near_goal_per_cylinder": per_cylinder(std[steps, i])})
     env.close()
     return rows
 
@@ -90,6 +93,12 @@ def format_rows(rows: list[dict]) -> str:
     if stds:
         lines.append(f"policy std before the goal {np.mean([a for a, _ in stds if a is not None]):.3f}, near it "
                      f"{np.mean([b for _, b in stds]):.3f} (mean over the {len(stds)} envs that came near it)")
+        near = [r for r in rows if r["std_near_goal"] is not None]
+        for key, what in (("std_before_goal_per_cylinder", "before the goal"), ("std_near_goal_per_cylinder", "near it")):
+            vals = [r[key] for r in near if r[key] is not None]
+            if vals:
+                lines.append(f"  per cylinder (boom, arm, bucket) {what}: "
+                             + ", ".join(f"{v:.3f}" for v in np.mean(vals, axis=0)))
     return "\n".join(lines)
 
 

@@ -27,6 +27,8 @@ def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, caps
         assert all(0.0 <= f <= 1.0 for f in r["saturated"])
         # near the goal from step 1: no step before it; the shipped policy's learned std (global) on every step
         assert r["std_before_goal"] is None and r["std_near_goal"] == pytest.approx(shipped_std, abs=1e-3)
+        assert r["std_before_goal_per_cylinder"] is None
+        assert sum(r["std_near_goal_per_cylinder"]) / 3 == pytest.approx(r["std_near_goal"], abs=2e-3)
     assert json.loads(out.read_text())["rows"] == rows
     assert "success 2/2" in capsys.readouterr().out
 

@@ -37,9 +37,9 @@ reward_scale: 0.1
 bounds_loss_coef: 1.0
 log_std_init: 0.0             # std 1 of the [-1, 1] action range (rsl_rl init_noise_std 1)
 # The log-std an output of the policy network (rockrl.learn.ppo), not one vector for every state. On seed 0 the
-# 10-minute checkpoint's success went from 0.51 (run C, global std) to 0.91 with it (RESULTS.md, run F). Tried for
-# a narrow std at the goal; the trained policy's std is not narrower there (0.27 against 0.23 before it), so why it
-# helps is not established
+# 10-minute checkpoint's success went from 0.51 (run C, global std) to 0.91 with it (RESULTS.md, run F). The trained
+# policy's boom std narrows by a third near the goal (where the boom places the rock) and its bucket's widens (the
+# bucket rests at its stop there); one std vector cannot do both
 std_mode: state
 total_steps: 30000000         # ~20-25 min on one H100 at 20-25k env steps/s (stop earlier with Ctrl-C: last.pt)
 demo_init:
