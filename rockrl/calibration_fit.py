@@ -211,7 +211,8 @@ def fit_particles(cfg: DictConfig, material: SoilMaterial, device: str) -> dict:
 
 def fit_stiffness(material: SoilMaterial, measure, start: float, bounds, tolerance_fraction: float, max_evals: int,
                   control_hz: float = 60.0, first_slope: float = 0.5) -> dict:
-    """Fit ``particle.stiffness_scale`` s so that ``measure(s)`` (Young's modulus, Pa) meets the table's E within
+    """Fit ``particle.stiffness_scale`` s so that ``measure(m)`` (Young's modulus, Pa, of ``material`` at scale s:
+    ``m`` = material_variant(material, stiffness_scale=s)) meets the table's E within
     +- ``tolerance_fraction``: from ``start``, steps s <- s (E_table / E)^(1 / b) with b the log-log slope of the last
     two candidates (``first_slope`` for the first step; clipped to [0.05, 2] against noise), s kept within
     ``bounds``, at most ``max_evals`` measurements. Returns the candidates (s, E, misfit, dt, substeps per control
@@ -224,10 +225,10 @@ def fit_stiffness(material: SoilMaterial, measure, start: float, bounds, toleran
     require(target > 0.0, "material.macro.youngs_modulus_pa", "must be > 0 to fit the stiffness", target)
     evals, s = [], float(start)
     for _ in range(int(max_evals)):
-        E = float(measure(s))
         m = material_variant(material, stiffness_scale=s)
+        E = float(measure(m))
         evals.append({"stiffness_scale": s, "youngs_modulus_pa": E, "misfit": (E / target - 1.0) / tolerance_fraction,
-                      "dt_s": m.stable_dt, "substeps_per_control_step": math.ceil(1.0 / control_hz / m.stable_dt)})
+                      "dt_s": m.stable_dt, "substeps_per_control_step": m.substeps_per(1.0 / control_hz)})
         if abs(E / target - 1.0) <= tolerance_fraction:
             break
         slope = first_slope
@@ -303,11 +304,10 @@ def run_fit(cfg: DictConfig, material: SoilMaterial, device: str, run_dir: Path)
         sheared = material_variant(material, **values)
         stiff_cfg = cfg.sizes[str(cfg.size)].stiffness
 
-        def measure(scale: float) -> float:
-            m = material_variant(sheared, stiffness_scale=scale)
+        def measure(m: SoilMaterial) -> float:
             out = oedometer(m, cfg.sim, stiff_cfg, device, int(cfg.seed))
-            say(f"fit {material.name} stiffness_scale {scale:.3f}: E {out['youngs_modulus_pa']:.3g} Pa (table "
-                f"{material.youngs_modulus:.3g}), {math.ceil(1.0 / float(cfg.sim.control_hz) / m.stable_dt)} substeps")
+            say(f"fit {material.name} stiffness_scale {m.stiffness_scale:.3f}: E {out['youngs_modulus_pa']:.3g} Pa "
+                f"(table {material.youngs_modulus:.3g}), {m.substeps_per(1.0 / float(cfg.sim.control_hz))} substeps")
             return out["youngs_modulus_pa"]
 
         res["stiffness_fit"] = fit_stiffness(sheared, measure, material.stiffness_scale, fc.bounds.stiffness_scale,

@@ -93,9 +93,9 @@ def test_fit_brings_cohesion_scale_back(tmp_path):
 
 
 def _power_law(e1: float, exponent: float, calls: list):
-    def measure(scale):  # a packing whose modulus grows as scale^exponent (dirt's oedometer: ~0.4)
-        calls.append(scale)
-        return e1 * scale ** exponent
+    def measure(m):  # a packing whose modulus grows as scale^exponent (dirt's oedometer: ~0.4)
+        calls.append(m.stiffness_scale)
+        return e1 * m.stiffness_scale ** exponent
 
     return measure
 
@@ -109,7 +109,7 @@ def test_stiffness_fit_finds_the_scale_of_the_tables_modulus():
     assert abs(fitted["youngs_modulus_pa"] / 1.0e6 - 1.0) <= 0.25 and fitted["stiffness_scale"] > 3.0
     # the cost: dt ~ 1/sqrt(k_n), so the substeps per 60 Hz control step grow as ~sqrt(scale)
     first = res["candidates"][0]
-    assert first["substeps_per_control_step"] == math.ceil(1.0 / 60.0 / m.stable_dt)
+    assert first["substeps_per_control_step"] == math.ceil(1.0 / 60.0 / m.stable_dt) == m.substeps_per(1.0 / 60.0)
     assert fitted["dt_s"] == pytest.approx(first["dt_s"] / math.sqrt(fitted["stiffness_scale"]), rel=1e-6)
     assert res["substeps_ratio"] == pytest.approx(math.sqrt(fitted["stiffness_scale"]), rel=0.1)
 

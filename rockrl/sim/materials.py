@@ -277,6 +277,10 @@ class SoilMaterial:
         tangential_speedup = max(1.0, math.sqrt(3.5 * self.tangential_stiffness_ratio))
         return self.dt_fraction * self.contact_time / tangential_speedup
 
+    def substeps_per(self, control_dt: float) -> int:
+        """DEM substeps per control step of ``control_dt`` (s) at this material's stable dt (sim.substeps: auto)."""
+        return int(math.ceil(control_dt / self.stable_dt))
+
     # --- contact materials ----------------------------------------------------------------------
     def _contact(self, friction, restitution, rolling, cohesion_force, crush: bool = True) -> ContactMaterial:
         return make_contact_material(

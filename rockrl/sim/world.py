@@ -1217,7 +1217,7 @@ class World:
         self.control_dt = 1.0 / control_hz
         substeps = sim.substeps
         if substeps == "auto":
-            substeps = int(math.ceil(self.control_dt / self.material.stable_dt))
+            substeps = self.material.substeps_per(self.control_dt)
         require(int(substeps) >= 1, "sim.substeps", "must be 'auto' or an integer >= 1", substeps)
         self.substeps = int(substeps)
         self.dt = self.control_dt / self.substeps

@@ -104,4 +104,3 @@ def validation_stability(wall_s: Iterable[float], success: Iterable[float], high
         out["lowest_after_high"] = float(after.min()) if after.size else None
         out["stable"] = bool((after >= low).all()) if after.size else None
     return out
-
