@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
-# On the offline GPU host (dev/README.md): PPO from scratch (ppo=scratch), one seed, for TRAIN_S seconds of this call,
-# stopped by SIGINT (atomic last.pt); a second call with the same RUN resumes it (wall_s in metrics.csv adds up).
+# On the offline GPU host (dev/README.md): PPO from scratch (ppo=scratch), one seed, for TRAIN_S seconds of this invocation,
+# stopped by SIGINT (atomic last.pt); a second invocation with the same RUN resumes it (wall_s in metrics.csv adds up).
 # Before the training, optionally (PRE="tests soak") the GPU tests of TESTS and a short soak of SOAK_STEPS env steps per
 # driver. After it, EVAL="ck1 ck2 ..." (paths under the run's checkpoints/) are evaluated on EVAL_EPISODES fresh episodes
 # per scenario of EVAL_SCENARIO. Results under $OUT: times.txt, the run (metrics, config, checkpoints) as run.tar.gz,
 # logs, the soak and eval JSON.
-#   PRE="tests soak" TRAIN_S=300 bash dev/gpu_scratch.sh            # first call (after the stack is installed)
-#   TRAIN_S=480 EVAL="wall_600s.pt last.pt" bash dev/gpu_scratch.sh  # a later call: resume, then evaluate
-# DETACH=1 starts the training in its own process session (setsid), which outlives the call while the machine stays
-# held: later calls back to back (TRAIN_S unset) wait for it up to WAIT_S s of their own, so a run longer than one
-# call needs no resume (no burn-in, no reset of every env). EVAL runs once the training has ended. An EVAL entry with a
+#   PRE="tests soak" TRAIN_S=300 bash dev/gpu_scratch.sh            # first invocation (after the stack is installed)
+#   TRAIN_S=480 EVAL="wall_600s.pt last.pt" bash dev/gpu_scratch.sh  # a later invocation: resume, then evaluate
+# DETACH=1 starts the training in its own process session (setsid), which outlives the script: later invocations
+# (TRAIN_S unset) wait for it up to WAIT_S s of their own, so a run longer than one invocation's time limit needs no
+# resume (no burn-in, no reset of every env). EVAL runs once the training has ended. An EVAL entry with a
 # slash is a checkpoint path of any run; EVAL_ACTIONS="mean sample" evaluates each checkpoint with each policy_action.
 #   PRE=tests DETACH=1 TRAIN_S=1290 bash dev/gpu_scratch.sh   # then: WAIT_S=570 bash dev/gpu_scratch.sh, ... EVAL=...
 set -u
@@ -41,7 +41,7 @@ if [ "${TRAIN_S:-0}" -gt 0 ]; then
     echo "train rc $? at $(el) s" >> $OUT/times.txt
   fi
 fi
-if [ -f $RUN.pid ]; then  # a detached training, of this call or an earlier one
+if [ -f $RUN.pid ]; then  # a detached training, of this invocation or an earlier one
   pid=$(cat $RUN.pid)
   while kill -0 $pid 2> /dev/null && [ $(el) -lt ${WAIT_S:-560} ]; do sleep 5; done
   if kill -0 $pid 2> /dev/null; then echo "train still running at $(el) s" >> $OUT/times.txt

@@ -6,7 +6,7 @@
 # trains in /tmp/runs/<name>. Every other variable (DETACH, TRAIN_S, WAIT_S, EVAL, EVAL_ACTIONS, VAL_IT, ...) reaches each
 # gpu_scratch.sh as it is; PRE (the GPU tests, a soak) runs with the first run only.
 #   RUNS=$'s0 0\ns1 1\ns2 2\nno_bounds 0 ppo.bounds_loss_coef=0' DETACH=1 TRAIN_S=1290 WAIT_S=560 bash dev/gpu_sweep.sh
-#   RUNS=... WAIT_S=560 bash dev/gpu_sweep.sh                                  # a later call: wait for the runs
+#   RUNS=... WAIT_S=560 bash dev/gpu_sweep.sh                                  # later: wait for the runs
 #   RUNS=... WAIT_S=300 EVAL="wall_600s.pt wall_1200s.pt" bash dev/gpu_sweep.sh   # then evaluate each on its GPU
 # More runs than GPUs is refused (exit 2) before anything starts. SCRATCH names the per-run script (default
 # dev/gpu_scratch.sh beside this one).
