@@ -220,9 +220,9 @@ def summarise(rows: list[dict]) -> dict:
     offsets = {}
     if any("rock_goal_dx" in r for r in rows):
         dx, dz = col("rock_goal_dx"), col("rock_goal_dz")
-        offsets = {"rock_goal_dx_mean": mean_std(dx)[0], "rock_goal_dx_std": mean_std(dx)[1],
-                   "rock_goal_dz_mean": mean_std(dz)[0], "rock_goal_dz_std": mean_std(dz)[1],
-                   "rock_goal_offset_median": float(np.nanmedian(np.maximum(np.abs(dx), np.abs(dz))))}
+        for key, x in (("rock_goal_dx", dx), ("rock_goal_dz", dz)):
+            offsets[f"{key}_mean"], offsets[f"{key}_std"] = mean_std(x)
+        offsets["rock_goal_offset_median"] = float(np.nanmedian(np.maximum(np.abs(dx), np.abs(dz))))
     return {**terms, **offsets, "episodes": n, "successes": k, "success_rate": k / n if n else math.nan, "success_ci95": [low, high],
             "reward_mean": rmean, "reward_std": rstd, "ever_success_rate": nanmean(col("ever_success") > 0.5),
             "time_to_goal_mean": tmean, "time_to_goal_std": tstd, "max_tilt_mean": nanmean(tilt),
