@@ -61,3 +61,32 @@ def test_gpu_sweep_refuses_a_bad_plan_before_starting_anything(tmp_path, runs, g
     r, out = _sweep(tmp_path, runs, gpus=gpus)
     assert r.returncode == 2 and message in r.stdout, (r.returncode, r.stdout, r.stderr)
     assert not any(out.iterdir())  # no run started
+
+
+def test_gpu_soak_starts_once_and_a_later_invocation_waits_and_collects(tmp_path):
+    """dev/gpu_soak.sh with stand-ins for nvidia-smi and python3 (which records its arguments and writes the JSON):
+    the first invocation starts the soak detached and waits for it; a second one starts nothing and copies the
+    results again."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'NVIDIA H100 80GB HBM3'\n")
+    (bin_dir / "python3").write_text('#!/bin/sh\necho "$@" >> ' + str(tmp_path / "calls") + '\n'
+                                     'for a in "$@"; do case $a in out=*) echo "{}" > "${a#out=}" ;; esac; done\n')
+    for f in bin_dir.iterdir():
+        f.chmod(0o755)
+    script = next(p for p in SCRIPTS if p.name == "gpu_soak.sh")
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "SOAK_DIR": str(tmp_path / "soak"), "DRIVERS": "bang_bang policy",
+           "ENV_STEPS": "1000", "WAIT_S": "20"}
+    for k in (1, 2):
+        out = tmp_path / f"out{k}"
+        out.mkdir()
+        r = subprocess.run(["bash", str(script)], capture_output=True, text=True, cwd=tmp_path,
+                           env={**env, "OUT": str(out)})
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert (out / "soak.json").read_text().strip() == "{}" and "soak ended" in r.stdout
+    calls = (tmp_path / "calls").read_text().splitlines()
+    assert calls == ["-m rockrl.bench part=soak device=cuda:0 num_envs=4096 drivers=[bang_bang,policy] env_steps=1000 "
+                     f"out={tmp_path / 'soak' / 'soak.json'}"]  # started once
+    bad = subprocess.run(["bash", str(script)], capture_output=True, text=True, cwd=tmp_path,
+                         env={**env, "SOAK_DIR": str(tmp_path / "s2"), "DRIVERS": "x;rm", "OUT": str(tmp_path)})
+    assert bad.returncode == 2 and "bad DRIVERS" in bad.stdout
