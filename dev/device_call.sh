@@ -46,7 +46,8 @@ row_summary() {  # a summary line per bench JSON $@
   for f in "$@"; do python3 -c "
 import json; r = json.load(open('$f'))['runs'][0]
 print('$f', {k: r.get(k) for k in ('num_envs', 'env_steps_per_s', 'policy_env_steps_per_s', 'train_steps_per_s',
-                                   'asleep_share', 'policy_asleep_share', 'policy_list_builds_per_grain_step',
+                                   'asleep_share', 'policy_asleep_share', 'policy_list_builds_per_grain_step', 'policy_due_share',
+                                   'policy_lists_renewed_per_due_rebuild',
                                    'asleep_warp_share', 'gpu_mem_gb', 'policy_world_env_steps_per_s',
                                    'policy_host_ms_per_step', 'list_overflows', 'skin_violations')})" || true; done
 }

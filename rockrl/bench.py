@@ -320,17 +320,25 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
 
         run(int(warmup))  # includes the world's CUDA-graph capture
         soil = base.world.soil
-        builds = int(soil.list_builds.numpy().astype(np.int64).sum())
+        counts = lambda: (int(soil.list_builds.numpy().astype(np.int64).sum()),  # noqa: E731
+                          int(soil._rebuild_gen.numpy().astype(np.int64).sum()))
+        builds, rebuilds = counts()
         wp.synchronize_device(cfg.device)
         t0 = time.perf_counter()
         run(int(steps))
         wp.synchronize_device(cfg.device)
         seconds = time.perf_counter() - t0
-    builds = int(soil.list_builds.numpy().astype(np.int64).sum()) - builds
+    builds_after, rebuilds_after = counts()
+    builds, rebuilds = builds_after - builds, rebuilds_after - rebuilds
+    env_substeps = int(num_envs) * base.world.substeps * int(steps)
     out = {"policy_env_steps_per_s": int(num_envs) * int(steps) / seconds, "policy_steps": int(steps),
            "policy_asleep_share": float(soil.sleeping_share().mean()),
            # Verlet lists built per grain per control step over the timed steps (resets' rebuilds included)
-           "policy_list_builds_per_grain_step": builds / (soil.num_particles * int(steps))}
+           "policy_list_builds_per_grain_step": builds / (soil.num_particles * int(steps)),
+           # the share of (env, substep) pairs whose env was due (each due rebuild advances the env's generation),
+           # and the share of a due env's lists that its rebuild renewed: together how the rebuild's work is spread
+           "policy_due_share": rebuilds / env_substeps,
+           "policy_lists_renewed_per_due_rebuild": builds / max(1, rebuilds * soil.particles_per_env)}
     if profile:
         # the kernels of the policy's own steps (episodes reset as they fall due), the world eager: with the world
         # alone's profile below, it says whether the gap between the two figures is in the world's work
@@ -759,7 +767,9 @@ def _main_world(cfg, sim: str, forwarded) -> int:
         if "policy_env_steps_per_s" in r:
             print(f"      with the policy acting ({r['policy_steps']} steps): {r['policy_env_steps_per_s']:.1f} "
                   f"env-steps/s, {r['policy_asleep_share']:.2f} of the grains asleep, "
-                  f"{r['policy_list_builds_per_grain_step']:.3f} lists built per grain and step")
+                  f"{r['policy_list_builds_per_grain_step']:.3f} lists built per grain and step (an env due in "
+                  f"{r['policy_due_share']:.3f} of the substeps, renewing {r['policy_lists_renewed_per_due_rebuild']:.2f} "
+                  f"of its lists)")
         if "policy_world_env_steps_per_s" in r:
             print(f"      its world alone (graph replay, the bed it left): {r['policy_world_env_steps_per_s']:.1f} "
                   f"env-steps/s; kernel share: {_top_shares(r['policy_kernel_profile'])}")

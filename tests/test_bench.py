@@ -44,6 +44,7 @@ def test_train_figure_from_trained_weights_and_bad_bench_values_are_one_line_err
     assert row["train_steps_per_s"] > 0 and row["train_iterations"] == 3 and row["train_policy"] == str(SHIPPED_POLICY)
     assert row["policy_env_steps_per_s"] > 0 and row["policy_steps"] == 2
     assert row["policy_list_builds_per_grain_step"] >= 0.0, row
+    assert 0.0 <= row["policy_due_share"] <= 1.0 and 0.0 <= row["policy_lists_renewed_per_due_rebuild"] <= 1.0, row
     assert 0.0 < row["policy_host_ms_per_step"] < 1e3, row  # the env's own work, the world skipped
     assert row["policy_run_kernel_profile"] == {}, row  # CUDA activity timing only (its eager steps ran)
     assert 0.3 < row["policy_asleep_share"] <= 1.0, row  # sleep is the default: the settled bank beds fall asleep
