@@ -32,6 +32,35 @@ def test_check_env_specs(env):
     assert env.action_spec.shape == torch.Size([2, 3])
 
 
+def test_raw_state_and_episode_record_are_copies_of_the_world_and_counters_key_by_key(env):
+    """The step's raw quantities and episode record are packed into one copy each (rockrl.task.env.split_columns):
+    every key holds its own quantity, and a later world step or counter update leaves them as they were."""
+    td = env.step(env.reset().set("action", torch.full((2, 3), 0.5)))["next"]
+    raw, ep, v = td["raw"], td["episode"], env.views
+    expected = {"q": v["q"], "q_speed": v["q_speed"], "q_speed_cmd": v["q_speed_cmd"],
+                "cylinder_force": v["cylinder_force_kN"], "bucket_pos": v["bucket_centre_base"][:, [0, 2]],
+                "rock_pos": v["rock_pos_base"][:, [0, 2]], "rock_y": v["rock_pos_base"][:, 1:2], "goal": env.goal,
+                "pitch": v["pitch_roll"][:, :1], "roll": v["pitch_roll"][:, 1:],
+                "rock_speed": v["rock_vel"].norm(dim=-1, keepdim=True)}
+    for k, want in expected.items():
+        assert torch.equal(raw[k], want.to(raw[k].dtype)), k
+    assert torch.equal(ep["length"][:, 0], env.step_count.float()) and torch.equal(ep["return"][:, 0], env.ep_return)
+    for i, name in enumerate(("distance_x", "distance_z")):
+        assert torch.equal(ep[f"term_{name}"][:, 0], env.ep_terms[:, i])
+    q, ret = raw["q"].clone(), ep["return"].clone()
+    env.step(td.exclude("raw", "episode").set("action", torch.full((2, 3), -0.5)))
+    assert torch.equal(raw["q"], q) and torch.equal(ep["return"], ret)  # copies, not views of the live state
+
+
+def test_split_columns_gives_views_in_order():
+    from rockrl.task.env import split_columns
+
+    packed = torch.arange(12.0).reshape(2, 6)
+    out = split_columns(packed, {"a": 1, "b": 3, "c": 2})
+    assert list(out) == ["a", "b", "c"] and [t.shape[1] for t in out.values()] == [1, 3, 2]
+    assert torch.equal(out["b"], packed[:, 1:4]) and out["c"].data_ptr() == packed[:, 4:].data_ptr()
+
+
 def test_reward_terms_match_hand_calculation():
     p = RewardParams.from_cfg(default_config().task)
     rock = torch.tensor([[-7.1, 1.45], [-9.0, -0.5]])

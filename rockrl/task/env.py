@@ -89,6 +89,12 @@ RAW_KEYS = {"q": 3, "q_speed": 3, "q_speed_cmd": 3, "cylinder_force": 3, "bucket
             "rock_y": 1, "goal": 2, "pitch": 1, "roll": 1, "rock_speed": 1, "rock_thrown_speed": 1}
 
 
+def split_columns(packed: torch.Tensor, widths: dict) -> dict:
+    """{key: packed[:, a:a + width]} for the keys of ``widths`` in order, side by side along the last dim: views of
+    ``packed``, no copies."""
+    return dict(zip(widths, torch.split(packed, list(widths.values()), dim=-1)))
+
+
 class RockCaptureEnv(EnvBase):
     """Batched rock capturing: ``batch_size=[N]`` envs stepped together by one :class:`rockrl.sim.World`."""
 
@@ -197,25 +203,24 @@ class RockCaptureEnv(EnvBase):
 
     # ------------------------------------------------------------------------------------------
     def raw_state(self) -> dict:
-        """Unnormalised observation quantities (SI units, forces kN), shape [N, k]."""
+        """Unnormalised observation quantities (SI units, forces kN), shape [N, k]: RAW_KEYS, views of one copy."""
+        return split_columns(self._raw_packed(), RAW_KEYS)
+
+    def _raw_packed(self) -> torch.Tensor:
+        """The RAW_KEYS quantities side by side, (N, sum of their widths): one copy of the world's views (which the
+        next step overwrites) instead of one per key, the host's launches being a cost of every step."""
         v = self.views
-        pr = v["pitch_roll"]
         rock = v["rock_pos_base"]
-        return {
-            "q": v["q"].clone(),
-            "q_speed": v["q_speed"].clone(),
-            "q_speed_cmd": v["q_speed_cmd"].clone(),
-            "cylinder_force": v["cylinder_force_kN"].clone(),
-            "bucket_pos": v["bucket_centre_base"][:, [0, 2]].clone(),
-            "rock_pos": rock[:, [0, 2]].clone(),
-            "rock_y": rock[:, 1:2].clone(),
-            "goal": self.goal.clone(),
-            "pitch": pr[:, 0:1].clone(),
-            "roll": pr[:, 1:2].clone(),
-            "rock_speed": v["rock_vel"].norm(dim=-1, keepdim=True),
-            "rock_thrown_speed": rock_thrown_speed(v["rock_pos"], v["rock_vel"], v["bucket_xform"][:, :3],
-                                                   v["bucket_lin_vel"], v["bucket_ang_vel"])[:, None],
-        }
+        return torch.cat([
+            v["q"], v["q_speed"], v["q_speed_cmd"], v["cylinder_force_kN"],
+            v["bucket_centre_base"][:, 0::2],  # x, z
+            rock[:, 0::2], rock[:, 1:2],  # rock x, z; y
+            self.goal,
+            v["pitch_roll"],  # pitch, roll
+            v["rock_vel"].norm(dim=-1, keepdim=True),
+            rock_thrown_speed(v["rock_pos"], v["rock_vel"], v["bucket_xform"][:, :3], v["bucket_lin_vel"],
+                              v["bucket_ang_vel"])[:, None],
+        ], dim=-1)
 
     def policy_observation(self, raw: dict, reset_mask: torch.Tensor | None = None) -> torch.Tensor:
         """The normalised observation the policy sees: exact (realism off) or with the rock estimate and
@@ -236,34 +241,34 @@ class RockCaptureEnv(EnvBase):
 
     def _episode_td(self, success=None, done=None, fault=None, rock_goal=None) -> TensorDict:
         N, dev = self.num_envs, self.device
-        f = lambda x: x.to(torch.float32).reshape(N, 1).clone()  # noqa: E731  (a copy: counters reset later)
         zeros = torch.zeros(N, device=dev)
         rock_goal = rock_goal if rock_goal is not None else torch.zeros(N, 2, device=dev)
-        sums = {f"term_{k}": self.ep_terms[:, i:i + 1].clone() for i, k in enumerate(EPISODE_TERM_SUMS)}
-        paper = [self.ep_terms[:, EPISODE_TERM_SUMS.index(k)] for k in PAPER_TERM_NAMES if k != "energy"]
-        paper = sum(paper)
-        return TensorDict({
-            **sums,
-            "return_paper": f(paper + self.ep_terms[:, EPISODE_TERM_SUMS.index("energy_power")]),
-            "return_paper_literal": f(paper + self.ep_terms[:, EPISODE_TERM_SUMS.index("energy_literal")]),
-            "staggered": f(self.step_limit != self.horizon),
-            "success": f(success if success is not None else zeros),
-            "ever_success": f(self.ep_ever),
-            "return": f(self.ep_return),
-            "length": f(self.step_count),
-            "time_to_goal": f(self.ep_time_to_goal),
-            "max_tilt": f(self.ep_max_tilt),
-            "rock_thrown": f(self.ep_max_thrown_speed > self.rock_thrown_speed),
-            "max_rock_speed": f(self.ep_max_rock_speed),
-            "energy": f(self.ep_energy),
-            "sim_fault": f(fault if fault is not None else zeros),
-            "max_force_ratio": f(self.ep_max_force_ratio),
-            "max_bucket_speed_near_cabin": f(self.ep_max_bucket_speed_near_cabin),
-            "fault_flags": f(self.views["episode_flags"]),
-            "grains_put_back": f(self.views["grains_put_back"]),
-            "rock_goal_dx": f(rock_goal[:, 0]),
-            "rock_goal_dz": f(rock_goal[:, 1]),
-        }, batch_size=[N], device=dev)
+        terms = self.ep_terms
+        paper = sum(terms[:, EPISODE_TERM_SUMS.index(k)] for k in PAPER_TERM_NAMES if k != "energy")
+        columns = {  # (N,) each; one stacked copy below (the counters reset later), views of it in the record
+            **{f"term_{k}": terms[:, i] for i, k in enumerate(EPISODE_TERM_SUMS)},
+            "return_paper": paper + terms[:, EPISODE_TERM_SUMS.index("energy_power")],
+            "return_paper_literal": paper + terms[:, EPISODE_TERM_SUMS.index("energy_literal")],
+            "staggered": self.step_limit != self.horizon,
+            "success": success if success is not None else zeros,
+            "ever_success": self.ep_ever,
+            "return": self.ep_return,
+            "length": self.step_count,
+            "time_to_goal": self.ep_time_to_goal,
+            "max_tilt": self.ep_max_tilt,
+            "rock_thrown": self.ep_max_thrown_speed > self.rock_thrown_speed,
+            "max_rock_speed": self.ep_max_rock_speed,
+            "energy": self.ep_energy,
+            "sim_fault": fault if fault is not None else zeros,
+            "max_force_ratio": self.ep_max_force_ratio,
+            "max_bucket_speed_near_cabin": self.ep_max_bucket_speed_near_cabin,
+            "fault_flags": self.views["episode_flags"],
+            "grains_put_back": self.views["grains_put_back"],
+            "rock_goal_dx": rock_goal[:, 0],
+            "rock_goal_dz": rock_goal[:, 1],
+        }
+        packed = torch.stack([c.reshape(N).to(torch.float32) for c in columns.values()], dim=-1)
+        return TensorDict(split_columns(packed, dict.fromkeys(columns, 1)), batch_size=[N], device=dev)
 
     def set_goal_tolerance(self, delta_prox: float) -> None:
         """Set C_proximity's delta_prox (m) for the following steps (a curriculum); task.delta_prox is the paper's."""
@@ -355,7 +360,8 @@ class RockCaptureEnv(EnvBase):
             command = self.pump(command, v["cylinder_force_kN"])
         v["q_speed_cmd"].copy_(command)
         self.world.step()
-        raw = self.raw_state()
+        packed = self._raw_packed()
+        raw = split_columns(packed, RAW_KEYS)
         pitch, roll = raw["pitch"][:, 0], raw["roll"][:, 0]
         reward, terms, c_goal = paper_reward(raw["rock_pos"], self.goal, action, self.prev_action,
                                              raw["cylinder_force"], pitch, roll, self.reward_params, self.action_scale)
@@ -369,7 +375,7 @@ class RockCaptureEnv(EnvBase):
         zero_at_fault = lambda t: torch.where(fault, torch.zeros_like(t), t)  # noqa: E731  (terms add up to the reward)
         terms = {k: zero_at_fault(t) for k, t in terms.items()}
         energy_literal, energy_power = zero_at_fault(energy_literal), zero_at_fault(energy_power)
-        raw = {k: torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) for k, t in raw.items()}
+        raw = split_columns(torch.nan_to_num(packed, nan=0.0, posinf=0.0, neginf=0.0), RAW_KEYS)
         if self.shaping is not None:  # gamma Phi(s') - Phi(s), the standard form also where the episode is cut
             phi_next = self._potential(raw)
             terms["shaping"] = zero_at_fault(self.shaping.term(phi_next, self.potential))
