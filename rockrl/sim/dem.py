@@ -1151,8 +1151,10 @@ class SoilDEM:
         self._cell_moved = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._rebuild_gen = wp.zeros(self.num_envs, dtype=wp.int32, device=d)
         self.list_builds = wp.zeros(n, dtype=wp.int32, device=d)  # per grain, the lists built for it (diagnostics)
-        # the grains whose lists a rebuild renews, packed per env (ListSelection)
-        self._build_ids = wp.zeros(n, dtype=wp.int32, device=d)
+        # the grains whose lists a rebuild renews, packed per env (ListSelection). They share the cell ranks' array:
+        # a rank is written (grid_count_kernel) and read (grid_scatter_kernel) within a rebuild before the selection
+        # is written, for the grains of the envs rebuilt only, and each env's selection lies in its own grains' range
+        self._build_ids = self._cell_rank
         self._build_count = wp.zeros(self.num_envs, dtype=wp.int32, device=d)
         e = self.num_envs
         self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
