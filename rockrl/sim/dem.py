@@ -185,9 +185,10 @@ class RebuildState:
 class ListSelection:
     """The lists a rebuild renews, per env packed at the front of its grains' range: env e's ``ids[e * P : e * P +
     count[e]]`` (P grains per env, in the order of the atomics: any). select_rebuilds_kernel fills it and
-    build_neighbors_kernel runs over it, so the threads that build a list sit together in the warps: in a due env
-    ~1-2 % of the grains' lists change per substep, and a warp with one of them among 31 kept ones would take a build's
-    time for all 32."""
+    build_neighbors_kernel runs over it, so the threads that build a list sit together in the warps: a due env's
+    rebuild renews a share of its lists (0.28 under the shipped policy: rockrl.bench's
+    policy_lists_renewed_per_due_rebuild), and a warp with one of them among kept ones would take a build's time for
+    all 32 threads."""
 
     ids: wp.array(dtype=wp.int32)
     count: wp.array(dtype=wp.int32)
