@@ -562,10 +562,6 @@ def test_rebuild_of_a_due_env_renews_only_the_lists_within_reach_of_a_moved_refe
         assert np.array_equal(new_ref[creep], ref[creep].astype(np.float32))
         assert np.allclose(new_ref[carried], x[carried], atol=1e-6)
         rebuilt = dem.list_builds.numpy() != builds
-        # the selection the build ran over: per env exactly its rebuilt grains, packed at the front of its range
-        ids, counts = dem._build_ids.numpy(), dem._build_count.numpy()
-        for e in range(n_envs):
-            assert sorted(ids[e * n:e * n + counts[e]]) == list(np.flatnonzero(rebuilt[e * n:(e + 1) * n]) + e * n)
         r_cut = 2 * mat.max_radius + dem.cutoff_extra
         near = np.zeros(n_envs * n, bool)
         far = np.ones(n_envs * n, bool)

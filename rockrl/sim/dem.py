@@ -15,8 +15,7 @@ Substep (semi-implicit Euler, CUDA-graph capturable: preallocated arrays, fixed 
    contact. Every ``sim.neighbor.check_interval`` substeps the envs flagged by ``integrate`` are rebuilt: in each,
    only the grains that moved more than ``reset_distance`` get a new reference, and only the lists within reach of
    a changed reference are rebuilt (cells stamped per rebuild generation); an env restored from the bed bank, and
-   every env at ``set_state``, renews every reference and list. The lists to renew are selected first and packed
-   per env (``select_rebuilds_kernel``, ``ListSelection``), so the build's threads all build;
+   every env at ``set_state``, renews every reference and list;
 2. ``compute_forces``: gravity + soil-soil (gather: each particle sums its own list, no atomics,
    deterministic) + bed bottom + 4 side walls; OVERWRITES ``force``/``torque``. A history is read and
    written only while its bit in ``nbr_active`` / ``wall_active`` is set (clear = it is zero);
@@ -40,7 +39,7 @@ compile time): the explicit default does not pay for the implicit option's regis
 (:func:`rockrl.sim.bed.spatial_order`), so the grains a GPU warp gathers share cache lines.
 
 Kernel arguments are ``wp.struct`` s that SoilDEM builds once over its arrays (``Grains``, ``ContactLists``,
-``BedBox``, ``NeighborGrid``, ``RebuildState``, ``ListSelection``, ``SleepState``, ``WakeZones``, ``ImplicitDashpots``,
+``BedBox``, ``NeighborGrid``, ``RebuildState``, ``SleepState``, ``WakeZones``, ``ImplicitDashpots``,
 ``HealthCounters``, ``BodyHistories``); the world's kernels take the same ones.
 
 Memory layout: per-slot arrays are slot-major, shape (max_neighbors, N) and (5, N), so that the threads
@@ -179,19 +178,6 @@ class RebuildState:
     trigger: float
     reset_distance: float
     half_skin: float
-
-
-@wp.struct
-class ListSelection:
-    """The lists a rebuild renews, per env packed at the front of its grains' range: env e's ``ids[e * P : e * P +
-    count[e]]`` (P grains per env, in the order of the atomics: any). select_rebuilds_kernel fills it and
-    build_neighbors_kernel runs over it, so the threads that build a list sit together in the warps: a due env's
-    rebuild renews a share of its lists (0.28 under the shipped policy: rockrl.bench's
-    policy_lists_renewed_per_due_rebuild), and a warp with one of them among kept ones would take a build's time for
-    all 32 threads."""
-
-    ids: wp.array(dtype=wp.int32)
-    count: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -407,57 +393,17 @@ def band_gap(p: float, origin: float, cell_size: float, k: int, k_of_p: int):
     return 0.0
 
 
-@wp.func
-def list_reach(grid: NeighborGrid, ri: float):
-    """How far (m) from a grain of radius ``ri`` its list's candidates can lie: every j with |xi - xj| < ri + rj +
-    cutoff_extra is within it (radius[j] <= max_radius, set_state checks it); GRID_MARGIN absorbs the rounding of the
-    cell edges."""
-    return ri + grid.max_radius + grid.cutoff_extra + GRID_MARGIN
-
-
 @wp.kernel
-def select_rebuilds_kernel(grains: Grains, grid: NeighborGrid, only_due: int, rebuild: RebuildState,
-                           select: ListSelection):
-    """Grain i into ``select`` if this rebuild renews its list: every grain of an env rebuilt whole; in a due env a
-    grain whose reach holds a cell marked by a moved reference (grid_count_kernel). Any other grain keeps its list: no
-    reference within reach of its own changed, so it would build the same one."""
+def build_neighbors_kernel(grains: Grains, grid: NeighborGrid, lists: ContactLists, only_due: int,
+                           rebuild: RebuildState, counters: HealthCounters):
+    """Grain i's list from the reference positions (``pos_at_rebuild``, set by grid_count_kernel): every grain j with
+    |p_i - p_j| < r_i + r_j + cutoff_extra. Every grain is within skin/2 of its reference (the trigger), so no pair
+    within r_i + r_j + cohesion_gap is missing. In the rebuild of a due env a grain whose reach holds no cell marked by
+    a moved reference keeps its list: no reference within reach of its own changed, so it would build the same one."""
     i = wp.tid()
     env = i // grains.particles_per_env
     if env_kept(only_due, rebuild.due, env):
         return  # this env's lists are still exact (not due): keep them, and their history
-    if not rebuild_whole(only_due, rebuild.due, env):
-        # a due env: any reference that moved into or out of reach marked its cell (old and new) with this rebuild's
-        # generation; the cells of the box about the reach hold every point within it (they clamp
-        # monotonically), so none marked = the same list as before
-        xi = rebuild.pos_at_rebuild[i]
-        reach = list_reach(grid, grains.radius[i])
-        lo = grid_cell(grid, xi - wp.vec3(reach))
-        hi = grid_cell(grid, xi + wp.vec3(reach))
-        g = rebuild.generation[env]
-        touched = int(0)
-        for z in range(lo[2], hi[2] + 1):
-            for y in range(lo[1], hi[1] + 1):
-                base = env * grid.cell_stride + (z * grid.ny + y) * grid.nx
-                for x in range(lo[0], hi[0] + 1):
-                    if grid.cell_moved[base + x] == g:
-                        touched = 1
-        if touched == 0:
-            return
-    k = wp.atomic_add(select.count, env, 1)
-    select.ids[env * grains.particles_per_env + k] = i
-
-
-@wp.kernel
-def build_neighbors_kernel(grains: Grains, grid: NeighborGrid, lists: ContactLists, select: ListSelection,
-                           rebuild: RebuildState, counters: HealthCounters):
-    """The list of each grain in ``select`` (thread t: env t // P's (t % P)-th) from the reference positions
-    (``pos_at_rebuild``, set by grid_count_kernel): every grain j with |p_i - p_j| < r_i + r_j + cutoff_extra. Every
-    grain is within skin/2 of its reference (the trigger), so no pair within r_i + r_j + cohesion_gap is missing."""
-    t = wp.tid()
-    env = t // grains.particles_per_env
-    if t - env * grains.particles_per_env >= select.count[env]:
-        return  # the env has fewer lists to build (none if it is not due)
-    i = select.ids[t]
     xi = rebuild.pos_at_rebuild[i]
     ri = grains.radius[i]
     c = grid_cell(grid, xi)
@@ -471,9 +417,23 @@ def build_neighbors_kernel(grains: Grains, grid: NeighborGrid, lists: ContactLis
     # clamp monotonically, so those bounds keep every such j (GRID_MARGIN absorbs the rounding of the cell edges), and
     # the distance test still decides: the same lists. On a settled dirt bed: 39 candidates per grain instead of the
     # 3 x 3 x 3 cells' 49 (9.2 in the list).
-    reach = list_reach(grid, ri)
+    reach = ri + grid.max_radius + grid.cutoff_extra + GRID_MARGIN
     lo = grid_cell(grid, xi - wp.vec3(reach))
     hi = grid_cell(grid, xi + wp.vec3(reach))
+    if not rebuild_whole(only_due, rebuild.due, env):
+        # a due env: any reference that moved into or out of reach marked its cell (old and new) with this rebuild's
+        # generation; the cells of the box about the reach hold every point within it (they clamp
+        # monotonically), so none marked = the same list as before
+        g = rebuild.generation[env]
+        touched = int(0)
+        for z in range(lo[2], hi[2] + 1):
+            for y in range(lo[1], hi[1] + 1):
+                base = env * grid.cell_stride + (z * grid.ny + y) * grid.nx
+                for x in range(lo[0], hi[0] + 1):
+                    if grid.cell_moved[base + x] == g:
+                        touched = 1
+        if touched == 0:
+            return
     for z in range(lo[2], hi[2] + 1):
         gz = band_gap(xi[2], grid.origin[2], grid.cell_size, z, c[2])
         for y in range(lo[1], hi[1] + 1):
@@ -511,7 +471,7 @@ def build_neighbors_kernel(grains: Grains, grid: NeighborGrid, lists: ContactLis
                             count += 1
     if dropped > 0:
         wp.atomic_add(counters.overflow, env, dropped)
-    # history carried over by neighbour index, IN PLACE (grain i's thread owns column i of the list arrays):
+    # history carried over by neighbour index, IN PLACE (thread i owns column i of the list arrays):
     # (1) both lists are sorted, so a two-pointer merge finds the old slot src[s] of each new slot s
     # (-1: a new contact); s -> src[s] is strictly increasing on the matched slots.
     src = nbr_vec()
@@ -1152,11 +1112,6 @@ class SoilDEM:
         self._cell_moved = wp.zeros(self.num_envs * self.cell_stride, dtype=wp.int32, device=d)
         self._rebuild_gen = wp.zeros(self.num_envs, dtype=wp.int32, device=d)
         self.list_builds = wp.zeros(n, dtype=wp.int32, device=d)  # per grain, the lists built for it (diagnostics)
-        # the grains whose lists a rebuild renews, packed per env (ListSelection). They share the cell ranks' array:
-        # a rank is written (grid_count_kernel) and read (grid_scatter_kernel) within a rebuild before the selection
-        # is written, for the grains of the envs rebuilt only, and each env's selection lies in its own grains' range
-        self._build_ids = self._cell_rank
-        self._build_count = wp.zeros(self.num_envs, dtype=wp.int32, device=d)
         e = self.num_envs
         self.out_of_bed_count = wp.zeros(e, dtype=wp.int32, device=d)
         self.overflow_count = wp.zeros(e, dtype=wp.int32, device=d)
@@ -1238,7 +1193,6 @@ class SoilDEM:
                                          list_builds=self.list_builds, due=self.rebuild_due,
                                          generation=self._rebuild_gen, trigger=self.rebuild_trigger,
                                          reset_distance=self.reset_distance, half_skin=0.5 * self.skin)
-        self.list_selection = make_struct(ListSelection, ids=self._build_ids, count=self._build_count)
         self.sleep = make_struct(SleepState, after=self.sleep_after, speed=self.sleep_speed,
                                  quiet_steps=self.quiet_steps, awake_flag=self.awake_flag, awake_rank=self.awake_rank,
                                  awake_ids=self.awake_ids, awake_count=self.awake_count)
@@ -1310,11 +1264,8 @@ class SoilDEM:
             self._cell_count, self.particles_per_env, self.cell_stride, due, self.rebuild_due, self._cell_first],
             block_dim=int(GRID_TILE), device=d)
         wp.launch(grid_scatter_kernel, n, inputs=[grains, grid, due, rebuild], max_blocks=blocks, device=d)
-        self._build_count.zero_()
-        wp.launch(select_rebuilds_kernel, n, inputs=[grains, grid, due, rebuild, self.list_selection],
-                  max_blocks=blocks, device=d)
-        wp.launch(build_neighbors_kernel, n, inputs=[grains, grid, self.lists, self.list_selection, rebuild,
-                                                     self.counters], max_blocks=blocks, device=d)  # in place
+        wp.launch(build_neighbors_kernel, n, inputs=[grains, grid, self.lists, due, rebuild, self.counters],
+                  max_blocks=blocks, device=d)  # in place: no scratch lists, no copies
         if only_due:
             self.rebuild_due.zero_()
 
