@@ -90,6 +90,7 @@ class PPOConfig:
     reward_scale: float = MISSING
     log_std_init: float = MISSING
     min_std: float = MISSING
+    max_std: Optional[float] = MISSING
     std_mode: str = MISSING
     ortho_init: bool = MISSING
     frame_stack: int = MISSING
@@ -311,6 +312,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     require(p.entropy_coef >= 0, "ppo.entropy_coef", "must be >= 0", p.entropy_coef)
     require(0.0 < p.min_std < 1.0, "ppo.min_std", "must be in (0, 1) (a floor under the std of the [-1, 1] action range)",
             p.min_std)
+    if p.max_std is not None:
+        require(math.isfinite(p.max_std) and p.max_std > max(math.exp(p.log_std_init), p.min_std), "ppo.max_std",
+                f"must be null or above exp(ppo.log_std_init) = {math.exp(p.log_std_init):.3g} (the std a fresh policy "
+                "samples with) and ppo.min_std", p.max_std)
     require(p.std_mode in STD_MODES, "ppo.std_mode", f"must be one of {', '.join(STD_MODES)}", p.std_mode)
     require(p.bounds_loss_coef >= 0 and math.isfinite(p.bounds_loss_coef), "ppo.bounds_loss_coef", "must be >= 0",
             p.bounds_loss_coef)

@@ -510,3 +510,60 @@ def test_set_log_std_sets_the_state_std_for_every_observation(conf_dir):
     P.set_log_std(actor, math.log(0.2))
     with torch.no_grad():
         torch.testing.assert_close(_scale(actor, torch.cat([OBS_A, OBS_B])), torch.full((2, 3), 0.2))
+
+
+# ---- ppo.max_std: a smooth ceiling on the std ------------------------------------------------------------------
+
+def test_ceiled_log_std_is_the_raw_one_below_the_ceiling_tends_to_it_above_and_keeps_a_gradient():
+    log_max = math.log(1.5)
+    raw = torch.tensor([log_max - 8.0, log_max - 3.0, log_max, log_max + 3.0, log_max + 30.0], requires_grad=True)
+    out = P.ceiled_log_std(raw, log_max)
+    assert (out[:-1] < log_max).all() and out[-1] <= log_max  # never above the ceiling (at it only in rounding)
+    assert out[0].item() == pytest.approx(raw[0].item(), abs=1e-3)  # far below: the raw log-std
+    assert out[-1].item() == pytest.approx(log_max, abs=1e-6)  # far above: the ceiling
+    out.sum().backward()
+    assert (raw.grad[:-1] > 1e-3).all()  # a gradient wherever the std is not pinned at the ceiling
+    for value in (-3.0, -0.5, 0.0, 0.3):  # raw_log_std inverts it below the ceiling
+        back = P.ceiled_log_std(torch.tensor(P.raw_log_std(value, log_max), dtype=torch.float64), log_max)
+        assert back.item() == pytest.approx(value, abs=1e-9)
+    assert P.ceiled_log_std(raw, None) is raw and P.raw_log_std(0.7, None) == 0.7
+
+
+@pytest.mark.parametrize("std_mode", ["global", "state"])
+def test_max_std_keeps_a_fresh_policy_at_log_std_init_and_the_entropy_bonus_under_the_ceiling(conf_dir, std_mode):
+    """Entropy ascent alone (what the bonus does in a state whose return no action changes) raises the std without
+    bound; under ppo.max_std = 1.5 it rises towards 1.5 and stays below it, for every observation. A fresh policy samples
+    at exp(log_std_init) = 1 either way."""
+    stds = {}
+    for extra in ([], ["ppo.max_std=1.5"]):
+        actor = _actor(conf_dir, f"ppo.std_mode={std_mode}", *extra)
+        obs = torch.cat([OBS_A, OBS_B])
+        with torch.no_grad():
+            torch.testing.assert_close(_scale(actor, obs), torch.ones(2, 3))
+        opt = torch.optim.SGD(actor.parameters(), lr=0.01)
+        for _ in range(100):
+            opt.zero_grad()
+            (-_scale(actor, obs).log().sum()).backward()  # the Gaussian's entropy is sum(log std) + const
+            opt.step()
+        with torch.no_grad():
+            stds[bool(extra)] = _scale(actor, obs)
+    assert stds[False].min() > 3.0  # no ceiling: it keeps growing
+    assert stds[True].max() < 1.5 and stds[True].min() > 1.1  # it rose, towards the ceiling and not beyond it
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = actor(TensorDict({"observation": torch.zeros(8, 17)}, [8]))
+    assert P.action_std(actor, td) < 1.5
+
+
+@pytest.mark.parametrize("std_mode", ["global", "state"])
+def test_set_log_std_under_the_ceiling_sets_the_std_it_names(conf_dir, std_mode):
+    actor = _actor(conf_dir, f"ppo.std_mode={std_mode}", "ppo.max_std=2.0")
+    for std, expected in ((0.2, 0.2), (1.0, 1.0), (5.0, 2.0)):  # at or above the ceiling: the ceiling
+        P.set_log_std(actor, math.log(std))
+        with torch.no_grad():
+            torch.testing.assert_close(_scale(actor, torch.cat([OBS_A, OBS_B])), torch.full((2, 3), expected))
+
+
+def test_max_std_at_or_below_the_fresh_policys_std_is_a_one_line_error(conf_dir):
+    for bad in ("ppo.max_std=1.0", "ppo.max_std=0.5"):  # exp(log_std_init) = 1: a fresh policy could not start there
+        with pytest.raises(ConfigError, match="ppo.max_std"):
+            resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", bad], conf_dir))

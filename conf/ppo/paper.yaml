@@ -26,6 +26,7 @@ normalize_advantage: true
 reward_scale: 1.0             # rewards multiplied by this before GAE (1 = the paper)
 log_std_init: 0.0             # initial log std of the Gaussian policy (SB3 default)
 min_std: 1.0e-4               # floor under the learned std (the scale's clamp; 1e-4, tensordict's, is no floor in effect)
+max_std: null                 # a smooth ceiling on the std (rockrl/learn/ppo.py; null: none), above exp(log_std_init)
 # global: one learned log-std per action dim, whatever the observation (SB3) | state: the policy MLP outputs the log-std
 # too (starting at log_std_init everywhere), so the std can be small where the hold at the goal needs precision and
 # large where the approach explores (rockrl/learn/ppo.py)

@@ -47,6 +47,12 @@ Options for learning from scratch at GPU scale (defaults = the paper's):
   precise hold at the goal, and one global std must serve both; a state-dependent std (SAC-style heads) can be
   small where precision pays and large where exploration does (RESULTS.md: the sampling policy succeeds more often
   than its mean, which carries the arm to the end of its stroke).
+- ``ppo.max_std: s`` (null: none): a smooth ceiling on the std, either mode: log-std = log s - softplus(log s - raw),
+  which is the raw log-std well below the ceiling and tends to log s above it, with a gradient everywhere (a clamp
+  would hold every state at the ceiling, the fresh policy's first included, once a step pushed it there). Why: with
+  the std per state, the entropy bonus raises the log-std at the same rate in every state, and in states where
+  nothing the policy does changes the return (the rock lost) no surrogate gradient holds it down (RESULTS.md, run G:
+  a mean std of ~2 in the episodes that lost the rock). It must lie above exp(log_std_init), the fresh policy's std.
 """
 
 from __future__ import annotations
@@ -112,6 +118,58 @@ def _lstm(in_key: str, prefix: str, in_dim: int, ppo) -> LSTMModule:
                       out_keys=[f"{prefix}_out", ("next", f"{prefix}_h"), ("next", f"{prefix}_c")])
 
 
+def ceiled_log_std(raw: torch.Tensor, log_max: float | None) -> torch.Tensor:
+    """The log-std under the smooth ceiling ``log_max`` (ppo.max_std's log; None: ``raw`` unchanged)."""
+    return raw if log_max is None else log_max - nn.functional.softplus(log_max - raw)
+
+
+def raw_log_std(value: float, log_max: float | None) -> float:
+    """The raw log-std that :func:`ceiled_log_std` maps to ``value`` (below the ceiling: its inverse; at or above
+    it, a raw log-std 20 above the ceiling, whose std is the ceiling to 2e-9)."""
+    if log_max is None:
+        return float(value)
+    if value >= log_max:
+        return log_max + 20.0
+    return log_max - math.log(math.expm1(log_max - value))
+
+
+def _log_max(ppo) -> float | None:
+    """log(ppo.max_std), None without a ceiling (a checkpoint's config from before the option reads as null:
+    rockrl.config.upgrade_saved)."""
+    return None if ppo.max_std is None else math.log(float(ppo.max_std))
+
+
+class StateNormalParams(NormalParamExtractor):
+    """ppo.std_mode=state: (loc, scale) from the MLP's 2 x action_dim outputs, scale = max(exp(log-std), min_std)
+    with the log-std under the ceiling ``log_max`` (:func:`ceiled_log_std`)."""
+
+    def __init__(self, min_std: float, log_max: float | None = None):
+        super().__init__(scale_mapping="exp", scale_lb=float(min_std))
+        self.log_max = log_max
+
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        tensor, *others = tensors
+        loc, raw = tensor.chunk(2, -1)
+        return (loc, torch.exp(ceiled_log_std(raw, self.log_max)).clamp_min(self.scale_lb), *others)
+
+
+class GlobalNormalScale(AddStateIndependentNormalScale):
+    """ppo.std_mode=global: a learned log-std vector, scale = max(exp(log-std), min_std), the log-std under the
+    ceiling ``log_max`` (:func:`ceiled_log_std`)."""
+
+    def __init__(self, action_dim: int, init_value: float, min_std: float, log_max: float | None = None):
+        super().__init__(action_dim, scale_mapping="exp", init_value=raw_log_std(init_value, log_max),
+                         scale_lb=float(min_std))
+        self.log_max = log_max
+
+    def std(self) -> torch.Tensor:
+        """The std per action dimension (what forward expands over a batch)."""
+        return torch.exp(ceiled_log_std(self.state_independent_scale, self.log_max)).clamp_min(self.scale_lb)
+
+    def forward(self, loc: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return (loc, self.std().expand_as(loc), *others)
+
+
 def state_std(ppo) -> bool:
     """ppo.std_mode=state: the log-std is an output of the policy network (module docstring)."""
     return str(ppo.std_mode) == "state"
@@ -119,21 +177,23 @@ def state_std(ppo) -> bool:
 
 def make_actor(obs_dim: int, action_dim: int, ppo: DictConfig, device) -> ProbabilisticActor:
     """Gaussian policy: obs -> (loc, scale); ``scale`` = max(exp(log-std), ppo.min_std), the log-std a learned
-    vector (ppo.std_mode=global) or the second half of the MLP's 2 x action_dim outputs (state).
+    vector (ppo.std_mode=global) or the second half of the MLP's 2 x action_dim outputs (state), under the smooth
+    ceiling log(ppo.max_std) where that is set.
 
     ``obs_dim`` is the width of ``policy_in_key(ppo)`` (17 x ppo.frame_stack); with ppo.policy=lstm an LSTM
     sits before the MLP."""
     in_key = policy_in_key(ppo)
     lstm = _lstm(in_key, "actor_lstm", obs_dim, ppo) if is_recurrent(ppo) else None
     width = lstm.lstm.hidden_size if lstm is not None else obs_dim
+    log_max = _log_max(ppo)
     if state_std(ppo):
         body = mlp(width, 2 * action_dim, list(ppo.hidden_sizes), ppo.activation, 0.01, ppo.ortho_init)
-        _fill_log_std_head(body[-1], float(ppo.log_std_init))  # exp(log_std_init) for every observation
-        head = NormalParamExtractor(scale_mapping="exp", scale_lb=float(ppo.min_std))
+        # exp(log_std_init) for every observation
+        _fill_log_std_head(body[-1], raw_log_std(float(ppo.log_std_init), log_max))
+        head = StateNormalParams(float(ppo.min_std), log_max)
     else:
         body = mlp(width, action_dim, list(ppo.hidden_sizes), ppo.activation, 0.01, ppo.ortho_init)
-        head = AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=float(ppo.log_std_init),
-                                              scale_lb=float(ppo.min_std))
+        head = GlobalNormalScale(action_dim, float(ppo.log_std_init), float(ppo.min_std), log_max)
     module = TensorDictModule(nn.Sequential(body, head), in_keys=[lstm.out_keys[0] if lstm is not None else in_key],
                               out_keys=["loc", "scale"])
     if lstm is not None:
@@ -434,16 +494,18 @@ def _adapt_lr(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
 
 def set_log_std(actor: ProbabilisticActor, value: float) -> None:
     """Set the log-std of the Gaussian policy to ``value`` on every action dimension (ppo.std_mode=state: for every
-    observation too, the log-std head's weights zeroed and its bias ``value``)."""
+    observation too, the log-std head's weights zeroed and its bias ``value``); under ppo.max_std the raw log-std
+    that maps to ``value`` (:func:`raw_log_std`: the ceiling for a value at or above it)."""
     found = _gaussian_head(actor)
     if found is None:
         return
     body, head = found
+    log_max = getattr(head, "log_max", None)
     if isinstance(head, NormalParamExtractor):
-        _fill_log_std_head(body[-1], value)
+        _fill_log_std_head(body[-1], raw_log_std(value, log_max))
     else:
         with torch.no_grad():
-            head.state_independent_scale.fill_(float(value))
+            head.state_independent_scale.fill_(raw_log_std(value, log_max))
 
 
 def action_std(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> float:
@@ -452,8 +514,8 @@ def action_std(actor: ProbabilisticActor, data: TensorDictBase | None = None) ->
     steps and action dimensions (the std the rollout sampled with; nan without ``data``)."""
     found = _gaussian_head(actor)
     head = found[1] if found is not None else None
-    if isinstance(head, AddStateIndependentNormalScale):
-        return float(torch.exp(head.state_independent_scale.detach()).clamp_min(head.scale_lb).mean())
+    if isinstance(head, GlobalNormalScale):
+        return float(head.std().detach().mean())
     if isinstance(head, NormalParamExtractor) and data is not None and "scale" in data.keys():
         return float(data.get("scale").detach().float().mean())
     return float("nan")
