@@ -54,6 +54,7 @@ from rockrl.util.jsonio import write_json
 from rockrl.task.reward import CurriculumSchedule
 from rockrl.util.stats import EpisodeWindow
 from rockrl.util.tracking import Trackers
+from rockrl.sim.excavator import CYLINDERS
 from rockrl.sim.world import FAULT_KINDS, fault_kind_counts
 
 # s from the rockrl package's import to the end of this module's (torch, TorchRL, Warp): part of the start-up of the
@@ -75,8 +76,16 @@ CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "loss_bounds", "guidance_coef", "entropy",
                "kl_approx", "clip_fraction", "explained_variance", "grad_norm", "grad_norm_actor", "grad_norm_critic",
-               "lr", "action_std", "mean_beyond_bounds", "val_success", "val_return",
+               "lr", "action_std", "action_std_p90", *(f"action_std_{c}" for c in CYLINDERS), "mean_beyond_bounds",
+               "val_success", "val_return",
                *(f"ep_{k}" for k in TERM_KEYS)) + FAULT_COLUMNS
+
+
+def std_spread_columns(actor, data) -> dict[str, float]:
+    """metrics.csv's action_std_p90 and action_std_<cylinder> (rockrl.learn.ppo.action_std_spread) of a rollout."""
+    spread = P.action_std_spread(actor, data)
+    per_dim = spread["per_dim"] or [float("nan")] * len(CYLINDERS)
+    return {"action_std_p90": spread["p90"], **{f"action_std_{c}": v for c, v in zip(CYLINDERS, per_dim)}}
 
 
 def fault_columns(fault_flags) -> dict[str, int]:
@@ -570,7 +579,8 @@ class TrainingRun:
                 "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
                 "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                 "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
-                "action_std": P.action_std(self.actor, data), **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
+                "action_std": P.action_std(self.actor, data), **std_spread_columns(self.actor, data),
+                **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
                 **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
 
     def burn_in(self, data) -> None:

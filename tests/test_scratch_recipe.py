@@ -319,6 +319,9 @@ def test_scratch_like_ppo_run_on_the_point_mass_learns(conf_dir, tmp_path, std_m
         assert float(r["grad_norm_actor"]) > 0 and float(r["grad_norm_critic"]) > 0
         assert 1e-5 <= float(r["lr"]) <= 1e-2  # adaptive_kl's bounds
         assert 0.0 < float(r["action_std"]) < 2.0
+        per_cylinder = [float(r[f"action_std_{c}"]) for c in ("boom", "arm", "bucket")]
+        assert float(r["action_std"]) == pytest.approx(sum(per_cylinder) / 3, rel=1e-4)  # the mean of the three
+        assert float(r["action_std_p90"]) >= min(per_cylinder)
 
 
 def test_two_ranks_stay_in_sync_with_adaptive_kl_and_separate_clipping(tmp_path, conf_dir):
@@ -567,3 +570,24 @@ def test_max_std_at_or_below_the_fresh_policys_std_is_a_one_line_error(conf_dir)
     for bad in ("ppo.max_std=1.0", "ppo.max_std=0.5"):  # exp(log_std_init) = 1: a fresh policy could not start there
         with pytest.raises(ConfigError, match="ppo.max_std"):
             resolve_runtime(compose([f"env_factory={STANDIN}", "device=cpu", bad], conf_dir))
+
+
+def test_action_std_spread_reports_the_tail_and_the_std_per_cylinder(conf_dir):
+    """The std sampled in a rollout: 9 of 10 steps at 0.2, one at 2.0 on the bucket only: the mean hides it (0.26),
+    the 90th percentile and the bucket's mean show it. A global std: its vector."""
+    actor = _actor(conf_dir, "ppo.std_mode=state")
+    scale = torch.full((10, 3), 0.2)
+    scale[0, 2] = 2.0
+    data = TensorDict({"scale": scale.view(5, 2, 3)}, [5, 2])  # (envs, steps) as a collector's batch
+    assert P.action_std(actor, data) == pytest.approx(0.26)
+    spread = P.action_std_spread(actor, data)
+    assert spread["per_dim"] == pytest.approx([0.2, 0.2, 0.38])
+    assert spread["p90"] == pytest.approx(0.2) and P.action_std_spread(actor)["per_dim"] == []
+    data = TensorDict({"scale": torch.full((30, 3), 0.2)}, [30])
+    data["scale"][:4, 1] = 2.0  # 4 of 90 pairs at 2.0: above the 90th percentile's rank
+    assert P.action_std_spread(actor, data)["p90"] == pytest.approx(0.2)
+    data["scale"][:10, 1] = 2.0  # 10 of 90: at it
+    assert P.action_std_spread(actor, data)["p90"] == pytest.approx(2.0)
+    glob = _actor(conf_dir, "ppo.std_mode=global")
+    P.set_log_std(glob, math.log(0.5))
+    assert P.action_std_spread(glob) == {"p90": pytest.approx(0.5), "per_dim": pytest.approx([0.5] * 3)}

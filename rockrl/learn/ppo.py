@@ -508,14 +508,33 @@ def set_log_std(actor: ProbabilisticActor, value: float) -> None:
             head.state_independent_scale.fill_(raw_log_std(value, log_max))
 
 
+def _sampled_scale(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> torch.Tensor | None:
+    """The std the policy samples with, [..., action_dim]: ppo.std_mode=global its learned vector now (at least
+    ppo.min_std, under ppo.max_std); state the rollout ``data``'s ``scale`` per step (None without ``data``)."""
+    found = _gaussian_head(actor)
+    head = found[1] if found is not None else None
+    if isinstance(head, GlobalNormalScale):
+        return head.std().detach()
+    if isinstance(head, NormalParamExtractor) and data is not None and "scale" in data.keys():
+        return data.get("scale").detach().float()
+    return None
+
+
 def action_std(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> float:
     """Mean policy std, the std the policy samples with (at least ppo.min_std) — a learning-progress diagnostic.
     ppo.std_mode=global: exp of the learned log-std now; state: the mean of the rollout ``data``'s ``scale`` over its
     steps and action dimensions (the std the rollout sampled with; nan without ``data``)."""
-    found = _gaussian_head(actor)
-    head = found[1] if found is not None else None
-    if isinstance(head, GlobalNormalScale):
-        return float(head.std().detach().mean())
-    if isinstance(head, NormalParamExtractor) and data is not None and "scale" in data.keys():
-        return float(data.get("scale").detach().float().mean())
-    return float("nan")
+    scale = _sampled_scale(actor, data)
+    return float("nan") if scale is None else float(scale.mean())
+
+
+def action_std_spread(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> dict:
+    """How the std the policy samples with is spread: {"p90": its 90th percentile over the rollout's (step, action
+    dimension) pairs, "per_dim": its mean per action dimension}; nan where :func:`action_std` is. With the std per
+    state a mean can hide a tail: a few states sampling at std 2 beside many at 0.2 (RESULTS.md, run G)."""
+    scale = _sampled_scale(actor, data)
+    if scale is None:
+        return {"p90": float("nan"), "per_dim": []}
+    flat = scale.reshape(-1, scale.shape[-1])
+    return {"p90": float(torch.quantile(flat.reshape(-1), 0.9)),
+            "per_dim": [float(v) for v in flat.mean(0)]}
