@@ -73,3 +73,23 @@ def test_compare_runs_prints_each_runs_validation_line(tmp_path, capsys):
     assert ("run: 3 validations, best 0.900 at 4.0 min; >= 0.85 first at 4.0 min, lowest after it 0.780: NOT stable"
             in out)
     assert "none: 1 validations, best 0.080" in out  # only row 0 has a validation (every 99th)
+
+
+def test_runs_that_log_the_std_and_throws_get_a_second_row(tmp_path):
+    """A run with action_std / action_std_p90 / rock_thrown_rate columns adds a row of those against env steps; a
+    run without them keeps the one row."""
+    from rockrl.viz.plots import plot_runs
+
+    path = tmp_path / "g.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "frames", "wall_s", "success_rate", "val_success", "action_std", "action_std_p90",
+                    "rock_thrown_rate"])
+        for i in range(12):
+            w.writerow([i + 1, (i + 1) * 1000, (i + 1) * 2.0, min(0.1 * i, 0.7), "", 1.0 - 0.05 * i, 1.2, 0.02 * i])
+    plain = write_metrics(tmp_path / "a.csv", np.linspace(0.0, 0.9, 12))
+    one = mpimg.imread(plot_runs({"a": plain}, tmp_path / "one.png"))
+    two = mpimg.imread(plot_runs({"a": plain, "g": path}, tmp_path / "two.png"))
+    assert two.shape[0] > 1.6 * one.shape[0] and two.shape[1] == one.shape[1]
+    lower = two[two.shape[0] // 2 + 20:]  # the second row holds curves, not only axes
+    assert np.unique(lower.reshape(-1, lower.shape[-1]), axis=0).shape[0] > 50

@@ -128,12 +128,19 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
     """Several runs' metrics.csv on shared axes, one colour per run: the training window's success rate (the
     policy sampling; EMA-smoothed, w_s = ``weight``) as a line and the validation success (the deterministic
     policy, logger.validate_interval) as dots joined by a dashed line, against env steps (left) and wall-clock
-    minutes (right). A run without validation columns shows its training success only."""
+    minutes (right). A run without validation columns shows its training success only. Where a run logs them, a
+    second row against env steps: the std the policy samples with (``action_std``, and ``action_std_p90`` dotted)
+    and the share of training episodes with the rock thrown (``rock_thrown_rate``, smoothed): what a run that
+    finds the goal and then loses it does meanwhile (RESULTS.md, run G)."""
     if not runs:
         raise ValueError("plot_runs: no runs given")
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
-    for i, (label, csv_path) in enumerate(runs.items()):
-        m = read_metrics(csv_path)
+    metrics = {label: read_metrics(csv_path) for label, csv_path in runs.items()}
+    lower = any(np.isfinite(m.get(k, np.zeros(0))).any() for m in metrics.values()
+                for k in ("action_std", "rock_thrown_rate"))
+    fig, grid = plt.subplots(2 if lower else 1, 2, figsize=(12, 8.5 if lower else 4.5), squeeze=False)
+    axes = grid[0]
+    axes[1].sharey(axes[0])
+    for i, (label, m) in enumerate(metrics.items()):
         colour = f"C{i % 10}"
         for ax, x in ((axes[0], m.get("frames", np.zeros(0))), (axes[1], m.get("wall_s", np.zeros(0)) / 60.0)):
             train = m.get("success_rate", np.zeros(0))
@@ -144,10 +151,28 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
             if val.size == x.size and np.isfinite(val).any():
                 ok = np.isfinite(val)
                 ax.plot(x[ok], val[ok], "o--", color=colour, ms=3, lw=1, label=f"{label}: validation (mean)")
+        if lower:
+            x = m.get("frames", np.zeros(0))
+            for key, style, name in (("action_std", "-", "mean"), ("action_std_p90", ":", "90th percentile")):
+                y = m.get(key, np.zeros(0))
+                if y.size == x.size and np.isfinite(y).any():
+                    ok = np.isfinite(y)
+                    grid[1, 0].plot(x[ok], y[ok], style, color=colour, label=f"{label}: {name}")
+            y = m.get("rock_thrown_rate", np.zeros(0))
+            if y.size == x.size and np.isfinite(y).any():
+                ok = np.isfinite(y)
+                grid[1, 1].plot(x[ok], ema_smooth(y[ok], weight), color=colour, label=label)
     for ax, xlabel in zip(axes, ("env steps", "wall-clock [min]")):
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(-0.02, 1.02)
     axes[1].legend(fontsize=7, loc="upper left")
+    if lower:
+        for ax, ylabel in ((grid[1, 0], "std sampled with"), (grid[1, 1], "rock thrown (training episodes)")):
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+            if ax.lines:
+                ax.legend(fontsize=7)
     return _save(fig, path)
