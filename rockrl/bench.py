@@ -231,7 +231,10 @@ def _world_step_replaced(world, step):
         del world.step
 
 
-def kernel_profile(world, run=None, steps: int = 1) -> dict:
+PROFILE_STEPS = 5  # control steps per kernel profile: one step can miss or hold a burst of list rebuilds
+
+
+def kernel_profile(world, run=None, steps: int = PROFILE_STEPS) -> dict:
     """Share of GPU time per kernel over ``steps`` eager (not graph-replayed) control steps of ``world``.
 
     Warp's activity timing (wp.timing_begin) sees the kernels of a graph only as one graph launch, so the world
@@ -343,7 +346,7 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
         # the kernels of the policy's own steps (episodes reset as they fall due), the world eager: with the world
         # alone's profile below, it says whether the gap between the two figures is in the world's work
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            out["policy_run_kernel_profile"] = kernel_profile(base.world, lambda: run(1), steps=5)
+            out["policy_run_kernel_profile"] = kernel_profile(base.world, lambda: run(1))
     if profile and wp.get_device(cfg.device).is_cuda:
         k = 10  # timed as bench_world times the fixed command: the median of 3 synchronised runs of k steps
 

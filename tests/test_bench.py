@@ -104,8 +104,9 @@ def test_kernel_profile_steps_the_world_eagerly_and_puts_its_step_back():
             self.ran.append("eager")
 
     w = World()
-    assert bench.kernel_profile(w) == {} and w.ran == ["eager"]  # no CUDA activity timing on CPU
-    assert bench.kernel_profile(w, lambda: w.step(), steps=3) == {} and w.ran == ["eager"] * 4
+    # no CUDA activity timing on CPU; PROFILE_STEPS (5) eager steps by default
+    assert bench.kernel_profile(w) == {} and w.ran == ["eager"] * bench.PROFILE_STEPS == ["eager"] * 5
+    assert bench.kernel_profile(w, lambda: w.step(), steps=3) == {} and w.ran == ["eager"] * 8
     w.step()
     assert w.ran[-1] == "graph"
 
