@@ -324,7 +324,7 @@ def policy_steps_per_s(device: str, num_envs: int, overrides, policy: str, steps
         run(int(warmup))  # includes the world's CUDA-graph capture
         soil = base.world.soil
         counts = lambda: (int(soil.list_builds.numpy().astype(np.int64).sum()),  # noqa: E731
-                          int(soil._rebuild_gen.numpy().astype(np.int64).sum()))
+                          soil.due_rebuilds())
         builds, rebuilds = counts()
         wp.synchronize_device(cfg.device)
         t0 = time.perf_counter()

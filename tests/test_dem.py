@@ -200,7 +200,9 @@ def test_grid_of_the_due_envs_only_gives_their_brute_force_lists(device, looped)
         kept_idx, kept_cnt = dem.nbr_index.numpy().copy(), dem.nbr_count.numpy().copy()
         dem.pos.assign(moved)
         dem.rebuild_due.assign(np.array(due, np.int32))
+        before = dem.due_rebuilds()
         dem.rebuild_neighbors(only_due=True)
+        assert dem.due_rebuilds() == before + sum(due)  # one generation per due env
         assert_brute_force_lists(dem, [e for e in range(n_envs) if due[e]])
         for e in (e for e in range(n_envs) if not due[e]):
             cols = slice(e * n, (e + 1) * n)

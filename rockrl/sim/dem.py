@@ -1238,6 +1238,11 @@ class SoilDEM:
             return np.zeros(self.num_particles, dtype=bool)
         return self.quiet_steps.numpy() >= self.sleep_after
 
+    def due_rebuilds(self) -> int:
+        """The due-env rebuilds so far, summed over envs (each advances its env's rebuild generation; host copy;
+        diagnostics: with ``list_builds``, how a rebuild's work is spread)."""
+        return int(self._rebuild_gen.numpy().astype(np.int64).sum())
+
     def sleeping_share(self) -> np.ndarray:
         """Per-env share of the grains asleep now (host copy; diagnostics)."""
         return self.asleep_mask().reshape(self.num_envs, -1).mean(axis=1)

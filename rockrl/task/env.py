@@ -239,7 +239,7 @@ class RockCaptureEnv(EnvBase):
                        raw["goal"], raw["pitch"], raw["roll"]], dim=-1)
         return normalise_observation(x, self.obs_lo, self.obs_hi, self.relative_obs)
 
-    def _episode_td(self, success=None, done=None, fault=None, rock_goal=None) -> TensorDict:
+    def _episode_td(self, success=None, fault=None, rock_goal=None) -> TensorDict:
         N, dev = self.num_envs, self.device
         zeros = torch.zeros(N, device=dev)
         rock_goal = rock_goal if rock_goal is not None else torch.zeros(N, 2, device=dev)
