@@ -81,11 +81,13 @@ CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "
                *(f"ep_{k}" for k in TERM_KEYS)) + FAULT_COLUMNS
 
 
-def std_spread_columns(actor, data) -> dict[str, float]:
-    """metrics.csv's action_std_p90 and action_std_<cylinder> (rockrl.learn.ppo.action_std_spread) of a rollout."""
+def std_columns(actor, data) -> dict[str, float]:
+    """metrics.csv's action_std, action_std_p90 and action_std_<cylinder> (rockrl.learn.ppo.action_std_spread) of a
+    rollout."""
     spread = P.action_std_spread(actor, data)
     per_dim = spread["per_dim"] or [float("nan")] * len(CYLINDERS)
-    return {"action_std_p90": spread["p90"], **{f"action_std_{c}": v for c, v in zip(CYLINDERS, per_dim)}}
+    return {"action_std": spread["mean"], "action_std_p90": spread["p90"],
+            **{f"action_std_{c}": v for c, v in zip(CYLINDERS, per_dim)}}
 
 
 def fault_columns(fault_flags) -> dict[str, int]:
@@ -579,7 +581,7 @@ class TrainingRun:
                 "length_mean": window.mean("length"), "time_to_goal": window.mean("time_to_goal"),
                 "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                 "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
-                "action_std": P.action_std(self.actor, data), **std_spread_columns(self.actor, data),
+                **std_columns(self.actor, data),
                 **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
                 **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
 

@@ -581,6 +581,7 @@ def test_action_std_spread_reports_the_tail_and_the_std_per_cylinder(conf_dir):
     data = TensorDict({"scale": scale.view(5, 2, 3)}, [5, 2])  # (envs, steps) as a collector's batch
     assert P.action_std(actor, data) == pytest.approx(0.26)
     spread = P.action_std_spread(actor, data)
+    assert spread["mean"] == pytest.approx(0.26)
     assert spread["per_dim"] == pytest.approx([0.2, 0.2, 0.38])
     assert spread["p90"] == pytest.approx(0.2) and P.action_std_spread(actor)["per_dim"] == []
     data = TensorDict({"scale": torch.full((30, 3), 0.2)}, [30])
@@ -590,4 +591,5 @@ def test_action_std_spread_reports_the_tail_and_the_std_per_cylinder(conf_dir):
     assert P.action_std_spread(actor, data)["p90"] == pytest.approx(2.0)
     glob = _actor(conf_dir, "ppo.std_mode=global")
     P.set_log_std(glob, math.log(0.5))
-    assert P.action_std_spread(glob) == {"p90": pytest.approx(0.5), "per_dim": pytest.approx([0.5] * 3)}
+    assert P.action_std_spread(glob) == {"mean": pytest.approx(0.5), "p90": pytest.approx(0.5),
+                                         "per_dim": pytest.approx([0.5] * 3)}

@@ -123,6 +123,12 @@ def ceiled_log_std(raw: torch.Tensor, log_max: float | None) -> torch.Tensor:
     return raw if log_max is None else log_max - nn.functional.softplus(log_max - raw)
 
 
+def bounded_std(raw: torch.Tensor, log_max: float | None, min_std: float) -> torch.Tensor:
+    """The std of raw log-std ``raw``: exp of it under the smooth ceiling ``log_max``, floored at ``min_std`` (no
+    gradient below the floor)."""
+    return torch.exp(ceiled_log_std(raw, log_max)).clamp_min(min_std)
+
+
 def raw_log_std(value: float, log_max: float | None) -> float:
     """The raw log-std that :func:`ceiled_log_std` maps to ``value`` (below the ceiling: its inverse; at or above
     it, a raw log-std 20 above the ceiling, whose std is the ceiling to 2e-9)."""
@@ -150,7 +156,7 @@ class StateNormalParams(NormalParamExtractor):
     def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
         tensor, *others = tensors
         loc, raw = tensor.chunk(2, -1)
-        return (loc, torch.exp(ceiled_log_std(raw, self.log_max)).clamp_min(self.scale_lb), *others)
+        return (loc, bounded_std(raw, self.log_max, self.scale_lb), *others)
 
 
 class GlobalNormalScale(AddStateIndependentNormalScale):
@@ -164,7 +170,7 @@ class GlobalNormalScale(AddStateIndependentNormalScale):
 
     def std(self) -> torch.Tensor:
         """The std per action dimension (what forward expands over a batch)."""
-        return torch.exp(ceiled_log_std(self.state_independent_scale, self.log_max)).clamp_min(self.scale_lb)
+        return bounded_std(self.state_independent_scale, self.log_max, self.scale_lb)
 
     def forward(self, loc: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return (loc, self.std().expand_as(loc), *others)
@@ -529,12 +535,13 @@ def action_std(actor: ProbabilisticActor, data: TensorDictBase | None = None) ->
 
 
 def action_std_spread(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> dict:
-    """How the std the policy samples with is spread: {"p90": its 90th percentile over the rollout's (step, action
-    dimension) pairs, "per_dim": its mean per action dimension}; nan where :func:`action_std` is. With the std per
-    state a mean can hide a tail: a few states sampling at std 2 beside many at 0.2 (RESULTS.md, run G)."""
+    """How the std the policy samples with is spread: {"mean": :func:`action_std`, "p90": its 90th percentile over
+    the rollout's (step, action dimension) pairs, "per_dim": its mean per action dimension}; nan (and no per_dim)
+    where action_std is nan. With the std per state a mean can hide a tail: a few states sampling at std 2 beside
+    many at 0.2 (RESULTS.md, run G)."""
     scale = _sampled_scale(actor, data)
     if scale is None:
-        return {"p90": float("nan"), "per_dim": []}
+        return {"mean": float("nan"), "p90": float("nan"), "per_dim": []}
     flat = scale.reshape(-1, scale.shape[-1])
-    return {"p90": float(torch.quantile(flat.reshape(-1), 0.9)),
+    return {"mean": float(flat.mean()), "p90": float(torch.quantile(flat.reshape(-1), 0.9)),
             "per_dim": [float(v) for v in flat.mean(0)]}

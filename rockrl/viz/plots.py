@@ -124,6 +124,15 @@ def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, w
     return _save(fig, path)
 
 
+def _plot_logged(ax, x: np.ndarray, y: np.ndarray | None, *fmt, smooth=None, **kwargs) -> None:
+    """Plot column ``y`` of a metrics file against ``x`` at its finite entries (``smooth`` applied to them), if the
+    run logged it (a column of the same length with a finite entry)."""
+    if y is None or y.size != x.size or not np.isfinite(y).any():
+        return
+    ok = np.isfinite(y)
+    ax.plot(x[ok], y[ok] if smooth is None else smooth(y[ok]), *fmt, **kwargs)
+
+
 def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weight: float = 0.9) -> Path:
     """Several runs' metrics.csv on shared axes, one colour per run: the training window's success rate (the
     policy sampling; EMA-smoothed, w_s = ``weight``) as a line and the validation success (the deterministic
@@ -147,21 +156,14 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
             ok = np.isfinite(train)  # nan before the first episodes end
             if ok.any():
                 ax.plot(x[ok], ema_smooth(train[ok], weight), color=colour, label=f"{label}: training (sampled)")
-            val = m.get("val_success", np.zeros(0))
-            if val.size == x.size and np.isfinite(val).any():
-                ok = np.isfinite(val)
-                ax.plot(x[ok], val[ok], "o--", color=colour, ms=3, lw=1, label=f"{label}: validation (mean)")
+            _plot_logged(ax, x, m.get("val_success"), "o--", color=colour, ms=3, lw=1,
+                         label=f"{label}: validation (mean)")
         if lower:
             x = m.get("frames", np.zeros(0))
             for key, style, name in (("action_std", "-", "mean"), ("action_std_p90", ":", "90th percentile")):
-                y = m.get(key, np.zeros(0))
-                if y.size == x.size and np.isfinite(y).any():
-                    ok = np.isfinite(y)
-                    grid[1, 0].plot(x[ok], y[ok], style, color=colour, label=f"{label}: {name}")
-            y = m.get("rock_thrown_rate", np.zeros(0))
-            if y.size == x.size and np.isfinite(y).any():
-                ok = np.isfinite(y)
-                grid[1, 1].plot(x[ok], ema_smooth(y[ok], weight), color=colour, label=label)
+                _plot_logged(grid[1, 0], x, m.get(key), style, color=colour, label=f"{label}: {name}")
+            _plot_logged(grid[1, 1], x, m.get("rock_thrown_rate"), color=colour, label=label,
+                         smooth=lambda y: ema_smooth(y, weight))
     for ax, xlabel in zip(axes, ("env steps", "wall-clock [min]")):
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
