@@ -593,3 +593,29 @@ def test_action_std_spread_reports_the_tail_and_the_std_per_cylinder(conf_dir):
     P.set_log_std(glob, math.log(0.5))
     assert P.action_std_spread(glob) == {"mean": pytest.approx(0.5), "p90": pytest.approx(0.5),
                                          "per_dim": pytest.approx([0.5] * 3)}
+
+
+@pytest.mark.parametrize("std_mode", ["global", "state"])
+def test_without_a_ceiling_the_heads_are_tensordicts_bit_for_bit(std_mode):
+    """ppo.max_std null: the scale and the gradient on the log-std equal tensordict's own heads' exactly (the same
+    ops in the same order: a trained run's numbers do not move)."""
+    from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor
+
+    torch.manual_seed(0)
+    if std_mode == "global":
+        ours = P.GlobalNormalScale(3, -0.3, 1e-4)
+        theirs = AddStateIndependentNormalScale(3, scale_mapping="exp", init_value=-0.3, scale_lb=1e-4)
+        inp = [torch.randn(4096, 3)]
+    else:
+        ours, theirs = P.StateNormalParams(1e-4), NormalParamExtractor(scale_mapping="exp", scale_lb=1e-4)
+        raw = torch.randn(4096, 6)
+        inp = [raw.clone().requires_grad_(), raw.clone().requires_grad_()]
+    weights = torch.randn(4096, 3)  # a loss whose gradient differs per row, summed over the batch
+    outs = []
+    for k, head in enumerate((ours, theirs)):
+        x = inp[k] if std_mode == "state" else inp[0]
+        _, scale = head(x)
+        (scale * weights).sum().backward()
+        grad = head.state_independent_scale.grad if std_mode == "global" else x.grad
+        outs.append((scale.detach(), grad))
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])

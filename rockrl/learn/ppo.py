@@ -173,7 +173,8 @@ class GlobalNormalScale(AddStateIndependentNormalScale):
         return bounded_std(self.state_independent_scale, self.log_max, self.scale_lb)
 
     def forward(self, loc: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return (loc, self.std().expand_as(loc), *others)
+        # expanded before it is mapped, as the parent does: the same gradient, summed in the same order, bit for bit
+        return (loc, bounded_std(self.state_independent_scale.expand_as(loc), self.log_max, self.scale_lb), *others)
 
 
 def state_std(ppo) -> bool:
