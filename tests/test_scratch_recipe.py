@@ -79,6 +79,31 @@ def test_separate_clipping_leaves_the_actor_step_unshrunk_by_a_large_critic_grad
     assert step_joint < 1e-2 * step_sep
 
 
+@pytest.mark.parametrize("preset", ["paper", "scratch"])  # bounds loss off (paper) and on (scratch)
+def test_the_entropy_is_logged_without_the_bonus_and_reads_as_torchrls(conf_dir, preset):
+    """ppo.entropy_coef = 0: TorchRL's loss computes no entropy; ppo_update logs the Gaussian's closed-form entropy,
+    which is what the loss reports with the bonus on (same policy, same batch), so runs with and without it compare."""
+    logged = {}
+    for coef in (0.005, 0.0):
+        torch.manual_seed(0)
+        cfg = resolve_runtime(compose([f"ppo={preset}", f"env_factory={STANDIN}", "device=cpu", "ppo.total_steps=256",
+                                       "ppo.steps_per_env=1", "sim.num_envs=256", "ppo.minibatch_size=256",
+                                       "ppo.num_minibatches=null", "ppo.epochs=1", f"ppo.entropy_coef={coef}",
+                                       "ppo.lr_schedule=constant"],
+                                      conf_dir))
+        actor, critic = P.make_actor(17, 3, cfg.ppo, "cpu"), P.make_critic(17, cfg.ppo, "cpu")
+        with torch.no_grad():
+            P.set_log_std(actor, -0.7)  # not the init's 0: the entropy then depends on the std read
+        loss, adv = P.make_loss(actor, critic, cfg.ppo)
+        opt = torch.optim.SGD(loss.parameters(), lr=0.0)
+        stats = P.ppo_update(_bandit_batch(actor), loss, adv, opt, P.make_minibatch_buffer(256, cfg.ppo, "cpu"),
+                             cfg.ppo, 0.0)
+        logged[coef] = float(stats["entropy"])
+    expected = 3 * (0.5 * math.log(2 * math.pi * math.e) - 0.7)  # three actions at std exp(-0.7)
+    assert logged[0.005] == pytest.approx(expected, rel=1e-5)
+    assert logged[0.0] == pytest.approx(logged[0.005], rel=1e-6)
+
+
 def test_adaptive_kl_lowers_the_lr_when_the_kl_overshoots_and_raises_it_when_it_undershoots(conf_dir):
     torch.manual_seed(0)
     base = [f"env_factory={STANDIN}", "device=cpu", "ppo.total_steps=512", "ppo.steps_per_env=1", "sim.num_envs=512",

@@ -409,9 +409,15 @@ def _ppo_update(data, loss, advantage, optimizer, buffer, ppo, lr, seq_len, grad
             if aux_loss is not None:
                 out["loss_aux"] = aux_loss(batch)
                 total = total + out["loss_aux"]
+            dist = None
             if bounds_coef > 0:  # the means now, with gradient (the loss's actor shares the optimised parameters)
-                out["loss_bounds"] = bounds_coef * bounds_loss(loss.actor_network.get_dist(batch.copy()).mean)
+                dist = loss.actor_network.get_dist(batch.copy())
+                out["loss_bounds"] = bounds_coef * bounds_loss(dist.mean)
                 total = total + out["loss_bounds"]
+            if "entropy" not in out.keys():  # no bonus: TorchRL skips the entropy; the same closed form, for the logs
+                with torch.no_grad():
+                    dist = dist if dist is not None else loss.actor_network.get_dist(batch.copy())
+                    out["entropy"] = dist.entropy().mean()
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             kl = _gaussian_kl(loss.actor_network, batch) if adaptive else None
