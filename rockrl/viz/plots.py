@@ -99,6 +99,15 @@ def read_metrics(csv_path: str | os.PathLike) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in cols.items()}
 
 
+def _plot_logged(ax, x: np.ndarray, y: np.ndarray | None, *fmt, smooth=None, **kwargs) -> None:
+    """Plot column ``y`` of a metrics file against ``x`` at its finite entries (``smooth`` applied to them), if the
+    run logged it (a column of the same length with a finite entry)."""
+    if y is None or y.size != x.size or not np.isfinite(y).any():
+        return
+    ok = np.isfinite(y)
+    ax.plot(x[ok], y[ok] if smooth is None else smooth(y[ok]), *fmt, **kwargs)
+
+
 def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, weight: float = 0.9) -> Path:
     """Mean episode return and success rate (raw and EMA-smoothed) against env steps (top row) and against
     the run's wall-clock time in minutes (bottom row), from a run's metrics.csv; with the validation columns
@@ -112,25 +121,15 @@ def plot_training_curves(csv_path: str | os.PathLike, path: str | os.PathLike, w
             y = m.get(key, np.zeros(0))
             ax.plot(x, y, alpha=0.3, color="tab:blue")
             ax.plot(x, ema_smooth(y, weight), color="tab:blue", label=f"smoothed (w_s={weight:g})")
-            val = m.get("val_" + key.split("_")[0], np.zeros(0))  # val_return / val_success (logger.validate_*)
-            if val.size == x.size and np.isfinite(val).any():
-                ok = np.isfinite(val)
-                ax.plot(x[ok], val[ok], "o-", color="tab:orange", ms=3, label="validation (deterministic)")
+            # val_return / val_success (logger.validate_*)
+            _plot_logged(ax, x, m.get("val_" + key.split("_")[0]), "o-", color="tab:orange", ms=3,
+                         label="validation (deterministic)")
             ax.set_xlabel(xlabel)
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         axes[row, 1].set_ylim(-0.02, 1.02)
     return _save(fig, path)
-
-
-def _plot_logged(ax, x: np.ndarray, y: np.ndarray | None, *fmt, smooth=None, **kwargs) -> None:
-    """Plot column ``y`` of a metrics file against ``x`` at its finite entries (``smooth`` applied to them), if the
-    run logged it (a column of the same length with a finite entry)."""
-    if y is None or y.size != x.size or not np.isfinite(y).any():
-        return
-    ok = np.isfinite(y)
-    ax.plot(x[ok], y[ok] if smooth is None else smooth(y[ok]), *fmt, **kwargs)
 
 
 def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weight: float = 0.9) -> Path:
@@ -152,10 +151,9 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
     for i, (label, m) in enumerate(metrics.items()):
         colour = f"C{i % 10}"
         for ax, x in ((axes[0], m.get("frames", np.zeros(0))), (axes[1], m.get("wall_s", np.zeros(0)) / 60.0)):
-            train = m.get("success_rate", np.zeros(0))
-            ok = np.isfinite(train)  # nan before the first episodes end
-            if ok.any():
-                ax.plot(x[ok], ema_smooth(train[ok], weight), color=colour, label=f"{label}: training (sampled)")
+            # (the training success is nan before the first episodes end)
+            _plot_logged(ax, x, m.get("success_rate"), color=colour, label=f"{label}: training (sampled)",
+                         smooth=lambda y: ema_smooth(y, weight))
             _plot_logged(ax, x, m.get("val_success"), "o--", color=colour, ms=3, lw=1,
                          label=f"{label}: validation (mean)")
         if lower:
