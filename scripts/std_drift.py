@@ -1,11 +1,13 @@
 """Where a state-dependent std goes in states whose return no action changes, with and without the entropy bonus.
 
 ``ppo=scratch`` (``ppo.std_mode=state``) trains on the tests' point-mass stand-in (tests/test_train_pipeline.py) with
-an absorbing region added: a point farther than ``lost_m`` from its goal freezes, so from there on no action changes
-the episode's return except through the action-rate term. That is the state of the excavator task after the rock is
-thrown. The third action moves nothing anywhere (the stand-in's bucket). For each entropy coefficient and seed the
-script trains, then rolls the trained policy out (sampling, as it trains) and prints the mean std per action in the
-states it visited: at the goal (C_goal's box), on the way, and lost.
+an absorbing region added: a point farther than ``lost_m`` from its goal is put back after every step, so it stays
+where it entered the region; from there on an action changes the return only through the action-rate term and that
+one step's distance terms (the stand-in scores a step at the moved position, <= 0.05 m off, before it is put back).
+That is the state of the excavator task after the rock is thrown. The third action moves nothing anywhere (the
+stand-in's bucket). For each entropy coefficient and seed the script trains, then rolls the trained policy out
+(sampling, as it trains) and prints the mean std per action in the states it visited: at the goal (C_goal's box), on
+the way, and lost.
 
     python scripts/std_drift.py                                    # entropy 0.005 and 0, seeds 0-2 (~4 min, CPU)
     python scripts/std_drift.py entropy=[0.005] seeds=[0] iterations=60 ppo.max_std=1.5
@@ -39,14 +41,15 @@ from rockrl.viz.plots import read_metrics  # noqa: E402
 
 
 class LostRegionEnv(PointMassCaptureEnv):
-    """The stand-in, with every point farther than ``LOST_M`` (m) from its goal frozen for the rest of its episode."""
+    """The stand-in, with every point farther than ``LOST_M`` (m) from its goal put back after each step (module
+    docstring): it stays there for the rest of its episode."""
 
     LOST_M = 0.7
 
     def _step(self, tensordict):
         lost = (self.pos - self.goal).norm(dim=-1) > self.LOST_M
         before = self.pos.clone()
-        out = super()._step(tensordict)  # the step's reward already counted the move; a lost point gets no move
+        out = super()._step(tensordict)  # scored at the moved position; the lost points are then put back
         self.pos[lost] = before[lost]
         return out
 
