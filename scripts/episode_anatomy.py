@@ -8,12 +8,15 @@ Any override of the training config (``+scenario=sand``, ``seed=...``) applies; 
 as JSON. The policy acts deterministically (the Gaussian's mean), as ``rockrl.evaluate`` runs it, for one episode
 per env from ``env.set_seed(seed)`` (seed 12345 unless given). Columns: success (C_goal at the last step), the first
 and last step with C_goal's proximity part and the number of such steps, the first step with the rock faster than
-task.rock_thrown_speed, the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the
-fraction of steps each command (boom, arm, bucket) is at +-1, and the std the policy would sample with (the
-Gaussian's scale, mean over the three cylinders, and per cylinder; its learned std, whose mean the env runs)
-averaged over the steps before the rock first comes near the goal and over the steps it is near it: with ``ppo.std_mode=state`` the two
-differ where the policy learned to explore in one phase and not in the other.
-"""
+task.rock_thrown_speed, the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the fraction
+of steps each command (boom, arm, bucket) is at +-1, the share of the near-goal steps whose command drives its
+cylinder into an end stop (within STOP_TOL_M of the stroke limit it pushes toward: a command with no effect), and
+the std the policy would sample with (the Gaussian's scale, mean over the three cylinders, and per cylinder; its
+learned std, whose mean the env runs) averaged over the steps before the rock first comes near the goal and over the
+steps it is near it: with ``ppo.std_mode=state`` the two differ where the policy learned to explore in one phase and
+not in the other. The JSON also splits the std per cylinder by phase: on the way (before the goal and before any
+throw), after the rock was thrown (a state where no command changes the return), and, over the steps before any throw,
+at commands that drive into an end stop against the other commands."""
 
 from __future__ import annotations
 
@@ -28,6 +31,17 @@ from rockrl.config import compose, load_callable, user_errors_exit
 from rockrl.util.checkpoint import load_checkpoint
 from rockrl.util.jsonio import write_json
 
+# A command counts as driving into an end stop when its cylinder is within this of the stroke limit it pushes
+# toward (m): there the stroke cannot move, so the command has no effect on the machine.
+STOP_TOL_M = 0.005
+
+
+def into_end_stop(q: torch.Tensor, action: torch.Tensor, q_lo: torch.Tensor, q_hi: torch.Tensor,
+                  tol: float = STOP_TOL_M) -> torch.Tensor:
+    """Per (env, cylinder): the command drives its cylinder into the stroke limit it is at (q in m, within ``tol``
+    of ``q_lo`` and retracting, or of ``q_hi`` and extending), so the machine cannot follow it."""
+    return ((q <= q_lo + tol) & (action < 0)) | ((q >= q_hi - tol) & (action > 0))
+
 
 def anatomy(cfg) -> list[dict]:
     """One row per env (module docstring) for the composed config ``cfg`` (its ``checkpoint``, or the shipped
@@ -41,10 +55,13 @@ def anatomy(cfg) -> list[dict]:
     td = env.reset()
     horizon, n = int(cfg.task.horizon), int(env.batch_size[0])
     prox, thrown = float(cfg.task.delta_prox), float(cfg.task.rock_thrown_speed)
-    near, fast, sat, std = [], [], [], []
+    near, fast, sat, std, stop = [], [], [], [], []
+    q_lo, q_hi = env.obs_lo[:3], env.obs_hi[:3]  # the cylinders' stroke limits (m)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(horizon):
+            q = td["raw", "q"]  # the strokes the command acts from
             td = env.step(actor(td))
+            stop.append(into_end_stop(q, td["action"], q_lo, q_hi).cpu())
             std.append(td["scale"].cpu())  # the Gaussian's scale per cylinder (ProbabilisticActor writes loc, scale)
             raw = td["next", "raw"]
             near.append(((raw["rock_pos"] - raw["goal"]).abs() < prox).all(-1).cpu())
@@ -54,16 +71,21 @@ def anatomy(cfg) -> list[dict]:
             td = env.step_mdp(td)
     near, fast, sat = torch.stack(near).numpy(), torch.stack(fast).numpy(), torch.stack(sat).float().numpy()
     std = torch.stack(std).numpy()  # [steps, envs, cylinders]
+    stop = torch.stack(stop).float().numpy()  # [steps, envs, cylinders]: the command drives into an end stop
     raw, ep = last["raw"], last["episode"]
     offset = (raw["rock_pos"] - raw["goal"]).cpu().numpy()
     to_bucket = (raw["rock_pos"] - raw["bucket_pos"]).norm(dim=-1).cpu().numpy()
     first = lambda m: int(np.argmax(m)) + 1 if m.any() else None  # noqa: E731  (steps counted from 1)
     mean_or_none = lambda x: round(float(x.mean()), 3) if x.size else None  # noqa: E731
     per_cylinder = lambda x: [round(float(v), 3) for v in x.mean(0)] if x.size else None  # noqa: E731
+    cylinder_means = lambda x, m: [round(float(x[m[:, c], c].mean()), 3) if m[:, c].any() else None  # noqa: E731
+                                   for c in range(3)]  # per cylinder, over the steps where m holds
     rows = []
     for i in range(n):
         steps = np.nonzero(near[:, i])[0]
         before = std[:int(steps[0]), i] if len(steps) else std[:, i]
+        t_lost = int(np.argmax(fast[:, i])) if fast[:, i].any() else horizon  # index of the first thrown step
+        held = stop[:t_lost, i] > 0  # the steps before the throw (all, if none), split by end stop
         rows.append({"env": i, "success": bool(ep["success"][i].item() > 0.5),
                      "first_near_goal": first(near[:, i]), "last_near_goal": int(steps[-1]) + 1 if len(steps) else None,
                      "steps_near_goal": int(len(steps)), "thrown_at": first(fast[:, i]),
@@ -72,7 +94,12 @@ def anatomy(cfg) -> list[dict]:
                      "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],
                      "std_before_goal": mean_or_none(before), "std_near_goal": mean_or_none(std[steps, i]),
                      "std_before_goal_per_cylinder": per_cylinder(before),
-                     "std_near_goal_per_cylinder": per_cylinder(std[steps, i])})
+                     "std_near_goal_per_cylinder": per_cylinder(std[steps, i]),
+                     "into_stop_near_goal_per_cylinder": per_cylinder(stop[steps, i]),
+                     "std_on_the_way_per_cylinder": per_cylinder(std[:min(t_lost, len(before)), i]),
+                     "std_after_thrown_per_cylinder": per_cylinder(std[t_lost:, i]),
+                     "std_into_stop_per_cylinder": cylinder_means(std[:t_lost, i], held),
+                     "std_free_per_cylinder": cylinder_means(std[:t_lost, i], ~held)})
     env.close()
     return rows
 
@@ -99,6 +126,17 @@ def format_rows(rows: list[dict]) -> str:
             if vals:
                 lines.append(f"  per cylinder (boom, arm, bucket) {what}: "
                              + ", ".join(f"{v:.3f}" for v in np.mean(vals, axis=0)))
+        vals = [r["into_stop_near_goal_per_cylinder"] for r in near if r["into_stop_near_goal_per_cylinder"]]
+        if vals:
+            lines.append("  share of the near-goal steps whose command drives into an end stop (boom, arm, bucket): "
+                         + ", ".join(f"{v:.2f}" for v in np.mean(vals, axis=0)))
+    for key, what in (("std_on_the_way_per_cylinder", "on the way (before the goal and any throw)"),
+                      ("std_after_thrown_per_cylinder", "after the rock was thrown"),
+                      ("std_into_stop_per_cylinder", "commands into an end stop, before any throw"),
+                      ("std_free_per_cylinder", "the other commands, before any throw")):
+        cols = [[r[key][c] for r in rows if r[key] and r[key][c] is not None] for c in range(3)]
+        lines.append(f"policy std {what} (boom, arm, bucket): "
+                     + ", ".join(f"{np.mean(c):.3f}" if c else "-" for c in cols))
     return "\n".join(lines)
 
 

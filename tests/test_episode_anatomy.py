@@ -29,8 +29,28 @@ def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, caps
         assert r["std_before_goal"] is None and r["std_near_goal"] == pytest.approx(shipped_std, abs=1e-3)
         assert r["std_before_goal_per_cylinder"] is None
         assert sum(r["std_near_goal_per_cylinder"]) / 3 == pytest.approx(r["std_near_goal"], abs=2e-3)
+        assert all(0.0 <= f <= 1.0 for f in r["into_stop_near_goal_per_cylinder"])
+        # every step is either into an end stop or free, per cylinder; the shipped std is one vector
+        for c in range(3):
+            split = [v for v in (r["std_into_stop_per_cylinder"][c], r["std_free_per_cylinder"][c]) if v is not None]
+            assert split and all(v == pytest.approx(r["std_near_goal_per_cylinder"][c], abs=2e-3) for v in split)
     assert json.loads(out.read_text())["rows"] == rows
     assert "success 2/2" in capsys.readouterr().out
+
+
+def test_into_end_stop_is_a_command_the_stroke_cannot_follow():
+    import torch
+
+    anatomy = load_script("episode_anatomy")
+    lo, hi = torch.tensor([1.0, 2.0, 3.0]), torch.tensor([2.0, 3.0, 4.0])
+    q = torch.tensor([[1.0, 3.0, 3.5],     # boom at its retraction stop, arm at its extension stop, bucket mid-stroke
+                      [1.004, 2.996, 3.0]])  # within the tolerance of the boom's and the arm's stops; bucket at its min
+    a = torch.tensor([[-1.0, 0.5, 1.0],
+                      [0.3, 1.0, -0.2]])
+    got = anatomy.into_end_stop(q, a, lo, hi, tol=0.005)
+    assert got.tolist() == [[True, True, False],   # mid-stroke: any command moves the bucket
+                            [False, True, True]]   # the boom commanded away from its stop moves
+    assert not anatomy.into_end_stop(q, torch.zeros_like(a), lo, hi).any()  # no command, nothing pushed
 
 
 def test_anatomy_bad_checkpoint_is_one_line(tmp_path, capsys):
