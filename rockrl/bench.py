@@ -23,7 +23,8 @@ World part (``part=world``): for a list ``'num_envs=[256,1024,...]'``: control s
 rock + bucket + machine, ``steps`` control steps per timed run, graph-captured on CUDA), rockrl.train's
 steps/s with the PPO update (``train=0`` skips; ``train_iters=N`` iterations of 32 steps per env, default 2, the
 first not timed; ``policy=CKPT`` starts it from trained weights, a policy that digs; with ``policy_steps=N`` also
-the env-steps/s of that policy acting over N steps, no update), the soil's naive ratio (``naive=0`` skips), GPU memory
+the env-steps/s of that policy acting over N steps, no update), the soil's naive ratio (``naive=0`` skips; where
+its soil-only bed does not fit beside the device's other memory, ``naive_skipped`` says so instead), GPU memory
 and the kernel share of one control step (CUDA only; ``profile=0`` skips). Dotted keys are config overrides of the
 world (e.g. ``sim.dt_fraction=0.15 sim.neighbor.skin=0.75``), also applied to the train figure.
 ``out=FILE.json`` keys: device, commit, overrides, runs[] with num_envs, env_steps_per_s, train_steps_per_s,
@@ -39,6 +40,7 @@ simulator fault of that kind, rockrl.sim.world.FAULT_KINDS; any}).
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import statistics
 import sys
@@ -49,7 +51,7 @@ import numpy as np
 import warp as wp
 from omegaconf import DictConfig
 
-from rockrl.util.errors import CheckpointError, ConfigError, RockRLError
+from rockrl.util.errors import CheckpointError, ConfigError, RockRLError, is_out_of_memory, out_of_memory_message
 from rockrl.util.jsonio import write_json
 from rockrl.sim.contact import ContactMaterial, contact_force
 from rockrl.sim.dem import (INTEGRATE_KERNELS, BedBox, Grains, ImplicitDashpots, RebuildState, SleepState, SoilDEM,
@@ -425,12 +427,20 @@ def bench_world(device: str = "auto", num_envs_list=(256,), steps: int = 30, ove
         }
         if profile:
             row["kernel_profile"] = kernel_profile(w)
-        del w
+        del w, run  # ``run`` holds the world too: both go, so the soil-only bed below has the world's memory
+        gc.collect()
         if naive:
-            soil = bench_soil(device=device, num_envs=int(n), substeps=10, repeats=3, naive=True, sim_cfg=cfg.sim)
-            row["soil_particle_updates_per_s"] = soil["particle_updates_per_s"]
-            row["naive_particle_updates_per_s"] = soil["naive_particle_updates_per_s"]
-            row["naive_ratio"] = soil["ratio"]
+            try:
+                soil = bench_soil(device=device, num_envs=int(n), substeps=10, repeats=3, naive=True, sim_cfg=cfg.sim)
+            except Exception as exc:  # the extra bed does not fit: keep the world's figures, say why no ratio
+                if not is_out_of_memory(exc):
+                    raise
+                row["naive_skipped"] = out_of_memory_message(exc)
+                print(f"  num_envs={n}: no naive ratio, {row['naive_skipped']}")
+            else:
+                row["soil_particle_updates_per_s"] = soil["particle_updates_per_s"]
+                row["naive_particle_updates_per_s"] = soil["naive_particle_updates_per_s"]
+                row["naive_ratio"] = soil["ratio"]
         if policy and int(policy_steps) > 0:
             row.update(policy_steps_per_s(device, int(n), overrides, policy, int(policy_steps), profile=profile))
         if train:

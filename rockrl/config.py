@@ -733,13 +733,14 @@ def user_errors_exit(discard_run_dir: bool = True):
 
     Used around Hydra apps and inside their task functions (Hydra would otherwise add its own
     "Error executing job" line): RockRLError, Hydra composition/override errors, OmegaConf errors,
-    and a missing ``rockrl.task.env``. Inside a task function (``discard_run_dir``), a command that fails
-    leaves no run dir behind that holds only what Hydra wrote before it started (``discard_empty_run_dir``).
+    a missing ``rockrl.task.env``, and a device allocation that failed (too many envs for the GPU's memory).
+    Inside a task function (``discard_run_dir``), a command that fails leaves no run dir behind that holds only
+    what Hydra wrote before it started (``discard_empty_run_dir``).
     """
     from hydra.errors import HydraException
 
     from rockrl.util.console import say
-    from rockrl.util.errors import RockRLError
+    from rockrl.util.errors import RockRLError, is_out_of_memory, out_of_memory_message
 
     try:
         yield
@@ -751,8 +752,11 @@ def user_errors_exit(discard_run_dir: bool = True):
         say(f"error: {_one_line_hydra_error(exc)}")
         _discard_current_run_dir(discard_run_dir)
         raise SystemExit(2) from None
-    except BaseException:
+    except BaseException as exc:
         _discard_current_run_dir(discard_run_dir)
+        if is_out_of_memory(exc):  # a size the device cannot hold, not a bug: one line, like a bad value
+            say(f"error: {out_of_memory_message(exc)}")
+            raise SystemExit(2) from None
         raise
 
 

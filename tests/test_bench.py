@@ -165,3 +165,53 @@ def test_soak_policy_driver_samples_a_fresh_actor_at_std_one(std_mode):
     action = drive(TensorDict({"observation": torch.zeros(4096, 17)}, [4096]))
     assert action.shape == (4096, 3)
     assert 0.68 < float(action.std()) < 0.76  # N(~0, 1) clipped to [-1, 1]: std 0.72 (0.14 at log_std_init)
+
+
+WARP_OOM = "Failed to allocate 15288238080 bytes on device 'cuda:0'"  # Warp's message, as an H100 gave it
+
+
+def test_a_naive_bed_that_does_not_fit_skips_the_ratio_and_keeps_the_row(tmp_path, monkeypatch, capsys):
+    def no_room(**_):
+        raise RuntimeError(WARP_OOM)
+
+    monkeypatch.setattr(bench, "bench_soil", no_room)
+    out = tmp_path / "bench.json"
+    assert bench.main(["part=world", "device=cpu", "num_envs=[1,2]", "sim=ci", "steps=1", "repeats=1", "train=0",
+                       f"out={out}"]) == 0
+    rows = json.loads(out.read_text())["runs"]
+    assert [r["num_envs"] for r in rows] == [1, 2]  # the sweep went on past the first size
+    for r in rows:
+        assert r["env_steps_per_s"] > 0 and "naive_ratio" not in r
+        assert "15.3 GB" in r["naive_skipped"] and "cuda:0" in r["naive_skipped"]
+    assert "no naive ratio" in capsys.readouterr().out
+
+
+def test_another_error_in_the_naive_bench_is_not_hidden(monkeypatch):
+    def bug(**_):
+        raise RuntimeError("index out of range")
+
+    monkeypatch.setattr(bench, "bench_soil", bug)
+    with pytest.raises(RuntimeError, match="index out of range"):
+        bench.main(["part=world", "device=cpu", "num_envs=[1]", "sim=ci", "steps=1", "repeats=1", "train=0"])
+
+
+def test_out_of_device_memory_is_one_line(monkeypatch, capsys):
+    def no_room(*_, **__):
+        raise RuntimeError(WARP_OOM)
+
+    monkeypatch.setattr(bench, "bench_world", no_room)
+    assert bench.main(["part=world", "device=cpu", "num_envs=[1]", "sim=ci"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: out of device memory") and "15.3 GB" in err[0]
+    assert "num_envs" in err[0]
+
+
+def test_out_of_memory_is_told_from_other_runtime_errors():
+    import torch
+
+    from rockrl.util.errors import is_out_of_memory, out_of_memory_message
+
+    assert is_out_of_memory(RuntimeError(WARP_OOM)) and is_out_of_memory(torch.OutOfMemoryError("CUDA out of memory"))
+    assert not is_out_of_memory(RuntimeError("Failed to launch kernel")) and not is_out_of_memory(ValueError(WARP_OOM))
+    assert out_of_memory_message(torch.OutOfMemoryError("CUDA out of memory.\nTried to allocate 2 GiB")).startswith(
+        "out of device memory (CUDA out of memory.)")

@@ -17,6 +17,23 @@ class CheckpointError(RockRLError, FileNotFoundError):
     """A checkpoint is missing or unreadable. The message names the file."""
 
 
+def is_out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` is a device allocation that failed: Warp's ``RuntimeError("Failed to allocate N bytes on
+    device ...")`` or torch's ``OutOfMemoryError``. Not a bug but a size the device cannot hold (too many envs)."""
+    if type(exc).__name__ == "OutOfMemoryError":
+        return True
+    return isinstance(exc, RuntimeError) and str(exc).startswith("Failed to allocate ")
+
+
+def out_of_memory_message(exc: BaseException) -> str:
+    """The one line for an allocation that failed (:func:`is_out_of_memory`), with the size in GB where Warp gave it."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    parts = text.split()
+    if text.startswith("Failed to allocate ") and len(parts) > 3 and parts[3].isdigit():
+        text = f"could not allocate {int(parts[3]) / 1e9:.1f} GB {' '.join(parts[5:])}".rstrip()
+    return f"out of device memory ({text}): use fewer envs (sim.num_envs, num_envs) or a smaller problem"
+
+
 def require(cond: bool, key: str, msg: str, value=None) -> None:
     """Raise ``ConfigError('key: msg, got value')`` unless ``cond`` holds."""
     if not cond:
