@@ -182,3 +182,33 @@ def test_random_policy_runs_two_episodes():
     assert torch.isfinite(ro["next", "reward"]).all()
     assert torch.isfinite(ro["next", "observation"]).all()
     assert ro["next", "observation"].abs().max() <= 1.0
+
+
+# ops that need a result on the host: on a GPU each waits for all the work launched before it
+HOST_WAIT_OPS = {"aten::_local_scalar_dense", "aten::nonzero", "aten::masked_select", "aten::unique", "aten::_unique2"}
+
+
+def test_the_env_step_makes_the_host_wait_for_nothing():
+    """RockCaptureEnv._step (the world's own step skipped) reads no tensor back to the host: on a GPU such a read
+    would drain the queue every control step, so the host could not launch the next step's work while this one
+    runs. Counted over steps in which the episodes reach their end (a 3-step horizon)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from rockrl.bench import _world_step_replaced
+
+    env = make_env(compose(["sim=ci", "task.horizon=3"]), num_envs=2, device="cpu")
+    action = torch.zeros(env.batch_size[0], 3)
+    td = env.reset()
+    ended = []
+    with torch.no_grad(), _world_step_replaced(env.world, lambda: None):
+        env._step(td.set("action", action))  # first call: lazy set-up outside the count
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(4):
+                ended.append(env._step(td.set("action", action))["done"].clone())
+    waits = {e.key: e.count for e in prof.key_averages() if e.key in HOST_WAIT_OPS}
+    assert waits == {}, waits
+    assert torch.stack(ended).any()  # the counted steps include an episode's last
+    # the probe sees a read when there is one
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        bool(torch.zeros(2).any())
+    assert any(e.key == "aten::_local_scalar_dense" for e in prof.key_averages())
