@@ -215,3 +215,32 @@ def test_out_of_memory_is_told_from_other_runtime_errors():
     assert not is_out_of_memory(RuntimeError("Failed to launch kernel")) and not is_out_of_memory(ValueError(WARP_OOM))
     assert out_of_memory_message(torch.OutOfMemoryError("CUDA out of memory.\nTried to allocate 2 GiB")).startswith(
         "out of device memory (CUDA out of memory.)")
+
+
+def test_the_world_is_freed_before_the_naive_bed_is_built(monkeypatch):
+    """At 16,384 envs the world's memory is what the naive reference's bed needs: no reference to the world (the
+    timing closure included) may outlive its row."""
+    import gc
+    import weakref
+
+    import rockrl.sim.world as world_module
+
+    made = []
+
+    class TrackedWorld(world_module.World):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(weakref.ref(self))
+
+    alive_at_naive = []
+
+    def naive_probe(**_):
+        gc.collect()
+        alive_at_naive.append(sum(ref() is not None for ref in made))
+        raise RuntimeError(WARP_OOM)  # skip the ratio; the row is kept
+
+    monkeypatch.setattr(world_module, "World", TrackedWorld)
+    monkeypatch.setattr(bench, "bench_soil", naive_probe)
+    assert bench.main(["part=world", "device=cpu", "num_envs=[1,2]", "sim=ci", "steps=1", "repeats=1",
+                       "train=0"]) == 0
+    assert len(made) == 2 and alive_at_naive == [0, 0]
