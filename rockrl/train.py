@@ -76,7 +76,8 @@ CSV_COLUMNS = ("iteration", "frames", "wall_s", "env_steps_per_s", "episodes", "
                "return_mean", "length_mean", "time_to_goal", "max_tilt", "rock_thrown_rate", "energy",
                "loss_objective", "loss_critic", "loss_entropy", "loss_aux", "loss_bounds", "guidance_coef", "entropy",
                "kl_approx", "clip_fraction", "explained_variance", "grad_norm", "grad_norm_actor", "grad_norm_critic",
-               "lr", "action_std", "action_std_p90", *(f"action_std_{c}" for c in CYLINDERS), "mean_beyond_bounds",
+               "lr", "action_std", "action_std_p90", *(f"action_std_{c}" for c in CYLINDERS),
+               "action_std_before_throw", "action_std_after_throw", "after_throw_share", "mean_beyond_bounds",
                "val_success", "val_return",
                *(f"ep_{k}" for k in TERM_KEYS)) + FAULT_COLUMNS
 
@@ -88,6 +89,53 @@ def std_columns(actor, data) -> dict[str, float]:
     per_dim = spread["per_dim"] or [float("nan")] * len(CYLINDERS)
     return {"action_std": spread["mean"], "action_std_p90": spread["p90"],
             **{f"action_std_{c}": v for c, v in zip(CYLINDERS, per_dim)}}
+
+
+class ThrowTracker:
+    """Per env, whether the rock of its current episode has been thrown (the rollout's ("next", "raw",
+    "rock_thrown_speed") above task.rock_thrown_speed at an earlier step: the env's own ``rock_thrown`` criterion),
+    carried from batch to batch, so a step of a batch can be told to come after a throw in an earlier one. In such a
+    state no command changes the return; a std per state drifts there (RESULTS.md, run G)."""
+
+    def __init__(self, thrown_speed: float):
+        self.thrown_speed = float(thrown_speed)
+        self.thrown = None  # [envs] bool, for the current episodes
+
+    def after_throw(self, data) -> torch.Tensor | None:
+        """[envs, steps] bool for the collected batch ``data`` (env dims first, time last): the step acts from a
+        state after its episode's rock was thrown. None where the batch has no rock_thrown_speed."""
+        key = ("next", "raw", "rock_thrown_speed")
+        if key not in data.keys(True):
+            return None
+        fast = data.get(key)[..., 0] > self.thrown_speed
+        done = data.get(("next", "done"))[..., 0]
+        fast, done = fast.reshape(-1, fast.shape[-1]), done.reshape(-1, done.shape[-1])
+        if self.thrown is None or self.thrown.shape[0] != fast.shape[0]:
+            self.thrown = torch.zeros(fast.shape[0], dtype=torch.bool, device=fast.device)
+        flags, state = [], self.thrown
+        for t in range(fast.shape[1]):
+            flags.append(state)
+            state = (state | fast[:, t]) & ~done[:, t]  # a done step's next state is a fresh episode's
+        self.thrown = state
+        return torch.stack(flags, dim=1).reshape(data.get(key).shape[:-1])
+
+
+def throw_std_columns(actor, data, after_throw) -> dict[str, float]:
+    """metrics.csv's action_std_before_throw / _after_throw (the mean std the policy sampled with, over the rollout's
+    steps from a state before / after its episode's throw, all cylinders; nan where there is none) and
+    after_throw_share (the share of the rollout's steps after a throw)."""
+    nan = float("nan")
+    if after_throw is None:
+        return {"action_std_before_throw": nan, "action_std_after_throw": nan, "after_throw_share": nan}
+    scale = P.sampled_scale(actor, data)
+    share = float(after_throw.float().mean())
+    if scale is None:
+        return {"action_std_before_throw": nan, "action_std_after_throw": nan, "after_throw_share": share}
+    if scale.ndim == 1:  # one std for every state (ppo.std_mode=global)
+        scale = scale.expand(*after_throw.shape, scale.shape[-1])
+    mean = lambda m: float(scale[m].mean()) if bool(m.any()) else nan  # noqa: E731
+    return {"action_std_before_throw": mean(~after_throw), "action_std_after_throw": mean(after_throw),
+            "after_throw_share": share}
 
 
 def fault_columns(fault_flags) -> dict[str, int]:
@@ -530,6 +578,7 @@ class TrainingRun:
     t_iter: float = 0.0  # perf_counter() at the end of the last iteration
     burn_in_batches: int = 0  # batches a resumed run still collects without an update (ppo.resume_burn_in)
     burn_in_faults: list = field(default_factory=list)  # their episodes' fault flags, for the next row
+    throws: ThrowTracker | None = None  # which rollout steps come after their episode's throw (ThrowTracker)
 
     def wall_s(self) -> float:
         return self.wall0 + time.perf_counter() - self.start
@@ -582,8 +631,15 @@ class TrainingRun:
                 "max_tilt": window.mean("max_tilt"), "rock_thrown_rate": window.mean("rock_thrown"),
                 "energy": window.mean("energy"), "lr": P.lr_at(ppo, frames - batch_frames),
                 **std_columns(self.actor, data),
+                **throw_std_columns(self.actor, data, self.after_throw(data)),
                 **{f"ep_{k}": window.mean(k) for k in TERM_KEYS},
                 **stats, **faults}  # (stats' lr, where ppo.lr_schedule=adaptive_kl, is the lr the update ended at)
+
+    def after_throw(self, data):
+        """:meth:`ThrowTracker.after_throw` of this run's tracker (made at the first batch)."""
+        if self.throws is None:
+            self.throws = ThrowTracker(self.cfg.task.rock_thrown_speed)
+        return self.throws.after_throw(data)
 
     def burn_in(self, data) -> None:
         """A burn-in batch of a resumed run (:func:`burn_in_batches`): collected with the restored policy and not
@@ -592,6 +648,7 @@ class TrainingRun:
         flags = episodes_in(data).get("fault_flags")
         if flags is not None and len(flags):
             self.burn_in_faults.append(flags)
+        self.after_throw(data)  # the tracker follows the episodes through the burn-in too
         self.burn_in_batches -= 1
         self.t_iter = time.perf_counter()  # the first update's env_steps_per_s measures its own batch
 

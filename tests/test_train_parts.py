@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -140,3 +141,48 @@ def test_load_weights_rejects_networks_that_do_not_fit_in_one_line():
     with pytest.raises(CheckpointError):  # resuming needs the optimizer state
         T.load_weights({"policy": actor.state_dict(), "value": critic.state_dict()}, "x", actor, critic,
                        torch.optim.Adam(actor.parameters()))
+
+
+def _throw_batch(speed, done, scale=None):
+    """A collected batch [envs, steps] with the keys ThrowTracker reads (and a per-step std)."""
+    from tensordict import TensorDict
+
+    speed, done = torch.tensor(speed, dtype=torch.float32), torch.tensor(done, dtype=torch.bool)
+    n, t = speed.shape
+    td = TensorDict({"next": TensorDict({"raw": TensorDict({"rock_thrown_speed": speed[..., None]}, [n, t]),
+                                         "done": done[..., None]}, [n, t])}, [n, t])
+    if scale is not None:
+        td.set("scale", torch.tensor(scale, dtype=torch.float32))
+    return td
+
+
+def test_throw_tracker_marks_the_steps_after_a_throw_across_batches_until_the_episode_ends():
+    from rockrl.train import ThrowTracker
+
+    tracker = ThrowTracker(thrown_speed=4.0)
+    # env 0 throws at step 1 of the first batch; env 1 never does; env 0's episode ends at step 1 of the second
+    first = tracker.after_throw(_throw_batch([[0.0, 5.0, 1.0], [3.9, 0.0, 0.0]], [[0, 0, 0], [0, 0, 0]]))
+    assert first.tolist() == [[False, False, True], [False, False, False]]  # the throw's own step acts from before
+    second = tracker.after_throw(_throw_batch([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [[0, 1, 0], [0, 0, 0]]))
+    assert second.tolist() == [[True, True, False], [False, False, False]]  # carried over; the new episode is fresh
+    # a throw on the step that ends the episode does not reach the next one
+    third = tracker.after_throw(_throw_batch([[0.0, 9.0, 0.0], [0.0, 0.0, 0.0]], [[0, 1, 0], [0, 0, 0]]))
+    assert third.tolist() == [[False, False, False], [False, False, False]]
+
+
+def test_throw_std_columns_split_the_sampled_std_by_the_throw():
+    from rockrl.config import compose
+    from rockrl.learn.ppo import make_actor
+    from rockrl.train import throw_std_columns
+
+    actor = make_actor(17, 3, compose(["sim=ci", "ppo=scratch"]).ppo, "cpu")  # ppo=scratch: the std per state
+    scale = [[[0.2, 0.2, 0.2], [0.2, 0.2, 0.2], [3.0, 3.0, 3.0]], [[0.4, 0.4, 0.4], [0.4, 0.4, 0.4], [0.4, 0.4, 0.4]]]
+    data = _throw_batch([[0.0] * 3, [0.0] * 3], [[0] * 3, [0] * 3], scale)
+    after = torch.tensor([[False, False, True], [False, False, False]])
+    cols = throw_std_columns(actor, data, after)
+    assert cols["action_std_after_throw"] == pytest.approx(3.0)
+    assert cols["action_std_before_throw"] == pytest.approx((0.2 * 2 + 0.4 * 3) / 5)
+    assert cols["after_throw_share"] == pytest.approx(1 / 6)
+    none = throw_std_columns(actor, data, torch.zeros(2, 3, dtype=torch.bool))
+    assert math.isnan(none["action_std_after_throw"]) and none["after_throw_share"] == 0.0
+    assert all(math.isnan(v) for v in throw_std_columns(actor, data, None).values())  # no raw key: no figure

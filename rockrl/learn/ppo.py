@@ -521,7 +521,7 @@ def set_log_std(actor: ProbabilisticActor, value: float) -> None:
             head.state_independent_scale.fill_(raw_log_std(value, log_max))
 
 
-def _sampled_scale(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> torch.Tensor | None:
+def sampled_scale(actor: ProbabilisticActor, data: TensorDictBase | None = None) -> torch.Tensor | None:
     """The std the policy samples with, [..., action_dim]: ppo.std_mode=global its learned vector now (at least
     ppo.min_std, under ppo.max_std); state the rollout ``data``'s ``scale`` per step (None without ``data``)."""
     found = _gaussian_head(actor)
@@ -537,7 +537,7 @@ def action_std(actor: ProbabilisticActor, data: TensorDictBase | None = None) ->
     """Mean policy std, the std the policy samples with (at least ppo.min_std) — a learning-progress diagnostic.
     ppo.std_mode=global: exp of the learned log-std now; state: the mean of the rollout ``data``'s ``scale`` over its
     steps and action dimensions (the std the rollout sampled with; nan without ``data``)."""
-    scale = _sampled_scale(actor, data)
+    scale = sampled_scale(actor, data)
     return float("nan") if scale is None else float(scale.mean())
 
 
@@ -546,7 +546,7 @@ def action_std_spread(actor: ProbabilisticActor, data: TensorDictBase | None = N
     the rollout's (step, action dimension) pairs, "per_dim": its mean per action dimension}; nan (and no per_dim)
     where action_std is nan. With the std per state a mean can hide a tail: a few states sampling at std 2 beside
     many at 0.2 (RESULTS.md, run G)."""
-    scale = _sampled_scale(actor, data)
+    scale = sampled_scale(actor, data)
     if scale is None:
         return {"mean": float("nan"), "p90": float("nan"), "per_dim": []}
     flat = scale.reshape(-1, scale.shape[-1])
