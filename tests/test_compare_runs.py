@@ -93,3 +93,32 @@ def test_runs_that_log_the_std_and_throws_get_a_second_row(tmp_path):
     assert two.shape[0] > 1.6 * one.shape[0] and two.shape[1] == one.shape[1]
     lower = two[two.shape[0] // 2 + 20:]  # the second row holds curves, not only axes
     assert np.unique(lower.reshape(-1, lower.shape[-1]), axis=0).shape[0] > 50
+
+
+def test_the_std_after_a_throw_is_drawn_where_a_run_logs_it(tmp_path):
+    from rockrl.viz.plots import plot_runs
+
+    def run(name, after):
+        path = tmp_path / f"{name}.csv"
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["iteration", "frames", "wall_s", "success_rate", "action_std", "action_std_p90",
+                        "rock_thrown_rate", "action_std_after_throw"])
+            for i in range(12):
+                w.writerow([i + 1, (i + 1) * 1000, (i + 1) * 2.0, 0.05 * i, 0.5, 0.8, 0.02 * i,
+                            2.0 + 0.1 * i if after else ""])
+        return path
+
+    without = mpimg.imread(plot_runs({"g": run("without", False)}, tmp_path / "without.png"))
+    with_it = mpimg.imread(plot_runs({"g": run("with", True)}, tmp_path / "with.png"))
+    assert without.shape == with_it.shape
+    h, w = without.shape[:2]
+    lower_left = (slice(h // 2, h), slice(0, w // 2))
+    assert not np.array_equal(without[lower_left], with_it[lower_left])  # the dashed curve (and its y range)
+    # an empty column draws nothing: the same figure as a run that never logged it
+    plain = tmp_path / "plain.csv"
+    with open(run("empty", False)) as f:
+        rows = list(csv.reader(f))
+    with open(plain, "w", newline="") as f:
+        csv.writer(f).writerows([r[:-1] for r in rows])
+    assert np.array_equal(without, mpimg.imread(plot_runs({"g": plain}, tmp_path / "plain.png")))

@@ -137,7 +137,8 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
     policy sampling; EMA-smoothed, w_s = ``weight``) as a line and the validation success (the deterministic
     policy, logger.validate_interval) as dots joined by a dashed line, against env steps (left) and wall-clock
     minutes (right). A run without validation columns shows its training success only. Where a run logs them, a
-    second row against env steps: the std the policy samples with (``action_std``, and ``action_std_p90`` dotted)
+    second row against env steps: the std the policy samples with (``action_std``, ``action_std_p90`` dotted and
+    ``action_std_after_throw``, the states after the episode's throw, dashed)
     and the share of training episodes with the rock thrown (``rock_thrown_rate``, smoothed): what a run that
     finds the goal and then loses it does meanwhile (RESULTS.md, run G)."""
     if not runs:
@@ -158,7 +159,8 @@ def plot_runs(runs: dict[str, str | os.PathLike], path: str | os.PathLike, weigh
                          label=f"{label}: validation (mean)")
         if lower:
             x = m.get("frames", np.zeros(0))
-            for key, style, name in (("action_std", "-", "mean"), ("action_std_p90", ":", "90th percentile")):
+            for key, style, name in (("action_std", "-", "mean"), ("action_std_p90", ":", "90th percentile"),
+                                     ("action_std_after_throw", "--", "after a throw")):
                 _plot_logged(grid[1, 0], x, m.get(key), style, color=colour, label=f"{label}: {name}")
             _plot_logged(grid[1, 1], x, m.get("rock_thrown_rate"), color=colour, label=label,
                          smooth=lambda y: ema_smooth(y, weight))
