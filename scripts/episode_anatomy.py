@@ -84,11 +84,12 @@ def anatomy(cfg) -> list[dict]:
     for i in range(n):
         steps = np.nonzero(near[:, i])[0]
         before = std[:int(steps[0]), i] if len(steps) else std[:, i]
-        t_lost = int(np.argmax(fast[:, i])) if fast[:, i].any() else horizon  # index of the first thrown step
+        thrown_at = first(fast[:, i])
+        t_lost = thrown_at - 1 if thrown_at else horizon  # index of the first thrown step
         held = stop[:t_lost, i] > 0  # the steps before the throw (all, if none), split by end stop
         rows.append({"env": i, "success": bool(ep["success"][i].item() > 0.5),
                      "first_near_goal": first(near[:, i]), "last_near_goal": int(steps[-1]) + 1 if len(steps) else None,
-                     "steps_near_goal": int(len(steps)), "thrown_at": first(fast[:, i]),
+                     "steps_near_goal": int(len(steps)), "thrown_at": thrown_at,
                      "rock_offset_xz": [round(float(v), 3) for v in offset[i]],
                      "rock_to_bucket": round(float(to_bucket[i]), 3),
                      "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],

@@ -184,10 +184,6 @@ def test_random_policy_runs_two_episodes():
     assert ro["next", "observation"].abs().max() <= 1.0
 
 
-# ops that need a result on the host: on a GPU each waits for all the work launched before it
-HOST_WAIT_OPS = {"aten::_local_scalar_dense", "aten::nonzero", "aten::masked_select", "aten::unique", "aten::_unique2"}
-
-
 def test_the_env_step_makes_the_host_wait_for_nothing():
     """RockCaptureEnv._step (the world's own step skipped) reads no tensor back to the host: on a GPU such a read
     would drain the queue every control step, so the host could not launch the next step's work while this one
@@ -195,6 +191,9 @@ def test_the_env_step_makes_the_host_wait_for_nothing():
     from torch.profiler import ProfilerActivity, profile
 
     from rockrl.bench import _world_step_replaced
+    from scripts_loader import load_script
+
+    waits_for_gpu = {f"aten::{op}" for op in load_script("host_ops", "dev").SYNC_OPS}  # the ops dev/host_ops counts
 
     env = make_env(compose(["sim=ci", "task.horizon=3"]), num_envs=2, device="cpu")
     action = torch.zeros(env.batch_size[0], 3)
@@ -205,7 +204,7 @@ def test_the_env_step_makes_the_host_wait_for_nothing():
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             for _ in range(4):
                 ended.append(env._step(td.set("action", action))["done"].clone())
-    waits = {e.key: e.count for e in prof.key_averages() if e.key in HOST_WAIT_OPS}
+    waits = {e.key: e.count for e in prof.key_averages() if e.key in waits_for_gpu}
     assert waits == {}, waits
     assert torch.stack(ended).any()  # the counted steps include an episode's last
     # the probe sees a read when there is one
