@@ -16,7 +16,10 @@ learned std, whose mean the env runs) averaged over the steps before the rock fi
 steps it is near it: with ``ppo.std_mode=state`` the two differ where the policy learned to explore in one phase and
 not in the other. The JSON also splits the std per cylinder by phase: on the way (before the goal and before any
 throw), after the rock was thrown (a state where no command changes the return), and, over the steps before any throw,
-at commands that drive into an end stop against the other commands."""
+at commands that drive into an end stop against the other commands. Two columns show a carry that overshoots: the
+share of the on-the-way steps each command is at +-1, and the first step before any throw at which the rock has
+passed the goal along x (beyond it by more than task.delta_prox, in the direction the rock travelled from its start),
+with the rock's height offset from the goal there (m; negative: below it)."""
 
 from __future__ import annotations
 
@@ -43,6 +46,12 @@ def into_end_stop(q: torch.Tensor, action: torch.Tensor, q_lo: torch.Tensor, q_h
     return ((q <= q_lo + tol) & (action < 0)) | ((q >= q_hi - tol) & (action > 0))
 
 
+def passed_goal(offset_x: np.ndarray, start_offset_x: np.ndarray, tol: float) -> np.ndarray:
+    """Per (step, env): the rock has passed the goal along x, i.e. its offset from the goal (m, rock - goal) has the
+    opposite sign of the offset at the start by more than ``tol`` (it travelled through the goal's x and beyond)."""
+    return offset_x * -np.sign(start_offset_x) > tol
+
+
 def anatomy(cfg) -> list[dict]:
     """One row per env (module docstring) for the composed config ``cfg`` (its ``checkpoint``, or the shipped
     policy)."""
@@ -53,9 +62,10 @@ def anatomy(cfg) -> list[dict]:
                                   torch.device(cfg.device))
     env.set_seed(int(cfg.seed))
     td = env.reset()
+    start = (td["raw", "rock_pos"] - td["raw", "goal"]).cpu().numpy()  # [envs, (x, z)] before the first step
     horizon, n = int(cfg.task.horizon), int(env.batch_size[0])
     prox, thrown = float(cfg.task.delta_prox), float(cfg.task.rock_thrown_speed)
-    near, fast, sat, std, stop = [], [], [], [], []
+    near, fast, sat, std, stop, offsets = [], [], [], [], [], []
     q_lo, q_hi = env.obs_lo[:3], env.obs_hi[:3]  # the cylinders' stroke limits (m)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(horizon):
@@ -64,7 +74,8 @@ def anatomy(cfg) -> list[dict]:
             stop.append(into_end_stop(q, td["action"], q_lo, q_hi).cpu())
             std.append(td["scale"].cpu())  # the Gaussian's scale per cylinder (ProbabilisticActor writes loc, scale)
             raw = td["next", "raw"]
-            near.append(((raw["rock_pos"] - raw["goal"]).abs() < prox).all(-1).cpu())
+            offsets.append((raw["rock_pos"] - raw["goal"]).cpu())
+            near.append((offsets[-1].abs() < prox).all(-1))
             fast.append((raw["rock_speed"].reshape(n) > thrown).cpu())
             sat.append((td["action"].abs() >= 0.99).cpu())
             last = td["next"]
@@ -72,6 +83,8 @@ def anatomy(cfg) -> list[dict]:
     near, fast, sat = torch.stack(near).numpy(), torch.stack(fast).numpy(), torch.stack(sat).float().numpy()
     std = torch.stack(std).numpy()  # [steps, envs, cylinders]
     stop = torch.stack(stop).float().numpy()  # [steps, envs, cylinders]: the command drives into an end stop
+    offsets = torch.stack(offsets).numpy()  # [steps, envs, (x, z)]: rock - goal, m
+    passed = passed_goal(offsets[..., 0], start[None, :, 0], prox)  # [steps, envs]
     raw, ep = last["raw"], last["episode"]
     offset = (raw["rock_pos"] - raw["goal"]).cpu().numpy()
     to_bucket = (raw["rock_pos"] - raw["bucket_pos"]).norm(dim=-1).cpu().numpy()
@@ -87,17 +100,22 @@ def anatomy(cfg) -> list[dict]:
         thrown_at = first(fast[:, i])
         t_lost = thrown_at - 1 if thrown_at else horizon  # index of the first thrown step
         held = stop[:t_lost, i] > 0  # the steps before the throw (all, if none), split by end stop
+        on_the_way = min(t_lost, len(before))  # steps before the goal and before any throw
+        passed_at = first(passed[:t_lost, i])
         rows.append({"env": i, "success": bool(ep["success"][i].item() > 0.5),
                      "first_near_goal": first(near[:, i]), "last_near_goal": int(steps[-1]) + 1 if len(steps) else None,
                      "steps_near_goal": int(len(steps)), "thrown_at": thrown_at,
                      "rock_offset_xz": [round(float(v), 3) for v in offset[i]],
                      "rock_to_bucket": round(float(to_bucket[i]), 3),
                      "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],
+                     "saturated_on_the_way": per_cylinder(sat[:on_the_way, i]),
+                     "passed_goal_at": passed_at,
+                     "z_offset_passing": round(float(offsets[passed_at - 1, i, 1]), 3) if passed_at else None,
                      "std_before_goal": mean_or_none(before), "std_near_goal": mean_or_none(std[steps, i]),
                      "std_before_goal_per_cylinder": per_cylinder(before),
                      "std_near_goal_per_cylinder": per_cylinder(std[steps, i]),
                      "into_stop_near_goal_per_cylinder": per_cylinder(stop[steps, i]),
-                     "std_on_the_way_per_cylinder": per_cylinder(std[:min(t_lost, len(before)), i]),
+                     "std_on_the_way_per_cylinder": per_cylinder(std[:on_the_way, i]),
                      "std_after_thrown_per_cylinder": per_cylinder(std[t_lost:, i]),
                      "std_into_stop_per_cylinder": cylinder_means(std[:t_lost, i], held),
                      "std_free_per_cylinder": cylinder_means(std[:t_lost, i], ~held)})
@@ -117,6 +135,12 @@ def format_rows(rows: list[dict]) -> str:
     ok = sum(r["success"] for r in rows)
     lines.append(f"success {ok}/{len(rows)}; near the goal at some step {sum(r['steps_near_goal'] > 0 for r in rows)}; "
                  f"thrown {sum(r['thrown_at'] is not None for r in rows)}")
+    passing = [r for r in rows if r["passed_goal_at"] is not None]
+    lines.append(f"the rock passed the goal along x before any throw in {len(passing)} (height offset there "
+                 + (", ".join(f"{r['z_offset_passing']:+.2f}" for r in passing) or "-") + " m)")
+    cols = [[r["saturated_on_the_way"][c] for r in rows if r["saturated_on_the_way"]] for c in range(3)]
+    lines.append("share of the on-the-way steps each command is at +-1 (boom, arm, bucket): "
+                 + ", ".join(f"{np.mean(c):.2f}" if c else "-" for c in cols))
     stds = [(r["std_before_goal"], r["std_near_goal"]) for r in rows if r["std_near_goal"] is not None]
     if stds:
         lines.append(f"policy std before the goal {np.mean([a for a, _ in stds if a is not None]):.3f}, near it "

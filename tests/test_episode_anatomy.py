@@ -28,6 +28,8 @@ def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, caps
         # near the goal from step 1: no step before it; the shipped policy's learned std (global) on every step
         assert r["std_before_goal"] is None and r["std_near_goal"] == pytest.approx(shipped_std, abs=1e-3)
         assert r["std_before_goal_per_cylinder"] is None
+        # no step on the way; a rock 50 m from passing the goal never passes it
+        assert r["saturated_on_the_way"] is None and r["passed_goal_at"] is None and r["z_offset_passing"] is None
         assert sum(r["std_near_goal_per_cylinder"]) / 3 == pytest.approx(r["std_near_goal"], abs=2e-3)
         assert all(0.0 <= f <= 1.0 for f in r["into_stop_near_goal_per_cylinder"])
         # every step is either into an end stop or free, per cylinder; the shipped std is one vector
@@ -51,6 +53,19 @@ def test_into_end_stop_is_a_command_the_stroke_cannot_follow():
     assert got.tolist() == [[True, True, False],   # mid-stroke: any command moves the bucket
                             [False, True, True]]   # the boom commanded away from its stop moves
     assert not anatomy.into_end_stop(q, torch.zeros_like(a), lo, hi).any()  # no command, nothing pushed
+
+
+def test_passed_goal_is_beyond_the_goal_in_the_direction_of_travel():
+    import numpy as np
+
+    anatomy = load_script("episode_anatomy")
+    # two envs: one starts 3 m short of the goal (offset -3), one 2 m past it on the other side (offset +2)
+    start = np.array([-3.0, 2.0])
+    offsets = np.array([[-1.0, 1.0],    # both on their way
+                        [0.15, -0.1],   # env 0 past the goal by less than the tolerance; env 1 just past it
+                        [0.5, -0.5]])   # both past it by more
+    got = anatomy.passed_goal(offsets, start[None], tol=0.2)
+    assert got.tolist() == [[False, False], [False, False], [True, True]]
 
 
 def test_anatomy_bad_checkpoint_is_one_line(tmp_path, capsys):
