@@ -493,6 +493,22 @@ def soak_driver(name: str, num_envs: int, device, gen, switch_prob: float = 0.05
     raise ConfigError(f"drivers: unknown driver {name!r} (known: {', '.join(SOAK_DRIVERS)})")
 
 
+SOAK_QUANTILES = (0.5, 0.99)  # of the per-env maxima: is the soak's largest value one env's or common?
+
+
+def probe_spread(per_env) -> dict:
+    """Over the envs, per World.PROBE_KEYS column of ``per_env`` ([envs, keys], each env's maximum over its
+    episodes): ``quantiles`` {key: the SOAK_QUANTILES of the envs' maxima} and ``argmax_env`` {key: the env that holds
+    the largest} (an env runs several episodes one after another, so this names the env, not the episode)."""
+    import torch
+
+    from rockrl.sim.world import PROBE_KEYS
+
+    q = torch.quantile(per_env.float(), torch.tensor(SOAK_QUANTILES, device=per_env.device), dim=0)  # [quantiles, keys]
+    q, arg = q.T.cpu().tolist(), per_env.argmax(0).cpu().tolist()
+    return {"quantiles": dict(zip(PROBE_KEYS, q)), "argmax_env": dict(zip(PROBE_KEYS, arg))}
+
+
 def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 100, sim: str = "default",
                drivers=SOAK_DRIVERS, overrides=(), seed: int = 0, switch_prob: float = 0.05, on_driver=None,
                env_steps: int | None = None) -> dict:
@@ -505,6 +521,7 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
     of a radius, World.PROBE_KEYS}, max_grain_speed, max_rock_speed (CoM) and max_rock_point_speed (a clump sphere)
     in m/s and as a share of sim.neighbor.max_speed, max_cylinder_load_ratio (the largest contact load on a cylinder
     over its relief setting, per substep: a stalled cylinder holds 1, beyond it the valve drives the cylinder back),
+    probe_env_quantiles / probe_argmax_env (:func:`probe_spread`: whether a maximum is one env's or common),
     rock_through_bucket / rock_below_bed (whether any episode had one), clean (no fault, grain put back, overflow or
     skin violation). ``on_driver(report)`` after each driver (so a long soak cut short keeps what it measured)."""
     import torch
@@ -576,7 +593,9 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
         count(env.step_count > 0)  # the episodes still running
         wp.synchronize_device(device)
         seconds = time.perf_counter() - t0
-        probe = dict(zip(PROBE_KEYS, wp.to_torch(w.probe_max).amax(0).cpu().tolist()))
+        per_env = wp.to_torch(w.probe_max)  # [envs, PROBE_KEYS]: each env's largest value over its episodes
+        probe = dict(zip(PROBE_KEYS, per_env.amax(0).cpu().tolist()))
+        spread = probe_spread(per_env)
         fe = dict(zip(names, faults[:-1].cpu().tolist()))
         fe_any = int(faults[-1])
         row = {"driver": name, "env_steps": N * int(steps), "wall_s": seconds, "env_steps_per_s": N * int(steps) / seconds,
@@ -587,6 +606,7 @@ def bench_soak(device: str = "auto", num_envs: int | None = None, steps: int = 1
                "max_rock_point_speed": probe["rock_point_speed"],
                "grain_speed_ratio": probe["grain_speed"] / max_speed, "rock_speed_ratio": probe["rock_speed"] / max_speed,
                "max_cylinder_load_ratio": probe["cylinder_load_ratio"],
+               "probe_env_quantiles": spread["quantiles"], "probe_argmax_env": spread["argmax_env"],
                "rock_through_bucket": fe["rock_through_bucket"] > 0, "rock_below_bed": fe["rock_below_bed"] > 0}
         row["clean"] = (fe_any == 0 and row["grains_put_back"] == 0 and row["list_overflows"] == 0
                         and row["skin_violations"] == 0)
@@ -859,6 +879,11 @@ def format_soak(rep: dict) -> str:
     line("max rock speed [m/s] CoM", lambda r: f"{r['max_rock_speed']:.2f}")
     line("max rock point speed [m/s]", lambda r: f"{r['max_rock_point_speed']:.2f}")
     line("max cylinder load / relief", lambda r: f"{r['max_cylinder_load_ratio']:.2f}")
+    if rows and "probe_env_quantiles" in rows[0]:  # the same maxima per env: median and 99th percentile over the envs
+        pct = "/".join(f"p{100 * q:g}" for q in SOAK_QUANTILES)
+        for k, label in (("cylinder_load_ratio", "cylinder load / relief"), ("rock_speed", "rock speed [m/s]"),
+                         ("overlap_soil_rock", "overlap soil_rock [r]"), ("grain_speed", "grain speed [m/s]")):
+            line(f"  {label}, env {pct}", lambda r, k=k: "/".join(f"{v:.2f}" for v in r["probe_env_quantiles"][k]))
     line("rock through bucket / bed bottom", lambda r: f"{'yes' if r['rock_through_bucket'] else 'no'} / "
                                                        f"{'yes' if r['rock_below_bed'] else 'no'}")
     line("clean", lambda r: "yes" if r["clean"] else "NO")

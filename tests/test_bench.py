@@ -139,8 +139,29 @@ def test_soak_runs_every_driver_at_sim_ci_and_writes_its_keys(tmp_path, capsys):
         assert r["max_rock_speed"] > 0.5  # the rock falls from 0.5 m after the reset
         assert abs(r["rock_speed_ratio"] - r["max_rock_speed"] / 6.0) < 1e-9
         assert 0.0 < r["max_cylinder_load_ratio"] and r["rock_through_bucket"] is False and r["rock_below_bed"] is False
+        # the per-env spread: quantiles ordered and at most the maximum, the argmax an env index
+        for k, (p50, p99) in r["probe_env_quantiles"].items():
+            top = r["max_overlap"].get(k[len("overlap_"):]) if k.startswith("overlap_") else None
+            assert p50 <= p99 + 1e-6 and (top is None or p99 <= top + 1e-6), k
+            assert r["probe_argmax_env"][k] in (0, 1)
+        assert r["probe_env_quantiles"]["cylinder_load_ratio"][1] <= r["max_cylinder_load_ratio"] + 1e-6
     table = capsys.readouterr().out
     assert "bang_bang" in table and "max cylinder load / relief" in table and "rock through bucket" in table
+    assert "cylinder load / relief, env p50/p99" in table
+
+
+def test_probe_spread_names_the_env_of_the_maximum_and_its_quantiles():
+    import torch
+
+    from rockrl.sim.world import PROBE_KEYS
+
+    per_env = torch.zeros(101, len(PROBE_KEYS))
+    per_env[:, 0] = torch.arange(101, dtype=torch.float32)  # 0 .. 100: median 50, p99 99
+    per_env[7, 1] = 96.0  # one env's outlier; every other env 0
+    got = bench.probe_spread(per_env)
+    assert got["quantiles"][PROBE_KEYS[0]] == pytest.approx([50.0, 99.0])
+    assert got["argmax_env"][PROBE_KEYS[0]] == 100
+    assert got["quantiles"][PROBE_KEYS[1]] == pytest.approx([0.0, 0.0]) and got["argmax_env"][PROBE_KEYS[1]] == 7
 
 
 def test_soak_argument_errors_are_one_line(capsys):
