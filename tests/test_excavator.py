@@ -179,14 +179,18 @@ def test_reach_at_ground_and_digging_depth(machine):
     assert 8.0 < depth < 9.7, depth
 
 
-def _control_step(params, q, cmd, force_kN, dt, spring_rate_kN=None, damper_rate_kN=None, prev_speed=None):
+def _control_step(params, q, cmd, force_kN, dt, spring_rate_kN=None, damper_rate_kN=None, prev_speed=None,
+                  cross_spring_kN=None, cross_damper_kN=None, cross_sweeps=0):
     n = len(q)
     v3 = lambda a: wp.array(np.asarray(np.zeros((n, 3)) if a is None else a, np.float32).reshape(n, 3),  # noqa: E731
                             dtype=wp.vec3)
+    m33 = lambda a: wp.array(np.asarray(np.zeros((n, 3, 3)) if a is None else a, np.float32).reshape(n, 3, 3),  # noqa: E731
+                             dtype=wp.mat33)
     arrays = dict(q=v3(q), speed=wp.zeros(n, wp.vec3), p0=wp.zeros(n, wp.transform), p1=wp.zeros(n, wp.transform),
                   twist=wp.zeros(n, wp.spatial_vector))
     wp.launch(exc.excavator_control_step, n, inputs=[
-        params.to_warp(), v3(cmd), v3(force_kN), v3(spring_rate_kN), v3(damper_rate_kN), v3(prev_speed), float(dt)],
+        params.to_warp(), v3(cmd), v3(force_kN), v3(spring_rate_kN), v3(damper_rate_kN), v3(prev_speed),
+        m33(cross_spring_kN), m33(cross_damper_kN), int(cross_sweeps), float(dt)],
         outputs=[arrays["q"], arrays["speed"], arrays["p0"], arrays["p1"], arrays["twist"]])
     return {k: v.numpy() for k, v in arrays.items()}
 
@@ -229,6 +233,45 @@ def _relief_lines(params):
     push, pull = params.force_limits_kN, params.pull_force_limits_kN
     c_push, c_pull = push / (1 + o), pull / (1 + o)
     return c_push, c_pull, params.speed_limits / (push - c_push), params.speed_limits / (pull - c_pull)
+
+
+def test_relief_valves_solved_with_the_other_cylinders_motion(params, machine):
+    """sim.contact.relief_cross_sweeps: a cylinder held at its relief setting while another one moves at full speed
+    into a stiff contact that loads both. Solved with its own response alone, its valve does not see the load the other
+    one's motion adds within the step (it stays stalled, and the load after the step is far past relief); with the
+    cross response its speed puts that load on the valve's line. The Warp solve agrees with the numpy reference, and
+    with zero cross terms any number of sweeps is the solve without them, bitwise."""
+    c_push, c_pull, g_push, g_pull = _relief_lines(params)
+    vmax = params.speed_limits
+    dt = 1.0 / 60.0 / 28.0
+    cmd = np.array([[0.0, vmax[1], vmax[2]]] * 3)  # the arm pushes at full command, the bucket curls at full speed
+    force = np.array([[0.0, params.force_limits_kN[1], 0.1 * c_push[2]]] * 3)  # the arm at its setting (stalled)
+    prev = np.zeros((3, 3))
+    own = np.array([0.0, 30.0 * params.force_limits_kN[1] / vmax[1], 0.0])  # the arm's contact: S v_max = 30 x relief
+    cross = np.zeros((3, 3, 3))
+    cross[1:, 1, 2] = 0.5 * own[1]  # the arm's load per unit bucket speed (a dashpot: no spring part)
+    out = {n: _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev,
+                            None, cross, n) for n in (0, 3)}
+    v0, v3 = out[0]["speed"], out[3]["speed"]
+    # without the cross response the arm ignores the bucket: the same as the solve without it
+    np.testing.assert_array_equal(out[0]["q"][0], _control_step(params, np.zeros((1, 3)), cmd[:1], force[:1], dt, None,
+                                                                own[None], prev[:1])["q"][0])
+    load_after = lambda v: force[1, 1] + own[1] * (v[1] - prev[1, 1]) + cross[1, 1, 2] * (v[2] - prev[1, 2])  # noqa: E731
+    assert load_after(v0[1]) > 5.0 * params.force_limits_kN[1]  # the bucket's motion: far past relief
+    f3 = load_after(v3[1])
+    np.testing.assert_allclose(v3[1, 1], cmd[1, 1] - g_push[1] * (f3 - c_push[1]), atol=1e-4)  # on the arm valve's line
+    # driven back, the load on the line between the setting (stalled) and ~1.09 x it (at the speed limit backwards)
+    assert params.force_limits_kN[1] < f3 < 1.1 * params.force_limits_kN[1] and v3[1, 1] < 0.0
+    np.testing.assert_allclose(v3[1, 2], vmax[2], atol=1e-5)  # the bucket meets nothing of its own: full speed
+    q_ref, v_ref = machine.actuate(np.zeros(3), cmd[1], force[1], dt, None, own, prev[1], None, cross[1], 3)
+    np.testing.assert_allclose(v3[1], v_ref, atol=1e-4)
+    np.testing.assert_allclose(out[3]["q"][1], q_ref, atol=1e-6)
+    # zero cross terms: 1 or 3 sweeps are the solve without them, bitwise
+    plain = _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev)
+    for n in (1, 3):
+        same = _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev, None,
+                             None, n)
+        np.testing.assert_array_equal(same["q"], plain["q"])
 
 
 def test_relief_valve_characteristic_without_a_load_response(params, machine):

@@ -470,6 +470,44 @@ def test_relief_valves_hold_the_per_substep_load_of_a_bucket_driven_into_the_gro
     assert np.median(pressed) > 0.8 and pressed.min() > 0.6, np.round(pressed, 2)
 
 
+def test_relief_valves_solved_with_the_cross_response_meet_the_load_another_cylinder_presses_on():
+    """The arm pushes the bucket into the ground at its relief setting while the boom lowers and the bucket curls at
+    full speed (sim=ci, 140 control steps): the bucket's motion loads the arm through the contacts within a substep.
+    Each valve solved with its own response alone (sim.contact.relief_cross_sweeps 0, the default) meets that load a
+    substep late: single substeps at 11.9 x relief (the 10M-step bang-bang soak's 96 x is this kind of substep,
+    BENCHMARKS.md). With 3 sweeps of the cross response the worst substep is 3 x (what is left: contacts that appear
+    within a substep, the linearisation); the load at the end of every control step stays at the setting either way."""
+    from rockrl.sim.world import PROBE_KEYS
+
+    k = PROBE_KEYS.index("cylinder_load_ratio")
+    worst = {}
+    for sweeps in (0, 3):
+        w = World(compose(["sim=ci", f"sim.contact.relief_cross_sweeps={sweeps}"]), device="cpu", num_envs=1)
+        w.enable_probes()
+        w.reset_all_default(rock_x=-7.0)
+        cmd = np.array([[-1.0, 1.0, 1.0]], np.float32) * w.machine.speed_limits.astype(np.float32)
+        push, pull = w.machine.force_limits_kN, w.machine.pull_force_limits_kN
+        substep, step_end = [], []
+        for _ in range(140):
+            w.q_speed_cmd.assign(cmd)
+            w.reset_probes()
+            w.step()
+            substep.append(float(w.probe_max.numpy()[0, k]))
+            f = w.cylinder_force_kN.numpy()[0]
+            step_end.append(float(np.where(f > 0, f / push, -f / pull).max()))
+        worst[sweeps] = max(substep)
+        assert max(step_end) < 1.1, (sweeps, max(step_end))
+    assert worst[0] > 8.0 and worst[3] < 0.4 * worst[0] and worst[3] < 4.0, worst
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True])
+def test_bad_relief_cross_sweeps_is_a_config_error_naming_the_key(value):
+    from rockrl.util.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sim.contact.relief_cross_sweeps"):
+        World(compose(["sim=ci", f"sim.contact.relief_cross_sweeps={value}"]), device="cpu", num_envs=1)
+
+
 def test_the_load_response_the_relief_valves_solve_with_is_the_contacts_normal_springs_and_dashpots(world):
     """The relief valves' load response (rockrl.sim.excavator, "Relief valves"): a contact's normal law gives
     (k_n dt, c_n = 2 zeta sqrt(k_n m)), nothing out of contact and no spring beyond the crush limit; the bucket's twist

@@ -54,6 +54,10 @@ contact:                # rigid-body contacts (rockrl.sim.world.ContactSettings 
   rock_max_speed: 30.0          # m/s, beyond that the rock state is flagged as runaway
   rock_bucket_margin: 0.0       # m, extra thickness of the bucket plates for rock spheres
   rock_substeps: 1              # rock substeps per soil substep (multirate rock: its own contacts and step at dt / this)
+  # Gauss-Seidel sweeps of the relief valves' solve with each cylinder's load response to the other cylinders' speeds
+  # (rockrl.sim.excavator, "Relief valves"); 0 = each valve with its own cylinder's response alone, which meets the
+  # load another cylinder's motion presses on it a substep late (single substeps of up to ~100 x relief: BENCHMARKS.md)
+  relief_cross_sweeps: 0
 cuda_graph: true        # GPU: capture a control step's launches in a CUDA graph and replay it
 bed_bank:
   size: 4               # distinct pre-settled beds per material; resets copy one into the env slot

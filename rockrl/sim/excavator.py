@@ -67,7 +67,13 @@ alternate substeps. Left out on purpose: the oil's compressibility (beta A^2 / V
 a mineral oil's beta ~ 1.4 GPa and V ~ 0.03 m^3 per cap chamber at mid stroke: 2.6 cm of rod under its relief load),
 which would lag every loaded motion behind its command, so below cracking the cylinders stay rigid. Not caught: a
 contact that appears within a substep (the sums come from the last one) loads the cylinder once at the speed it had,
-and the other cylinders' motion loads this one through the linkage a substep before its valve sees it.
+and, by default, the other cylinders' motion loads this one through the contacts a substep before its valve sees it
+(a bucket curled into the ground at full speed while the arm holds it there at relief: single substeps at 12 x relief
+on the arm, tests/test_world.py). ``sim.contact.relief_cross_sweeps`` = n > 0 adds each load's response to the other
+cylinders' speeds, S_ij = sum (k_n dt + c_n) (d . u_i) (n . u_j), and solves the valves by n Gauss-Seidel sweeps
+over the cylinders, each reading the others' speeds as the sweep has them (the valves still act on their own
+cylinder's load; the coupling is the contacts'): with 3 sweeps that substep reads 3 x. Off by default: it moves
+every trajectory that presses the ground, so the presets' figures were measured without it.
 
 Base tilt: the manipulator's link weights and the bucket contact wrench act on the upper structure; with
 the rest of the machine they stand on one-sided vertical springs over both track footprints (2 rows per
@@ -486,12 +492,18 @@ class Excavator:
         return -np.array([tau1, tau2, tau3]) * k["dtheta_dq"] / 1e3
 
     def actuate(self, q, q_speed_cmd, prev_force_kN, dt, spring_rate_kN=None, damper_rate_kN=None,
-                prev_speed=None) -> tuple[np.ndarray, np.ndarray]:
+                prev_speed=None, cross_spring_kN=None, cross_damper_kN=None,
+                cross_sweeps: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(q_new, executed speed) of one step of the cylinders: speed limits, relief valves (module docstring),
         stroke ends. ``prev_force_kN``: each cylinder's load of the last step (kN); ``spring_rate_kN``,
         ``damper_rate_kN``: its response to the cylinder's own speed over one step, spring part K dt and dashpot part
         C (kN s/m; None: 0, the explicit characteristic); ``prev_speed``: the speed (m/s) that load was met at
-        (None: 0)."""
+        (None: 0). ``cross_sweeps`` > 0: each load's response to the other cylinders' speeds too
+        (``cross_spring_kN`` / ``cross_damper_kN`` (3, 3), [i, j] load i per speed j, kN s/m; the diagonal is not
+        read), solved by that many Gauss-Seidel sweeps over the cylinders (the Warp actuate's order)."""
+        if cross_sweeps > 0:
+            return self._actuate_coupled(q, q_speed_cmd, prev_force_kN, dt, spring_rate_kN, damper_rate_kN,
+                                         prev_speed, cross_spring_kN, cross_damper_kN, int(cross_sweeps))
         p = self.p
         q = np.asarray(q, dtype=np.float64)
         v = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
@@ -512,6 +524,44 @@ class Excavator:
         v = np.where(f_cmd < -crack_pull, np.clip(v + g_pull * (-crack_pull - f_cmd) / (1.0 + g_pull * rate),
                                                   -p.speed_limits, p.speed_limits), v)
         q_new = np.clip(q + v * dt, p.stroke_min, p.stroke_max)
+        return q_new, (q_new - q) / dt
+
+    def _actuate_coupled(self, q, q_speed_cmd, prev_force_kN, dt, spring_rate_kN, damper_rate_kN, prev_speed,
+                         cross_spring_kN, cross_damper_kN, sweeps: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`actuate` with the cross responses: cylinder by cylinder, each solve reading the others' speeds as
+        the sweep has them (stroke ends applied), ``sweeps`` times."""
+        p = self.p
+        q = np.asarray(q, dtype=np.float64)
+        cmd = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
+        f = np.asarray(prev_force_kN, dtype=np.float64)
+        zero = np.zeros(3)
+        k_dt = zero if spring_rate_kN is None else np.asarray(spring_rate_kN, dtype=np.float64)
+        c = zero if damper_rate_kN is None else np.asarray(damper_rate_kN, dtype=np.float64)
+        v_prev = zero if prev_speed is None else np.asarray(prev_speed, dtype=np.float64)
+        kx = np.zeros((3, 3)) if cross_spring_kN is None else np.asarray(cross_spring_kN, dtype=np.float64)
+        cx = np.zeros((3, 3)) if cross_damper_kN is None else np.asarray(cross_damper_kN, dtype=np.float64)
+        push, pull, o = p.force_limits_kN, p.pull_force_limits_kN, p.relief_override
+        lo, hi = p.stroke_min, p.stroke_max
+        q_new = np.clip(q + cmd * dt, lo, hi)
+        v_est = (q_new - q) / dt
+        for _ in range(sweeps):
+            for i in range(3):
+                vmax, v = p.speed_limits[i], cmd[i]
+                spring = max(k_dt[i], 0.0)
+                rate = max(k_dt[i] + c[i], spring)
+                f_cmd = f[i] + spring * v_prev[i] + rate * (v - v_prev[i])
+                for j in range(3):
+                    if j != i:
+                        f_cmd += kx[i, j] * v_prev[j] + (kx[i, j] + cx[i, j]) * (v_est[j] - v_prev[j])
+                crack_push, crack_pull = push[i] / (1.0 + o), pull[i] / (1.0 + o)
+                if f_cmd > crack_push:
+                    g = vmax / (push[i] - crack_push)
+                    v = np.clip(v - g * (f_cmd - crack_push) / (1.0 + g * rate), -vmax, vmax)
+                elif f_cmd < -crack_pull:
+                    g = vmax / (pull[i] - crack_pull)
+                    v = np.clip(v + g * (-crack_pull - f_cmd) / (1.0 + g * rate), -vmax, vmax)
+                q_new[i] = np.clip(q[i] + v * dt, lo[i], hi[i])
+                v_est[i] = (q_new[i] - q[i]) / dt
         return q_new, (q_new - q) / dt
 
     # ---------------------------------------------------------------- base
@@ -815,32 +865,48 @@ def cylinder_forces_kN(m: ExcavatorModel, q: wp.vec3, bucket_force: wp.vec3, buc
 
 @wp.func
 def actuate(m: ExcavatorModel, q: wp.vec3, q_speed_cmd: wp.vec3, prev_force_kN: wp.vec3, spring_rate_kN: wp.vec3,
-            damper_rate_kN: wp.vec3, prev_speed: wp.vec3, dt: float):
+            damper_rate_kN: wp.vec3, prev_speed: wp.vec3, dt: float, cross_spring_kN: wp.mat33,
+            cross_damper_kN: wp.mat33, cross_sweeps: int):
     """One step of the cylinders (Excavator.actuate; module docstring): speed limits, relief valves solved with the
     load's response to each cylinder's own speed (spring part K dt, dashpot part C; kN s/m), from ``prev_force_kN``
-    (kN) met at ``prev_speed`` (m/s), stroke ends."""
+    (kN) met at ``prev_speed`` (m/s), stroke ends. ``cross_sweeps`` > 0 adds the response of each cylinder's load to
+    the other cylinders' speeds (``cross_*_kN`` [i, j]: load i per speed j; the diagonal is not read), solved by that
+    many Gauss-Seidel sweeps over the cylinders (module docstring, "Relief valves"); 0: each on its own (bitwise the
+    solve without them)."""
     q_new = wp.vec3(0.0)
-    for i in range(3):
-        vmax = m.speed_limit[i]
-        v = wp.clamp(q_speed_cmd[i], -vmax, vmax)
-        v_prev = prev_speed[i]
-        # a contact's share is negative where its friction eases this cylinder's motion: the sum is kept >= 0 so
-        # that the solve below never divides by (1 + G S) <= 0
-        spring = wp.max(spring_rate_kN[i], 0.0)
-        rate = wp.max(spring_rate_kN[i] + damper_rate_kN[i], spring)
-        # the load after this step at the commanded speed
-        f_cmd = prev_force_kN[i] + spring * v_prev + rate * (v - v_prev)
-        push = m.push_limit_kN[i]
-        pull = m.pull_limit_kN[i]
-        crack_push = push / (1.0 + m.relief_override)
-        crack_pull = pull / (1.0 + m.relief_override)
-        if f_cmd > crack_push:  # cap-end relief open
-            g = vmax / (push - crack_push)
-            v = wp.clamp(v - g * (f_cmd - crack_push) / (1.0 + g * rate), -vmax, vmax)
-        elif f_cmd < -crack_pull:  # annulus relief open
-            g = vmax / (pull - crack_pull)
-            v = wp.clamp(v + g * (-crack_pull - f_cmd) / (1.0 + g * rate), -vmax, vmax)
-        q_new[i] = wp.clamp(q[i] + v * dt, m.stroke_min[i], m.stroke_max[i])
+    v_est = wp.vec3(0.0)  # each cylinder's executed speed as the sweeps have it (m/s): the others' motion
+    if cross_sweeps > 0:
+        for j in range(3):
+            vj = wp.clamp(q_speed_cmd[j], -m.speed_limit[j], m.speed_limit[j])
+            v_est[j] = (wp.clamp(q[j] + vj * dt, m.stroke_min[j], m.stroke_max[j]) - q[j]) / dt
+    for sweep in range(wp.max(cross_sweeps, 1)):
+        for i in range(3):
+            vmax = m.speed_limit[i]
+            v = wp.clamp(q_speed_cmd[i], -vmax, vmax)
+            v_prev = prev_speed[i]
+            # a contact's share is negative where its friction eases this cylinder's motion: the sum is kept >= 0 so
+            # that the solve below never divides by (1 + G S) <= 0
+            spring = wp.max(spring_rate_kN[i], 0.0)
+            rate = wp.max(spring_rate_kN[i] + damper_rate_kN[i], spring)
+            # the load after this step at the commanded speed
+            f_cmd = prev_force_kN[i] + spring * v_prev + rate * (v - v_prev)
+            if cross_sweeps > 0:  # and what the other cylinders' motion over the step adds to it
+                for j in range(3):
+                    if j != i:
+                        k_ij = cross_spring_kN[i, j]
+                        f_cmd = f_cmd + k_ij * prev_speed[j] + (k_ij + cross_damper_kN[i, j]) * (v_est[j] - prev_speed[j])
+            push = m.push_limit_kN[i]
+            pull = m.pull_limit_kN[i]
+            crack_push = push / (1.0 + m.relief_override)
+            crack_pull = pull / (1.0 + m.relief_override)
+            if f_cmd > crack_push:  # cap-end relief open
+                g = vmax / (push - crack_push)
+                v = wp.clamp(v - g * (f_cmd - crack_push) / (1.0 + g * rate), -vmax, vmax)
+            elif f_cmd < -crack_pull:  # annulus relief open
+                g = vmax / (pull - crack_pull)
+                v = wp.clamp(v + g * (-crack_pull - f_cmd) / (1.0 + g * rate), -vmax, vmax)
+            q_new[i] = wp.clamp(q[i] + v * dt, m.stroke_min[i], m.stroke_max[i])
+            v_est[i] = (q_new[i] - q[i]) / dt
     res = ActuatorResult()
     res.q = q_new
     res.q_speed = (q_new - q) / dt
@@ -1013,6 +1079,9 @@ def excavator_control_step(
     spring_rate_kN: wp.array(dtype=wp.vec3),   # kN s/m, their response to each cylinder's own speed: spring part,
     damper_rate_kN: wp.array(dtype=wp.vec3),   # and dashpot part (actuate)
     prev_speed: wp.array(dtype=wp.vec3),       # m/s, the speeds those forces were met at
+    cross_spring_kN: wp.array(dtype=wp.mat33),  # kN s/m, [i, j]: load i per speed j (actuate's cross responses),
+    cross_damper_kN: wp.array(dtype=wp.mat33),
+    cross_sweeps: int,                          # 0: without them
     control_dt: float,
     q: wp.array(dtype=wp.vec3),                # in: q at step start; out: q at step end
     q_speed: wp.array(dtype=wp.vec3),          # out: executed speeds
@@ -1024,7 +1093,7 @@ def excavator_control_step(
     e = wp.tid()
     q0 = q[e]
     res = actuate(model, q0, q_speed_cmd[e], cylinder_force_kN[e], spring_rate_kN[e], damper_rate_kN[e],
-                  prev_speed[e], control_dt)
+                  prev_speed[e], control_dt, cross_spring_kN[e], cross_damper_kN[e], cross_sweeps)
     q[e] = res.q
     q_speed[e] = res.q_speed
     bucket_pose_start[e] = bucket_pose(model, q0)

@@ -326,12 +326,40 @@ class BucketLoad:
     """Per env, the contacts' load on the bucket in a substep, world frame: ``force`` (N) and ``moment`` about the pin
     (N m), and ``load_rate`` (N s/m per cylinder, spring part then dashpot part: the load's response to each
     cylinder's speed) through ``cylinder_twist`` (3 per env: the bucket's twist per unit speed of each cylinder,
-    about the pin). bucket_kinematics reads and clears force, moment and load_rate."""
+    about the pin). With ``cross_sweeps`` > 0 (sim.contact.relief_cross_sweeps) also ``cross_spring`` /
+    ``cross_damper`` (N s/m, [i, j]: cylinder i's load per unit speed of cylinder j, add_cylinder_load_cross), which
+    the relief solve reads with that many sweeps; 0: not summed (one-element placeholders). bucket_kinematics reads and
+    clears force, moment, load_rate and the cross responses."""
 
     force: wp.array(dtype=wp.vec3)
     moment: wp.array(dtype=wp.vec3)
     cylinder_twist: wp.array(dtype=wp.spatial_vector)
     load_rate: wp.array(dtype=wp.spatial_vector)
+    cross_sweeps: int
+    cross_spring: wp.array(dtype=wp.mat33)
+    cross_damper: wp.array(dtype=wp.mat33)
+
+
+@wp.func
+def add_cylinder_load_cross(load: BucketLoad, e: int, pin: wp.vec3, point: wp.vec3, normal: wp.vec3,
+                            direction: wp.vec3, rate: wp.vec2):
+    """Where ``load.cross_sweeps`` > 0: a bucket contact's share of every cylinder's load response to every cylinder's
+    speed, rate (d . u_i) (n . u_j) for load i and speed j (the diagonal is cylinder_load_rate's), added to
+    ``load.cross_spring`` / ``cross_damper`` (N s/m). Why: one cylinder's motion presses the bucket's contacts and so
+    loads the others through the linkage within the substep; a valve solved with its own response alone meets that
+    load a substep late (a cylinder held at relief read 12 x its setting for a substep while another curled the
+    bucket into the ground: tests/test_world.py)."""
+    if load.cross_sweeps > 0:
+        a = wp.vec3(0.0)
+        b = wp.vec3(0.0)
+        for i in range(3):
+            tw = load.cylinder_twist[3 * e + i]
+            u = wp.spatial_bottom(tw) + wp.cross(wp.spatial_top(tw), point - pin)
+            a[i] = wp.dot(direction, u)
+            b[i] = wp.dot(normal, u)
+        m = wp.outer(a, b)
+        wp.atomic_add(load.cross_spring, e, m * rate[0])
+        wp.atomic_add(load.cross_damper, e, m * rate[1])
 
 
 @wp.struct
@@ -438,10 +466,18 @@ def bucket_kinematics(model: exc.ExcavatorModel, machine: MachineState, q_speed_
     load.moment[e] = wp.vec3(0.0)
     rate = load.load_rate[e]
     load.load_rate[e] = wp.spatial_vector()
+    cross_k = wp.mat33(0.0)
+    cross_c = wp.mat33(0.0)
+    if load.cross_sweeps > 0:
+        cross_k = load.cross_spring[e] * 1.0e-3
+        cross_c = load.cross_damper[e] * 1.0e-3
+        load.cross_spring[e] = wp.mat33(0.0)
+        load.cross_damper[e] = wp.mat33(0.0)
     qp = machine.q_cur[e]
     load_kN = exc.cylinder_forces_kN(model, qp, f, mom)
     res = exc.actuate(model, qp, q_speed_cmd[e], load_kN, wp.spatial_top(rate) * 1.0e-3,
-                      wp.spatial_bottom(rate) * 1.0e-3, machine.cylinder_speed[e], dt)
+                      wp.spatial_bottom(rate) * 1.0e-3, machine.cylinder_speed[e], dt, cross_k, cross_c,
+                      load.cross_sweeps)
     qs = res.q
     machine.q_cur[e] = qs
     machine.cylinder_speed[e] = res.q_speed
@@ -607,9 +643,11 @@ def _soil_body_contacts_kernel(implicit: bool):
             rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
             wp.atomic_add(load.force, e, -w.force)
             wp.atomic_add(load.moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
-            wp.atomic_add(load.load_rate, e, cylinder_load_rate(
-                load.cylinder_twist, e, pin, hit.point, hit.normal,
-                force_direction(w.force, w.normal_force, hit.normal), normal_load_rate(mat_b, hit.overlap, m_p, dt)))
+            d_b = force_direction(w.force, w.normal_force, hit.normal)
+            rate_b = normal_load_rate(mat_b, hit.overlap, m_p, dt)
+            wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, hit.point, hit.normal,
+                                                                d_b, rate_b))
+            add_cylinder_load_cross(load, e, pin, hit.point, hit.normal, d_b, rate_b)
             hist.bucket_t[i] = w.tangential_spring
             hist.bucket_r[i] = w.rolling_spring
             now = BODY_HIST_BUCKET
@@ -733,9 +771,11 @@ def rock_contacts(
         wp.atomic_add(load.force, e, -w.force * bucket_weight)
         wp.atomic_add(load.moment, e, (wp.cross(hit.point - pin, -w.force) - rolling) * bucket_weight)
         # the bucket moves over the whole soil substep (dt / bucket_weight); this rock substep's share of S_i
-        wp.atomic_add(load.load_rate, e, cylinder_load_rate(
-            load.cylinder_twist, e, pin, hit.point, hit.normal, force_direction(w.force, w.normal_force, hit.normal),
-            normal_load_rate(rock_bucket_env, hit.overlap, m, dt / bucket_weight) * bucket_weight))
+        d_b = force_direction(w.force, w.normal_force, hit.normal)
+        rate_b = normal_load_rate(rock_bucket_env, hit.overlap, m, dt / bucket_weight) * bucket_weight
+        wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, hit.point, hit.normal, d_b,
+                                                            rate_b))
+        add_cylinder_load_cross(load, e, pin, hit.point, hit.normal, d_b, rate_b)
         hist.bucket_t[s] = w.tangential_spring
         hist.bucket_r[s] = w.rolling_spring
     else:
@@ -792,6 +832,7 @@ def bucket_floor_contacts(
         wp.atomic_add(load.moment, e, wp.cross(p - pin, f))
         up = wp.vec3(0.0, 0.0, 1.0)  # frictionless: the force is normal
         wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, p, up, up, probe_rate))
+        add_cylinder_load_cross(load, e, pin, p, up, up, probe_rate)
 
 
 @wp.kernel
@@ -929,6 +970,9 @@ def reset_envs(
     load.force[e] = wp.vec3(0.0)
     load.moment[e] = wp.vec3(0.0)
     load.load_rate[e] = wp.spatial_vector()
+    if load.cross_sweeps > 0:
+        load.cross_spring[e] = wp.mat33(0.0)
+        load.cross_damper[e] = wp.mat33(0.0)
     machine.cylinder_speed[e] = wp.vec3(0.0)
     machine.cylinder_force_kN[e] = exc.cylinder_forces_kN(model, q0, wp.vec3(0.0), wp.vec3(0.0))
     rest = exc.support_equilibrium(model, exc.support_loads(model, q0, wp.vec3(0.0), wp.vec3(0.0)))
@@ -1148,19 +1192,24 @@ class ContactSettings:
     # follows the rock's step, not the soil's: a coarse soil step (sim.dt_fraction 0.2) keeps the default's rock
     # with 2. 1 = the rock steps with the soil.
     rock_substeps: int
+    # Gauss-Seidel sweeps of the relief valves' solve over the cylinders with each load's response to the other
+    # cylinders' speeds (rockrl.sim.excavator, "Relief valves"; add_cylinder_load_cross); 0 = each valve solved with its
+    # own cylinder's response alone, which meets a load that another cylinder's motion presses onto it a substep late
+    relief_cross_sweeps: int
 
     @classmethod
     def from_cfg(cls, cfg) -> "ContactSettings":
-        """``sim.contact`` (every field) -> settings; a count (rock_substeps) is an integer >= 1, a coefficient a
-        number >= 0."""
+        """``sim.contact`` (every field) -> settings; a count (rock_substeps) is an integer >= 1 (relief_cross_sweeps
+        >= 0), a coefficient a number >= 0."""
         kw = {}
         for name, f in cls.__dataclass_fields__.items():
             key = f"sim.contact.{name}"
             require(name in cfg and cfg[name] is not None, key, "missing")
             val = cfg[name]
             if f.type == "int":
-                require(isinstance(val, int) and not isinstance(val, bool) and val >= 1, key,
-                        "must be an integer >= 1", val)
+                least = 0 if name == "relief_cross_sweeps" else 1
+                require(isinstance(val, int) and not isinstance(val, bool) and val >= least, key,
+                        f"must be an integer >= {least}", val)
                 kw[name] = int(val)
             else:
                 require(isinstance(val, (int, float)) and not isinstance(val, bool), key, "must be a number", val)
@@ -1318,6 +1367,9 @@ class World:
         # dashpot part, summed by the contacts of the last substep), that substep's executed speeds, the bucket's twist
         # per unit cylinder speed
         self.load_rate = z(N, wp.spatial_vector)
+        n_cross = N if self.contact.relief_cross_sweeps > 0 else 1  # a placeholder without the sweeps
+        self.load_cross_spring = z(n_cross, wp.mat33)  # N s/m, BucketLoad.cross_spring / cross_damper
+        self.load_cross_damper = z(n_cross, wp.mat33)
         self.cylinder_speed = z(N, wp.vec3)
         self.cylinder_twist = z(3 * N, wp.spatial_vector)
         self.bucket_wrench_mean = z(N, wp.spatial_vector)
@@ -1399,7 +1451,10 @@ class World:
         self.bucket_motion = make_struct(BucketMotion, xform=self.bucket_xform, lin_vel=self.bucket_lin_vel,
                                          ang_vel=self.bucket_ang_vel)
         self.bucket_load = make_struct(BucketLoad, force=self.bucket_force, moment=self.bucket_moment,
-                                       cylinder_twist=self.cylinder_twist, load_rate=self.load_rate)
+                                       cylinder_twist=self.cylinder_twist, load_rate=self.load_rate,
+                                       cross_sweeps=self.contact.relief_cross_sweeps,
+                                       cross_spring=self.load_cross_spring,
+                                       cross_damper=self.load_cross_damper)
         self.rock = make_struct(
             RockBodies, pos=self.rock_pos, rot=self.rock_rot, vel=self.rock_vel, omega=self.rock_omega,
             mass=self.rock_mass, inv_mass=self.rock_inv_mass, inertia_body=self.rock_inertia_body,
