@@ -15,6 +15,8 @@ from rockrl.util.errors import ConfigError
 from rockrl.sim import excavator as exc
 from rockrl.sim.warp_utils import init_warp
 
+from devices import DEVICES  # the coupled relief solve also runs on the GPU
+
 SURFACE_Z = -1.30
 G = 9.81
 
@@ -180,15 +182,15 @@ def test_reach_at_ground_and_digging_depth(machine):
 
 
 def _control_step(params, q, cmd, force_kN, dt, spring_rate_kN=None, damper_rate_kN=None, prev_speed=None,
-                  cross_spring_kN=None, cross_damper_kN=None, cross_sweeps=0):
+                  cross_spring_kN=None, cross_damper_kN=None, cross_sweeps=0, device=None):
     n = len(q)
     v3 = lambda a: wp.array(np.asarray(np.zeros((n, 3)) if a is None else a, np.float32).reshape(n, 3),  # noqa: E731
-                            dtype=wp.vec3)
+                            dtype=wp.vec3, device=device)
     m33 = lambda a: wp.array(np.asarray(np.zeros((n, 3, 3)) if a is None else a, np.float32).reshape(n, 3, 3),  # noqa: E731
-                             dtype=wp.mat33)
-    arrays = dict(q=v3(q), speed=wp.zeros(n, wp.vec3), p0=wp.zeros(n, wp.transform), p1=wp.zeros(n, wp.transform),
-                  twist=wp.zeros(n, wp.spatial_vector))
-    wp.launch(exc.excavator_control_step, n, inputs=[
+                             dtype=wp.mat33, device=device)
+    z = lambda t: wp.zeros(n, t, device=device)  # noqa: E731
+    arrays = dict(q=v3(q), speed=z(wp.vec3), p0=z(wp.transform), p1=z(wp.transform), twist=z(wp.spatial_vector))
+    wp.launch(exc.excavator_control_step, n, device=device, inputs=[
         params.to_warp(), v3(cmd), v3(force_kN), v3(spring_rate_kN), v3(damper_rate_kN), v3(prev_speed),
         m33(cross_spring_kN), m33(cross_damper_kN), int(cross_sweeps), float(dt)],
         outputs=[arrays["q"], arrays["speed"], arrays["p0"], arrays["p1"], arrays["twist"]])
@@ -235,7 +237,8 @@ def _relief_lines(params):
     return c_push, c_pull, params.speed_limits / (push - c_push), params.speed_limits / (pull - c_pull)
 
 
-def test_relief_valves_solved_with_the_other_cylinders_motion(params, machine):
+@pytest.mark.parametrize("device", DEVICES)
+def test_relief_valves_solved_with_the_other_cylinders_motion(params, machine, device):
     """sim.contact.relief_cross_sweeps: a cylinder held at its relief setting while another one moves at full speed
     into a stiff contact that loads both. Solved with its own response alone, its valve does not see the load the other
     one's motion adds within the step (it stays stalled, and the load after the step is far past relief); with the
@@ -251,11 +254,11 @@ def test_relief_valves_solved_with_the_other_cylinders_motion(params, machine):
     cross = np.zeros((3, 3, 3))
     cross[1:, 1, 2] = 0.5 * own[1]  # the arm's load per unit bucket speed (a dashpot: no spring part)
     out = {n: _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev,
-                            None, cross, n) for n in (0, 3)}
+                            None, cross, n, device=device) for n in (0, 3)}
     v0, v3 = out[0]["speed"], out[3]["speed"]
     # without the cross response the arm ignores the bucket: the same as the solve without it
     np.testing.assert_array_equal(out[0]["q"][0], _control_step(params, np.zeros((1, 3)), cmd[:1], force[:1], dt, None,
-                                                                own[None], prev[:1])["q"][0])
+                                                                own[None], prev[:1], device=device)["q"][0])
     load_after = lambda v: force[1, 1] + own[1] * (v[1] - prev[1, 1]) + cross[1, 1, 2] * (v[2] - prev[1, 2])  # noqa: E731
     assert load_after(v0[1]) > 5.0 * params.force_limits_kN[1]  # the bucket's motion: far past relief
     f3 = load_after(v3[1])
@@ -267,10 +270,11 @@ def test_relief_valves_solved_with_the_other_cylinders_motion(params, machine):
     np.testing.assert_allclose(v3[1], v_ref, atol=1e-4)
     np.testing.assert_allclose(out[3]["q"][1], q_ref, atol=1e-6)
     # zero cross terms: 1 or 3 sweeps are the solve without them, bitwise
-    plain = _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev)
+    plain = _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev,
+                          device=device)
     for n in (1, 3):
         same = _control_step(params, np.zeros((3, 3)), cmd, force, dt, None, own[None].repeat(3, 0), prev, None,
-                             None, n)
+                             None, n, device=device)
         np.testing.assert_array_equal(same["q"], plain["q"])
 
 
