@@ -500,36 +500,8 @@ class Excavator:
         C (kN s/m; None: 0, the explicit characteristic); ``prev_speed``: the speed (m/s) that load was met at
         (None: 0). ``cross_sweeps`` > 0: each load's response to the other cylinders' speeds too
         (``cross_spring_kN`` / ``cross_damper_kN`` (3, 3), [i, j] load i per speed j, kN s/m; the diagonal is not
-        read), solved by that many Gauss-Seidel sweeps over the cylinders (the Warp actuate's order)."""
-        if cross_sweeps > 0:
-            return self._actuate_coupled(q, q_speed_cmd, prev_force_kN, dt, spring_rate_kN, damper_rate_kN,
-                                         prev_speed, cross_spring_kN, cross_damper_kN, int(cross_sweeps))
-        p = self.p
-        q = np.asarray(q, dtype=np.float64)
-        v = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
-        f = np.asarray(prev_force_kN, dtype=np.float64)
-        zero = np.zeros(3)
-        k_dt = zero if spring_rate_kN is None else np.asarray(spring_rate_kN, dtype=np.float64)
-        rate = k_dt + (zero if damper_rate_kN is None else np.asarray(damper_rate_kN, dtype=np.float64))
-        k_dt = np.maximum(k_dt, 0.0)  # >= 0, so 1 + G S > 0 (the Warp actuate says why)
-        rate = np.maximum(rate, k_dt)
-        v_prev = zero if prev_speed is None else np.asarray(prev_speed, dtype=np.float64)
-        o = p.relief_override
-        push, pull = p.force_limits_kN, p.pull_force_limits_kN
-        crack_push, crack_pull = push / (1.0 + o), pull / (1.0 + o)
-        g_push, g_pull = p.speed_limits / (push - crack_push), p.speed_limits / (pull - crack_pull)
-        f_cmd = f + k_dt * v_prev + rate * (v - v_prev)  # the load after this step at the commanded speed
-        v = np.where(f_cmd > crack_push, np.clip(v - g_push * (f_cmd - crack_push) / (1.0 + g_push * rate),
-                                                 -p.speed_limits, p.speed_limits), v)
-        v = np.where(f_cmd < -crack_pull, np.clip(v + g_pull * (-crack_pull - f_cmd) / (1.0 + g_pull * rate),
-                                                  -p.speed_limits, p.speed_limits), v)
-        q_new = np.clip(q + v * dt, p.stroke_min, p.stroke_max)
-        return q_new, (q_new - q) / dt
-
-    def _actuate_coupled(self, q, q_speed_cmd, prev_force_kN, dt, spring_rate_kN, damper_rate_kN, prev_speed,
-                         cross_spring_kN, cross_damper_kN, sweeps: int) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`actuate` with the cross responses: cylinder by cylinder, each solve reading the others' speeds as
-        the sweep has them (stroke ends applied), ``sweeps`` times."""
+        read), solved by that many Gauss-Seidel sweeps over the cylinders; cylinder by cylinder, in the Warp actuate's
+        order."""
         p = self.p
         q = np.asarray(q, dtype=np.float64)
         cmd = np.clip(np.asarray(q_speed_cmd, dtype=np.float64), -p.speed_limits, p.speed_limits)
@@ -543,16 +515,17 @@ class Excavator:
         push, pull, o = p.force_limits_kN, p.pull_force_limits_kN, p.relief_override
         lo, hi = p.stroke_min, p.stroke_max
         q_new = np.clip(q + cmd * dt, lo, hi)
-        v_est = (q_new - q) / dt
-        for _ in range(sweeps):
+        v_est = (q_new - q) / dt  # each cylinder's executed speed as the sweeps have it: the others' motion
+        for _ in range(max(int(cross_sweeps), 1)):
             for i in range(3):
                 vmax, v = p.speed_limits[i], cmd[i]
-                spring = max(k_dt[i], 0.0)
+                spring = max(k_dt[i], 0.0)  # >= 0, so 1 + G S > 0 (the Warp actuate says why)
                 rate = max(k_dt[i] + c[i], spring)
-                f_cmd = f[i] + spring * v_prev[i] + rate * (v - v_prev[i])
-                for j in range(3):
-                    if j != i:
-                        f_cmd += kx[i, j] * v_prev[j] + (kx[i, j] + cx[i, j]) * (v_est[j] - v_prev[j])
+                f_cmd = f[i] + spring * v_prev[i] + rate * (v - v_prev[i])  # the load after this step at the command
+                if cross_sweeps > 0:
+                    for j in range(3):
+                        if j != i:
+                            f_cmd += kx[i, j] * v_prev[j] + (kx[i, j] + cx[i, j]) * (v_est[j] - v_prev[j])
                 crack_push, crack_pull = push[i] / (1.0 + o), pull[i] / (1.0 + o)
                 if f_cmd > crack_push:
                     g = vmax / (push[i] - crack_push)
