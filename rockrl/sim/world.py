@@ -35,7 +35,7 @@ once in a CUDA graph and replayed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -327,7 +327,7 @@ class BucketLoad:
     (N m), and ``load_rate`` (N s/m per cylinder, spring part then dashpot part: the load's response to each
     cylinder's speed) through ``cylinder_twist`` (3 per env: the bucket's twist per unit speed of each cylinder,
     about the pin). With ``cross_sweeps`` > 0 (sim.contact.relief_cross_sweeps) also ``cross_spring`` /
-    ``cross_damper`` (N s/m, [i, j]: cylinder i's load per unit speed of cylinder j, add_cylinder_load_cross), which
+    ``cross_damper`` (N s/m, [i, j]: cylinder i's load per unit speed of cylinder j, add_cylinder_load_response), which
     the relief solve reads with that many sweeps; 0: not summed (one-element placeholders). bucket_kinematics reads and
     clears force, moment, load_rate and the cross responses."""
 
@@ -341,14 +341,17 @@ class BucketLoad:
 
 
 @wp.func
-def add_cylinder_load_cross(load: BucketLoad, e: int, pin: wp.vec3, point: wp.vec3, normal: wp.vec3,
-                            direction: wp.vec3, rate: wp.vec2):
-    """Where ``load.cross_sweeps`` > 0: a bucket contact's share of every cylinder's load response to every cylinder's
-    speed, rate (d . u_i) (n . u_j) for load i and speed j (the diagonal is cylinder_load_rate's), added to
-    ``load.cross_spring`` / ``cross_damper`` (N s/m). Why: one cylinder's motion presses the bucket's contacts and so
-    loads the others through the linkage within the substep; a valve solved with its own response alone meets that
-    load a substep late (a cylinder held at relief read 12 x its setting for a substep while another curled the
-    bucket into the ground: tests/test_world.py)."""
+def add_cylinder_load_response(load: BucketLoad, e: int, pin: wp.vec3, point: wp.vec3, normal: wp.vec3,
+                               direction: wp.vec3, rate: wp.vec2):
+    """A bucket contact's share of the relief valves' load response, added to ``load``: to ``load_rate`` its share of
+    each cylinder's response to its own speed (cylinder_load_rate), and, where ``load.cross_sweeps`` > 0, to
+    ``cross_spring`` / ``cross_damper`` (N s/m) its share of every cylinder's response to every cylinder's speed,
+    rate (d . u_i) (n . u_j) for load i and speed j. Why the cross part: one cylinder's motion presses the bucket's
+    contacts and so loads the others within the substep; a valve solved with its own response alone meets that load a
+    substep late (a cylinder held at relief read 12 x its setting for a substep while another curled the bucket into
+    the ground: tests/test_world.py). The cross part recomputes the u_i that cylinder_load_rate uses, so the default
+    (off) path keeps its arithmetic, hence its bits."""
+    wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, point, normal, direction, rate))
     if load.cross_sweeps > 0:
         a = wp.vec3(0.0)
         b = wp.vec3(0.0)
@@ -643,11 +646,9 @@ def _soil_body_contacts_kernel(implicit: bool):
             rolling = w.torque - wp.cross(-arm * hit.normal, w.force)  # reaction of the rolling resistance
             wp.atomic_add(load.force, e, -w.force)
             wp.atomic_add(load.moment, e, wp.cross(hit.point - pin, -w.force) - rolling)
-            d_b = force_direction(w.force, w.normal_force, hit.normal)
-            rate_b = normal_load_rate(mat_b, hit.overlap, m_p, dt)
-            wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, hit.point, hit.normal,
-                                                                d_b, rate_b))
-            add_cylinder_load_cross(load, e, pin, hit.point, hit.normal, d_b, rate_b)
+            add_cylinder_load_response(load, e, pin, hit.point, hit.normal,
+                                       force_direction(w.force, w.normal_force, hit.normal),
+                                       normal_load_rate(mat_b, hit.overlap, m_p, dt))
             hist.bucket_t[i] = w.tangential_spring
             hist.bucket_r[i] = w.rolling_spring
             now = BODY_HIST_BUCKET
@@ -771,11 +772,9 @@ def rock_contacts(
         wp.atomic_add(load.force, e, -w.force * bucket_weight)
         wp.atomic_add(load.moment, e, (wp.cross(hit.point - pin, -w.force) - rolling) * bucket_weight)
         # the bucket moves over the whole soil substep (dt / bucket_weight); this rock substep's share of S_i
-        d_b = force_direction(w.force, w.normal_force, hit.normal)
-        rate_b = normal_load_rate(rock_bucket_env, hit.overlap, m, dt / bucket_weight) * bucket_weight
-        wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, hit.point, hit.normal, d_b,
-                                                            rate_b))
-        add_cylinder_load_cross(load, e, pin, hit.point, hit.normal, d_b, rate_b)
+        add_cylinder_load_response(load, e, pin, hit.point, hit.normal,
+                                   force_direction(w.force, w.normal_force, hit.normal),
+                                   normal_load_rate(rock_bucket_env, hit.overlap, m, dt / bucket_weight) * bucket_weight)
         hist.bucket_t[s] = w.tangential_spring
         hist.bucket_r[s] = w.rolling_spring
     else:
@@ -831,8 +830,7 @@ def bucket_floor_contacts(
         wp.atomic_add(load.force, e, f)
         wp.atomic_add(load.moment, e, wp.cross(p - pin, f))
         up = wp.vec3(0.0, 0.0, 1.0)  # frictionless: the force is normal
-        wp.atomic_add(load.load_rate, e, cylinder_load_rate(load.cylinder_twist, e, pin, p, up, up, probe_rate))
-        add_cylinder_load_cross(load, e, pin, p, up, up, probe_rate)
+        add_cylinder_load_response(load, e, pin, p, up, up, probe_rate)
 
 
 @wp.kernel
@@ -1193,21 +1191,21 @@ class ContactSettings:
     # with 2. 1 = the rock steps with the soil.
     rock_substeps: int
     # Gauss-Seidel sweeps of the relief valves' solve over the cylinders with each load's response to the other
-    # cylinders' speeds (rockrl.sim.excavator, "Relief valves"; add_cylinder_load_cross); 0 = each valve solved with its
-    # own cylinder's response alone, which meets a load that another cylinder's motion presses onto it a substep late
-    relief_cross_sweeps: int
+    # cylinders' speeds (rockrl.sim.excavator, "Relief valves"; add_cylinder_load_response); 0 = each valve solved
+    # with its own cylinder's response alone, which meets a load another cylinder's motion presses on it a substep late
+    relief_cross_sweeps: int = field(metadata={"least": 0})
 
     @classmethod
     def from_cfg(cls, cfg) -> "ContactSettings":
-        """``sim.contact`` (every field) -> settings; a count (rock_substeps) is an integer >= 1 (relief_cross_sweeps
-        >= 0), a coefficient a number >= 0."""
+        """``sim.contact`` (every field) -> settings; a count is an integer >= 1 (rock_substeps) or >= the field's
+        ``least`` metadata (relief_cross_sweeps: 0), a coefficient a number >= 0."""
         kw = {}
         for name, f in cls.__dataclass_fields__.items():
             key = f"sim.contact.{name}"
             require(name in cfg and cfg[name] is not None, key, "missing")
             val = cfg[name]
             if f.type == "int":
-                least = 0 if name == "relief_cross_sweeps" else 1
+                least = f.metadata.get("least", 1)
                 require(isinstance(val, int) and not isinstance(val, bool) and val >= least, key,
                         f"must be an integer >= {least}", val)
                 kw[name] = int(val)
