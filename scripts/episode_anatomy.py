@@ -86,7 +86,7 @@ def anatomy(cfg) -> list[dict]:
     offsets = torch.stack(offsets).numpy()  # [steps, envs, (x, z)]: rock - goal, m
     passed = passed_goal(offsets[..., 0], start[None, :, 0], prox)  # [steps, envs]
     raw, ep = last["raw"], last["episode"]
-    offset = (raw["rock_pos"] - raw["goal"]).cpu().numpy()
+    offset = offsets[-1]  # [envs, (x, z)] at the last step
     to_bucket = (raw["rock_pos"] - raw["bucket_pos"]).norm(dim=-1).cpu().numpy()
     first = lambda m: int(np.argmax(m)) + 1 if m.any() else None  # noqa: E731  (steps counted from 1)
     mean_or_none = lambda x: round(float(x.mean()), 3) if x.size else None  # noqa: E731
