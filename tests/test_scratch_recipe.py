@@ -287,6 +287,7 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
     assert (p.name, t.name, t.energy, t.shaping.enabled) == ("scratch", "power", "power", True)
     assert not p.demo_init.enabled and not p.guidance.enabled  # nothing of the scripted controller
     assert (p.clip_grad, p.stagger_episodes, p.lr_schedule, p.desired_kl) == ("separate", True, "adaptive_kl", 0.01)
+    assert list(p.lr_bounds) == [1e-5, 2e-3]  # below rsl_rl's 1e-2 (RESULTS.md, runs G-I); ppo=paper keeps it
     assert (p.steps_per_env, p.num_minibatches, p.epochs, p.gamma, p.gae_lambda) == (24, 4, 5, 0.995, 0.95)
     assert (p.log_std_init, p.max_grad_norm, list(p.hidden_sizes)) == (0.0, 1.0, [128, 128])
     assert (p.bounds_loss_coef, t.observation, p.std_mode) == (1.0, "relative", "state")
@@ -299,6 +300,7 @@ def test_scratch_preset_is_one_word_and_the_paper_presets_stay_the_papers(conf_d
         assert (c.task.name, c.task.energy, c.task.shaping.enabled) == ("paper", "literal", False)
         assert (c.ppo.clip_grad, c.ppo.stagger_episodes, c.ppo.clip_value) == ("joint", False, False)
         assert (c.ppo.bounds_loss_coef, c.task.observation, c.ppo.std_mode) == (0.0, "paper", "global")
+        assert list(c.ppo.lr_bounds) == [1e-5, 1e-2]
     assert compose([], conf_dir).ppo.lr_schedule == "constant"
 
 

@@ -11,12 +11,13 @@ defaults:
 name: scratch
 gamma: 0.995                  # a goal ~380 steps away weighs 0.15 (0.02 at 0.99)
 gae_lambda: 0.95
-lr: 1.0e-3                    # the start: adaptive_kl moves it within [1e-5, 1e-2]
+lr: 1.0e-3                    # the start: adaptive_kl moves it within lr_bounds
 lr_schedule: adaptive_kl      # rsl_rl: lr / 1.5 when KL > 2 desired_kl, x 1.5 when KL < desired_kl / 2
 desired_kl: 0.01
-# rsl_rl's range. On the H100 run of RESULTS.md the lr sat at the 1e-2 ceiling for much of the run and the validation
-# success fell from 0.53 to 0 in 4 minutes: a lower ceiling ('ppo.lr_bounds=[1e-5,1e-3]') is the first thing to try
-lr_bounds: [1.0e-5, 1.0e-2]
+# Below rsl_rl's 1e-2 ceiling. With it, seed 1 found the goal and lost it while the rate sat at 4.4e-3 .. 6.7e-3 (the
+# mean KL on target: the near-goal states where precision pays are a small share of the batch): 0.16 and 0.22 at ten
+# minutes; with the rate held at or below 2e-3, 0.99 (RESULTS.md, runs G, H, I)
+lr_bounds: [1.0e-5, 2.0e-3]
 entropy_coef: 0.005
 value_coef: 1.0
 max_grad_norm: 1.0
