@@ -13,18 +13,10 @@
 set -u
 here=$(cd "$(dirname "$0")" && pwd)
 SCRATCH=${SCRATCH:-$here/gpu_scratch.sh}
-mapfile -t lines < <(printf '%s\n' "${RUNS:-}" | sed -e 's/^[[:space:]]*//' -e '/^$/d' -e '/^#/d')
-[ ${#lines[@]} -gt 0 ] || { echo "gpu_sweep: RUNS is empty (one run per line: <name> <seed> [override ...])"; exit 2; }
+source "$here/runs_plan.sh"
+read_runs gpu_sweep
 gpus=$(nvidia-smi -L 2> /dev/null | grep -c '^GPU ')
 [ ${#lines[@]} -le "$gpus" ] || { echo "gpu_sweep: ${#lines[@]} runs for $gpus GPUs (one run per GPU)"; exit 2; }
-declare -A seen
-for line in "${lines[@]}"; do
-  read -r name seed _ <<< "$line"
-  [[ $name =~ ^[A-Za-z0-9_.-]+$ ]] || { echo "gpu_sweep: bad run name '$name' in: $line"; exit 2; }
-  [[ ${seed:-} =~ ^[0-9]+$ ]] || { echo "gpu_sweep: run '$name' needs a seed (an integer) after its name"; exit 2; }
-  [ -z "${seen[$name]:-}" ] || { echo "gpu_sweep: run name '$name' given twice"; exit 2; }
-  seen[$name]=1
-done
 pre=${PRE:-}
 for i in "${!lines[@]}"; do
   read -r name seed extra <<< "${lines[$i]}"

@@ -90,3 +90,41 @@ def test_gpu_soak_starts_once_and_a_later_invocation_waits_and_collects(tmp_path
     bad = subprocess.run(["bash", str(script)], capture_output=True, text=True, cwd=tmp_path,
                          env={**env, "SOAK_DIR": str(tmp_path / "s2"), "DRIVERS": "x;rm", "OUT": str(tmp_path)})
     assert bad.returncode == 2 and "bad DRIVERS" in bad.stdout
+
+
+def _queue(tmp_path, out_name: str, **env):
+    """dev/gpu_queue.sh with a stand-in per-run script that records what it was given and when it ran."""
+    stub = tmp_path / "stub.sh"
+    stub.write_text('echo "seed=$SEED run=$RUN extra=$TRAIN_EXTRA train_s=$TRAIN_S detach=${DETACH:-} pre=${PRE:-}"'
+                    ' > $OUT/times.txt\n'
+                    f'echo "$SEED start" >> {tmp_path}/order; sleep 0.3; echo "$SEED end" >> {tmp_path}/order\n'
+                    'echo tarball > $OUT/run.tar.gz\n')
+    out = tmp_path / out_name
+    out.mkdir()
+    script = next(p for p in SCRIPTS if p.name == "gpu_queue.sh")
+    return subprocess.run(["bash", str(script)], capture_output=True, text=True, cwd=tmp_path,
+                          env={"OUT": str(out), "PATH": "/usr/bin:/bin", "QUEUE_DIR": str(tmp_path / "q"),
+                               "SCRATCH": str(stub), **env}), out
+
+
+def test_gpu_queue_runs_one_after_another_and_a_later_invocation_collects(tmp_path):
+    runs = "# a seed, then an ablation\ns2_ent 2 ppo.entropy_coef=3e-4\n\ns0 0\n"
+    r, out = _queue(tmp_path, "out1", RUNS=runs, TRAIN_S="625", DETACH="1", PRE="tests", WAIT_S="20")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "queue ended" in r.stdout
+    assert (out / "s2_ent" / "times.txt").read_text().strip() == \
+        "seed=2 run=/tmp/runs/s2_ent extra=ppo.entropy_coef=3e-4 train_s=625 detach= pre="
+    assert (out / "s0" / "times.txt").read_text().strip() == "seed=0 run=/tmp/runs/s0 extra= train_s=625 detach= pre="
+    assert (out / "s0" / "run.tar.gz").exists()
+    assert (tmp_path / "order").read_text().split("\n")[:4] == ["2 start", "2 end", "0 start", "0 end"]  # in turn
+    r2, out2 = _queue(tmp_path, "out2", RUNS="other 5", WAIT_S="5")  # started already: nothing new, copied again
+    assert r2.returncode == 0 and (out2 / "s0" / "run.tar.gz").exists() and not (out2 / "other").exists()
+    assert (tmp_path / "order").read_text().count("start") == 2
+
+
+@pytest.mark.parametrize("runs,message", [("", "RUNS is empty"), ("a x", "run 'a' needs a seed"),
+                                          ("a 0\na 1", "run name 'a' given twice")])
+def test_gpu_queue_refuses_a_bad_plan_before_starting_anything(tmp_path, runs, message):
+    r, out = _queue(tmp_path, "out", RUNS=runs, WAIT_S="5")
+    assert r.returncode == 2 and message in r.stdout, (r.returncode, r.stdout, r.stderr)
+    assert not (tmp_path / "q").exists() and not any(out.iterdir())

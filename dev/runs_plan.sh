@@ -1,0 +1,16 @@
+# Sourced by dev/gpu_sweep.sh and dev/gpu_queue.sh: read_runs TAG parses RUNS, one run per line, "<name> <seed>
+# [override ...]" (blank lines and lines starting with # skipped), into the array `lines`, and exits 2 with a one-line
+# error (prefixed "TAG: ") on an empty plan, a bad or repeated name, or a missing seed, before anything starts.
+read_runs() {
+  local tag=$1 line name seed
+  mapfile -t lines < <(printf '%s\n' "${RUNS:-}" | sed -e 's/^[[:space:]]*//' -e '/^$/d' -e '/^#/d')
+  [ ${#lines[@]} -gt 0 ] || { echo "$tag: RUNS is empty (one run per line: <name> <seed> [override ...])"; exit 2; }
+  declare -A seen
+  for line in "${lines[@]}"; do
+    read -r name seed _ <<< "$line"
+    [[ $name =~ ^[A-Za-z0-9_.-]+$ ]] || { echo "$tag: bad run name '$name' in: $line"; exit 2; }
+    [[ ${seed:-} =~ ^[0-9]+$ ]] || { echo "$tag: run '$name' needs a seed (an integer) after its name"; exit 2; }
+    [ -z "${seen[$name]:-}" ] || { echo "$tag: run name '$name' given twice"; exit 2; }
+    seen[$name]=1
+  done
+}
