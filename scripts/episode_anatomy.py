@@ -8,7 +8,7 @@ Any override of the training config (``+scenario=sand``, ``seed=...``) applies; 
 as JSON. The policy acts deterministically (the Gaussian's mean), as ``rockrl.evaluate`` runs it, for one episode
 per env from ``env.set_seed(seed)`` (seed 12345 unless given). Columns: success (C_goal at the last step), the first
 and last step with C_goal's proximity part and the number of such steps, the first step with the rock faster than
-task.rock_thrown_speed, the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the fraction
+task.rock_thrown_speed both absolutely and relative to the bucket (the env's ``rock_thrown``), the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the fraction
 of steps each command (boom, arm, bucket) is at +-1, the share of the near-goal steps whose command drives its
 cylinder into an end stop (within STOP_TOL_M of the stroke limit it pushes toward: a command with no effect), and
 the std the policy would sample with (the Gaussian's scale, mean over the three cylinders, and per cylinder; its
@@ -76,7 +76,7 @@ def anatomy(cfg) -> list[dict]:
             raw = td["next", "raw"]
             offsets.append((raw["rock_pos"] - raw["goal"]).cpu())
             near.append((offsets[-1].abs() < prox).all(-1))
-            fast.append((raw["rock_speed"].reshape(n) > thrown).cpu())
+            fast.append((raw["rock_thrown_speed"].reshape(n) > thrown).cpu())  # the env's criterion (rock_thrown)
             sat.append((td["action"].abs() >= 0.99).cpu())
             last = td["next"]
             td = env.step_mdp(td)
@@ -105,6 +105,7 @@ def anatomy(cfg) -> list[dict]:
         rows.append({"env": i, "success": bool(ep["success"][i].item() > 0.5),
                      "first_near_goal": first(near[:, i]), "last_near_goal": int(steps[-1]) + 1 if len(steps) else None,
                      "steps_near_goal": int(len(steps)), "thrown_at": thrown_at,
+                     "rock_thrown": bool(ep["rock_thrown"][i].item() > 0.5),  # the env's episode info
                      "rock_offset_xz": [round(float(v), 3) for v in offset[i]],
                      "rock_to_bucket": round(float(to_bucket[i]), 3),
                      "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],

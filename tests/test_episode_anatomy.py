@@ -38,6 +38,10 @@ def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, caps
             assert split and all(v == pytest.approx(r["std_near_goal_per_cylinder"][c], abs=2e-3) for v in split)
     assert json.loads(out.read_text())["rows"] == rows
     assert "success 2/2" in capsys.readouterr().out
+    # thrown by the env's own criterion: at a 0.3 m/s bar the dropped rock counts in both, on its first steps
+    slow = anatomy.main(["sim=ci", "device=cpu", "sim.num_envs=2", "task.horizon=5", "task.rock_thrown_speed=0.3"])
+    assert all(r["rock_thrown"] and r["thrown_at"] is not None for r in slow)
+    assert all((r["thrown_at"] is not None) == r["rock_thrown"] for r in rows)
 
 
 def test_into_end_stop_is_a_command_the_stroke_cannot_follow():
