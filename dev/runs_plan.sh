@@ -1,9 +1,15 @@
-# Sourced by dev/gpu_sweep.sh and dev/gpu_queue.sh: read_runs TAG parses RUNS, one run per line, "<name> <seed>
-# [override ...]" (blank lines and lines starting with # skipped), into the array `lines`, and exits 2 with a one-line
-# error (prefixed "TAG: ") on an empty plan, a bad or repeated name, or a missing seed, before anything starts.
+# Sourced by dev/gpu_sweep.sh and dev/gpu_queue.sh: read_runs TAG parses RUNS, or the file RUNS_FILE where RUNS is
+# unset or empty (e.g. dev/plans/scratch_ablation.runs), one run per line, "<name> <seed> [override ...]" (blank
+# lines and lines starting with # skipped), into the array `lines`, and exits 2 with a one-line error (prefixed
+# "TAG: ") on a missing file, an empty plan, a bad or repeated name, or a missing seed, before anything starts.
 read_runs() {
   local tag=$1 line name seed
-  mapfile -t lines < <(printf '%s\n' "${RUNS:-}" | sed -e 's/^[[:space:]]*//' -e '/^$/d' -e '/^#/d')
+  local plan=${RUNS:-}
+  if [ -z "$plan" ] && [ -n "${RUNS_FILE:-}" ]; then
+    [ -f "$RUNS_FILE" ] || { echo "$tag: RUNS_FILE '$RUNS_FILE' not found"; exit 2; }
+    plan=$(cat "$RUNS_FILE")
+  fi
+  mapfile -t lines < <(printf '%s\n' "$plan" | sed -e 's/^[[:space:]]*//' -e '/^$/d' -e '/^#/d')
   [ ${#lines[@]} -gt 0 ] || { echo "$tag: RUNS is empty (one run per line: <name> <seed> [override ...])"; exit 2; }
   declare -A seen
   for line in "${lines[@]}"; do

@@ -128,3 +128,31 @@ def test_gpu_queue_refuses_a_bad_plan_before_starting_anything(tmp_path, runs, m
     r, out = _queue(tmp_path, "out", RUNS=runs, WAIT_S="5")
     assert r.returncode == 2 and message in r.stdout, (r.returncode, r.stdout, r.stderr)
     assert not (tmp_path / "q").exists() and not any(out.iterdir())
+
+
+PLANS = sorted((Path(__file__).resolve().parent / "plans").glob("*.runs"))
+
+
+@pytest.mark.parametrize("plan", PLANS, ids=[p.name for p in PLANS])
+def test_each_planned_run_composes_with_the_scratch_preset(plan):
+    """Every line of a dev/plans/*.runs file is a run gpu_scratch.sh can start: its overrides compose and validate
+    with ppo=scratch (rockrl.config.compose, the check rockrl.train makes), and each changes the composed config."""
+    from rockrl.config import compose
+
+    lines = [ln.split() for ln in plan.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    assert lines and len({ln[0] for ln in lines}) == len(lines)
+    base = compose(["ppo=scratch"])
+    for name, seed, *overrides in lines:
+        assert seed.isdigit(), name
+        if overrides:
+            assert compose(["ppo=scratch", *overrides]) != base, f"{name}: {overrides} change nothing"
+
+
+def test_gpu_queue_reads_its_plan_from_a_file(tmp_path):
+    plan = tmp_path / "plan.runs"
+    plan.write_text("# two runs\na 3 ppo.gamma=0.99\nb 4\n")
+    r, out = _queue(tmp_path, "out", RUNS_FILE=str(plan), WAIT_S="20")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (out / "a" / "times.txt").read_text().startswith("seed=3 run=/tmp/runs/a extra=ppo.gamma=0.99")
+    missing, _ = _queue(tmp_path, "out2", RUNS_FILE=str(tmp_path / "none.runs"), QUEUE_DIR=str(tmp_path / "q2"))
+    assert missing.returncode == 2 and "not found" in missing.stdout
