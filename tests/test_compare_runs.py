@@ -122,3 +122,42 @@ def test_the_std_after_a_throw_is_drawn_where_a_run_logs_it(tmp_path):
     with open(plain, "w", newline="") as f:
         csv.writer(f).writerows([r[:-1] for r in rows])
     assert np.array_equal(without, mpimg.imread(plot_runs({"g": plain}, tmp_path / "plain.png")))
+
+
+def _eval_json(path, checkpoint, success, ci, **extra):
+    path.parent.mkdir(parents=True)
+    summary = {"episodes": 256, "success_rate": success, "success_ci95": ci, "ever_success_rate": 1.0,
+               "time_to_goal_mean": 3.63, "time_to_goal_std": 0.64, "return_paper_mean": 1148.1,
+               "return_paper_std": 239.3, "return_paper_literal_mean": 573.3, "return_paper_literal_std": 329.1,
+               "rock_thrown_rate": 0.04, "fault_episodes": {"any": 0}, **extra}
+    path.write_text(__import__("json").dumps({"checkpoint": checkpoint, "scenarios": {"training": summary}}))
+
+
+def test_run_directories_with_evaluations_give_a_table_row_per_checkpoint(tmp_path, capsys):
+    run = tmp_path / "s1"
+    run.mkdir()
+    write_metrics(run / "metrics.csv", np.linspace(0.0, 0.9, 12))
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "overrides.yaml").write_text("- ppo=scratch\n- seed=1\n- device=cuda:0\n"
+                                                   "- logger.validate_interval=20\n- ppo.lr_bounds=[1e-5,2e-3]\n")
+    _eval_json(run / "eval_wall_600s" / "eval.json", "/tmp/runs/s1/checkpoints/wall_600s.pt", 0.98828, [0.966, 0.996])
+    _eval_json(run / "eval_last" / "eval.json", "/tmp/runs/s1/checkpoints/last.pt", 0.9609, [0.9296, 0.9786])
+    plain = write_metrics(tmp_path / "plain.csv", [0.1] * 4)  # no run directory: no rows, no error
+    table = tmp_path / "t" / "seeds.md"
+    assert compare_runs.main([f"seed 1={run}", f"p={plain}", f"out={tmp_path / 'c.png'}", f"table={table}"]) == 0
+    lines = table.read_text().splitlines()
+    assert len(lines) == 4 and lines[0].startswith("| run | checkpoint |")  # header, rule, two checkpoints
+    assert lines[2] == ("| seed 1 | `last.pt` | training | 256 | **0.96** [0.93, 0.98] | 1.00 | 3.63 ± 0.64 | "
+                        "1148 ± 239 | 573 ± 329 | 0.04 | 0 | ppo=scratch seed=1 ppo.lr_bounds=[1e-5,2e-3] |")
+    assert "`wall_600s.pt` | training | 256 | **0.99** [0.97, 1.00]" in lines[3]
+    assert lines[2] in capsys.readouterr().out
+    # nothing to tabulate, or an eval.json that is not one: one line
+    for args, message in (([f"p={plain}", f"table={table}"], "no run directory holds an eval_*/eval.json"),
+                          ([f"seed 1={run}"], "eval_bad/eval.json: not an eval.json of rockrl.evaluate")):
+        if "eval_bad" in message:
+            (run / "eval_bad").mkdir()
+            (run / "eval_bad" / "eval.json").write_text('{"checkpoint": "x.pt"}')
+        with pytest.raises(SystemExit) as exc:
+            compare_runs.main([*args, f"out={tmp_path / 'c.png'}"])
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and message in err and "\n" not in err
