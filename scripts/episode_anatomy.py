@@ -5,11 +5,12 @@ throws the rock, where the rock ends, and how often each command saturates.
     python scripts/episode_anatomy.py sim.num_envs=256 device=cuda:0 out=anatomy.json    # the shipped policy
 
 Any override of the training config (``+scenario=sand``, ``seed=...``) applies; ``out=PATH`` also writes the table
-as JSON. The policy acts deterministically (the Gaussian's mean), as ``rockrl.evaluate`` runs it, for one episode
+as JSON. The policy acts deterministically (the Gaussian's mean), as ``rockrl.evaluate`` runs it (with
+``policy_action=sample`` it samples from the Gaussian, as it did in training), for one episode
 per env from ``env.set_seed(seed)`` (seed 12345 unless given). Columns: success (C_goal at the last step), the first
 and last step with C_goal's proximity part and the number of such steps, the first step with the rock faster than
 task.rock_thrown_speed both absolutely and relative to the bucket (the env's ``rock_thrown``), the rock's final offset from the goal (x, z; m) and from the bucket centre (m), the fraction
-of steps each command (boom, arm, bucket) is at +-1, the share of the near-goal steps whose command drives its
+of steps each command (boom, arm, bucket) is at +-1 (the JSON also has each one's mean, as the env clips it), the share of the near-goal steps whose command drives its
 cylinder into an end stop (within STOP_TOL_M of the stroke limit it pushes toward: a command with no effect), and
 the std the policy would sample with (the Gaussian's scale, mean over the three cylinders, and per cylinder; its
 learned std, whose mean the env runs) averaged over the steps before the rock first comes near the goal and over the
@@ -65,9 +66,10 @@ def anatomy(cfg) -> list[dict]:
     start = (td["raw", "rock_pos"] - td["raw", "goal"]).cpu().numpy()  # [envs, (x, z)] before the first step
     horizon, n = int(cfg.task.horizon), int(env.batch_size[0])
     prox, thrown = float(cfg.task.delta_prox), float(cfg.task.rock_thrown_speed)
-    near, fast, sat, std, stop, offsets = [], [], [], [], [], []
+    near, fast, sat, std, stop, offsets, cmd = [], [], [], [], [], [], []
     q_lo, q_hi = env.obs_lo[:3], env.obs_hi[:3]  # the cylinders' stroke limits (m)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    exploration = ExplorationType.RANDOM if cfg.policy_action == "sample" else ExplorationType.DETERMINISTIC
+    with torch.no_grad(), set_exploration_type(exploration):
         for _ in range(horizon):
             q = td["raw", "q"]  # the strokes the command acts from
             td = env.step(actor(td))
@@ -78,9 +80,11 @@ def anatomy(cfg) -> list[dict]:
             near.append((offsets[-1].abs() < prox).all(-1))
             fast.append((raw["rock_thrown_speed"].reshape(n) > thrown).cpu())  # the env's criterion (rock_thrown)
             sat.append((td["action"].abs() >= 0.99).cpu())
+            cmd.append(td["action"].clamp(-1.0, 1.0).cpu())  # the command the env ran (it clips at +-1)
             last = td["next"]
             td = env.step_mdp(td)
     near, fast, sat = torch.stack(near).numpy(), torch.stack(fast).numpy(), torch.stack(sat).float().numpy()
+    cmd = torch.stack(cmd).numpy()  # [steps, envs, cylinders], in [-1, 1]
     std = torch.stack(std).numpy()  # [steps, envs, cylinders]
     stop = torch.stack(stop).float().numpy()  # [steps, envs, cylinders]: the command drives into an end stop
     offsets = torch.stack(offsets).numpy()  # [steps, envs, (x, z)]: rock - goal, m
@@ -109,6 +113,7 @@ def anatomy(cfg) -> list[dict]:
                      "rock_offset_xz": [round(float(v), 3) for v in offset[i]],
                      "rock_to_bucket": round(float(to_bucket[i]), 3),
                      "saturated": [round(float(v), 2) for v in sat[:, i].mean(0)],
+                     "mean_command": [round(float(v), 3) for v in cmd[:, i].mean(0)],
                      "saturated_on_the_way": per_cylinder(sat[:on_the_way, i]),
                      "passed_goal_at": passed_at,
                      "z_offset_passing": round(float(offsets[passed_at - 1, i, 1]), 3) if passed_at else None,

@@ -42,6 +42,12 @@ def test_anatomy_rows_agree_with_the_episode_info_and_are_written(tmp_path, caps
     slow = anatomy.main(["sim=ci", "device=cpu", "sim.num_envs=2", "task.horizon=5", "task.rock_thrown_speed=0.3"])
     assert all(r["rock_thrown"] and r["thrown_at"] is not None for r in slow)
     assert all((r["thrown_at"] is not None) == r["rock_thrown"] for r in rows)
+    # policy_action=sample draws from the Gaussian (as in training): other commands on the same episodes
+    short = ["sim=ci", "device=cpu", "sim.num_envs=2", "task.horizon=5"]
+    mean_twice = [[r["mean_command"] for r in anatomy.main(short)] for _ in range(2)]
+    sampled = [r["mean_command"] for r in anatomy.main([*short, "policy_action=sample"])]
+    assert mean_twice[0] == mean_twice[1] and sampled != mean_twice[0]
+    assert all(-1.0 <= c <= 1.0 for row in sampled for c in row)
 
 
 def test_into_end_stop_is_a_command_the_stroke_cannot_follow():
