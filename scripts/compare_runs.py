@@ -91,13 +91,14 @@ def run_overrides(run_dir: Path) -> str:
 
 def evaluation_rows(label: str, run_dir: Path) -> list[str]:
     """Markdown rows, one per scenario of each ``eval_*/eval.json`` under ``run_dir`` (module docstring)."""
-    rows = []
+    rows, overrides = [], None
     for path in sorted(run_dir.glob("eval_*/eval.json")):
         try:
             e = json.loads(path.read_text())
             checkpoint, scenarios = Path(str(e["checkpoint"])).name, e["scenarios"]
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise ConfigError(f"{path}: not an eval.json of rockrl.evaluate ({err.__class__.__name__}: {err})") from None
+        overrides = run_overrides(run_dir) if overrides is None else overrides  # read once per run
         for name, s in scenarios.items():
             lo, hi = s["success_ci95"]
             faults = s.get("fault_episodes", {}).get("any", "")
@@ -106,7 +107,7 @@ def evaluation_rows(label: str, run_dir: Path) -> list[str]:
                         f"{s['time_to_goal_mean']:.2f} ± {s['time_to_goal_std']:.2f} | "
                         f"{s['return_paper_mean']:.0f} ± {s['return_paper_std']:.0f} | "
                         f"{s['return_paper_literal_mean']:.0f} ± {s['return_paper_literal_std']:.0f} | "
-                        f"{s['rock_thrown_rate']:.2f} | {faults} | {run_overrides(run_dir)} |")
+                        f"{s['rock_thrown_rate']:.2f} | {faults} | {overrides} |")
     return rows
 
 

@@ -66,7 +66,7 @@ def anatomy(cfg) -> list[dict]:
     start = (td["raw", "rock_pos"] - td["raw", "goal"]).cpu().numpy()  # [envs, (x, z)] before the first step
     horizon, n = int(cfg.task.horizon), int(env.batch_size[0])
     prox, thrown = float(cfg.task.delta_prox), float(cfg.task.rock_thrown_speed)
-    near, fast, sat, std, stop, offsets, cmd = [], [], [], [], [], [], []
+    near, fast, std, stop, offsets, cmd = [], [], [], [], [], []
     q_lo, q_hi = env.obs_lo[:3], env.obs_hi[:3]  # the cylinders' stroke limits (m)
     exploration = ExplorationType.RANDOM if cfg.policy_action == "sample" else ExplorationType.DETERMINISTIC
     with torch.no_grad(), set_exploration_type(exploration):
@@ -79,12 +79,12 @@ def anatomy(cfg) -> list[dict]:
             offsets.append((raw["rock_pos"] - raw["goal"]).cpu())
             near.append((offsets[-1].abs() < prox).all(-1))
             fast.append((raw["rock_thrown_speed"].reshape(n) > thrown).cpu())  # the env's criterion (rock_thrown)
-            sat.append((td["action"].abs() >= 0.99).cpu())
             cmd.append(td["action"].clamp(-1.0, 1.0).cpu())  # the command the env ran (it clips at +-1)
             last = td["next"]
             td = env.step_mdp(td)
-    near, fast, sat = torch.stack(near).numpy(), torch.stack(fast).numpy(), torch.stack(sat).float().numpy()
+    near, fast = torch.stack(near).numpy(), torch.stack(fast).numpy()
     cmd = torch.stack(cmd).numpy()  # [steps, envs, cylinders], in [-1, 1]
+    sat = (np.abs(cmd) >= 0.99).astype(np.float32)  # the command at (or beyond, before the clip) +-1
     std = torch.stack(std).numpy()  # [steps, envs, cylinders]
     stop = torch.stack(stop).float().numpy()  # [steps, envs, cylinders]: the command drives into an end stop
     offsets = torch.stack(offsets).numpy()  # [steps, envs, (x, z)]: rock - goal, m
